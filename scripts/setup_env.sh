@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Sets up everything `make demo` and `make test` need on a fresh machine:
+#   1. the Debian packages Open3D needs (libusb-1.0-0 to import, libvulkan1 + mesa-vulkan-drivers
+#      for offscreen rendering on the CPU), installed with apt-get when running as root;
+#   2. a virtual environment in $VENV (default .venv) with torch==2.13.0 installed FIRST (the CPU
+#      wheel on this machine's disk; any other torch spec would download a multi-GB CUDA build),
+#      then this project with its dev extra.
+# Re-running is cheap: each step is skipped when already done.
+set -euo pipefail
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3}
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+APT_PKGS="libusb-1.0-0 libvulkan1 mesa-vulkan-drivers"
+
+missing=""
+for p in $APT_PKGS; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"
+done
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing Debian packages:$missing"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing) >/dev/null \
+      || { echo "[setup] apt-get failed; run: apt-get update && apt-get install -y$missing" >&2; exit 1; }
+  else
+    echo "[setup] Open3D needs Debian packages that are missing. Run as root:" >&2
+    echo "        apt-get update && apt-get install -y$missing" >&2
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating virtual environment $VENV"
+  "$PYTHON" -m venv "$VENV"
+fi
+PIP="$VENV/bin/python -m pip"
+stamp="$VENV/.stvo-setup-stamp"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  echo "[setup] installing $TORCH_SPEC"
+  $PIP install -q "$TORCH_SPEC" 2>&1 | grep -v "is ignored: it is neither" || true
+  $VENV/bin/python -c "import torch" || { echo "[setup] torch failed to install" >&2; exit 1; }
+  echo "[setup] installing stvo-map (editable, with dev extra)"
+  $PIP install -q -e '.[dev]' 2>&1 | grep -v "is ignored: it is neither" || true
+  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2" \
+    || { echo "[setup] the project's dependencies failed to import" >&2; exit 1; }
+  touch "$stamp"
+fi
+echo "[setup] environment ready: $VENV"

@@ -1,0 +1,1 @@
+"""Small utilities shared across packages (atomic file output, device choice)."""

@@ -1,0 +1,53 @@
+"""The ``stvo-map`` command line: one command with subcommands (``stvo-map SUBCOMMAND --help``).
+
+Each subcommand lives in its own module ``stvo_map.commands.<name>`` exposing
+``add_parser(subparsers)`` (registers the subparser and sets ``func``) and a ``run(args) -> int``.
+Errors the user can fix (:class:`stvo.errors.InputError`) are printed as one line without a
+traceback and exit with code 2; Ctrl-C exits with 130.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from stvo import __version__
+from stvo.errors import EXIT_INTERRUPTED, EXIT_USAGE, STVOError
+
+# subcommand modules under stvo_map/commands/, in the order --help lists them
+COMMANDS = [
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="stvo-map",
+        description="Monocular video -> camera trajectory, keyframe depths, meshes and point clouds "
+        "(STVO visual odometry, CPU or CUDA).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"stvo-map {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"stvo_map.commands.{name}").add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return int(args.func(args) or 0)
+    except STVOError as e:
+        print(f"stvo-map {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"stvo-map {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
