@@ -1,0 +1,191 @@
+"""The reader interface: :class:`Frame` and :class:`FrameSource`.
+
+A :class:`FrameSource` is an iterable of :class:`Frame` s of one camera: frame selection (``start``,
+``end``, ``stride``), preprocessing (:mod:`stvo.data.preprocess`) and ground truth association are
+done here once for all formats; each reader only says how many raw frames there are, their
+timestamps, how to load raw image ``i`` (and depth ``i``), and the camera.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from stvo.data.preprocess import PreprocessConfig, Preprocessor
+from stvo.errors import InputError
+
+
+@dataclass
+class Frame:
+    """One preprocessed frame.
+
+    Attributes:
+        timestamp: seconds (dataset time, or frame index / fps for videos and image folders).
+        image: ``(H, W, 3)`` uint8 BGR.
+        intrinsics: ``(4,)`` float64 ``fx fy cx cy`` at this image's resolution.
+        T_wc: ``(4, 4)`` float64 ground-truth camera-to-world pose (OpenCV camera axes) or ``None``.
+        depth: ``(H, W)`` float32 metric ground-truth depth (0 = invalid) or ``None``.
+        index: position of the frame in the source (0 .. len - 1).
+        source_index: the frame's number in the raw input (before start / stride).
+    """
+
+    timestamp: float
+    image: np.ndarray
+    intrinsics: np.ndarray
+    T_wc: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    index: int = 0
+    source_index: int = 0
+
+
+class FrameSource(ABC):
+    """Base class of every reader.
+
+    Subclasses call :meth:`_setup` from their ``__init__`` and implement :meth:`_load_image`
+    (and :meth:`_load_depth` when they have depth).
+
+    Attributes:
+        name: format name (``"video"``, ``"images"``, ``"tum"``, ``"euroc"``, ``"kitti"``,
+            ``"eth3d"``, ``"tartanair"``).
+        path: the input path.
+        native_size: ``(W, H)`` of the raw images.
+        native_intrinsics: ``(4,)`` raw camera intrinsics.
+        distortion: ``(k,)`` radtan coefficients (``(0,)`` when none).
+        intrinsics: ``(4,)`` intrinsics of the frames this source yields (after preprocessing).
+        image_size: ``(W, H)`` of the frames this source yields.
+        has_ground_truth: at least one selected frame has a ground-truth pose.
+        has_depth: the frames carry ground-truth depth.
+    """
+
+    name: str = "?"
+
+    def _setup(
+        self,
+        path: str | Path,
+        *,
+        native_size: tuple[int, int],
+        native_intrinsics: np.ndarray,
+        distortion: np.ndarray | None,
+        raw_timestamps: np.ndarray,
+        raw_T_wc: np.ndarray | None = None,
+        has_depth: bool = False,
+        start: int = 0,
+        end: int | None = None,
+        stride: int = 1,
+        preprocess: PreprocessConfig | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.native_size = (int(native_size[0]), int(native_size[1]))
+        self.native_intrinsics = np.asarray(native_intrinsics, dtype=np.float64).reshape(4)
+        self.distortion = np.zeros(0) if distortion is None else np.asarray(distortion, np.float64).reshape(-1)
+        self._pre = Preprocessor(self.native_size, self.native_intrinsics, self.distortion, preprocess)
+        self.raw_timestamps = np.asarray(raw_timestamps, dtype=np.float64).reshape(-1)
+        n = len(self.raw_timestamps)
+        if stride < 1:
+            raise InputError(f"stride must be >= 1, got {stride}")
+        if start < 0:
+            raise InputError(f"start must be >= 0, got {start}")
+        stop = n if end is None else min(int(end), n)
+        self._indices = np.arange(int(start), stop, int(stride), dtype=np.int64)
+        if len(self._indices) == 0:
+            raise InputError(f"{self.path}: no frames selected ({n} frames, start={start}, end={end}, stride={stride})")
+        if raw_T_wc is not None:
+            raw_T_wc = np.asarray(raw_T_wc, dtype=np.float64)
+            if raw_T_wc.shape != (n, 4, 4):
+                raise ValueError(f"raw_T_wc must be ({n}, 4, 4), got {raw_T_wc.shape}")
+        self._raw_T_wc = raw_T_wc
+        self.has_depth = bool(has_depth)
+
+    # -- what subclasses provide -----------------------------------------------------------
+    @abstractmethod
+    def _load_image(self, raw_index: int) -> np.ndarray:
+        """Raw image ``raw_index`` as read from disk (any channel count, uint8)."""
+
+    def _load_depth(self, raw_index: int) -> np.ndarray | None:
+        """Raw metric depth ``(H0, W0)`` of frame ``raw_index`` (or ``None``)."""
+        return None
+
+    # -- public interface -------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self._pre.intrinsics.copy()
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self._pre.out_size
+
+    @property
+    def undistorts(self) -> bool:
+        """Whether frames are undistorted."""
+        return self._pre.undistorts
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """``(N,)`` timestamps of the selected frames."""
+        return self.raw_timestamps[self._indices].copy()
+
+    @property
+    def source_indices(self) -> np.ndarray:
+        """``(N,)`` raw frame numbers of the selected frames."""
+        return self._indices.copy()
+
+    def _gt_selected(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if self._raw_T_wc is None:
+            return None
+        T = self._raw_T_wc[self._indices]
+        ok = np.isfinite(T).all(axis=(1, 2))
+        if not ok.any():
+            return None
+        return self.timestamps[ok], T[ok].copy()
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self._gt_selected() is not None
+
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Ground truth of the selected frames that have it.
+
+        Returns:
+            ``timestamps (M,)`` and ``T_wc (M, 4, 4)`` (OpenCV camera axes), or ``None``.
+        """
+        return self._gt_selected()
+
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def _make_frame(self, i: int, raw: int, image: np.ndarray) -> Frame:
+        T = None
+        if self._raw_T_wc is not None and np.isfinite(self._raw_T_wc[raw]).all():
+            T = self._raw_T_wc[raw].copy()
+        depth = None
+        if self.has_depth:
+            d = self._load_depth(raw)
+            depth = None if d is None else self._pre.depth(d)
+        return Frame(
+            timestamp=float(self.raw_timestamps[raw]),
+            image=self._pre.image(image),
+            intrinsics=self.intrinsics,
+            T_wc=T,
+            depth=depth,
+            index=int(i),
+            source_index=int(raw),
+        )
+
+    def __getitem__(self, i: int) -> Frame:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"frame {i} out of range ({n} frames)")
+        i %= n
+        raw = int(self._indices[i])
+        return self._make_frame(i, raw, self._load_image(raw))
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def __repr__(self) -> str:
+        w, h = self.image_size
+        return f"<{type(self).__name__} {self.name} {self.path} {len(self)} frames {w}x{h}>"

@@ -1,0 +1,166 @@
+"""Preprocessing shared by every reader: undistortion, resize, crop to a multiple of 8, exact intrinsics.
+
+Order of operations (each optional):
+
+1. **Undistort** (when the camera has non-zero distortion and ``undistort=True``) with
+   ``cv2.initUndistortRectifyMap(K, dist, None, K, ...)`` + ``cv2.remap``: the output keeps the
+   same camera matrix ``K`` (as DROID's demo does with ``cv2.undistort(image, K, dist)``), so the
+   intrinsics do not change while the pixels do. Depth maps are remapped with nearest neighbour.
+2. **Resize** to ``(W, H)`` or to a target pixel area (DROID's rule: ``h1 = int(h0 * sqrt(area /
+   (h0 w0)))``, same for ``w1``) with ``cv2.INTER_AREA``; the intrinsics follow cv2.resize's pixel
+   mapping exactly: ``fx -> sx fx``, ``cx -> sx (cx + 0.5) - 0.5`` (OpenCV pixel centres).
+3. **Crop** the bottom / right remainder so that H and W are multiples of ``crop_multiple``
+   (DROID: ``image[:h1 - h1 % 8, :w1 - w1 % 8]``); the crop keeps the top-left corner, so the
+   intrinsics do not change.
+
+Grayscale input is promoted to 3 channels (:func:`to_bgr`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from stvo.errors import InputError
+
+DEFAULT_CROP_MULTIPLE = 8  # DROID: feature maps at 1/8 resolution need H, W divisible by 8
+
+
+@dataclass
+class PreprocessConfig:
+    """What to do to every frame.
+
+    Attributes:
+        resize: ``None`` (keep), ``(W, H)`` target size, or an ``int`` target area in pixels (DROID
+            uses 384 * 512); the aspect ratio is kept for an area.
+        crop_multiple: crop H and W down to multiples of this (1 or 0 disables).
+        undistort: undistort when the camera has distortion coefficients.
+    """
+
+    resize: tuple[int, int] | int | None = None
+    crop_multiple: int = DEFAULT_CROP_MULTIPLE
+    undistort: bool = True
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics after ``cv2.resize`` by factors ``sx, sy`` (exact for OpenCV pixel centres).
+
+    Args:
+        K: ``(..., 4)`` ``fx fy cx cy``.
+    Returns:
+        ``(..., 4)``: ``fx sx, fy sy, (cx + 0.5) sx - 0.5, (cy + 0.5) sy - 0.5``.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    out = K.copy()
+    out[..., 0] = K[..., 0] * sx
+    out[..., 1] = K[..., 1] * sy
+    out[..., 2] = (K[..., 2] + 0.5) * sx - 0.5
+    out[..., 3] = (K[..., 3] + 0.5) * sy - 0.5
+    return out
+
+
+def camera_matrix(K: np.ndarray) -> np.ndarray:
+    """``fx fy cx cy`` -> the 3x3 camera matrix."""
+    fx, fy, cx, cy = (float(v) for v in np.asarray(K).reshape(-1)[:4])
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def to_bgr(image: np.ndarray) -> np.ndarray:
+    """Promote grayscale ``(H, W)`` / ``(H, W, 1)`` to ``(H, W, 3)`` and drop alpha; returns uint8."""
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = cv2.cvtColor(image[..., 0], cv2.COLOR_GRAY2BGR)
+    elif image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    if image.dtype != np.uint8:
+        if image.dtype == np.uint16:
+            image = (image >> 8).astype(np.uint8)
+        else:
+            image = np.clip(image, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(image)
+
+
+def target_size(size_wh: tuple[int, int], resize: tuple[int, int] | int | None) -> tuple[int, int]:
+    """Size ``(W, H)`` after the resize step (before cropping)."""
+    w0, h0 = size_wh
+    if resize is None:
+        return w0, h0
+    if isinstance(resize, (int, np.integer)):
+        if resize <= 0:
+            raise InputError(f"resize area must be positive, got {resize}")
+        f = math.sqrt(float(resize) / (h0 * w0))
+        return max(1, int(w0 * f)), max(1, int(h0 * f))
+    w1, h1 = (int(v) for v in resize)
+    if w1 <= 0 or h1 <= 0:
+        raise InputError(f"resize size must be positive, got {resize}")
+    return w1, h1
+
+
+class Preprocessor:
+    """Undistort / resize / crop frames of one camera, with the matching intrinsics.
+
+    Args:
+        size_wh: native image size ``(W, H)``.
+        intrinsics: native ``(4,)`` ``fx fy cx cy``.
+        distortion: ``(k,)`` OpenCV radtan coefficients ``k1 k2 p1 p2 [k3]`` (empty or zeros: none).
+        config: :class:`PreprocessConfig`.
+
+    Attributes:
+        intrinsics: ``(4,)`` intrinsics of the output frames.
+        out_size: output ``(W, H)``.
+        undistorts: whether the undistortion step runs.
+    """
+
+    def __init__(self, size_wh: tuple[int, int], intrinsics: np.ndarray, distortion: np.ndarray | None,
+                 config: PreprocessConfig | None = None) -> None:
+        self.config = config or PreprocessConfig()
+        self.in_size = (int(size_wh[0]), int(size_wh[1]))
+        self.native_intrinsics = np.asarray(intrinsics, dtype=np.float64).reshape(4)
+        self.distortion = np.zeros(0) if distortion is None else np.asarray(distortion, dtype=np.float64).reshape(-1)
+        self.undistorts = bool(self.config.undistort and self.distortion.size and np.any(self.distortion != 0))
+        self._maps = None
+        if self.undistorts:
+            K = camera_matrix(self.native_intrinsics)
+            self._maps = cv2.initUndistortRectifyMap(K, self.distortion, None, K, self.in_size, cv2.CV_32FC1)
+        self.resized_size = target_size(self.in_size, self.config.resize)
+        w1, h1 = self.resized_size
+        self.scale = (w1 / self.in_size[0], h1 / self.in_size[1])
+        m = int(self.config.crop_multiple or 1)
+        self.out_size = (w1 - w1 % m, h1 - h1 % m) if m > 1 else (w1, h1)
+        if self.out_size[0] <= 0 or self.out_size[1] <= 0:
+            raise InputError(f"image of {w1}x{h1} pixels is too small to crop to a multiple of {m}")
+        self.intrinsics = scale_intrinsics(self.native_intrinsics, *self.scale)
+
+    def _check(self, a: np.ndarray, what: str) -> None:
+        if (a.shape[1], a.shape[0]) != self.in_size:
+            raise InputError(
+                f"{what} has size {a.shape[1]}x{a.shape[0]}, expected {self.in_size[0]}x{self.in_size[1]} "
+                "(all frames of a sequence must have the same size)"
+            )
+
+    def image(self, image: np.ndarray) -> np.ndarray:
+        """``(H0, W0[, C])`` native image -> ``(H, W, 3)`` uint8 BGR output image."""
+        image = to_bgr(image)
+        self._check(image, "image")
+        if self._maps is not None:
+            image = cv2.remap(image, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        if self.resized_size != self.in_size:
+            image = cv2.resize(image, self.resized_size, interpolation=cv2.INTER_AREA)
+        w, h = self.out_size
+        return np.ascontiguousarray(image[:h, :w])
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        """``(H0, W0)`` metric depth -> ``(H, W)`` float32, nearest-neighbour resampled (0 = invalid)."""
+        depth = np.asarray(depth, dtype=np.float32)
+        if depth.ndim == 3:
+            depth = depth[..., 0]
+        self._check(depth, "depth map")
+        if self._maps is not None:
+            depth = cv2.remap(depth, self._maps[0], self._maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        if self.resized_size != self.in_size:
+            depth = cv2.resize(depth, self.resized_size, interpolation=cv2.INTER_NEAREST_EXACT)
+        w, h = self.out_size
+        return np.ascontiguousarray(depth[:h, :w])

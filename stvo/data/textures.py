@@ -1,0 +1,217 @@
+"""Procedural (and image-folder) textures for the synthetic scenes, with mip-mapped sampling.
+
+Every texture is a square, **periodic** ``(T, T, 3)`` float32 BGR image in [0, 1] (tiles without
+seams), so surfaces can be textured by wrapping world-space coordinates. Kinds (:data:`KINDS`):
+
+* ``noise``    - multi-scale noise: random Fourier spectrum with ``1 / f^beta`` amplitudes
+  (periodic by construction), mapped through a random colour ramp;
+* ``stripes``  - soft stripes along a random integer wave vector;
+* ``checkers`` - checkerboard of random cell counts;
+* ``blobs``    - random periodic Gaussian blobs of several sizes;
+* ``gradient`` - colour gradients (low-frequency colour fields);
+* ``image``    - a crop of an image from a folder, mirrored into a periodic tile.
+
+Every kind is modulated by a low-frequency colour gradient and gets a fine noise overlay, so that
+every surface has image gradient at all scales (optical flow needs it; see the gradient test).
+
+:class:`TextureAtlas` stores all textures with their mip pyramids in one flat array and samples
+them trilinearly for millions of pixels in a few vectorised gathers.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+KINDS = ("noise", "stripes", "checkers", "blobs", "gradient")
+DEFAULT_TEXTURE_SIZE = 256  # texels per tile side (power of two for the mip pyramid)
+FINE_NOISE_AMPLITUDE = 0.12  # amplitude of the fine noise overlay added to every kind (of [0, 1])
+GRADIENT_MODULATION = 0.35  # depth of the low-frequency colour modulation applied to every kind
+
+
+def _fft_noise(rng: np.random.Generator, size: int, beta: float, fmin: float = 1.0,
+               fmax: float | None = None) -> np.ndarray:
+    """Periodic noise ``(size, size)`` in [0, 1] with power-law amplitude ``f^-beta`` on ``[fmin, fmax]``."""
+    f = np.fft.fftfreq(size) * size
+    fx, fy = np.meshgrid(f, f)
+    r = np.hypot(fx, fy)
+    fmax = fmax if fmax is not None else size / 2
+    amp = np.where((r >= fmin) & (r <= fmax), np.maximum(r, 1e-6) ** (-beta), 0.0)
+    spec = amp * np.exp(2j * np.pi * rng.random((size, size)))
+    img = np.real(np.fft.ifft2(spec))
+    img -= img.min()
+    m = img.max()
+    return (img / m if m > 0 else img).astype(np.float32)
+
+
+def _random_colours(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``(n, 3)`` random colours, spread in brightness so that ramps have contrast."""
+    c = rng.random((n, 3)) * 0.7 + 0.15
+    c *= np.linspace(0.45, 1.35, n)[rng.permutation(n)][:, None]
+    return np.clip(c, 0.03, 0.97)
+
+
+def _ramp(t: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """Map scalar field ``t`` in [0, 1] through a piecewise-linear colour ramp -> ``(..., 3)``."""
+    x = np.linspace(0.0, 1.0, len(colours))
+    return np.stack([np.interp(t, x, colours[:, c]) for c in range(3)], axis=-1).astype(np.float32)
+
+
+def _periodic_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
+    a = np.arange(size, dtype=np.float32) / size
+    return np.meshgrid(a, a)
+
+
+def make_procedural(kind: str, rng: np.random.Generator, size: int = DEFAULT_TEXTURE_SIZE) -> np.ndarray:
+    """One periodic texture of ``kind`` (see :data:`KINDS`) -> ``(size, size, 3)`` float32 in [0, 1]."""
+    x, y = _periodic_grid(size)
+    if kind == "noise":
+        t = _fft_noise(rng, size, beta=rng.uniform(1.0, 1.8))
+        base = _ramp(t, _random_colours(rng, 3))
+    elif kind == "stripes":
+        k = rng.integers(2, 12, size=2) * rng.choice([-1, 1], size=2)
+        if rng.random() < 0.3:
+            k[rng.integers(2)] = 0
+        phase = 2 * np.pi * (k[0] * x + k[1] * y)
+        sharp = rng.uniform(1.5, 6.0)
+        t = 0.5 + 0.5 * np.tanh(sharp * np.sin(phase)) / np.tanh(sharp)
+        base = _ramp(t, _random_colours(rng, 2))
+    elif kind == "checkers":
+        a, b = rng.integers(2, 10, size=2)
+        t = (np.sin(2 * np.pi * a * x) * np.sin(2 * np.pi * b * y) > 0).astype(np.float32)
+        pad = 4  # periodic blur: pad by wrapping (cv2 has no BORDER_WRAP for columns)
+        t = cv2.GaussianBlur(np.pad(t, pad, mode="wrap"), (0, 0), 0.8)[pad:-pad, pad:-pad]
+        base = _ramp(t, _random_colours(rng, 2))
+    elif kind == "blobs":
+        t = np.zeros((size, size), np.float32)
+        for _ in range(int(rng.integers(12, 40))):
+            cx, cy = rng.random(2)
+            s = rng.uniform(0.015, 0.09)
+            dx = (x - cx + 0.5) % 1.0 - 0.5
+            dy = (y - cy + 0.5) % 1.0 - 0.5
+            t += rng.uniform(0.4, 1.0) * np.exp(-(dx * dx + dy * dy) / (2 * s * s))
+        t = np.clip(t, 0, 1)
+        base = _ramp(t, _random_colours(rng, 3))
+    elif kind == "gradient":
+        chans = [_fft_noise(rng, size, beta=2.0, fmax=4.0) for _ in range(3)]
+        base = np.stack(chans, -1) * 0.8 + 0.1
+        # colour gradients alone are too smooth for flow: add mid-frequency structure
+        base *= (0.6 + 0.4 * _fft_noise(rng, size, beta=1.2, fmin=4.0))[..., None]
+    else:
+        raise ValueError(f"unknown texture kind {kind!r}; known: {', '.join(KINDS)}")
+    return _finish(base, rng, size)
+
+
+def _finish(base: np.ndarray, rng: np.random.Generator, size: int) -> np.ndarray:
+    """Low-frequency colour modulation + fine noise overlay, clipped to [0, 1]."""
+    mod = np.stack([_fft_noise(rng, size, beta=2.0, fmax=3.0) for _ in range(3)], -1)
+    out = base * (1.0 - GRADIENT_MODULATION + GRADIENT_MODULATION * 2.0 * mod)
+    fine = _fft_noise(rng, size, beta=0.5, fmin=size / 16)
+    out += FINE_NOISE_AMPLITUDE * (fine[..., None] - 0.5) * 2.0
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def image_texture(image_bgr: np.ndarray, rng: np.random.Generator, size: int = DEFAULT_TEXTURE_SIZE) -> np.ndarray:
+    """A periodic tile from a random square crop of ``image_bgr`` (mirrored 2x2, seamless)."""
+    img = image_bgr if image_bgr.ndim == 3 else cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
+    h, w = img.shape[:2]
+    side = int(min(h, w) * rng.uniform(0.4, 1.0))
+    y0 = int(rng.integers(0, h - side + 1))
+    x0 = int(rng.integers(0, w - side + 1))
+    crop = cv2.resize(img[y0:y0 + side, x0:x0 + side, :3], (size // 2, size // 2), interpolation=cv2.INTER_AREA)
+    tile = np.concatenate([crop, crop[:, ::-1]], axis=1)
+    tile = np.concatenate([tile, tile[::-1]], axis=0)
+    base = tile.astype(np.float32) / 255.0
+    return _finish(base, rng, size)
+
+
+def list_texture_images(folder: str | os.PathLike) -> list[Path]:
+    """Image files of ``folder`` (natural order) usable as textures."""
+    from stvo.data.image_folder import list_images
+
+    return list_images(folder)
+
+
+ATLAS_PAD = 2  # wrap-around border texels around every tile of the atlas (bilinear needs 1)
+
+
+class TextureAtlas:
+    """Mip-mapped periodic textures packed in one 2D image, sampled trilinearly with ``cv2.remap``.
+
+    Every texture's mip pyramid (levels ``T, T/2, ..., 4``) is stored as tiles in one float32
+    image; each tile has a :data:`ATLAS_PAD` border copied from the opposite side, so that a
+    bilinear lookup at wrapped coordinates in ``[0, size)`` is seamless. A lookup is two
+    ``cv2.remap`` calls (the two nearest mip levels) and a blend.
+
+    Args:
+        textures: list of ``(T, T, 3)`` float32 textures (same power-of-two ``T``).
+    """
+
+    def __init__(self, textures: list[np.ndarray]) -> None:
+        if not textures:
+            raise ValueError("TextureAtlas needs at least one texture")
+        T = textures[0].shape[0]
+        if T & (T - 1) or T < 16:
+            raise ValueError(f"texture size must be a power of two >= 16, got {T}")
+        self.size = T
+        self.levels = int(np.log2(T)) - 1  # down to 4x4
+        n = len(textures)
+        cols = int(np.ceil(np.sqrt(n)))
+        rows = int(np.ceil(n / cols))
+        cell_w = T + 2 * ATLAS_PAD
+        cell_h = sum((T >> l) + 2 * ATLAS_PAD for l in range(self.levels))
+        self.image = np.zeros((rows * cell_h, cols * cell_w, 3), np.float32)
+        # origin of tile (texture, level) interior, flattened as texture * levels + level
+        self.origin_x = np.zeros(n * self.levels, np.float32)
+        self.origin_y = np.zeros(n * self.levels, np.float32)
+        self.mean_colours = np.zeros((n, 3), np.float32)
+        for i, tex in enumerate(textures):
+            if tex.shape != (T, T, 3):
+                raise ValueError(f"texture {i} has shape {tex.shape}, expected {(T, T, 3)}")
+            self.mean_colours[i] = tex.reshape(-1, 3).mean(0)
+            x0, y = (i % cols) * cell_w, (i // cols) * cell_h
+            lev = tex.astype(np.float32)
+            for l in range(self.levels):
+                s = lev.shape[0]
+                self.image[y:y + s + 2 * ATLAS_PAD, x0:x0 + s + 2 * ATLAS_PAD] = np.pad(
+                    lev, ((ATLAS_PAD, ATLAS_PAD), (ATLAS_PAD, ATLAS_PAD), (0, 0)), mode="wrap")
+                self.origin_x[i * self.levels + l] = x0 + ATLAS_PAD
+                self.origin_y[i * self.levels + l] = y + ATLAS_PAD
+                y += s + 2 * ATLAS_PAD
+                # box-filter halving keeps the tile periodic
+                lev = 0.25 * (lev[0::2, 0::2] + lev[1::2, 0::2] + lev[0::2, 1::2] + lev[1::2, 1::2])
+
+    def _maps(self, tex: np.ndarray, level: np.ndarray, u: np.ndarray, v: np.ndarray):
+        """Atlas coordinates of texel coordinates ``u, v`` (level 0) at integer mip ``level``."""
+        scale = np.ldexp(np.float32(1.0), -level).astype(np.float32)
+        size = np.float32(self.size) * scale
+        x = u * scale - np.float32(0.5)
+        y = v * scale - np.float32(0.5)
+        x -= size * np.floor(x / size)  # wrap into [0, size)
+        y -= size * np.floor(y / size)
+        k = tex * self.levels + level
+        return x + self.origin_x[k], y + self.origin_y[k]
+
+    def sample(self, tex: np.ndarray, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        """Trilinear lookup.
+
+        Args:
+            tex: ``(H, W)`` int texture index per sample.
+            u, v: ``(H, W)`` texel coordinates at level 0 (any real value; textures wrap).
+            footprint: ``(H, W)`` pixel footprint in level-0 texels (chooses the mip level).
+        Returns:
+            ``(H, W, 3)`` float32 colours.
+        """
+        lod = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0.0, self.levels - 1.0).astype(np.float32)
+        l0 = np.floor(lod).astype(np.int32)
+        l1 = np.minimum(l0 + 1, self.levels - 1)
+        w = (lod - l0)[..., None]
+        tex = tex.astype(np.int32)
+        out = None
+        for lev, wt in ((l0, 1 - w), (l1, w)):
+            mx, my = self._maps(tex, lev, u.astype(np.float32), v.astype(np.float32))
+            c = cv2.remap(self.image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            out = c * wt if out is None else out + c * wt
+        return out

@@ -1,0 +1,353 @@
+"""Pinhole cameras, dense reprojection between frames and its analytic Jacobians (DROID conventions).
+
+Intrinsics are ``(fx, fy, cx, cy)`` with OpenCV pixel centres (pixel ``(0, 0)`` has its centre at
+``0.0``). Poses are **world-to-camera** ``poses_cw (N, 7|8)`` (SE3 / Sim3 storage of
+:mod:`stvo.geom.lie`). An edge ``(i -> j)`` maps pixels of frame ``i`` with inverse depth
+``disps[i]`` into frame ``j`` through ``G_ij = T_j * T_i^-1``.
+
+Points are homogeneous ``[X, Y, 1, disp]`` (DROID): ``(X, Y, 1) / disp`` is the 3D point in camera
+``i``; a group element acts on them as ``[s R xyz + t W, W]`` (:func:`stvo.geom.lie.act`), so the
+transformed third coordinate is the depth ratio ``z_j / z_i``.
+
+Jacobians (``reproject(..., jacobian=True)``) are of the reprojected pixel coordinates with respect
+to LEFT perturbations ``T <- Exp(d) * T`` of pose ``i`` and pose ``j`` (tangent
+``[t, w]`` for SE3, ``[t, w, sigma]`` for Sim3) and to the inverse depth of frame ``i``:
+
+* ``Jj = Jproj @ Jact`` with ``Jact = d(Exp(d) X1)/dd = [W I, -[xyz]x (, xyz)]`` (closed form),
+* ``Ji = -Jj @ Ad(G_ij)``  (because ``G_ij (Exp(d) T_i)^-1 = Exp(-Ad_{G_ij} d) G_ij``),
+* ``Jz = Jproj @ [t_ij, 1]``.
+
+Example:
+    >>> poses = lie.identity(2)                       # (2, 7)
+    >>> disps = torch.ones(2, 30, 40)
+    >>> K = torch.tensor([[40.0, 40.0, 20.0, 15.0]]).expand(2, 4)
+    >>> out = reproject(poses, disps, K, torch.tensor([0]), torch.tensor([1]), jacobian=True)
+    >>> out.coords.shape, out.Ji.shape
+    (torch.Size([1, 30, 40, 2]), torch.Size([1, 30, 40, 2, 6]))
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import numpy as np
+import torch
+
+from stvo.geom import lie
+
+MIN_DEPTH = 0.2  # DROID (geom/projective_ops.py): minimum homogeneous depth of a valid reprojection
+# DROID proj(): depths below 0.5 * MIN_DEPTH are replaced by 1 so that the division cannot blow up
+# (such points are invalid anyway since MIN_DEPTH > 0.5 * MIN_DEPTH).
+Z_CLAMP = 0.5 * MIN_DEPTH
+# DROID frame_distance kernel: an edge with less than 75 % valid (weighted) reprojections is "far".
+FRAME_DISTANCE_MIN_VALID = 0.75
+FRAME_DISTANCE_FAR = 1000.0  # DROID: distance reported for such edges
+# DROID's 1/8 feature-map resolution: intrinsics are divided by 8 (no half-pixel correction).
+FEATURE_DOWNSAMPLE = 8
+
+
+class Reprojection(NamedTuple):
+    """Output of :func:`reproject`.
+
+    Attributes:
+        coords: ``(E, h, w, 2)`` pixel coordinates ``[x, y]`` in frame ``jj``.
+        valid: ``(E, h, w)`` float in ``{0, 1}``; 1 where the homogeneous depth exceeds
+            :data:`MIN_DEPTH` in both frames (DROID).
+        Ji: ``(E, h, w, 2, D)`` Jacobian w.r.t. a left perturbation of pose ``ii`` (or ``None``).
+        Jj: ``(E, h, w, 2, D)`` Jacobian w.r.t. a left perturbation of pose ``jj`` (or ``None``).
+        Jz: ``(E, h, w, 2, 1)`` Jacobian w.r.t. the inverse depth of frame ``ii`` (or ``None``).
+    """
+
+    coords: torch.Tensor
+    valid: torch.Tensor
+    Ji: Optional[torch.Tensor] = None
+    Jj: Optional[torch.Tensor] = None
+    Jz: Optional[torch.Tensor] = None
+
+
+# ----------------------------------------------------------------------------------------------
+# pixel grids, back-projection, projection
+# ----------------------------------------------------------------------------------------------
+def coords_grid(h: int, w: int, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+    """Pixel coordinates of an ``h x w`` image.
+
+    Returns:
+        ``(h, w, 2)`` with ``grid[y, x] = [x, y]``.
+    """
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=dtype, device=device), torch.arange(w, dtype=dtype, device=device), indexing="ij"
+    )
+    return torch.stack([xs, ys], dim=-1)
+
+
+def _check_intrinsics(intrinsics: torch.Tensor) -> None:
+    if intrinsics.shape[-1] != 4:
+        raise ValueError(f"intrinsics must be (..., 4) [fx, fy, cx, cy], got shape {tuple(intrinsics.shape)}")
+
+
+def backproject(disps: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
+    """Homogeneous points of every pixel.
+
+    Args:
+        disps: ``(..., h, w)`` inverse depths.
+        intrinsics: ``(..., 4)`` ``[fx, fy, cx, cy]`` (leading dims broadcast with those of ``disps``).
+    Returns:
+        ``(..., h, w, 4)`` points ``[(x - cx) / fx, (y - cy) / fy, 1, disp]``.
+    """
+    _check_intrinsics(intrinsics)
+    h, w = disps.shape[-2:]
+    grid = coords_grid(h, w, dtype=disps.dtype, device=disps.device)
+    fx, fy, cx, cy = (intrinsics[..., k, None, None] for k in range(4))
+    X = (grid[..., 0] - cx) / fx
+    Y = (grid[..., 1] - cy) / fy
+    X, Y, D = torch.broadcast_tensors(X, Y, disps)
+    return torch.stack([X, Y, torch.ones_like(D), D], dim=-1)
+
+
+def _clamped_inverse_depth(Z: torch.Tensor):
+    """``(Zc, clamped)``: DROID's ``Z < 0.5 * MIN_DEPTH -> 1`` replacement and its mask."""
+    clamped = Z < Z_CLAMP
+    return torch.where(clamped, torch.ones_like(Z), Z), clamped
+
+
+def project(X: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
+    """Pinhole projection of homogeneous (or Euclidean) points.
+
+    Args:
+        X: ``(..., 4)`` homogeneous ``[X, Y, Z, W]`` or ``(..., 3)`` points (only ``X, Y, Z`` are used).
+        intrinsics: ``(..., 4)`` broadcastable against ``X.shape[:-1]`` (e.g. ``K[:, None, None]``
+            for ``X (E, h, w, 4)``).
+    Returns:
+        ``(..., 2)`` pixel coordinates ``[fx X / Z + cx, fy Y / Z + cy]``; depths below
+        ``0.5 * MIN_DEPTH`` are replaced by 1 as in DROID (such points are never valid).
+    """
+    _check_intrinsics(intrinsics)
+    Zc, _ = _clamped_inverse_depth(X[..., 2])
+    d = 1.0 / Zc
+    x = intrinsics[..., 0] * X[..., 0] * d + intrinsics[..., 2]
+    y = intrinsics[..., 1] * X[..., 1] * d + intrinsics[..., 3]
+    return torch.stack([x, y], dim=-1)
+
+
+def _point_jacobians(X1: torch.Tensor, intrinsics: torch.Tensor, t: torch.Tensor, sim3: bool):
+    """Closed-form ``Jj = Jproj @ Jact (..., 2, D)`` and ``Jz = Jproj @ [t, 1] (..., 2, 1)``.
+
+    ``Jproj = [[fx d, 0, fx X dZ, 0], [0, fy d, fy Y dZ, 0]]`` with ``d = 1 / Z`` and
+    ``dZ = -d^2`` (0 where DROID's clamp replaced Z: exact for the clamped projection),
+    ``Jact = [W I, -[xyz]x (, xyz)]`` (rows X, Y, Z; the W row is zero).
+
+    Args:
+        X1: ``(..., 4)`` transformed homogeneous points; intrinsics: ``(..., 4)`` broadcastable;
+        t: ``(..., 3)`` translation of the transform (broadcastable).
+    """
+    X, Y, Z, W = X1.unbind(-1)
+    Zc, clamped = _clamped_inverse_depth(Z)
+    d = 1.0 / Zc
+    dZ = torch.where(clamped, torch.zeros_like(d), -d * d)
+    fx, fy = intrinsics[..., 0], intrinsics[..., 1]
+    o = torch.zeros_like(d)
+    Xd, Yd = X * dZ, Y * dZ  # d(x/Z)/dZ-style terms
+    row_x = [d * W, o, Xd * W, Xd * Y, d * Z - Xd * X, -d * Y]
+    row_y = [o, d * W, Yd * W, Yd * Y - d * Z, -Yd * X, d * X]
+    if sim3:
+        row_x.append(d * X + Xd * Z)
+        row_y.append(d * Y + Yd * Z)
+    Jj = torch.stack([fx[..., None] * torch.stack(row_x, -1), fy[..., None] * torch.stack(row_y, -1)], dim=-2)
+    tx, ty, tz = t[..., 0], t[..., 1], t[..., 2]
+    Jz = torch.stack([fx * (d * tx + Xd * tz), fy * (d * ty + Yd * tz)], dim=-1)[..., None]
+    return Jj, Jz
+
+
+# ----------------------------------------------------------------------------------------------
+# reprojection
+# ----------------------------------------------------------------------------------------------
+def _translation_only(G: torch.Tensor) -> torch.Tensor:
+    """Keep the translation of ``G (..., 7|8)``; identity rotation (and unit scale)."""
+    rest = torch.zeros_like(G[..., 3:])
+    rest[..., 3] = 1.0  # qw
+    if G.shape[-1] == lie.SIM3_DIM:
+        rest[..., 4] = 1.0  # s
+    return torch.cat([G[..., :3], rest], dim=-1)
+
+
+def _check_reproject_inputs(poses_cw, disps, intrinsics, ii, jj) -> None:
+    if poses_cw.dim() != 2 or poses_cw.shape[-1] not in (lie.SE3_DIM, lie.SIM3_DIM):
+        raise ValueError(f"poses_cw must be (N, 7) or (N, 8), got shape {tuple(poses_cw.shape)}")
+    N = poses_cw.shape[0]
+    if disps.dim() != 3 or disps.shape[0] != N:
+        raise ValueError(f"disps must be (N={N}, h, w), got shape {tuple(disps.shape)}")
+    if intrinsics.shape != (N, 4):
+        raise ValueError(f"intrinsics must be (N={N}, 4), got shape {tuple(intrinsics.shape)}")
+    if ii.shape != jj.shape or ii.dim() != 1:
+        raise ValueError(f"ii and jj must be (E,) of equal length, got {tuple(ii.shape)} and {tuple(jj.shape)}")
+
+
+def reproject(
+    poses_cw: torch.Tensor,
+    disps: torch.Tensor,
+    intrinsics: torch.Tensor,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+    jacobian: bool = False,
+    translation_only: bool = False,
+) -> Reprojection:
+    """Reproject every pixel of frames ``ii`` into frames ``jj``.
+
+    Args:
+        poses_cw: ``(N, 7|8)`` world-to-camera SE3 / Sim3 poses.
+        disps: ``(N, h, w)`` inverse depths.
+        intrinsics: ``(N, 4)`` ``[fx, fy, cx, cy]`` at the resolution of ``disps``.
+        ii: ``(E,)`` source frame of each edge (long).
+        jj: ``(E,)`` target frame of each edge (long).
+        jacobian: also return ``Ji, Jj (E, h, w, 2, D)`` and ``Jz (E, h, w, 2, 1)``
+            (``D = 6`` SE3, ``7`` Sim3).
+        translation_only: use only the translation of ``G_ij`` (DROID's "translation-only" flow);
+            Jacobians are not available in this mode.
+    Returns:
+        :class:`Reprojection` ``(coords (E, h, w, 2), valid (E, h, w), Ji, Jj, Jz)``.
+    """
+    _check_reproject_inputs(poses_cw, disps, intrinsics, ii, jj)
+    if jacobian and translation_only:
+        raise ValueError("reproject: Jacobians are only defined for the full motion (translation_only=False)")
+    sim3 = poses_cw.shape[-1] == lie.SIM3_DIM
+    Gij = lie.mul(poses_cw[jj], lie.inv(poses_cw[ii]))  # (E, 7|8)
+    if translation_only:
+        Gij = _translation_only(Gij)
+    X0 = backproject(disps[ii], intrinsics[ii])  # (E, h, w, 4)
+    X1 = lie.act(Gij[:, None, None], X0)  # (E, h, w, 4)
+    Kj = intrinsics[jj][:, None, None]  # (E, 1, 1, 4)
+    coords = project(X1, Kj)
+    valid = ((X1[..., 2] > MIN_DEPTH) & (X0[..., 2] > MIN_DEPTH)).to(disps.dtype)
+    if not jacobian:
+        return Reprojection(coords, valid)
+
+    Jj, Jz = _point_jacobians(X1, Kj, Gij[:, None, None, :3], sim3)  # (E, h, w, 2, D), (E, h, w, 2, 1)
+    E, h, w = X1.shape[:3]
+    D = Jj.shape[-1]
+    # row vectors: Ji = -Jj Ad(G_ij), one (D, D) adjoint per edge
+    Ji = -(Jj.reshape(E, h * w * 2, D) @ lie.adjoint_matrix(Gij)).reshape(E, h, w, 2, D)
+    return Reprojection(coords, valid, Ji, Jj, Jz)
+
+
+def induced_flow(
+    poses_cw: torch.Tensor,
+    disps: torch.Tensor,
+    intrinsics: torch.Tensor,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+    translation_only: bool = False,
+):
+    """Optical flow induced by poses and depths (DROID ``induced_flow``).
+
+    Args: as :func:`reproject`.
+    Returns:
+        ``(flow (E, h, w, 2), valid (E, h, w))`` with ``flow = coords - grid``.
+    """
+    out = reproject(poses_cw, disps, intrinsics, ii, jj, translation_only=translation_only)
+    h, w = disps.shape[-2:]
+    grid = coords_grid(h, w, dtype=disps.dtype, device=disps.device)
+    return out.coords - grid, out.valid
+
+
+def _frame_distance_oneway(poses_cw, disps, intrinsics, ii, jj, beta: float) -> torch.Tensor:
+    h, w = disps.shape[-2:]
+    flow_f, valid_f = induced_flow(poses_cw, disps, intrinsics, ii, jj)
+    flow_t, valid_t = induced_flow(poses_cw, disps, intrinsics, ii, jj, translation_only=True)
+
+    def summed(flow, valid):
+        mag = torch.where(valid > 0, flow.norm(dim=-1), torch.zeros_like(valid))
+        return mag.sum(dim=(-2, -1)), valid.sum(dim=(-2, -1))
+
+    acc_f, cnt_f = summed(flow_f, valid_f)
+    acc_t, cnt_t = summed(flow_t, valid_t)
+    acc = beta * acc_f + (1.0 - beta) * acc_t
+    cnt = beta * cnt_f + (1.0 - beta) * cnt_t
+    total = float(h * w)  # beta * hw + (1 - beta) * hw
+    far = torch.full_like(acc, FRAME_DISTANCE_FAR)
+    ok = cnt / total >= FRAME_DISTANCE_MIN_VALID
+    return torch.where(ok, acc / cnt.clamp(min=1.0), far)
+
+
+def frame_distance(
+    poses_cw: torch.Tensor,
+    disps: torch.Tensor,
+    intrinsics: torch.Tensor,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+    beta: float = 0.5,
+    bidirectional: bool = True,
+) -> torch.Tensor:
+    """DROID's frame distance: mean induced-flow magnitude (pixels at the resolution of ``disps``).
+
+    Per edge, over pixels with valid reprojection: ``beta * |flow(full motion)| +
+    (1 - beta) * |flow(translation only)|``, normalised by the (beta-weighted) valid count; if fewer
+    than 75 % of the weighted reprojections are valid the distance is 1000 (DROID
+    ``frame_distance_kernel``). With ``bidirectional`` (the default of DROID's
+    ``DepthVideo.distance``) the result is ``0.5 * (d(i, j) + d(j, i))``.
+
+    Args: as :func:`reproject`; ``beta`` weights the full-motion term.
+    Returns:
+        ``(E,)`` distances.
+    """
+    d = _frame_distance_oneway(poses_cw, disps, intrinsics, ii, jj, beta)
+    if bidirectional:
+        d = 0.5 * (d + _frame_distance_oneway(poses_cw, disps, intrinsics, jj, ii, beta))
+    return d
+
+
+# ----------------------------------------------------------------------------------------------
+# intrinsics helpers (torch tensors or numpy arrays of shape (..., 4))
+# ----------------------------------------------------------------------------------------------
+def _stack(K, parts):
+    if isinstance(K, np.ndarray):
+        return np.stack(parts, axis=-1)
+    return torch.stack(parts, dim=-1)
+
+
+def _as_array(K):
+    if isinstance(K, (np.ndarray, torch.Tensor)):
+        return K
+    return np.asarray(K, dtype=np.float64)
+
+
+def scale_intrinsics(K, sx: float, sy: Optional[float] = None):
+    """Intrinsics after resizing the image by ``(sx, sy)`` (``new_size / old_size``).
+
+    Exact for ``cv2.resize`` (and any resize that maps pixel centres by the half-pixel rule
+    ``x' = (x + 0.5) s - 0.5``): ``fx sx, fy sy, (cx + 0.5) sx - 0.5, (cy + 0.5) sy - 0.5``.
+
+    Args:
+        K: ``(..., 4)`` ``[fx, fy, cx, cy]`` (torch tensor or numpy array).
+        sx: horizontal scale ``new_w / old_w``.
+        sy: vertical scale ``new_h / old_h`` (default ``sx``).
+    Returns:
+        ``(..., 4)`` of the same type.
+    """
+    K = _as_array(K)
+    sy = sx if sy is None else sy
+    fx, fy, cx, cy = (K[..., k] for k in range(4))
+    return _stack(K, [fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5])
+
+
+def crop_intrinsics(K, x0: float, y0: float):
+    """Intrinsics after cropping the image at top-left pixel ``(x0, y0)``: ``cx - x0, cy - y0``.
+
+    Args:
+        K: ``(..., 4)`` (torch tensor or numpy array).
+    Returns:
+        ``(..., 4)`` of the same type.
+    """
+    K = _as_array(K)
+    fx, fy, cx, cy = (K[..., k] for k in range(4))
+    return _stack(K, [fx, fy, cx - x0, cy - y0])
+
+
+def downsample_intrinsics(K, factor: int = FEATURE_DOWNSAMPLE):
+    """DROID's feature-map convention: intrinsics divided by ``factor`` (8), no half-pixel shift.
+
+    Args:
+        K: ``(..., 4)`` (torch tensor or numpy array).
+    Returns:
+        ``(..., 4)`` ``K / factor``.
+    """
+    K = _as_array(K)
+    return K / factor

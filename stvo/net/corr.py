@@ -1,0 +1,224 @@
+"""Correlation volumes with DROID's lookup semantics.
+
+Two implementations return the same values (within float rounding):
+
+* :class:`CorrPyramid` -- DROID's ``CorrBlock``: the all-pairs volume ``(f1/4)^T (f2/4)`` per edge
+  at 1/8 resolution, a pyramid of ``num_levels`` levels by 2x2 average pooling over the *target*
+  dimensions, and a ``(2r+1)^2`` window lookup per level. Memory ``E * (hw)^2``.
+* :class:`OnDemandCorr` -- memory-light (DROID's ``AltCorrBlock`` idea): keeps only per-frame
+  feature pyramids (average pooling commutes with the dot product) and computes the dot products of
+  the ``(2r+2)^2`` integer neighbours of each lookup on demand. Memory ``E * hw * (2r+2)^2``.
+
+Lookup semantics (DROID's CUDA ``corr_index`` kernel, checked against
+``droid_corr_lookup_vectors.pt``): at level ``l`` the coordinate ``p = coords / 2^l`` (pixel
+centres at integers, i.e. "align_corners=True"), ``p0 = floor(p)``, ``d = p - p0``; the window
+value at offset ``(ix, iy)`` (each in ``-r..r``) is the bilinear interpolation of the volume at
+``p + (ix, iy)``, where every integer corner outside the volume contributes zero. Channels are
+ordered level-major, then ``ix * (2r+1) + iy`` (x-major), giving ``num_levels * (2r+1)^2`` = 196
+channels for DROID's 4 levels, radius 3.
+
+Example:
+    >>> f = torch.randn(3, 128, 8, 12)                       # 3 frames
+    >>> ii, jj = torch.tensor([0, 1]), torch.tensor([1, 2])
+    >>> coords = coords_grid(8, 12).expand(2, 8, 12, 2)
+    >>> CorrPyramid.from_frames(f, ii, jj)(coords).shape
+    torch.Size([2, 196, 8, 12])
+    >>> torch.allclose(OnDemandCorr(f)(coords, ii, jj), CorrPyramid.from_frames(f, ii, jj)(coords), atol=1e-5)
+    True
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+CORR_LEVELS = 4  # DROID: 4 pyramid levels
+CORR_RADIUS = 3  # DROID: lookup radius 3 -> 7x7 window per level
+FEATURE_SCALE = 4.0  # DROID: both feature maps are divided by 4 before the dot product (1/16 overall)
+# Memory-light lookup: at most this many float elements in one gathered block (64 Mi floats = 256 MB).
+ON_DEMAND_CHUNK_ELEMS = 1 << 26
+
+
+def corr_channels(num_levels: int = CORR_LEVELS, radius: int = CORR_RADIUS) -> int:
+    """Number of channels of a lookup: ``num_levels * (2 radius + 1)^2`` (196 for DROID)."""
+    return num_levels * (2 * radius + 1) ** 2
+
+
+def coords_grid(h: int, w: int, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+    """Pixel coordinates ``(h, w, 2)`` as ``[x, y]`` (same as ``stvo.geom.projective.coords_grid``)."""
+    y, x = torch.meshgrid(
+        torch.arange(h, dtype=dtype, device=device), torch.arange(w, dtype=dtype, device=device), indexing="ij"
+    )
+    return torch.stack([x, y], dim=-1)
+
+
+def _corner_grid(coords: torch.Tensor, radius: int):
+    """Integer corners and bilinear fractions of a window lookup.
+
+    Args:
+        coords: ``(P, 2)`` lookup centres (x, y) at this level.
+    Returns:
+        ``x (P, K)``, ``y (P, K)`` integer corner coordinates (``K = (2r+2)^2``, corner ``a * (2r+2) + b``
+        is at ``(floor(x) - r + a, floor(y) - r + b)``), and fractions ``dx (P,)``, ``dy (P,)``.
+    """
+    n = 2 * radius + 2
+    p0 = torch.floor(coords)
+    frac = coords - p0
+    off = torch.arange(n, device=coords.device, dtype=coords.dtype) - radius
+    x = p0[:, 0:1, None] + off[None, :, None]  # (P, n, 1)  corner index a along x
+    y = p0[:, 1:2, None] + off[None, None, :]  # (P, 1, n)  corner index b along y
+    x = x.expand(-1, n, n).reshape(coords.shape[0], n * n)
+    y = y.expand(-1, n, n).reshape(coords.shape[0], n * n)
+    return x.long(), y.long(), frac[:, 0], frac[:, 1]
+
+
+def _bilinear_window(values: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, radius: int) -> torch.Tensor:
+    """Combine corner values into the window.
+
+    Args:
+        values: ``(P, (2r+2)^2)`` volume values at the integer corners (zero outside).
+        dx, dy: ``(P,)`` fractional parts.
+    Returns:
+        ``(P, (2r+1)^2)`` with channel ``ix * (2r+1) + iy``.
+    """
+    n = 2 * radius + 2
+    v = values.view(-1, n, n)  # [a (x), b (y)]
+    dx = dx[:, None, None]
+    dy = dy[:, None, None]
+    out = (
+        v[:, :-1, :-1] * ((1 - dx) * (1 - dy))
+        + v[:, 1:, :-1] * (dx * (1 - dy))
+        + v[:, :-1, 1:] * ((1 - dx) * dy)
+        + v[:, 1:, 1:] * (dx * dy)
+    )
+    return out.reshape(values.shape[0], (n - 1) * (n - 1))
+
+
+def _check_coords(coords: torch.Tensor, num_edges: int, h: int, w: int) -> None:
+    if coords.shape != (num_edges, h, w, 2):
+        raise ValueError(f"coords must have shape (E, h, w, 2) = {(num_edges, h, w, 2)}, got {tuple(coords.shape)}")
+
+
+class CorrPyramid:
+    """DROID's all-pairs correlation pyramid for a set of edges.
+
+    Args:
+        fmap1: ``(E, D, h, w)`` source features of each edge.
+        fmap2: ``(E, D, h, w)`` target features of each edge.
+        num_levels: pyramid levels.
+        radius: lookup radius.
+    """
+
+    def __init__(self, fmap1: torch.Tensor, fmap2: torch.Tensor, num_levels: int = CORR_LEVELS, radius: int = CORR_RADIUS):
+        if fmap1.shape != fmap2.shape or fmap1.dim() != 4:
+            raise ValueError(f"fmap1 and fmap2 must both be (E, D, h, w), got {tuple(fmap1.shape)}, {tuple(fmap2.shape)}")
+        self.num_levels = num_levels
+        self.radius = radius
+        e, d, h, w = fmap1.shape
+        self.shape = (e, h, w)
+        f1 = fmap1.reshape(e, d, h * w) / FEATURE_SCALE
+        f2 = fmap2.reshape(e, d, h * w) / FEATURE_SCALE
+        corr = torch.matmul(f1.transpose(1, 2), f2).reshape(e * h * w, 1, h, w)
+        self.levels: list[torch.Tensor] = []  # each (E*h*w, h_l * w_l), with its (h_l, w_l)
+        self.sizes: list[tuple[int, int]] = []
+        for level in range(num_levels):
+            self.levels.append(corr.reshape(e * h * w, -1))
+            self.sizes.append(tuple(corr.shape[-2:]))
+            if level + 1 < num_levels:
+                corr = F.avg_pool2d(corr, 2, stride=2)
+
+    @classmethod
+    def from_frames(cls, fmaps: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, **kwargs) -> "CorrPyramid":
+        """Pyramid for edges ``ii -> jj`` of per-frame features ``fmaps (N, D, h, w)``."""
+        return cls(fmaps[ii], fmaps[jj], **kwargs)
+
+    def __call__(self, coords: torch.Tensor) -> torch.Tensor:
+        """Look up the windows.
+
+        Args:
+            coords: ``(E, h, w, 2)`` lookup positions (x, y) in the target frame at 1/8 resolution.
+        Returns:
+            ``(E, num_levels * (2r+1)^2, h, w)``.
+        """
+        e, h, w = self.shape
+        _check_coords(coords, e, h, w)
+        flat = coords.reshape(e * h * w, 2)
+        out = []
+        for level, (vol, (hl, wl)) in enumerate(zip(self.levels, self.sizes)):
+            x, y, dx, dy = _corner_grid(flat / 2**level, self.radius)
+            inside = (x >= 0) & (x < wl) & (y >= 0) & (y < hl)
+            idx = (y.clamp(0, hl - 1) * wl + x.clamp(0, wl - 1))
+            vals = torch.gather(vol, 1, idx) * inside.to(vol.dtype)
+            out.append(_bilinear_window(vals, dx.to(vol.dtype), dy.to(vol.dtype), self.radius))
+        corr = torch.cat(out, dim=1)  # (E*h*w, C)
+        return corr.view(e, h, w, -1).permute(0, 3, 1, 2).contiguous()
+
+
+class OnDemandCorr:
+    """Memory-light correlation lookup: same values as :class:`CorrPyramid`, no ``(hw)^2`` volume.
+
+    Keeps per-frame feature pyramids (``avg_pool2d`` of the features, since pooling the volume over
+    the target dimensions equals the dot product with pooled target features) and evaluates only the
+    ``(2r+2)^2`` integer neighbours of each lookup, in chunks of at most ``chunk_elems`` floats.
+
+    Args:
+        fmaps: ``(N, D, h, w)`` features of all frames (sources and targets).
+        num_levels: pyramid levels.
+        radius: lookup radius.
+        chunk_elems: memory bound of one gathered block (floats).
+    """
+
+    def __init__(self, fmaps: torch.Tensor, num_levels: int = CORR_LEVELS, radius: int = CORR_RADIUS,
+                 chunk_elems: int = ON_DEMAND_CHUNK_ELEMS):
+        if fmaps.dim() != 4:
+            raise ValueError(f"fmaps must be (N, D, h, w), got {tuple(fmaps.shape)}")
+        self.num_levels = num_levels
+        self.radius = radius
+        self.chunk_elems = int(chunk_elems)
+        n, d, h, w = fmaps.shape
+        self.shape = (n, d, h, w)
+        f = fmaps / FEATURE_SCALE
+        self.fmap1 = f.permute(0, 2, 3, 1).reshape(n, h * w, d)  # (N, hw, D)
+        self.levels: list[torch.Tensor] = []  # each (N * h_l * w_l, D)
+        self.sizes: list[tuple[int, int]] = []
+        for level in range(num_levels):
+            self.levels.append(f.permute(0, 2, 3, 1).reshape(-1, d))
+            self.sizes.append(tuple(f.shape[-2:]))
+            if level + 1 < num_levels:
+                f = F.avg_pool2d(f, 2, stride=2)
+
+    def __call__(self, coords: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor) -> torch.Tensor:
+        """Look up the windows of edges ``ii -> jj``.
+
+        Args:
+            coords: ``(E, h, w, 2)`` lookup positions (x, y) in frame ``jj`` at 1/8 resolution.
+            ii, jj: ``(E,)`` source / target frame indices into ``fmaps``.
+        Returns:
+            ``(E, num_levels * (2r+1)^2, h, w)``.
+        """
+        n, d, h, w = self.shape
+        e = ii.shape[0]
+        _check_coords(coords, e, h, w)
+        hw = h * w
+        k = (2 * self.radius + 2) ** 2
+        flat = coords.reshape(e * hw, 2)
+        # pixel p of edge e: source feature row ii[e] * hw + p, target frame jj[e]
+        pix = torch.arange(hw, device=coords.device)
+        src_rows = (ii.to(coords.device)[:, None] * hw + pix[None]).reshape(-1)  # (P,)
+        frame = jj.to(coords.device)[:, None].expand(e, hw).reshape(-1)  # (P,)
+        f1_all = self.fmap1.reshape(n * hw, d)
+        chunk = max(1, self.chunk_elems // (k * d))
+        out = []
+        for level, (vol, (hl, wl)) in enumerate(zip(self.levels, self.sizes)):
+            x, y, dx, dy = _corner_grid(flat / 2**level, self.radius)
+            inside = (x >= 0) & (x < wl) & (y >= 0) & (y < hl)
+            rows = frame[:, None] * (hl * wl) + y.clamp(0, hl - 1) * wl + x.clamp(0, wl - 1)  # (P, K)
+            vals = []
+            for start in range(0, rows.shape[0], chunk):  # memory chunks over pixels, not edges
+                sl = slice(start, start + chunk)
+                f2 = vol[rows[sl]]  # (p, K, D)
+                f1 = f1_all[src_rows[sl]].unsqueeze(-1)  # (p, D, 1)
+                vals.append(torch.bmm(f2, f1).squeeze(-1))
+            v = torch.cat(vals, 0) * inside.to(vol.dtype)
+            out.append(_bilinear_window(v, dx.to(vol.dtype), dy.to(vol.dtype), self.radius))
+        corr = torch.cat(out, dim=1)
+        return corr.view(e, h, w, -1).permute(0, 3, 1, 2).contiguous()

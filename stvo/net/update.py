@@ -1,0 +1,162 @@
+"""DROID's update operator pieces: encoders, ConvGRU with global gate, heads, graph aggregation.
+
+Parameter names and shapes match ``droid_state_dict_keys.txt`` (prefix ``update.``): the
+``nn.Sequential`` indices (``corr_encoder.0/.2``, ``delta.0/.2``, ``agg.eta.0``, ...) are DROID's.
+The module :class:`UpdateBlock` holds them; :class:`stvo.net.stvonet.STVONet` wires the forward
+(with the optional TPM / SAM in between), so each class here has one job.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+HIDDEN_DIM = 128  # DROID: GRU hidden state (cnet's first 128 channels)
+CONTEXT_DIM = 128  # DROID: context input (cnet's last 128 channels)
+CORR_FEATURE_DIM = 128  # DROID: corr encoder output
+FLOW_FEATURE_DIM = 64  # DROID: flow encoder output
+MOTION_INPUT_DIM = 4  # DROID: [coords1 - coords0, target - coords1]
+MOTION_CLAMP = 64.0  # DROID: motion input clamped to +-64 (1/8 px)
+GRAD_CLIP = 0.01  # DROID: GradientClip zeroes gradient entries with |g| > 0.01 (and NaNs)
+ETA_SCALE = 0.01  # DROID: eta = 0.01 * softplus(conv(...))
+UPSAMPLE_FACTOR = 8  # 1/8 feature maps -> full resolution
+UPMASK_DIM = UPSAMPLE_FACTOR * UPSAMPLE_FACTOR * 9  # DROID: 8*8 sub-pixels x 3x3 neighbours = 576
+
+
+class _GradientClipFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):  # noqa: D401 - identity
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        bad = torch.isnan(grad) | (grad.abs() > GRAD_CLIP)
+        return torch.where(bad, torch.zeros_like(grad), grad)
+
+
+class GradientClip(nn.Module):
+    """Identity forward; backward zeroes gradient entries that are NaN or larger than ``GRAD_CLIP``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _GradientClipFn.apply(x)
+
+
+class ConvGRU(nn.Module):
+    """DROID's convolutional GRU with a global (image-mean) gate.
+
+    ``glo = mean_hw(sigmoid(w(h)) * h)`` is added through 1x1 convolutions to the ``z``, ``r`` and
+    ``q`` pre-activations.
+
+    Args:
+        h_planes: hidden channels (128).
+        i_planes: input channels (DROID: 128 context + 128 corr + 64 flow = 320).
+    """
+
+    def __init__(self, h_planes: int = HIDDEN_DIM, i_planes: int = CONTEXT_DIM + CORR_FEATURE_DIM + FLOW_FEATURE_DIM):
+        super().__init__()
+        self.convz = nn.Conv2d(h_planes + i_planes, h_planes, 3, padding=1)
+        self.convr = nn.Conv2d(h_planes + i_planes, h_planes, 3, padding=1)
+        self.convq = nn.Conv2d(h_planes + i_planes, h_planes, 3, padding=1)
+        self.w = nn.Conv2d(h_planes, h_planes, 1, padding=0)
+        self.convz_glo = nn.Conv2d(h_planes, h_planes, 1, padding=0)
+        self.convr_glo = nn.Conv2d(h_planes, h_planes, 1, padding=0)
+        self.convq_glo = nn.Conv2d(h_planes, h_planes, 1, padding=0)
+
+    def forward(self, h: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
+        """One GRU step.
+
+        Args:
+            h: ``(E, 128, h, w)`` hidden state.
+            inputs: tensors ``(E, C_k, h, w)`` concatenated into the 320 input channels.
+        Returns:
+            ``(E, 128, h, w)`` new hidden state.
+        """
+        x = torch.cat(inputs, dim=1)
+        hx = torch.cat([h, x], dim=1)
+        glo = (torch.sigmoid(self.w(h)) * h).mean(dim=(2, 3), keepdim=True)
+        z = torch.sigmoid(self.convz(hx) + self.convz_glo(glo))
+        r = torch.sigmoid(self.convr(hx) + self.convr_glo(glo))
+        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + self.convq_glo(glo))
+        return (1 - z) * h + z * q
+
+
+def scatter_mean(x: torch.Tensor, index: torch.Tensor, num: int) -> torch.Tensor:
+    """Mean of the rows of ``x`` sharing an index (vectorised ``index_add``).
+
+    Args:
+        x: ``(E, ...)``.
+        index: ``(E,)`` long in ``[0, num)``.
+        num: number of groups.
+    Returns:
+        ``(num, ...)``; groups without rows are zero.
+    """
+    out = x.new_zeros((num, *x.shape[1:])).index_add(0, index, x)
+    count = torch.zeros(num, dtype=x.dtype, device=x.device).index_add(0, index, torch.ones_like(index, dtype=x.dtype))
+    return out / count.clamp(min=1).view(num, *([1] * (x.dim() - 1)))
+
+
+class GraphAgg(nn.Module):
+    """DROID's graph aggregation: per-source-frame damping ``eta`` and convex-upsampling mask.
+
+    conv3x3 + relu per edge, mean over the edges sharing the source frame, conv3x3 + relu, then
+    ``eta = 0.01 * softplus(conv3x3 -> 1)`` and ``upmask = conv1x1 -> 576``.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(HIDDEN_DIM, HIDDEN_DIM, 3, padding=1)
+        self.conv2 = nn.Conv2d(HIDDEN_DIM, HIDDEN_DIM, 3, padding=1)
+        self.relu = nn.ReLU(inplace=True)
+        self.eta = nn.Sequential(nn.Conv2d(HIDDEN_DIM, 1, 3, padding=1), GradientClip(), nn.Softplus())
+        self.upmask = nn.Sequential(nn.Conv2d(HIDDEN_DIM, UPMASK_DIM, 1, padding=0))
+
+    def forward(self, net: torch.Tensor, group: torch.Tensor, num_groups: int):
+        """Aggregate edges into frames.
+
+        Args:
+            net: ``(E, 128, h, w)`` hidden states.
+            group: ``(E,)`` index of each edge's source frame among the ``num_groups`` sources.
+            num_groups: number of distinct source frames ``U``.
+        Returns:
+            ``eta (U, h, w)``, ``upmask (U, 576, h, w)``.
+        """
+        x = self.relu(self.conv1(net))
+        x = scatter_mean(x, group, num_groups)
+        x = self.relu(self.conv2(x))
+        eta = ETA_SCALE * self.eta(x).squeeze(1)
+        return eta, self.upmask(x)
+
+
+def _head(out_dim: int, sigmoid: bool) -> nn.Sequential:
+    layers = [nn.Conv2d(HIDDEN_DIM, HIDDEN_DIM, 3, padding=1), nn.ReLU(inplace=True),
+              nn.Conv2d(HIDDEN_DIM, out_dim, 3, padding=1), GradientClip()]
+    if sigmoid:
+        layers.append(nn.Sigmoid())
+    return nn.Sequential(*layers)
+
+
+class UpdateBlock(nn.Module):
+    """Container of DROID's update operator modules (names = DROID's ``update.*`` keys).
+
+    Attributes:
+        corr_encoder: conv1x1 196->128, relu, conv3x3 128->128, relu.
+        flow_encoder: conv7x7 4->128, relu, conv3x3 128->64, relu.
+        gru: :class:`ConvGRU` (hidden 128, input 320).
+        delta: flow revision head (conv3x3, relu, conv3x3 -> 2, gradient clip).
+        weight: confidence head (same, then sigmoid).
+        agg: :class:`GraphAgg`.
+    """
+
+    def __init__(self, corr_channels: int = 196) -> None:
+        super().__init__()
+        self.corr_encoder = nn.Sequential(
+            nn.Conv2d(corr_channels, CORR_FEATURE_DIM, 1, padding=0), nn.ReLU(inplace=True),
+            nn.Conv2d(CORR_FEATURE_DIM, CORR_FEATURE_DIM, 3, padding=1), nn.ReLU(inplace=True),
+        )
+        self.flow_encoder = nn.Sequential(
+            nn.Conv2d(MOTION_INPUT_DIM, 128, 7, padding=3), nn.ReLU(inplace=True),
+            nn.Conv2d(128, FLOW_FEATURE_DIM, 3, padding=1), nn.ReLU(inplace=True),
+        )
+        self.weight = _head(2, sigmoid=True)
+        self.delta = _head(2, sigmoid=False)
+        self.gru = ConvGRU(HIDDEN_DIM, CONTEXT_DIM + CORR_FEATURE_DIM + FLOW_FEATURE_DIM)
+        self.agg = GraphAgg()

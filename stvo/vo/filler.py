@@ -1,0 +1,112 @@
+"""Poses of the non-keyframes (DROID ``PoseTrajectoryFiller``).
+
+Each frame between two bracketing keyframes ``a`` and ``b`` (whose poses and inverse depths are
+final) is initialised by SE3 log-linear interpolation in time of the world-to-camera poses,
+``T = Exp(s log(T_b T_a^-1)) T_a`` with ``s = (t - t_a) / (t_b - t_a)``, and refined by
+motion-only BA (:func:`stvo.geom.ba.motion_only_ba`) on the edges ``a -> frame`` and
+``b -> frame`` (the keyframes' depths stay fixed), ``filler_iters`` updates, in batches of
+``filler_batch`` frames. Frames after the last keyframe have only the left bracket.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from stvo.geom import ba as geom_ba
+from stvo.geom import lie
+from stvo.geom.projective import reproject
+from stvo.vo.config import VOConfig
+from stvo.vo.matchers.base import FrameData, Matcher
+
+# DROID adds 1e-3 to the keyframe time gap before dividing (no division by zero).
+_DT_EPS = 1e-3
+
+
+@dataclass
+class Bracket:
+    """A keyframe bracketing the frames to fill."""
+
+    time: float  # timestamp (or frame index)
+    pose_cw: torch.Tensor  # (7,) world-to-camera
+    disps: torch.Tensor  # (h, w) inverse depth at 1/8
+    data: FrameData  # matcher data of the keyframe
+    frame_index: int = -1  # index in the input stream
+
+
+def interpolate_poses(a: Bracket, b: Bracket | None, times: torch.Tensor) -> torch.Tensor:
+    """SE3 log-linear interpolation of world-to-camera poses (DROID filler initialisation).
+
+    Args:
+        a, b: bracketing keyframes (``b`` None: constant pose ``a``).
+        times: (M,) times of the frames.
+    Returns:
+        (M, 7) world-to-camera poses.
+    """
+    Pa = a.pose_cw.double()
+    M = times.numel()
+    if b is None:
+        return Pa.expand(M, 7).to(a.pose_cw.dtype).clone()
+    Pb = b.pose_cw.double()
+    dt = float(b.time - a.time) + _DT_EPS
+    v = lie.log(lie.mul(Pb, lie.inv(Pa))) / dt  # (6,)
+    s = (times.double() - float(a.time))[:, None]
+    return lie.mul(lie.exp(v[None] * s), Pa[None].expand(M, 7)).to(a.pose_cw.dtype)
+
+
+class TrajectoryFiller:
+    """Motion-only refinement of non-keyframe poses between final keyframes.
+
+    Args:
+        config: VO configuration (``filler_batch``, ``filler_iters``, ``ba_iters``).
+        matcher: the same matcher as the frontend.
+        intrinsics8: (4,) intrinsics at 1/8 resolution.
+    """
+
+    def __init__(self, config: VOConfig, matcher: Matcher, intrinsics8: torch.Tensor):
+        self.cfg = config
+        self.matcher = matcher
+        self.K8 = intrinsics8
+        self.n_fallback = 0  # frames that kept the interpolated pose because BA was not finite
+
+    def fill(self, a: Bracket, b: Bracket | None, times: Sequence[float], data: Sequence[FrameData]) -> torch.Tensor:
+        """World-to-camera poses (M, 7) of the frames at ``times`` with matcher ``data``."""
+        out = []
+        bs = self.cfg.filler_batch
+        for s in range(0, len(times), bs):
+            out.append(self._fill_batch(a, b, list(times[s:s + bs]), list(data[s:s + bs])))
+        if not out:
+            return torch.zeros(0, 7, dtype=a.pose_cw.dtype, device=a.pose_cw.device)
+        return torch.cat(out)
+
+    def _fill_batch(self, a: Bracket, b: Bracket | None, times: list[float], data: list[FrameData]) -> torch.Tensor:
+        dev, dt = a.pose_cw.device, a.pose_cw.dtype
+        M = len(times)
+        t = torch.tensor(times, dtype=torch.float64, device=dev)
+        init = interpolate_poses(a, b, t)
+        brackets = [a] if b is None else [a, b]
+        nb = len(brackets)
+        poses = torch.cat([torch.stack([k.pose_cw for k in brackets]), init])  # (nb + M, 7)
+        h, w = a.disps.shape
+        disps = torch.cat([torch.stack([k.disps for k in brackets]), torch.ones(M, h, w, dtype=dt, device=dev)])
+        K = self.K8.to(dev, dt).reshape(1, 4).expand(nb + M, 4).contiguous()
+        frames = torch.arange(nb, nb + M, device=dev)
+        ii = torch.cat([torch.full((M,), k, dtype=torch.long, device=dev) for k in range(nb)])
+        jj = frames.repeat(nb)
+        all_data = [k.data for k in brackets] + list(data)
+        state = self.matcher.init_edges(all_data, ii.cpu(), jj.cpu())
+        for _ in range(self.cfg.filler_iters):
+            rep = reproject(poses, disps, K, ii, jj)
+            step = self.matcher.step(state, all_data, ii, jj, rep.coords, rep.valid)
+            state = step.state
+            poses = geom_ba.motion_only_ba(poses, disps, K, step.targets, step.weights, ii, jj, nb, nb + M,
+                                           iters=self.cfg.ba_iters).detach()
+        res = poses[nb:]
+        bad = ~torch.isfinite(res).all(dim=-1)
+        if bad.any():
+            self.n_fallback += int(bad.sum())
+            warnings.warn(f"trajectory filler: {int(bad.sum())} non-finite poses replaced by interpolation")
+            res = torch.where(bad[:, None], init, res)
+        return res

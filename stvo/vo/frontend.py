@@ -1,0 +1,162 @@
+"""The DROID-VO frontend: initialisation, keyframe updates and sliding-window dense BA.
+
+One *update* (DROID ``FactorGraph.update``): reproject the active edges with the current poses
+and inverse depths, ask the matcher for targets and weights, append the inactive edges whose
+ends are both ``>= t0 - inactive_margin``, and run :func:`stvo.geom.ba.dense_ba` for ``ba_iters``
+Gauss-Newton iterations with poses before ``t0 = max(1, min(ii) + 1)`` fixed.
+
+Initialisation (``warmup`` keyframes): neighbourhood edges ``|i - j| <= 3``, ``warmup_iters``
+updates, proximity edges (radius 2, NMS 2), ``warmup_iters`` more updates; edges whose source
+is older than ``n - 4`` become inactive.
+
+Per new keyframe ``t1 - 1``: age-out old edges, proximity edges from the last ``new_edge_span``
+keyframes to the last ``frontend_window``, ``iters1`` updates, remove keyframe ``t1 - 2`` when
+its distance to ``t1 - 3`` is below ``keyframe_thresh`` (else ``iters2`` more updates).
+"""
+from __future__ import annotations
+
+import torch
+
+from stvo.geom import ba as geom_ba
+from stvo.geom.projective import frame_distance, reproject
+from stvo.vo.buffer import KeyframeWindow
+from stvo.vo.config import VOConfig
+from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
+from stvo.vo.matchers.base import Matcher
+
+# DROID __initialize: after init, edges with a source older than n - 4 are made inactive.
+INIT_KEEP_RECENT = 4
+
+
+class Frontend:
+    """Sliding-window optimisation of the keyframe window.
+
+    Args:
+        config: VO configuration.
+        matcher: correspondence source.
+        window: the keyframe window (poses, inverse depths, per-slot matcher data).
+        graph: the frame graph over the window's slots.
+    """
+
+    def __init__(self, config: VOConfig, matcher: Matcher, window: KeyframeWindow, graph: FactorGraph):
+        self.cfg = config
+        self.matcher = matcher
+        self.window = window
+        self.graph = graph
+        self.initialized = False
+        self.n_updates = 0
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def distance(self, ii: torch.Tensor, jj: torch.Tensor, bidirectional: bool = True) -> torch.Tensor:
+        """DROID frame distance between slots (1/8 pixels), ``(E,)``."""
+        w, n = self.window, self.window.n
+        dev = w.device
+        return frame_distance(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii.to(dev), jj.to(dev),
+                              beta=self.cfg.beta, bidirectional=bidirectional)
+
+    def add_edges(self, ii: torch.Tensor, jj: torch.Tensor, remove_oldest: bool) -> int:
+        """Add new edges (duplicates dropped) with their matcher state; returns how many."""
+        ii, jj = self.graph.filter_new(ii, jj)
+        if ii.numel() == 0:
+            return 0
+        w, n = self.window, self.window.n
+        dev = w.device
+        state = self.matcher.init_edges(w.data[:n], ii, jj)
+        target0 = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii.to(dev), jj.to(dev)).coords
+        self.graph.add(ii, jj, state, target0, remove_oldest=remove_oldest)
+        return int(ii.numel())
+
+    def add_proximity_edges(self, src_lo: int, dst_lo: int, radius: int, nms: int, remove_oldest: bool) -> int:
+        ii, jj = proximity_edges(
+            self.distance, self.window.n, src_lo, dst_lo, radius, nms, self.cfg.frontend_thresh,
+            self.cfg.max_factors, torch.cat([self.graph.ii, self.graph.ii_inac]),
+            torch.cat([self.graph.jj, self.graph.jj_inac]),
+        )
+        return self.add_edges(ii, jj, remove_oldest)
+
+    # -- one update ------------------------------------------------------------------------------
+    def update(self, t0: int | None = None, t1: int | None = None, use_inactive: bool = True) -> None:
+        """One matcher update followed by ``ba_iters`` iterations of dense BA (DROID ``update``)."""
+        g, w, n = self.graph, self.window, self.window.n
+        if not g.has_edges():
+            return
+        dev = w.device
+        ii, jj = g.ii.to(dev), g.jj.to(dev)
+        rep = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii, jj)
+        step = self.matcher.step(g.state, w.data[:n], ii, jj, rep.coords, rep.valid)
+        g.state, g.target, g.weight = step.state, step.targets, step.weights
+        if step.eta is not None:
+            w.eta[step.eta_ix.to(dev)] = step.eta
+        if step.upmask is not None:
+            for k, slot in enumerate(step.eta_ix.tolist()):
+                w.extra[slot]["upmask"] = step.upmask[k]
+        self._update_confidence(ii, step.weights)
+
+        if t0 is None:
+            t0 = max(1, int(g.ii.min()) + 1)
+        t1 = n if t1 is None else t1
+        targets, weights = step.targets, step.weights
+        if use_inactive and g.ii_inac.numel() > 0:
+            m = g.inactive_in(t0 - self.cfg.inactive_margin)
+            if m.any():
+                md = m.to(dev)
+                ii = torch.cat([g.ii_inac[m].to(dev), ii])
+                jj = torch.cat([g.jj_inac[m].to(dev), jj])
+                targets = torch.cat([g.target_inac[md], targets])
+                weights = torch.cat([g.weight_inac[md], weights])
+        eta = self.cfg.damping_scale * w.eta[:n] + self.cfg.damping_eps
+        poses, disps = geom_ba.dense_ba(w.poses[:n], w.disps[:n], w.intrinsics[:n], targets, weights, eta,
+                                        ii, jj, t0, t1, iters=self.cfg.ba_iters)
+        w.poses[:n] = poses.detach()
+        w.disps[:n] = disps.detach()
+        g.age = g.age + 1
+        self.n_updates += 1
+
+    def _update_confidence(self, ii: torch.Tensor, weights: torch.Tensor) -> None:
+        """Per-slot confidence (1/8): mean over a slot's outgoing edges of the smaller weight component."""
+        w = self.window
+        per_edge = weights.min(dim=-1).values  # (E, h, w)
+        acc = torch.zeros_like(w.conf[: w.n])
+        cnt = torch.zeros(w.n, dtype=per_edge.dtype, device=per_edge.device)
+        acc.index_add_(0, ii, per_edge)
+        cnt.index_add_(0, ii, torch.ones_like(ii, dtype=per_edge.dtype))
+        has = cnt > 0
+        w.conf[: w.n][has] = (acc[has] / cnt[has, None, None]).clamp(0.0, 1.0)
+
+    # -- initialisation and keyframe updates -----------------------------------------------------
+    def initialize(self) -> None:
+        """DROID ``__initialize`` over all keyframes in the window (first pose fixed)."""
+        cfg, n = self.cfg, self.window.n
+        ii, jj = neighborhood_edges(0, n, cfg.warmup_radius)
+        self.add_edges(ii, jj, remove_oldest=False)
+        for _ in range(cfg.warmup_iters):
+            self.update(t0=1)
+        self.add_proximity_edges(0, 0, cfg.warmup_prox_radius, cfg.warmup_prox_nms, remove_oldest=False)
+        for _ in range(cfg.warmup_iters):
+            self.update(t0=1)
+        self.graph.remove(self.graph.ii < n - INIT_KEEP_RECENT, store=True)
+        self.initialized = True
+
+    def add_keyframe(self) -> dict | None:
+        """Optimise after a new keyframe was appended (DROID ``__update``).
+
+        Returns:
+            the removed slot's contents (a redundant keyframe that becomes an ordinary frame), or None.
+        """
+        cfg, g = self.cfg, self.graph
+        g.remove(g.age > cfg.max_age, store=True)
+        t1 = self.window.n
+        self.add_proximity_edges(t1 - cfg.new_edge_span, max(t1 - cfg.frontend_window, 0), cfg.frontend_radius,
+                                 cfg.frontend_nms, remove_oldest=True)
+        for _ in range(cfg.iters1):
+            self.update()
+        removed = None
+        if t1 >= 3:
+            d = self.distance(torch.tensor([t1 - 3]), torch.tensor([t1 - 2]))
+            if float(d[0]) < cfg.keyframe_thresh:
+                g.remove_keyframe(t1 - 2)
+                removed = self.window.remove(t1 - 2)
+        if removed is None:
+            for _ in range(cfg.iters2):
+                self.update()
+        return removed

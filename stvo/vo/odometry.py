@@ -1,0 +1,387 @@
+"""The streaming visual odometry: frames in, a pose for every frame and the keyframe set out.
+
+Example:
+    >>> vo = VisualOdometry(preset("default"), DISMatcher(), "cpu", intrinsics=K)
+    >>> for frame in open_input("video.mp4"):
+    ...     vo.track(frame.timestamp, frame.image)
+    >>> res = vo.terminate()          # VOResult: timestamps, T_wc (N, 4, 4), keyframes (KeyframeSet)
+
+Pipeline per frame (DROID-VO): the matcher prepares the frame; the motion filter decides whether
+it becomes a keyframe; keyframes enter the window, the first ``warmup`` ones initialise the map,
+later ones trigger the frontend's sliding-window BA. Keyframes that leave the window are final:
+they are archived (images and full-resolution maps spilled to disk) and the ordinary frames
+between two archived keyframes are posed by the trajectory filler. Memory therefore stays bounded
+by the window and the spill store's RAM budget, whatever the sequence length.
+
+Failure handling: a keyframe update that produces non-finite poses or depths is rolled back and
+the frame is treated as an ordinary frame (a warning is recorded); a stream that ends before the
+map could be initialised raises :class:`~stvo.errors.TrackingError` (static camera, black or
+featureless frames) or :class:`~stvo.errors.InputError` (fewer frames than ``warmup``).
+"""
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from stvo.errors import InputError, TrackingError
+from stvo.geom import lie
+from stvo.geom.projective import FEATURE_DOWNSAMPLE, downsample_intrinsics
+from stvo.vo.buffer import ArchivedKeyframe, KeyframeWindow, SpillStore
+from stvo.vo.config import VOConfig
+from stvo.vo.filler import Bracket, TrajectoryFiller
+from stvo.vo.frontend import Frontend
+from stvo.vo.graph import FactorGraph
+from stvo.vo.keyframe_set import KeyframeSet
+from stvo.vo.matchers.base import Matcher
+from stvo.vo.motion_filter import MotionFilter
+
+# Extra window slots beyond those the graph can reference (frontend_window + new_edge_span +
+# inactive_margin): room for keyframes whose edges have not aged out yet.
+_WINDOW_SLACK = 8
+
+
+@dataclass
+class VOResult:
+    """Output of :meth:`VisualOdometry.terminate`.
+
+    Attributes:
+        timestamps: (N,) float64 of every input frame.
+        T_wc: (N, 4, 4) float64 camera-to-world poses of every input frame.
+        is_keyframe: (N,) bool.
+        keyframes: the :class:`KeyframeSet` (final keyframes).
+        partial: True when the stream was stopped early (:meth:`VisualOdometry.terminate` with
+            ``partial=True``).
+        warnings: messages about rejected frames, fallbacks, ...
+        stats: counters and seconds per stage.
+    """
+
+    timestamps: np.ndarray
+    T_wc: np.ndarray
+    is_keyframe: np.ndarray
+    keyframes: KeyframeSet
+    partial: bool = False
+    warnings: list[str] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
+    """(N, 7) world-to-camera storage -> (N, 4, 4) float64 camera-to-world matrices."""
+    return lie.to_matrix(lie.inv(poses_cw.double())).cpu().numpy()
+
+
+class VisualOdometry:
+    """DROID-VO-style monocular visual odometry with a pluggable matcher.
+
+    Args:
+        config: :class:`~stvo.vo.config.VOConfig` (see :func:`~stvo.vo.config.preset`).
+        matcher: correspondence source (:class:`~stvo.vo.matchers.dis.DISMatcher` or the STVO
+            network matcher).
+        device: torch device (``"cpu"``, ``"cuda"``...).
+        intrinsics: (4,) ``fx fy cx cy`` at the resolution of the images passed to :meth:`track`
+            (may instead be given with the first :meth:`track` call).
+    """
+
+    def __init__(self, config: VOConfig, matcher: Matcher, device: torch.device | str = "cpu",
+                 intrinsics=None):
+        self.cfg = config.validate()
+        self.matcher = matcher
+        self.device = torch.device(device)
+        torch.manual_seed(self.cfg.seed)
+        self.K = None if intrinsics is None else self._check_K(intrinsics)
+        self.size: tuple[int, int] | None = None  # (H, W)
+        # per input frame
+        self.timestamps: list[float] = []
+        self.poses_cw: dict[int, np.ndarray] = {}  # frame index -> (7,) final world-to-camera pose
+        self.kf_flag: set[int] = set()
+        self.n_frames = 0
+        self.n_rejected = 0
+        self.messages: list[str] = []
+        self.seconds = {"prepare": 0.0, "motion_filter": 0.0, "frontend": 0.0, "filler": 0.0, "finalize": 0.0}
+        self._result: VOResult | None = None
+        # created with the first frame
+        self.window: KeyframeWindow | None = None
+        self.graph: FactorGraph | None = None
+        self.frontend: Frontend | None = None
+        self.filler: TrajectoryFiller | None = None
+        self.motion_filter = MotionFilter(matcher, self.cfg.filter_thresh)
+        self.pending = SpillStore(self.cfg.spill_after, prefix="stvo-pending-")  # ordinary frames
+        self.kf_store = SpillStore(self.cfg.spill_after, prefix="stvo-keyframes-")  # archived keyframe arrays
+        self.archive: list[ArchivedKeyframe] = []
+        self._last_archived: Bracket | None = None
+
+    # -- input checks ----------------------------------------------------------------------------
+    @staticmethod
+    def _check_K(K) -> np.ndarray:
+        K = np.asarray(K, dtype=np.float64).reshape(-1)
+        if K.shape != (4,) or not np.isfinite(K).all() or K[0] <= 0 or K[1] <= 0:
+            raise InputError(f"intrinsics must be 4 finite numbers fx fy cx cy with fx, fy > 0, got {K.tolist()}")
+        return K
+
+    def _check_image(self, image: np.ndarray) -> np.ndarray:
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise InputError(f"frames must be (H, W, 3) uint8 BGR images, got {image.shape} {image.dtype}")
+        H, W = image.shape[:2]
+        f = FEATURE_DOWNSAMPLE
+        if H % f or W % f or H < 4 * f or W < 4 * f:
+            raise InputError(f"frame size {W}x{H}: width and height must be multiples of {f} and >= {4 * f} "
+                             "(crop or resize the input)")
+        if self.size is None:
+            self.size = (H, W)
+        elif self.size != (H, W):
+            raise InputError(f"frame {self.n_frames} is {W}x{H}, earlier frames were {self.size[1]}x{self.size[0]}")
+        return np.ascontiguousarray(image)
+
+    def _setup(self) -> None:
+        H, W = self.size
+        f = FEATURE_DOWNSAMPLE
+        K8 = torch.as_tensor(downsample_intrinsics(self.K.copy(), f), dtype=torch.float32)
+        cfg = self.cfg
+        capacity = cfg.frontend_window + cfg.new_edge_span + cfg.inactive_margin + _WINDOW_SLACK
+        capacity = max(capacity, cfg.warmup + _WINDOW_SLACK)
+        self.window = KeyframeWindow(capacity, H // f, W // f, K8, self.device)
+        self.graph = FactorGraph(cfg.max_factors, self.device)
+        self.frontend = Frontend(cfg, self.matcher, self.window, self.graph)
+        self.filler = TrajectoryFiller(cfg, self.matcher, K8.to(self.device))
+        self.K8 = K8
+
+    def _warn(self, msg: str) -> None:
+        self.messages.append(msg)
+
+    # -- streaming API -----------------------------------------------------------------------------
+    def track(self, timestamp: float, image: np.ndarray, intrinsics=None) -> bool:
+        """Process one frame.
+
+        Args:
+            timestamp: frame time (seconds; must not decrease).
+            image: (H, W, 3) uint8 BGR at the working resolution (H, W multiples of 8).
+            intrinsics: (4,) ``fx fy cx cy`` at this resolution (needed once if not given before).
+        Returns:
+            True when the frame became a keyframe.
+        """
+        if self._result is not None:
+            raise RuntimeError("track() called after terminate()")
+        if intrinsics is not None and self.K is None:
+            self.K = self._check_K(intrinsics)
+        if self.K is None:
+            raise InputError("camera intrinsics are unknown: pass intrinsics= (fx, fy, cx, cy)")
+        image = self._check_image(image)
+        timestamp = float(timestamp)
+        if not math.isfinite(timestamp):
+            raise InputError(f"frame {self.n_frames}: timestamp is not finite")
+        if self.timestamps and timestamp < self.timestamps[-1]:
+            raise InputError(f"frame {self.n_frames}: timestamp {timestamp} is earlier than the previous one")
+        if self.window is None:
+            self._setup()
+        idx = self.n_frames
+        self.n_frames += 1
+        self.timestamps.append(timestamp)
+
+        t = time.perf_counter()
+        data = self.matcher.prepare(image, idx)
+        self.seconds["prepare"] += time.perf_counter() - t
+
+        t = time.perf_counter()
+        decision = self.motion_filter.check(data)
+        self.seconds["motion_filter"] += time.perf_counter() - t
+        if not decision.finite:
+            self.n_rejected += 1
+            self._warn(f"frame {idx}: the matcher produced a non-finite motion estimate; frame not used as keyframe")
+        if not decision.keep:
+            self._add_pending(idx, timestamp, data)
+            return False
+
+        t = time.perf_counter()
+        ok = self._add_keyframe(idx, timestamp, data, image)
+        self.seconds["frontend"] += time.perf_counter() - t
+        return ok
+
+    def _add_pending(self, idx: int, timestamp: float, data: dict) -> None:
+        self.pending.put(idx, self.matcher.pack(data) | {"__timestamp": np.float64(timestamp)})
+
+    def _add_keyframe(self, idx: int, timestamp: float, data: dict, image: np.ndarray) -> bool:
+        w, fe = self.window, self.frontend
+        snap_w, snap_g = w.snapshot(), self.graph.snapshot()
+        snap_m = self.matcher.snapshot()
+        if w.full:
+            self._archive(1, force=True)
+            snap_w, snap_g = w.snapshot(), self.graph.snapshot()
+        if fe.initialized and w.n > 0:
+            # DROID: the new keyframe starts at the last pose and the mean last inverse depth
+            w.append(timestamp, idx, data, image, pose=w.poses[w.n - 1].clone(), disp=w.disps[w.n - 1].mean())
+        else:
+            w.append(timestamp, idx, data, image)
+        w.eta[w.n - 1] = self.matcher.default_eta
+        removed = None
+        try:
+            if not fe.initialized:
+                if w.n >= self.cfg.warmup:
+                    fe.initialize()
+            else:
+                removed = fe.add_keyframe()
+            ok = w.is_finite()
+        except (RuntimeError, torch.linalg.LinAlgError) as e:  # numerical failure inside BA
+            self._warn(f"frame {idx}: keyframe update failed ({e}); rolled back")
+            ok = False
+        if not ok:
+            w.restore(snap_w)
+            self.graph.restore(snap_g)
+            self.matcher.restore(snap_m)
+            fe.initialized = fe.initialized and bool(snap_w["n"] >= self.cfg.warmup)
+            self.n_rejected += 1
+            self._warn(f"frame {idx}: the update produced NaN/Inf; state rolled back, frame treated as non-keyframe")
+            self._add_pending(idx, timestamp, data)
+            return False
+        self.motion_filter.reset(w.data[w.n - 1])
+        if removed is not None:
+            self._add_pending(removed["frame_index"], removed["timestamp"], removed["data"])
+        if fe.initialized:
+            self._archive_old()
+        return removed is None or removed["frame_index"] != idx
+
+    # -- archiving and filling -----------------------------------------------------------------
+    def _keep_slots(self) -> int:
+        c = self.cfg
+        return c.frontend_window + c.new_edge_span + c.inactive_margin
+
+    def _archive_old(self) -> None:
+        """Archive window slots that no edge can reach any more."""
+        n_old = self.window.n - self._keep_slots()
+        if n_old <= 0:
+            return
+        g = self.graph
+        lowest = min(int(g.ii.min()), int(g.jj.min())) if g.has_edges() else self.window.n
+        self._archive(min(n_old, lowest), force=False)
+
+    def _archive(self, count: int, force: bool) -> None:
+        if count <= 0:
+            return
+        slots = self.window.pop_oldest(count)
+        self.graph.shift(len(slots))
+        for s in slots:
+            self._finalize_keyframe(s)
+
+    def _finalize_keyframe(self, s: dict) -> None:
+        t = time.perf_counter()
+        pose = s["pose"]
+        disps = s["disps"]
+        upmask = s["extra"].get("upmask")
+        up = self.matcher.upsample(disps[None], None if upmask is None else upmask[None])[0]
+        conf8 = s["conf"]
+        conf_up = self.matcher.upsample(conf8[None])[0].clamp(0.0, 1.0)
+        self.archive.append(ArchivedKeyframe(
+            timestamp=s["timestamp"], frame_index=s["frame_index"], pose_cw=pose.double().cpu().numpy(),
+            disps=disps.float().cpu().numpy(), conf=conf8.float().cpu().numpy()))
+        self.kf_store.put(s["frame_index"], {
+            "image": s["image"], "disps_up": up.float().cpu().numpy(), "confidence": conf_up.float().cpu().numpy()})
+        self.poses_cw[s["frame_index"]] = pose.double().cpu().numpy()
+        self.kf_flag.add(s["frame_index"])
+        br = Bracket(time=s["timestamp"], pose_cw=pose, disps=disps, data=s["data"], frame_index=s["frame_index"])
+        self.seconds["finalize"] += time.perf_counter() - t
+        self._fill_between(self._last_archived, br)
+        self._last_archived = br
+
+    def _fill_between(self, a: Bracket | None, b: Bracket | None) -> None:
+        """Pose the pending frames between archived keyframes ``a`` and ``b`` (b None: all after a)."""
+        lo = -1 if a is None else a.frame_index
+        hi = math.inf if b is None else b.frame_index
+        keys = sorted(k for k in self.pending.keys() if lo < k < hi)
+        if not keys:
+            return
+        t = time.perf_counter()
+        if a is None:  # frames before the first keyframe cannot exist (frame 0 is a keyframe); be safe
+            a, b = b, None
+        entries = [self.pending.pop(k) for k in keys]
+        times = [float(e.pop("__timestamp")) for e in entries]
+        data = [self.matcher.unpack(e, self.device) for e in entries]
+        if b is not None and not b.time > a.time:  # equal timestamps: interpolate by frame index
+            a = Bracket(float(a.frame_index), a.pose_cw, a.disps, a.data, a.frame_index)
+            b = Bracket(float(b.frame_index), b.pose_cw, b.disps, b.data, b.frame_index)
+            times = [float(k) for k in keys]
+        poses = self.filler.fill(a, b, times, data)
+        for k, p in zip(keys, poses):
+            self.poses_cw[k] = p.double().cpu().numpy()
+        self.seconds["filler"] += time.perf_counter() - t
+
+    # -- output -----------------------------------------------------------------------------------
+    @property
+    def n_keyframes(self) -> int:
+        return len(self.archive) + (self.window.n if self.window is not None else 0)
+
+    def result(self, partial: bool = False) -> VOResult:
+        """Same as :meth:`terminate` (idempotent)."""
+        return self.terminate(partial=partial)
+
+    def terminate(self, partial: bool = False) -> VOResult:
+        """Finish: archive every keyframe, pose every remaining frame, build the outputs.
+
+        Args:
+            partial: the stream was cut short (e.g. Ctrl-C); recorded in the result.
+        Raises:
+            InputError: fewer input frames than ``warmup`` (and no partial stop).
+            TrackingError: the map could not be initialised (too little motion / texture).
+        """
+        if self._result is not None:
+            return self._result
+        cfg = self.cfg
+        if self.n_frames == 0:
+            raise InputError("no frames were given")
+        if not self.frontend.initialized:
+            if self.n_frames < cfg.warmup and not partial:
+                raise InputError(f"only {self.n_frames} frames: the VO needs at least {cfg.warmup} frames "
+                                 f"(preset warmup) to initialise")
+            if self.window.n < cfg.min_init_keyframes:
+                raise TrackingError(
+                    f"tracking could not start: only {self.window.n} of {self.n_frames} frames moved enough to "
+                    f"become keyframes (need {cfg.min_init_keyframes}, ideally warmup={cfg.warmup}); the camera "
+                    "looks static or the images are blank/featureless")
+            self._warn(f"the stream ended after {self.window.n} keyframes (< warmup={cfg.warmup}): "
+                       "initialised with the keyframes available")
+            t = time.perf_counter()
+            self.frontend.initialize()
+            self.seconds["frontend"] += time.perf_counter() - t
+            if not self.window.is_finite():
+                raise TrackingError("tracking could not start: the initial optimisation diverged (NaN/Inf)")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            self._archive(self.window.n, force=True)
+            self._fill_between(self._last_archived, None)
+        for wmsg in caught:
+            self._warn(str(wmsg.message))
+        self._result = self._build(partial)
+        self.pending.close()
+        self.kf_store.close()
+        return self._result
+
+    def _build(self, partial: bool) -> VOResult:
+        N = self.n_frames
+        missing = [k for k in range(N) if k not in self.poses_cw]
+        if missing:  # cannot happen by construction; never write an incomplete trajectory silently
+            raise TrackingError(f"internal error: {len(missing)} frames have no pose (first {missing[:5]})")
+        poses = torch.from_numpy(np.stack([self.poses_cw[k] for k in range(N)]))
+        T_wc = _poses_cw_to_T_wc(poses)
+        ak = self.archive
+        arrays = [self.kf_store.get(a.frame_index) for a in ak]
+        K = np.repeat(self.K[None], len(ak), axis=0)
+        kf = KeyframeSet(
+            timestamps=np.array([a.timestamp for a in ak]),
+            frame_index=np.array([a.frame_index for a in ak]),
+            T_wc=_poses_cw_to_T_wc(torch.from_numpy(np.stack([a.pose_cw for a in ak]))),
+            intrinsics=K,
+            disps=np.stack([a.disps for a in ak]),
+            disps_up=np.stack([d["disps_up"] for d in arrays]),
+            confidence=np.stack([d["confidence"] for d in arrays]),
+            images=np.stack([d["image"] for d in arrays]),
+        )
+        is_kf = np.zeros(N, dtype=bool)
+        is_kf[list(self.kf_flag)] = True
+        stats = dict(frames=N, keyframes=len(ak), rejected_frames=self.n_rejected,
+                     filler_fallbacks=self.filler.n_fallback, seconds=dict(self.seconds),
+                     frontend_updates=self.frontend.n_updates)
+        return VOResult(timestamps=np.asarray(self.timestamps, dtype=np.float64), T_wc=T_wc, is_keyframe=is_kf,
+                        keyframes=kf, partial=partial, warnings=list(self.messages), stats=stats)

@@ -1,0 +1,507 @@
+"""Keyframes -> filtered coloured point cloud and TSDF mesh.
+
+Steps (:func:`fuse_keyframes`):
+
+1. depth = 1 / inverse depth, keeping pixels with positive inverse depth and confidence above
+   ``min_confidence``, nearer than ``depth_max``;
+2. multi-view consistency filter (:func:`consistency_filter`), in the spirit of DROID-SLAM's
+   visualiser filter (``droid_kernels.cu::depth_filter``): every pixel of keyframe ``i`` is projected
+   into its neighbouring keyframes ``j`` (index distance <= ``neighbor_radius``); it agrees with
+   ``j`` when the projected depth matches the depth of ``j`` at one of the 4 pixels around the
+   projection; it survives when at least ``min_consistent`` neighbours agree. DROID uses an absolute
+   inverse-depth threshold; here the tolerance is relative to the depth, so that it does not depend
+   on the arbitrary monocular scale;
+3. a coloured point cloud of the surviving pixels (world frame);
+4. TSDF fusion of the surviving depths with Open3D's tensor ``VoxelBlockGrid`` (the legacy
+   ``ScalableTSDFVolume`` returns empty meshes in Open3D 0.20), mesh extraction by marching cubes,
+   and removal of small connected components.
+
+The voxel size and truncation follow the scene's depth statistics unless given (monocular depth
+has an arbitrary scale): ``voxel = median depth * VOXEL_PER_MEDIAN_DEPTH``,
+``truncation = trunc_voxels * voxel``.
+
+Conventions (see ``../shared/reference/LIBRARY_NOTES.md``): Open3D's integrate takes the
+world-to-camera extrinsic ``T_cw``, and VoxelBlockGrid projects with a half-pixel truncation, so it
+is given ``cx + 0.5, cy + 0.5`` for OpenCV pixel centres.
+
+Example:
+    >>> kfs = KeyframeSet.load("run/keyframes.npz")
+    >>> result = fuse_keyframes(kfs, FusionConfig())
+    >>> result.mesh.vertices.shape, len(result.points)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from tqdm import tqdm
+
+from stvo.errors import InputError
+from stvo.eval.align import umeyama
+from stvo.vo.keyframe_set import KeyframeSet
+from stvo_map.geometry import Mesh, Points, backproject, bgr_to_rgb, camera_matrix, invert_poses, project, transform_points
+
+# Voxel edge = median scene depth * this. 1/128: a 2.5 m median depth gives ~2 cm voxels (LIBRARY_NOTES
+# timing: ~22 ms/frame at 320x240 with 2 cm voxels), about the footprint of 1.5-3 pixels at 240x320.
+VOXEL_PER_MEDIAN_DEPTH = 1.0 / 64.0
+# Pixels farther than this percentile of the valid depths are dropped when depth_max is not given:
+# a few far pixels (sky, windows) would otherwise allocate blocks along long rays.
+DEPTH_MAX_PERCENTILE = 98.0
+# TSDF truncation in voxels (Open3D's default trunc_voxel_multiplier is 8; 4 keeps thin structures).
+TRUNC_VOXELS = 4.0
+# Open3D's VoxelBlockGrid block: 16^3 voxels (its default block_resolution).
+BLOCK_RESOLUTION = 16
+# Initial hash-map capacity in blocks; Open3D grows it when full (measured here). Each block holds
+# 16^3 voxels x 5 float32 (tsdf, weight, rgb) = 80 KiB and is allocated up front: 1000 blocks = 80 MiB
+# (20000 took 1.1 s just to allocate).
+INITIAL_BLOCK_COUNT = 1000
+# DROID visualiser filter: 3 keyframes on each side are checked (blockIdx.y in [0, 6)) ...
+NEIGHBOR_RADIUS = 3
+# ... and a pixel survives when at least 2 of them agree (droid_visualization: count >= 2).
+MIN_CONSISTENT = 2
+# Relative depth tolerance of the agreement test (DROID: |1/d_proj - 1/d_j| < 0.005 in its own
+# units, whose mean depth is ~1; 2 % is scale-free and admits a few % of depth noise).
+REL_DEPTH_TOL = 0.02
+# Marching cubes keeps voxels with weight > threshold (strictly; measured): min_weight - 0.5 keeps
+# every voxel integrated at least min_weight times.
+MIN_WEIGHT = 1
+# Connected components with fewer triangles than this fraction of the mesh are removed (floaters).
+MIN_COMPONENT_FRACTION = 0.01
+
+
+@dataclass
+class FusionConfig:
+    """Settings of :func:`fuse_keyframes` (None = derived from the data).
+
+    Attributes:
+        voxel_size: TSDF voxel edge in scene units; None: ``median depth * VOXEL_PER_MEDIAN_DEPTH``.
+        trunc_voxels: TSDF truncation distance in voxels.
+        depth_max: ignore pixels farther than this; None: the ``DEPTH_MAX_PERCENTILE`` of depths.
+        min_confidence: pixels with ``confidence <= min_confidence`` are ignored (0 = unreliable).
+        filter: run the multi-view consistency filter.
+        neighbor_radius: keyframes ``j`` with ``0 < |i - j| <= neighbor_radius`` are checked.
+        min_consistent: agreeing neighbours needed (capped at the neighbours a keyframe has).
+        rel_depth_tol: relative depth tolerance of the agreement test.
+        min_weight: mesh voxels must be integrated at least this many times.
+        min_component_fraction: remove mesh components smaller than this fraction of all triangles.
+        point_voxel: voxel size for down-sampling the point cloud; None: ``voxel_size / 2``; 0: keep all.
+        scale: multiply depths and camera positions by this (metric scale) before fusing.
+        device: Open3D device ("CPU:0", "CUDA:0"); None: CUDA when Open3D was built with it.
+        progress: show tqdm progress bars.
+    """
+
+    voxel_size: float | None = None
+    trunc_voxels: float = TRUNC_VOXELS
+    depth_max: float | None = None
+    min_confidence: float = 0.0
+    filter: bool = True
+    neighbor_radius: int = NEIGHBOR_RADIUS
+    min_consistent: int = MIN_CONSISTENT
+    rel_depth_tol: float = REL_DEPTH_TOL
+    min_weight: int = MIN_WEIGHT
+    min_component_fraction: float = MIN_COMPONENT_FRACTION
+    point_voxel: float | None = None
+    scale: float = 1.0
+    device: str | None = None
+    progress: bool = True
+
+
+@dataclass
+class FusionResult:
+    """Output of :func:`fuse_keyframes`.
+
+    Attributes:
+        mesh: TSDF mesh (world frame, vertex colours).
+        points: filtered coloured point cloud (world frame; down-sampled by ``point_voxel``).
+        masks: (K, H, W) bool, the pixels that were fused.
+        voxel_size, truncation, depth_max: the values used.
+        stats: counts (pixels valid / kept, vertices, faces, removed components ...).
+    """
+
+    mesh: Mesh
+    points: Points
+    masks: np.ndarray
+    voxel_size: float
+    truncation: float
+    depth_max: float
+    stats: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs
+# ----------------------------------------------------------------------------------------------
+def keyframe_depths(kfs: KeyframeSet, min_confidence: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Depth maps and their validity from a keyframe set.
+
+    Returns:
+        depths (K, H, W) float64 (0 where invalid), valid (K, H, W) bool: finite positive inverse
+        depth and ``confidence > min_confidence``.
+    """
+    disps = kfs.disps_up.astype(np.float64)
+    valid = np.isfinite(disps) & (disps > 0) & (kfs.confidence > min_confidence)
+    depths = np.zeros_like(disps)
+    depths[valid] = 1.0 / disps[valid]
+    return depths, valid
+
+
+def scale_keyframes(kfs: KeyframeSet, s: float) -> KeyframeSet:
+    """Keyframes with depths and camera positions multiplied by ``s`` (e.g. a metric scale)."""
+    if not (np.isfinite(s) and s > 0):
+        raise InputError(f"scale must be a positive number, got {s}")
+    T = kfs.T_wc.copy()
+    T[:, :3, 3] *= s
+    return replace(kfs, T_wc=T, disps=kfs.disps / s, disps_up=kfs.disps_up / s)
+
+
+def scale_from_trajectory(est_T_wc: np.ndarray, ref_T_wc: np.ndarray) -> float:
+    """Metric scale of an estimated trajectory from a reference one (ground truth or COLMAP).
+
+    Args:
+        est_T_wc: (N, 4, 4) estimated poses (e.g. the keyframes').
+        ref_T_wc: (N, 4, 4) reference poses of the same frames, in metres.
+
+    Returns:
+        ``s`` of the Umeyama Sim(3) alignment of the camera centres (``ref ≈ s R est + t``).
+    """
+    est = np.asarray(est_T_wc, dtype=np.float64)
+    ref = np.asarray(ref_T_wc, dtype=np.float64)
+    if est.shape != ref.shape:
+        raise InputError(f"scale_from_trajectory: {est.shape} poses vs {ref.shape} reference poses")
+    s, _, _ = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale=True)
+    return s
+
+
+def depth_statistics(depths: np.ndarray, valid: np.ndarray) -> dict:
+    """Median and percentiles of the valid depths (for the voxel size and depth cut)."""
+    d = depths[valid]
+    if d.size == 0:
+        raise InputError("the keyframes have no valid depth (all inverse depths <= 0 or zero confidence)")
+    return {
+        "median": float(np.median(d)),
+        "p02": float(np.percentile(d, 2.0)),
+        f"p{DEPTH_MAX_PERCENTILE:g}": float(np.percentile(d, DEPTH_MAX_PERCENTILE)),
+        "count": int(d.size),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# consistency filter
+# ----------------------------------------------------------------------------------------------
+def consistency_counts(
+    depths: np.ndarray,
+    valid: np.ndarray,
+    T_wc: np.ndarray,
+    intrinsics: np.ndarray,
+    neighbor_radius: int = NEIGHBOR_RADIUS,
+    rel_depth_tol: float = REL_DEPTH_TOL,
+    progress: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """For every pixel, how many neighbouring keyframes agree with its depth.
+
+    Args:
+        depths: (K, H, W) z-depths.
+        valid: (K, H, W) bool.
+        T_wc: (K, 4, 4) camera-to-world.
+        intrinsics: (K, 4) fx fy cx cy.
+        neighbor_radius: keyframes ``j`` with ``0 < |i - j| <= neighbor_radius`` are tested.
+        rel_depth_tol: agreement when ``|z_ij - depth_j| < rel_depth_tol * z_ij`` for one of the 4
+            pixels of ``j`` around the projection (``z_ij``: depth of the point in camera ``j``).
+        progress: tqdm bar over keyframes.
+
+    Returns:
+        counts (K, H, W) int32 of agreeing neighbours, and neighbours (K,) int32, the number of
+        neighbours each keyframe has.
+    """
+    K, H, W = depths.shape
+    T_cw = invert_poses(T_wc)
+    counts = np.zeros((K, H, W), dtype=np.int32)
+    n_neighbors = np.zeros(K, dtype=np.int32)
+    for i in tqdm(range(K), desc="consistency filter", unit="kf", disable=not progress, leave=False):
+        Xw = transform_points(T_wc[i], backproject(depths[i], intrinsics[i]))  # (H, W, 3)
+        for j in range(max(0, i - neighbor_radius), min(K, i + neighbor_radius + 1)):
+            if j == i:
+                continue
+            n_neighbors[i] += 1
+            u, v, z = project(transform_points(T_cw[j], Xw), intrinsics[j])
+            u0 = np.floor(u)
+            v0 = np.floor(v)
+            inside = valid[i] & (z > 0) & (u0 >= 0) & (v0 >= 0) & (u0 < W - 1) & (v0 < H - 1)
+            ui = np.where(inside, u0, 0).astype(np.int64)
+            vi = np.where(inside, v0, 0).astype(np.int64)
+            agree = np.zeros((H, W), dtype=bool)
+            for dv in (0, 1):
+                for du in (0, 1):
+                    dj = depths[j, vi + dv, ui + du]
+                    ok = valid[j, vi + dv, ui + du] & (np.abs(z - dj) < rel_depth_tol * z)
+                    agree |= ok
+            counts[i] += (agree & inside).astype(np.int32)
+    return counts, n_neighbors
+
+
+def consistency_filter(
+    depths: np.ndarray,
+    valid: np.ndarray,
+    T_wc: np.ndarray,
+    intrinsics: np.ndarray,
+    neighbor_radius: int = NEIGHBOR_RADIUS,
+    min_consistent: int = MIN_CONSISTENT,
+    rel_depth_tol: float = REL_DEPTH_TOL,
+    progress: bool = False,
+) -> np.ndarray:
+    """Pixels whose depth is confirmed by enough neighbouring keyframes.
+
+    See :func:`consistency_counts` for the test; a pixel survives when it is valid and at least
+    ``min(min_consistent, neighbours of its keyframe)`` neighbours agree (a 2-keyframe set needs 1).
+
+    Returns:
+        (K, H, W) bool mask.
+    """
+    counts, n_nb = consistency_counts(depths, valid, T_wc, intrinsics, neighbor_radius, rel_depth_tol, progress)
+    need = np.maximum(np.minimum(min_consistent, n_nb), 1)
+    return valid & (counts >= need[:, None, None])
+
+
+# ----------------------------------------------------------------------------------------------
+# point cloud
+# ----------------------------------------------------------------------------------------------
+def keyframe_points(
+    depths: np.ndarray, masks: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray, images_bgr: np.ndarray | None
+) -> Points:
+    """World points and RGB colours of the masked pixels of every keyframe.
+
+    Args:
+        depths: (K, H, W); masks: (K, H, W) bool; T_wc: (K, 4, 4); intrinsics: (K, 4);
+        images_bgr: (K, H, W, 3) uint8 or None.
+
+    Returns:
+        :class:`Points` with ``masks.sum()`` points.
+    """
+    pts, cols = [], []
+    for i in range(depths.shape[0]):
+        m = masks[i]
+        if not m.any():
+            continue
+        pts.append(transform_points(T_wc[i], backproject(depths[i], intrinsics[i])[m]))
+        if images_bgr is not None:
+            cols.append(images_bgr[i][m][:, ::-1])
+    if not pts:
+        return Points(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    return Points(np.concatenate(pts), np.concatenate(cols) if cols else None)
+
+
+def downsample_points(points: Points, voxel: float) -> Points:
+    """Voxel-grid down-sampling (Open3D; the centroid and mean colour of each occupied voxel)."""
+    import open3d as o3d
+
+    if voxel <= 0 or len(points) == 0:
+        return points
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.points))
+    if points.colors is not None:
+        pcd.colors = o3d.utility.Vector3dVector(points.colors.astype(np.float64) / 255.0)
+    pcd = pcd.voxel_down_sample(voxel)
+    colors = None
+    if points.colors is not None:
+        colors = np.clip(np.round(np.asarray(pcd.colors) * 255.0), 0, 255).astype(np.uint8)
+    return Points(np.asarray(pcd.points), colors)
+
+
+# ----------------------------------------------------------------------------------------------
+# TSDF
+# ----------------------------------------------------------------------------------------------
+def _o3d_device(name: str | None):
+    import open3d as o3d
+
+    if name is None:
+        name = "CUDA:0" if o3d.core.cuda.is_available() else "CPU:0"
+    return o3d.core.Device(name)
+
+
+def integrate_tsdf(
+    depths: np.ndarray,
+    masks: np.ndarray,
+    T_wc: np.ndarray,
+    intrinsics: np.ndarray,
+    images_bgr: np.ndarray | None,
+    voxel_size: float,
+    truncation: float,
+    depth_max: float,
+    device: str | None = None,
+    progress: bool = False,
+):
+    """TSDF-fuse masked depth maps into an Open3D ``VoxelBlockGrid``.
+
+    Args:
+        depths: (K, H, W) z-depths; masks: (K, H, W) bool (False pixels are not fused);
+        T_wc: (K, 4, 4) camera-to-world; intrinsics: (K, 4) OpenCV fx fy cx cy;
+        images_bgr: (K, H, W, 3) uint8 or None (grey mesh);
+        voxel_size, truncation, depth_max: in scene units.
+
+    Returns:
+        ``o3d.t.geometry.VoxelBlockGrid`` with attributes tsdf, weight, color.
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    dev = _o3d_device(device)
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=float(voxel_size),
+        block_resolution=BLOCK_RESOLUTION,
+        block_count=INITIAL_BLOCK_COUNT,
+        device=dev,
+    )
+    trunc_mult = float(truncation / voxel_size)
+    T_cw = invert_poses(T_wc)
+    K_ = depths.shape[0]
+    for i in tqdm(range(K_), desc="TSDF fusion", unit="kf", disable=not progress, leave=False):
+        if not masks[i].any():
+            continue
+        d = np.where(masks[i], depths[i], 0.0).astype(np.float32)
+        Kmat = camera_matrix(intrinsics[i])
+        Kmat[0, 2] += 0.5  # VoxelBlockGrid's half-pixel convention (LIBRARY_NOTES)
+        Kmat[1, 2] += 0.5
+        K_t = o3c.Tensor(Kmat, o3c.float64)
+        E_t = o3c.Tensor(np.ascontiguousarray(T_cw[i]), o3c.float64)  # world-to-camera extrinsic
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(dev)
+        if images_bgr is not None:
+            rgb = bgr_to_rgb(images_bgr[i]).astype(np.float32) / 255.0
+        else:
+            rgb = np.full(d.shape + (3,), 0.7, np.float32)
+        color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))).to(dev)
+        blocks = vbg.compute_unique_block_coordinates(depth_img, K_t, E_t, 1.0, float(depth_max), trunc_mult)
+        vbg.integrate(blocks, depth_img, color_img, K_t, K_t, E_t, 1.0, float(depth_max), trunc_mult)
+    return vbg
+
+
+def remove_small_components(mesh: Mesh, min_fraction: float) -> tuple[Mesh, int]:
+    """Drop connected components (by shared vertices) with fewer than ``min_fraction`` of the faces.
+
+    Returns:
+        the cleaned mesh (unreferenced vertices removed) and the number of components removed.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if mesh.is_empty or min_fraction <= 0:
+        return mesh, 0
+    V = len(mesh.vertices)
+    f = mesh.faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    graph = coo_matrix((np.ones(rows.size, np.int8), (rows, cols)), shape=(V, V))
+    n_comp, labels = connected_components(graph, directed=False)
+    face_label = labels[f[:, 0]]
+    sizes = np.bincount(face_label, minlength=n_comp)
+    keep_comp = sizes >= min_fraction * len(f)
+    keep_face = keep_comp[face_label]
+    removed = int(np.count_nonzero((sizes > 0) & ~keep_comp))
+    faces = f[keep_face]
+    used = np.zeros(V, bool)
+    used[faces.ravel()] = True
+    remap = -np.ones(V, np.int64)
+    remap[used] = np.arange(used.sum())
+    colors = mesh.vertex_colors[used] if mesh.vertex_colors is not None else None
+    return Mesh(mesh.vertices[used], remap[faces], colors), removed
+
+
+def extract_mesh(vbg, min_weight: int = MIN_WEIGHT, min_component_fraction: float = MIN_COMPONENT_FRACTION) -> tuple[Mesh, int]:
+    """Marching-cubes mesh of a VoxelBlockGrid, small components removed.
+
+    Returns:
+        (:class:`Mesh`, number of removed components). Raises :class:`InputError` when the grid
+        holds no surface.
+    """
+    if vbg.hashmap().size() == 0:
+        raise InputError("TSDF fusion produced no surface (nothing was integrated)")
+    tm = vbg.extract_triangle_mesh(weight_threshold=float(min_weight) - 0.5).to_legacy()
+    vertices = np.asarray(tm.vertices)
+    faces = np.asarray(tm.triangles)
+    if len(vertices) == 0 or len(faces) == 0:
+        raise InputError(
+            "TSDF fusion produced an empty mesh: the depth maps do not overlap enough "
+            f"(every surface must be seen by at least {min_weight} keyframe(s))"
+        )
+    colors = None
+    if tm.has_vertex_colors():
+        colors = np.clip(np.round(np.asarray(tm.vertex_colors) * 255.0), 0, 255).astype(np.uint8)
+    return remove_small_components(Mesh(vertices, faces, colors), min_component_fraction)
+
+
+# ----------------------------------------------------------------------------------------------
+# the whole pipeline
+# ----------------------------------------------------------------------------------------------
+def _check_keyframes(kfs: KeyframeSet) -> None:
+    if len(kfs) == 0:
+        raise InputError("the keyframe set is empty: nothing to fuse")
+    if not np.isfinite(kfs.T_wc).all():
+        raise InputError("the keyframe poses contain NaN or inf")
+    if not np.isfinite(kfs.intrinsics).all() or (kfs.intrinsics[:, :2] <= 0).any():
+        raise InputError("the keyframe intrinsics are invalid (non-finite or non-positive focal length)")
+    R = kfs.T_wc[:, :3, :3]
+    if np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max() > 1e-3:
+        raise InputError("the keyframe poses are not rigid transforms (rotation part is not orthonormal)")
+
+
+def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None) -> FusionResult:
+    """Filter, back-project and TSDF-fuse a keyframe set.
+
+    Args:
+        kfs: keyframes (poses ``T_wc``, inverse depths ``disps_up``, images, intrinsics, confidence).
+        config: :class:`FusionConfig` (defaults derive voxel size and depth cut from the data).
+
+    Returns:
+        :class:`FusionResult`.
+
+    Raises:
+        InputError: empty or degenerate input (no valid depth, no consistent pixels, no surface).
+    """
+    cfg = config or FusionConfig()
+    _check_keyframes(kfs)
+    if cfg.scale != 1.0:
+        kfs = scale_keyframes(kfs, cfg.scale)
+    depths, valid = keyframe_depths(kfs, cfg.min_confidence)
+    stats_d = depth_statistics(depths, valid)
+    depth_max = float(cfg.depth_max) if cfg.depth_max is not None else stats_d[f"p{DEPTH_MAX_PERCENTILE:g}"]
+    valid &= depths <= depth_max
+    voxel = float(cfg.voxel_size) if cfg.voxel_size is not None else stats_d["median"] * VOXEL_PER_MEDIAN_DEPTH
+    if not (np.isfinite(voxel) and voxel > 0):
+        raise InputError(f"voxel size must be a positive number, got {voxel}")
+    truncation = cfg.trunc_voxels * voxel
+
+    if cfg.filter and len(kfs) > 1:
+        masks = consistency_filter(
+            depths, valid, kfs.T_wc, kfs.intrinsics, cfg.neighbor_radius, cfg.min_consistent, cfg.rel_depth_tol, cfg.progress
+        )
+    else:
+        masks = valid.copy()
+    n_kept = int(masks.sum())
+    if n_kept == 0:
+        raise InputError(
+            "no pixel passed the multi-view consistency filter: the keyframes do not agree on any depth "
+            "(check the poses, or fuse without the filter)"
+        )
+
+    points = keyframe_points(depths, masks, kfs.T_wc, kfs.intrinsics, kfs.images)
+    point_voxel = voxel / 2.0 if cfg.point_voxel is None else float(cfg.point_voxel)
+    points = downsample_points(points, point_voxel)
+
+    vbg = integrate_tsdf(
+        depths, masks, kfs.T_wc, kfs.intrinsics, kfs.images, voxel, truncation, depth_max, cfg.device, cfg.progress
+    )
+    mesh, removed = extract_mesh(vbg, cfg.min_weight, cfg.min_component_fraction)
+    if mesh.is_empty:
+        raise InputError("TSDF fusion left no mesh after removing small components")
+    stats = {
+        "keyframes": len(kfs),
+        "pixels_valid": int(valid.sum()),
+        "pixels_fused": n_kept,
+        "median_depth": stats_d["median"],
+        "points": len(points),
+        "vertices": int(len(mesh.vertices)),
+        "faces": int(len(mesh.faces)),
+        "components_removed": removed,
+        "tsdf_blocks": int(vbg.hashmap().size()),
+    }
+    return FusionResult(mesh, points, masks, voxel, truncation, depth_max, stats)

@@ -1,0 +1,234 @@
+"""Map accuracy against a reference surface: accuracy, completeness, Chamfer, precision/recall/F-score.
+
+Definitions (as in Tanks and Temples / NICE-SLAM style evaluations):
+
+* accuracy: mean distance from the reconstruction's samples to the reference surface;
+* completeness: mean distance from the reference's samples to the reconstruction;
+* Chamfer distance: ``(accuracy + completeness) / 2``;
+* precision / recall at ``threshold``: fraction of reconstruction / reference samples within
+  ``threshold`` of the other; F-score ``2 P R / (P + R)``.
+
+Distances to a mesh are exact point-to-triangle distances (``o3d.t.geometry.RaycastingScene``);
+distances to a cloud are nearest-neighbour distances (scipy cKDTree). A mesh is represented by
+points sampled uniformly over its area.
+
+A monocular map lives in the VO's frame with an arbitrary scale: bring it into the reference frame
+first with the Sim(3) alignment of the trajectories (:func:`align_to_reference`).
+
+The reference can be the generator's mesh (synthetic), or a cloud built from ground-truth depth and
+poses (:func:`reference_points_from_depth`, e.g. TartanAir). When the reference covers more than
+the cameras saw (a whole synthetic room), pass the observed part as ``reference_points`` so that
+completeness is measured on what could have been reconstructed.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from stvo.errors import InputError
+from stvo.eval.align import apply_sim3, umeyama
+from stvo_map.geometry import Mesh, Points, backproject, transform_points
+
+# Samples drawn on a mesh that represents it for precision / recall (area-uniform).
+DEFAULT_MESH_SAMPLES = 200_000
+# F-score threshold as a fraction of the reference's bounding-box diagonal when none is given
+# ("F-score at 1 % of the scene extent", the project's acceptance test).
+DEFAULT_THRESHOLD_FRACTION = 0.01
+
+
+@dataclass
+class MapMetrics:
+    """Map-quality numbers (units of the reference)."""
+
+    accuracy: float
+    completeness: float
+    chamfer: float
+    precision: float
+    recall: float
+    fscore: float
+    threshold: float
+    n_reconstruction: int
+    n_reference: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def scene_extent(points: np.ndarray) -> float:
+    """Diagonal of the axis-aligned bounding box of ``(N, 3)`` points."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        raise InputError("scene_extent: no points")
+    return float(np.linalg.norm(points.max(0) - points.min(0)))
+
+
+def sample_mesh(mesh: Mesh, n: int = DEFAULT_MESH_SAMPLES, seed: int = 0) -> np.ndarray:
+    """``n`` points uniformly distributed over the mesh area, ``(n, 3)`` (deterministic per seed)."""
+    if mesh.is_empty:
+        raise InputError("sample_mesh: the mesh is empty")
+    tri = mesh.vertices[mesh.faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise InputError("sample_mesh: the mesh has zero area")
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(area), size=n, p=area / total)
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    a, b, c = tri[idx, 0], tri[idx, 1], tri[idx, 2]
+    return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+
+
+def point_to_mesh_distance(points: np.ndarray, mesh: Mesh) -> np.ndarray:
+    """Exact unsigned distance of ``(N, 3)`` points to the closest triangle of ``mesh`` -> ``(N,)``."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    if mesh.is_empty:
+        raise InputError("point_to_mesh_distance: the mesh is empty")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3c.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+        o3c.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
+    )
+    q = o3c.Tensor(np.ascontiguousarray(np.asarray(points).reshape(-1, 3), dtype=np.float32))
+    return scene.compute_distance(q).numpy().astype(np.float64)
+
+
+def nearest_distance(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """Distance of each of ``(N, 3)`` points to its nearest neighbour in ``(M, 3)`` ``cloud``."""
+    from scipy.spatial import cKDTree
+
+    cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
+    if len(cloud) == 0:
+        raise InputError("nearest_distance: the target cloud is empty")
+    d, _ = cKDTree(cloud).query(np.asarray(points, dtype=np.float64).reshape(-1, 3), k=1, workers=-1)
+    return d
+
+
+def reference_points_from_depth(
+    depths: np.ndarray,
+    T_wc: np.ndarray,
+    intrinsics: np.ndarray,
+    stride: int = 1,
+    depth_max: float | None = None,
+) -> np.ndarray:
+    """Reference cloud from ground-truth depth maps and poses.
+
+    Args:
+        depths: (N, H, W) metric z-depth (<= 0 or non-finite = no depth).
+        T_wc: (N, 4, 4) ground-truth camera-to-world.
+        intrinsics: (4,) or (N, 4) fx fy cx cy.
+        stride: keep every ``stride``-th pixel in u and v.
+        depth_max: drop pixels farther than this.
+
+    Returns:
+        (M, 3) world points.
+    """
+    depths = np.asarray(depths, dtype=np.float64)
+    intr = np.broadcast_to(np.asarray(intrinsics, dtype=np.float64), (len(depths), 4))
+    out = []
+    for i in range(len(depths)):
+        d = depths[i]
+        X = backproject(d, intr[i])[::stride, ::stride]
+        z = d[::stride, ::stride]
+        ok = np.isfinite(z) & (z > 0)
+        if depth_max is not None:
+            ok &= z <= depth_max
+        out.append(transform_points(T_wc[i], X[ok]))
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def align_to_reference(
+    geometry: np.ndarray | Mesh | Points, est_T_wc: np.ndarray, ref_T_wc: np.ndarray, with_scale: bool = True
+) -> tuple[np.ndarray | Mesh | Points, tuple[float, np.ndarray, np.ndarray]]:
+    """Move a map from the VO frame into the reference frame by aligning the trajectories.
+
+    Args:
+        geometry: (N, 3) points, a :class:`Mesh` or :class:`Points`.
+        est_T_wc: (K, 4, 4) estimated poses of frames that ``ref_T_wc`` (K, 4, 4) also has.
+        with_scale: Sim(3) (monocular) or SE(3).
+
+    Returns:
+        the transformed geometry (same type) and the ``(s, R, t)`` used.
+    """
+    est = np.asarray(est_T_wc, dtype=np.float64)
+    ref = np.asarray(ref_T_wc, dtype=np.float64)
+    if est.shape != ref.shape:
+        raise InputError(f"align_to_reference: {est.shape} estimated vs {ref.shape} reference poses")
+    s, R, t = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale=with_scale)
+    if isinstance(geometry, Mesh):
+        out = Mesh(apply_sim3(s, R, t, geometry.vertices), geometry.faces, geometry.vertex_colors)
+    elif isinstance(geometry, Points):
+        out = Points(apply_sim3(s, R, t, geometry.points), geometry.colors)
+    else:
+        out = apply_sim3(s, R, t, np.asarray(geometry).reshape(-1, 3))
+    return out, (s, R, t)
+
+
+def _as_samples(geometry, n: int, seed: int) -> tuple[np.ndarray, Mesh | None]:
+    if isinstance(geometry, Mesh):
+        return sample_mesh(geometry, n, seed), geometry
+    if isinstance(geometry, Points):
+        return geometry.points, None
+    pts = np.asarray(geometry, dtype=np.float64).reshape(-1, 3)
+    return pts, None
+
+
+def evaluate_map(
+    reconstruction: Mesh | Points | np.ndarray,
+    reference_mesh: Mesh | None = None,
+    reference_points: np.ndarray | None = None,
+    threshold: float | None = None,
+    n_samples: int = DEFAULT_MESH_SAMPLES,
+    seed: int = 0,
+) -> MapMetrics:
+    """Accuracy, completeness, Chamfer and precision/recall/F-score of a reconstruction.
+
+    Args:
+        reconstruction: the map (already in the reference frame): a :class:`Mesh` (sampled
+            uniformly, and measured exactly for completeness), :class:`Points` or (N, 3) array.
+        reference_mesh: reference surface; accuracy uses exact point-to-mesh distances to it.
+        reference_points: (M, 3) reference samples (e.g. from ground-truth depth, or the observed
+            part of ``reference_mesh``); used for completeness/recall, and for accuracy when no
+            mesh is given. Default: samples of ``reference_mesh``.
+        threshold: precision/recall distance; None: ``DEFAULT_THRESHOLD_FRACTION`` of the
+            reference's bounding-box diagonal.
+        n_samples, seed: mesh sampling.
+
+    Returns:
+        :class:`MapMetrics`.
+    """
+    if reference_mesh is None and reference_points is None:
+        raise InputError("evaluate_map: give a reference mesh or reference points")
+    rec_pts, rec_mesh = _as_samples(reconstruction, n_samples, seed)
+    if len(rec_pts) == 0:
+        raise InputError("evaluate_map: the reconstruction is empty")
+    if reference_points is not None:
+        ref_pts = np.asarray(reference_points, dtype=np.float64).reshape(-1, 3)
+    else:
+        ref_pts = sample_mesh(reference_mesh, n_samples, seed + 1)
+    if len(ref_pts) == 0:
+        raise InputError("evaluate_map: the reference is empty")
+    if threshold is None:
+        extent_pts = reference_mesh.vertices if reference_mesh is not None else ref_pts
+        threshold = DEFAULT_THRESHOLD_FRACTION * scene_extent(extent_pts)
+
+    d_acc = point_to_mesh_distance(rec_pts, reference_mesh) if reference_mesh is not None else nearest_distance(rec_pts, ref_pts)
+    d_comp = point_to_mesh_distance(ref_pts, rec_mesh) if rec_mesh is not None else nearest_distance(ref_pts, rec_pts)
+    precision = float(np.mean(d_acc < threshold))
+    recall = float(np.mean(d_comp < threshold))
+    fscore = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    acc, comp = float(d_acc.mean()), float(d_comp.mean())
+    return MapMetrics(
+        accuracy=acc,
+        completeness=comp,
+        chamfer=0.5 * (acc + comp),
+        precision=precision,
+        recall=recall,
+        fscore=float(fscore),
+        threshold=float(threshold),
+        n_reconstruction=int(len(rec_pts)),
+        n_reference=int(len(ref_pts)),
+    )
