@@ -16,6 +16,8 @@ from stvo.errors import EXIT_INTERRUPTED, EXIT_USAGE, STVOError
 
 # subcommand modules under stvo_map/commands/, in the order --help lists them
 COMMANDS = [
+    "synth",
+    "fuse",
 ]
 
 

@@ -51,10 +51,13 @@ DEPTH_MAX_PERCENTILE = 98.0
 TRUNC_VOXELS = 4.0
 # Open3D's VoxelBlockGrid block: 16^3 voxels (its default block_resolution).
 BLOCK_RESOLUTION = 16
-# Initial hash-map capacity in blocks; Open3D grows it when full (measured here). Each block holds
-# 16^3 voxels x 5 float32 (tsdf, weight, rgb) = 80 KiB and is allocated up front: 1000 blocks = 80 MiB
-# (20000 took 1.1 s just to allocate).
-INITIAL_BLOCK_COUNT = 1000
+# Hash-map capacity: Open3D grows it when full (measured here), but every block holds 16^3 voxels x
+# 5 float32 (tsdf, weight, rgb) = 80 KiB allocated up front (20000 blocks took 1.1 s just to allocate),
+# so the capacity is estimated from the blocks the surface points fall in, times this margin for
+# the truncation band around the surface ...
+BLOCK_COUNT_MARGIN = 2.0
+# ... and at least this many blocks (80 MiB).
+MIN_BLOCK_COUNT = 1000
 # DROID visualiser filter: 3 keyframes on each side are checked (blockIdx.y in [0, 6)) ...
 NEIGHBOR_RADIUS = 3
 # ... and a pixel survives when at least 2 of them agree (droid_visualization: count >= 2).
@@ -229,11 +232,23 @@ def consistency_counts(
             ui = np.where(inside, u0, 0).astype(np.int64)
             vi = np.where(inside, v0, 0).astype(np.int64)
             agree = np.zeros((H, W), dtype=bool)
+            all_valid = np.ones((H, W), dtype=bool)
+            inv_interp = np.zeros((H, W))
+            wx = u - u0  # bilinear weights (nan outside; masked by `inside`)
+            wy = v - v0
             for dv in (0, 1):
                 for du in (0, 1):
                     dj = depths[j, vi + dv, ui + du]
-                    ok = valid[j, vi + dv, ui + du] & (np.abs(z - dj) < rel_depth_tol * z)
-                    agree |= ok
+                    vj = valid[j, vi + dv, ui + du]
+                    agree |= vj & (np.abs(z - dj) < rel_depth_tol * z)  # DROID: any of the 4 pixels
+                    all_valid &= vj
+                    w = (wx if du else 1 - wx) * (wy if dv else 1 - wy)
+                    inv_interp += w * np.where(vj, 1.0 / np.where(vj, dj, 1.0), 0.0)
+            # plus the bilinearly interpolated inverse depth (exact on planes, also at grazing
+            # angles where the 4 pixels' depths all differ by more than the tolerance)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                d_interp = 1.0 / inv_interp
+                agree |= all_valid & (np.abs(z - d_interp) < rel_depth_tol * z)
             counts[i] += (agree & inside).astype(np.int32)
     return counts, n_neighbors
 
@@ -316,6 +331,17 @@ def _o3d_device(name: str | None):
     return o3d.core.Device(name)
 
 
+def _estimate_block_count(depths, masks, T_wc, intrinsics, block_size: float) -> int:
+    """Hash-map capacity for the blocks the masked surface points fall in (sub-sampled pixels)."""
+    step = 4  # every 4th pixel in u and v is plenty to find the occupied 16-voxel blocks
+    keys = []
+    for i in range(depths.shape[0]):
+        X = backproject(depths[i], intrinsics[i])[::step, ::step][masks[i, ::step, ::step]]
+        keys.append(np.floor(transform_points(T_wc[i], X) / block_size).astype(np.int64))
+    n = len(np.unique(np.concatenate(keys), axis=0)) if keys else 0
+    return max(MIN_BLOCK_COUNT, int(BLOCK_COUNT_MARGIN * n))
+
+
 def integrate_tsdf(
     depths: np.ndarray,
     masks: np.ndarray,
@@ -349,7 +375,7 @@ def integrate_tsdf(
         attr_channels=((1), (1), (3)),
         voxel_size=float(voxel_size),
         block_resolution=BLOCK_RESOLUTION,
-        block_count=INITIAL_BLOCK_COUNT,
+        block_count=_estimate_block_count(depths, masks, T_wc, intrinsics, voxel_size * BLOCK_RESOLUTION),
         device=dev,
     )
     trunc_mult = float(truncation / voxel_size)
@@ -370,7 +396,10 @@ def integrate_tsdf(
         else:
             rgb = np.full(d.shape + (3,), 0.7, np.float32)
         color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))).to(dev)
-        blocks = vbg.compute_unique_block_coordinates(depth_img, K_t, E_t, 1.0, float(depth_max), trunc_mult)
+        try:
+            blocks = vbg.compute_unique_block_coordinates(depth_img, K_t, E_t, 1.0, float(depth_max), trunc_mult)
+        except RuntimeError:  # Open3D aborts when no block is touched (no usable depth): skip the frame
+            continue
         vbg.integrate(blocks, depth_img, color_img, K_t, K_t, E_t, 1.0, float(depth_max), trunc_mult)
     return vbg
 

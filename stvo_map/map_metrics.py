@@ -140,6 +140,44 @@ def reference_points_from_depth(
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
+def observed_mesh_samples(
+    mesh: Mesh,
+    T_wc: np.ndarray,
+    intrinsics: np.ndarray,
+    depths: np.ndarray,
+    n: int = DEFAULT_MESH_SAMPLES,
+    rel_tol: float = 0.01,
+    seed: int = 0,
+) -> np.ndarray:
+    """Area-uniform samples of ``mesh`` that at least one camera saw (the reconstructable part).
+
+    A sample is seen by camera ``i`` when it projects inside the image in front of the camera and
+    its depth matches the ground-truth depth at the nearest pixel within ``rel_tol`` (not occluded).
+
+    Args:
+        mesh: reference surface; T_wc: (N, 4, 4); intrinsics: (4,) or (N, 4); depths: (N, H, W).
+
+    Returns:
+        (M, 3) samples, M <= n.
+    """
+    from stvo_map.geometry import invert_poses, project
+
+    pts = sample_mesh(mesh, n, seed)
+    depths = np.asarray(depths, dtype=np.float64)
+    N, H, W = depths.shape
+    intr = np.broadcast_to(np.asarray(intrinsics, dtype=np.float64), (N, 4))
+    T_cw = invert_poses(T_wc)
+    seen = np.zeros(len(pts), bool)
+    for i in range(N):
+        u, v, z = project(transform_points(T_cw[i], pts), intr[i])
+        ru = np.round(np.nan_to_num(u, nan=-1.0)).astype(np.int64)
+        rv = np.round(np.nan_to_num(v, nan=-1.0)).astype(np.int64)
+        inside = (z > 0) & (ru >= 0) & (rv >= 0) & (ru < W) & (rv < H)
+        d = depths[i, np.clip(rv, 0, H - 1), np.clip(ru, 0, W - 1)]
+        seen |= inside & (d > 0) & (np.abs(d - z) < rel_tol * np.abs(z))
+    return pts[seen]
+
+
 def align_to_reference(
     geometry: np.ndarray | Mesh | Points, est_T_wc: np.ndarray, ref_T_wc: np.ndarray, with_scale: bool = True
 ) -> tuple[np.ndarray | Mesh | Points, tuple[float, np.ndarray, np.ndarray]]:

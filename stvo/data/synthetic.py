@@ -24,6 +24,7 @@ Writers: :func:`write_tartanair` (TartanAir layout, poses in NED) and :func:`wri
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -45,6 +46,8 @@ DIFFUSE = 0.6  # directional light share (albedo * (AMBIENT + DIFFUSE |n.l|), pe
 MIN_COS = 0.2  # grazing-angle clamp for the texture footprint (mip level) estimate
 EXPOSURE_FREQ = (0.05, 0.3)  # Hz range of the smooth exposure-gain variation
 INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
+NOISE_STREAM = 7  # seed-sequence key of the sensor-noise generators (frame i: [seed, 7, i])
+RENDER_THREADS = 2  # frames in flight: numpy and Open3D release the GIL for most of a frame
 
 
 @dataclass
@@ -250,7 +253,7 @@ class Renderer:
         row = np.take(self.table, tri, axis=0)
         b1, b2 = b[:, 0:1], b[:, 1:2]
         uv = row[:, 0:2] + b1 * row[:, 2:4] + b2 * row[:, 4:6]
-        cos = np.abs((row[:, 6:9] * d).sum(1)) * self.inv_dir_norm
+        cos = np.abs(np.einsum("pi,pi->p", row[:, 6:9], d)) * self.inv_dir_norm
         footprint = t * row[:, 9] / np.maximum(cos, MIN_COS)
         shape = (self.H, self.W)
         albedo = self.atlas.sample(np.take(self.tri_tex, tri).reshape(shape), uv[:, 0].reshape(shape),
@@ -285,12 +288,15 @@ def build(cfg: SynthConfig):
     return scene, renderer, traj, r_expo
 
 
-def render_sequence(cfg: SynthConfig | None = None, progress: bool = False) -> SyntheticSequence:
+def render_sequence(cfg: SynthConfig | None = None, progress: bool = False,
+                    workers: int | None = None) -> SyntheticSequence:
     """Render a synthetic sequence.
 
     Args:
         cfg: :class:`SynthConfig` (defaults: 120 frames of a handheld room at 320x240).
         progress: show a tqdm progress bar.
+        workers: frames rendered concurrently by threads (default: :data:`RENDER_THREADS`, at most
+            the CPU count); the result does not depend on it.
     Returns:
         :class:`SyntheticSequence` (bit-identical for equal configs).
 
@@ -310,16 +316,29 @@ def render_sequence(cfg: SynthConfig | None = None, progress: bool = False) -> S
     images = np.empty((cfg.frames, cfg.height, cfg.width, 3), np.uint8)
     depths = np.empty((cfg.frames, cfg.height, cfg.width), np.float32)
     blur = int(cfg.motion_blur)
-    for i in tqdm(range(cfg.frames), desc="synth", unit="frame", disable=not progress):
+
+    def frame(i: int) -> None:
         colour, depths[i] = renderer.cast(T_wc[i])
         if blur > 1:
             offs = ((np.arange(blur) + 0.5) / blur - 0.5) * cfg.shutter / cfg.fps
             colour = np.mean([renderer.cast(P)[0] for P in traj(ts[i] + offs)], axis=0)
-        img = colour * (255.0 * gain[i])
-        if cfg.noise_sigma > 0:
-            noise_rng = np.random.default_rng([int(cfg.seed), 7, i])
-            img = img + noise_rng.normal(0.0, cfg.noise_sigma, img.shape).astype(np.float32)
+        img = colour * np.float32(255.0 * gain[i])
+        if cfg.noise_sigma > 0:  # per-frame generator: frames are independent (threads, determinism)
+            noise_rng = np.random.default_rng([int(cfg.seed), NOISE_STREAM, i])
+            img += noise_rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cfg.noise_sigma)
         images[i] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    workers = max(1, int(workers if workers is not None else min(RENDER_THREADS, os.cpu_count() or 1)))
+    bar = tqdm(total=cfg.frames, desc="synth", unit="frame", disable=not progress)
+    if workers == 1:
+        for i in range(cfg.frames):
+            frame(i)
+            bar.update()
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            for _ in pool.map(frame, range(cfg.frames)):
+                bar.update()
+    bar.close()
     verts, faces, owner = scene.mesh()
     counts = [len(o.vertices) for o in scene.objects]
     obj_tex = np.array([o.texture for o in scene.objects])
@@ -333,12 +352,6 @@ def render_sequence(cfg: SynthConfig | None = None, progress: bool = False) -> S
 # ----------------------------------------------------------------------------------------------
 # writers
 # ----------------------------------------------------------------------------------------------
-# TartanAir NED <-> OpenCV: the rows of NED_TO_CV map NED (x forward/north, y right/east, z down)
-# to OpenCV axes (x right, y down, z forward); applied to both the camera and the world frame:
-# T_cv = A T_ned A^-1 (as TartanAir's tools' ned2cam), see stvo.data.tartanair.
-NED_TO_CV = np.array([[0, 1, 0, 0], [0, 0, 1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
-
-
 def write_mesh(seq: SyntheticSequence, path: str | os.PathLike) -> None:
     """Write the scene mesh (world frame, vertex colours) as PLY, atomically."""
     import trimesh
@@ -375,6 +388,7 @@ def write_tartanair(seq: SyntheticSequence, out_dir: str | os.PathLike, progress
     """
     from stvo.data.trajectory_io import _fmt
     from stvo.data.poses import matrix_to_quat
+    from stvo.data.tartanair import opencv_to_ned
     from stvo.utils.atomic import write_text_atomic
 
     out = _prepare_out(out_dir)
@@ -384,9 +398,7 @@ def write_tartanair(seq: SyntheticSequence, out_dir: str | os.PathLike, progress
         _imwrite(out / "image_left" / f"{i:06d}_left.png", seq.images[i])
         with atomic_path(out / "depth_left" / f"{i:06d}_left_depth.npy") as tmp:
             np.save(tmp, seq.depths[i].astype(np.float32))
-    A_inv = NED_TO_CV.T
-    T_ned = A_inv @ seq.T_wc @ NED_TO_CV
-    t, q = matrix_to_quat(T_ned)
+    t, q = matrix_to_quat(opencv_to_ned(seq.T_wc))
     write_text_atomic(out / "pose_left.txt", "".join(" ".join(_fmt(x) for x in (*t[i], *q[i])) + "\n" for i in range(len(t))))
     write_text_atomic(out / "times.txt", "".join(_fmt(x) + "\n" for x in seq.timestamps))
     write_calib(out / "calib.txt", seq.intrinsics)

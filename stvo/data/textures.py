@@ -20,6 +20,7 @@ them trilinearly for millions of pixels in a few vectorised gathers.
 from __future__ import annotations
 
 import os
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -27,23 +28,32 @@ import numpy as np
 
 KINDS = ("noise", "stripes", "checkers", "blobs", "gradient")
 DEFAULT_TEXTURE_SIZE = 256  # texels per tile side (power of two for the mip pyramid)
-FINE_NOISE_AMPLITUDE = 0.12  # amplitude of the fine noise overlay added to every kind (of [0, 1])
+FINE_NOISE_AMPLITUDE = 0.16  # amplitude of the fine noise overlay added to every kind (of [0, 1])
 GRADIENT_MODULATION = 0.35  # depth of the low-frequency colour modulation applied to every kind
+
+
+@lru_cache(maxsize=8)
+def _radius(size: int) -> np.ndarray:
+    """Frequency radius (cycles per tile) of the ``rfft2`` layout ``(size, size // 2 + 1)``."""
+    fy = np.fft.fftfreq(size) * size
+    fx = np.fft.rfftfreq(size) * size
+    return np.hypot(fx[None, :], fy[:, None]).astype(np.float32)
 
 
 def _fft_noise(rng: np.random.Generator, size: int, beta: float, fmin: float = 1.0,
                fmax: float | None = None) -> np.ndarray:
     """Periodic noise ``(size, size)`` in [0, 1] with power-law amplitude ``f^-beta`` on ``[fmin, fmax]``."""
-    f = np.fft.fftfreq(size) * size
-    fx, fy = np.meshgrid(f, f)
-    r = np.hypot(fx, fy)
+    r = _radius(size)
     fmax = fmax if fmax is not None else size / 2
-    amp = np.where((r >= fmin) & (r <= fmax), np.maximum(r, 1e-6) ** (-beta), 0.0)
-    spec = amp * np.exp(2j * np.pi * rng.random((size, size)))
-    img = np.real(np.fft.ifft2(spec))
+    band = (r >= fmin) & (r <= fmax)
+    amp = np.zeros_like(r)
+    amp[band] = r[band] ** np.float32(-beta)
+    phase = rng.random(r.shape, dtype=np.float32) * np.float32(2 * np.pi)
+    spec = amp * np.cos(phase) + 1j * (amp * np.sin(phase))
+    img = np.fft.irfft2(spec, s=(size, size)).astype(np.float32)
     img -= img.min()
     m = img.max()
-    return (img / m if m > 0 else img).astype(np.float32)
+    return img / m if m > 0 else img
 
 
 def _random_colours(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -85,13 +95,16 @@ def make_procedural(kind: str, rng: np.random.Generator, size: int = DEFAULT_TEX
         t = cv2.GaussianBlur(np.pad(t, pad, mode="wrap"), (0, 0), 0.8)[pad:-pad, pad:-pad]
         base = _ramp(t, _random_colours(rng, 2))
     elif kind == "blobs":
+        # random impulses convolved (periodically, by FFT) with Gaussians of three sizes
+        f = np.fft.fftfreq(size)
+        f2 = (f[:, None] ** 2 + f[None, :] ** 2).astype(np.float32)
         t = np.zeros((size, size), np.float32)
-        for _ in range(int(rng.integers(12, 40))):
-            cx, cy = rng.random(2)
-            s = rng.uniform(0.015, 0.09)
-            dx = (x - cx + 0.5) % 1.0 - 0.5
-            dy = (y - cy + 0.5) % 1.0 - 0.5
-            t += rng.uniform(0.4, 1.0) * np.exp(-(dx * dx + dy * dy) / (2 * s * s))
+        for sigma in rng.uniform(0.015, 0.09, 3) * size:
+            imp = np.zeros((size, size), np.float32)
+            k = int(rng.integers(4, 14))
+            imp[rng.integers(0, size, k), rng.integers(0, size, k)] = rng.uniform(0.4, 1.0, k)
+            g = np.exp(-2 * np.pi**2 * sigma**2 * f2)  # Fourier transform of a unit-peak Gaussian / (2 pi s^2)
+            t += np.real(np.fft.ifft2(np.fft.fft2(imp) * g)).astype(np.float32) * np.float32(2 * np.pi * sigma**2)
         t = np.clip(t, 0, 1)
         base = _ramp(t, _random_colours(rng, 3))
     elif kind == "gradient":
@@ -108,7 +121,7 @@ def _finish(base: np.ndarray, rng: np.random.Generator, size: int) -> np.ndarray
     """Low-frequency colour modulation + fine noise overlay, clipped to [0, 1]."""
     mod = np.stack([_fft_noise(rng, size, beta=2.0, fmax=3.0) for _ in range(3)], -1)
     out = base * (1.0 - GRADIENT_MODULATION + GRADIENT_MODULATION * 2.0 * mod)
-    fine = _fft_noise(rng, size, beta=0.5, fmin=size / 16)
+    fine = _fft_noise(rng, size, beta=0.5, fmin=size / 32)
     out += FINE_NOISE_AMPLITUDE * (fine[..., None] - 0.5) * 2.0
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 

@@ -10,8 +10,8 @@ EuRoC csv  ``t_ns, px, py, pz, qw, qx, qy, qz[, ...]``              integer nano
 
 Numbers are written with Python's shortest round-trip representation (``repr``), so reading a
 written file gives back exactly the values written: timestamps, translations and KITTI matrices
-bit for bit, quaternions bit for bit (a rotation matrix goes through one matrix -> quaternion
-conversion, accurate to ~1e-16). EuRoC nanosecond stamps do not fit a float64 in seconds exactly
+bit for bit; TUM / EuRoC rotations go through one matrix -> quaternion conversion (accurate to a
+few ulp, ~1e-16). EuRoC nanosecond stamps do not fit a float64 in seconds exactly
 (ulp ~240 ns at 1.4e9 s), so :func:`read_euroc_csv` can return them as int64
 (``return_ns=True``) and :func:`write_euroc_csv` writes integer arrays unchanged.
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Tuple
 
+import numpy as np
 import torch
 
 from stvo.geom import lie
@@ -129,8 +130,10 @@ def scatter_sum(src: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
     product with a one-hot ``(n, n_in)`` matrix: deterministic on every device, differentiable, and
     on CPU several times faster than ``index_add`` for the few, large rows of BA blocks.
     """
+    tail = tuple(src.shape[1:])
     onehot = (torch.arange(n, device=index.device)[:, None] == index[None, :]).to(src.dtype)
-    return (onehot @ src.reshape(src.shape[0], -1)).reshape((n,) + tuple(src.shape[1:]))
+    flat = src.reshape(src.shape[0], int(np.prod(tail)) if tail else 1)
+    return (onehot @ flat).reshape((n,) + tail)
 
 
 def _free_index(idx: torch.Tensor, t0: int, t1: int) -> torch.Tensor:

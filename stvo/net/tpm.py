@@ -40,8 +40,8 @@ from stvo.net.update import CORR_FEATURE_DIM, scatter_mean
 class TPMConfig:
     """Temporal Propagation Module sizes."""
 
-    state_dim: int = 64  # D_m: motion state channels (paper leaves it open; half the corr feature)
-    hidden_dim: int = 128  # TemporalEncoder hidden channels
+    state_dim: int = 32  # D_m: motion state channels (paper leaves it open; a quarter of the corr feature)
+    hidden_dim: int = 96  # TemporalEncoder hidden channels (with D_m = 32: ~15% of the base update FLOPs)
 
 
 def warp_bilinear(x: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
@@ -163,7 +163,7 @@ class TemporalEncoder(nn.Module):
         hidden_dim: hidden channels.
     """
 
-    def __init__(self, corr_dim: int = CORR_FEATURE_DIM, state_dim: int = 64, hidden_dim: int = 128) -> None:
+    def __init__(self, corr_dim: int = CORR_FEATURE_DIM, state_dim: int = 32, hidden_dim: int = 96) -> None:
         super().__init__()
         self.corr_dim = corr_dim
         self.conv1 = nn.Conv2d(corr_dim + 3 * state_dim, hidden_dim, 3, padding=1)

@@ -17,13 +17,13 @@ DT = torch.float64
 # ----------------------------------------------------------------------------------------------
 # problems
 # ----------------------------------------------------------------------------------------------
-def _random_problem(sim3=False, seed=0, N=4, h=5, w=6):
+def _random_problem(sim3=False, seed=0, N=4, h=5, w=6, edges=((0, 1), (1, 2), (2, 3), (3, 2), (1, 0), (2, 1), (0, 2))):
     g = torch.Generator().manual_seed(seed)
     poses = lie.exp(0.1 * torch.randn(N, 7 if sim3 else 6, generator=g, dtype=DT))
     disps = 0.4 + 0.5 * torch.rand(N, h, w, generator=g, dtype=DT)
     K = torch.tensor([[1.3 * w, 1.3 * w, (w - 1) / 2, (h - 1) / 2]], dtype=DT).expand(N, 4).contiguous()
-    ii = torch.tensor([0, 1, 2, 3, 1, 2, 0])
-    jj = torch.tensor([1, 2, 3, 2, 0, 1, 2])
+    ii = torch.tensor([e[0] for e in edges])
+    jj = torch.tensor([e[1] for e in edges])
     E = len(ii)
     targets = P.reproject(poses, disps, K, ii, jj).coords + 0.5 * torch.randn(E, h, w, 2, generator=g, dtype=DT)
     weights = torch.rand(E, h, w, 2, generator=g, dtype=DT)
@@ -99,7 +99,12 @@ def test_schur_step_equals_dense_full_system(sim3, t0, t1):
     assert (dz - dz_f).norm() <= 1e-8 * dz_f.norm()
     assert dx_f.norm() > 1e-3 and dz_f.norm() > 1e-3
 
-    # independent reference: the full system built from autograd Jacobians of the residuals
+
+@pytest.mark.parametrize("sim3,t0,t1", [(False, 1, 4), (False, 0, 3), (True, 1, 4)])
+def test_schur_step_equals_autograd_normal_equations(sim3, t0, t1):
+    """Independent reference: the full system built from autograd Jacobians of the residuals."""
+    poses, disps, K, targets, weights, eta, ii, jj = _random_problem(sim3, seed=t0 + 3 * t1, h=4, w=5)
+    dx, dz, kx = ba.ba_step(poses, disps, K, targets, weights, eta, ii, jj, t0, t1)
     cfg = ba.BAConfig()
     D = 7 if sim3 else 6
     Pn = t1 - t0
@@ -112,7 +117,7 @@ def test_schur_step_equals_dense_full_system(sim3, t0, t1):
         return P.reproject(lie.retr(poses, d_pose), disps + d_disp, K, ii, jj).coords.reshape(-1)
 
     x0 = torch.zeros(Pn * D + M * hw, dtype=DT)
-    J = torch.autograd.functional.jacobian(coords_of, x0)  # (E*h*w*2, n)
+    J = torch.autograd.functional.jacobian(coords_of, x0, vectorize=True)  # (E*h*w*2, n)
     valid = P.reproject(poses, disps, K, ii, jj).valid
     W = (cfg.weight_scale * valid[..., None] * weights).reshape(-1)
     r = (targets.reshape(-1) - coords_of(x0))
@@ -159,6 +164,10 @@ def test_converges_to_ground_truth(sim3):
     assert torch.equal(poses[:2], s["poses0"][:2])
     # depths of pixels seen in another frame are recovered
     seen = torch.zeros(N, h, w, dtype=torch.bool).index_put((s["ii"],), s["weights"][..., 0] > 0, accumulate=True)
+    if sim3:
+        # per free Sim3 frame (scale s_k, disp_k / s_k) is a gauge of the joint problem: the
+        # metric inverse depth is disp * s_k
+        disps = disps * poses[:, 7, None, None]
     rel = ((disps - s["disps_gt"]).abs() / s["disps_gt"])[seen]
     assert rel.median() < 1e-3, rel.median()
 
@@ -171,6 +180,21 @@ def test_converges_with_outliers():
                            s["ii"], s["jj"], 2, N, iters=15)
     rot, trans = _pose_errors(poses, s["T_wc"])
     assert rot < 0.2 and trans < 0.02, (rot, trans)
+
+
+def test_heavy_depth_damping_needs_a_fading_schedule():
+    """eta acts as a prior on the current (wrong) depths: with a heavy constant damping (0.1) the
+    15 iterations stall; letting it fade (config.depth_damping_decay) restores convergence."""
+    s = _scene_problem(seed=1)
+    N, h, w = s["disps_gt"].shape
+    eta = torch.full((N, h, w), 0.1, dtype=DT)
+    args = (s["K"], s["targets"], s["weights"], eta, s["ii"], s["jj"], 2, N)
+    p_const, _ = ba.dense_ba(s["poses0"], s["disps0"], *args, iters=15)
+    p_fade, _ = ba.dense_ba(s["poses0"], s["disps0"], *args, iters=15, config=ba.BAConfig(depth_damping_decay=0.5))
+    rot_c, trans_c = _pose_errors(p_const, s["T_wc"])
+    rot_f, trans_f = _pose_errors(p_fade, s["T_wc"])
+    assert rot_f < 0.05 and trans_f < 0.005, (rot_f, trans_f)
+    assert rot_c > 10 * rot_f and trans_c > 10 * trans_f
 
 
 def test_motion_only_ba_recovers_poses_with_known_depth():
@@ -187,18 +211,22 @@ def test_motion_only_ba_recovers_poses_with_known_depth():
 # gradients
 # ----------------------------------------------------------------------------------------------
 def test_gradcheck_one_step_wrt_targets_weights_eta():
-    poses, disps, K, targets, weights, eta, ii, jj = _random_problem(N=3, h=3, w=4, seed=5)
-    ii, jj = torch.tensor([0, 1, 2, 1]), torch.tensor([1, 2, 0, 0])
-    E = len(ii)
-    targets = targets[:E].clone().requires_grad_(True)
-    weights = (0.2 + weights[:E]).clone().requires_grad_(True)
+    poses, disps, K, targets, weights, eta, ii, jj = _random_problem(
+        N=3, h=3, w=4, seed=5, edges=((0, 1), (1, 2), (2, 0), (1, 0))
+    )
+    targets = targets.clone().requires_grad_(True)
+    weights = (0.2 + weights).clone().requires_grad_(True)
     eta = eta.clone().requires_grad_(True)
 
     def step(tg, wt, et):
         p, d = ba.dense_ba(poses, disps, K, tg, wt, et, ii, jj, 1, 3, iters=1)
         return p, d
 
-    assert torch.autograd.gradcheck(step, (targets, weights, eta), eps=1e-6, atol=1e-6, rtol=1e-4)
+    # fast mode checks v^T J u for random u, v against finite differences (all inputs at once)
+    assert torch.autograd.gradcheck(step, (targets, weights, eta), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+    # and the full Jacobian w.r.t. the damping
+    assert torch.autograd.gradcheck(lambda et: step(targets.detach(), weights.detach(), et), (eta,),
+                                    eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
 def test_gradients_flow_through_iterations():

@@ -46,7 +46,7 @@ def test_jacobians_match_autograd(sim3):
     delta0 = torch.zeros(N, D, dtype=DT)
     dd0 = torch.zeros_like(disps)
     Jpose, Jdisp = torch.autograd.functional.jacobian(
-        lambda d, z: _coords_perturbed(poses, disps, K, ii, jj, d, z), (delta0, dd0)
+        lambda d, z: _coords_perturbed(poses, disps, K, ii, jj, d, z), (delta0, dd0), vectorize=True
     )  # (E,h,w,2,N,D), (E,h,w,2,N,h,w)
     e = torch.arange(len(ii))
     Ji_auto = Jpose[e, :, :, :, ii]  # (E,h,w,2,D)

@@ -69,7 +69,7 @@ def test_on_demand_equals_pyramid(hw):
 def test_gradient_clip_zeroes_large_and_nan_entries():
     x = torch.zeros(4, requires_grad=True)
     GradientClip()(x).backward(torch.tensor([0.005, -0.02, float("nan"), -0.01]))
-    assert x.grad.tolist() == [0.005, 0.0, 0.0, -0.01]
+    assert torch.equal(x.grad, torch.tensor([0.005, 0.0, 0.0, -0.01]))
 
 
 def test_scatter_mean_matches_loop():
@@ -164,7 +164,7 @@ def test_sam_attention_rows_and_scale_invariance(mode):
     assert torch.allclose(sam.attention(7.0 * d), a, atol=1e-6)  # monocular scale does not matter
     if mode == "literal":  # the paper's formula: softmax over j of (d_i W_q)(d_j W_k)^T = s d_i d_j
         t = SpatialActivation.normalise(d).reshape(3, 48)
-        s = float(sam.w_q @ sam.w_k.T)
+        s = float((sam.w_q @ sam.w_k.T).detach())
         assert torch.allclose(a, torch.softmax(s * t[:, :, None] * t[:, None, :], -1), atol=1e-6)
 
 

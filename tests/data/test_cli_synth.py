@@ -1,0 +1,51 @@
+"""``stvo-map synth``: outputs readable by the readers; bad input -> one line, exit code 2."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from stvo.data import open_input
+from stvo.data.synthetic import SynthConfig, render_sequence
+from stvo_map.cli import main
+
+ARGS = ["--frames", "5", "--width", "64", "--height", "48", "--seed", "3"]
+
+
+def test_synth_tartanair_output_matches_library(tmp_path):
+    assert main(["synth", "--out", str(tmp_path / "o"), "--scene", "corridor", *ARGS]) == 0
+    src = open_input(tmp_path / "o", crop_multiple=1)
+    ref = render_sequence(SynthConfig(scene="corridor", frames=5, width=64, height=48, seed=3))
+    assert src.name == "tartanair" and len(src) == 5
+    assert np.array_equal(src[4].image, ref.images[4]) and np.array_equal(src[4].depth, ref.depths[4])
+    assert np.abs(src.ground_truth()[1] - ref.T_wc).max() < 1e-12
+    cfg = json.loads((tmp_path / "o" / "synth_config.json").read_text())
+    assert cfg["scene"] == "corridor" and cfg["seed"] == 3
+
+
+def test_synth_video_output(tmp_path):
+    assert main(["synth", "--out", str(tmp_path / "v"), "--video", *ARGS]) == 0
+    src = open_input(tmp_path / "v", crop_multiple=1)
+    ref = render_sequence(SynthConfig(frames=5, width=64, height=48, seed=3))
+    assert src.name == "video" and len(src) == 5 and src.has_ground_truth
+    assert all(np.array_equal(f.image, ref.images[f.index]) for f in src)  # FFV1: lossless
+
+
+def test_synth_bad_input_exit_2_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    assert main(["synth", "--out", str(tmp_path / "file"), *ARGS]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"stvo-map synth: error: --out {tmp_path / 'file'} exists and is not a folder"]
+    (tmp_path / "empty").mkdir()
+    assert main(["synth", "--out", str(tmp_path / "o"), "--textures", str(tmp_path / "empty"), *ARGS]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no images in texture folder" in err[0]
+
+
+def test_synth_as_a_process_exit_code(tmp_path):
+    (tmp_path / "file").write_text("x")
+    r = subprocess.run([sys.executable, "-m", "stvo_map.cli", "synth", "--out", str(tmp_path / "file"), *ARGS],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "is not a folder" in r.stderr
