@@ -17,6 +17,7 @@ from stvo.errors import EXIT_INTERRUPTED, EXIT_USAGE, STVOError
 # subcommand modules under stvo_map/commands/, in the order --help lists them
 COMMANDS = [
     "synth",
+    "run",
     "fuse",
 ]
 

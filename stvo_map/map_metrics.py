@@ -205,13 +205,18 @@ def align_to_reference(
     return out, (s, R, t)
 
 
+def _subsample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """At most ``n`` points, drawn uniformly without replacement (unbiased for means and fractions)."""
+    if len(points) <= n:
+        return points
+    return points[np.random.default_rng(seed).choice(len(points), size=n, replace=False)]
+
+
 def _as_samples(geometry, n: int, seed: int) -> tuple[np.ndarray, Mesh | None]:
     if isinstance(geometry, Mesh):
         return sample_mesh(geometry, n, seed), geometry
-    if isinstance(geometry, Points):
-        return geometry.points, None
-    pts = np.asarray(geometry, dtype=np.float64).reshape(-1, 3)
-    return pts, None
+    pts = geometry.points if isinstance(geometry, Points) else np.asarray(geometry, dtype=np.float64).reshape(-1, 3)
+    return _subsample(pts, n, seed), None
 
 
 def evaluate_map(
@@ -233,7 +238,8 @@ def evaluate_map(
             mesh is given. Default: samples of ``reference_mesh``.
         threshold: precision/recall distance; None: ``DEFAULT_THRESHOLD_FRACTION`` of the
             reference's bounding-box diagonal.
-        n_samples, seed: mesh sampling.
+        n_samples, seed: samples drawn on a mesh, and the most points of a cloud used as query
+            points (a random subset; distances are still measured to the whole other cloud).
 
     Returns:
         :class:`MapMetrics`.
@@ -244,17 +250,25 @@ def evaluate_map(
     if len(rec_pts) == 0:
         raise InputError("evaluate_map: the reconstruction is empty")
     if reference_points is not None:
-        ref_pts = np.asarray(reference_points, dtype=np.float64).reshape(-1, 3)
+        ref_all = np.asarray(reference_points, dtype=np.float64).reshape(-1, 3)
+        ref_pts = _subsample(ref_all, n_samples, seed + 1)
     else:
+        ref_all = None
         ref_pts = sample_mesh(reference_mesh, n_samples, seed + 1)
     if len(ref_pts) == 0:
         raise InputError("evaluate_map: the reference is empty")
     if threshold is None:
-        extent_pts = reference_mesh.vertices if reference_mesh is not None else ref_pts
+        extent_pts = reference_mesh.vertices if reference_mesh is not None else ref_all
         threshold = DEFAULT_THRESHOLD_FRACTION * scene_extent(extent_pts)
 
-    d_acc = point_to_mesh_distance(rec_pts, reference_mesh) if reference_mesh is not None else nearest_distance(rec_pts, ref_pts)
-    d_comp = point_to_mesh_distance(ref_pts, rec_mesh) if rec_mesh is not None else nearest_distance(ref_pts, rec_pts)
+    if reference_mesh is not None:
+        d_acc = point_to_mesh_distance(rec_pts, reference_mesh)
+    else:  # nearest neighbours in the whole reference cloud (sub-sampling it would inflate distances)
+        d_acc = nearest_distance(rec_pts, ref_all)
+    if rec_mesh is not None:
+        d_comp = point_to_mesh_distance(ref_pts, rec_mesh)
+    else:
+        d_comp = nearest_distance(ref_pts, reconstruction.points if isinstance(reconstruction, Points) else np.asarray(reconstruction).reshape(-1, 3))
     precision = float(np.mean(d_acc < threshold))
     recall = float(np.mean(d_comp < threshold))
     fscore = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.geom.projective import scale_intrinsics  # exact for cv2.resize: cx -> s (cx + 0.5) - 0.5
 
 DEFAULT_CROP_MULTIPLE = 8  # DROID: feature maps at 1/8 resolution need H, W divisible by 8
 
@@ -42,23 +43,6 @@ class PreprocessConfig:
     resize: tuple[int, int] | int | None = None
     crop_multiple: int = DEFAULT_CROP_MULTIPLE
     undistort: bool = True
-
-
-def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsics after ``cv2.resize`` by factors ``sx, sy`` (exact for OpenCV pixel centres).
-
-    Args:
-        K: ``(..., 4)`` ``fx fy cx cy``.
-    Returns:
-        ``(..., 4)``: ``fx sx, fy sy, (cx + 0.5) sx - 0.5, (cy + 0.5) sy - 0.5``.
-    """
-    K = np.asarray(K, dtype=np.float64)
-    out = K.copy()
-    out[..., 0] = K[..., 0] * sx
-    out[..., 1] = K[..., 1] * sy
-    out[..., 2] = (K[..., 2] + 0.5) * sx - 0.5
-    out[..., 3] = (K[..., 3] + 0.5) * sy - 0.5
-    return out
 
 
 def camera_matrix(K: np.ndarray) -> np.ndarray:
@@ -132,7 +116,7 @@ class Preprocessor:
         self.out_size = (w1 - w1 % m, h1 - h1 % m) if m > 1 else (w1, h1)
         if self.out_size[0] <= 0 or self.out_size[1] <= 0:
             raise InputError(f"image of {w1}x{h1} pixels is too small to crop to a multiple of {m}")
-        self.intrinsics = scale_intrinsics(self.native_intrinsics, *self.scale)
+        self.intrinsics = np.asarray(scale_intrinsics(self.native_intrinsics, *self.scale), np.float64)
 
     def _check(self, a: np.ndarray, what: str) -> None:
         if (a.shape[1], a.shape[0]) != self.in_size:
@@ -164,3 +148,21 @@ class Preprocessor:
             depth = cv2.resize(depth, self.resized_size, interpolation=cv2.INTER_NEAREST_EXACT)
         w, h = self.out_size
         return np.ascontiguousarray(depth[:h, :w])
+
+
+def parse_resize(text: str | None) -> tuple[int, int] | int | None:
+    """Parse a command-line resize value: ``"WxH"`` -> ``(W, H)``, ``"N"`` -> area ``N``, empty -> None.
+
+    Raises:
+        InputError: anything else.
+    """
+    if text is None or str(text).strip() == "":
+        return None
+    t = str(text).strip().lower()
+    try:
+        if "x" in t:
+            w, h = (int(v) for v in t.split("x"))
+            return target_size((w, h), (w, h))
+        return int(t) if int(t) > 0 else target_size((1, 1), int(t))
+    except ValueError:
+        raise InputError(f"resize must be 'WxH' (e.g. 512x384) or a pixel area (e.g. 196608), got {text!r}")

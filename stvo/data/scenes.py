@@ -22,6 +22,20 @@ CLEARANCE = 0.3  # metres between the camera free zone and any object (DROID's M
 PLACEMENT_TRIES = 300  # rejection-sampling attempts per object
 SPHERE_RESOLUTION = 24  # Open3D sphere tessellation (facets of ~7.5 degrees)
 CYLINDER_RESOLUTION = 32  # Open3D cylinder sides
+# Layout ranges (metres), chosen as typical indoor sizes: rooms of 4.5-7 m with 2.6-3.2 m ceilings,
+# corridors 2.6-3.4 m wide and 14-22 m long.
+ROOM_SIZE = ((4.5, 7.0), (2.6, 3.2), (4.5, 7.0))  # (x, height, z) ranges
+CORRIDOR_SIZE = ((2.6, 3.4), (2.6, 3.0), (14.0, 22.0))
+ROOM_MARGIN = 1.45  # walls to the camera free zone: leaves a ~1.15 m ring for objects
+ROOM_CAMERA_HEIGHT = (1.0, 1.8)  # camera height above the floor (hand / head height)
+CORRIDOR_CAMERA_HEIGHT = (1.1, 1.7)
+CORRIDOR_LANE = 0.35  # lateral half-width of the camera lane in a corridor
+CORRIDOR_END_MARGIN = 1.5  # free zone ends this far from the end walls
+ROOM_OBJECTS = 12  # default object count of a room
+CORRIDOR_OBJECT_SPACING = 1.2  # default: one object per this many metres of corridor
+ROOM_MAX_FOOTPRINT = 0.65  # largest object footprint radius in a room
+TILE_WALLS = (0.8, 2.0)  # texture tile size range (m) of floors, walls, ceilings
+TILE_OBJECTS = (0.4, 1.2)  # texture tile size range (m) of objects
 
 
 @dataclass
@@ -127,7 +141,7 @@ def _shell(size: np.ndarray, rng: np.random.Generator, tex: list[int]) -> list[S
     I = np.eye(3)
     rx = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # local y -> world z (walls facing z)
     rz = Rotation.from_euler("z", 90, degrees=True).as_matrix()  # local y -> world -x (walls facing x)
-    tile = lambda: float(rng.uniform(0.8, 2.0))  # noqa: E731  texture tile size of big surfaces
+    tile = lambda: float(rng.uniform(*TILE_WALLS))  # noqa: E731
     objs = [
         _place("floor", _quad(X, Z), I, np.array([X / 2, 0.0, Z / 2]), tex[0], tile()),
         _place("ceiling", _quad(X, Z), I, np.array([X / 2, -H, Z / 2]), tex[1], tile()),
@@ -140,7 +154,12 @@ def _shell(size: np.ndarray, rng: np.random.Generator, tex: list[int]) -> list[S
 
 
 def _random_object(rng: np.random.Generator, r_max: float, H: float):
-    """Sample an object's kind, local mesh, rotation, height, footprint radius."""
+    """Sample an object's kind, local mesh, rotation, height, footprint radius.
+
+    Size ranges (metres) are typical furniture / fixtures: boxes 0.3-1.0 wide and 0.3-1.6 tall,
+    spheres of radius 0.2-0.5, cylinders of radius 0.1-0.35 (40% floor-to-ceiling pillars), panels
+    0.6-1.4 wide tilted 20-70 degrees; all scaled down to fit ``r_max``.
+    """
     kind = str(rng.choice(["box", "sphere", "cylinder", "plane"], p=[0.4, 0.2, 0.2, 0.2]))
     yaw = Rotation.from_euler("y", rng.uniform(0, 360), degrees=True).as_matrix()
     if kind == "box":
@@ -178,7 +197,7 @@ def _fill(rng: np.random.Generator, objs: list[SceneObject], n: int, X: float, H
             if any(np.hypot(px - qx, pz - qz) < r + qr + 0.05 for qx, qz, qr in placed):
                 continue
             placed.append((px, pz, r))
-            objs.append(_place(kind, local, R, np.array([px, y, pz]), next_tex(), float(rng.uniform(0.4, 1.2))))
+            objs.append(_place(kind, local, R, np.array([px, y, pz]), next_tex(), float(rng.uniform(*TILE_OBJECTS))))
             break
 
 
@@ -199,19 +218,18 @@ def build_scene(kind: str, rng: np.random.Generator, n_objects: int | None = Non
     counter = iter(range(10**9))
     next_tex = (lambda: next(counter)) if texture_count is None else (lambda: next(counter) % texture_count)
     if kind == "room":
-        X, Z, H = rng.uniform(4.5, 7.0), rng.uniform(4.5, 7.0), rng.uniform(2.6, 3.2)
-        margin = 1.45  # walls to free zone: leaves a ring of ~1.15 m for objects
-        free_min = np.array([margin, -1.8, margin])
-        free_max = np.array([X - margin, -1.0, Z - margin])
-        r_max = 0.65
-        n = 12 if n_objects is None else n_objects
+        (X, H, Z) = (rng.uniform(*r) for r in ROOM_SIZE)
+        free_min = np.array([ROOM_MARGIN, -ROOM_CAMERA_HEIGHT[1], ROOM_MARGIN])
+        free_max = np.array([X - ROOM_MARGIN, -ROOM_CAMERA_HEIGHT[0], Z - ROOM_MARGIN])
+        r_max = ROOM_MAX_FOOTPRINT
+        n = ROOM_OBJECTS if n_objects is None else n_objects
     else:
-        X, Z, H = rng.uniform(2.6, 3.4), rng.uniform(14.0, 22.0), rng.uniform(2.6, 3.0)
-        half = 0.35  # lateral half-width of the camera lane
-        free_min = np.array([X / 2 - half, -1.7, 1.5])
-        free_max = np.array([X / 2 + half, -1.1, Z - 1.5])
-        r_max = 0.5 * (X / 2 - half - CLEARANCE) - 0.02
-        n = int(Z / 1.2) if n_objects is None else n_objects
+        (X, H, Z) = (rng.uniform(*r) for r in CORRIDOR_SIZE)
+        free_min = np.array([X / 2 - CORRIDOR_LANE, -CORRIDOR_CAMERA_HEIGHT[1], CORRIDOR_END_MARGIN])
+        free_max = np.array([X / 2 + CORRIDOR_LANE, -CORRIDOR_CAMERA_HEIGHT[0], Z - CORRIDOR_END_MARGIN])
+        # objects fit in the band between the wall and the lane (minus the clearance)
+        r_max = 0.5 * (X / 2 - CORRIDOR_LANE - CLEARANCE) - 0.02
+        n = int(Z / CORRIDOR_OBJECT_SPACING) if n_objects is None else n_objects
     objs = _shell(np.array([X, H, Z]), rng, [next_tex() for _ in range(6)])
     _fill(rng, objs, n, X, H, Z, free_min, free_max, r_max, next_tex)
     light = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.5, 0.5)])

@@ -204,8 +204,12 @@ class Renderer:
         u, v = np.meshgrid(np.arange(self.W, dtype=np.float64), np.arange(self.H, dtype=np.float64))
         dirs = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
         self.dirs_cam = dirs.astype(np.float32)
+        self._dx = np.ascontiguousarray(self.dirs_cam[:, 0])  # (P,) x / z of every pixel ray
+        self._dy = np.ascontiguousarray(self.dirs_cam[:, 1])
         self.inv_dir_norm = (1.0 / np.linalg.norm(dirs, axis=1)).astype(np.float32)
         self._tables(verts, faces, owner, uv_rng or np.random.default_rng(0))
+        # Open3D commits the scene lazily on the first query: do it here, before any threads
+        self.rc.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
 
     def _tables(self, verts: np.ndarray, faces: np.ndarray, owner: np.ndarray, rng: np.random.Generator) -> None:
         objs = self.scene.objects
@@ -239,10 +243,17 @@ class Renderer:
             ``colour (H, W, 3)`` float32 BGR in ~[0, 1.05], ``depth (H, W)`` float32 metres.
         """
         R = T_wc[:3, :3].astype(np.float32)
-        d = self.dirs_cam @ R.T
-        rays = np.empty((len(d), 6), np.float32)
+        # world directions d = R [x, y, 1], one contiguous row per axis (a BLAS (P, 3) x (3, 3)
+        # matmul is slower and erratic when frames render in threads)
+        dw = np.empty((3, len(self._dx)), np.float32)
+        for k in range(3):
+            np.multiply(self._dx, R[k, 0], out=dw[k])
+            dw[k] += self._dy * R[k, 1]
+            dw[k] += R[k, 2]
+        rays = np.empty((len(self._dx), 6), np.float32)
         rays[:, :3] = T_wc[:3, 3]
-        rays[:, 3:] = d
+        rays[:, 3:] = dw.T
+        d = rays[:, 3:]
         res = self.rc.cast_rays(o3d.core.Tensor(rays))
         t = res["t_hit"].numpy()
         pid = res["primitive_ids"].numpy()

@@ -46,6 +46,16 @@ LIMITS = {
 PAUSES = 2  # pauses in a "pause" trajectory
 PAUSE_FRACTION = 0.15  # of the duration, per pause
 PAUSE_RAMP_S = 0.3  # seconds to slow down / speed up around a pause
+SLOW_BAND_HZ = (0.03, 0.12)  # frequencies of the wandering motion (position, pans)
+FAST_BAND_HZ = (0.1, 0.35)  # frequencies of the rotation-heavy pans
+# angle amplitudes in degrees: (room, corridor) for pans; corridors look mostly along the corridor
+HANDHELD_PAN_DEG = (75.0, 35.0)
+HANDHELD_PITCH_DEG, HANDHELD_ROLL_DEG = 12.0, 4.0
+ROTATION_PAN_DEG = (150.0, 60.0)
+ROTATION_PITCH_DEG, ROTATION_ROLL_DEG = 20.0, 8.0
+ROTATION_WOBBLE_M = 0.1  # position wobble of the rotation-heavy kind
+FORWARD_YAW_DEG, FORWARD_PITCH_DEG, FORWARD_ROLL_DEG = 8.0, 6.0, 3.0  # wobble around the heading
+FORWARD_SPEED_SHARE = 0.8  # cruise at this share of the forward speed limit
 
 
 def _sinusoids(rng: np.random.Generator, f_lo: float, f_hi: float, terms: int = 3) -> Callable:
@@ -129,31 +139,34 @@ def make_trajectory(kind: str, scene: Scene, duration: float, rng: np.random.Gen
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * 0.95
     corridor = scene.kind == "corridor"
     yaw0 = (0.0 if rng.random() < 0.5 else np.pi) if corridor else rng.uniform(0, 2 * np.pi)
-    waves = [_sinusoids(rng, 0.03, 0.12) for _ in range(6)]
+    waves = [_sinusoids(rng, *SLOW_BAND_HZ) for _ in range(6)]
 
     if kind in ("handheld", "pause"):
-        pan = np.radians(35 if corridor else 75)
+        pan = np.radians(HANDHELD_PAN_DEG[int(corridor)])
+        pitch, roll = np.radians(HANDHELD_PITCH_DEG), np.radians(HANDHELD_ROLL_DEG)
 
         def position(s):
             return c + half * np.stack([waves[0](s), waves[1](s), waves[2](s)], -1)
 
         def angles(s):
-            return yaw0 + pan * waves[3](s), np.radians(12) * waves[4](s), np.radians(4) * waves[5](s)
+            return yaw0 + pan * waves[3](s), pitch * waves[4](s), roll * waves[5](s)
     elif kind == "rotation":
-        fast = [_sinusoids(rng, 0.1, 0.35) for _ in range(3)]
-        wobble = np.minimum(half, 0.1)
+        fast = [_sinusoids(rng, *FAST_BAND_HZ) for _ in range(3)]
+        wobble = np.minimum(half, ROTATION_WOBBLE_M)
+        pan = np.radians(ROTATION_PAN_DEG[int(corridor)])
+        pitch, roll = np.radians(ROTATION_PITCH_DEG), np.radians(ROTATION_ROLL_DEG)
 
         def position(s):
             return c + wobble * np.stack([waves[0](s), waves[1](s), waves[2](s)], -1)
 
         def angles(s):
-            pan = np.radians(60 if corridor else 150)
-            return yaw0 + pan * fast[0](s), np.radians(20) * fast[1](s), np.radians(8) * fast[2](s)
+            return yaw0 + pan * fast[0](s), pitch * fast[1](s), roll * fast[2](s)
     else:  # forward
         lim = LIMITS["forward"]
+        yaw_w, pitch_w, roll_w = np.radians([FORWARD_YAW_DEG, FORWARD_PITCH_DEG, FORWARD_ROLL_DEG])
         if corridor:
             length = hi[2] - lo[2]
-            speed = min(lim.v * 0.8, length / max(duration, 1e-6))
+            speed = min(lim.v * FORWARD_SPEED_SHARE, length / max(duration, 1e-6))
             z0, sgn = (lo[2], 1.0) if yaw0 == 0.0 else (hi[2], -1.0)
 
             def position(s):
@@ -161,10 +174,10 @@ def make_trajectory(kind: str, scene: Scene, duration: float, rng: np.random.Gen
                 return np.stack([c[0] + half[0] * waves[0](s), c[1] + half[1] * waves[1](s), z], -1)
 
             def angles(s):
-                return yaw0 + np.radians(8) * waves[3](s), np.radians(5) * waves[4](s), np.radians(3) * waves[5](s)
+                return yaw0 + yaw_w * waves[3](s), pitch_w * waves[4](s), roll_w * waves[5](s)
         else:
             a, b = half[0], half[2]
-            speed = lim.v * 0.8
+            speed = lim.v * FORWARD_SPEED_SHARE
             omega = speed / max(0.5 * (a + b), 1e-6) * (1 if rng.random() < 0.5 else -1)
             th0 = rng.uniform(0, 2 * np.pi)
 
@@ -176,8 +189,7 @@ def make_trajectory(kind: str, scene: Scene, duration: float, rng: np.random.Gen
                 th = th0 + omega * s
                 # heading = direction of motion; yaw = atan2(dx, dz)
                 dx, dz = -a * np.sin(th) * omega, b * np.cos(th) * omega
-                return np.arctan2(dx, dz) + np.radians(8) * waves[3](s), np.radians(6) * waves[4](s), \
-                    np.radians(3) * waves[5](s)
+                return np.arctan2(dx, dz) + yaw_w * waves[3](s), pitch_w * waves[4](s), roll_w * waves[5](s)
 
     traj = Trajectory(position, angles)
     lim = LIMITS[kind]

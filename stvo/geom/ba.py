@@ -173,22 +173,26 @@ def linearize(
     h, w = disps.shape[-2:]
     HW = h * w
     P = t1 - t0
-    rp = projective.reproject(poses_cw, disps, intrinsics, ii, jj, jacobian=True)
-    D = rp.Ji.shape[-1]
+    rp = projective.reproject(poses_cw, disps, intrinsics, ii, jj, jacobian=True, jacobian_i=False)
+    D = rp.Jj.shape[-1]
     r = targets - rp.coords  # (E, h, w, 2)
     wt = config.weight_scale * rp.valid[..., None] * weights
     ok = torch.isfinite(r).all(dim=-1, keepdim=True)
     r = torch.where(ok, r, torch.zeros_like(r))
     wt = torch.where(ok, wt, torch.zeros_like(wt))
 
-    Ji = rp.Ji.reshape(E, HW * 2, D)
+    # Everything about pose i follows from pose j through the adjoint: Ji = -Jj Ad(G_ij), hence
+    # Hii = Ad^T Hjj Ad, Hij = -Ad^T Hjj, vi = -Ad^T vj, Ei = -Ej Ad (DROID's CUDA kernel forms
+    # Ji per pixel instead).
+    Ad = lie.adjoint_matrix(lie.mul(poses_cw[jj], lie.inv(poses_cw[ii])))  # (E, D, D)
+    AdT = Ad.transpose(1, 2)
     Jj = rp.Jj.reshape(E, HW * 2, D)
-    wf = wt.reshape(E, HW * 2, 1)
-    rf = r.reshape(E, HW * 2, 1)
-    wJi_T = (wf * Ji).transpose(1, 2)  # (E, D, 2HW)
-    wJj_T = (wf * Jj).transpose(1, 2)
-    Hii, Hij, Hjj = wJi_T @ Ji, wJi_T @ Jj, wJj_T @ Jj  # (E, D, D)
-    vi, vj = (wJi_T @ rf)[..., 0], (wJj_T @ rf)[..., 0]  # (E, D)
+    wJj_T = (wt.reshape(E, HW * 2, 1) * Jj).transpose(1, 2)  # (E, D, 2HW)
+    Hv = wJj_T @ torch.cat([Jj, r.reshape(E, HW * 2, 1)], dim=-1)  # (E, D, D + 1): [Hjj | vj]
+    Hjj, vj = Hv[..., :D], Hv[..., D]
+    Hij = -(AdT @ Hjj)
+    Hii = -(Hij @ Ad)
+    vi = -(AdT @ vj[..., None])[..., 0]
 
     fi, fj = _free_index(ii, t0, t1), _free_index(jj, t0, t1)
     dtype, device = disps.dtype, disps.device
@@ -209,14 +213,13 @@ def linearize(
                                torch.zeros(M, HW, dtype=dtype, device=device), kx)
 
     Jz = rp.Jz.reshape(E, HW, 2)
-    w2 = wt.reshape(E, HW, 2)
-    r2 = r.reshape(E, HW, 2)
-    wJz = w2 * Jz  # (E, HW, 2)
+    wJz = wt.reshape(E, HW, 2) * Jz  # (E, HW, 2)
     Ck = (wJz * Jz).sum(-1)  # (E, HW)
-    wk = (wJz * r2).sum(-1)
+    wk = (wJz * r.reshape(E, HW, 2)).sum(-1)
     # per-pixel coupling of the edge's two poses with the depth of frame ii: (E, HW, D)
-    Ei = (wJz[..., None] * rp.Ji.reshape(E, HW, 2, D)).sum(-2)
-    Ej = (wJz[..., None] * rp.Jj.reshape(E, HW, 2, D)).sum(-2)
+    Jj2 = rp.Jj.reshape(E, HW, 2, D)
+    Ej = wJz[..., 0:1] * Jj2[:, :, 0] + wJz[..., 1:2] * Jj2[:, :, 1]
+    Ei = -(Ej @ Ad)
 
     C = scatter_sum(Ck, kk, M)
     wz = scatter_sum(wk, kk, M)
@@ -225,17 +228,19 @@ def linearize(
         C = C + torch.where(torch.isfinite(eta_k), eta_k, torch.zeros_like(eta_k))
     C = C + config.depth_eps
 
-    # coupling blocks keyed by (depth frame m, free pose p): sorted by m, so blocks of one depth
-    # frame are contiguous (used by the Schur complement)
-    bp = torch.cat([fi, fj])
-    bm = torch.cat([kk, kk])
-    be = torch.cat([Ei, Ej])
-    bkeep = bp >= 0
-    key = bm[bkeep] * max(P, 1) + bp[bkeep]
-    ukey, inv = torch.unique(key, return_inverse=True)
-    Eb = scatter_sum(be[bkeep], inv, ukey.shape[0])
-    block_depth = torch.div(ukey, max(P, 1), rounding_mode="floor")
-    block_pose = ukey - block_depth * max(P, 1)
+    # coupling blocks keyed by (depth frame m, free pose p), sorted by m so that the blocks of one
+    # depth frame are contiguous (used by the Schur complement)
+    Pk = max(P, 1)
+    key_i = torch.where(fi >= 0, kk * Pk + fi, torch.full_like(fi, -1))
+    key_j = torch.where(fj >= 0, kk * Pk + fj, torch.full_like(fj, -1))
+    keys = torch.cat([key_i, key_j])
+    ukey, inv = torch.unique(keys[keys >= 0], return_inverse=True)
+    B = ukey.shape[0]
+    slot = torch.full_like(keys, -1)
+    slot[keys >= 0] = inv
+    Eb = scatter_sum(Ei, slot[:E], B) + scatter_sum(Ej, slot[E:], B)
+    block_depth = torch.div(ukey, Pk, rounding_mode="floor")
+    block_pose = ukey - block_depth * Pk
     return NormalEquations(H, v, Eb, block_pose, block_depth, C, wz, kx)
 
 
@@ -250,11 +255,15 @@ def _damp(H: torch.Tensor, ep: float, lm: float) -> torch.Tensor:
     return A + torch.diag_embed(ep + lm * diag)
 
 
-def _safe_cholesky_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Solve ``A x = b`` (``(n, n)``, ``(n,)``) by Cholesky; zero where it fails (never NaN)."""
+def _safe_cholesky_solve(A: torch.Tensor, b: torch.Tensor, symmetrize: bool = True) -> torch.Tensor:
+    """Solve ``A x = b`` (``(n, n)``, ``(n,)``) by Cholesky; zero where it fails (never NaN).
+
+    ``symmetrize`` averages ``A`` with its transpose first (rounding of the Schur product).
+    """
     if A.shape[0] == 0:
         return torch.zeros_like(b)
-    A = 0.5 * (A + A.transpose(0, 1))
+    if symmetrize:
+        A = 0.5 * (A + A.transpose(0, 1))
     if not bool(torch.isfinite(A).all()) or not bool(torch.isfinite(b).all()):
         return torch.zeros_like(b)
     L, info = torch.linalg.cholesky_ex(A)
@@ -323,13 +332,16 @@ def full_system(neq: NormalEquations, ep: float, lm: float) -> Tuple[torch.Tenso
     P, D = v.shape
     M, HW = C.shape
     nx, nz = P * D, M * HW
-    App = _damp(H, ep, lm)
     Epz = torch.zeros(P, M, D, HW, dtype=C.dtype, device=C.device)
     if Eb.shape[0] > 0:
         Epz = Epz.index_put((bp, bm), Eb.transpose(1, 2), accumulate=True)
     Epz = Epz.permute(0, 2, 1, 3).reshape(nx, nz)
-    Azz = torch.diag_embed(C.reshape(-1))
-    A = torch.cat([torch.cat([App, Epz], dim=1), torch.cat([Epz.transpose(0, 1), Azz], dim=1)], dim=0)
+    # assembled in one (n, n) buffer (written slice by slice: autograd records the copies)
+    A = torch.zeros(nx + nz, nx + nz, dtype=C.dtype, device=C.device)
+    A[:nx, :nx] = _damp(H, ep, lm)
+    A[:nx, nx:] = Epz
+    A[nx:, :nx] = Epz.transpose(0, 1)
+    A[nx:, nx:].diagonal().copy_(C.reshape(-1))
     b = torch.cat([v.reshape(-1), w.reshape(-1)])
     return A, b
 
@@ -339,7 +351,7 @@ def full_solve(neq: NormalEquations, ep: float, lm: float) -> Tuple[torch.Tensor
     P, D = neq.v.shape
     M, HW = neq.C.shape
     A, b = full_system(neq, ep, lm)
-    x = _safe_cholesky_solve(A, b)
+    x = _safe_cholesky_solve(A, b, symmetrize=False)
     return x[: P * D].view(P, D), x[P * D :].view(M, HW)
 
 
@@ -434,7 +446,7 @@ def dense_ba(
         targets: ``(E, h, w, 2)`` target pixel coordinates in frame ``jj``.
         weights: ``(E, h, w, 2)`` confidences (scaled by ``config.weight_scale``).
         eta: ``(N, h, w)`` inverse-depth damping (DROID: the network's eta; the frontend passes
-            ``0.2 * eta + 1e-7``).
+            ``0.2 * eta + 1e-7``), or ``None`` for none (only ``config.depth_eps``).
         ii, jj: ``(E,)`` long edge indices.
         t0, t1: poses ``t0 .. t1-1`` are optimised, the others are fixed.
         iters: Gauss-Newton iterations (DROID: 2 per update).

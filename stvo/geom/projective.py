@@ -189,6 +189,7 @@ def reproject(
     jj: torch.Tensor,
     jacobian: bool = False,
     translation_only: bool = False,
+    jacobian_i: bool = True,
 ) -> Reprojection:
     """Reproject every pixel of frames ``ii`` into frames ``jj``.
 
@@ -202,6 +203,8 @@ def reproject(
             (``D = 6`` SE3, ``7`` Sim3).
         translation_only: use only the translation of ``G_ij`` (DROID's "translation-only" flow);
             Jacobians are not available in this mode.
+        jacobian_i: with ``jacobian``, also form ``Ji`` (``False``: ``Ji`` is ``None``; the BA
+            derives everything about pose ``i`` from ``Jj`` and ``Ad(G_ij)`` instead).
     Returns:
         :class:`Reprojection` ``(coords (E, h, w, 2), valid (E, h, w), Ji, Jj, Jz)``.
     """
@@ -224,7 +227,9 @@ def reproject(
     E, h, w = X1.shape[:3]
     D = Jj.shape[-1]
     # row vectors: Ji = -Jj Ad(G_ij), one (D, D) adjoint per edge
-    Ji = -(Jj.reshape(E, h * w * 2, D) @ lie.adjoint_matrix(Gij)).reshape(E, h, w, 2, D)
+    Ji = None
+    if jacobian_i:
+        Ji = -(Jj.reshape(E, h * w * 2, D) @ lie.adjoint_matrix(Gij)).reshape(E, h, w, 2, D)
     return Reprojection(coords, valid, Ji, Jj, Jz)
 
 

@@ -106,9 +106,7 @@ def proximity_edges(
 
     order = torch.argsort(d)
     for k in order.tolist():
-        if not d[k] <= thresh:  # inf (suppressed / too far) or above the threshold
-            if not torch.isfinite(d[k]):
-                break  # sorted: everything after is inf too
+        if not d[k] <= thresh:  # suppressed (inf), too far, or above the threshold
             continue
         if len(es_i) > max_factors:
             break

@@ -8,16 +8,11 @@ Reads ``RUN_DIR/keyframes.npz`` (written by ``stvo-map run``) and writes into ``
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 from stvo.errors import InputError
-from stvo.utils.atomic import write_text_atomic
-
 from stvo_map.export import MESH_FORMATS
-
-KEYFRAMES_FILE = "keyframes.npz"
-DEFAULT_OUT = "map"  # sub-folder of RUN_DIR
+from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
+from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
 
 
 def _positive(text: str) -> float:
@@ -48,10 +43,19 @@ def add_parser(sub) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR", help=f"folder with {KEYFRAMES_FILE} (from 'stvo-map run')")
     p.add_argument("--out", default=None, help=f"output folder (default RUN_DIR/{DEFAULT_OUT})")
     p.add_argument("--voxel", type=_positive, default=None, help="TSDF voxel size in scene units (default: from depth statistics)")
-    p.add_argument("--depth-max", type=_positive, default=None, help="ignore depths beyond this (default: 98th percentile)")
-    p.add_argument("--scale", type=_positive, default=1.0, help="multiply depths and positions (e.g. a metric scale)")
+    p.add_argument("--depth-max", type=_positive, default=None, help=f"ignore depths beyond this (default: {DEPTH_MAX_PERCENTILE:g}th percentile)")
+    scale = p.add_mutually_exclusive_group()
+    scale.add_argument("--scale", type=_positive, default=1.0, help="multiply depths and positions (e.g. a metric scale)")
+    scale.add_argument(
+        "--scale-from",
+        metavar="REF",
+        default=None,
+        help="metric scale from a ground-truth trajectory (TUM / KITTI / EuRoC) or a COLMAP model folder",
+    )
     p.add_argument("--formats", type=_formats, default=list(MESH_FORMATS), help="mesh formats, comma separated (default ply,glb,obj)")
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
+    p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
+    p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
     p.add_argument("--colmap", action="store_true", help="also write a COLMAP model (OUT/colmap)")
     p.add_argument("--nerfstudio", action="store_true", help="also write a nerfstudio dataset (OUT/nerfstudio)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -59,63 +63,36 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvo.vo.keyframe_set import KeyframeSet
-    from stvo_map.colmap_export import write_colmap
-    from stvo_map.export import write_camera_scene, write_mesh, write_point_cloud
-    from stvo_map.fusion import FusionConfig, fuse_keyframes, scale_keyframes
-    from stvo_map.nerfstudio_export import write_nerfstudio
+    from stvo_map.fuse_run import fuse_run
+    from stvo_map.fusion import FusionConfig
 
-    run_dir = Path(args.run_dir)
-    if not run_dir.is_dir():
-        raise InputError(f"run folder not found: {run_dir}")
-    kfs = KeyframeSet.load(run_dir / KEYFRAMES_FILE)
-    out = Path(args.out) if args.out else run_dir / DEFAULT_OUT
     cfg = FusionConfig(
         voxel_size=args.voxel,
         depth_max=args.depth_max,
         filter=not args.no_filter,
         progress=not args.no_progress,
     )
-    if args.scale != 1.0:
-        kfs = scale_keyframes(kfs, args.scale)
-    result = fuse_keyframes(kfs, cfg)
-
-    written = []
-    for fmt in args.formats:
-        written.append(write_mesh(out / f"mesh.{fmt}", result.mesh))
-    written.append(write_point_cloud(out / "points.ply", result.points))
-    written.append(
-        write_camera_scene(
-            out / "cameras.glb", kfs.T_wc, kfs.intrinsics, kfs.image_size, median_depth=result.stats["median_depth"]
-        )
+    if args.filter_tol is not None:
+        cfg.rel_depth_tol = args.filter_tol
+    if args.min_views is not None:
+        if args.min_views < 1:
+            raise InputError(f"--min-views must be at least 1, got {args.min_views}")
+        cfg.min_consistent = args.min_views
+    summary = fuse_run(
+        args.run_dir,
+        out_dir=args.out,
+        config=cfg,
+        formats=args.formats,
+        colmap=args.colmap,
+        nerfstudio=args.nerfstudio,
+        scale=args.scale,
+        scale_from=args.scale_from,
     )
-    summary = {
-        "keyframes": len(kfs),
-        "voxel_size": result.voxel_size,
-        "truncation": result.truncation,
-        "depth_max": result.depth_max,
-        "scale": args.scale,
-        "filter": cfg.filter,
-        "stats": result.stats,
-    }
-    if args.colmap:
-        rec = write_colmap(out / "colmap", kfs, masks=result.masks)
-        written.append(out / "colmap")
-        summary["colmap"] = {
-            "images": rec.num_images(),
-            "points3D": rec.num_points3D(),
-            "mean_track_length": rec.compute_mean_track_length(),
-            "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
-        }
-    if args.nerfstudio:
-        written.append(write_nerfstudio(out / "nerfstudio", kfs, points=result.points))
-    write_text_atomic(out / "map.json", json.dumps(summary, indent=2))
-    written.append(out / "map.json")
-    s = result.stats
+    s = summary["stats"]
     print(
         f"fused {s['keyframes']} keyframes ({s['pixels_fused']} of {s['pixels_valid']} pixels kept), "
-        f"voxel {result.voxel_size:.4g}: mesh {s['vertices']} vertices / {s['faces']} faces, {s['points']} points"
+        f"voxel {summary['voxel_size']:.4g}: mesh {s['vertices']} vertices / {s['faces']} faces, {s['points']} points"
     )
-    for p in written:
+    for p in summary["files"]:
         print(f"  wrote {p}")
     return 0

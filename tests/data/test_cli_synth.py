@@ -49,3 +49,37 @@ def test_synth_as_a_process_exit_code(tmp_path):
     r = subprocess.run([sys.executable, "-m", "stvo_map.cli", "synth", "--out", str(tmp_path / "file"), *ARGS],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "is not a folder" in r.stderr
+
+
+def _bad_inputs(tmp):
+    import cv2
+
+    (tmp / "bad.mp4").write_bytes(b"\x00garbage" * 500)
+    (tmp / "empty").mkdir()
+    (tmp / "mixed").mkdir()
+    cv2.imwrite(str(tmp / "mixed" / "0.png"), np.zeros((64, 64, 3), np.uint8))
+    cv2.imwrite(str(tmp / "mixed" / "1.png"), np.zeros((64, 48, 3), np.uint8))
+    (tmp / "calib").mkdir()
+    cv2.imwrite(str(tmp / "calib" / "0.png"), np.zeros((64, 64, 3), np.uint8))
+    (tmp / "calib" / "calib.txt").write_text("500 500 32\n")
+    return [
+        (tmp / "missing.mp4", "input not found"),
+        (tmp / "bad.mp4", "cannot open video"),
+        (tmp / "empty", "cannot tell the input format"),
+        (tmp / "mixed", "images of mixed sizes"),
+        (tmp / "calib", "malformed calibration file"),
+    ]
+
+
+def test_reader_errors_through_the_cli(tmp_path, capsys):
+    """Bad input given to a subcommand that reads frames: one line on stderr, exit code 2."""
+    from stvo_map.cli import COMMANDS
+
+    if "run" not in COMMANDS:
+        import pytest
+
+        pytest.skip("no frame-reading subcommand registered yet")
+    for path, msg in _bad_inputs(tmp_path):
+        assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2, path
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("stvo-map run: error: ") and msg in err[0], err

@@ -166,3 +166,15 @@ def test_tum_missing_image_is_reported(tmp_path):
     next((root / "rgb").iterdir()).unlink()
     with pytest.raises(InputError, match="images listed in .*rgb.txt are missing"):
         open_input(root)
+
+
+def test_euroc_groundtruth_csv_equals_tum(shared_data, tmp_path):
+    """The same body-frame ground truth given as EuRoC csv (ns) gives the same camera poses."""
+    from stvo.data.trajectory_io import read_tum, write_euroc_csv
+
+    path = shared_data / "euroc" / "V1_01_easy_micro"
+    ts, T = read_tum(path / "groundtruth_tum.txt")
+    write_euroc_csv(tmp_path / "data.csv", ts, T)
+    a = open_input(path).ground_truth()
+    b = open_input(path, groundtruth=tmp_path / "data.csv").ground_truth()
+    assert np.allclose(a[0], b[0]) and np.abs(a[1] - b[1]).max() < 1e-6

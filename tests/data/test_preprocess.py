@@ -87,3 +87,16 @@ def test_undistortion_inverts_the_distortion_model():
     assert err < 2.0 and before > 10 * err
     none = Preprocessor((W, H), K0, dist, PreprocessConfig(undistort=False, crop_multiple=1))
     assert np.array_equal(none.image(img)[..., 0], img)
+
+
+def test_parse_resize():
+    import pytest
+
+    from stvo.data.preprocess import parse_resize
+    from stvo.errors import InputError
+
+    assert parse_resize("512x384") == (512, 384) and parse_resize("196608") == 196608
+    assert parse_resize(None) is None and parse_resize("") is None
+    for bad in ("abc", "0x5", "-3", "12x"):
+        with pytest.raises(InputError, match="resize"):
+            parse_resize(bad)

@@ -192,3 +192,29 @@ def test_image_folder_textures_and_motion_blur(tmp_path):
     sharp = render_sequence(SynthConfig(trajectory="rotation", **kw))
     assert np.array_equal(blur.depths, sharp.depths) and np.array_equal(blur.T_wc, sharp.T_wc)
     assert _grad(blur.images[2])[0] < _grad(sharp.images[2])[0]  # blur removes gradient
+
+
+def test_consistent_with_geometry_reproject(seq):
+    """The geometry module's reprojection (world-to-camera lie poses, inverse depth) maps frame i's
+    pixels to where frame j sees the same surface (depth of j agrees)."""
+    import torch
+
+    from stvo.data.poses import matrix_to_quat
+    from stvo.geom.projective import reproject
+
+    t, q = matrix_to_quat(np.linalg.inv(seq.T_wc))
+    poses_cw = torch.from_numpy(np.concatenate([t, q], 1))
+    disps = torch.from_numpy(1.0 / seq.depths.astype(np.float64))
+    K = torch.from_numpy(np.tile(seq.intrinsics, (N, 1)))
+    ii, jj = torch.tensor([0, 5, 9]), torch.tensor([3, 1, 11])
+    rep = reproject(poses_cw, disps, K, ii, jj)
+    for e in range(3):
+        i, j = int(ii[e]), int(jj[e])
+        X, _ = _backproject(seq.depths[i], seq.intrinsics, seq.T_wc[i])
+        u, v, z = _project(X, seq.intrinsics, seq.T_wc[j])
+        c = rep.coords[e].numpy().reshape(-1, 2)
+        assert np.abs(c[:, 0] - u).max() < 1e-6 and np.abs(c[:, 1] - v).max() < 1e-6
+        inside = (u > 0) & (u < W - 1) & (v > 0) & (v < H - 1)
+        dj = cv2.remap(seq.depths[j], u.astype(np.float32).reshape(H, W), v.astype(np.float32).reshape(H, W),
+                       cv2.INTER_NEAREST).reshape(-1)
+        assert np.mean(np.abs(dj - z)[inside] / z[inside] < 0.01) > 0.85

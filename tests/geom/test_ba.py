@@ -14,6 +14,15 @@ from ba_scene import camera_rig, ray_cast_depth  # tests/geom is on sys.path (py
 DT = torch.float64
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Small tensors: one intra-op thread is as fast, and avoids oversubscribing the shared 2 cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # ----------------------------------------------------------------------------------------------
 # problems
 # ----------------------------------------------------------------------------------------------
@@ -36,7 +45,7 @@ BASELINE = 0.25  # metres between consecutive cameras of the synthetic rig
 
 def _scene_problem(N=5, h=30, w=40, sim3=False, seed=1, outliers=0.0):
     """GT poses/disps of the analytic room, exact targets, and poses/depths perturbed as in issue 4."""
-    K = np.array([32.0, 32.0, (w - 1) / 2, (h - 1) / 2])
+    K = np.array([0.8 * w, 0.8 * w, (w - 1) / 2, (h - 1) / 2])
     T_wc = camera_rig(N, baseline=BASELINE)
     depth = np.stack([ray_cast_depth(T, K, h, w) for T in T_wc])
     assert np.isfinite(depth).all() and depth.min() > 1.0
@@ -185,7 +194,7 @@ def test_converges_with_outliers():
 def test_heavy_depth_damping_needs_a_fading_schedule():
     """eta acts as a prior on the current (wrong) depths: with a heavy constant damping (0.1) the
     15 iterations stall; letting it fade (config.depth_damping_decay) restores convergence."""
-    s = _scene_problem(seed=1)
+    s = _scene_problem(seed=1, h=21, w=28)
     N, h, w = s["disps_gt"].shape
     eta = torch.full((N, h, w), 0.1, dtype=DT)
     args = (s["K"], s["targets"], s["weights"], eta, s["ii"], s["jj"], 2, N)

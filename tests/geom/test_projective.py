@@ -13,6 +13,15 @@ from stvo.geom import projective as P
 DT = torch.float64
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Small tensors: one intra-op thread is as fast, and avoids oversubscribing the shared 2 cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _random_problem(sim3: bool, seed: int, N: int = 3, h: int = 5, w: int = 6):
     g = torch.Generator().manual_seed(seed)
     xi = torch.randn(N, 7 if sim3 else 6, generator=g, dtype=DT) * 0.15

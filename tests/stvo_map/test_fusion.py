@@ -92,10 +92,11 @@ def test_consistency_filter_raises_precision_on_noisy_depth(tartan_scene, kf_fro
     ref = reference_points_from_depth(gt_depth, kfs.T_wc, K_half, depth_max=depth_max)
     thr = 0.02  # metres: 2 % of the ~1 m median depth
 
-    filt = fuse_keyframes(noisy_kfs, _quiet(depth_max=depth_max))
-    raw = fuse_keyframes(noisy_kfs, _quiet(depth_max=depth_max, filter=False))
-    p_filt = evaluate_map(filt.points, reference_points=ref, threshold=thr)
-    p_raw = evaluate_map(raw.points, reference_points=ref, threshold=thr)
+    voxel = 0.02  # metres (about 3 pixel footprints at half resolution)
+    filt = fuse_keyframes(noisy_kfs, _quiet(depth_max=depth_max, voxel_size=voxel))
+    raw = fuse_keyframes(noisy_kfs, _quiet(depth_max=depth_max, voxel_size=voxel, filter=False))
+    p_filt = evaluate_map(filt.points, reference_points=ref, threshold=thr, n_samples=N_SAMPLES)
+    p_raw = evaluate_map(raw.points, reference_points=ref, threshold=thr, n_samples=N_SAMPLES)
     m_filt = evaluate_map(filt.mesh, reference_points=ref, threshold=thr, n_samples=N_SAMPLES)
     m_raw = evaluate_map(raw.mesh, reference_points=ref, threshold=thr, n_samples=N_SAMPLES)
     print(f"\nnoisy TartanAir, precision at {thr} m: points {p_raw.precision:.3f} -> {p_filt.precision:.3f}, "

@@ -1,0 +1,307 @@
+"""``stvo-map run``: monocular visual odometry on a video, image folder or dataset sequence.
+
+Writes into ``--out`` (each file atomically, ``run.json`` last):
+
+  trajectory_tum.txt   a camera-to-world pose for EVERY input frame, TUM order
+                       ``t tx ty tz qx qy qz qw`` (monocular: arbitrary global scale)
+  keyframes.npz        keyframe poses, inverse depths (1/8 and full resolution), confidences,
+                       images, intrinsics (keys: see stvo.vo.keyframe_set)
+  run.json             inputs, configuration, version, frame / keyframe counts, seconds per
+                       stage, frames/s, peak memory, warnings, "partial" (stopped by Ctrl-C)
+  ate.json             only with ground truth (--gt, or a dataset that has it): Sim(3)-aligned
+                       absolute trajectory error (evo)
+
+Matchers: ``dis`` (classical DIS optical flow, no weights file, runs anywhere) and ``stvo`` (the
+STVO network; --weights PATH, default the project checkpoint). ``auto`` picks ``stvo`` when its
+weights file exists, else ``dis``.
+
+Ctrl-C stops after the current frame and still writes what was estimated so far (run.json says
+"partial": true; exit code 130).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
+from stvo.utils.atomic import write_text_atomic
+
+EPILOG = """examples:
+  stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
+  stvo-map run ../shared/data/kitti/sequences/07 --out out/kitti07 --preset kitti --resize 613x185
+  stvo-map run frames/ --out out/ --calib calib.txt --matcher stvo --weights stvo.pth --device cuda
+  stvo-map run video.mp4 --out out/ --set frontend_window=16 --set dis.preset=fast
+"""
+
+
+def add_parser(sub) -> None:
+    from stvo.vo.config import PRESET_NAMES
+
+    p = sub.add_parser(
+        "run",
+        help="visual odometry: video / images / dataset -> trajectory + keyframes",
+        description=__doc__,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("input", metavar="INPUT",
+                   help="video file, image folder, or a TUM / EuRoC / KITTI / ETH3D / TartanAir sequence folder")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--calib", metavar="FILE", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
+                     "(default: the dataset's, or calib.txt next to a video / in an image folder)")
+    cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images")
+    p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
+                   help="correspondence source (default auto: stvo if its weights exist, else dis)")
+    p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo")
+    p.add_argument("--preset", choices=PRESET_NAMES, default="default",
+                   help="VO parameters (DROID-SLAM's published values; default: DROID demo)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one VO parameter, e.g. --set warmup=12 --set dis.preset=fast (repeatable)")
+    p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th frame")
+    p.add_argument("--resize", metavar="WxH", help="resize frames to W x H before cropping to multiples of 8")
+    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)")
+    p.add_argument("--gt", metavar="FILE", help="ground-truth trajectory (TUM, KITTI or EuRoC csv) for ate.json")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+# ----------------------------------------------------------------------------------------------
+def _parse_resize(text: str | None):
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--resize: expected WxH like 320x240, got '{text}'") from None
+    if w < 32 or h < 32:
+        raise InputError(f"--resize: {w}x{h} is too small (need at least 32x32)")
+    return (w, h)
+
+
+def _parse_intrinsics(text: str | None):
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        raise InputError(f"--intrinsics: expected fx,fy,cx,cy numbers, got '{text}'") from None
+    if len(vals) not in (4, 8, 9):
+        raise InputError(f"--intrinsics: expected fx,fy,cx,cy (optionally k1,k2,p1,p2[,k3]), got {len(vals)} numbers")
+    return vals
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    nested: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise InputError(f"--set: expected KEY=VALUE, got '{item}'")
+        key, value = item.split("=", 1)
+        parts = key.strip().replace("__", ".").split(".")
+        d = nested
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        d[parts[-1]] = value.strip()
+    return nested
+
+
+def _peak_memory_mb() -> float:
+    """Peak resident memory of this process (MiB)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 1024.0 if platform.system() != "Darwin" else rss / 2**20
+
+
+def _choose_matcher(name: str, cfg, weights: str | None) -> tuple[str, str]:
+    if name != "auto":
+        return name, "requested"
+    path = weights or cfg.stvo.weights
+    if path and os.path.isfile(path):
+        return "stvo", f"weights found at {path}"
+    return "dis", f"no STVO weights at {path}: using the classical dis matcher"
+
+
+class _StopFlag:
+    """SIGINT handler: the first Ctrl-C sets a flag checked between frames; a second one aborts."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = None
+
+    def __enter__(self):
+        try:
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not in the main thread: no handler, Ctrl-C behaves as usual
+            self._old = None
+        return self
+
+    def _handle(self, signum, frame):
+        if self.stop:
+            raise KeyboardInterrupt
+        self.stop = True
+        print("\nstvo-map run: stopping after this frame (Ctrl-C again to abort without output)", file=sys.stderr)
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from stvo import __version__
+    from stvo.data import open_input, read_trajectory, write_tum
+    from stvo.utils.device import pick_device
+    from stvo.vo.config import VOConfig, preset
+    from stvo.vo.matchers import build_matcher
+    from stvo.vo.odometry import VisualOdometry
+
+    t_start = time.perf_counter()
+    if args.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {args.stride}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder")
+    if args.gt is not None and not os.path.isfile(args.gt):
+        raise InputError(f"ground-truth file not found: {args.gt}")
+    cfg = preset(args.preset)
+    if args.set:
+        cfg = VOConfig.from_dict(_parse_overrides(args.set), base=cfg)
+    device = pick_device(None if args.device == "auto" else args.device)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True, warn_only=True)
+
+    t = time.perf_counter()
+    end = None if args.max_frames is None else args.max_frames * args.stride
+    src = open_input(args.input, calib=args.calib, intrinsics=_parse_intrinsics(args.intrinsics),
+                     stride=args.stride, end=end, resize=_parse_resize(args.resize))
+    n_total = len(src)
+    if n_total == 0:
+        raise InputError(f"{args.input}: no frames selected")
+    if n_total < cfg.warmup:
+        raise InputError(f"{args.input}: only {n_total} frames; the VO needs at least {cfg.warmup} "
+                         f"(preset '{args.preset}' warmup) to initialise")
+    open_s = time.perf_counter() - t
+    matcher_name, matcher_why = _choose_matcher(args.matcher, cfg, args.weights)
+    matcher = build_matcher(matcher_name, cfg, device=device, weights=args.weights)
+    vo = VisualOdometry(cfg, matcher, device, intrinsics=src.intrinsics)
+
+    W, H = src.image_size
+    info = {
+        "version": __version__,
+        "command": "stvo-map run",
+        "inputs": {
+            "input": str(args.input), "format": src.name, "frames_selected": n_total, "stride": args.stride,
+            "max_frames": args.max_frames, "resize": args.resize, "working_size": [W, H],
+            "intrinsics": [float(v) for v in src.intrinsics], "calib": args.calib, "gt": args.gt,
+        },
+        "matcher": {"name": matcher_name, "why": matcher_why, "weights": getattr(matcher, "weights_path", None)},
+        "preset": args.preset,
+        "config": cfg.to_dict(),
+        "device": str(device),
+    }
+    n_done = 0
+    t_track = time.perf_counter()
+    status, error = "ok", None
+    with _StopFlag() as flag:
+        bar = tqdm(total=n_total, unit="frame", desc="stvo-map run", disable=args.quiet, dynamic_ncols=True,
+                   file=sys.stderr)
+        try:
+            for frame in src:
+                vo.track(frame.timestamp, frame.image)
+                n_done += 1
+                bar.update(1)
+                if n_done % 10 == 0:
+                    bar.set_postfix(keyframes=vo.n_keyframes)
+                if flag.stop:
+                    break
+        finally:
+            bar.close()
+        partial = flag.stop and n_done < n_total
+    track_s = time.perf_counter() - t_track
+
+    result = None
+    try:
+        result = vo.terminate(partial=partial)
+    except (TrackingError, InputError) as e:
+        status, error = "failed", str(e)
+    total_s = time.perf_counter() - t_start
+    info.update({
+        "status": status,
+        "error": error,
+        "partial": partial,
+        "frames": n_done,
+        "keyframes": 0 if result is None else len(result.keyframes),
+        "seconds": {"open": open_s, "tracking": track_s, "total": total_s,
+                    **({} if result is None else {k: round(v, 4) for k, v in result.stats["seconds"].items()})},
+        "frames_per_second": n_done / track_s if track_s > 0 else None,
+        "peak_memory_mb": _peak_memory_mb(),
+        "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
+        "warnings": [] if result is None else result.warnings,
+        "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
+        "outputs": [],
+    })
+    if result is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_tum(out / "trajectory_tum.txt", result.timestamps, result.T_wc)
+        result.keyframes.save(out / "keyframes.npz")
+        info["outputs"] += ["trajectory_tum.txt", "keyframes.npz"]
+        gt = None
+        if args.gt is not None:
+            gt = read_trajectory(args.gt)
+        elif src.has_ground_truth:
+            gt = src.ground_truth()
+        if gt is not None and gt[0] is not None:
+            info["ate"] = _write_ate(out / "ate.json", result, gt, partial)
+            if info["ate"] is not None:
+                info["outputs"].append("ate.json")
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "run.json", json.dumps(info, indent=2, default=_json_default) + "\n")
+    if status == "failed":
+        raise TrackingError(error) if "tracking" in (error or "") else InputError(error)
+    if not args.quiet:
+        ate = info.get("ate")
+        msg = f"stvo-map run: {n_done} frames, {info['keyframes']} keyframes, {info['frames_per_second']:.1f} frames/s"
+        if ate:
+            msg += f", ATE {ate['rmse']:.4f} (Sim3, {ate['n_matched']} poses)"
+        print(msg + (" [partial]" if partial else "") + f" -> {out}", file=sys.stderr)
+    return EXIT_INTERRUPTED if partial else 0
+
+
+def _write_ate(path: Path, result, gt, partial: bool) -> dict | None:
+    """Sim(3) ATE of the estimate against ``gt = (timestamps, T_wc)``; None when it cannot be computed."""
+    from stvo.eval.ate import ate
+
+    try:
+        r = ate(result.timestamps, result.T_wc, gt[0], gt[1], align="sim3")
+    except STVOError as e:
+        return {"error": str(e)}
+    pos = gt[1][:, :3, 3]
+    d = {"rmse": r.rmse, "mean": r.mean, "median": r.median, "max": r.max, "n_matched": r.n_matched,
+         "scale": r.scale, "alignment": np.asarray(r.alignment).tolist(), "align": "sim3",
+         "gt_path_length": float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()), "partial": partial}
+    write_text_atomic(path, json.dumps(d, indent=2) + "\n")
+    return d
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,169 @@
+"""Unit tests of the VO's bookkeeping: config presets, keyframe graph rules, bounded buffers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stvo.errors import InputError
+from stvo.vo.buffer import KeyframeWindow, SpillStore
+from stvo.vo.config import PRESET_NAMES, VOConfig, preset
+from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
+
+
+# -- config ------------------------------------------------------------------------------------
+def test_presets_carry_droid_values():
+    # DROID-SLAM 2022 release: demo.py defaults and evaluation_scripts/test_{tum,euroc,eth3d}.py
+    d = preset("default")
+    assert (d.filter_thresh, d.warmup, d.keyframe_thresh, d.frontend_thresh, d.frontend_window) == (2.4, 8, 4.0, 16.0, 25)
+    assert (d.frontend_radius, d.frontend_nms, d.max_factors, d.iters1, d.iters2) == (2, 1, 48, 4, 2)
+    t = preset("tum")
+    assert (t.filter_thresh, t.warmup, t.keyframe_thresh, t.frontend_thresh, t.frontend_window, t.beta) == (1.75, 12, 2.25, 12.0, 25, 0.6)
+    e = preset("euroc")
+    assert (e.filter_thresh, e.warmup, e.keyframe_thresh, e.frontend_thresh, e.frontend_window, e.beta) == (2.4, 15, 3.5, 17.5, 20, 0.3)
+    h = preset("eth3d")
+    assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
+    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo"}
+
+
+def test_every_value_overridable_and_checked():
+    cfg = preset("tum", warmup=10, dis__preset="fast")
+    assert cfg.warmup == 10 and cfg.dis.preset == "fast" and cfg.filter_thresh == 1.75
+    cfg2 = VOConfig.from_dict({"frontend_window": "16", "dis": {"robust": "cauchy"}, "stvo": {"weights": "x.pth"}})
+    assert cfg2.frontend_window == 16 and cfg2.dis.robust == "cauchy" and cfg2.stvo.weights == "x.pth"
+    assert VOConfig.from_dict(cfg2.to_dict()) == cfg2  # round trip through plain dicts (run.json)
+    with pytest.raises(InputError, match="unknown option"):
+        VOConfig.from_dict({"warmupp": 3})
+    with pytest.raises(InputError, match="warmup"):
+        preset("default", warmup=1)
+    with pytest.raises(InputError, match="bad value"):
+        VOConfig.from_dict({"warmup": "eight"})
+    with pytest.raises(InputError, match="unknown preset"):
+        preset("nope")
+
+
+# -- graph -------------------------------------------------------------------------------------
+def test_neighborhood_edges():
+    ii, jj = neighborhood_edges(0, 5, 3)
+    pairs = set(zip(ii.tolist(), jj.tolist()))
+    expect = {(i, j) for i in range(5) for j in range(5) if i != j and abs(i - j) <= 3}
+    assert pairs == expect
+
+
+def _brute_proximity(d, t, src_lo, dst_lo, rad, nms, thresh, max_factors):
+    """Independent re-statement of DROID's add_proximity_factors with explicit loops."""
+    D = {}
+    for i in range(src_lo, t):
+        for j in range(dst_lo, t):
+            v = d(i, j)
+            D[(i, j)] = np.inf if (i - rad < j or v > 100) else v
+    es = []
+    for i in range(src_lo, t):
+        for j in range(max(i - rad - 1, 0), i):
+            es += [(i, j), (j, i)]
+            D[(i, j)] = np.inf
+
+    def supp(i, j):
+        r = max(min(abs(i - j) - 2, nms), 0)
+        for di in range(-nms, nms + 1):
+            for dj in range(-nms, nms + 1):
+                if abs(di) + abs(dj) <= r and (i + di, j + dj) in D:
+                    D[(i + di, j + dj)] = np.inf
+
+    for (i, j) in sorted(D, key=lambda k: (D[k], (k[0] - src_lo) * (t - dst_lo) + k[1] - dst_lo)):
+        if D[(i, j)] > thresh:
+            continue
+        if len(es) > max_factors:
+            break
+        es += [(i, j), (j, i)]
+        supp(i, j)
+    return es
+
+
+def test_proximity_edges_match_droid_rules():
+    rng = np.random.default_rng(0)
+    table = rng.uniform(0, 30, size=(20, 20))
+    dist = lambda ii, jj: torch.from_numpy(table[ii.numpy(), jj.numpy()])  # noqa: E731
+    for (t, src_lo, dst_lo, nms, max_f) in [(12, 7, 0, 1, 48), (20, 15, 0, 1, 48), (10, 0, 0, 2, 200), (20, 15, 0, 1, 16)]:
+        ii, jj = proximity_edges(dist, t, src_lo, dst_lo, 2, nms, 16.0, max_f)
+        got = list(zip(ii.tolist(), jj.tolist()))
+        ref = _brute_proximity(lambda i, j: table[i, j], t, src_lo, dst_lo, 2, nms, 16.0, max_f)
+        assert got == ref
+        # forced radius-2 edges in both directions, for every source
+        for i in range(src_lo, t):
+            for j in range(max(i - 3, 0), i):
+                assert (i, j) in got and (j, i) in got
+        # every proximity edge obeys the threshold and stays outside the forced radius
+        for (i, j) in got:
+            if abs(i - j) > 3:
+                assert table[max(i, j), min(i, j)] <= 16.0 or table[i, j] <= 16.0
+
+
+def _state(n, h=2, w=3):
+    return {"x": torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, h, w).clone()}
+
+
+def test_factor_graph_max_edges_oldest_dropped_to_inactive():
+    g = FactorGraph(max_factors=6)
+    ii, jj = g.filter_new(torch.tensor([0, 1, 1, 2, 0, 0]), torch.tensor([1, 0, 2, 1, 1, 0]))
+    assert list(zip(ii.tolist(), jj.tolist())) == [(0, 1), (1, 0), (1, 2), (2, 1)]  # duplicates and self-loops gone
+    g.add(ii, jj, _state(4), torch.zeros(4, 2, 3, 2))
+    g.age = torch.tensor([5, 4, 3, 2])
+    ii2, jj2 = g.filter_new(torch.tensor([2, 3, 3, 0]), torch.tensor([3, 2, 1, 1]))
+    assert list(zip(ii2.tolist(), jj2.tolist())) == [(2, 3), (3, 2), (3, 1)]  # (0, 1) already active
+    g.add(ii2, jj2, _state(3), torch.ones(3, 2, 3, 2))
+    assert len(g) == 6
+    # the one oldest edge (age 5: (0, 1)) became inactive with its target kept
+    assert list(zip(g.ii_inac.tolist(), g.jj_inac.tolist())) == [(0, 1)]
+    assert g.target_inac.shape == (1, 2, 3, 2)
+    assert [(i, j) for i, j in zip(g.ii.tolist(), g.jj.tolist())] == [(1, 0), (1, 2), (2, 1), (2, 3), (3, 2), (3, 1)]
+    assert g.state["x"][:, 0, 0].tolist() == [1, 2, 3, 0, 1, 2]
+
+
+def test_factor_graph_remove_keyframe_and_shift():
+    g = FactorGraph(max_factors=48)
+    ii, jj = neighborhood_edges(0, 5, 1)
+    g.add(ii, jj, _state(len(ii)), torch.zeros(len(ii), 2, 3, 2))
+    g.remove_keyframe(2)  # edges touching 2 vanish, 3 -> 2, 4 -> 3
+    pairs = set(zip(g.ii.tolist(), g.jj.tolist()))
+    assert pairs == {(0, 1), (1, 0), (2, 3), (3, 2)}
+    g.remove(g.ii == 0, store=True)
+    g.shift(1)  # slot 0 archived: edges touching it dropped (active and inactive), indices - 1
+    assert set(zip(g.ii.tolist(), g.jj.tolist())) == {(1, 2), (2, 1)}
+    assert g.ii_inac.numel() == 0
+
+
+# -- buffers -----------------------------------------------------------------------------------
+def test_spill_store_bounded_ram_roundtrip(tmp_path):
+    s = SpillStore(keep_in_ram=3)
+    arrays = {k: {"a": np.full((4, 5), k, np.float32), "b": np.arange(k + 1)} for k in range(10)}
+    for k, v in arrays.items():
+        s.put(k, v)
+    assert len(s) == 10 and s.spilled == 7 and len(s._ram) == 3
+    for k in (0, 5, 9):
+        got = s.get(k)
+        assert np.array_equal(got["a"], arrays[k]["a"]) and np.array_equal(got["b"], arrays[k]["b"])
+    popped = s.pop(2)
+    assert np.array_equal(popped["a"], arrays[2]["a"]) and 2 not in s
+    folder = s._dir
+    s.close()
+    assert len(s) == 0 and not __import__("os").path.exists(folder)
+
+
+def test_keyframe_window_remove_pop_snapshot():
+    K8 = torch.tensor([40.0, 40.0, 20.0, 15.0])
+    w = KeyframeWindow(6, 3, 4, K8, torch.device("cpu"))
+    for k in range(5):
+        w.append(float(k), 10 * k, {"i": k}, np.zeros((24, 32, 3), np.uint8), disp=float(k + 1))
+    assert w.n == 5 and torch.allclose(w.disps[:5, 0, 0], torch.tensor([1.0, 2, 3, 4, 5]))
+    snap = w.snapshot()
+    removed = w.remove(2)
+    assert removed["frame_index"] == 20 and w.frame_index == [0, 10, 30, 40]
+    assert torch.allclose(w.disps[:4, 0, 0], torch.tensor([1.0, 2, 4, 5]))
+    old = w.pop_oldest(2)
+    assert [o["frame_index"] for o in old] == [0, 10] and w.frame_index == [30, 40]
+    assert torch.allclose(w.disps[:2, 0, 0], torch.tensor([4.0, 5]))
+    w.disps[0] = float("nan")
+    assert not w.is_finite()
+    w.restore(snap)
+    assert w.n == 5 and w.frame_index == [0, 10, 20, 30, 40] and w.is_finite()
