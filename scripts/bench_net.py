@@ -9,7 +9,7 @@ interleaved and the best of ``--repeats`` runs is kept (robust to other load on 
 CUDA one warm-up iteration precedes. It reports the time ratio against the base in the same process
 (the paper: STVO 7.3 vs DROID-VO 9.8 FPS, i.e. +34% time per frame), and the
 peak memory of the iteration above what was allocated before it (CUDA: ``max_memory_allocated``;
-CPU: peak resident set size, reset through ``/proc/self/clear_refs``).
+CPU: peak resident set size after ``malloc_trim``, reset through ``/proc/self/clear_refs``).
 
 Usage:
     .venv/bin/python scripts/bench_net.py                 # full table, outputs/bench_net.json
@@ -19,6 +19,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import platform
 import re
@@ -60,6 +61,16 @@ def edge_list(num_edges: int):
     return n, ii, jj
 
 
+def _load_libc():
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+_LIBC = _load_libc()
+
+
 def _rss_kb(field: str) -> int:
     with open("/proc/self/status") as f:
         return int(re.search(field + r":\s+(\d+)", f.read()).group(1))
@@ -78,6 +89,8 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats(self.device)
             self.base = torch.cuda.memory_allocated(self.device)
         elif Path("/proc/self/clear_refs").exists():
+            if _LIBC is not None:
+                _LIBC.malloc_trim(0)  # give cached free heap back, so RSS = live memory at entry
             with open("/proc/self/clear_refs", "w") as f:
                 f.write("5")  # resets VmHWM to the current RSS
             self.base = _rss_kb("VmRSS") * 1024
@@ -142,21 +155,25 @@ def bench_config(models: dict[str, STVONet], hw: tuple[int, int], num_edges: int
                                         sam_disps=disps, num_frames=n).states
         times = {k: [] for k in models}
         times_update = {k: [] for k in models}
+        cpu = {k: [] for k in models}
+        cpu_update = {k: [] for k in models}
         peak = {}
         for _ in range(repeats):
             for name, m in models.items():
                 with PeakMemory(device) as mem:
                     _sync(device)
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     corr = corr_fn(coords1, ii, jj)
                     _sync(device)
-                    t1 = time.perf_counter()
+                    t1, c1 = time.perf_counter(), time.process_time()
                     out = m.update(net, inp, corr, motion, ii, jj, states=states[name], sam_disps=disps, num_frames=n)
                     _sync(device)
-                    t2 = time.perf_counter()
+                    t2, c2 = time.perf_counter(), time.process_time()
                     del out, corr
                 times[name].append(t2 - t0)
                 times_update[name].append(t2 - t1)
+                cpu[name].append(c2 - c0)
+                cpu_update[name].append(c2 - c1)
                 peak[name] = max(peak.get(name, 0.0), mem.peak_mb)
     rows = []
     for name, m in models.items():
@@ -164,11 +181,15 @@ def bench_config(models: dict[str, STVONet], hw: tuple[int, int], num_edges: int
             "variant": name, "height": H, "width": W, "edges": num_edges, "frames": n,
             "iter_ms": 1000 * min(times[name]), "iter_ms_median": 1000 * statistics.median(times[name]),
             "update_ms": 1000 * min(times_update[name]), "peak_step_mb": peak[name],
+            "iter_cpu_ms": 1000 * min(cpu[name]), "update_cpu_ms": 1000 * min(cpu_update[name]),
             "params_m": sum(p.numel() for p in m.parameters()) / 1e6,
         })
+    # ratios: wall time on CUDA; process CPU time on CPU (insensitive to other processes on a shared machine)
+    key, ukey = ("iter_ms", "update_ms") if device.type == "cuda" else ("iter_cpu_ms", "update_cpu_ms")
     for r in rows:
-        r["time_vs_base"] = r["iter_ms"] / rows[0]["iter_ms"]
-        r["update_vs_base"] = r["update_ms"] / rows[0]["update_ms"]
+        r["time_vs_base"] = r[key] / rows[0][key]
+        r["update_vs_base"] = r[ukey] / rows[0][ukey]
+        r["ratio_basis"] = "wall" if device.type == "cuda" else "process_cpu_time"
     return rows
 
 
@@ -195,14 +216,15 @@ def main(argv=None) -> int:
         for e in edge_counts:
             for r in bench_config(models, hw, e, device, repeats, warmup, args.memory_light):
                 rows.append(r)
-                print(f"{hw[0]}x{hw[1]} E={e:2d} {r['variant']:5s}: iter {r['iter_ms']:8.1f} ms (x{r['time_vs_base']:.2f})  "
-                      f"update {r['update_ms']:8.1f} ms (x{r['update_vs_base']:.2f})  peak {r['peak_step_mb']:7.1f} MB",
-                      flush=True)
+                print(f"{hw[0]}x{hw[1]} E={e:2d} {r['variant']:5s}: iter {r['iter_ms']:8.1f} ms wall, {r['iter_cpu_ms']:8.1f} ms cpu "
+                      f"(x{r['time_vs_base']:.2f})  update x{r['update_vs_base']:.2f}  peak {r['peak_step_mb']:7.1f} MB", flush=True)
     print()
-    print(f"{'res':>8} {'edges':>5} {'variant':>7} {'iter ms':>9} {'vs base':>7} {'update ms':>9} {'vs base':>7} {'peak MB':>8}")
+    basis = rows[0]["ratio_basis"]
+    print(f"ratios vs base by {basis}; peak = memory of one iteration above the level before it")
+    print(f"{'res':>8} {'edges':>5} {'variant':>7} {'wall ms':>9} {'cpu ms':>9} {'iter/base':>9} {'update/base':>11} {'peak MB':>8}")
     for r in rows:
-        print(f"{r['height']}x{r['width']:<4} {r['edges']:5d} {r['variant']:>7} {r['iter_ms']:9.1f} {r['time_vs_base']:7.2f} "
-              f"{r['update_ms']:9.1f} {r['update_vs_base']:7.2f} {r['peak_step_mb']:8.1f}")
+        print(f"{r['height']}x{r['width']:<4} {r['edges']:5d} {r['variant']:>7} {r['iter_ms']:9.1f} {r['iter_cpu_ms']:9.1f} "
+              f"{r['time_vs_base']:9.2f} {r['update_vs_base']:11.2f} {r['peak_step_mb']:8.1f}")
     full = [r["time_vs_base"] for r in rows if r["variant"] == "full"]
     print(f"\nTPM+SAM overhead over base per update iteration: {100 * (statistics.mean(full) - 1):+.0f}% "
           f"(range {100 * (min(full) - 1):+.0f}% .. {100 * (max(full) - 1):+.0f}%); paper: 9.8 -> 7.3 FPS = +34% time per frame")

@@ -19,6 +19,7 @@ COMMANDS = [
     "synth",
     "run",
     "fuse",
+    "demo",
 ]
 
 

@@ -8,9 +8,10 @@ Steps (:func:`fuse_keyframes`):
    visualiser filter (``droid_kernels.cu::depth_filter``): every pixel of keyframe ``i`` is projected
    into its neighbouring keyframes ``j`` (index distance <= ``neighbor_radius``); it agrees with
    ``j`` when the projected depth matches the depth of ``j`` at one of the 4 pixels around the
-   projection; it survives when at least ``min_consistent`` neighbours agree. DROID uses an absolute
-   inverse-depth threshold; here the tolerance is relative to the depth, so that it does not depend
-   on the arbitrary monocular scale;
+   projection (DROID's rule) or the bilinearly interpolated inverse depth there (exact on planes,
+   also at grazing angles); it survives when at least ``min_consistent`` neighbours agree. DROID
+   compares depths with an absolute threshold; here the tolerance is relative to the depth, so
+   that it does not depend on the arbitrary monocular scale;
 3. a coloured point cloud of the surviving pixels (world frame);
 4. TSDF fusion of the surviving depths with Open3D's tensor ``VoxelBlockGrid`` (the legacy
    ``ScalableTSDFVolume`` returns empty meshes in Open3D 0.20), mesh extraction by marching cubes,
@@ -41,8 +42,10 @@ from stvo.eval.align import umeyama
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.geometry import Mesh, Points, backproject, bgr_to_rgb, camera_matrix, invert_poses, project, transform_points
 
-# Voxel edge = median scene depth * this. 1/128: a 2.5 m median depth gives ~2 cm voxels (LIBRARY_NOTES
-# timing: ~22 ms/frame at 320x240 with 2 cm voxels), about the footprint of 1.5-3 pixels at 240x320.
+# Voxel edge = median scene depth * this: at 320x240 (fx ~ 160-250) about 2.5-4 pixel footprints at
+# the median depth, a scale the VO's depth (upsampled from 1/8 resolution) resolves. Measured with
+# GT depth: synthetic room (3 m median, 4.7 cm voxels at 160x120) mean error 3 mm, F-score 0.98;
+# TartanAir P000 (0.67 m median, 1 cm voxels) F-score 0.98. 1/128 quadrupled the mesh size and time.
 VOXEL_PER_MEDIAN_DEPTH = 1.0 / 64.0
 # Pixels farther than this percentile of the valid depths are dropped when depth_max is not given:
 # a few far pixels (sky, windows) would otherwise allocate blocks along long rays.
@@ -53,17 +56,18 @@ TRUNC_VOXELS = 4.0
 BLOCK_RESOLUTION = 16
 # Hash-map capacity: Open3D grows it when full (measured here), but every block holds 16^3 voxels x
 # 5 float32 (tsdf, weight, rgb) = 80 KiB allocated up front (20000 blocks took 1.1 s just to allocate),
-# so the capacity is estimated from the blocks the surface points fall in, times this margin for
-# the truncation band around the surface ...
-BLOCK_COUNT_MARGIN = 2.0
+# so the capacity is estimated from the blocks the surface points fall in, times this margin: the
+# truncation band around the surface touched 1.8x the surface blocks on TartanAir P000, and a
+# rehash when the map fills up made integration 2.5x slower (measured) ...
+BLOCK_COUNT_MARGIN = 4.0
 # ... and at least this many blocks (80 MiB).
 MIN_BLOCK_COUNT = 1000
 # DROID visualiser filter: 3 keyframes on each side are checked (blockIdx.y in [0, 6)) ...
 NEIGHBOR_RADIUS = 3
 # ... and a pixel survives when at least 2 of them agree (droid_visualization: count >= 2).
 MIN_CONSISTENT = 2
-# Relative depth tolerance of the agreement test (DROID: |1/d_proj - 1/d_j| < 0.005 in its own
-# units, whose mean depth is ~1; 2 % is scale-free and admits a few % of depth noise).
+# Relative depth tolerance of the agreement test (DROID: |1/d_proj - 1/d_j| < 0.005, an absolute
+# depth difference in its own units; 2 % of the depth is scale-free and admits a few % of noise).
 REL_DEPTH_TOL = 0.02
 # Marching cubes keeps voxels with weight > threshold (strictly; measured): min_weight - 0.5 keeps
 # every voxel integrated at least min_weight times.

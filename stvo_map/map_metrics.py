@@ -219,15 +219,49 @@ def _as_samples(geometry, n: int, seed: int) -> tuple[np.ndarray, Mesh | None]:
     return _subsample(pts, n, seed), None
 
 
-def evaluate_map(
+@dataclass
+class MapDistances:
+    """Distances behind :class:`MapMetrics`, reusable for several thresholds (:meth:`metrics`).
+
+    Attributes:
+        to_reference: (N,) distance of each reconstruction sample to the reference.
+        to_reconstruction: (M,) distance of each reference sample to the reconstruction.
+        extent: bounding-box diagonal of the reference.
+    """
+
+    to_reference: np.ndarray
+    to_reconstruction: np.ndarray
+    extent: float
+
+    def metrics(self, threshold: float | None = None) -> MapMetrics:
+        """Metrics at ``threshold`` (None: ``DEFAULT_THRESHOLD_FRACTION`` of the extent)."""
+        if threshold is None:
+            threshold = DEFAULT_THRESHOLD_FRACTION * self.extent
+        precision = float(np.mean(self.to_reference < threshold))
+        recall = float(np.mean(self.to_reconstruction < threshold))
+        fscore = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+        acc, comp = float(self.to_reference.mean()), float(self.to_reconstruction.mean())
+        return MapMetrics(
+            accuracy=acc,
+            completeness=comp,
+            chamfer=0.5 * (acc + comp),
+            precision=precision,
+            recall=recall,
+            fscore=float(fscore),
+            threshold=float(threshold),
+            n_reconstruction=int(len(self.to_reference)),
+            n_reference=int(len(self.to_reconstruction)),
+        )
+
+
+def map_distances(
     reconstruction: Mesh | Points | np.ndarray,
     reference_mesh: Mesh | None = None,
     reference_points: np.ndarray | None = None,
-    threshold: float | None = None,
     n_samples: int = DEFAULT_MESH_SAMPLES,
     seed: int = 0,
-) -> MapMetrics:
-    """Accuracy, completeness, Chamfer and precision/recall/F-score of a reconstruction.
+) -> MapDistances:
+    """Reconstruction-to-reference and reference-to-reconstruction distances.
 
     Args:
         reconstruction: the map (already in the reference frame): a :class:`Mesh` (sampled
@@ -236,13 +270,11 @@ def evaluate_map(
         reference_points: (M, 3) reference samples (e.g. from ground-truth depth, or the observed
             part of ``reference_mesh``); used for completeness/recall, and for accuracy when no
             mesh is given. Default: samples of ``reference_mesh``.
-        threshold: precision/recall distance; None: ``DEFAULT_THRESHOLD_FRACTION`` of the
-            reference's bounding-box diagonal.
         n_samples, seed: samples drawn on a mesh, and the most points of a cloud used as query
             points (a random subset; distances are still measured to the whole other cloud).
 
     Returns:
-        :class:`MapMetrics`.
+        :class:`MapDistances`.
     """
     if reference_mesh is None and reference_points is None:
         raise InputError("evaluate_map: give a reference mesh or reference points")
@@ -257,9 +289,7 @@ def evaluate_map(
         ref_pts = sample_mesh(reference_mesh, n_samples, seed + 1)
     if len(ref_pts) == 0:
         raise InputError("evaluate_map: the reference is empty")
-    if threshold is None:
-        extent_pts = reference_mesh.vertices if reference_mesh is not None else ref_all
-        threshold = DEFAULT_THRESHOLD_FRACTION * scene_extent(extent_pts)
+    extent = scene_extent(reference_mesh.vertices if reference_mesh is not None else ref_all)
 
     if reference_mesh is not None:
         d_acc = point_to_mesh_distance(rec_pts, reference_mesh)
@@ -268,19 +298,25 @@ def evaluate_map(
     if rec_mesh is not None:
         d_comp = point_to_mesh_distance(ref_pts, rec_mesh)
     else:
-        d_comp = nearest_distance(ref_pts, reconstruction.points if isinstance(reconstruction, Points) else np.asarray(reconstruction).reshape(-1, 3))
-    precision = float(np.mean(d_acc < threshold))
-    recall = float(np.mean(d_comp < threshold))
-    fscore = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
-    acc, comp = float(d_acc.mean()), float(d_comp.mean())
-    return MapMetrics(
-        accuracy=acc,
-        completeness=comp,
-        chamfer=0.5 * (acc + comp),
-        precision=precision,
-        recall=recall,
-        fscore=float(fscore),
-        threshold=float(threshold),
-        n_reconstruction=int(len(rec_pts)),
-        n_reference=int(len(ref_pts)),
-    )
+        rec_all = reconstruction.points if isinstance(reconstruction, Points) else np.asarray(reconstruction).reshape(-1, 3)
+        d_comp = nearest_distance(ref_pts, rec_all)
+    return MapDistances(d_acc, d_comp, extent)
+
+
+def evaluate_map(
+    reconstruction: Mesh | Points | np.ndarray,
+    reference_mesh: Mesh | None = None,
+    reference_points: np.ndarray | None = None,
+    threshold: float | None = None,
+    n_samples: int = DEFAULT_MESH_SAMPLES,
+    seed: int = 0,
+) -> MapMetrics:
+    """Accuracy, completeness, Chamfer and precision/recall/F-score of a reconstruction.
+
+    Args: as :func:`map_distances`, plus ``threshold``: the precision/recall distance (None:
+    ``DEFAULT_THRESHOLD_FRACTION`` of the reference's bounding-box diagonal).
+
+    Returns:
+        :class:`MapMetrics`.
+    """
+    return map_distances(reconstruction, reference_mesh, reference_points, n_samples, seed).metrics(threshold)

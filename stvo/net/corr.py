@@ -93,6 +93,13 @@ def _bilinear_window(values: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, r
     return out.reshape(values.shape[0], (n - 1) * (n - 1))
 
 
+def _check_size(h: int, w: int, num_levels: int) -> None:
+    need = 2 ** (num_levels - 1)
+    if h < need or w < need:
+        raise ValueError(f"feature maps of {h}x{w} are too small for a {num_levels}-level correlation pyramid: "
+                         f"need at least {need}x{need} (images of at least {8 * need}x{8 * need} pixels)")
+
+
 def _check_coords(coords: torch.Tensor, num_edges: int, h: int, w: int) -> None:
     if coords.shape != (num_edges, h, w, 2):
         raise ValueError(f"coords must have shape (E, h, w, 2) = {(num_edges, h, w, 2)}, got {tuple(coords.shape)}")
@@ -114,6 +121,7 @@ class CorrPyramid:
         self.num_levels = num_levels
         self.radius = radius
         e, d, h, w = fmap1.shape
+        _check_size(h, w, num_levels)
         self.shape = (e, h, w)
         f1 = fmap1.reshape(e, d, h * w) / FEATURE_SCALE
         f2 = fmap2.reshape(e, d, h * w) / FEATURE_SCALE
@@ -130,6 +138,30 @@ class CorrPyramid:
     def from_frames(cls, fmaps: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, **kwargs) -> "CorrPyramid":
         """Pyramid for edges ``ii -> jj`` of per-frame features ``fmaps (N, D, h, w)``."""
         return cls(fmaps[ii], fmaps[jj], **kwargs)
+
+    @classmethod
+    def _from_levels(cls, levels, sizes, shape, num_levels, radius) -> "CorrPyramid":
+        obj = cls.__new__(cls)
+        obj.levels, obj.sizes, obj.shape, obj.num_levels, obj.radius = levels, sizes, shape, num_levels, radius
+        return obj
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def select(self, index: torch.Tensor) -> "CorrPyramid":
+        """The pyramid of a subset / reordering of the edges (``index (K,)`` long or ``(E,)`` bool)."""
+        e, h, w = self.shape
+        levels = [v.view(e, h * w, -1)[index].reshape(-1, v.shape[-1]) for v in self.levels]
+        k = levels[0].shape[0] // (h * w)
+        return CorrPyramid._from_levels(levels, self.sizes, (k, h, w), self.num_levels, self.radius)
+
+    @staticmethod
+    def cat(pyramids: list["CorrPyramid"]) -> "CorrPyramid":
+        """Concatenate edge sets (DROID's frontend appends the volumes of new edges)."""
+        p0 = pyramids[0]
+        levels = [torch.cat([p.levels[k] for p in pyramids]) for k in range(p0.num_levels)]
+        e = sum(p.shape[0] for p in pyramids)
+        return CorrPyramid._from_levels(levels, p0.sizes, (e, *p0.shape[1:]), p0.num_levels, p0.radius)
 
     def __call__(self, coords: torch.Tensor) -> torch.Tensor:
         """Look up the windows.
@@ -175,6 +207,7 @@ class OnDemandCorr:
         self.radius = radius
         self.chunk_elems = int(chunk_elems)
         n, d, h, w = fmaps.shape
+        _check_size(h, w, num_levels)
         self.shape = (n, d, h, w)
         f = fmaps / FEATURE_SCALE
         self.fmap1 = f.permute(0, 2, 3, 1).reshape(n, h * w, d)  # (N, hw, D)

@@ -6,24 +6,41 @@ alphas at zero) the outputs are still exactly DROID's, so training can start fro
 
 API for the VO frontend (all tensors unbatched; ``E`` edges, ``N`` keyframes, ``h, w = H/8, W/8``)::
 
-    net = STVONet(STVOConfig())                      # or load_checkpoint(path)
-    feats = net.extract_features(images)             # images (N, 3, H, W) raw BGR 0..255 float
+    model, report = load_checkpoint(path)            # stvo.net.checkpoint; or STVONet(STVOConfig())
+    model.eval()                                     # and run under torch.no_grad()
+    feats = model.extract_features(images)           # images (N, 3, H, W) raw BGR 0..255 float
     #   feats.fmaps (N, 128, h, w), feats.net (N, 128, h, w) tanh, feats.inp (N, 128, h, w) relu
-    corr_fn = net.correlation(fmaps, memory_light=False)        # per-frame features of the window
-    corr = corr_fn(coords1, ii, jj)                  # (E, 196, h, w)
-    motion = motion_input(coords0, coords1, target)  # (E, 4, h, w) clamped to +-64
-    states = net.empty_states(h, w)                  # MotionStates (TPM), or None without TPM
-    out = net.update(net_e, inp_e, corr, motion, ii, jj, states=states, sam_disps=disps, num_frames=N)
-    #   out.net (E, 128, h, w); out.delta (E, h, w, 2); out.weight (E, h, w, 2)
-    #   out.eta (N, h, w) and out.upmask (N, 576, h, w) per source frame (zero rows for frames
-    #   without outgoing edges); out.sources (U,); out.states (new MotionStates or None)
-    disps_up = upsample_disp(disps, out.upmask)      # (N, 8h, 8w)
+    corr_fn = model.correlation(fmaps)               # over per-frame features (N, 128, h, w)
+    corr = corr_fn(coords1, ii, jj)                  # (E, 196, h, w); memory_light=True: same values
+    #   (or manage per-edge volumes yourself: CorrPyramid.from_frames / .select / .cat, OnDemandCorr)
+    motion = motion_input(coords0, coords1, target)  # (E, 4, h, w), DROID's clamp to +-64
+    states = model.empty_states(h, w, device)        # MotionStates (TPM), None when the TPM is off
+    out = model.update(net_e, inp_e, corr, motion, ii, jj, states=states, sam_disps=disps, num_frames=N)
+    #   out.net (E, 128, h, w)   new hidden states (keep per edge for the next update)
+    #   out.delta (E, h, w, 2)   flow revision: target = coords1 + delta
+    #   out.weight (E, h, w, 2)  confidence in (0, 1) (BA uses 0.001 * weight)
+    #   out.eta (N, h, w)        inverse-depth damping per frame (DROID frontend passes 0.2 * eta + 1e-7)
+    #   out.upmask (N, 576, h, w) convex-upsampling logits per frame
+    #   (eta / upmask rows of frames without outgoing edges are 0); out.sources (U,) = unique(ii)
+    #   out.states               MotionStates after this step (None without TPM): pass to the next update
+    disps_up = model.upsample(disps, out.upmask)     # (N, 8h, 8w) convex 8x upsampling
 
-``net_e`` / ``inp_e`` are per-edge (``feats.net[ii]`` / ``feats.inp[ii]``, DROID's convention:
-``inp_e`` must be the source frame's context). ``sam_disps`` ``(N, h, w)`` is the inverse depth per
-keyframe used by SAM: the current BA inverse depth (``sam_depth="ba"``) or an external one. The
-frontend keeps ``out.states`` and passes it to the next update; when it removes keyframe ``k`` it
-calls ``states.remove(k)`` (indices above ``k`` shift down, as DROID's buffer does).
+Notes:
+
+* ``ii``, ``jj`` are keyframe indices (long) into the frontend's buffer; ``net_e`` / ``inp_e`` are
+  per-edge (``feats.net[ii]`` / ``feats.inp[ii]``, DROID's convention: ``inp_e`` must be the
+  source frame's context, identical for edges sharing a source).
+* Edges are processed in temporal order (sorted by ``(ii, jj)`` internally) and returned in the
+  caller's order: permuting the edge list permutes the outputs, bit for bit.
+* ``sam_disps`` ``(N, h, w)`` (required when the SAM is on) is the inverse depth per keyframe the
+  SAM attends with: the current BA inverse depth (``config.sam_depth == "ba"``) or an external one
+  (``"external"``; see :func:`stvo.net.sam.depth_to_sam_disp` for metric depth maps). The attention
+  is computed once per source frame, ``(U, hw, hw)``, never per edge.
+* TPM motion states live per keyframe index in :class:`MotionStates`: keep ``out.states`` across
+  updates and keyframes; when keyframe ``k`` is removed call ``states = states.remove(k)`` (later
+  indices shift down, as DROID's buffer does); ``states.select(old_index_of_each_new_index)`` for
+  any other re-indexing, ``states.reset(frames)`` to forget states. New keyframes start from the
+  learned initial state automatically.
 
 The training-time forward (:meth:`STVONet.forward`, DROID's ``DroidNet.forward``) runs
 ``num_steps`` update iterations, each followed by 2 dense-BA iterations
@@ -37,6 +54,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
+from stvo.geom.ba import BAConfig, dense_ba
+from stvo.geom.projective import reproject
 from stvo.net.corr import CORR_LEVELS, CORR_RADIUS, CorrPyramid, OnDemandCorr, corr_channels, coords_grid
 from stvo.net.extractor import BasicEncoder
 from stvo.net.sam import SAMConfig, SpatialActivation
@@ -52,6 +71,7 @@ SAM_DEPTH_SOURCES = ("ba", "external")
 TRAIN_BA_ITERS = 2  # DROID: 2 BA iterations after every update in training
 TRAIN_FIXED_POSES = 2  # DROID: the first 2 poses are fixed in training (fixedp)
 TRAIN_STEPS = 12  # DROID DroidNet.forward default num_steps (train.py uses 15)
+TRAIN_MAX_DISP = 10.0  # DROID training BA: inverse depths above 10 are reset
 
 
 @dataclass
@@ -235,6 +255,8 @@ class STVONet(nn.Module):
             :class:`UpdateOutput`.
         """
         e, _, h, w = net.shape
+        if e == 0 or ii.shape != (e,) or jj.shape != (e,):
+            raise ValueError(f"update needs E >= 1 edges with ii, jj of shape (E,) = ({e},), got {tuple(ii.shape)}, {tuple(jj.shape)}")
         for name, t, c in (("inp", inp, CONTEXT_DIM), ("corr", corr, self.update_block.corr_encoder[0].in_channels), ("motion", motion, 4)):
             if t.shape != (e, c, h, w):
                 raise ValueError(f"{name} must be (E, {c}, h, w) = {(e, c, h, w)}, got {tuple(t.shape)}")
@@ -305,13 +327,10 @@ class STVONet(nn.Module):
             sam_disps: ``(N, h, w)`` external inverse depth for the SAM (``sam_depth="external"``);
                 by default the SAM uses the current BA inverse depth.
             memory_light: use :class:`OnDemandCorr` instead of the all-pairs pyramid.
-            ba_config: optional ``stvo.geom.ba.BAConfig``.
+            ba_config: ``stvo.geom.ba.BAConfig``; default DROID's training BA (``max_disp=10``).
         Returns:
             :class:`TrainOutput`.
         """
-        from stvo.geom.ba import dense_ba  # geometry engineer's module
-        from stvo.geom.projective import reproject
-
         n = images.shape[0]
         h, w = images.shape[-2] // 8, images.shape[-1] // 8
         if disps.shape != (n, h, w):
@@ -320,6 +339,8 @@ class STVONet(nn.Module):
             raise ValueError("sam_depth='external' needs sam_disps (N, h, w)")
         ii = ii.to(device=images.device, dtype=torch.long)
         jj = jj.to(device=images.device, dtype=torch.long)
+        if ba_config is None:
+            ba_config = BAConfig(max_disp=TRAIN_MAX_DISP)
         feats = self.extract_features(images)
         net, inp = feats.net[ii], feats.inp[ii]
         corr_fn = self.correlation(feats.fmaps, memory_light=memory_light)

@@ -218,3 +218,22 @@ def test_consistent_with_geometry_reproject(seq):
         dj = cv2.remap(seq.depths[j], u.astype(np.float32).reshape(H, W), v.astype(np.float32).reshape(H, W),
                        cv2.INTER_NEAREST).reshape(-1)
         assert np.mean(np.abs(dj - z)[inside] / z[inside] < 0.01) > 0.85
+
+
+@pytest.mark.parametrize("scene,traj", [("room", "handheld"), ("corridor", "forward"), ("room", "rotation")])
+def test_optical_flow_recovers_ground_truth_flow(scene, traj):
+    """Independent texture check: OpenCV's DIS flow between frames i and i+2 matches the flow
+    induced by the rendered depth and poses (median end-point error well under a pixel)."""
+    s = render_sequence(SynthConfig(scene=scene, trajectory=traj, frames=5, height=120, width=160, seed=1))
+    K, (h, w) = s.intrinsics, s.depths.shape[1:]
+    X, _ = _backproject(s.depths[0], K, s.T_wc[0])
+    u, v, _ = _project(X, K, s.T_wc[2])
+    x, y = np.meshgrid(np.arange(w), np.arange(h))
+    gt = np.stack([u.reshape(h, w) - x, v.reshape(h, w) - y], -1)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (s.images[0], s.images[2])]
+    flow = dis.calc(grey[0], grey[1], None)
+    inside = ((u > 2) & (u < w - 3) & (v > 2) & (v < h - 3)).reshape(h, w)
+    epe = np.linalg.norm(flow - gt, axis=-1)[inside]
+    zero = np.linalg.norm(gt, axis=-1)[inside]
+    assert np.median(epe) < 0.3 and np.median(epe) < 0.1 * np.median(zero)

@@ -187,3 +187,17 @@ def test_depth_to_sam_disp():
     assert torch.allclose(disp[0], torch.full((2, 3), 0.5))
     assert torch.allclose(disp[1], torch.tensor([[0.0] * 3, [0.5] * 3]))
     assert math.isfinite(float(depth_to_sam_disp(torch.tensor([[[float("nan"), 1.0]]]), (1, 1))))
+
+
+def test_corr_pyramid_select_and_cat_match_a_fresh_pyramid():
+    g = torch.Generator().manual_seed(3)
+    f = torch.randn(4, 16, 8, 9, generator=g)
+    ii, jj = torch.tensor([0, 1, 2]), torch.tensor([1, 2, 3])
+    coords = coords_grid(8, 9).expand(3, 8, 9, 2) + 2 * torch.randn(3, 8, 9, 2, generator=g)
+    full = CorrPyramid.from_frames(f, ii, jj)
+    # frontend-style edit: keep edges 2 and 0, append edge 1 computed on its own
+    edited = CorrPyramid.cat([full.select(torch.tensor([2, 0])), CorrPyramid.from_frames(f, ii[1:2], jj[1:2])])
+    assert len(edited) == 3
+    assert torch.equal(edited(coords[[2, 0, 1]]), full(coords)[[2, 0, 1]])
+    with pytest.raises(ValueError, match="too small"):
+        CorrPyramid.from_frames(torch.randn(2, 4, 6, 8), ii[:1], jj[:1])

@@ -18,6 +18,7 @@ from stvo_map.fusion import (
 from stvo_map.geometry import Mesh
 from stvo_map.map_metrics import (
     evaluate_map,
+    map_distances,
     observed_mesh_samples,
     reference_points_from_depth,
     scene_extent,
@@ -67,9 +68,9 @@ def test_tartanair_gt_fused_mesh_fscore(tartan_scene):
     ref = reference_points_from_depth(
         tartan_scene.all_depths, tartan_scene.all_T_wc, tartan_scene.intrinsics, stride=2, depth_max=result.depth_max
     )
-    extent = scene_extent(ref)
-    m = evaluate_map(result.mesh, reference_points=ref, threshold=FSCORE_FRACTION * extent, n_samples=N_SAMPLES)
-    m5 = evaluate_map(result.mesh, reference_points=ref, threshold=0.05, n_samples=N_SAMPLES)
+    dist = map_distances(result.mesh, reference_points=ref, n_samples=N_SAMPLES)
+    assert dist.extent == pytest.approx(scene_extent(ref))
+    m, m5 = dist.metrics(FSCORE_FRACTION * dist.extent), dist.metrics(0.05)
     print(f"\nTartanAir P000, {len(kfs)} GT keyframes vs GT-depth cloud of 20 frames: voxel {result.voxel_size:.4f} m")
     print(f"  at 1% extent ({m.threshold:.3f} m): {m}")
     print(f"  at 5 cm: P {m5.precision:.4f} R {m5.recall:.4f} F {m5.fscore:.4f}")

@@ -1,0 +1,100 @@
+"""``stvo-map demo``: the whole pipeline on a built-in synthetic scene, end to end.
+
+1. ``synth``: render a textured room with a handheld camera to a lossless video + calib + GT;
+2. ``run``: visual odometry on that video (``dis`` matcher unless ``--matcher``), ATE vs the GT;
+3. ``fuse``: TSDF mesh + point cloud (+ COLMAP model) from the keyframes;
+4. a headless trajectory figure (estimate Sim3-aligned onto the ground truth).
+
+Every step is the same code path as the corresponding subcommand, so the demo is also a smoke test
+of a fresh installation. It needs no weights, data or network access.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from stvo.errors import InputError
+
+DEMO_FRAMES = 120  # frames of the demo video (4 s at 30 fps)
+DEMO_SIZE = (320, 240)  # width, height: the working resolution of DROID's TUM setup
+DEMO_SEED = 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the whole pipeline on a built-in synthetic scene",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", default="outputs/demo", help="output folder (default outputs/demo)")
+    p.add_argument("--frames", type=int, default=DEMO_FRAMES, help=f"frames to render (default {DEMO_FRAMES})")
+    p.add_argument("--matcher", choices=["dis", "stvo", "auto"], default="dis",
+                   help="matcher for the VO (default dis: needs no weights)")
+    p.add_argument("--weights", default=None, help="checkpoint for --matcher stvo")
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument("--seed", type=int, default=DEMO_SEED, help="scene / trajectory seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _step(name: str, argv: list[str]) -> float:
+    from stvo_map.cli import main
+
+    print(f"[demo] {name}: stvo-map {' '.join(argv)}", flush=True)
+    t = time.perf_counter()
+    rc = main(argv)
+    if rc != 0:
+        raise InputError(f"demo step '{name}' failed with exit code {rc}")
+    return time.perf_counter() - t
+
+
+def run(args: argparse.Namespace) -> int:
+    from stvo.data.trajectory_io import read_tum
+    from stvo.eval.ate import ate
+    from viewers.trajectory_plot import PlotStyle, plot_trajectories
+
+    out = Path(args.out)
+    scene_dir, run_dir = out / "scene", out / "run"
+    w, h = DEMO_SIZE
+    quiet = ["--quiet"] if args.quiet else []
+    timings = {}
+    timings["synth"] = _step("synth", [
+        "synth", "--out", str(scene_dir), "--scene", "room", "--trajectory", "handheld",
+        "--frames", str(args.frames), "--seed", str(args.seed), "--width", str(w), "--height", str(h),
+        "--video",
+    ])
+    video = next(iter(sorted(scene_dir.glob("*.mkv"))), None)
+    if video is None:
+        raise InputError(f"synth wrote no video into {scene_dir}")
+    run_argv = ["run", str(video), "--out", str(run_dir), "--calib", str(scene_dir / "calib.txt"),
+                "--gt", str(scene_dir / "groundtruth.txt"), "--matcher", args.matcher,
+                "--preset", "demo", "--device", args.device] + quiet
+    if args.weights:
+        run_argv += ["--weights", args.weights]
+    timings["run"] = _step("run", run_argv)
+    fuse_argv = ["fuse", str(run_dir), "--colmap"] + (["--no-progress"] if args.quiet else [])
+    timings["fuse"] = _step("fuse", fuse_argv)
+
+    t_est, T_est = read_tum(run_dir / "trajectory_tum.txt")
+    t_gt, T_gt = read_tum(scene_dir / "groundtruth.txt")
+    res = ate(t_est, T_est, t_gt, T_gt, align="sim3")
+    aligned = (res.alignment[None] @ T_est)[:, :3, 3]
+    figure = run_dir / "trajectory.png"
+    plot_trajectories(figure, {"ground truth": T_gt, "STVO-Map (Sim3-aligned)": aligned},
+                      PlotStyle(title=f"demo: ATE {res.rmse:.4f} (scene units), {len(T_est)} poses"))
+
+    print("\n[demo] outputs:")
+    for path in sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")):
+        if path.parent.name in ("image_left", "depth_left") or path.parent.parent.name == "colmap":
+            continue
+        print(f"  {path}")
+    print(f"[demo] ATE (Sim3) RMSE {res.rmse:.4f} over {res.n_matched} poses; "
+          f"times: " + ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))
+    summary = {"ate_rmse": res.rmse, "poses": int(len(T_est)), "seconds": timings}
+    from stvo.utils.atomic import write_text_atomic
+
+    write_text_atomic(out / "demo_summary.json", json.dumps(summary, indent=2))
+    return 0
