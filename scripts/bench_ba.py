@@ -27,6 +27,7 @@ deltas, which only show growth beyond the earlier peak (noted in the JSON).
 Usage:
     .venv/bin/python scripts/bench_ba.py                 # full table, outputs/bench_ba.json
     .venv/bin/python scripts/bench_ba.py --quick         # 2 small configurations, 1 repeat
+    .venv/bin/python scripts/bench_ba.py --configs 16:24:30x40 --dense-max-vars 20000   # one row
     .venv/bin/python scripts/bench_ba.py --device cuda --out outputs/bench_ba_cuda.json
 """
 from __future__ import annotations
@@ -272,6 +273,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--out", default="outputs/bench_ba.json", help="JSON output path")
     ap.add_argument("--quick", action="store_true", help="two small configurations, one repeat")
+    ap.add_argument("--configs", default=None,
+                    help="comma-separated KF:EDGES:HxW list instead of the full table, e.g. 16:24:30x40")
     ap.add_argument("--repeats", type=int, default=3, help="timed Schur iterations (best is kept)")
     ap.add_argument("--dense-repeats", type=int, default=1, help="timed dense-baseline iterations")
     ap.add_argument("--threads", type=int, default=1,
@@ -289,7 +292,13 @@ def main(argv=None) -> int:
     dtype = getattr(torch, args.dtype)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    if args.quick:
+    if args.configs:
+        configs = []
+        for item in args.configs.split(","):
+            kf, e, grid = item.split(":")
+            gh, gw = grid.lower().split("x")
+            configs.append((int(kf), int(e), (int(gh), int(gw))))
+    elif args.quick:
         args.repeats = 1
         configs = QUICK
     else:

@@ -212,7 +212,8 @@ def consistency_counts(
         intrinsics: (K, 4) fx fy cx cy.
         neighbor_radius: keyframes ``j`` with ``0 < |i - j| <= neighbor_radius`` are tested.
         rel_depth_tol: agreement when ``|z_ij - depth_j| < rel_depth_tol * z_ij`` for one of the 4
-            pixels of ``j`` around the projection (``z_ij``: depth of the point in camera ``j``).
+            pixels of ``j`` around the projection, or for their bilinearly interpolated inverse
+            depth (``z_ij``: depth of the point in camera ``j``).
         progress: tqdm bar over keyframes.
 
     Returns:

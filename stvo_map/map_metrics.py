@@ -205,6 +205,34 @@ def align_to_reference(
     return out, (s, R, t)
 
 
+def align_to_ground_truth(
+    geometry: np.ndarray | Mesh | Points,
+    est_timestamps: np.ndarray,
+    est_T_wc: np.ndarray,
+    gt_timestamps: np.ndarray,
+    gt_T_wc: np.ndarray,
+    max_diff: float = 0.02,
+    with_scale: bool = True,
+) -> tuple[np.ndarray | Mesh | Points, tuple[float, np.ndarray, np.ndarray]]:
+    """:func:`align_to_reference` with the ground-truth poses found by timestamp.
+
+    Args:
+        geometry: the map in the VO frame.
+        est_timestamps: (K,) timestamps of ``est_T_wc`` (K, 4, 4), e.g. the keyframes'.
+        gt_timestamps: (N,), gt_T_wc: (N, 4, 4) ground truth.
+        max_diff: association tolerance in seconds (interpolating between close samples).
+
+    Returns:
+        the aligned geometry and ``(s, R, t)``.
+    """
+    from stvo.data.poses import associate_poses
+
+    T_gt, ok = associate_poses(est_timestamps, gt_timestamps, gt_T_wc, max_diff)
+    if ok.sum() < 3:
+        raise InputError(f"align_to_ground_truth: only {int(ok.sum())} poses matched within {max_diff} s; need 3")
+    return align_to_reference(geometry, np.asarray(est_T_wc)[ok], T_gt[ok], with_scale)
+
+
 def _subsample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     """At most ``n`` points, drawn uniformly without replacement (unbiased for means and fractions)."""
     if len(points) <= n:

@@ -234,11 +234,12 @@ class Renderer:
                                      (k / self.K[0])[:, None], shade[:, None]], 1).astype(np.float32)
         self.tri_tex = np.array([o.texture for o in objs], np.int32)[owner]
 
-    def cast(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def cast(self, T_wc: np.ndarray, nthreads: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Colour (before exposure / noise) and z-depth of one view.
 
         Args:
             T_wc: ``(4, 4)`` camera-to-world.
+            nthreads: Open3D ray-casting threads (0: all cores; 1 when frames render in parallel).
         Returns:
             ``colour (H, W, 3)`` float32 BGR in ~[0, 1.05], ``depth (H, W)`` float32 metres.
         """
@@ -254,7 +255,7 @@ class Renderer:
         rays[:, :3] = T_wc[:3, 3]
         rays[:, 3:] = dw.T
         d = rays[:, 3:]
-        res = self.rc.cast_rays(o3d.core.Tensor(rays))
+        res = self.rc.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
         t = res["t_hit"].numpy()
         pid = res["primitive_ids"].numpy()
         hit = pid != INVALID_ID
@@ -328,18 +329,20 @@ def render_sequence(cfg: SynthConfig | None = None, progress: bool = False,
     depths = np.empty((cfg.frames, cfg.height, cfg.width), np.float32)
     blur = int(cfg.motion_blur)
 
+    workers = max(1, int(workers if workers is not None else min(RENDER_THREADS, os.cpu_count() or 1)))
+    nthreads = 1 if workers > 1 else 0  # one core per frame in flight, else Open3D uses them all
+
     def frame(i: int) -> None:
-        colour, depths[i] = renderer.cast(T_wc[i])
+        colour, depths[i] = renderer.cast(T_wc[i], nthreads)
         if blur > 1:
             offs = ((np.arange(blur) + 0.5) / blur - 0.5) * cfg.shutter / cfg.fps
-            colour = np.mean([renderer.cast(P)[0] for P in traj(ts[i] + offs)], axis=0)
+            colour = np.mean([renderer.cast(P, nthreads)[0] for P in traj(ts[i] + offs)], axis=0)
         img = colour * np.float32(255.0 * gain[i])
         if cfg.noise_sigma > 0:  # per-frame generator: frames are independent (threads, determinism)
             noise_rng = np.random.default_rng([int(cfg.seed), NOISE_STREAM, i])
             img += noise_rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cfg.noise_sigma)
         images[i] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
-    workers = max(1, int(workers if workers is not None else min(RENDER_THREADS, os.cpu_count() or 1)))
     bar = tqdm(total=cfg.frames, desc="synth", unit="frame", disable=not progress)
     if workers == 1:
         for i in range(cfg.frames):

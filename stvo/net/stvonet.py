@@ -262,7 +262,10 @@ class STVONet(nn.Module):
                 raise ValueError(f"{name} must be (E, {c}, h, w) = {(e, c, h, w)}, got {tuple(t.shape)}")
         ii = ii.to(device=net.device, dtype=torch.long)
         jj = jj.to(device=net.device, dtype=torch.long)
-        n = int(num_frames) if num_frames is not None else int(torch.maximum(ii.max(), jj.max())) + 1
+        span = int(torch.maximum(ii.max(), jj.max())) + 1
+        n = int(num_frames) if num_frames is not None else span
+        if int(torch.minimum(ii.min(), jj.min())) < 0 or span > n:
+            raise ValueError(f"edge indices must lie in [0, num_frames={n}), got range [{int(torch.minimum(ii.min(), jj.min()))}, {span - 1}]")
         # temporal ordering: edges sorted by source frame, then target (paper "Temporal Ordering")
         order = torch.argsort(ii * n + jj, stable=True)
         if not torch.equal(order, torch.arange(e, device=order.device)):
@@ -282,6 +285,8 @@ class STVONet(nn.Module):
         if self.sam is not None:
             if sam_disps is None:
                 raise ValueError("the SAM is on: pass sam_disps (N, h, w), the per-frame inverse depth")
+            if sam_disps.dim() != 3 or tuple(sam_disps.shape[-2:]) != (h, w) or sam_disps.shape[0] <= int(sources.max()):
+                raise ValueError(f"sam_disps must be (N, {h}, {w}) covering frame {int(sources.max())}, got {tuple(sam_disps.shape)}")
             attn = self.sam.attention(sam_disps[sources].to(net.dtype))  # once per source frame
             inp = self.sam.activate_context(attn, inp[first])[group]
             rank = torch.arange(e, device=net.device) - first[group]

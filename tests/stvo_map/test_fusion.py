@@ -62,6 +62,30 @@ def test_metric_scale_and_scale_invariance(synth_scene):
     assert m.precision > 0.99 and m.recall > 0.99
 
 
+def test_monocular_map_aligned_by_trajectory(synth_scene):
+    """A map in an arbitrary VO frame and scale, brought back by the Sim(3) of the trajectories."""
+    from scipy.spatial.transform import Rotation
+
+    from stvo_map.map_metrics import align_to_ground_truth
+
+    seq, kfs = synth_scene.seq, synth_scene.kfs
+    s, R, t = 0.3, Rotation.from_rotvec([0.4, -1.0, 0.2]).as_matrix(), np.array([5.0, -1.0, 2.0])
+    vo = scale_keyframes(kfs, s)
+    T = vo.T_wc.copy()
+    T[:, :3, :3] = R @ T[:, :3, :3]
+    T[:, :3, 3] = T[:, :3, 3] @ R.T + t
+    vo = replace(vo, T_wc=T)
+    result = fuse_keyframes(vo, _quiet())
+    aligned, (s_e, _, _) = align_to_ground_truth(result.mesh, vo.timestamps, vo.T_wc, seq.timestamps, seq.T_wc)
+    assert s_e == pytest.approx(1 / s, rel=1e-6)
+    gt = Mesh(seq.mesh_vertices, seq.mesh_faces)
+    m = evaluate_map(aligned, reference_mesh=gt, threshold=FSCORE_FRACTION * scene_extent(gt.vertices), n_samples=N_SAMPLES)
+    assert m.precision > 0.99
+    # one keyframe fuses too (nothing to filter against)
+    one = replace(kfs, **{f: getattr(kfs, f)[:1] for f in ("timestamps", "frame_index", "T_wc", "intrinsics", "disps", "disps_up", "confidence", "images")})
+    assert len(fuse_keyframes(one, _quiet()).mesh.faces) > 1000
+
+
 def test_tartanair_gt_fused_mesh_fscore(tartan_scene):
     kfs = tartan_scene.kfs
     result = fuse_keyframes(kfs, _quiet())
