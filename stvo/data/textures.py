@@ -153,8 +153,8 @@ ATLAS_PAD = 2  # wrap-around border texels around every tile of the atlas (bilin
 class TextureAtlas:
     """Mip-mapped periodic textures packed in one 2D image, sampled trilinearly with ``cv2.remap``.
 
-    Every texture's mip pyramid (levels ``T, T/2, ..., 4``) is stored as tiles in one float32
-    image; each tile has a :data:`ATLAS_PAD` border copied from the opposite side, so that a
+    Every texture's mip pyramid (levels ``T, T/2, ..., 4``, box-filtered in float) is stored as
+    tiles in one uint8 image; each tile has a :data:`ATLAS_PAD` border copied from the opposite side, so that a
     bilinear lookup at wrapped coordinates in ``[0, size)`` is seamless. A lookup is two
     ``cv2.remap`` calls (the two nearest mip levels) and a blend.
 
@@ -175,7 +175,7 @@ class TextureAtlas:
         rows = int(np.ceil(n / cols))
         cell_w = T + 2 * ATLAS_PAD
         cell_h = sum((T >> l) + 2 * ATLAS_PAD for l in range(self.levels))
-        self.image = np.zeros((rows * cell_h, cols * cell_w, 3), np.float32)
+        atlas = np.zeros((rows * cell_h, cols * cell_w, 3), np.float32)
         # origin of tile (texture, level) interior, flattened as texture * levels + level
         self.origin_x = np.zeros(n * self.levels, np.float32)
         self.origin_y = np.zeros(n * self.levels, np.float32)
@@ -188,13 +188,15 @@ class TextureAtlas:
             lev = tex.astype(np.float32)
             for l in range(self.levels):
                 s = lev.shape[0]
-                self.image[y:y + s + 2 * ATLAS_PAD, x0:x0 + s + 2 * ATLAS_PAD] = np.pad(
+                atlas[y:y + s + 2 * ATLAS_PAD, x0:x0 + s + 2 * ATLAS_PAD] = np.pad(
                     lev, ((ATLAS_PAD, ATLAS_PAD), (ATLAS_PAD, ATLAS_PAD), (0, 0)), mode="wrap")
                 self.origin_x[i * self.levels + l] = x0 + ATLAS_PAD
                 self.origin_y[i * self.levels + l] = y + ATLAS_PAD
                 y += s + 2 * ATLAS_PAD
                 # box-filter halving keeps the tile periodic
                 lev = 0.25 * (lev[0::2, 0::2] + lev[1::2, 0::2] + lev[0::2, 1::2] + lev[1::2, 1::2])
+        # stored as 8 bits (the rendered images are 8 bits; cv2.remap is ~2x faster on uint8)
+        self.image = np.clip(np.rint(atlas * 255.0), 0, 255).astype(np.uint8)
 
     def _maps(self, tex: np.ndarray, level: np.ndarray, u: np.ndarray, v: np.ndarray):
         """Atlas coordinates of texel coordinates ``u, v`` (level 0) at integer mip ``level``."""
@@ -222,9 +224,9 @@ class TextureAtlas:
         l1 = np.minimum(l0 + 1, self.levels - 1)
         w = (lod - l0)[..., None]
         tex = tex.astype(np.int32)
-        out = None
-        for lev, wt in ((l0, 1 - w), (l1, w)):
-            mx, my = self._maps(tex, lev, u.astype(np.float32), v.astype(np.float32))
-            c = cv2.remap(self.image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            out = c * wt if out is None else out + c * wt
-        return out
+        u = u.astype(np.float32, copy=False)
+        v = v.astype(np.float32, copy=False)
+        c = [cv2.remap(self.image, *self._maps(tex, lev, u, v), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+             for lev in (l0, l1)]
+        w = w * np.float32(1.0 / 255.0)
+        return c[0] * (np.float32(1.0 / 255.0) - w) + c[1] * w

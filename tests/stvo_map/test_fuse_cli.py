@@ -11,16 +11,9 @@ import pytest
 import trimesh
 
 from stvo.errors import EXIT_USAGE
-from stvo_map import cli
 from stvo_map.cli import main
 from stvo_map.geometry import Mesh
 from stvo_map.map_metrics import evaluate_map
-
-
-@pytest.fixture(autouse=True)
-def _only_fuse(monkeypatch):
-    """Register only the fuse subcommand: other subcommands' modules are not needed here."""
-    monkeypatch.setattr(cli, "COMMANDS", ["fuse"])
 
 
 def test_fuse_end_to_end(tmp_path, synth_scene, capsys):
