@@ -232,6 +232,7 @@ class Renderer:
         # table columns: uv0 (2), uv1 - uv0 (2), uv2 - uv0 (2), normal (3), texels/m / fx (1), shade (1)
         self.table = np.concatenate([uv[:, 0], uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0], n,
                                      (k / self.K[0])[:, None], shade[:, None]], 1).astype(np.float32)
+        self.table_cols = [np.ascontiguousarray(col) for col in self.table.T]  # 11 x (F,)
         self.tri_tex = np.array([o.texture for o in objs], np.int32)[owner]
 
     def cast(self, T_wc: np.ndarray, nthreads: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -254,7 +255,6 @@ class Renderer:
         rays = np.empty((len(self._dx), 6), np.float32)
         rays[:, :3] = T_wc[:3, 3]
         rays[:, 3:] = dw.T
-        d = rays[:, 3:]
         res = self.rc.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
         t = res["t_hit"].numpy()
         pid = res["primitive_ids"].numpy()
@@ -262,15 +262,16 @@ class Renderer:
         tri = np.where(hit, pid, 0).astype(np.int64)
         t = np.where(hit, t, 0.0).astype(np.float32)
         b = res["primitive_uvs"].numpy()
-        row = np.take(self.table, tri, axis=0)
-        b1, b2 = b[:, 0:1], b[:, 1:2]
-        uv = row[:, 0:2] + b1 * row[:, 2:4] + b2 * row[:, 4:6]
-        cos = np.abs(np.einsum("pi,pi->p", row[:, 6:9], d)) * self.inv_dir_norm
-        footprint = t * row[:, 9] / np.maximum(cos, MIN_COS)
+        b1, b2 = np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1])
+        c = [np.take(col, tri) for col in self.table_cols]  # per-pixel rows of the triangle table
+        u = c[0] + b1 * c[2] + b2 * c[4]
+        v = c[1] + b1 * c[3] + b2 * c[5]
+        cos = np.abs(c[6] * dw[0] + c[7] * dw[1] + c[8] * dw[2]) * self.inv_dir_norm
+        footprint = t * c[9] / np.maximum(cos, MIN_COS)
         shape = (self.H, self.W)
-        albedo = self.atlas.sample(np.take(self.tri_tex, tri).reshape(shape), uv[:, 0].reshape(shape),
-                                   uv[:, 1].reshape(shape), footprint.reshape(shape))
-        shade = np.where(hit, row[:, 10], 0.0).astype(np.float32).reshape(shape)
+        albedo = self.atlas.sample(np.take(self.tri_tex, tri).reshape(shape), u.reshape(shape),
+                                   v.reshape(shape), footprint.reshape(shape))
+        shade = np.where(hit, c[10], 0.0).astype(np.float32).reshape(shape)
         return albedo * shade[..., None], t.reshape(shape)
 
     def min_distance(self, points: np.ndarray) -> np.ndarray:
