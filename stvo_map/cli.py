@@ -19,6 +19,8 @@ COMMANDS = [
     "synth",
     "run",
     "fuse",
+    "colmap_check",
+    "render",
     "demo",
 ]
 

@@ -14,14 +14,12 @@ seams), so surfaces can be textured by wrapping world-space coordinates. Kinds (
 Every kind is modulated by a low-frequency colour gradient and gets a fine noise overlay, so that
 every surface has image gradient at all scales (optical flow needs it; see the gradient test).
 
-:class:`TextureAtlas` stores all textures with their mip pyramids in one flat array and samples
-them trilinearly for millions of pixels in a few vectorised gathers.
+:class:`TextureAtlas` packs all textures with their mip pyramids into one uint8 image and samples
+them trilinearly (two ``cv2.remap`` calls per frame).
 """
 from __future__ import annotations
 
-import os
 from functools import lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -138,13 +136,6 @@ def image_texture(image_bgr: np.ndarray, rng: np.random.Generator, size: int = D
     tile = np.concatenate([tile, tile[::-1]], axis=0)
     base = tile.astype(np.float32) / 255.0
     return _finish(base, rng, size)
-
-
-def list_texture_images(folder: str | os.PathLike) -> list[Path]:
-    """Image files of ``folder`` (natural order) usable as textures."""
-    from stvo.data.image_folder import list_images
-
-    return list_images(folder)
 
 
 ATLAS_PAD = 2  # wrap-around border texels around every tile of the atlas (bilinear needs 1)

@@ -41,6 +41,10 @@ class SAMConfig:
     mode: str = "embedding"  # "embedding" (project default) or "literal" (paper formula, rank one)
     embed_dim: int = 32  # channels of the depth-embedding convs
     qk_dim: int = 32  # D_in: query / key channels
+    # Memory bound of the attention matrices held at once (logits + softmax, float): frames are
+    # processed in chunks of this size (a memory loop over frames, never over edges). 256 MB holds
+    # all frames of a 240x320 window and ~3 frames at 384x512 (3072 tokens, 38 MB per matrix).
+    max_attention_mb: float = 256.0
 
 
 class SpatialActivation(nn.Module):
@@ -125,6 +129,42 @@ class SpatialActivation(nn.Module):
         u, c, h, w = ctx.shape
         ac = (ctx.reshape(u, c, h * w) @ attn.transpose(1, 2)).reshape(u, c, h, w)
         return ctx + self.alpha_c * ac
+
+    def frames_per_chunk(self, hw: int, itemsize: int = 4) -> int:
+        """How many ``hw x hw`` attention matrices fit the ``max_attention_mb`` budget (>= 1)."""
+        per_frame = 2 * hw * hw * itemsize  # logits and softmax
+        return max(1, int(self.config.max_attention_mb * 2**20 // per_frame))
+
+    def forward(self, disps: torch.Tensor, ctx: torch.Tensor, feat: torch.Tensor, group: torch.Tensor,
+                rank: torch.Tensor, counts: torch.Tensor):
+        """Activate the context and motion features of all edges.
+
+        Edges must be sorted by source (``group`` non-decreasing), as ``STVONet.update`` does.
+
+        Args:
+            disps: ``(U, h, w)`` inverse depth of the source frames.
+            ctx: ``(U, C, h, w)`` context of the source frames.
+            feat: ``(E, C', h, w)`` motion features.
+            group: ``(E,)`` source index of each edge; rank: ``(E,)`` position within its source.
+            counts: ``(U,)`` edges per source.
+        Returns:
+            ``C_S (U, C, h, w)``, ``F_ST (E, C', h, w)``.
+        """
+        u = disps.shape[0]
+        hw = disps.shape[1] * disps.shape[2]
+        step = self.frames_per_chunk(hw, feat.element_size())
+        if step >= u:  # the usual case: one batched pass over all frames
+            attn = self.attention(disps)
+            return self.activate_context(attn, ctx), self.activate_motion(attn, feat, group, rank, int(counts.max()))
+        ends = torch.cumsum(counts, 0).tolist()
+        ctx_out, feat_out = [], []
+        for u0 in range(0, u, step):  # memory chunks over frames
+            u1 = min(u, u0 + step)
+            e0, e1 = (ends[u0 - 1] if u0 else 0), ends[u1 - 1]
+            attn = self.attention(disps[u0:u1])
+            ctx_out.append(self.activate_context(attn, ctx[u0:u1]))
+            feat_out.append(self.activate_motion(attn, feat[e0:e1], group[e0:e1] - u0, rank[e0:e1], int(counts[u0:u1].max())))
+        return torch.cat(ctx_out), torch.cat(feat_out)
 
     def activate_motion(self, attn: torch.Tensor, feat: torch.Tensor, group: torch.Tensor, rank: torch.Tensor,
                         max_rank: int) -> torch.Tensor:

@@ -160,16 +160,17 @@ class _EdgeCorr:
     def __init__(self, fmaps: torch.Tensor, levels: int, radius: int, memory_light: bool) -> None:
         self.fmaps, self.levels, self.radius = fmaps, levels, radius
         self.on_demand = OnDemandCorr(fmaps, levels, radius) if memory_light else None
-        self._pyr: CorrPyramid | None = None
-        self._edges: tuple | None = None
+        self._pyr: CorrPyramid | None = None  # pyramid of the last edge set (rebuilt when it changes)
+        self._ii: torch.Tensor | None = None
+        self._jj: torch.Tensor | None = None
 
     def __call__(self, coords: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor) -> torch.Tensor:
         if self.on_demand is not None:
             return self.on_demand(coords, ii, jj)
-        key = (ii.data_ptr(), jj.data_ptr(), tuple(ii.shape))
-        if self._pyr is None or self._edges != key or not (torch.equal(self._ii, ii) and torch.equal(self._jj, jj)):
+        same = self._pyr is not None and self._ii.shape == ii.shape and torch.equal(self._ii, ii) and torch.equal(self._jj, jj)
+        if not same:
             self._pyr = CorrPyramid.from_frames(self.fmaps, ii, jj, num_levels=self.levels, radius=self.radius)
-            self._edges, self._ii, self._jj = key, ii.clone(), jj.clone()
+            self._ii, self._jj = ii.clone(), jj.clone()
         return self._pyr(coords)
 
 
@@ -287,10 +288,10 @@ class STVONet(nn.Module):
                 raise ValueError("the SAM is on: pass sam_disps (N, h, w), the per-frame inverse depth")
             if sam_disps.dim() != 3 or tuple(sam_disps.shape[-2:]) != (h, w) or sam_disps.shape[0] <= int(sources.max()):
                 raise ValueError(f"sam_disps must be (N, {h}, {w}) covering frame {int(sources.max())}, got {tuple(sam_disps.shape)}")
-            attn = self.sam.attention(sam_disps[sources].to(net.dtype))  # once per source frame
-            inp = self.sam.activate_context(attn, inp[first])[group]
             rank = torch.arange(e, device=net.device) - first[group]
-            feat = self.sam.activate_motion(attn, feat, group, rank, int(counts.max()))
+            # attention once per source frame; context per source frame, motion feature per edge
+            ctx, feat = self.sam(sam_disps[sources].to(net.dtype), inp[first], feat, group, rank, counts)
+            inp = ctx[group]
         net = ub.gru(net, inp, feat, flow_feat)
         delta = ub.delta(net).permute(0, 2, 3, 1)
         weight = ub.weight(net).permute(0, 2, 3, 1)

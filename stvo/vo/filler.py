@@ -17,7 +17,7 @@ import torch
 
 from stvo.geom import ba as geom_ba
 from stvo.geom import lie
-from stvo.geom.projective import reproject
+from stvo.geom.projective import coords_grid, reproject
 from stvo.vo.config import VOConfig
 from stvo.vo.matchers.base import FrameData, Matcher
 
@@ -96,7 +96,10 @@ class TrajectoryFiller:
         ii = torch.cat([torch.full((M,), k, dtype=torch.long, device=dev) for k in range(nb)])
         jj = frames.repeat(nb)
         all_data = [k.data for k in brackets] + list(data)
-        state = self.matcher.init_edges(all_data, ii.cpu(), jj.cpu())
+        rep = reproject(poses, disps, K, ii, jj)
+        grid = coords_grid(h, w, dtype=rep.coords.dtype, device=dev)
+        hint = (rep.coords - grid) * rep.valid[..., None]  # flow induced by the interpolated poses
+        state = self.matcher.init_edges(all_data, ii.cpu(), jj.cpu(), init_flow=hint)
         for _ in range(self.cfg.filler_iters):
             rep = reproject(poses, disps, K, ii, jj)
             step = self.matcher.step(state, all_data, ii, jj, rep.coords, rep.valid)

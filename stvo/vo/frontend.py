@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 
 from stvo.geom import ba as geom_ba
-from stvo.geom.projective import frame_distance, reproject
+from stvo.geom.projective import coords_grid, frame_distance, reproject
 from stvo.vo.buffer import KeyframeWindow
 from stvo.vo.config import VOConfig
 from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
@@ -26,6 +26,9 @@ from stvo.vo.matchers.base import Matcher
 
 # DROID __initialize: after init, edges with a source older than n - 4 are made inactive.
 INIT_KEEP_RECENT = 4
+# Motion-only updates aligning a new keyframe before its edges are built (matchers with
+# wants_prealign): as many as the trajectory filler's motion-only refinement (DROID: 6).
+PREALIGN_ITERS = 6
 
 
 class Frontend:
@@ -54,25 +57,56 @@ class Frontend:
         return frame_distance(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii.to(dev), jj.to(dev),
                               beta=self.cfg.beta, bidirectional=bidirectional)
 
-    def add_edges(self, ii: torch.Tensor, jj: torch.Tensor, remove_oldest: bool) -> int:
-        """Add new edges (duplicates dropped) with their matcher state; returns how many."""
+    def add_edges(self, ii: torch.Tensor, jj: torch.Tensor, remove_oldest: bool, fresh: int | None = None) -> int:
+        """Add new edges (duplicates dropped) with their matcher state; returns how many.
+
+        ``fresh``: slot whose inverse depth is not estimated yet (its induced flow is no hint).
+        """
         ii, jj = self.graph.filter_new(ii, jj)
         if ii.numel() == 0:
             return 0
         w, n = self.window, self.window.n
         dev = w.device
-        state = self.matcher.init_edges(w.data[:n], ii, jj)
-        target0 = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii.to(dev), jj.to(dev)).coords
-        self.graph.add(ii, jj, state, target0, remove_oldest=remove_oldest)
+        rep = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii.to(dev), jj.to(dev))
+        grid = coords_grid(w.ht, w.wd, dtype=rep.coords.dtype, device=dev)
+        hint = (rep.coords - grid) * rep.valid[..., None] if self.initialized else None
+        state = self.matcher.init_edges(w.data[:n], ii, jj, init_flow=hint, fresh=fresh)
+        self.graph.add(ii, jj, state, rep.coords, remove_oldest=remove_oldest)
         return int(ii.numel())
 
-    def add_proximity_edges(self, src_lo: int, dst_lo: int, radius: int, nms: int, remove_oldest: bool) -> int:
+    def prealign(self, iters: int = PREALIGN_ITERS) -> None:
+        """Motion-only alignment of the newest keyframe on the edge from the previous one.
+
+        Project decision for matchers that compute correspondences once per edge (``dis``): the
+        new keyframe starts at the previous pose (DROID); aligning it first makes the flow
+        induced by the estimate a good initialisation for its other edges. Poses of the older
+        keyframes and all depths are untouched.
+        """
+        w, n = self.window, self.window.n
+        if n < 2:
+            return
+        dev = w.device
+        ii = torch.tensor([n - 2], device=dev)
+        jj = torch.tensor([n - 1], device=dev)
+        state = self.matcher.init_edges(w.data[:n], ii.cpu(), jj.cpu(), init_flow=None, fresh=n - 1)
+        poses = w.poses[:n]
+        for _ in range(iters):
+            rep = reproject(poses, w.disps[:n], w.intrinsics[:n], ii, jj)
+            step = self.matcher.step(state, w.data[:n], ii, jj, rep.coords, rep.valid)
+            state = step.state
+            poses = geom_ba.motion_only_ba(poses, w.disps[:n], w.intrinsics[:n], step.targets, step.weights,
+                                           ii, jj, n - 1, n, iters=self.cfg.ba_iters)
+        if torch.isfinite(poses).all():
+            w.poses[:n] = poses.detach()
+
+    def add_proximity_edges(self, src_lo: int, dst_lo: int, radius: int, nms: int, remove_oldest: bool,
+                            fresh: int | None = None) -> int:
         ii, jj = proximity_edges(
             self.distance, self.window.n, src_lo, dst_lo, radius, nms, self.cfg.frontend_thresh,
             self.cfg.max_factors, torch.cat([self.graph.ii, self.graph.ii_inac]),
             torch.cat([self.graph.jj, self.graph.jj_inac]),
         )
-        return self.add_edges(ii, jj, remove_oldest)
+        return self.add_edges(ii, jj, remove_oldest, fresh=fresh)
 
     # -- one update ------------------------------------------------------------------------------
     def update(self, t0: int | None = None, t1: int | None = None, use_inactive: bool = True) -> None:
@@ -125,17 +159,28 @@ class Frontend:
 
     # -- initialisation and keyframe updates -----------------------------------------------------
     def initialize(self) -> None:
-        """DROID ``__initialize`` over all keyframes in the window (first pose fixed)."""
+        """DROID ``__initialize`` over all keyframes in the window (first pose fixed).
+
+        Matchers that compute correspondences once per edge (``wants_prealign``) first get the
+        consecutive edges alone (their flows were tracked frame by frame), so that the longer
+        edges added next can be initialised with the flow induced by that first estimate.
+        """
         cfg, n = self.cfg, self.window.n
+        if self.matcher.wants_prealign:
+            ii, jj = neighborhood_edges(0, n, 1)
+            self.add_edges(ii, jj, remove_oldest=False)
+            for _ in range(cfg.warmup_iters):
+                self.update(t0=1)
+            self.initialized = True  # from here on the estimate is a meaningful hint
         ii, jj = neighborhood_edges(0, n, cfg.warmup_radius)
         self.add_edges(ii, jj, remove_oldest=False)
         for _ in range(cfg.warmup_iters):
             self.update(t0=1)
+        self.initialized = True
         self.add_proximity_edges(0, 0, cfg.warmup_prox_radius, cfg.warmup_prox_nms, remove_oldest=False)
         for _ in range(cfg.warmup_iters):
             self.update(t0=1)
         self.graph.remove(self.graph.ii < n - INIT_KEEP_RECENT, store=True)
-        self.initialized = True
 
     def add_keyframe(self) -> dict | None:
         """Optimise after a new keyframe was appended (DROID ``__update``).
@@ -146,8 +191,10 @@ class Frontend:
         cfg, g = self.cfg, self.graph
         g.remove(g.age > cfg.max_age, store=True)
         t1 = self.window.n
+        if self.matcher.wants_prealign:
+            self.prealign()
         self.add_proximity_edges(t1 - cfg.new_edge_span, max(t1 - cfg.frontend_window, 0), cfg.frontend_radius,
-                                 cfg.frontend_nms, remove_oldest=True)
+                                 cfg.frontend_nms, remove_oldest=True, fresh=t1 - 1)
         for _ in range(cfg.iters1):
             self.update()
         removed = None

@@ -217,6 +217,7 @@ class VisualOdometry:
         else:
             w.append(timestamp, idx, data, image)
         w.eta[w.n - 1] = self.matcher.default_eta
+        self.matcher.on_keyframe(data)
         removed = None
         try:
             if not fe.initialized:

@@ -201,3 +201,39 @@ def test_corr_pyramid_select_and_cat_match_a_fresh_pyramid():
     assert torch.equal(edited(coords[[2, 0, 1]]), full(coords)[[2, 0, 1]])
     with pytest.raises(ValueError, match="too small"):
         CorrPyramid.from_frames(torch.randn(2, 4, 6, 8), ii[:1], jj[:1])
+
+
+def test_sam_frame_chunks_give_the_same_result():
+    torch.manual_seed(0)
+    sam = SpatialActivation(SAMConfig())
+    with torch.no_grad():
+        sam.alpha_c.fill_(0.7)
+        sam.alpha_f.fill_(-0.4)
+    h, w = 6, 8
+    group = torch.tensor([0, 0, 1, 2, 2, 2, 3])
+    rank = torch.tensor([0, 1, 0, 0, 1, 2, 0])
+    counts = torch.tensor([2, 1, 3, 1])
+    disps, ctx, feat = torch.rand(4, h, w) + 0.1, torch.randn(4, 5, h, w), torch.randn(7, 3, h, w)
+    one_c, one_f = sam(disps, ctx, feat, group, rank, counts)
+    sam.config.max_attention_mb = 2 * (h * w) ** 2 * 4 * 1.5 / 2**20  # budget of one frame per chunk
+    assert sam.frames_per_chunk(h * w) == 1
+    chunk_c, chunk_f = sam(disps, ctx, feat, group, rank, counts)
+    assert torch.allclose(one_c, chunk_c, atol=1e-6) and torch.allclose(one_f, chunk_f, atol=1e-6)
+    # against the definition, C_S = C + alpha_c A C per frame
+    a = sam.attention(disps)
+    ref = ctx + 0.7 * (ctx.reshape(4, 5, -1) @ a.transpose(1, 2)).reshape(4, 5, h, w)
+    assert torch.allclose(one_c, ref, atol=1e-5)
+
+
+def test_model_correlation_modes_agree_and_follow_edge_changes():
+    from stvo.net.stvonet import STVOConfig, STVONet
+
+    model = STVONet(STVOConfig.droid_vo())
+    g = torch.Generator().manual_seed(4)
+    fmaps = torch.randn(4, 128, 8, 10, generator=g)
+    coords = coords_grid(8, 10).expand(3, 8, 10, 2) + torch.randn(3, 8, 10, 2, generator=g)
+    pyr, light = model.correlation(fmaps), model.correlation(fmaps, memory_light=True)
+    for ii, jj in ((torch.tensor([0, 1, 2]), torch.tensor([1, 2, 3])), (torch.tensor([3, 1, 0]), torch.tensor([2, 0, 3]))):
+        ref = CorrPyramid.from_frames(fmaps, ii, jj)(coords)
+        assert torch.equal(pyr(coords, ii, jj), ref)  # the cached pyramid is rebuilt for new edges
+        assert torch.allclose(light(coords, ii, jj), ref, atol=1e-5)

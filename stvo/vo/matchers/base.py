@@ -57,6 +57,9 @@ class Matcher(ABC):
     name: str = "base"
     #: constant damping used when :meth:`step` returns no ``eta``
     default_eta: float = 0.0
+    #: the frontend first aligns a new keyframe's pose on the edge from the previous keyframe,
+    #: so that induced-flow hints (``init_flow``) of its other edges are meaningful
+    wants_prealign: bool = False
 
     def __init__(self, device: torch.device | str = "cpu"):
         self.device = torch.device(device)
@@ -70,8 +73,15 @@ class Matcher(ABC):
         """Mean flow magnitude (1/8 pixels) from ``ref`` to ``new`` (DROID's motion filter)."""
 
     @abstractmethod
-    def init_edges(self, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor) -> EdgeState:
-        """Per-edge state of new edges ``(ii, jj) (E,)``, indices into ``data`` (per-slot data)."""
+    def init_edges(self, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
+                   init_flow: torch.Tensor | None = None, fresh: int | None = None) -> EdgeState:
+        """Per-edge state of new edges ``(ii, jj) (E,)``, indices into ``data`` (per-slot data).
+
+        Args:
+            init_flow: (E, h, w, 2) flow at 1/8 induced by the current poses and depths (a hint
+                that matchers may use to initialise their search), or None.
+            fresh: slot whose inverse depth is only initialised (the newest keyframe), or None.
+        """
 
     @abstractmethod
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
@@ -116,6 +126,9 @@ class Matcher(ABC):
             elif k.startswith("n:"):
                 out[k[2:]] = v.item() if np.ndim(v) == 0 else np.asarray(v)
         return out
+
+    def on_keyframe(self, data: FrameData) -> None:
+        """Notification: the frame with ``data`` was accepted as a keyframe (default: nothing)."""
 
     # -- rollback of internal state (matchers with temporal state override these) ---------------
     def snapshot(self) -> object:

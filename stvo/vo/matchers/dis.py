@@ -17,6 +17,7 @@ outliers (moving objects, occlusions, DIS failures) fade as the geometry converg
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Sequence
 
 import cv2
@@ -26,7 +27,7 @@ import torch.nn.functional as F
 
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, coords_grid
 from stvo.vo.config import DISConfig
-from stvo.vo.matchers.base import EdgeState, FrameData, Matcher, MatchStep, pool8
+from stvo.vo.matchers.base import EdgeState, FrameData, Matcher, MatchStep, pool8, upsample_bilinear8
 
 _DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -36,6 +37,11 @@ _DIS_PRESETS = {
 # Pooled reliability (mean over the 9x9 window) is divided by at least this before being used
 # as a normaliser, so cells with no reliable pixel give flow 0 and weight 0 (not 0/0).
 _EPS = 1e-6
+# Flows kept for reuse within and across edge constructions (least recently used dropped).
+_CACHE_SIZE = 16
+# Tracked keyframe-to-keyframe flows (from the motion filter) kept for the edges (t-1 -> t);
+# enough for the largest DROID warmup (EuRoC: 15) plus slack.
+_PINNED_SIZE = 24
 
 
 def robust_weight(r: torch.Tensor, kind: str, scale: float) -> torch.Tensor:
@@ -59,13 +65,16 @@ class DISMatcher(Matcher):
     """
 
     name = "dis"
+    wants_prealign = True
 
     def __init__(self, config: DISConfig | None = None, device: torch.device | str = "cpu"):
         super().__init__(device)
         self.cfg = config or DISConfig()
         self.default_eta = self.cfg.eta
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.cfg.preset])
-        self._cache: dict[tuple[int, int], np.ndarray] = {}  # last flows, keyed by frame indices
+        self._cache: "OrderedDict[tuple[int, int], np.ndarray]" = OrderedDict()  # flows by frame indices
+        self._track: tuple[int, int, np.ndarray] | None = None  # (keyframe, last frame, tracked flow)
+        self._pinned: "OrderedDict[tuple[int, int], np.ndarray]" = OrderedDict()  # keyframe -> next keyframe
         self.flow_calls = 0  # number of DIS evaluations (tests check "once per edge")
 
     # -- frames ------------------------------------------------------------------------------------
@@ -83,44 +92,113 @@ class DISMatcher(Matcher):
         tex = torch.cat([pool8(gx * gx), pool8(gy * gy)], dim=1) / cnt  # (1, 2, h, w) mean squared gradient
         return {"gray": gray, "tex": tex[0].permute(1, 2, 0).contiguous(), "index": int(frame_index)}
 
-    def _flow(self, a: FrameData, b: FrameData) -> np.ndarray:
-        """DIS flow ``a -> b`` (H, W, 2) float32 at the working resolution (cached per frame pair)."""
+    def _flow(self, a: FrameData, b: FrameData, init: np.ndarray | None = None) -> np.ndarray:
+        """DIS flow ``a -> b`` (H, W, 2) float32 at the working resolution (cached per frame pair).
+
+        Args:
+            init: optional initial flow (H, W, 2) float32: DIS refines it coarse-to-fine instead of
+                starting from zero, which makes large displacements tractable.
+        """
         key = (a["index"], b["index"])
+        if key in self._pinned:
+            return self._pinned[key]
         if key in self._cache:
+            self._cache.move_to_end(key)
             return self._cache[key]
-        flow = self._dis.calc(a["gray"], b["gray"], None)
+        if init is not None:
+            flow = self._dis.calc(a["gray"], b["gray"], np.ascontiguousarray(init, dtype=np.float32))
+        else:
+            flow = self._dis.calc(a["gray"], b["gray"], None)
         self.flow_calls += 1
-        if len(self._cache) > 64:  # the cache only serves the motion filter -> edge reuse
-            self._cache.clear()
         self._cache[key] = flow
+        while len(self._cache) > _CACHE_SIZE:
+            self._cache.popitem(last=False)
         return flow
 
     def motion(self, ref: FrameData, new: FrameData) -> float:
-        """Mean |flow| / 8 over the 1/8 grid (DROID's mean |delta| of one update from identity)."""
-        flow = torch.from_numpy(self._flow(ref, new)).permute(2, 0, 1)[None]
+        """Mean |flow| / 8 over the 1/8 grid (DROID's mean |delta| of one update from identity).
+
+        The flow from the keyframe is *tracked*: the flow to the previous frame initialises the
+        flow to this one, so the displacement DIS must find is one frame's motion.
+        """
+        init = self._track[2] if self._track is not None and self._track[0] == ref["index"] else None
+        if init is not None:
+            flow_np = self._dis.calc(ref["gray"], new["gray"], np.ascontiguousarray(init))
+        else:
+            flow_np = self._dis.calc(ref["gray"], new["gray"], None)
+        self.flow_calls += 1
+        self._track = (ref["index"], new["index"], flow_np)
+        flow = torch.from_numpy(flow_np).permute(2, 0, 1)[None]
         f = FEATURE_DOWNSAMPLE
         pooled = F.avg_pool2d(flow, f, f)  # (1, 2, h, w)
         return float(pooled.norm(dim=1).mean()) / f
 
+    def on_keyframe(self, data: FrameData) -> None:
+        """``data`` became a keyframe: keep its tracked flow from the previous keyframe."""
+        if self._track is not None and self._track[1] == data["index"]:
+            self._pinned[(self._track[0], self._track[1])] = self._track[2]
+            while len(self._pinned) > _PINNED_SIZE:
+                self._pinned.popitem(last=False)
+
+    def snapshot(self) -> object:
+        return self._track, OrderedDict(self._pinned)
+
+    def restore(self, snap: object) -> None:
+        self._track, self._pinned = snap[0], OrderedDict(snap[1])
+
     # -- edges -------------------------------------------------------------------------------------
-    def init_edges(self, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor) -> EdgeState:
-        """DIS targets ``(E, h, w, 2)`` and base weights ``(E, h, w, 2)`` of new edges."""
+    def init_edges(self, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
+                   init_flow: torch.Tensor | None = None, fresh: int | None = None) -> EdgeState:
+        """DIS targets ``(E, h, w, 2)`` and base weights ``(E, h, w, 2)`` of new edges.
+
+        Each ordered pair's flow is computed once (and reused as the backward flow of the reverse
+        edge). Initial flows, in order of preference: a cached (tracked) flow; for a pair whose
+        reverse flow is known and whose source depth is not yet estimated (slot ``fresh``), the
+        negated reverse flow; the flow induced by the current poses and depths (``init_flow``).
+
+        Args:
+            data: per-slot frame data; ii, jj: (E,) edges.
+            init_flow: (E, h, w, 2) flow at 1/8 induced by the current estimate, or None.
+            fresh: slot whose inverse depth is only initialised (the newest keyframe), or None.
+        """
         ii_l, jj_l = ii.tolist(), jj.tolist()
         if not ii_l:
             z = torch.zeros(0, 1, 1, 2, device=self.device)
             return {"target": z, "base_weight": z}
+        edge_of = {(i, j): e for e, (i, j) in enumerate(zip(ii_l, jj_l))}
+        pairs: list[tuple[int, int]] = []
+        for i, j in zip(ii_l, jj_l):
+            for p in ((i, j), (j, i)):
+                if p not in pairs:
+                    pairs.append(p)
+        # sources with an estimated depth first, so that their flows can initialise the reverse ones
+        pairs.sort(key=lambda p: (p[0] == fresh, p not in edge_of))
         flows: dict[tuple[int, int], np.ndarray] = {}
-        for i, j in zip(ii_l, jj_l):  # each ordered pair once; the reverse flow is reused for fb
-            for a, b in ((i, j), (j, i)):
-                if (a, b) not in flows:
-                    flows[(a, b)] = self._flow(data[a], data[b])
+        for a, b in pairs:
+            init = None
+            key = (data[a]["index"], data[b]["index"])
+            if key not in self._cache and key not in self._pinned:
+                rev = flows.get((b, a))
+                e = edge_of.get((a, b))
+                if rev is not None and (a == fresh or e is None or init_flow is None):
+                    init = -rev
+                elif e is not None and init_flow is not None:
+                    init = self._upsample_flow(init_flow[e])
+            flows[(a, b)] = self._flow(data[a], data[b], init)
         fwd = torch.from_numpy(np.stack([flows[(i, j)] for i, j in zip(ii_l, jj_l)]))  # (E, H, W, 2)
         bwd = torch.from_numpy(np.stack([flows[(j, i)] for i, j in zip(ii_l, jj_l)]))
         gi = torch.from_numpy(np.stack([data[i]["gray"] for i in ii_l])).float()  # (E, H, W)
         gj = torch.from_numpy(np.stack([data[j]["gray"] for j in jj_l])).float()
-        tex = torch.stack([data[i]["tex"] for i in ii_l])  # (E, h, w, 2)
+        tex = torch.stack([data[i]["tex"].cpu() for i in ii_l])  # (E, h, w, 2)
         target, weight = self.edge_measurements(fwd, bwd, gi, gj, tex)
         return {"target": target.to(self.device), "base_weight": weight.to(self.device)}
+
+    @staticmethod
+    def _upsample_flow(flow8: torch.Tensor) -> np.ndarray:
+        """(h, w, 2) flow in 1/8 pixels -> (8h, 8w, 2) float32 flow in working pixels."""
+        f = torch.nan_to_num(flow8.detach().float().cpu(), nan=0.0, posinf=0.0, neginf=0.0)
+        up = upsample_bilinear8(f.permute(2, 0, 1)) * FEATURE_DOWNSAMPLE  # (2, H, W)
+        return up.permute(1, 2, 0).contiguous().numpy()
 
     def edge_measurements(self, fwd: torch.Tensor, bwd: torch.Tensor, gi: torch.Tensor, gj: torch.Tensor,
                           tex: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,147 @@
+"""``stvo-map colmap-check RUN_DIR``: cross-check a VO trajectory against COLMAP structure-from-motion.
+
+Runs COLMAP (pycolmap, CPU: SIFT, sequential matching, incremental mapping) with the run's camera
+KNOWN and FIXED on the frames the run used (same input, frame selection and working resolution, read
+from RUN_DIR/run.json; --stride N keeps every N-th of them), then compares: fraction of frames
+COLMAP registered, Sim(3) ATE of the VO trajectory against COLMAP's on the frames both have, and,
+with ground truth, the ATE of each against it.
+
+Writes into --out (default RUN_DIR), each atomically:
+
+  colmap_check.json           status, COLMAP statistics, the comparison, settings, seconds
+  colmap_trajectory_tum.txt   COLMAP's camera-to-world poses of the registered frames (its own scale)
+  colmap_sfm/                 the COLMAP model (cameras.bin images.bin points3D.bin ...)
+
+With --input PATH instead of RUN_DIR, COLMAP runs on any sequence open_input reads (video, image
+folder, dataset) for reference numbers (against its ground truth, if any); --out is then required.
+
+Exit codes: 0 compared; 1 COLMAP registered fewer than 3 frames (colmap_check.json says so);
+2 bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from stvo.errors import InputError
+
+EPILOG = """examples:
+  stvo-map colmap-check out/kitti07 --stride 2
+  stvo-map colmap-check out/room --max-frames 60 --out out/room/check
+  stvo-map colmap-check --input ../shared/data/tartanair/P000_320x240 --out out/p000_colmap
+  stvo-map colmap-check --input video.mp4 --intrinsics 525,525,319.5,239.5 --resize 320x240 --out out/v
+"""
+
+
+def add_parser(sub) -> None:
+    from stvo_map.colmap_check import DEFAULT_MAX_FEATURES, DEFAULT_OVERLAP
+
+    p = sub.add_parser(
+        "colmap-check",
+        help="cross-check a run's trajectory against COLMAP structure-from-motion (pycolmap)",
+        description=__doc__,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", default=None,
+                   help="output folder of 'stvo-map run' (run.json, trajectory_tum.txt)")
+    p.add_argument("--input", metavar="PATH", default=None,
+                   help="without RUN_DIR: run COLMAP on this video / image folder / sequence; with RUN_DIR: "
+                        "the run's input when the path recorded in run.json does not resolve from here")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--calib", metavar="FILE", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' of the raw images")
+    cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images")
+    p.add_argument("--resize", metavar="WxH", help="with --input only: resize frames (a run's own size is reused)")
+    p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th frame (of the run's frames)")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N", help="use at most N frames (after --stride)")
+    p.add_argument("--out", metavar="DIR", default=None, help="output folder (default RUN_DIR)")
+    p.add_argument("--overlap", type=int, default=DEFAULT_OVERLAP, metavar="N",
+                   help=f"sequential matching: match each frame with the next N (default {DEFAULT_OVERLAP})")
+    p.add_argument("--max-features", type=int, default=DEFAULT_MAX_FEATURES, metavar="N",
+                   help=f"SIFT features per image (default {DEFAULT_MAX_FEATURES})")
+    p.add_argument("--threads", type=int, default=-1, metavar="N", help="CPU threads for COLMAP (default all)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def _parse_intrinsics(text: str | None):
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        raise InputError(f"--intrinsics: expected fx,fy,cx,cy numbers, got '{text}'") from None
+    if len(vals) not in (4, 8, 9):
+        raise InputError(f"--intrinsics: expected fx,fy,cx,cy (optionally k1,k2,p1,p2[,k3]), got {len(vals)} numbers")
+    return vals
+
+
+def _parse_resize(text: str | None):
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--resize: expected WxH like 320x240, got '{text}'") from None
+    if w < 32 or h < 32:
+        raise InputError(f"--resize: {w}x{h} is too small (need at least 32x32)")
+    return (w, h)
+
+
+def _fmt_ate(d: dict | None, unit: str = "") -> str:
+    if not d:
+        return "n/a"
+    if "error" in d:
+        return f"n/a ({d['error']})"
+    rel = d.get("rmse_relative")
+    return f"{d['rmse']:.4g}{unit}" + (f" ({100 * rel:.2f}% of path)" if rel is not None else "")
+
+
+def run(args: argparse.Namespace) -> int:
+    from stvo_map.colmap_check import ColmapSfmConfig, colmap_check_input, colmap_check_run
+
+    if args.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {args.stride}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.overlap < 1:
+        raise InputError(f"--overlap must be >= 1, got {args.overlap}")
+    if args.max_features < 64:
+        raise InputError(f"--max-features must be >= 64, got {args.max_features}")
+    if args.run_dir is None and args.input is None:
+        raise InputError("give a RUN_DIR (output of 'stvo-map run') or --input PATH")
+    if args.run_dir is None and args.out is None:
+        raise InputError("--input without RUN_DIR needs --out DIR")
+    if args.run_dir is not None and args.resize is not None:
+        raise InputError("--resize is for --input without RUN_DIR; a run's frames keep the run's size")
+    cfg = ColmapSfmConfig(overlap=args.overlap, max_num_features=args.max_features, num_threads=args.threads)
+    intrinsics = _parse_intrinsics(args.intrinsics)
+    progress = not args.quiet
+    if args.run_dir is not None:
+        report = colmap_check_run(args.run_dir, out_dir=args.out, stride=args.stride, max_frames=args.max_frames,
+                                  input_path=args.input, calib=args.calib, intrinsics=intrinsics, config=cfg,
+                                  progress=progress)
+        out = args.out or args.run_dir
+    else:
+        report = colmap_check_input(args.input, args.out, calib=args.calib, intrinsics=intrinsics,
+                                    resize=_parse_resize(args.resize), stride=args.stride,
+                                    max_frames=args.max_frames, config=cfg, progress=progress)
+        out = args.out
+    c = report["colmap"]
+    if report["status"] != "ok":
+        print(f"stvo-map colmap-check: {report['message']} -> {out}/colmap_check.json", file=sys.stderr)
+        return 1
+    msg = f"stvo-map colmap-check: COLMAP registered {c['registered']}/{c['frames']} frames"
+    cmp = report["comparison"] or {}
+    if "vo_vs_colmap" in cmp:
+        msg += f"; VO vs COLMAP ATE {_fmt_ate(cmp['vo_vs_colmap'])} on {cmp['common_frames']} frames"
+    if "vo_vs_colmap_metric" in cmp:
+        m = cmp["vo_vs_colmap_metric"]
+        if "rmse" in m:
+            msg += f" = {m['rmse']:.4g} m with COLMAP aligned to ground truth"
+    if "colmap_vs_gt" in cmp:
+        msg += f"; vs ground truth: COLMAP {_fmt_ate(cmp['colmap_vs_gt'])}"
+    if "vo_vs_gt_common" in cmp:
+        msg += f", VO {_fmt_ate(cmp['vo_vs_gt_common'])}"
+    print(msg + f" -> {out}", file=sys.stderr)
+    return 0
