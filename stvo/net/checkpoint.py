@@ -133,7 +133,10 @@ def load_checkpoint(path: str | os.PathLike, model: STVONet | None = None, confi
     state, kind, stored = read_checkpoint(path)
     if model is None:
         if config is None:
-            config = STVOConfig.from_dict(stored) if stored else STVOConfig()
+            try:
+                config = STVOConfig.from_dict(stored) if stored else STVOConfig()
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"{path}: the stored network config is not understood by this program ({exc})") from None
         model = STVONet(config)
     report = LoadReport(kind)
     if kind == "droid":

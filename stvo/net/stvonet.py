@@ -136,7 +136,8 @@ class TrainOutput:
     poses_cw: list  # num_steps x (N, 7|8)
     disps_up: list  # num_steps x (N, H, W) upsampled inverse depths
     residuals: list  # num_steps x (E, h, w, 2) valid * (target - coords1)
-    ii: torch.Tensor
+    disps: list  # num_steps x (N, h, w) BA inverse depths at 1/8 resolution
+    ii: torch.Tensor  # (E,) edges, as given
     jj: torch.Tensor
 
 
@@ -354,7 +355,7 @@ class STVONet(nn.Module):
         coords1 = reproject(poses_cw, disps, intrinsics, ii, jj).coords
         target = coords1.clone()
         states = self.empty_states(h, w, device=images.device, dtype=images.dtype)
-        out_poses, out_disps, out_res = [], [], []
+        out_poses, out_disps, out_res, out_low = [], [], [], []
         for _ in range(num_steps):
             poses_cw, disps = poses_cw.detach(), disps.detach()
             coords1, target = coords1.detach(), target.detach()
@@ -371,5 +372,6 @@ class STVONet(nn.Module):
             out_poses.append(poses_cw)
             out_disps.append(upsample_disp(disps, out.upmask))
             out_res.append(rep.valid.unsqueeze(-1) * (target - coords1))
-        return TrainOutput(out_poses, out_disps, out_res, ii, jj)
+            out_low.append(disps)
+        return TrainOutput(out_poses, out_disps, out_res, out_low, ii, jj)
 

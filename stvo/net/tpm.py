@@ -21,6 +21,9 @@ Design decisions (the paper leaves them open; see IMPLEMENTATION_NOTES):
   the first optimiser step).
 * The initial state ``m^0`` is a learned per-channel vector (zeros at init), i.e. deterministic
   (the paper's random init would make inference non-deterministic).
+* The paper also feeds ``M_T`` itself to the GRU. Here the GRU keeps DROID's 320 input channels
+  (so ``droid.pth`` loads unchanged) and ``M_T`` reaches it through ``F_motion``, which replaces the
+  corr feature (IMPLEMENTATION_NOTES).
 * The local state goes through ``tanh`` so that states stay bounded over long sequences.
 * Edges are processed in temporal order (sorted by source, then target, see ``STVONet.update``),
   so results do not depend on the order of the edge list.
@@ -107,6 +110,10 @@ class MotionStates:
             return self
         pad = self.data.new_zeros((size - n, *self.data.shape[1:]))
         return MotionStates(torch.cat([self.data, pad]), torch.cat([self.known, self.known.new_zeros(size - n)]))
+
+    def add_keyframes(self, count: int = 1) -> "MotionStates":
+        """Append ``count`` keyframe slots without a state (they read as the initial state)."""
+        return self.grow(len(self) + int(count))
 
     def read(self, frames: torch.Tensor, init_state: torch.Tensor) -> torch.Tensor:
         """States of ``frames``.

@@ -46,10 +46,19 @@ class DISConfig:
     # is only propagated by DIS and must not count (Shi & Tomasi 1994 structure tensor argument).
     texture_sigma: float = 4.0
     # Robust kernel on the BA residual |target - reprojection| (1/8 pixels), applied by
-    # iteratively re-weighted least squares: "huber" | "cauchy" | "none". One 1/8 pixel = 8 full
-    # pixels: residuals above this are not inlier DIS noise (DIS EPE ~1 px on Sintel clean).
-    robust: str = "huber"
-    robust_scale: float = 1.0
+    # iteratively re-weighted least squares: "cauchy" | "huber" | "none". Scale c: the Cauchy
+    # constant with 95 % efficiency, c = 2.385 sigma (Holland & Welsch 1977). With robust_adaptive
+    # sigma is estimated per edge and update from the median residual norm of its reliable
+    # pixels (2D Gaussian: median |r| = 1.1774 sigma), so the kernel tightens as BA converges
+    # and adapts to the flow accuracy of the footage; otherwise c = robust_scale.
+    robust: str = "cauchy"
+    robust_adaptive: bool = True
+    # Fixed scale (robust_adaptive off): sigma = 1 working pixel = 1/8 grid pixel of DIS inlier
+    # noise (Kroeger et al. 2016: ~1 px EPE).
+    robust_scale: float = 2.385 / 8.0
+    # Bounds of the adaptive scale: DIS sub-pixel precision (~0.4 working px) and 8 working px.
+    robust_scale_min: float = 0.05
+    robust_scale_max: float = 1.0
     # Inverse-depth damping eta (the network predicts it): DROID's GraphAgg gives
     # 0.01 * softplus(x); at x = 0 that is 0.01 * ln 2 = 0.0069, used here as a constant.
     eta: float = 0.0069

@@ -100,10 +100,12 @@ class TrajectoryFiller:
         grid = coords_grid(h, w, dtype=rep.coords.dtype, device=dev)
         hint = (rep.coords - grid) * rep.valid[..., None]  # flow induced by the interpolated poses
         state = self.matcher.init_edges(all_data, ii.cpu(), jj.cpu(), init_flow=hint)
+        target = rep.coords
         for _ in range(self.cfg.filler_iters):
             rep = reproject(poses, disps, K, ii, jj)
-            step = self.matcher.step(state, all_data, ii, jj, rep.coords, rep.valid)
-            state = step.state
+            step = self.matcher.step(state, all_data, ii, jj, rep.coords, rep.valid, disps=disps,
+                                     target_prev=target, temporal=False)
+            state, target = step.state, step.targets
             poses = geom_ba.motion_only_ba(poses, disps, K, step.targets, step.weights, ii, jj, nb, nb + M,
                                            iters=self.cfg.ba_iters).detach()
         res = poses[nb:]

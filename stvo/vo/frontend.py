@@ -92,7 +92,8 @@ class Frontend:
         poses = w.poses[:n]
         for _ in range(iters):
             rep = reproject(poses, w.disps[:n], w.intrinsics[:n], ii, jj)
-            step = self.matcher.step(state, w.data[:n], ii, jj, rep.coords, rep.valid)
+            step = self.matcher.step(state, w.data[:n], ii, jj, rep.coords, rep.valid, disps=w.disps[:n],
+                                     target_prev=rep.coords, temporal=False)
             state = step.state
             poses = geom_ba.motion_only_ba(poses, w.disps[:n], w.intrinsics[:n], step.targets, step.weights,
                                            ii, jj, n - 1, n, iters=self.cfg.ba_iters)
@@ -117,7 +118,8 @@ class Frontend:
         dev = w.device
         ii, jj = g.ii.to(dev), g.jj.to(dev)
         rep = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii, jj)
-        step = self.matcher.step(g.state, w.data[:n], ii, jj, rep.coords, rep.valid)
+        step = self.matcher.step(g.state, w.data[:n], ii, jj, rep.coords, rep.valid, disps=w.disps[:n],
+                                 target_prev=g.target)
         g.state, g.target, g.weight = step.state, step.targets, step.weights
         if step.eta is not None:
             w.eta[step.eta_ix.to(dev)] = step.eta
@@ -203,6 +205,7 @@ class Frontend:
             if float(d[0]) < cfg.keyframe_thresh:
                 g.remove_keyframe(t1 - 2)
                 removed = self.window.remove(t1 - 2)
+                self.matcher.on_slot_removed(t1 - 2)
         if removed is None:
             for _ in range(cfg.iters2):
                 self.update()

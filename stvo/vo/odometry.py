@@ -264,6 +264,7 @@ class VisualOdometry:
             return
         slots = self.window.pop_oldest(count)
         self.graph.shift(len(slots))
+        self.matcher.on_slots_shifted(len(slots))
         for s in slots:
             self._finalize_keyframe(s)
 

@@ -140,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
         if "rmse" in m:
             msg += f" = {m['rmse']:.4g} m with COLMAP aligned to ground truth"
     if "colmap_vs_gt" in cmp:
-        msg += f"; vs ground truth: COLMAP {_fmt_ate(cmp['colmap_vs_gt'])}"
+        msg += f"; vs ground truth: COLMAP {_fmt_ate(cmp['colmap_vs_gt'], ' m')}"
     if "vo_vs_gt_common" in cmp:
-        msg += f", VO {_fmt_ate(cmp['vo_vs_gt_common'])}"
+        msg += f", VO {_fmt_ate(cmp['vo_vs_gt_common'], ' m')}"
     print(msg + f" -> {out}", file=sys.stderr)
     return 0

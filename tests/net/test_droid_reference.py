@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from stvo.net.corr import CorrPyramid, OnDemandCorr
+from stvo.net.sam import SAMConfig
 from stvo.net.stvonet import STVOConfig, STVONet
 
 TOL = 1e-5
@@ -64,11 +65,12 @@ def test_reproduces_droid_outputs(ref, tpm, sam):
     _close(model.upsample(vec["disp"][0], vec["upmask"][0]), vec["disp_up"][0])
 
 
-def test_stvo_modules_on_droid_weights_are_exactly_droid(ref):
+@pytest.mark.parametrize("sam_mode", ["embedding", "literal"])
+def test_stvo_modules_on_droid_weights_are_exactly_droid(ref, sam_mode):
     """TPM + SAM with fresh parameters on DROID weights: bit-identical to the base network."""
     vec, sd = ref
     _, _, base = _run(STVOConfig.droid_vo(), vec, sd)
-    model, _, full = _run(STVOConfig(), vec, sd)
+    model, _, full = _run(STVOConfig(sam_config=SAMConfig(mode=sam_mode)), vec, sd)
     assert full.states is not None and full.states.known[torch.unique(vec["ii"])].all()
     for a, b in ((base.net, full.net), (base.delta, full.delta), (base.weight, full.weight),
                  (base.eta, full.eta), (base.upmask, full.upmask)):

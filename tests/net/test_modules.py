@@ -111,6 +111,7 @@ def test_motion_states_container():
     sel = s.select(torch.tensor([3, -1, 1]))
     assert sel.read(torch.tensor([0, 1, 2]), init)[:, 0, 0, 0].tolist() == [3.0, -1.0, 1.0]
     assert s.reset(torch.tensor([3])).known.tolist() == [False, True, False, False]
+    assert s.add_keyframes(2).known.tolist() == [False, True, False, True, False, False]
 
 
 def test_warp_bilinear_shifts():

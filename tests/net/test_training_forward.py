@@ -52,6 +52,8 @@ GATED = ("sam.embed", "sam.to_q", "sam.to_k", "update.tpm.init_state", "update.t
 
 def test_every_parameter_gets_gradient():
     images, poses, disps, K, ii, jj, gt = _clip()
+    keep = ((ii - jj).abs() == 1) | (ii == 0)  # 7 edges: neighbours in both directions + 0 -> 2
+    ii, jj = ii[keep], jj[keep]
     model = _model()
     out = model(images, poses, disps, K, ii, jj, num_steps=STEPS)
     assert len(out.poses_cw) == STEPS and out.disps_up[0].shape == (4, H, W) and out.residuals[0].shape == (len(ii), 12, 16, 2)
@@ -82,6 +84,8 @@ def test_every_parameter_gets_gradient():
 
 def test_forward_is_deterministic_and_permutation_equivariant():
     images, poses, disps, K, ii, jj, _ = _clip(1)
+    keep = (ii - jj).abs() == 1  # the 6 nearest edges keep this test light
+    ii, jj = ii[keep], jj[keep]
     model = _model(3)
     with torch.no_grad():  # open the gates so that TPM and SAM take part
         model.sam.alpha_c.fill_(0.3)

@@ -24,10 +24,12 @@ from stvo_map.colmap_check import (
 )
 from stvo_map.colmap_export import read_colmap_poses
 
-# 24 frames at 10 fps of the handheld room (~0.9 m of path at ~3 m depth): enough parallax for
-# COLMAP's initial pair (init_min_tri_angle 16 deg); 30 fps over 25 frames gives none (measured).
-FRAMES, FPS, H, W = 24, 10.0, 240, 320
-# Measured here: 24/24 registered, ATE 0.5-0.6 % of the path length (Sim3). Bounds with margin.
+# 20 frames at 10 fps of the handheld room, seed 0 (0.84 m of path at ~3 m depth): enough parallax
+# for COLMAP's initial pair (init_min_tri_angle 16 deg); 25 frames at 30 fps register none (measured).
+FRAMES, FPS, H, W, SEED = 20, 10.0, 240, 320, 0
+# Measured here (seed 0, three runs; COLMAP is multi-threaded, not bit-exact): 20/20 registered,
+# Sim3 ATE 0.43-0.56 % of the path length. Other scene seeds gave 0.7 % (3), 4 % (1) and 29 % (2,
+# a wrong COLMAP reconstruction), so the scene is fixed. Bounds with margin:
 MIN_REGISTERED_FRACTION = 0.9
 MAX_REL_ATE = 0.03
 # SIFT budget for the test (the 320x240 renders give fewer features than this anyway).
@@ -69,7 +71,7 @@ def synth_run(tmp_path_factory):
     from stvo.data.synthetic import SynthConfig, render_sequence, write_tartanair
 
     root = tmp_path_factory.mktemp("colmap_check")
-    seq = render_sequence(SynthConfig(frames=FRAMES, height=H, width=W, fps=FPS, seed=0))
+    seq = render_sequence(SynthConfig(frames=FRAMES, height=H, width=W, fps=FPS, seed=SEED))
     seq_dir = write_tartanair(seq, root / "seq")
     S = _random_sim3(np.random.default_rng(1), VO_SCALE)
     run_dir = _write_run(root / "run", seq_dir, seq.timestamps, _sim3_poses(S, seq.T_wc), seq.intrinsics)
@@ -214,3 +216,28 @@ def test_fewer_than_3_frames_is_input_error(synth_run, capsys):
     assert len(err.splitlines()) == 1 and "at least 3" in err
     with pytest.raises(InputError, match="at least 3"):
         run_sfm(list(open_run_frames(synth_run["run_dir"], max_frames=2)[0]), progress=False)
+
+
+def test_run_given_intrinsics_on_the_command_line(synth_run, tmp_path):
+    """run.json records the working intrinsics but not --intrinsics: an image folder without calib
+    still opens, and COLMAP gets the run's working camera."""
+    import shutil
+
+    from stvo_map.colmap_check import _sfm_frames
+
+    seq = synth_run["seq"]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for p in sorted((synth_run["seq_dir"] / "image_left").glob("*.png"))[:6]:
+        shutil.copy(p, folder / p.name)
+    run = _write_run(tmp_path / "run", folder, seq.timestamps[:6], seq.T_wc[:6], seq.intrinsics)
+    src, _ = open_run_frames(run)
+    frames = list(_sfm_frames(src))
+    assert len(frames) == 6 and all(np.array_equal(f.intrinsics, seq.intrinsics) for f in frames)
+    assert np.array_equal(frames[2].image, seq.images[2])
+    # a wrong recorded size is caught instead of silently running COLMAP on other frames
+    info = json.loads((run / "run.json").read_text())
+    info["inputs"]["working_size"] = [W // 2, H // 2]
+    (run / "run.json").write_text(json.dumps(info))
+    with pytest.raises(InputError, match="worked at"):
+        open_run_frames(run)

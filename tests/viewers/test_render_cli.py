@@ -87,13 +87,10 @@ def test_render_writes_map_trajectory_and_depth_images(run_dir, capsys):
     t = cv2.imread(str(out / "trajectory.png"))[..., ::-1]
     W = t.shape[1]
     top = t[:, : W // 2]
-    gt_px = np.argwhere(_colour_pixels(top, [int(TRAJECTORY_COLORS[0][i:i + 2], 16) for i in (1, 3, 5)]))
-    est_px = np.argwhere(_colour_pixels(top, [int(TRAJECTORY_COLORS[1][i:i + 2], 16) for i in (1, 3, 5)]))
-    assert len(est_px) > 30
-    # the estimate's ends coincide with the ground truth's (same extent in the plot)
-    lo_gt, hi_gt = np.percentile(np.concatenate([gt_px, est_px]), [1, 99], axis=0)
-    lo_est, hi_est = np.percentile(est_px, [1, 99], axis=0)
-    assert np.all(np.abs(lo_est - lo_gt) <= 6) and np.all(np.abs(hi_est - hi_gt) <= 6)
+    gt_px = _colour_pixels(top, [int(TRAJECTORY_COLORS[0][i:i + 2], 16) for i in (1, 3, 5)]).sum()
+    est_px = _colour_pixels(top, [int(TRAJECTORY_COLORS[1][i:i + 2], 16) for i in (1, 3, 5)]).sum()
+    # the estimate (drawn last) hides the ground truth: only its legend swatch stays blue
+    assert est_px > 300 and gt_px < 0.2 * est_px
 
 
 def test_keyframe_view_reproduces_the_keyframe_image(run_dir, tmp_path):

@@ -85,7 +85,8 @@ class Matcher(ABC):
 
     @abstractmethod
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
-             coords1: torch.Tensor, valid: torch.Tensor) -> MatchStep:
+             coords1: torch.Tensor, valid: torch.Tensor, *, disps: torch.Tensor | None = None,
+             target_prev: torch.Tensor | None = None, temporal: bool = True) -> MatchStep:
         """One update: targets and weights given the current reprojection.
 
         Args:
@@ -94,6 +95,9 @@ class Matcher(ABC):
             ii, jj: (E,) edges.
             coords1: (E, h, w, 2) current reprojection of frame ``ii``'s grid into ``jj``.
             valid: (E, h, w) 1 where both depths are valid.
+            disps: (N, h, w) current inverse depths of the slots.
+            target_prev: (E, h, w, 2) the edges' targets before this update.
+            temporal: this update belongs to the frontend's stream (False: the filler's graph).
         """
 
     def upsample(self, disps: torch.Tensor, upmask: torch.Tensor | None = None) -> torch.Tensor:
@@ -129,6 +133,12 @@ class Matcher(ABC):
 
     def on_keyframe(self, data: FrameData) -> None:
         """Notification: the frame with ``data`` was accepted as a keyframe (default: nothing)."""
+
+    def on_slot_removed(self, k: int) -> None:
+        """Notification: window slot ``k`` was deleted, later slots moved down by one."""
+
+    def on_slots_shifted(self, count: int) -> None:
+        """Notification: the ``count`` oldest window slots were archived, the rest moved down."""
 
     # -- rollback of internal state (matchers with temporal state override these) ---------------
     def snapshot(self) -> object:

@@ -39,6 +39,10 @@ _DIS_PRESETS = {
 _EPS = 1e-6
 # Flows kept for reuse within and across edge constructions (least recently used dropped).
 _CACHE_SIZE = 16
+# Cauchy 95 %-efficiency constant (Holland & Welsch 1977) and the median of a 2D standard normal's
+# norm (Rayleigh: sqrt(2 ln 2)); c = CAUCHY_EFFICIENCY * median(|r|) / RAYLEIGH_MEDIAN.
+CAUCHY_EFFICIENCY = 2.385
+RAYLEIGH_MEDIAN = 1.1774
 # Tracked keyframe-to-keyframe flows (from the motion filter) kept for the edges (t-1 -> t);
 # enough for the largest DROID warmup (EuRoC: 15) plus slack.
 _PINNED_SIZE = 24
@@ -236,12 +240,30 @@ class DISMatcher(Matcher):
         g_tex = tex / (tex + cfg.texture_sigma ** 2)  # (E, h, w, 2)
         return target.float(), (w8 * g_tex).float()
 
+    def robust_scale(self, r: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Per-edge Cauchy scale ``(E,)`` from the median residual norm of reliable pixels.
+
+        Args:
+            r: (E, h, w) residual norms; w: (E, h, w) base reliability x validity.
+        """
+        cfg = self.cfg
+        rel = w > cfg.min_confidence
+        rr = torch.where(rel, r, torch.full_like(r, float("nan"))).flatten(1)
+        med = torch.nanmedian(rr, dim=1).values  # NaN when an edge has no reliable pixel
+        c = CAUCHY_EFFICIENCY * med / RAYLEIGH_MEDIAN
+        c = torch.where(torch.isfinite(c), c, torch.full_like(c, cfg.robust_scale))
+        return c.clamp(cfg.robust_scale_min, cfg.robust_scale_max)
+
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
-             coords1: torch.Tensor, valid: torch.Tensor) -> MatchStep:
+             coords1: torch.Tensor, valid: torch.Tensor, *, disps: torch.Tensor | None = None,
+             target_prev: torch.Tensor | None = None, temporal: bool = True) -> MatchStep:
         """Fixed DIS targets; weights = base weights x IRLS(|target - coords1|) x valid."""
         target = state["target"]
         r = (target - coords1).norm(dim=-1)  # (E, h, w)
-        rw = robust_weight(r, self.cfg.robust, self.cfg.robust_scale)
+        scale: float | torch.Tensor = self.cfg.robust_scale
+        if self.cfg.robust_adaptive and r.numel():
+            scale = self.robust_scale(r, state["base_weight"].min(dim=-1).values * valid)[:, None, None]
+        rw = robust_weight(r, self.cfg.robust, scale)
         weight = state["base_weight"] * (rw * valid)[..., None]
         weight = torch.nan_to_num(weight, nan=0.0, posinf=0.0, neginf=0.0)
         return MatchStep(targets=target, weights=weight, state=state)
