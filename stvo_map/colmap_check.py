@@ -47,6 +47,9 @@ from stvo_map.colmap_sfm import (
 # Association tolerance between trajectories (s): the same frames carry the same timestamps, so
 # only file rounding separates them (evo's default, stvo.eval.ate.DEFAULT_MAX_DIFF).
 MAX_TIME_DIFF = 0.01
+# Camera for opening an input that has none, when only the run's working intrinsics are known (any
+# distortion-free value gives the same pixels; the working intrinsics replace it).
+PLACEHOLDER_INTRINSICS = [1.0, 1.0, 0.0, 0.0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -220,7 +223,9 @@ def open_run_frames(
             ``calib`` but not ``--intrinsics``).
 
     Returns:
-        ``(source, run_info)``: the :class:`~stvo.data.FrameSource` and the parsed run.json.
+        ``(source, run_info)``: the :class:`~stvo.data.FrameSource` (wrapped in
+        :class:`FramesWithIntrinsics` when the run's working intrinsics must replace the input's)
+        and the parsed run.json.
 
     Raises:
         InputError: no run here, input not found, or frames that differ from the run's.
@@ -253,42 +258,51 @@ def open_run_frames(
     except InputError as e:
         if intrinsics is not None or calib is not None or not working:
             raise
-        # the run was given --intrinsics (not recorded): open without them, the images do not depend on
-        # a distortion-free camera; the run's working intrinsics are used below
+        # the run was given --intrinsics (not recorded in run.json) and the input has no camera of its
+        # own: open it with a placeholder (pixels do not depend on a distortion-free camera), the run's
+        # working intrinsics replace it below
         try:
-            src = open_input(path, **{**kw, "intrinsics": [1.0, 1.0, 0.0, 0.0]})
+            src = open_input(path, **{**kw, "intrinsics": PLACEHOLDER_INTRINSICS})
         except InputError:
             raise e from None
-        src._working_intrinsics_override = np.asarray(working, np.float64)
     size = inp.get("working_size")
     if size is not None and tuple(src.image_size) != tuple(int(v) for v in size):
         raise InputError(f"{path}: frames open at {src.image_size[0]}x{src.image_size[1]}, the run worked at "
                          f"{size[0]}x{size[1]}; pass the run's --calib/--intrinsics")
-    if working is not None and getattr(src, "_working_intrinsics_override", None) is None and intrinsics is None \
-            and not np.allclose(src.intrinsics, working, rtol=1e-6, atol=1e-6):
-        raise InputError(f"{path}: frames open with intrinsics {list(src.intrinsics)}, the run used {working}; "
-                         "pass the run's --calib/--intrinsics")
+    if working is not None and intrinsics is None and not np.allclose(src.intrinsics, working, rtol=1e-6, atol=1e-6):
+        if calib is not None:
+            raise InputError(f"{path}: frames open with intrinsics {[float(v) for v in src.intrinsics]} "
+                             f"(calib {calib}), the run used {working}; pass the run's --calib/--intrinsics")
+        # no calib recorded: the run was given --intrinsics; use the camera it worked with
+        src = FramesWithIntrinsics(src, np.asarray(working, np.float64))
     return src, info
 
 
-class _WithIntrinsics:
-    """Frames of a source with their intrinsics replaced (a run given ``--intrinsics``)."""
+class FramesWithIntrinsics:
+    """A frame source whose frames carry other intrinsics (a run given ``--intrinsics``, which
+    run.json does not record: its working intrinsics are used). Other attributes are the source's."""
 
     def __init__(self, src, K: np.ndarray):
-        self._src, self._K = src, np.asarray(K, np.float64)
+        self._src, self._K = src, np.asarray(K, np.float64).reshape(4)
 
-    def __len__(self):
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self._K.copy()
+
+    def __getattr__(self, name):
+        return getattr(self._src, name)
+
+    def __len__(self) -> int:
         return len(self._src)
 
+    def __getitem__(self, i: int):
+        fr = self._src[i]
+        fr.intrinsics = self._K.copy()
+        return fr
+
     def __iter__(self):
-        for fr in self._src:
-            fr.intrinsics = self._K.copy()
-            yield fr
-
-
-def _sfm_frames(src):
-    K = getattr(src, "_working_intrinsics_override", None)
-    return src if K is None else _WithIntrinsics(src, K)
+        for i in range(len(self)):
+            yield self[i]
 
 
 def _write_outputs(out_dir: Path, sfm: SfmResult, report: dict) -> list[str]:
@@ -366,7 +380,7 @@ def colmap_check_run(
     if gt is not None and gt[0] is None:
         gt = None  # KITTI-style file without timestamps cannot be associated
     cfg = config or ColmapSfmConfig()
-    sfm = run_sfm(_sfm_frames(src), cfg, progress=progress)
+    sfm = run_sfm(src, cfg, progress=progress)
     status, message = _status(sfm)
     report = {
         "command": "stvo-map colmap-check",
@@ -375,7 +389,9 @@ def colmap_check_run(
         "run_dir": str(run_dir),
         "inputs": {"input": str(src.path), "format": src.name, "stride_over_run": stride, "max_frames": max_frames,
                    "source_stride": int(info["inputs"].get("stride") or 1) * stride,
-                   "working_size": list(sfm.image_size)},
+                   "working_size": list(sfm.image_size),
+                   "intrinsics_from": ("run.json working intrinsics (the run's --intrinsics are not recorded)"
+                                       if isinstance(src, FramesWithIntrinsics) else "the input's camera")},
         "config": asdict(cfg),
         "colmap": sfm.summary(),
         "ground_truth": gt is not None,
@@ -447,6 +463,7 @@ def colmap_check_input(
 
 __all__ = [
     "ColmapSfmConfig",
+    "FramesWithIntrinsics",
     "DEFAULT_MAX_FEATURES",
     "DEFAULT_OVERLAP",
     "MIN_REGISTERED",

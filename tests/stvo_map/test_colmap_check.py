@@ -223,8 +223,6 @@ def test_run_given_intrinsics_on_the_command_line(synth_run, tmp_path):
     still opens, and COLMAP gets the run's working camera."""
     import shutil
 
-    from stvo_map.colmap_check import _sfm_frames
-
     seq = synth_run["seq"]
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -232,7 +230,8 @@ def test_run_given_intrinsics_on_the_command_line(synth_run, tmp_path):
         shutil.copy(p, folder / p.name)
     run = _write_run(tmp_path / "run", folder, seq.timestamps[:6], seq.T_wc[:6], seq.intrinsics)
     src, _ = open_run_frames(run)
-    frames = list(_sfm_frames(src))
+    frames = list(src)
+    assert np.array_equal(src.intrinsics, seq.intrinsics)
     assert len(frames) == 6 and all(np.array_equal(f.intrinsics, seq.intrinsics) for f in frames)
     assert np.array_equal(frames[2].image, seq.images[2])
     # a wrong recorded size is caught instead of silently running COLMAP on other frames
