@@ -8,11 +8,14 @@ Backends:
   ``"raycast"`` (default): :mod:`viewers.raycast_renderer`, Open3D ray casting + numpy. Chosen as
       the default because it is exact (one ray through each OpenCV pixel centre, the project's own
       pinhole convention, z-depth out), bit-for-bit deterministic, needs no GPU / Vulkan / EGL
-      (cannot abort the process), culls back faces (rooms open up from above) and costs tens of
-      milliseconds for 1k x 1k pixels on small maps.
+      (cannot abort or hang the process), culls back faces (rooms open up from above) and is
+      fast enough: 0.1 / 0.26 / 0.39 s at 320x240 / 640x480 / 960x720 for a 39k-triangle room on
+      2 busy cores, 5-18x faster than the Open3D backend (``scripts/bench_render.py``).
   ``"open3d"``: :mod:`viewers.o3d_renderer`, Open3D's ``OffscreenRenderer`` (Filament), probed in
-      a subprocess first; raises :class:`InputError` where it is unavailable.
-  ``"auto"``: ``"open3d"`` where the probe succeeds, else ``"raycast"``.
+      a subprocess first and run in a child process with a timeout (it deadlocked in ~1 of 6
+      processes here); raises :class:`InputError` where it is unavailable or keeps failing.
+      Same pixels as ``raycast`` without culling (mean |RGB| difference 0.5-1.6 levels).
+  ``"auto"``: ``"open3d"`` where the probe succeeds and the render completes, else ``"raycast"``.
 
 Example:
     >>> fb = render_map("run/map/mesh.ply", "run/render/map.png", trajectory=T_wc_all,
@@ -21,6 +24,7 @@ Example:
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -130,7 +134,12 @@ def render_geometry(geometry: Mesh | Points, cam: RenderCamera, config: MapRende
     if backend == "open3d":
         from viewers.o3d_renderer import render_open3d
 
-        return render_open3d(geometry, cam, cfg.raster)
+        try:
+            return render_open3d(geometry, cam, cfg.raster)
+        except InputError as e:
+            if cfg.backend != "auto":
+                raise
+            warnings.warn(f"{e}; falling back to the ray-casting renderer", RuntimeWarning, stacklevel=2)
     if isinstance(geometry, Mesh):
         return render_mesh(geometry, cam, cfg.raster)
     return render_points(geometry, cam, cfg.raster, viewpoints=viewpoints)

@@ -1,17 +1,24 @@
-"""Optional GPU-style backend: Open3D's ``OffscreenRenderer`` (Filament; here Vulkan on llvmpipe).
+"""Optional backend: Open3D's ``OffscreenRenderer`` (Filament; here Vulkan on llvmpipe).
 
-Without a usable Vulkan / EGL device, creating an ``OffscreenRenderer`` ABORTS the process (SIGABRT,
-not catchable, LIBRARY_NOTES), so :func:`offscreen_available` first tries it in a subprocess and
-caches the answer for the life of the process. Two live renderers in one process abort at exit,
-so one renderer is kept and reused (re-created only when the image size changes, after deleting
-the old one). Post-processing is off and the material unlit, so colours are the vertex colours.
+Two failure modes make it unsafe to call in-process, so every render runs in a child process
+(:mod:`viewers.o3d_worker`) with a timeout:
+
+* without a usable Vulkan / EGL device, creating an ``OffscreenRenderer`` ABORTS the process
+  (SIGABRT, not catchable; LIBRARY_NOTES), and two live renderers in one process abort at exit;
+* measured here (Open3D 0.20, llvmpipe, 2 busy cores): ``render_to_image`` never returned in about
+  1 of 6 fresh processes (64x48 to 800x600 alike), a deadlock rather than slowness.
+
+:func:`offscreen_available` probes once per process (cached). A render that times out is retried
+(``RENDER_RETRIES``); if it still fails, :class:`InputError` says so and suggests the ray-casting
+backend. Post-processing is off and the material unlit, so colours are the vertex colours.
 """
 from __future__ import annotations
 
-import gc
 import os
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
@@ -20,9 +27,9 @@ from stvo_map.geometry import Mesh, Points
 from viewers.raycast_renderer import FrameBuffer, RasterConfig
 from viewers.render_camera import RenderCamera
 
-PROBE_TIMEOUT_S = 60.0  # the probe normally takes ~1 s (LIBRARY_NOTES: init < 1 s)
-# Filament puts pixel centres at +0.5 (pixel edges at integers); OpenCV centres are at integers
-FILAMENT_PIXEL_OFFSET = 0.5
+PROBE_TIMEOUT_S = 60.0  # the probe normally takes ~3 s (Open3D import + a 16x16 render)
+RENDER_TIMEOUT_S = 60.0  # one child render: import ~3 s + ~0.3-2.5 s per 640x480 frame here
+RENDER_RETRIES = 2  # extra attempts after a timeout (the deadlock is random, ~1 in 6)
 _PROBE_CODE = (
     "import open3d as o3d\n"
     "r = o3d.visualization.rendering.OffscreenRenderer(16, 16)\n"
@@ -30,84 +37,83 @@ _PROBE_CODE = (
     "print('OFFSCREEN_OK')\n"
 )
 _available: bool | None = None
-_renderer = None
-_renderer_size: tuple[int, int] | None = None
+
+
+def _child_env() -> dict:
+    """Environment of the child processes: this checkout importable."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
 
 
 def offscreen_available() -> bool:
-    """True when an Open3D ``OffscreenRenderer`` can be created here (probed once, in a subprocess)."""
+    """True when an Open3D ``OffscreenRenderer`` renders here (probed once, in a subprocess)."""
     global _available
     if _available is None:
-        try:
-            r = subprocess.run([sys.executable, "-c", _PROBE_CODE], capture_output=True, text=True,
-                               timeout=PROBE_TIMEOUT_S, env=dict(os.environ))
+        for _ in range(1 + RENDER_RETRIES):
+            try:
+                r = subprocess.run([sys.executable, "-c", _PROBE_CODE], capture_output=True, text=True,
+                                   timeout=PROBE_TIMEOUT_S, env=_child_env())
+            except subprocess.TimeoutExpired:
+                continue  # the random deadlock: try again
+            except OSError:
+                break
             _available = r.returncode == 0 and "OFFSCREEN_OK" in r.stdout
-        except (OSError, subprocess.SubprocessError):
-            _available = False
+            break
+        _available = bool(_available)
     return _available
 
 
-def _get_renderer(width: int, height: int):
-    """The process's one ``OffscreenRenderer`` of this size."""
-    global _renderer, _renderer_size
-    import open3d as o3d
-
-    if _renderer is not None and _renderer_size != (width, height):
-        _renderer.scene.clear_geometry()
-        _renderer = None
-        gc.collect()  # the old renderer must be gone before a new one is made
-    if _renderer is None:
-        _renderer = o3d.visualization.rendering.OffscreenRenderer(width, height)
-        _renderer.scene.view.set_post_processing(False)
-        _renderer_size = (width, height)
-    return _renderer
-
-
-def render_open3d(geometry: Mesh | Points, cam: RenderCamera, config: RasterConfig | None = None) -> FrameBuffer:
-    """Render a mesh or point cloud with Open3D's ``OffscreenRenderer`` (unlit vertex colours).
+def render_open3d(
+    geometry: Mesh | Points,
+    cam: RenderCamera,
+    config: RasterConfig | None = None,
+    timeout_s: float = RENDER_TIMEOUT_S,
+    retries: int = RENDER_RETRIES,
+) -> FrameBuffer:
+    """Render a mesh or point cloud with Open3D's ``OffscreenRenderer`` in a child process.
 
     Args:
         geometry: :class:`Mesh` or :class:`Points`.
         cam: the camera.
         config: :class:`RasterConfig` (``background``, ``point_px``, ``uncoloured`` are used;
-            ``shading`` and ``cull_backfaces`` are not: this backend draws what Filament draws).
+            ``shading`` and ``cull_backfaces`` are not: Filament draws both faces, unlit).
+        timeout_s: limit of one attempt; retries: attempts after a timeout.
     Returns:
         :class:`FrameBuffer` (z-depth from the depth buffer, ``inf`` on the background).
     Raises:
-        InputError: no offscreen rendering here (see :func:`offscreen_available`), empty geometry.
+        InputError: no offscreen rendering here, the child failed or kept timing out, empty geometry.
     """
-    import open3d as o3d
-
     cfg = config or RasterConfig()
+    if isinstance(geometry, Mesh) and geometry.is_empty or isinstance(geometry, Points) and len(geometry) == 0:
+        raise InputError("render_open3d: the geometry is empty")
     if not offscreen_available():
         raise InputError("Open3D offscreen rendering is not available here (no Vulkan/EGL); use backend='raycast'")
-    mat = o3d.visualization.rendering.MaterialRecord()
-    mat.shader = "defaultUnlit"
-    grey = np.asarray(cfg.uncoloured, np.float64) / 255.0
+    grey = np.asarray(cfg.uncoloured, np.uint8)
     if isinstance(geometry, Mesh):
-        if geometry.is_empty:
-            raise InputError("render_open3d: the mesh is empty")
-        g = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(geometry.vertices),
-                                      o3d.utility.Vector3iVector(geometry.faces.astype(np.int32)))
-        c = np.tile(grey, (len(geometry.vertices), 1)) if geometry.vertex_colors is None else geometry.vertex_colors / 255.0
-        g.vertex_colors = o3d.utility.Vector3dVector(c)
+        arrays = {"vertices": geometry.vertices, "faces": geometry.faces,
+                  "colors": geometry.vertex_colors if geometry.vertex_colors is not None else np.tile(grey, (len(geometry.vertices), 1))}
     else:
-        if len(geometry) == 0:
-            raise InputError("render_open3d: the point cloud is empty")
-        g = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(geometry.points))
-        c = np.tile(grey, (len(geometry), 1)) if geometry.colors is None else geometry.colors / 255.0
-        g.colors = o3d.utility.Vector3dVector(c)
-        mat.point_size = float(cfg.point_px or 2)  # Filament: no automatic size
-    r = _get_renderer(cam.width, cam.height)
-    r.scene.clear_geometry()
-    r.scene.set_background(np.append(np.asarray(cfg.background, np.float64) / 255.0, 1.0).astype(np.float32))
-    r.scene.add_geometry("map", g, mat)
-    K = cam.K.copy()
-    K[0, 2] += FILAMENT_PIXEL_OFFSET
-    K[1, 2] += FILAMENT_PIXEL_OFFSET
-    r.setup_camera(K, cam.T_cw, cam.width, cam.height)
-    rgb = np.ascontiguousarray(np.asarray(r.render_to_image())[..., :3]).astype(np.uint8)
-    depth = np.asarray(r.render_to_depth_image(z_in_view_space=True)).astype(np.float32)
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf).astype(np.float32)
-    r.scene.clear_geometry()
-    return FrameBuffer(rgb, depth)
+        arrays = {"vertices": geometry.points,
+                  "colors": geometry.colors if geometry.colors is not None else np.tile(grey, (len(geometry), 1))}
+    arrays.update(T_cw=cam.T_cw, K=cam.K, size=np.array([cam.width, cam.height]),
+                  background=np.asarray(cfg.background, np.float64), point_px=np.array(float(cfg.point_px or 2)))
+    with tempfile.TemporaryDirectory(prefix="stvo_o3d_") as tmp:
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(src, **arrays)
+        last = ""
+        for _ in range(1 + max(int(retries), 0)):
+            try:
+                r = subprocess.run([sys.executable, "-m", "viewers.o3d_worker", str(src), str(dst)],
+                                   capture_output=True, text=True, timeout=timeout_s, env=_child_env())
+            except subprocess.TimeoutExpired:
+                last = f"timed out after {timeout_s:g} s"
+                continue
+            if r.returncode != 0 or not dst.is_file():
+                tail = (r.stderr or "").strip().splitlines()[-1:] or [""]
+                raise InputError(f"Open3D offscreen rendering failed (exit code {r.returncode}: {tail[0]}); "
+                                 "use backend='raycast'")
+            with np.load(dst) as z:
+                return FrameBuffer(z["rgb"].copy(), z["depth"].copy())
+    raise InputError(f"Open3D offscreen rendering {last} ({1 + max(int(retries), 0)} attempts); use backend='raycast'")

@@ -278,13 +278,18 @@ def test_bad_map_input_is_an_input_error(tmp_path):
 
 
 def test_open3d_backend_matches_the_analytic_silhouette():
-    from viewers.o3d_renderer import offscreen_available
+    from viewers.o3d_renderer import offscreen_available, render_open3d
 
     if not offscreen_available():
         pytest.skip("Open3D OffscreenRenderer unavailable here (no Vulkan/EGL)")
     cam = _camera()
     mesh = _quad(cam)
-    fb = render_map(mesh, camera=cam, config=MapRenderConfig(backend="open3d", raster=EXACT))
+    try:  # Filament on llvmpipe deadlocks in ~1 of 6 processes: the child is killed and retried
+        fb = render_open3d(mesh, cam, EXACT, timeout_s=20.0, retries=1)
+    except InputError as e:
+        if "timed out" in str(e):
+            pytest.skip(f"Open3D offscreen render kept hanging: {e}")
+        raise
     ref = render_mesh(mesh, cam, EXACT)
     u, v, _ = cam.project(mesh.vertices)
     expect = _pixels_inside(np.stack([u, v], 1), W, H)
@@ -294,3 +299,18 @@ def test_open3d_backend_matches_the_analytic_silhouette():
     # unlit, no post-processing: colours = interpolated vertex colours (8-bit rasterisation)
     assert np.abs(fb.rgb[inner].astype(int) - ref.rgb[inner].astype(int)).max() <= 6
     np.testing.assert_allclose(fb.depth[inner], ref.depth[inner], rtol=2e-3)
+
+
+
+def test_up_and_forward_from_tilted_cameras():
+    from viewers.render_camera import estimate_up, mean_view_direction
+
+    # cameras rolled / pitched a little about a common upright pose whose image-up is world +z
+    base = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # columns: x, y (down = -z), z (forward = +y)
+    T = np.tile(np.eye(4), (6, 1, 1))
+    for i, deg in enumerate([-8, -4, 0, 4, 8, 0]):
+        T[i, :3, :3] = base @ _rot([1.0, 0.0, 0.3 * (-1) ** i], deg)
+    up = estimate_up(T)
+    assert np.degrees(np.arccos(up @ [0, 0, 1])) < 2.0
+    fwd = mean_view_direction(T, up)
+    assert abs(fwd @ up) < 1e-9 and fwd @ [0, 1, 0] > 0.99
