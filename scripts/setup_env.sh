@@ -29,17 +29,30 @@ fi
 
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating virtual environment $VENV"
-  "$PYTHON" -m venv "$VENV"
+  if ! "$PYTHON" -m venv "$VENV"; then
+    # Debian's system Python ships venv separately (python3-venv)
+    rm -rf "$VENV"
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+      (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv) >/dev/null
+      "$PYTHON" -m venv "$VENV"
+    else
+      echo "[setup] cannot create a virtual environment; run: apt-get install -y python3-venv" >&2
+      exit 1
+    fi
+  fi
 fi
 PIP="$VENV/bin/python -m pip"
 stamp="$VENV/.stvo-setup-stamp"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "[setup] installing $TORCH_SPEC"
-  $PIP install -q "$TORCH_SPEC" 2>&1 | grep -v "is ignored: it is neither" || true
-  $VENV/bin/python -c "import torch" || { echo "[setup] torch failed to install" >&2; exit 1; }
+  # (the grep drops pip's noise about optional local index folders; pip's own status decides)
+  $PIP install -q "$TORCH_SPEC" 2>&1 | { grep -v "is ignored: it is neither" || true; }
+  [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install $TORCH_SPEC failed" >&2; exit 1; }
+  $VENV/bin/python -c "import torch" || { echo "[setup] torch failed to import" >&2; exit 1; }
   echo "[setup] installing stvo-map (editable, with dev extra)"
-  $PIP install -q -e '.[dev]' 2>&1 | grep -v "is ignored: it is neither" || true
-  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2" \
+  $PIP install -q -e '.[dev]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
+  [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev] failed" >&2; exit 1; }
+  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest" \
     || { echo "[setup] the project's dependencies failed to import" >&2; exit 1; }
   touch "$stamp"
 fi

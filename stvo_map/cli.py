@@ -50,6 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     except STVOError as e:
         print(f"stvo-map {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as e:
+        # unwritable output folder, disk full, permission denied...: the user's to fix
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        print(f"stvo-map {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"stvo-map {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

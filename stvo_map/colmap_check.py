@@ -33,7 +33,7 @@ import numpy as np
 
 from stvo.errors import InputError, STVOError
 from stvo.utils.atomic import write_text_atomic
-from stvo_map.colmap_export import atomic_dir
+from stvo.utils.atomic import atomic_dir
 from stvo_map.colmap_sfm import (
     DEFAULT_MAX_FEATURES,
     DEFAULT_OVERLAP,

@@ -21,17 +21,14 @@ Example:
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.utils.atomic import atomic_dir
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.fusion import NEIGHBOR_RADIUS, REL_DEPTH_TOL, keyframe_depths
 from stvo_map.geometry import backproject, invert_poses, project, transform_points
@@ -71,26 +68,6 @@ def image_names(kfs: KeyframeSet) -> list[str]:
     if len(set(names)) != len(names):
         names = [f"{k:06d}.png" for k in range(len(kfs))]
     return names
-
-
-@contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary folder next to ``path``; on success it replaces ``path`` (whole)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        yield tmp
-        old = None
-        if path.exists():
-            old = path.with_name(f".{path.name}.old.{os.getpid()}")
-            os.replace(path, old)
-        os.replace(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _tracks(

@@ -27,7 +27,8 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.colmap_export import atomic_dir, image_names
+from stvo.utils.atomic import atomic_dir
+from stvo_map.colmap_export import image_names
 from stvo_map.export import write_point_cloud
 from stvo_map.fusion import keyframe_depths
 from stvo_map.geometry import Points

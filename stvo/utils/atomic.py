@@ -6,9 +6,30 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def default_file_mode() -> int:
+    """Mode a plain ``open(path, "w")`` would give: ``0o666`` less the umask.
+
+    ``tempfile.mkstemp`` creates files with mode 0600 whatever the umask; outputs must be readable
+    like any other file the user writes, so the temporary file gets this mode before the rename.
+    """
+    return 0o666 & ~_umask()
+
+
+def default_dir_mode() -> int:
+    """Mode ``os.mkdir`` would give: ``0o777`` less the umask (``mkdtemp`` uses 0700)."""
+    return 0o777 & ~_umask()
 
 
 @contextlib.contextmanager
@@ -31,6 +52,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            os.chmod(tmp_path, default_file_mode())
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -48,3 +71,29 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary folder next to ``path``; on success it replaces ``path`` as a whole.
+
+    A reader sees the old folder (or none) until the new one is complete; on an exception the
+    temporary folder is removed and ``path`` is left untouched. Files inside should be written
+    normally (they are not visible under ``path`` until the swap).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        os.chmod(tmp, default_dir_mode())
+        old = None
+        if path.exists():
+            old = path.with_name(f".{path.name}.old.{os.getpid()}")
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

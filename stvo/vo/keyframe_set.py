@@ -6,7 +6,9 @@ Keys of ``keyframes.npz`` (K keyframes, working resolution H x W, 1/8 resolution
 key              shape / dtype         meaning
 ===============  ====================  ===========================================================
 ``timestamps``   (K,) float64          timestamp of each keyframe (seconds or frame time)
-``frame_index``  (K,) int64            index of the keyframe in the input frame stream
+``frame_index``  (K,) int64            index of the keyframe in the tracked stream (after stride)
+``source_index`` (K,) int64            raw frame number in the input (before start / stride):
+                                       use it to look up dataset ground truth or file names
 ``T_wc``         (K, 4, 4) float64     camera-to-world pose (OpenCV camera axes)
 ``intrinsics``   (K, 4) float64        ``fx fy cx cy`` at the working resolution H x W
 ``disps``        (K, h, w) float32     BA inverse depth at 1/8 resolution
@@ -22,6 +24,8 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, fields
+
+OPTIONAL_KEYS = ("source_index",)  # keys older keyframe files may lack (filled from frame_index)
 
 import numpy as np
 
@@ -41,8 +45,12 @@ class KeyframeSet:
     disps_up: np.ndarray  # (K, H, W) float32 inverse depth at working resolution
     confidence: np.ndarray  # (K, H, W) float32 in [0, 1]
     images: np.ndarray  # (K, H, W, 3) uint8 BGR
+    source_index: np.ndarray | None = None  # (K,) int64 raw input frame number; default frame_index
 
     def __post_init__(self) -> None:
+        if self.source_index is None:
+            self.source_index = np.array(self.frame_index, dtype=np.int64, copy=True)
+        self.source_index = np.asarray(self.source_index, dtype=np.int64)
         self.timestamps = np.asarray(self.timestamps, dtype=np.float64)
         self.frame_index = np.asarray(self.frame_index, dtype=np.int64)
         self.T_wc = np.asarray(self.T_wc, dtype=np.float64)
@@ -69,6 +77,7 @@ class KeyframeSet:
         H, W = self.disps_up.shape[1:3] if self.disps_up.ndim == 3 else (None, None)
         expect = {
             "frame_index": (K,),
+            "source_index": (K,),
             "T_wc": (K, 4, 4),
             "intrinsics": (K, 4),
             "disps_up": (K, H, W),
@@ -94,9 +103,9 @@ class KeyframeSet:
             raise InputError(f"keyframe file not found: {path}")
         try:
             with np.load(path) as z:
-                missing = [f.name for f in fields(cls) if f.name not in z.files]
+                missing = [f.name for f in fields(cls) if f.name not in z.files and f.name not in OPTIONAL_KEYS]
                 if missing:
                     raise InputError(f"{path}: not a keyframe set, missing keys {missing}")
-                return cls(**{f.name: z[f.name] for f in fields(cls)})
+                return cls(**{f.name: z[f.name] for f in fields(cls) if f.name in z.files})
         except (OSError, ValueError) as e:
             raise InputError(f"{path}: cannot read keyframe set ({e})") from None

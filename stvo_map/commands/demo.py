@@ -3,7 +3,8 @@
 1. ``synth``: render a textured room with a handheld camera to a lossless video + calib + GT;
 2. ``run``: visual odometry on that video (``dis`` matcher unless ``--matcher``), ATE vs the GT;
 3. ``fuse``: TSDF mesh + point cloud (+ COLMAP model) from the keyframes;
-4. a headless trajectory figure (estimate Sim3-aligned onto the ground truth).
+4. ``render``: headless figures: the map with the keyframe cameras, the trajectory (estimate
+   Sim3-aligned onto the ground truth) and keyframe depth maps.
 
 Every step is the same code path as the corresponding subcommand, so the demo is also a smoke test
 of a fresh installation. It needs no weights, data or network access.
@@ -51,10 +52,15 @@ def _step(name: str, argv: list[str]) -> float:
     return time.perf_counter() - t
 
 
+def _path_length(T_wc) -> float:
+    import numpy as np
+
+    return float(np.linalg.norm(np.diff(T_wc[:, :3, 3], axis=0), axis=1).sum())
+
+
 def run(args: argparse.Namespace) -> int:
     from stvo.data.trajectory_io import read_tum
     from stvo.eval.ate import ate
-    from viewers.trajectory_plot import PlotStyle, plot_trajectories
 
     out = Path(args.out)
     scene_dir, run_dir = out / "scene", out / "run"
@@ -77,23 +83,22 @@ def run(args: argparse.Namespace) -> int:
     timings["run"] = _step("run", run_argv)
     fuse_argv = ["fuse", str(run_dir), "--colmap"] + (["--no-progress"] if args.quiet else [])
     timings["fuse"] = _step("fuse", fuse_argv)
+    timings["render"] = _step("render", ["render", str(run_dir)])
 
     t_est, T_est = read_tum(run_dir / "trajectory_tum.txt")
     t_gt, T_gt = read_tum(scene_dir / "groundtruth.txt")
     res = ate(t_est, T_est, t_gt, T_gt, align="sim3")
-    aligned = (res.alignment[None] @ T_est)[:, :3, 3]
-    figure = run_dir / "trajectory.png"
-    plot_trajectories(figure, {"ground truth": T_gt, "STVO-Map (Sim3-aligned)": aligned},
-                      PlotStyle(title=f"demo: ATE {res.rmse:.4f} (scene units), {len(T_est)} poses"))
 
     print("\n[demo] outputs:")
     for path in sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")):
         if path.parent.name in ("image_left", "depth_left") or path.parent.parent.name == "colmap":
             continue
         print(f"  {path}")
-    print(f"[demo] ATE (Sim3) RMSE {res.rmse:.4f} over {res.n_matched} poses; "
+    print(f"[demo] ATE (Sim3) RMSE {res.rmse:.4f} scene units = {100 * res.rmse / max(_path_length(T_gt), 1e-12):.2f}% "
+          f"of the {_path_length(T_gt):.2f}-unit path, over {res.n_matched} poses; "
           f"times: " + ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))
-    summary = {"ate_rmse": res.rmse, "poses": int(len(T_est)), "seconds": timings}
+    summary = {"ate_rmse": res.rmse, "ate_relative_to_path": res.rmse / max(_path_length(T_gt), 1e-12),
+               "poses": int(len(T_est)), "seconds": timings}
     from stvo.utils.atomic import write_text_atomic
 
     write_text_atomic(out / "demo_summary.json", json.dumps(summary, indent=2))

@@ -103,11 +103,10 @@ class Matcher(ABC):
     def upsample(self, disps: torch.Tensor, upmask: torch.Tensor | None = None) -> torch.Tensor:
         """Inverse depth at the working resolution: ``(K, h, w) -> (K, 8h, 8w)``.
 
-        With ``upmask`` (K, 576, h, w) DROID's convex upsampling is used, otherwise bilinear
-        interpolation consistent with the ``K / 8`` convention (:func:`upsample_bilinear8`).
+        Default: bilinear interpolation consistent with the ``K / 8`` convention
+        (:func:`upsample_bilinear8`); network matchers override this with convex upsampling
+        using their ``upmask`` (K, 576, h, w).
         """
-        if upmask is not None:
-            return convex_upsample8(disps, upmask)
         return upsample_bilinear8(disps)
 
     # -- storage of per-frame data (pending frames are spilled to disk as numpy arrays) ------------
@@ -178,17 +177,3 @@ def upsample_bilinear8(x: torch.Tensor) -> torch.Tensor:
     out = F.grid_sample(x[:, None], grid[None].expand(K, H, W, 2), mode="bilinear",
                         padding_mode="border", align_corners=True)
     return out[:, 0]
-
-
-def convex_upsample8(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """DROID's convex upsampling of ``x (K, h, w)`` with masks ``(K, 576, h, w)`` -> ``(K, 8h, 8w)``.
-
-    The mask holds, per grid pixel, 9 logits (3x3 neighbourhood) for each of the 8x8 sub-pixels;
-    their softmax weights the 3x3 neighbours (DROID ``cvx_upsample``).
-    """
-    K, h, w = x.shape
-    f = FEATURE_DOWNSAMPLE
-    m = torch.softmax(mask.view(K, 1, 9, f, f, h, w), dim=2)
-    up = F.unfold(x[:, None], kernel_size=3, padding=1).view(K, 1, 9, 1, 1, h, w)
-    up = (m * up).sum(dim=2)  # (K, 1, f, f, h, w)
-    return up.permute(0, 1, 4, 2, 5, 3).reshape(K, h * f, w * f)
