@@ -6,6 +6,7 @@
 * ``trajectory_io.py``: TUM / KITTI / EuRoC csv trajectory files.
 * ``synthetic.py``: procedural RGB-D scenes rendered with Open3D ray casting.
 """
+import stvo.data._cv2_quiet  # noqa: F401  (first: quiets OpenCV/FFmpeg stderr before any cv2 use)
 from stvo.data.detect import FORMATS, detect_format, open_input
 from stvo.data.frame import Frame, FrameSource
 from stvo.data.trajectory_io import (

@@ -69,6 +69,11 @@ class KeyframeSet:
         """``(H, W)`` of the working resolution."""
         return int(self.disps_up.shape[1]), int(self.disps_up.shape[2])
 
+    def select(self, index) -> "KeyframeSet":
+        """A new set with the keyframes ``index`` (slice, int array or boolean mask), every per-keyframe
+        field subset alike."""
+        return KeyframeSet(**{f.name: np.asarray(getattr(self, f.name))[index] for f in fields(self)})
+
     def validate(self) -> None:
         """Check shapes against each other; raises :class:`InputError` naming the bad key."""
         K = self.timestamps.shape[0]

@@ -14,18 +14,7 @@ from stvo_map.geometry import invert_poses
 
 
 def _subset(kfs, n=8):
-    idx = np.arange(n)
-    return replace(
-        kfs,
-        timestamps=kfs.timestamps[idx],
-        frame_index=kfs.frame_index[idx],
-        T_wc=kfs.T_wc[idx],
-        intrinsics=kfs.intrinsics[idx],
-        disps=kfs.disps[idx],
-        disps_up=kfs.disps_up[idx],
-        confidence=kfs.confidence[idx],
-        images=kfs.images[idx],
-    )
+    return kfs.select(np.arange(n))
 
 
 def test_colmap_model_reads_back(tmp_path, synth_scene):

@@ -82,7 +82,7 @@ def test_monocular_map_aligned_by_trajectory(synth_scene):
     m = evaluate_map(aligned, reference_mesh=gt, threshold=FSCORE_FRACTION * scene_extent(gt.vertices), n_samples=N_SAMPLES)
     assert m.precision > 0.99
     # one keyframe fuses too (nothing to filter against)
-    one = replace(kfs, **{f: getattr(kfs, f)[:1] for f in ("timestamps", "frame_index", "T_wc", "intrinsics", "disps", "disps_up", "confidence", "images")})
+    one = kfs.select(slice(0, 1))
     assert len(fuse_keyframes(one, _quiet()).mesh.faces) > 1000
 
 
