@@ -3,7 +3,8 @@
 Layout written (what COLMAP, nerfstudio's ``colmap`` dataparser and Gaussian-splatting trainers
 read)::
 
-    OUT/images/000012.png ...        keyframe images (file name = frame index)
+    OUT/images/000012.png ...        keyframe images (file name = raw input frame number,
+                                     ``KeyframeSet.source_index``, as in ``colmap_sfm.NAME_FORMAT``)
     OUT/sparse/0/cameras.bin images.bin points3D.bin (+ rigs.bin frames.bin, COLMAP >= 3.12)
 
 * cameras: ``PINHOLE`` with ``fx, fy, cx + 0.5, cy + 0.5`` (COLMAP puts the centre of pixel (0, 0)
@@ -33,6 +34,8 @@ from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.fusion import NEIGHBOR_RADIUS, REL_DEPTH_TOL, keyframe_depths
 from stvo_map.geometry import backproject, invert_poses, project, transform_points
 
+# Image file names: the frame's number in the raw input (stvo_map.colmap_sfm.NAME_FORMAT is this one).
+IMAGE_NAME_FORMAT = "{:06d}.png"
 # COLMAP pixel centres are OpenCV's + 0.5 (LIBRARY_NOTES, pycolmap 4.2.1).
 COLMAP_PIXEL_OFFSET = 0.5
 # Host pixels are sampled every POINT_STRIDE pixels in u and v (~1200 points per 240x320 keyframe).
@@ -63,10 +66,15 @@ class ColmapExportConfig:
 
 
 def image_names(kfs: KeyframeSet) -> list[str]:
-    """File names of the keyframe images: ``{frame_index:06d}.png`` (unique per keyframe)."""
-    names = [f"{int(i):06d}.png" for i in kfs.frame_index]
+    """File names of the keyframe images: ``{source_index:06d}.png`` (unique per keyframe).
+
+    ``source_index`` is the raw frame number in the input (before ``start`` / ``stride``), so the
+    names are those :mod:`stvo_map.colmap_sfm` gives the same frames (``NAME_FORMAT``) and the
+    dataset's own frame numbers. Keyframes whose source indices repeat are named by position.
+    """
+    names = [IMAGE_NAME_FORMAT.format(int(i)) for i in kfs.source_index]
     if len(set(names)) != len(names):
-        names = [f"{k:06d}.png" for k in range(len(kfs))]
+        names = [IMAGE_NAME_FORMAT.format(k) for k in range(len(kfs))]
     return names
 
 

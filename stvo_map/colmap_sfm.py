@@ -27,7 +27,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET
+from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
 from stvo_map.geometry import invert_poses
 
 # COLMAP sequential matching: each image is matched with its next OVERLAP images (brief; COLMAP's
@@ -46,8 +46,9 @@ MIN_MODEL_SIZE = MIN_REGISTERED
 # glog level while COLMAP runs: 3 = fatal only (LIBRARY_NOTES suggests 2 = errors; 3 also hides COLMAP's
 # "Failed to create any sparse model", which the result reports itself).
 COLMAP_LOG_LEVEL = 3
-# Image file names of the frames given to COLMAP: the frame's number in the raw input.
-NAME_FORMAT = "{:06d}.png"
+# Image file names of the frames given to COLMAP: the frame's number in the raw input (the same names
+# as the keyframe COLMAP export, stvo_map.colmap_export.image_names).
+NAME_FORMAT = IMAGE_NAME_FORMAT
 
 
 

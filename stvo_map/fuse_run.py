@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 from stvo.errors import InputError
@@ -20,6 +21,48 @@ from stvo_map.nerfstudio_export import write_nerfstudio
 
 KEYFRAMES_FILE = "keyframes.npz"  # what `stvo-map run` writes into its run folder
 DEFAULT_OUT = "map"  # sub-folder of the run folder for the map files
+MAP_JSON = "map.json"
+COLMAP_DIR = "colmap"
+NERFSTUDIO_DIR = "nerfstudio"
+
+
+def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = True) -> list[str]:
+    """Names (inside the output folder) that ``fuse`` writes with these options."""
+    names = [f"mesh.{fmt}" for fmt in formats] + ["points.ply", "cameras.glb", MAP_JSON]
+    return names + ([COLMAP_DIR] if colmap else []) + ([NERFSTUDIO_DIR] if nerfstudio else [])
+
+
+def previous_outputs(out: Path) -> list[str]:
+    """Names an earlier fuse wrote into ``out``, from its ``map.json`` (``outputs``; a map.json of
+    an older version without that list: every name fuse can write); none without a map.json."""
+    path = out / MAP_JSON
+    if not path.is_file():
+        return []
+    try:
+        names = json.loads(path.read_text()).get("outputs")
+    except (OSError, ValueError, AttributeError):
+        names = None
+    if not isinstance(names, list):
+        return fuse_outputs()
+    known = set(fuse_outputs())
+    return [n for n in names if n in known]  # never anything fuse does not write itself
+
+
+def remove_stale_outputs(out: Path, previous: list[str], written: list[str]) -> list[Path]:
+    """Delete the outputs of an earlier fuse (``previous``) that the current one did not write
+    (e.g. ``mesh.obj`` after ``--formats ply``, ``colmap/`` without ``--colmap``), so that the folder
+    holds one fuse's map only; other files are left alone. Returns the paths removed."""
+    removed = []
+    for name in previous:
+        p = out / name
+        if name in written or not (p.exists() or p.is_symlink()):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+        removed.append(p)
+    return removed
 
 
 def fuse_run(
@@ -31,8 +74,16 @@ def fuse_run(
     nerfstudio: bool = False,
     scale: float = 1.0,
     scale_from: str | os.PathLike | None = None,
+    reference: str | os.PathLike | None = None,
+    reference_threshold: float | None = None,
+    reference_frames: int | None = None,
 ) -> dict:
     """Fuse ``run_dir/keyframes.npz`` and write the map files.
+
+    The output folder holds the outputs of the latest fuse only: every output is replaced
+    atomically, and fuse outputs the new options do not produce (other mesh formats, ``colmap/``,
+    ``nerfstudio/``) are deleted (:func:`remove_stale_outputs`, the earlier ones are listed in its
+    ``map.json``); other files there are kept.
 
     Args:
         run_dir: folder with ``keyframes.npz``.
@@ -42,9 +93,15 @@ def fuse_run(
         colmap / nerfstudio: also write ``out/colmap`` / ``out/nerfstudio``.
         scale: multiply depths and positions; ``scale_from``: compute it from a reference
             (trajectory file or COLMAP model, :mod:`stvo_map.metric_scale`) instead.
+        reference: a dataset input with ground-truth depth and poses (TartanAir, TUM RGB-D,
+            ETH3D, synthetic): the map is Sim(3)-aligned to it by the trajectories and its metrics
+            (:func:`stvo_map.map_reference.evaluate_against_source`) go to ``map.json["metrics"]``.
+        reference_threshold: precision / recall distance in metres (None: 1 % of the extent).
+        reference_frames: most ground-truth frames in the reference cloud (None: the default).
 
     Returns:
-        the summary written to ``out/map.json`` plus ``"files"`` (paths written).
+        the summary written to ``out/map.json`` plus ``"files"`` (paths written) and
+        ``"removed"`` (stale outputs deleted).
 
     Raises:
         InputError: missing / unreadable run folder or keyframes, degenerate keyframe set.
@@ -64,8 +121,24 @@ def fuse_run(
         scale = scale_from_reference(kfs, scale_from)
     if scale != 1.0:
         kfs = scale_keyframes(kfs, scale)
-    result = fuse_keyframes(kfs, cfg)  # raises before anything is written
+    src = None
+    if reference is not None:
+        from stvo_map.map_reference import open_reference
 
+        src = open_reference(reference)  # bad reference: fail before fusing
+    result = fuse_keyframes(kfs, cfg)  # raises before anything is written
+    metrics = None
+    if src is not None:
+        from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
+        from stvo_map.map_reference import evaluate_against_source
+
+        metrics = evaluate_against_source(
+            result, kfs, src, threshold=reference_threshold,
+            max_frames=DEFAULT_REFERENCE_FRAMES if reference_frames is None else reference_frames,
+            progress=cfg.progress,
+        )
+
+    previous = previous_outputs(out)  # before map.json is replaced
     written = [write_mesh(out / f"mesh.{fmt}", result.mesh) for fmt in formats]
     written.append(write_point_cloud(out / "points.ply", result.points))
     written.append(
@@ -80,9 +153,11 @@ def fuse_run(
         "filter": cfg.filter,
         "stats": result.stats,
     }
+    if metrics is not None:
+        summary["metrics"] = metrics
     if colmap:
-        rec = write_colmap(out / "colmap", kfs, masks=result.masks)
-        written.append(out / "colmap")
+        rec = write_colmap(out / COLMAP_DIR, kfs, masks=result.masks)
+        written.append(out / COLMAP_DIR)
         summary["colmap"] = {
             "images": rec.num_images(),
             "points3D": rec.num_points3D(),
@@ -90,8 +165,13 @@ def fuse_run(
             "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
         }
     if nerfstudio:
-        written.append(write_nerfstudio(out / "nerfstudio", kfs, points=result.points))
-    write_text_atomic(out / "map.json", json.dumps(summary, indent=2))
-    written.append(out / "map.json")
+        write_nerfstudio(out / NERFSTUDIO_DIR, kfs, points=result.points)
+        written.append(out / NERFSTUDIO_DIR)
+    names = fuse_outputs(formats, colmap, nerfstudio)
+    removed = remove_stale_outputs(out, previous, names)
+    summary["outputs"] = names
+    write_text_atomic(out / MAP_JSON, json.dumps(summary, indent=2))
+    written.append(out / MAP_JSON)
     summary["files"] = [str(p) for p in written]
+    summary["removed"] = [str(p) for p in removed]
     return summary

@@ -16,12 +16,14 @@ A monocular map lives in the VO's frame with an arbitrary scale: bring it into t
 first with the Sim(3) alignment of the trajectories (:func:`align_to_reference`).
 
 The reference can be the generator's mesh (synthetic), or a cloud built from ground-truth depth and
-poses (:func:`reference_points_from_depth`, e.g. TartanAir). When the reference covers more than
+poses: :func:`reference_points_from_depth` from arrays, :func:`reference_from_source` from a dataset
+reader that has both (TartanAir, TUM RGB-D, ETH3D, a synthetic sequence in TartanAir layout). When the reference covers more than
 the cameras saw (a whole synthetic room), pass the observed part as ``reference_points`` so that
 completeness is measured on what could have been reconstructed.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -35,6 +37,12 @@ DEFAULT_MESH_SAMPLES = 200_000
 # F-score threshold as a fraction of the reference's bounding-box diagonal when none is given
 # ("F-score at 1 % of the scene extent", the project's acceptance test).
 DEFAULT_THRESHOLD_FRACTION = 0.01
+# Reference clouds from ground-truth depth: at most this many frames (evenly spread over the selection;
+# consecutive frames see nearly the same surface) ...
+DEFAULT_REFERENCE_FRAMES = 100
+# ... and about this many pixels per frame (pixel stride sqrt(H W / this): 2 at 320x240, 4 at 640x480,
+# sample spacing ~ 2-4 pixel footprints, well below the 1 %-of-extent F-score threshold).
+REFERENCE_PIXELS_PER_FRAME = 20_000
 
 
 @dataclass
@@ -138,6 +146,100 @@ def reference_points_from_depth(
             ok &= z <= depth_max
         out.append(transform_points(T_wc[i], X[ok]))
     return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+@dataclass
+class DepthReference:
+    """A reference cloud from ground-truth depth and poses (:func:`reference_from_source`).
+
+    Attributes:
+        points: (M, 3) world points (ground-truth frame, metres).
+        source_index: (F,) raw frame numbers of the frames whose depth was used.
+        timestamps: (F,) their timestamps.
+        T_wc: (F, 4, 4) their ground-truth camera-to-world poses.
+        pixel_stride: pixel step in u and v.
+    """
+
+    points: np.ndarray
+    source_index: np.ndarray
+    timestamps: np.ndarray
+    T_wc: np.ndarray
+    pixel_stride: int
+
+
+def reference_from_source(
+    source,
+    stride: int = 1,
+    max_frames: int | None = DEFAULT_REFERENCE_FRAMES,
+    pixel_stride: int | None = None,
+    depth_max: float | None = None,
+    time_range: tuple[float, float] | None = None,
+    progress: bool = False,
+) -> DepthReference:
+    """Reference cloud from a dataset reader's ground-truth depth and poses.
+
+    Frames are the source's (after its own start / end / stride) whose timestamp lies in
+    ``time_range``, every ``stride``-th of them, at most ``max_frames`` spread evenly over them;
+    frames without a ground-truth pose are skipped. Each frame's depth (``Frame.depth``, metres, at
+    the frame's resolution with ``Frame.intrinsics``) is back-projected with its pose
+    ``Frame.T_wc`` (looked up by the reader by raw frame number).
+
+    Args:
+        source: a :class:`stvo.data.FrameSource` with depth and ground truth (TartanAir, TUM
+            RGB-D, ETH3D, a synthetic sequence written in TartanAir layout).
+        stride: use every ``stride``-th selected frame.
+        max_frames: at most this many frames (None: all).
+        pixel_stride: pixel step in u and v; None: about :data:`REFERENCE_PIXELS_PER_FRAME` per frame.
+        depth_max: drop ground-truth depths beyond this (metres).
+        time_range: ``(t0, t1)`` inclusive, e.g. the span of the keyframes (None: every frame).
+        progress: tqdm bar.
+
+    Returns:
+        :class:`DepthReference`.
+
+    Raises:
+        InputError: the source has no depth or no ground-truth poses, bad arguments, or no valid
+            depth in the frames used.
+    """
+    from tqdm import tqdm
+
+    name = f"{getattr(source, 'name', 'input')} {getattr(source, 'path', '')}".strip()
+    if not getattr(source, "has_depth", False):
+        raise InputError(f"reference {name}: the input has no ground-truth depth (TartanAir, TUM RGB-D, ETH3D "
+                         "and synthetic sequences in TartanAir layout have)")
+    if not source.has_ground_truth:
+        raise InputError(f"reference {name}: the input has no ground-truth poses")
+    if stride < 1:
+        raise InputError(f"reference stride must be >= 1, got {stride}")
+    if max_frames is not None and max_frames < 1:
+        raise InputError(f"reference max_frames must be >= 1, got {max_frames}")
+    if pixel_stride is not None and pixel_stride < 1:
+        raise InputError(f"reference pixel_stride must be >= 1, got {pixel_stride}")
+    ts = np.asarray(source.timestamps, np.float64)
+    cand = np.arange(len(ts))
+    if time_range is not None:
+        cand = cand[(ts >= time_range[0]) & (ts <= time_range[1])]
+    cand = cand[::stride]
+    if max_frames is not None and len(cand) > max_frames:
+        cand = cand[np.unique(np.rint(np.linspace(0, len(cand) - 1, max_frames)).astype(np.int64))]
+    if len(cand) == 0:
+        raise InputError(f"reference {name}: no frame in the time range {time_range}")
+    w, h = source.image_size
+    step = pixel_stride or max(1, int(math.ceil(math.sqrt(w * h / REFERENCE_PIXELS_PER_FRAME))))
+    pts, used, stamps, poses = [], [], [], []
+    for i in tqdm(cand, desc="reference", unit="frame", disable=not progress):
+        fr = source[int(i)]
+        if fr.T_wc is None or fr.depth is None:
+            continue
+        pts.append(reference_points_from_depth(fr.depth[None], fr.T_wc[None], fr.intrinsics, step, depth_max))
+        used.append(fr.source_index)
+        stamps.append(fr.timestamp)
+        poses.append(fr.T_wc)
+    points = np.concatenate(pts) if pts else np.zeros((0, 3))
+    if len(points) == 0:
+        raise InputError(f"reference {name}: no valid ground-truth depth in the {len(cand)} frames used")
+    return DepthReference(points, np.asarray(used, np.int64), np.asarray(stamps, np.float64),
+                          np.stack(poses), step)
 
 
 def observed_mesh_samples(

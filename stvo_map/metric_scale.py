@@ -26,9 +26,10 @@ def reference_poses(kfs: KeyframeSet, path: str | os.PathLike, max_diff: float =
 
     Args:
         kfs: keyframes.
-        path: a trajectory file (TUM / EuRoC csv matched by timestamp, KITTI by ``frame_index``)
-            or a COLMAP model folder (``.../sparse/0`` or a folder holding ``sparse/0``), matched
-            by image name ``{frame_index:06d}.png``.
+        path: a trajectory file (TUM / EuRoC csv matched by timestamp; KITTI, one row per raw
+            input frame, by ``source_index``) or a COLMAP model folder (``.../sparse/0`` or a
+            folder holding ``sparse/0``), matched by image name ``{source_index:06d}.png``
+            (:func:`stvo_map.colmap_export.image_names`, the names of both COLMAP exports).
         max_diff: timestamp tolerance in seconds.
 
     Returns:
@@ -48,9 +49,9 @@ def reference_poses(kfs: KeyframeSet, path: str | os.PathLike, max_diff: float =
         T = np.stack([poses[names[k]] for k in idx]) if len(idx) else np.zeros((0, 4, 4))
     elif path.is_file():
         ts, T_ref = read_trajectory(path)
-        if ts is None:  # KITTI: one pose per frame of the stream
-            idx = np.flatnonzero(kfs.frame_index < len(T_ref))
-            T = T_ref[kfs.frame_index[idx]]
+        if ts is None:  # KITTI: one pose per raw frame of the input (row = raw frame number)
+            idx = np.flatnonzero((kfs.source_index >= 0) & (kfs.source_index < len(T_ref)))
+            T = T_ref[kfs.source_index[idx]]
         else:
             T_all, ok = associate_poses(kfs.timestamps, ts, T_ref, max_diff)
             idx = np.flatnonzero(ok)

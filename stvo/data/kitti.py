@@ -3,8 +3,10 @@
 Intrinsics come from the camera's projection matrix in ``calib.txt`` (``P0`` for ``image_0``,
 ``P2`` for ``image_2``). Ground truth ``poses/NN.txt`` (looked for at ``../../poses/NN.txt``
 from the sequence folder, or passed as ``poses=``) holds camera-to-world poses of the left grey
-camera 0; for camera 2 they are moved by the camera's offset ``t = P2[:, 3] / fx`` (rectified
-images: the cameras differ by a translation only): ``T_wc2 = T_wc0 [I | -t]``.
+camera 0. The rectified projection matrices are ``P_i = K [I | t_i]``, with ``t_i`` the
+translation from camera 0 to camera i (``X_ci = X_c0 + t_i``: the rectified cameras differ by a
+translation only), so ``t_i = K^-1 P_i[:, 3]`` (:func:`camera_offset`) and the poses of camera i
+are ``T_wci = T_wc0 [I | -t_i]``.
 """
 from __future__ import annotations
 
@@ -37,6 +39,17 @@ def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
             raise InputError(f"malformed KITTI calibration {path}, line {lineno}: {key} has {v.size} numbers, expected 12")
         out[key.strip()] = v.reshape(3, 4)
     return out
+
+
+def camera_offset(P: np.ndarray) -> np.ndarray:
+    """Translation ``t`` of a rectified KITTI projection matrix ``P = K [I | t]``.
+
+    Args:
+        P: (3, 4) projection matrix (``P0`` .. ``P3`` of ``calib.txt``).
+    Returns:
+        (3,) ``t = K^-1 P[:, 3]``: a point ``X`` in camera 0 is ``X + t`` in this camera.
+    """
+    return np.linalg.solve(P[:, :3], P[:, 3])
 
 
 class KittiSource(FrameSource):
@@ -86,9 +99,8 @@ class KittiSource(FrameSource):
             T = read_kitti(poses)
             if len(T) != len(self.files):
                 raise InputError(f"{poses} has {len(T)} poses for {len(self.files)} images")
-            t = P[:, 3] / P[0, 0]  # camera offset from camera 0 (rectified: pure translation)
-            off = np.eye(4)
-            off[:3, 3] = -t
+            off = np.eye(4)  # T_c0_ci: camera i's pose in camera 0 (rectified: pure translation)
+            off[:3, 3] = -camera_offset(P)
             T = T @ off
         self._setup(path, native_size=size, native_intrinsics=K, distortion=dist, raw_timestamps=ts,
                     raw_T_wc=T, start=start, end=end, stride=stride, preprocess=preprocess)

@@ -24,6 +24,7 @@ Writers: :func:`write_tartanair` (TartanAir layout, poses in NED) and :func:`wri
 from __future__ import annotations
 
 import os
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ from stvo.data.scenes import CLEARANCE, SCENES, Scene, build_scene
 from stvo.data.textures import DEFAULT_TEXTURE_SIZE, KINDS, TextureAtlas, image_texture, make_procedural
 from stvo.data.trajectories import TRAJECTORIES, make_trajectory
 from stvo.errors import InputError
-from stvo.utils.atomic import atomic_path
+from stvo.utils.atomic import atomic_dir, atomic_path
 
 FOCAL_FACTOR = 0.6  # default fx = fy = 0.6 * width: ~80 degrees horizontal field of view
 AMBIENT = 0.45  # ambient light share
@@ -382,11 +383,32 @@ def _imwrite(path: Path, img: np.ndarray) -> None:
             raise OSError(f"cannot write {path}")
 
 
+# Every name a writer (or ``stvo-map synth``, which adds ``synth_config.json``) puts in its
+# output folder. The writers replace the folder as a whole, so an existing folder is only
+# replaced when it holds nothing else: a typo in --out must never delete the user's files.
+SYNTH_OUTPUT_NAMES = frozenset({
+    "image_left", "depth_left", "pose_left.txt", "times.txt", "calib.txt", "scene_mesh.ply",
+    "groundtruth.txt", "synth_config.json", "video.mkv", "video.mp4", "video.avi",
+})
+
+
 def _prepare_out(out_dir: str | os.PathLike) -> Path:
+    """Check ``out_dir`` may be replaced as a whole (new, or an earlier synthetic output)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output path {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in SYNTH_OUTPUT_NAMES)
+        if foreign:
+            more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+            raise InputError(f"output folder {out} holds files that are not synthetic outputs "
+                             f"({', '.join(foreign[:3])}{more}); it would be replaced as a whole: "
+                             f"choose a new or empty folder")
+    try:  # fail with the user's path, not the temporary folder's, when the location is unwritable
+        out.parent.mkdir(parents=True, exist_ok=True)
+        os.rmdir(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent))
+    except OSError as e:
+        raise OSError(e.errno, f"cannot create output folder: {e.strerror}", str(out)) from None
     return out
 
 
@@ -398,6 +420,10 @@ def write_tartanair(seq: SyntheticSequence, out_dir: str | os.PathLike, progress
     plus ``calib.txt`` (DROID format), ``times.txt`` and ``scene_mesh.ply`` (OpenCV world frame,
     i.e. the frame :class:`~stvo.data.tartanair.TartanAirSource` returns poses in).
 
+    The folder is written next to ``out_dir`` and swapped in as a whole (no stale files from an
+    earlier, longer sequence). An existing ``out_dir`` must hold only synthetic outputs
+    (:data:`SYNTH_OUTPUT_NAMES`), else :class:`~stvo.errors.InputError`.
+
     Returns:
         the output folder.
     """
@@ -407,17 +433,17 @@ def write_tartanair(seq: SyntheticSequence, out_dir: str | os.PathLike, progress
     from stvo.utils.atomic import write_text_atomic
 
     out = _prepare_out(out_dir)
-    (out / "image_left").mkdir(exist_ok=True)
-    (out / "depth_left").mkdir(exist_ok=True)
-    for i in tqdm(range(len(seq)), desc="write", unit="frame", disable=not progress):
-        _imwrite(out / "image_left" / f"{i:06d}_left.png", seq.images[i])
-        with atomic_path(out / "depth_left" / f"{i:06d}_left_depth.npy") as tmp:
-            np.save(tmp, seq.depths[i].astype(np.float32))
-    t, q = matrix_to_quat(opencv_to_ned(seq.T_wc))
-    write_text_atomic(out / "pose_left.txt", "".join(" ".join(_fmt(x) for x in (*t[i], *q[i])) + "\n" for i in range(len(t))))
-    write_text_atomic(out / "times.txt", "".join(_fmt(x) + "\n" for x in seq.timestamps))
-    write_calib(out / "calib.txt", seq.intrinsics)
-    write_mesh(seq, out / "scene_mesh.ply")
+    with atomic_dir(out) as d:
+        (d / "image_left").mkdir()
+        (d / "depth_left").mkdir()
+        for i in tqdm(range(len(seq)), desc="write", unit="frame", disable=not progress):
+            _imwrite(d / "image_left" / f"{i:06d}_left.png", seq.images[i])
+            np.save(d / "depth_left" / f"{i:06d}_left_depth.npy", seq.depths[i].astype(np.float32))
+        t, q = matrix_to_quat(opencv_to_ned(seq.T_wc))
+        write_text_atomic(d / "pose_left.txt", "".join(" ".join(_fmt(x) for x in (*t[i], *q[i])) + "\n" for i in range(len(t))))
+        write_text_atomic(d / "times.txt", "".join(_fmt(x) + "\n" for x in seq.timestamps))
+        write_calib(d / "calib.txt", seq.intrinsics)
+        write_mesh(seq, d / "scene_mesh.ply")
     return out
 
 
@@ -430,6 +456,9 @@ VIDEO_CODECS = {  # codec name -> (fourcc, file name); FFV1 is lossless (LIBRARY
 
 def write_video(seq: SyntheticSequence, out_dir: str | os.PathLike, codec: str = "ffv1", progress: bool = False) -> Path:
     """Write ``seq`` as a video + ``calib.txt`` + TUM ``groundtruth.txt`` (+ ``scene_mesh.ply``).
+
+    The folder is written next to ``out_dir`` and swapped in as a whole, as in
+    :func:`write_tartanair` (same rule for an existing ``out_dir``).
 
     Args:
         codec: ``"ffv1"`` (lossless .mkv), ``"mp4v"`` (.mp4) or ``"mjpg"`` (.avi).
@@ -444,8 +473,8 @@ def write_video(seq: SyntheticSequence, out_dir: str | os.PathLike, codec: str =
     fourcc, name = VIDEO_CODECS[codec]
     h, w = seq.images.shape[1:3]
     path = out / name
-    with atomic_path(path) as tmp:
-        vw = cv2.VideoWriter(str(tmp), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc), float(seq.config.fps), (w, h))
+    with atomic_dir(out) as d:
+        vw = cv2.VideoWriter(str(d / name), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc), float(seq.config.fps), (w, h))
         if not vw.isOpened():
             raise OSError(f"cannot open a {codec} video writer for {path}")
         try:
@@ -453,9 +482,9 @@ def write_video(seq: SyntheticSequence, out_dir: str | os.PathLike, codec: str =
                 vw.write(np.ascontiguousarray(img))
         finally:
             vw.release()
-    write_calib(out / "calib.txt", seq.intrinsics)
-    write_tum(out / "groundtruth.txt", seq.timestamps, seq.T_wc)
-    write_mesh(seq, out / "scene_mesh.ply")
+        write_calib(d / "calib.txt", seq.intrinsics)
+        write_tum(d / "groundtruth.txt", seq.timestamps, seq.T_wc)
+        write_mesh(seq, d / "scene_mesh.ply")
     return path
 
 

@@ -29,6 +29,32 @@ DEFAULT_TEXTURE_SIZE = 256  # texels per tile side (power of two for the mip pyr
 FINE_NOISE_AMPLITUDE = 0.16  # amplitude of the fine noise overlay added to every kind (of [0, 1])
 GRADIENT_MODULATION = 0.35  # depth of the low-frequency colour modulation applied to every kind
 
+# Appearance parameters of the procedural kinds (chosen here by eye and by the synthetic-data tests:
+# enough gradient at every scale for optical flow, no large flat areas; frequencies are in cycles
+# per tile, so textures stay periodic).
+RAMP_BRIGHTNESS_SPREAD = (0.45, 1.35)  # ramp colours are scaled by spread-out factors: ramps have contrast
+NOISE_BETA_RANGE = (1.0, 1.8)  # "noise": 1/f^beta spectrum slope (1: fine detail .. 1.8: cloudy)
+STRIPE_WAVENUMBER_RANGE = (2, 12)  # "stripes": |k| per axis, integer so the stripes tile
+STRIPE_AXIS_ALIGNED_PROB = 0.3  # "stripes": chance that one wave-vector component is zeroed (straight stripes)
+STRIPE_SHARPNESS_RANGE = (1.5, 6.0)  # "stripes": tanh gain (1.5: near sinusoid .. 6: near square wave)
+CHECKER_CELLS_RANGE = (2, 10)  # "checkers": sine periods per axis (2 cells each), integer so they tile
+CHECKER_BLUR_SIGMA = 0.8  # "checkers": Gaussian blur (texels) softening the edges against aliasing
+CHECKER_BLUR_PAD = 4  # "checkers": wrap padding >= the blur kernel radius (3 for sigma 0.8) keeps the tile periodic
+BLOB_SIGMA_RANGE = (0.015, 0.09)  # "blobs": Gaussian sigma as a fraction of the tile side (small .. large blobs)
+BLOB_SCALES = 3  # "blobs": number of blob sizes summed
+BLOB_COUNT_RANGE = (4, 14)  # "blobs": impulses per size
+BLOB_PEAK_RANGE = (0.4, 1.0)  # "blobs": peak brightness of a blob
+GRADIENT_BETA = 2.0  # "gradient": steep 1/f^2 spectrum: smooth colour fields ...
+GRADIENT_FMAX = 4.0  # ... of at most 4 cycles per tile
+GRADIENT_DETAIL_BETA = 1.2  # "gradient": mid-frequency detail multiplied in (smooth fields alone defeat flow) ...
+GRADIENT_DETAIL_FMIN = 4.0  # ... above the colour fields' band
+GRADIENT_DETAIL_BASE, GRADIENT_DETAIL_DEPTH = 0.6, 0.4  # ... as a factor in [0.6, 1.0]
+MODULATION_BETA = 2.0  # every kind: the low-frequency colour modulation is a smooth 1/f^2 field ...
+MODULATION_FMAX = 3.0  # ... of at most 3 cycles per tile
+FINE_NOISE_BETA = 0.5  # every kind: the fine overlay is nearly white noise ...
+FINE_NOISE_FMIN_FRACTION = 1 / 32  # ... above size / 32 cycles per tile (periods under 32 texels)
+IMAGE_CROP_RANGE = (0.4, 1.0)  # "image": crop side as a fraction of the image's shorter side
+
 
 @lru_cache(maxsize=8)
 def _radius(size: int) -> np.ndarray:
@@ -57,7 +83,7 @@ def _fft_noise(rng: np.random.Generator, size: int, beta: float, fmin: float = 1
 def _random_colours(rng: np.random.Generator, n: int) -> np.ndarray:
     """``(n, 3)`` random colours, spread in brightness so that ramps have contrast."""
     c = rng.random((n, 3)) * 0.7 + 0.15
-    c *= np.linspace(0.45, 1.35, n)[rng.permutation(n)][:, None]
+    c *= np.linspace(*RAMP_BRIGHTNESS_SPREAD, n)[rng.permutation(n)][:, None]
     return np.clip(c, 0.03, 0.97)
 
 
@@ -76,40 +102,41 @@ def make_procedural(kind: str, rng: np.random.Generator, size: int = DEFAULT_TEX
     """One periodic texture of ``kind`` (see :data:`KINDS`) -> ``(size, size, 3)`` float32 in [0, 1]."""
     x, y = _periodic_grid(size)
     if kind == "noise":
-        t = _fft_noise(rng, size, beta=rng.uniform(1.0, 1.8))
+        t = _fft_noise(rng, size, beta=rng.uniform(*NOISE_BETA_RANGE))
         base = _ramp(t, _random_colours(rng, 3))
     elif kind == "stripes":
-        k = rng.integers(2, 12, size=2) * rng.choice([-1, 1], size=2)
-        if rng.random() < 0.3:
+        k = rng.integers(*STRIPE_WAVENUMBER_RANGE, size=2) * rng.choice([-1, 1], size=2)
+        if rng.random() < STRIPE_AXIS_ALIGNED_PROB:
             k[rng.integers(2)] = 0
         phase = 2 * np.pi * (k[0] * x + k[1] * y)
-        sharp = rng.uniform(1.5, 6.0)
+        sharp = rng.uniform(*STRIPE_SHARPNESS_RANGE)
         t = 0.5 + 0.5 * np.tanh(sharp * np.sin(phase)) / np.tanh(sharp)
         base = _ramp(t, _random_colours(rng, 2))
     elif kind == "checkers":
-        a, b = rng.integers(2, 10, size=2)
+        a, b = rng.integers(*CHECKER_CELLS_RANGE, size=2)
         t = (np.sin(2 * np.pi * a * x) * np.sin(2 * np.pi * b * y) > 0).astype(np.float32)
-        pad = 4  # periodic blur: pad by wrapping (cv2 has no BORDER_WRAP for columns)
-        t = cv2.GaussianBlur(np.pad(t, pad, mode="wrap"), (0, 0), 0.8)[pad:-pad, pad:-pad]
+        pad = CHECKER_BLUR_PAD  # periodic blur: pad by wrapping (cv2 has no BORDER_WRAP for columns)
+        t = cv2.GaussianBlur(np.pad(t, pad, mode="wrap"), (0, 0), CHECKER_BLUR_SIGMA)[pad:-pad, pad:-pad]
         base = _ramp(t, _random_colours(rng, 2))
     elif kind == "blobs":
         # random impulses convolved (periodically, by FFT) with Gaussians of three sizes
         f = np.fft.fftfreq(size)
         f2 = (f[:, None] ** 2 + f[None, :] ** 2).astype(np.float32)
         t = np.zeros((size, size), np.float32)
-        for sigma in rng.uniform(0.015, 0.09, 3) * size:
+        for sigma in rng.uniform(*BLOB_SIGMA_RANGE, BLOB_SCALES) * size:
             imp = np.zeros((size, size), np.float32)
-            k = int(rng.integers(4, 14))
-            imp[rng.integers(0, size, k), rng.integers(0, size, k)] = rng.uniform(0.4, 1.0, k)
+            k = int(rng.integers(*BLOB_COUNT_RANGE))
+            imp[rng.integers(0, size, k), rng.integers(0, size, k)] = rng.uniform(*BLOB_PEAK_RANGE, k)
             g = np.exp(-2 * np.pi**2 * sigma**2 * f2)  # Fourier transform of a unit-peak Gaussian / (2 pi s^2)
             t += np.real(np.fft.ifft2(np.fft.fft2(imp) * g)).astype(np.float32) * np.float32(2 * np.pi * sigma**2)
         t = np.clip(t, 0, 1)
         base = _ramp(t, _random_colours(rng, 3))
     elif kind == "gradient":
-        chans = [_fft_noise(rng, size, beta=2.0, fmax=4.0) for _ in range(3)]
-        base = np.stack(chans, -1) * 0.8 + 0.1
+        chans = [_fft_noise(rng, size, beta=GRADIENT_BETA, fmax=GRADIENT_FMAX) for _ in range(3)]
+        base = np.stack(chans, -1) * 0.8 + 0.1  # colour fields in [0.1, 0.9]: never black or saturated
         # colour gradients alone are too smooth for flow: add mid-frequency structure
-        base *= (0.6 + 0.4 * _fft_noise(rng, size, beta=1.2, fmin=4.0))[..., None]
+        detail = _fft_noise(rng, size, beta=GRADIENT_DETAIL_BETA, fmin=GRADIENT_DETAIL_FMIN)
+        base *= (GRADIENT_DETAIL_BASE + GRADIENT_DETAIL_DEPTH * detail)[..., None]
     else:
         raise ValueError(f"unknown texture kind {kind!r}; known: {', '.join(KINDS)}")
     return _finish(base, rng, size)
@@ -117,9 +144,9 @@ def make_procedural(kind: str, rng: np.random.Generator, size: int = DEFAULT_TEX
 
 def _finish(base: np.ndarray, rng: np.random.Generator, size: int) -> np.ndarray:
     """Low-frequency colour modulation + fine noise overlay, clipped to [0, 1]."""
-    mod = np.stack([_fft_noise(rng, size, beta=2.0, fmax=3.0) for _ in range(3)], -1)
+    mod = np.stack([_fft_noise(rng, size, beta=MODULATION_BETA, fmax=MODULATION_FMAX) for _ in range(3)], -1)
     out = base * (1.0 - GRADIENT_MODULATION + GRADIENT_MODULATION * 2.0 * mod)
-    fine = _fft_noise(rng, size, beta=0.5, fmin=size / 32)
+    fine = _fft_noise(rng, size, beta=FINE_NOISE_BETA, fmin=size * FINE_NOISE_FMIN_FRACTION)
     out += FINE_NOISE_AMPLITUDE * (fine[..., None] - 0.5) * 2.0
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
@@ -128,7 +155,7 @@ def image_texture(image_bgr: np.ndarray, rng: np.random.Generator, size: int = D
     """A periodic tile from a random square crop of ``image_bgr`` (mirrored 2x2, seamless)."""
     img = image_bgr if image_bgr.ndim == 3 else cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
     h, w = img.shape[:2]
-    side = int(min(h, w) * rng.uniform(0.4, 1.0))
+    side = int(min(h, w) * rng.uniform(*IMAGE_CROP_RANGE))
     y0 = int(rng.integers(0, h - side + 1))
     x0 = int(rng.integers(0, w - side + 1))
     crop = cv2.resize(img[y0:y0 + side, x0:x0 + side, :3], (size // 2, size // 2), interpolation=cv2.INTER_AREA)

@@ -95,6 +95,22 @@ class NormalEquations(NamedTuple):
 # ----------------------------------------------------------------------------------------------
 # input checks and sanitising
 # ----------------------------------------------------------------------------------------------
+def _as_index(idx, name: str, device: torch.device) -> torch.Tensor:
+    """Edge indices as an int64 tensor on ``device``.
+
+    Args:
+        idx: ``(E,)`` integer tensor (any integer dtype, any device), numpy array or sequence of ints.
+    Returns:
+        ``(E,)`` ``torch.long`` on ``device`` (the poses' device, so CUDA poses take CPU indices).
+    """
+    if not isinstance(idx, torch.Tensor):
+        arr = np.asarray(idx)
+        idx = torch.as_tensor(arr.astype(np.int64) if arr.size == 0 else arr)  # [] is float64 in numpy
+    if idx.dtype.is_floating_point or idx.dtype.is_complex or idx.dtype == torch.bool:
+        raise TypeError(f"{name} must hold integer indices, got dtype {idx.dtype}")
+    return idx.to(device=device, dtype=torch.long)
+
+
 def _check_inputs(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj) -> None:
     if poses_cw.dim() != 2 or poses_cw.shape[-1] not in (lie.SE3_DIM, lie.SIM3_DIM):
         raise ValueError(f"poses_cw must be (N, 7) or (N, 8), got {tuple(poses_cw.shape)}")
@@ -387,6 +403,7 @@ def ba_step(
         ``(dx (P, D), dz (M, h*w), kx (M,))``.
     """
     cfg = config or BAConfig()
+    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
     _check_inputs(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj)
     N = poses_cw.shape[0]
     t0, t1 = max(int(t0), 0), min(int(t1), N)
@@ -406,6 +423,7 @@ def ba_step(
 
 def _run(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, iters, config, solver):
     cfg = config or BAConfig()
+    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
     _check_inputs(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj)
     N = poses_cw.shape[0]
     t0, t1 = max(int(t0), 0), min(int(t1), N)
@@ -447,7 +465,8 @@ def dense_ba(
         weights: ``(E, h, w, 2)`` confidences (scaled by ``config.weight_scale``).
         eta: ``(N, h, w)`` inverse-depth damping (DROID: the network's eta; the frontend passes
             ``0.2 * eta + 1e-7``), or ``None`` for none (only ``config.depth_eps``).
-        ii, jj: ``(E,)`` long edge indices.
+        ii, jj: ``(E,)`` edge indices: integer tensors of any integer dtype (int32, int64, ...)
+            on any device, numpy arrays or sequences of ints; used as int64 on ``poses_cw.device``.
         t0, t1: poses ``t0 .. t1-1`` are optimised, the others are fixed.
         iters: Gauss-Newton iterations (DROID: 2 per update).
         config: :class:`BAConfig` (DROID defaults).
@@ -489,6 +508,7 @@ def motion_only_ba(
         ``poses_cw (N, 7|8)`` (new tensor; poses outside ``[t0, t1)`` unchanged).
     """
     cfg = config or BAConfig()
+    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
     _check_inputs(poses_cw, disps, intrinsics, targets, weights, None, ii, jj)
     N = poses_cw.shape[0]
     t0, t1 = max(int(t0), 0), min(int(t1), N)

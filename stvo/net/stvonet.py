@@ -31,7 +31,10 @@ Notes:
   per-edge (``feats.net[ii]`` / ``feats.inp[ii]``, DROID's convention: ``inp_e`` must be the
   source frame's context, identical for edges sharing a source).
 * Edges are processed in temporal order (sorted by ``(ii, jj)`` internally) and returned in the
-  caller's order: permuting the edge list permutes the outputs, bit for bit.
+  caller's order: permuting the edge list permutes the outputs, bit for bit on CPU. On CUDA the
+  per-source means (:func:`stvo.net.update.scatter_mean`, ``index_add``) use atomic adds, so the
+  outputs agree only to float rounding there, unless ``torch.use_deterministic_algorithms(True)``
+  (deterministic ``index_add``; with ``torch.backends.cudnn.benchmark`` off) is set.
 * ``sam_disps`` ``(N, h, w)`` (required when the SAM is on) is the inverse depth per keyframe the
   SAM attends with: the current BA inverse depth (``config.sam_depth == "ba"``) or an external one
   (``"external"``; see :func:`stvo.net.sam.depth_to_sam_disp` for metric depth maps). The attention

@@ -82,6 +82,12 @@ class ConvGRU(nn.Module):
 def scatter_mean(x: torch.Tensor, index: torch.Tensor, num: int) -> torch.Tensor:
     """Mean of the rows of ``x`` sharing an index (vectorised ``index_add``).
 
+    Deterministic on CPU (rows are added in order). On CUDA ``index_add`` adds with atomics: the
+    summation order, hence the last bits, can change from run to run unless
+    ``torch.use_deterministic_algorithms(True)`` is set. Kept over a one-hot matmul (as in
+    :func:`stvo.geom.ba.scatter_sum`): on CPU at VO sizes (40 edges, 10 sources, 128x30x40) it
+    measured 25 ms vs 38 ms, and a NaN / inf row stays in its own group (0 * inf = NaN would not).
+
     Args:
         x: ``(E, ...)``.
         index: ``(E,)`` long in ``[0, num)``.

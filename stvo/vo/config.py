@@ -53,12 +53,13 @@ class DISConfig:
     # and adapts to the flow accuracy of the footage; otherwise c = robust_scale.
     robust: str = "cauchy"
     robust_adaptive: bool = True
-    # Fixed scale (robust_adaptive off): sigma = 1 working pixel = 1/8 grid pixel of DIS inlier
-    # noise (Kroeger et al. 2016: ~1 px EPE).
+    # Prior scale: sigma = 1 working pixel = 1/8 grid pixel of DIS inlier noise (Kroeger et al.
+    # 2016: ~1 px EPE). Used as is without robust_adaptive, and as the upper bound of the adaptive
+    # scale (so early iterations, far from convergence, never accept gross outliers).
     robust_scale: float = 2.385 / 8.0
-    # Bounds of the adaptive scale: DIS sub-pixel precision (~0.4 working px) and 8 working px.
+    # Lower bound of the adaptive scale: DIS sub-pixel precision (~0.4 working px).
     robust_scale_min: float = 0.05
-    robust_scale_max: float = 1.0
+    robust_scale_max: float = 2.385 / 8.0
     # Inverse-depth damping eta (the network predicts it): DROID's GraphAgg gives
     # 0.01 * softplus(x); at x = 0 that is 0.01 * ln 2 = 0.0069, used here as a constant.
     eta: float = 0.0069

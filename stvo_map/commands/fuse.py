@@ -4,6 +4,19 @@ Reads ``RUN_DIR/keyframes.npz`` (written by ``stvo-map run``) and writes into ``
 (default ``RUN_DIR/map``): ``mesh.{ply,glb,obj}``, ``points.ply``, ``cameras.glb``, ``map.json``
 (settings and counts), and on request ``colmap/`` (``images/`` + ``sparse/0``) and
 ``nerfstudio/`` (``transforms.json`` + ``images/``).
+
+The output folder holds the outputs of the latest fuse only: re-running into the same folder
+replaces every output, and deletes the outputs of the earlier fuse (listed in its ``map.json``) that
+the new options do not produce (e.g. ``mesh.obj`` after ``--formats ply``, ``colmap/`` without
+``--colmap``); other files in it are kept.
+
+With ``--reference INPUT`` (a TartanAir, TUM RGB-D or ETH3D sequence, or a synthetic one from
+``stvo-map synth``: ground-truth depth and poses), the map is moved into the ground-truth frame by
+the Sim(3) alignment of the keyframe trajectory to the ground truth, and compared with a cloud
+back-projected from the ground-truth depth over the keyframes' time span: accuracy, completeness,
+Chamfer distance (metres), precision / recall / F-score at ``--reference-threshold`` metres (default
+1 % of the reference's extent), for the mesh and the point cloud; printed and written to
+``map.json`` under ``metrics``.
 """
 from __future__ import annotations
 
@@ -13,6 +26,7 @@ from stvo.errors import InputError
 from stvo_map.export import MESH_FORMATS
 from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
+from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
 
 
 def _positive(text: str) -> float:
@@ -41,7 +55,8 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help=f"folder with {KEYFRAMES_FILE} (from 'stvo-map run')")
-    p.add_argument("--out", default=None, help=f"output folder (default RUN_DIR/{DEFAULT_OUT})")
+    p.add_argument("--out", default=None, help=f"output folder (default RUN_DIR/{DEFAULT_OUT}); it keeps the latest "
+                   "fuse's outputs only: stale formats / colmap / nerfstudio of an earlier fuse are deleted")
     p.add_argument("--voxel", type=_positive, default=None, help="TSDF voxel size in scene units (default: from depth statistics)")
     p.add_argument("--depth-max", type=_positive, default=None, help=f"ignore depths beyond this (default: {DEPTH_MAX_PERCENTILE:g}th percentile)")
     scale = p.add_mutually_exclusive_group()
@@ -58,6 +73,12 @@ def add_parser(sub) -> None:
     p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
     p.add_argument("--colmap", action="store_true", help="also write a COLMAP model (OUT/colmap)")
     p.add_argument("--nerfstudio", action="store_true", help="also write a nerfstudio dataset (OUT/nerfstudio)")
+    p.add_argument("--reference", metavar="INPUT", default=None,
+                   help="dataset with ground-truth depth + poses (TartanAir, TUM, ETH3D, synthetic): report map metrics")
+    p.add_argument("--reference-threshold", type=_positive, default=None, metavar="M",
+                   help="precision / recall distance in metres (default: 1%% of the reference extent)")
+    p.add_argument("--reference-frames", type=int, default=None, metavar="N",
+                   help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -78,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
         if args.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {args.min_views}")
         cfg.min_consistent = args.min_views
+    if args.reference is None and (args.reference_threshold is not None or args.reference_frames is not None):
+        raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
+    if args.reference_frames is not None and args.reference_frames < 1:
+        raise InputError(f"--reference-frames must be at least 1, got {args.reference_frames}")
     summary = fuse_run(
         args.run_dir,
         out_dir=args.out,
@@ -87,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
         nerfstudio=args.nerfstudio,
         scale=args.scale,
         scale_from=args.scale_from,
+        reference=args.reference,
+        reference_threshold=args.reference_threshold,
+        reference_frames=args.reference_frames,
     )
     s = summary["stats"]
     print(
@@ -95,4 +123,11 @@ def run(args: argparse.Namespace) -> int:
     )
     for p in summary["files"]:
         print(f"  wrote {p}")
+    for p in summary["removed"]:
+        print(f"  removed stale {p}")
+    if "metrics" in summary:
+        from stvo_map.map_reference import format_metrics
+
+        for line in format_metrics(summary["metrics"]):
+            print(line)
     return 0

@@ -163,7 +163,7 @@ def _depth_pngs(out: Path, kfs, n: int) -> list[Path]:
     hi = hi if hi > lo else lo + 1.0
     paths = []
     for k in idx:
-        p = out / f"depth_{int(kfs.frame_index[k]):06d}.png"
+        p = out / f"depth_{int(kfs.source_index[k]):06d}.png"  # raw input frame number
         write_png(p, inverse_depth_to_color(kfs.disps_up[k], vmin=float(lo), vmax=float(hi)))
         paths.append(p)
     return paths

@@ -168,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
     from stvo.vo.odometry import VisualOdometry
 
     t_start = time.perf_counter()
+    if not os.path.exists(args.input):
+        raise InputError(f"input not found: {args.input}")
     if args.stride < 1:
         raise InputError(f"--stride must be >= 1, got {args.stride}")
     if args.max_frames is not None and args.max_frames < 1:

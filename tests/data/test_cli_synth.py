@@ -44,6 +44,49 @@ def test_synth_bad_input_exit_2_one_line(tmp_path, capsys):
     assert len(err) == 1 and "no images in texture folder" in err[0]
 
 
+def test_synth_rewrite_replaces_the_folder_as_a_whole(tmp_path):
+    """5 frames, then 3 frames, then a video, then TartanAir again into one folder: no stale files."""
+    out = tmp_path / "o"
+    tartan = {"image_left", "depth_left", "pose_left.txt", "times.txt", "calib.txt", "scene_mesh.ply",
+              "synth_config.json"}
+    assert main(["synth", "--out", str(out), *ARGS]) == 0
+    assert main(["synth", "--out", str(out), "--frames", "3", *ARGS[2:]]) == 0
+    src = open_input(out, crop_multiple=1)  # stale 5-frame files: "times.txt has 3 timestamps for 5 images"
+    assert src.name == "tartanair" and len(src) == 3
+    assert {p.name for p in out.iterdir()} == tartan
+    assert sorted(p.name for p in (out / "image_left").iterdir()) == [f"{i:06d}_left.png" for i in range(3)]
+    assert sorted(p.name for p in (out / "depth_left").iterdir()) == [f"{i:06d}_left_depth.npy" for i in range(3)]
+    assert main(["synth", "--out", str(out), "--video", *ARGS]) == 0
+    assert {p.name for p in out.iterdir()} == {"video.mkv", "calib.txt", "groundtruth.txt", "scene_mesh.ply",
+                                               "synth_config.json"}
+    src = open_input(out, crop_multiple=1)
+    assert src.name == "video" and len(src) == 5
+    assert main(["synth", "--out", str(out), *ARGS]) == 0  # a stale video.mkv would be detected as video
+    src = open_input(out, crop_multiple=1)
+    assert src.name == "tartanair" and len(src) == 5 and {p.name for p in out.iterdir()} == tartan
+    assert [p.name for p in tmp_path.iterdir()] == ["o"]  # no temporary folders left next to it
+
+
+def test_synth_refuses_to_replace_a_folder_with_other_files(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    assert main(["synth", "--out", str(out), *ARGS]) == 2
+    err = [ln for ln in capsys.readouterr().err.replace("\r", "\n").splitlines() if ln.strip()]
+    assert err[-1] == (f"stvo-map synth: error: output folder {out} holds files that are not synthetic outputs "
+                       f"(notes.txt); it would be replaced as a whole: choose a new or empty folder")
+    assert all(ln.startswith("synth: ") and "frame" in ln for ln in err[:-1])  # only tqdm's progress before it
+    assert [p.name for p in out.iterdir()] == ["notes.txt"] and (out / "notes.txt").read_text() == "keep me"
+
+
+def test_synth_unwritable_out_one_line_exit_2(capfd):
+    """An OSError (here: /proc takes no new folders) is one error line and exit code 2, no traceback."""
+    assert main(["synth", "--out", "/proc/x", *ARGS]) == 2
+    err = [ln for ln in capfd.readouterr().err.replace("\r", "\n").splitlines() if ln.strip()]
+    assert err[-1] == "stvo-map synth: error: cannot create output folder: No such file or directory (/proc/x)"
+    assert all(ln.startswith("synth: ") and "frame" in ln for ln in err[:-1])  # only tqdm's progress before it
+
+
 def test_synth_as_a_process_exit_code(tmp_path):
     (tmp_path / "file").write_text("x")
     r = subprocess.run([sys.executable, "-m", "stvo_map.cli", "synth", "--out", str(tmp_path / "file"), *ARGS],
@@ -71,8 +114,12 @@ def _bad_inputs(tmp):
     ]
 
 
-def test_reader_errors_through_the_cli(tmp_path, capsys):
-    """Bad input given to a subcommand that reads frames: one line on stderr, exit code 2."""
+def test_reader_errors_through_the_cli(tmp_path, capfd):
+    """Bad input given to a subcommand that reads frames: exactly one line on stderr, exit code 2.
+
+    ``capfd`` (not ``capsys``) so lines FFmpeg / OpenCV write to file descriptor 2 from C
+    (``moov atom not found``, ``[ WARN:0] ... cap.cpp``) are seen too.
+    """
     from stvo_map.cli import COMMANDS
 
     if "run" not in COMMANDS:
@@ -81,5 +128,5 @@ def test_reader_errors_through_the_cli(tmp_path, capsys):
         pytest.skip("no frame-reading subcommand registered yet")
     for path, msg in _bad_inputs(tmp_path):
         assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2, path
-        err = capsys.readouterr().err.strip().splitlines()
+        err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("stvo-map run: error: ") and msg in err[0], err

@@ -37,6 +37,51 @@ def test_kitti(shared_data, seq, count):
     assert np.allclose(half.ground_truth()[1], T[::10])
 
 
+def test_kitti_camera_offset_is_k_inverse_p4(shared_data):
+    """P2 of sequence 07 (its calib.txt has P2 though image_2 is not shipped): t = K^-1 p4, by hand."""
+    from stvo.data.kitti import camera_offset, read_kitti_calib
+
+    P2 = read_kitti_calib(shared_data / "kitti" / "sequences" / "07" / "calib.txt")["P2"]
+    fx, cx, p0 = 7.070912e02, 6.018873e02, 4.688783e01  # P2 row 0: fx 0 cx p0
+    fy, cy, p1 = 7.070912e02, 1.831104e02, 1.178601e-01  # P2 row 1: 0 fy cy p1
+    p2 = 6.203223e-03  # P2 row 2: 0 0 1 p2
+    tz = p2  # back substitution through the upper-triangular K
+    expected = np.array([(p0 - cx * tz) / fx, (p1 - cy * tz) / fy, tz])
+    assert np.abs(camera_offset(P2) - expected).max() < 1e-15
+    assert np.abs(P2[:, :3] @ camera_offset(P2) - P2[:, 3]).max() < 1e-12  # P = K [I | t]
+    assert np.array_equal(camera_offset(read_kitti_calib(shared_data / "kitti" / "sequences" / "07" / "calib.txt")["P0"]),
+                          np.zeros(3))
+
+
+def test_kitti_camera2_ground_truth(shared_data, tmp_path):
+    """Camera 2 poses = camera-0 poses of poses/NN.txt moved by t = K^-1 p4: T_wc2 = T_wc0 [I | -t]."""
+    seq07 = shared_data / "kitti" / "sequences" / "07"
+    seq = tmp_path / "sequences" / "07"
+    (seq / "image_2").mkdir(parents=True)
+    (tmp_path / "poses").mkdir()
+    (seq / "calib.txt").write_text((seq07 / "calib.txt").read_text())
+    n = 3
+    (seq / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(n)))
+    for i in range(n):
+        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), np.full((40, 64, 3), 40 * i, np.uint8))
+    lines = (shared_data / "kitti" / "poses" / "07.txt").read_text().splitlines()[:n]
+    (tmp_path / "poses" / "07.txt").write_text("\n".join(lines) + "\n")
+    T0 = read_kitti(tmp_path / "poses" / "07.txt")
+    src = open_input(seq, crop_multiple=1)
+    assert src.name == "kitti" and len(src) == n
+    P2 = np.array([float(x) for x in (seq07 / "calib.txt").read_text().splitlines()[2].split()[1:]]).reshape(3, 4)
+    t = np.array([(P2[0, 3] - P2[0, 2] * P2[2, 3]) / P2[0, 0], (P2[1, 3] - P2[1, 2] * P2[2, 3]) / P2[1, 1], P2[2, 3]])
+    T2 = src.ground_truth()[1]
+    assert np.array_equal(T2[:, :3, :3], T0[:, :3, :3])  # rectified: same orientation
+    # camera 2's centre is camera 0's centre moved by -t in camera 0's axes (about 6 cm to the left)
+    assert np.abs(T2[:, :3, 3] - (T0[:, :3, 3] - np.einsum("nij,j->ni", T0[:, :3, :3], t))).max() < 1e-12
+    # and a world point maps into camera 2 as its camera-0 coordinates plus t
+    Xw = np.array([1.0, -0.5, 8.0, 1.0])
+    x0 = np.linalg.inv(T0) @ Xw
+    x2 = np.linalg.inv(T2) @ Xw
+    assert np.abs(x2[:, :3] - (x0[:, :3] + t)).max() < 1e-9
+
+
 def _photo_error(fi, fj, K, T_i, T_j):
     """Median |grey_i - grey_j(warp)| warping frame i into j with depth_i and the poses."""
     h, w = fi.depth.shape

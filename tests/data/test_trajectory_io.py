@@ -61,7 +61,7 @@ def test_euroc_round_trip_exact_ns(tmp_path):
     assert np.array_equal(a[:, :4], b[:, :4]) and np.abs(a[:, 4:] - b[:, 4:]).max() < 1e-15
 
 
-def test_real_reference_files_match_evo(shared_data):
+def test_real_reference_files_match_evo(shared_data, tmp_path):
     """Our readers agree with evo's file interface on the shared reference trajectories."""
     from evo.tools import file_interface
 
@@ -80,8 +80,13 @@ def test_real_reference_files_match_evo(shared_data):
     refe = file_interface.read_euroc_csv_trajectory(str(csv))
     assert np.allclose(tse, refe.timestamps, rtol=0, atol=1e-6)
     assert np.abs(Te - np.array(refe.poses_se3)).max() < 1e-12
-    # KITTI round trip of real data is exact too
-    assert read_trajectory(kit)[0] is None
+    # KITTI round trip of real data is exact too: read -> write -> read gives the same bits
+    K = read_kitti(kit)
+    write_kitti(tmp_path / "k.txt", K)
+    K2 = read_kitti(tmp_path / "k.txt")
+    assert K2.dtype == np.float64 and np.array_equal(K2.view(np.uint64), K.view(np.uint64))
+    ts_k, K3 = read_trajectory(kit)  # dispatch: 12 numbers a row -> KITTI, no timestamps
+    assert ts_k is None and np.array_equal(K3.view(np.uint64), K.view(np.uint64))
 
 
 def test_read_trajectory_dispatch_and_errors(tmp_path):

@@ -246,6 +246,23 @@ def test_gradcheck_one_step_wrt_targets_weights_eta():
                                     eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
+def test_full_gradcheck_one_step_all_inputs_tiny():
+    """Full (non-fast) gradcheck of every Jacobian entry w.r.t. targets, weights and eta at once,
+    on a problem small enough for it: 3 frames, 3x4 pixels, 2 edges (132 inputs, 57 outputs)."""
+    poses, disps, K, targets, weights, eta, ii, jj = _random_problem(N=3, h=3, w=4, seed=7, edges=((0, 1), (2, 1)))
+    targets = targets.clone().requires_grad_(True)
+    weights = (0.2 + weights).clone().requires_grad_(True)
+    eta = eta.clone().requires_grad_(True)
+
+    def step(tg, wt, et):
+        return ba.dense_ba(poses, disps, K, tg, wt, et, ii, jj, 1, 3, iters=1)
+
+    p, d = step(targets, weights, eta)
+    g = torch.autograd.grad((p.sum() + d.sum()), (targets, weights, eta))
+    assert all(x.abs().sum() > 0 for x in g)  # every input matters: the check is not vacuous
+    assert torch.autograd.gradcheck(step, (targets, weights, eta), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
 def test_gradients_flow_through_iterations():
     s = _scene_problem(N=4, h=12, w=16, seed=4)
     N, h, w = s["disps_gt"].shape
@@ -342,6 +359,31 @@ def test_inverse_depth_clamp_and_untouched_frames():
     ii2, jj2 = torch.tensor([0, 1]), torch.tensor([1, 2])
     _, d = ba.dense_ba(poses, disps, K, targets[:2], weights[:2], eta, ii2, jj2, 1, 4, iters=1)
     assert torch.equal(d[2:], disps[2:]) and not torch.equal(d[:2], disps[:2])
+
+
+def test_edge_indices_any_integer_type_list_or_device():
+    """ii / jj as int64 or int32 tensors, numpy arrays or lists: bit-identical results (as documented)."""
+    poses, disps, K, targets, weights, eta, ii, jj = _random_problem(seed=13, N=3, h=3, w=4,
+                                                                     edges=((0, 1), (1, 2), (2, 0)))
+    ref_p, ref_d = ba.dense_ba(poses, disps, K, targets, weights, eta, ii, jj, 1, 3, iters=1)
+    ref_m = ba.motion_only_ba(poses, disps, K, targets, weights, ii, jj, 1, 3, iters=1)
+    ref_dx, ref_dz, _ = ba.ba_step(poses, disps, K, targets, weights, eta, ii, jj, 1, 3)
+    assert not torch.equal(ref_p, poses) and not torch.equal(ref_m, poses)
+    variants = [(ii.int(), jj.int()), (ii.tolist(), jj.tolist()), (ii.numpy().astype(np.int32), jj.numpy()),
+                (ii.to(torch.int16), jj.to(torch.uint8))]
+    for a, b in variants:
+        p, d = ba.dense_ba(poses, disps, K, targets, weights, eta, a, b, 1, 3, iters=1)
+        assert torch.equal(p, ref_p) and torch.equal(d, ref_d), type(a)
+        assert torch.equal(ba.motion_only_ba(poses, disps, K, targets, weights, a, b, 1, 3, iters=1), ref_m)
+        dx, dz, _ = ba.ba_step(poses, disps, K, targets, weights, eta, a, b, 1, 3)
+        assert torch.equal(dx, ref_dx) and torch.equal(dz, ref_dz)
+    with pytest.raises(TypeError, match="ii must hold integer indices"):
+        ba.dense_ba(poses, disps, K, targets, weights, eta, ii.double(), jj, 1, 3)
+    with pytest.raises(TypeError, match="jj must hold integer indices"):
+        ba.motion_only_ba(poses, disps, K, targets, weights, ii, jj.bool(), 1, 3)
+    # indices follow the poses' device (CUDA poses with CPU indices); the meta device stands in here
+    moved = ba._as_index(ii.int(), "ii", torch.device("meta"))
+    assert moved.device.type == "meta" and moved.dtype == torch.long and moved.shape == ii.shape
 
 
 def test_bad_shapes_raise():

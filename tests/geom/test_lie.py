@@ -194,18 +194,34 @@ def test_any_leading_batch_shape():
 # ---------------------------------------------------------------------------------------------
 # gradcheck of every op (float64)
 # ---------------------------------------------------------------------------------------------
+# gradcheck's cost grows with (batch x dof)^2 (one perturbation per input, one backward per
+# output): 2 elements still check the batched code paths, at a quarter of the cost of 4
+GRADCHECK_BATCH = 2
+
+
+@pytest.fixture
+def _one_torch_thread():
+    """Tiny tensors: one intra-op thread is as fast, and avoids the slowdown of oversubscribed
+    threads on the shared cores (the Sim3 gradchecks took 7-13 s each under load with 2 threads)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _gradcheck(fn, *inputs):
     inputs = [x.detach().clone().requires_grad_(True) for x in inputs]
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5)
 
 
+@pytest.mark.usefixtures("_one_torch_thread")
 @pytest.mark.parametrize("dof", [6, 7])
 @pytest.mark.parametrize("scale", [1e-9, 0.5, "near_pi"])
 def test_gradcheck_exp_log(dof, scale):
     if scale == "near_pi":
-        xi = _near_pi_tangent(4, dof, torch.float64, eps=1e-3)
+        xi = _near_pi_tangent(GRADCHECK_BATCH, dof, torch.float64, eps=1e-3)
     else:
-        xi = _rand_tangent(4, dof, scale, torch.float64, seed=11)
+        xi = _rand_tangent(GRADCHECK_BATCH, dof, scale, torch.float64, seed=11)
     _gradcheck(lie.exp, xi)
     X = lie.exp(xi).detach()
 
@@ -218,13 +234,15 @@ def test_gradcheck_exp_log(dof, scale):
     _gradcheck(log_normalised, X)
 
 
+@pytest.mark.usefixtures("_one_torch_thread")
 @pytest.mark.parametrize("dof", [6, 7])
 def test_gradcheck_group_ops(dof):
-    X = lie.exp(_rand_tangent(3, dof, 0.6, torch.float64, seed=12))
-    Y = lie.exp(_rand_tangent(3, dof, 0.6, torch.float64, seed=13))
-    v = _rand_tangent(3, dof, 0.6, torch.float64, seed=14)
-    p3 = torch.randn(3, 3, dtype=torch.float64)
-    p4 = torch.randn(3, 4, dtype=torch.float64)
+    n = GRADCHECK_BATCH
+    X = lie.exp(_rand_tangent(n, dof, 0.6, torch.float64, seed=12))
+    Y = lie.exp(_rand_tangent(n, dof, 0.6, torch.float64, seed=13))
+    v = _rand_tangent(n, dof, 0.6, torch.float64, seed=14)
+    p3 = torch.randn(n, 3, generator=_gen(15), dtype=torch.float64)
+    p4 = torch.randn(n, 4, generator=_gen(16), dtype=torch.float64)
     _gradcheck(lie.inv, X)
     _gradcheck(lie.mul, X, Y)
     _gradcheck(lie.act, X, p3)

@@ -1,9 +1,9 @@
 """STVONet against DROID-SLAM's own outputs (``../shared/reference``).
 
-Tolerance: 1e-5 relative to the tensor's largest magnitude (``max|ref|``, at least 1). The
-reference ``fmaps`` (values up to ~12, after 11 conv layers and instance norms) are themselves
-1.3e-5 away from a float64 evaluation of the same network, so a float32 re-implementation can
-only agree to float32 rounding of that scale; every other tensor agrees to < 1e-5 absolute.
+Tolerance: 1e-5 absolute (max |out - ref|) for every tensor, except ``fmaps`` at 2e-5 absolute:
+the reference ``fmaps`` (values up to ~12, after 11 conv layers and instance norms) are themselves
+1.26e-5 away from a float64 evaluation of the same network, so a float32 re-implementation can
+only agree to float32 rounding of that scale (ours: 1.76e-5).
 """
 from __future__ import annotations
 
@@ -14,14 +14,17 @@ from stvo.net.corr import CorrPyramid, OnDemandCorr
 from stvo.net.sam import SAMConfig
 from stvo.net.stvonet import STVOConfig, STVONet
 
-TOL = 1e-5
+TOL = 1e-5  # the issue's bound, absolute
+# fmaps only: the reference fmaps are 1.26e-5 away from a float64 evaluation of the same network
+# (values up to ~12 after 11 convolutions and instance norms: float32 rounding at that scale), so
+# no float32 implementation can be held to 1e-5 against them; ours measures 1.76e-5.
+FMAPS_TOL = 2e-5
 
 
 def _close(out: torch.Tensor, ref: torch.Tensor, tol: float = TOL) -> None:
     assert out.shape == ref.shape, (out.shape, ref.shape)
-    scale = max(1.0, float(ref.abs().max()))
     err = float((out - ref).abs().max())
-    assert err <= tol * scale, f"max error {err:.3g} > {tol * scale:.3g}"
+    assert err <= tol, f"max error {err:.3g} > {tol:.3g}"
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +54,7 @@ def test_reproduces_droid_outputs(ref, tpm, sam):
     vec, sd = ref
     model, feats, out = _run(STVOConfig(tpm=tpm, sam=sam), vec, sd)
     assert len(model.state_dict()) > len(sd) or not (tpm or sam)
-    _close(feats.fmaps, vec["fmaps"][0])
+    _close(feats.fmaps, vec["fmaps"][0], tol=FMAPS_TOL)
     _close(feats.net, vec["cnet_net"][0])
     _close(feats.inp, vec["cnet_inp"][0])
     _close(out.net, vec["update_net"][0])

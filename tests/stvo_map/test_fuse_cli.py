@@ -41,10 +41,27 @@ def test_fuse_end_to_end(tmp_path, synth_scene, capsys):
     assert rec.num_images() == len(kfs) and rec.num_points3D() > 0
     ns = json.loads((out / "nerfstudio" / "transforms.json").read_text())
     assert len(ns["frames"]) == len(kfs)
-    # --voxel is honoured, and a second run replaces the outputs
-    assert main(["fuse", str(run), "--voxel", "0.1", "--formats", "ply", "--no-progress", "--out", str(tmp_path / "o2")]) == 0
-    assert json.loads((tmp_path / "o2" / "map.json").read_text())["voxel_size"] == 0.1
-    assert not (tmp_path / "o2" / "mesh.glb").exists()
+    # a second fuse into the SAME folder: --voxel is honoured, every output is replaced, fuse
+    # outputs the new options do not produce are deleted, files fuse never writes are kept
+    (out / "notes.txt").write_text("mine")
+    first_faces = len(mesh.faces)
+    assert main(["fuse", str(run), "--voxel", "0.1", "--formats", "ply", "--no-progress"]) == 0
+    assert "removed stale" in capsys.readouterr().out
+    summary2 = json.loads((out / "map.json").read_text())
+    assert summary2["voxel_size"] == 0.1 and "colmap" not in summary2
+    for stale in ["mesh.glb", "mesh.obj", "colmap", "nerfstudio"]:
+        assert not (out / stale).exists(), stale
+    om2 = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(om2.triangles) == summary2["stats"]["faces"] != first_faces  # the new, coarser mesh
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in out.iterdir()) == ["cameras.glb", "map.json", "mesh.ply", "notes.txt", "points.ply"]
+    assert summary2["outputs"] == ["mesh.ply", "points.ply", "cameras.glb", "map.json"]
+    # only what an earlier fuse wrote (its map.json) is deleted: a folder of the user's own is kept
+    o3 = tmp_path / "o3"
+    (o3 / "colmap").mkdir(parents=True)
+    (o3 / "colmap" / "mine.txt").write_text("mine")
+    assert main(["fuse", str(run), "--voxel", "0.1", "--formats", "ply", "--no-progress", "--out", str(o3)]) == 0
+    assert (o3 / "colmap" / "mine.txt").read_text() == "mine" and (o3 / "mesh.ply").is_file()
 
 
 def test_metric_scale_from_ground_truth_and_colmap(tmp_path, synth_scene):

@@ -1,0 +1,151 @@
+"""Benchmark of the visual odometry: frames/s and memory of both matchers, and bounded memory on a long run.
+
+1. Speed: the synthetic handheld room sequence at 240x320 through ``VisualOdometry`` with the
+   ``dis`` matcher and the ``stvo`` matcher (untrained weights: the DROID reference state dict when
+   ../shared/reference is present, else a random network; every frame is made a keyframe because an
+   untrained network never passes the motion filter, so this is the matcher's worst case).
+2. Memory: a long synthetic video (2000 frames; --quick: 600) streamed from disk through the ``dis``
+   VO; resident memory (VmRSS) at frame 500 (--quick: 150) and at the last frame. The VO's buffers
+   are bounded (window + spill to disk), so the two must agree within 10 %.
+
+Prints a table and writes JSON (``--json``, default ``outputs/bench_vo.json``).
+
+Usage: ``.venv/bin/python scripts/bench_vo.py [--quick] [--device cpu|cuda] [--json PATH]``
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+MEMORY_TOLERANCE = 0.10  # issue 6: memory at frame 2000 within 10 % of frame 500
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process (MiB), from /proc (Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def speed(matcher_name: str, frames: int, device: str) -> dict:
+    import torch
+
+    from stvo.data.synthetic import SynthConfig, render_sequence
+    from stvo.vo.config import STVOMatcherConfig, preset
+    from stvo.vo.matchers.dis import DISMatcher
+    from stvo.vo.odometry import VisualOdometry
+
+    seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=frames, height=240, width=320))
+    if matcher_name == "dis":
+        cfg = preset("default")
+        matcher = DISMatcher(cfg.dis, device=device)
+        note = "DROID default preset"
+    else:
+        from stvo.vo.matchers.stvo import STVOMatcher
+
+        cfg = preset("default", filter_thresh=0.0, keyframe_thresh=0.0)
+        ref = REPO.parent / "shared" / "reference" / "droidnet_seed0_state_dict.pt"
+        if ref.is_file():
+            matcher = STVOMatcher(STVOMatcherConfig(weights=str(ref)), device=device)
+            note = "DROID reference weights (untrained), every frame a keyframe"
+        else:
+            matcher = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), device=device)
+            note = "random init, every frame a keyframe"
+    vo = VisualOdometry(cfg, matcher, device, intrinsics=seq.intrinsics)
+    base = rss_mb()
+    peak = base
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    t = time.perf_counter()
+    for ts, im in zip(seq.timestamps, seq.images):
+        vo.track(float(ts), im)
+        peak = max(peak, rss_mb())
+    res = vo.terminate()
+    dt = time.perf_counter() - t
+    out = {"matcher": matcher_name, "frames": frames, "size": "240x320", "seconds": dt, "fps": frames / dt,
+           "keyframes": len(res.keyframes), "rss_growth_mb": peak - base, "peak_rss_mb": peak, "note": note}
+    if device.startswith("cuda"):
+        out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+def long_memory(frames: int, probe: int, device: str) -> dict:
+    from stvo.data import open_input
+    from stvo.vo.config import preset
+    from stvo.vo.matchers.dis import DISMatcher
+    from stvo.vo.odometry import VisualOdometry
+
+    with tempfile.TemporaryDirectory(prefix="bench_vo_") as tmp:
+        # rendered in a subprocess so that the sequence never sits in this process's memory
+        subprocess.run([sys.executable, "-m", "stvo_map.cli", "synth", "--out", tmp, "--video", "--frames",
+                        str(frames), "--trajectory", "handheld"], check=True, cwd=REPO,
+                       env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL)
+        src = open_input(tmp)
+        cfg = preset("default")
+        vo = VisualOdometry(cfg, DISMatcher(cfg.dis, device=device), device, intrinsics=src.intrinsics)
+        at_probe = None
+        t = time.perf_counter()
+        for i, fr in enumerate(src):
+            vo.track(fr.timestamp, fr.image)
+            if i + 1 == probe:
+                at_probe = rss_mb()
+        at_end = rss_mb()
+        dt = time.perf_counter() - t
+        res = vo.terminate()
+    return {"frames": frames, "probe_frame": probe, "rss_at_probe_mb": at_probe, "rss_at_end_mb": at_end,
+            "ratio": at_end / at_probe, "within_tolerance": abs(at_end / at_probe - 1) <= MEMORY_TOLERANCE,
+            "keyframes": len(res.keyframes), "fps": frames / dt, "spilled_to_disk": True}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="fewer frames (CI smoke run)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", default=str(REPO / "outputs" / "bench_vo.json"))
+    p.add_argument("--skip-stvo", action="store_true", help="only the dis matcher")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    n_speed = 40 if args.quick else 120
+    n_stvo = 10 if args.quick else 30
+    long_n, probe = (600, 150) if args.quick else (2000, 500)
+    rows = [speed("dis", n_speed, args.device)]
+    if not args.skip_stvo:
+        rows.append(speed("stvo", n_stvo, args.device))
+    mem = long_memory(long_n, probe, args.device)
+    print(f"{'matcher':8s} {'frames':>6s} {'fps':>8s} {'keyframes':>9s} {'RSS growth MB':>14s}  note")
+    for r in rows:
+        print(f"{r['matcher']:8s} {r['frames']:6d} {r['fps']:8.2f} {r['keyframes']:9d} {r['rss_growth_mb']:14.1f}  {r['note']}")
+    if len(rows) == 2:
+        print(f"speed ratio dis / stvo: {rows[0]['fps'] / rows[1]['fps']:.1f}x")
+    print(f"long run ({mem['frames']} frames, dis): RSS {mem['rss_at_probe_mb']:.0f} MB at frame {mem['probe_frame']}, "
+          f"{mem['rss_at_end_mb']:.0f} MB at the end (ratio {mem['ratio']:.3f}, "
+          f"{'OK' if mem['within_tolerance'] else 'OVER'} the 10 % bound), {mem['fps']:.1f} frames/s")
+    out = {"device": args.device, "quick": args.quick, "speed": rows, "long_memory": mem}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.json}")
+    return 0 if mem["within_tolerance"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""Fixtures of the VO tests: synthetic sequences rendered once per session, VO runner, metrics."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stvo.data.synthetic import SynthConfig, render_sequence
+
+_CACHE: dict = {}
+
+
+def synthetic(trajectory: str, frames: int = 120, height: int = 240, width: int = 320, seed: int = 0):
+    """The generator's room sequence (cached for the session)."""
+    key = (trajectory, frames, height, width, seed)
+    if key not in _CACHE:
+        _CACHE[key] = render_sequence(SynthConfig(scene="room", trajectory=trajectory, frames=frames, height=height,
+                                                  width=width, seed=seed))
+    return _CACHE[key]
+
+
+def run_vo(images, timestamps, K, matcher=None, config=None, **overrides):
+    """Run the VO over frames; returns the :class:`VOResult`."""
+    from stvo.vo.config import preset
+    from stvo.vo.matchers.dis import DISMatcher
+    from stvo.vo.odometry import VisualOdometry
+
+    cfg = config or preset("default", **overrides)
+    vo = VisualOdometry(cfg, matcher or DISMatcher(cfg.dis), "cpu", intrinsics=K)
+    for t, im in zip(timestamps, images):
+        vo.track(float(t), im)
+    return vo.terminate()
+
+
+def path_length(T_wc: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(T_wc[:, :3, 3], axis=0), axis=1).sum())
+
+
+def rotation_path_deg(T_wc: np.ndarray) -> float:
+    """Sum of the per-frame rotation angles (degrees)."""
+    R = T_wc[:, :3, :3]
+    rel = np.einsum("nji,njk->nik", R[:-1], R[1:])
+    return float(np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))).sum())
+
+
+def rotation_error_deg(est: np.ndarray, gt: np.ndarray) -> float:
+    """RMS angle (degrees) between estimated and true orientations relative to the first frame."""
+    Re = np.einsum("ji,njk->nik", est[0, :3, :3], est[:, :3, :3])
+    Rg = np.einsum("ji,njk->nik", gt[0, :3, :3], gt[:, :3, :3])
+    d = np.einsum("nji,njk->nik", Rg, Re)
+    ang = np.degrees(np.arccos(np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return float(np.sqrt((ang ** 2).mean()))
+
+
+@pytest.fixture(autouse=True)
+def _deterministic():
+    torch.manual_seed(0)
+    yield

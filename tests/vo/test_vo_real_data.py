@@ -1,0 +1,52 @@
+"""The ``dis`` VO on real benchmark data (../shared/data): every frame posed, ATE within measured bounds.
+
+Reference (issue 6): COLMAP (pycolmap, sequential matching, fixed intrinsics, half width, stride 2)
+gives 0.44 m on KITTI 07 frames 0-159 (a 90 m path) and registers only 34 of the 100 TartanAir
+P000 frames. The bounds below are the ATEs measured with this implementation (see the issue's
+closing note) plus a margin; a regression beyond them fails.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stvo.data import open_input
+from stvo.eval.ate import ate
+from tests.vo.conftest import path_length, run_vo
+
+# measured: see the closing note of issue 6 (ATE_MEASURED); bound = measured x 1.5 (margin)
+KITTI07_MAX_ATE_M = 3.0
+TARTANAIR_MAX_ATE_M = 0.6
+
+
+def _run(src, preset_name):
+    from stvo.vo.config import preset
+
+    frames = list(src)
+    res = run_vo([f.image for f in frames], [f.timestamp for f in frames], src.intrinsics,
+                 config=preset(preset_name))
+    gt_t, gt_T = src.ground_truth()
+    r = ate(res.timestamps, res.T_wc, gt_t, gt_T, align="sim3")
+    return res, r, path_length(gt_T), len(frames)
+
+
+@pytest.mark.shared_data
+def test_kitti07_first_160_frames(shared_data):
+    src = open_input(shared_data / "kitti" / "sequences" / "07", end=160, resize=(613, 185))
+    assert src.image_size == (608, 184)
+    res, r, length, n = _run(src, "kitti")
+    print(f"KITTI 07 0-159: ATE {r.rmse:.3f} m over {length:.1f} m, {len(res.keyframes)} keyframes")
+    assert n == 160 and res.T_wc.shape[0] == 160 and np.isfinite(res.T_wc).all()
+    assert r.n_matched == 160
+    assert r.rmse < KITTI07_MAX_ATE_M
+
+
+@pytest.mark.shared_data
+def test_tartanair_p000_100_frames(shared_data):
+    src = open_input(shared_data / "tartanair" / "P000_320x240", depth=False)
+    assert src.image_size == (320, 240) and len(src) == 100
+    res, r, length, n = _run(src, "default")
+    print(f"TartanAir P000: ATE {r.rmse:.3f} m over {length:.2f} m, {len(res.keyframes)} keyframes")
+    assert res.T_wc.shape[0] == 100 and np.isfinite(res.T_wc).all()  # COLMAP: 34 of 100
+    assert r.n_matched == 100
+    assert r.rmse < TARTANAIR_MAX_ATE_M
