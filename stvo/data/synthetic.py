@@ -392,8 +392,18 @@ SYNTH_OUTPUT_NAMES = frozenset({
 })
 
 
-def _prepare_out(out_dir: str | os.PathLike) -> Path:
-    """Check ``out_dir`` may be replaced as a whole (new, or an earlier synthetic output)."""
+def check_output_dir(out_dir: str | os.PathLike) -> Path:
+    """Check that the writers may create ``out_dir``, or replace it as a whole.
+
+    Call it before rendering to fail early; the writers call it again.
+
+    Raises:
+        InputError: ``out_dir`` is a file, or a folder holding files other than
+            :data:`SYNTH_OUTPUT_NAMES`.
+        OSError: its location cannot take a new folder (message names ``out_dir``).
+    Returns:
+        ``Path(out_dir)``.
+    """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output path {out} exists and is not a folder")
@@ -432,7 +442,7 @@ def write_tartanair(seq: SyntheticSequence, out_dir: str | os.PathLike, progress
     from stvo.data.tartanair import opencv_to_ned
     from stvo.utils.atomic import write_text_atomic
 
-    out = _prepare_out(out_dir)
+    out = check_output_dir(out_dir)
     with atomic_dir(out) as d:
         (d / "image_left").mkdir()
         (d / "depth_left").mkdir()
@@ -469,7 +479,7 @@ def write_video(seq: SyntheticSequence, out_dir: str | os.PathLike, codec: str =
 
     if codec not in VIDEO_CODECS:
         raise InputError(f"unknown codec {codec!r}; choose one of {', '.join(VIDEO_CODECS)}")
-    out = _prepare_out(out_dir)
+    out = check_output_dir(out_dir)
     fourcc, name = VIDEO_CODECS[codec]
     h, w = seq.images.shape[1:3]
     path = out / name

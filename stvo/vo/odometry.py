@@ -113,6 +113,7 @@ class VisualOdometry:
         self.kf_store = SpillStore(self.cfg.spill_after, prefix="stvo-keyframes-")  # archived keyframe arrays
         self.archive: list[ArchivedKeyframe] = []
         self._last_archived: Bracket | None = None
+        self._promotable: set[int] = set()  # pending frames from before initialisation (image kept)
 
     # -- input checks ----------------------------------------------------------------------------
     @staticmethod
@@ -193,7 +194,7 @@ class VisualOdometry:
             self.n_rejected += 1
             self._warn(f"frame {idx}: the matcher produced a non-finite motion estimate; frame not used as keyframe")
         if not decision.keep:
-            self._add_pending(idx, timestamp, data)
+            self._add_pending(idx, timestamp, data, image)
             return False
 
         t = time.perf_counter()
@@ -201,8 +202,12 @@ class VisualOdometry:
         self.seconds["frontend"] += time.perf_counter() - t
         return ok
 
-    def _add_pending(self, idx: int, timestamp: float, data: dict) -> None:
-        self.pending.put(idx, self.matcher.pack(data) | {"__timestamp": np.float64(timestamp)})
+    def _add_pending(self, idx: int, timestamp: float, data: dict, image: np.ndarray | None = None) -> None:
+        entry = self.matcher.pack(data) | {"__timestamp": np.float64(timestamp)}
+        if image is not None and not self.frontend.initialized:
+            entry["__image"] = image  # may still be promoted to a keyframe (see _promote_pending)
+            self._promotable.add(idx)
+        self.pending.put(idx, entry)
 
     def _add_keyframe(self, idx: int, timestamp: float, data: dict, image: np.ndarray) -> bool:
         w, fe = self.window, self.frontend
@@ -236,7 +241,7 @@ class VisualOdometry:
             fe.initialized = fe.initialized and bool(snap_w["n"] >= self.cfg.warmup)
             self.n_rejected += 1
             self._warn(f"frame {idx}: the update produced NaN/Inf; state rolled back, frame treated as non-keyframe")
-            self._add_pending(idx, timestamp, data)
+            self._add_pending(idx, timestamp, data, image)
             return False
         self.motion_filter.reset(w.data[w.n - 1])
         if removed is not None:
@@ -244,6 +249,41 @@ class VisualOdometry:
         if fe.initialized:
             self._archive_old()
         return removed is None or removed["frame_index"] != idx
+
+    def _promote_pending(self, count: int) -> int:
+        """Make up to ``count`` ordinary frames keyframes before a late initialisation.
+
+        Project decision for short clips / little motion: the stream ended with fewer than
+        ``warmup`` keyframes (but at least ``min_init_keyframes``, so the camera did move); the
+        frames farthest (in frame index) from every keyframe are added, which halves the keyframe
+        spacing the initialisation must bridge. Returns how many were added.
+        """
+        w = self.window
+        kf = list(w.frame_index)
+        cands = sorted(k for k in self._promotable if k in self.pending)
+        chosen: list[int] = []
+        for _ in range(max(count, 0)):
+            if not cands:
+                break
+            best = max(cands, key=lambda c: (min(abs(c - f) for f in kf + chosen), -c))
+            if min(abs(best - f) for f in kf + chosen) < 2:
+                break
+            chosen.append(best)
+            cands.remove(best)
+        if not chosen:
+            return 0
+        entries = [(s_["frame_index"], s_["timestamp"], s_["data"], s_["image"]) for s_ in w.pop_oldest(w.n)]
+        self.graph.shift(len(entries))
+        self.matcher.on_slots_shifted(len(entries))
+        for k in chosen:
+            e = self.pending.pop(k)
+            self._promotable.discard(k)
+            ts, img = float(e.pop("__timestamp")), e.pop("__image")
+            entries.append((k, ts, self.matcher.unpack(e, self.device), img))
+        for idx, ts, data, img in sorted(entries, key=lambda x: x[0]):
+            w.append(ts, idx, data, img)
+            w.eta[w.n - 1] = self.matcher.default_eta
+        return len(chosen)
 
     # -- archiving and filling -----------------------------------------------------------------
     def _keep_slots(self) -> int:
@@ -300,6 +340,8 @@ class VisualOdometry:
             a, b = b, None
         entries = [self.pending.pop(k) for k in keys]
         times = [float(e.pop("__timestamp")) for e in entries]
+        for e in entries:
+            e.pop("__image", None)
         data = [self.matcher.unpack(e, self.device) for e in entries]
         if b is not None and not b.time > a.time:  # equal timestamps: interpolate by frame index
             a = Bracket(float(a.frame_index), a.pose_cw, a.disps, a.data, a.frame_index)
@@ -342,8 +384,10 @@ class VisualOdometry:
                     f"tracking could not start: only {self.window.n} of {self.n_frames} frames moved enough to "
                     f"become keyframes (need {cfg.min_init_keyframes}, ideally warmup={cfg.warmup}); the camera "
                     "looks static or the images are blank/featureless")
-            self._warn(f"the stream ended after {self.window.n} keyframes (< warmup={cfg.warmup}): "
-                       "initialised with the keyframes available")
+            n_kf = self.window.n
+            added = self._promote_pending(cfg.warmup - n_kf)
+            self._warn(f"the stream ended after {n_kf} keyframes (< warmup={cfg.warmup}): initialised with "
+                       f"them and {added} more frames spread between them")
             t = time.perf_counter()
             self.frontend.initialize()
             self.seconds["frontend"] += time.perf_counter() - t

@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 from stvo.data.scenes import SCENES
 from stvo.data.trajectories import TRAJECTORIES
-from stvo.errors import InputError
 from stvo.utils.atomic import write_text_atomic
 
 
@@ -43,11 +41,10 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvo.data.synthetic import SynthConfig, config_dict, render_sequence, write_tartanair, write_video
+    from stvo.data.synthetic import (SynthConfig, check_output_dir, config_dict, render_sequence,
+                                     write_tartanair, write_video)
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out} exists and is not a folder")
+    out = check_output_dir(args.out)  # fail before rendering, not after
     cfg = SynthConfig(scene=args.scene, trajectory=args.trajectory, frames=args.frames, height=args.height,
                       width=args.width, seed=args.seed, fps=args.fps, texture_dir=args.textures,
                       motion_blur=args.motion_blur, noise_sigma=args.noise, exposure_variation=args.exposure)

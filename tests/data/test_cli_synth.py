@@ -37,7 +37,7 @@ def test_synth_bad_input_exit_2_one_line(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert main(["synth", "--out", str(tmp_path / "file"), *ARGS]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"stvo-map synth: error: --out {tmp_path / 'file'} exists and is not a folder"]
+    assert err == [f"stvo-map synth: error: output path {tmp_path / 'file'} exists and is not a folder"]
     (tmp_path / "empty").mkdir()
     assert main(["synth", "--out", str(tmp_path / "o"), "--textures", str(tmp_path / "empty"), *ARGS]) == 2
     err = capsys.readouterr().err.strip().splitlines()
