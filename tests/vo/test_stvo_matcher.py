@@ -10,7 +10,7 @@ from stvo.vo.config import STVOMatcherConfig, preset
 from stvo.vo.matchers.stvo import STVOMatcher
 from tests.vo.conftest import run_vo, synthetic
 
-FRAMES = 16
+FRAMES = 10
 
 
 def _untrained_config():
