@@ -261,7 +261,10 @@ def run(args: argparse.Namespace) -> int:
     if result is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_tum(out / "trajectory_tum.txt", result.timestamps, result.T_wc)
-        result.keyframes.save(out / "keyframes.npz")
+        kf = result.keyframes
+        if hasattr(kf, "source_index") and hasattr(src, "source_indices"):
+            kf.source_index = np.asarray(src.source_indices, dtype=np.int64)[kf.frame_index]  # raw frame numbers
+        kf.save(out / "keyframes.npz")
         info["outputs"] += ["trajectory_tum.txt", "keyframes.npz"]
         gt = None
         if args.gt is not None:
