@@ -25,7 +25,12 @@ COMMANDS = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with ``only`` (a module name in :data:`COMMANDS`), just that subcommand.
+
+    Building one subcommand imports only its module: ``stvo-map fuse ...`` does not pay for
+    torch, and ``stvo-map run ...`` does not pay for Open3D's start-up.
+    """
     parser = argparse.ArgumentParser(
         prog="stvo-map",
         description="Monocular video -> camera trajectory, keyframe depths, meshes and point clouds "
@@ -34,13 +39,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"stvo-map {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for name in COMMANDS:
+    for name in [only] if only else COMMANDS:
         importlib.import_module(f"stvo_map.commands.{name}").add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    first = argv[0].replace("-", "_") if argv else None
+    parser = build_parser(only=first if first in COMMANDS else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
