@@ -251,6 +251,8 @@ def open_run_frames(
     if max_frames is not None:
         end = max_frames * total_stride if end is None else min(end, max_frames * total_stride)
     calib = calib if calib is not None else inp.get("calib")
+    if intrinsics is None and calib is None and inp.get("intrinsics_arg") is not None:
+        intrinsics = inp["intrinsics_arg"]  # the run's own --intrinsics, distortion included
     working = inp.get("intrinsics")
     kw = dict(calib=calib, intrinsics=intrinsics, stride=total_stride, end=end, resize=_parse_resize(inp.get("resize")))
     try:

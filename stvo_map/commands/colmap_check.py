@@ -24,6 +24,7 @@ import argparse
 import sys
 
 from stvo.errors import InputError
+from stvo_map.commands.args import parse_intrinsics, parse_resize
 
 EPILOG = """examples:
   stvo-map colmap-check out/kitti07 --stride 2
@@ -64,30 +65,6 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _parse_intrinsics(text: str | None):
-    if text is None:
-        return None
-    try:
-        vals = [float(v) for v in text.replace(" ", "").split(",")]
-    except ValueError:
-        raise InputError(f"--intrinsics: expected fx,fy,cx,cy numbers, got '{text}'") from None
-    if len(vals) not in (4, 8, 9):
-        raise InputError(f"--intrinsics: expected fx,fy,cx,cy (optionally k1,k2,p1,p2[,k3]), got {len(vals)} numbers")
-    return vals
-
-
-def _parse_resize(text: str | None):
-    if text is None:
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--resize: expected WxH like 320x240, got '{text}'") from None
-    if w < 32 or h < 32:
-        raise InputError(f"--resize: {w}x{h} is too small (need at least 32x32)")
-    return (w, h)
-
-
 def _fmt_ate(d: dict | None, unit: str = "") -> str:
     if not d:
         return "n/a"
@@ -115,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if args.run_dir is not None and args.resize is not None:
         raise InputError("--resize is for --input without RUN_DIR; a run's frames keep the run's size")
     cfg = ColmapSfmConfig(overlap=args.overlap, max_num_features=args.max_features, num_threads=args.threads)
-    intrinsics = _parse_intrinsics(args.intrinsics)
+    intrinsics = parse_intrinsics(args.intrinsics)
     progress = not args.quiet
     if args.run_dir is not None:
         report = colmap_check_run(args.run_dir, out_dir=args.out, stride=args.stride, max_frames=args.max_frames,
@@ -124,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         out = args.out or args.run_dir
     else:
         report = colmap_check_input(args.input, args.out, calib=args.calib, intrinsics=intrinsics,
-                                    resize=_parse_resize(args.resize), stride=args.stride,
+                                    resize=parse_resize(args.resize), stride=args.stride,
                                     max_frames=args.max_frames, config=cfg, progress=progress)
         out = args.out
     c = report["colmap"]

@@ -34,6 +34,7 @@ import numpy as np
 
 from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
 from stvo.utils.atomic import write_text_atomic
+from stvo_map.commands.args import parse_intrinsics, parse_resize
 
 EPILOG = """examples:
   stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
@@ -77,28 +78,8 @@ def add_parser(sub) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-def _parse_resize(text: str | None):
-    if text is None:
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--resize: expected WxH like 320x240, got '{text}'") from None
-    if w < 32 or h < 32:
-        raise InputError(f"--resize: {w}x{h} is too small (need at least 32x32)")
-    return (w, h)
-
-
-def _parse_intrinsics(text: str | None):
-    if text is None:
-        return None
-    try:
-        vals = [float(v) for v in text.replace(" ", "").split(",")]
-    except ValueError:
-        raise InputError(f"--intrinsics: expected fx,fy,cx,cy numbers, got '{text}'") from None
-    if len(vals) not in (4, 8, 9):
-        raise InputError(f"--intrinsics: expected fx,fy,cx,cy (optionally k1,k2,p1,p2[,k3]), got {len(vals)} numbers")
-    return vals
+def _abspath(path: str | None) -> str | None:
+    return None if path is None else os.path.abspath(path)
 
 
 def _parse_overrides(items: list[str]) -> dict:
@@ -190,8 +171,8 @@ def run(args: argparse.Namespace) -> int:
 
     t = time.perf_counter()
     end = None if args.max_frames is None else args.max_frames * args.stride
-    src = open_input(args.input, calib=args.calib, intrinsics=_parse_intrinsics(args.intrinsics),
-                     stride=args.stride, end=end, resize=_parse_resize(args.resize))
+    src = open_input(args.input, calib=args.calib, intrinsics=parse_intrinsics(args.intrinsics),
+                     stride=args.stride, end=end, resize=parse_resize(args.resize))
     n_total = len(src)
     if n_total == 0:
         raise InputError(f"{args.input}: no frames selected")
@@ -208,9 +189,13 @@ def run(args: argparse.Namespace) -> int:
         "version": __version__,
         "command": "stvo-map run",
         "inputs": {
-            "input": str(args.input), "format": src.name, "frames_selected": n_total, "stride": args.stride,
+            # absolute paths, so that later commands (colmap-check, render) work from any folder
+            "input": _abspath(args.input), "format": src.name, "frames_selected": n_total, "stride": args.stride,
             "max_frames": args.max_frames, "resize": args.resize, "working_size": [W, H],
-            "intrinsics": [float(v) for v in src.intrinsics], "calib": args.calib, "gt": args.gt,
+            "intrinsics": [float(v) for v in src.intrinsics], "calib": _abspath(args.calib), "gt": _abspath(args.gt),
+            "intrinsics_arg": parse_intrinsics(args.intrinsics),  # raw --intrinsics (with distortion)
+            "native_intrinsics": [float(v) for v in src.native_intrinsics],
+            "distortion": [float(v) for v in src.distortion],
         },
         "matcher": {"name": matcher_name, "why": matcher_why, "weights": getattr(matcher, "weights_path", None)},
         "preset": args.preset,

@@ -1,0 +1,32 @@
+"""Argument parsers shared by subcommands (camera intrinsics, resize), with one-line errors."""
+from __future__ import annotations
+
+from stvo.errors import InputError
+
+MIN_RESIZE_PX = 32  # smallest working side: 4 cells of the network's 1/8 feature grid
+
+
+def parse_intrinsics(text: str | None) -> list[float] | None:
+    """``"fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]"`` -> list of 4, 8 or 9 floats; ``None`` stays ``None``."""
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        raise InputError(f"--intrinsics: expected fx,fy,cx,cy numbers, got '{text}'") from None
+    if len(vals) not in (4, 8, 9):
+        raise InputError(f"--intrinsics: expected fx,fy,cx,cy (optionally k1,k2,p1,p2[,k3]), got {len(vals)} numbers")
+    return vals
+
+
+def parse_resize(text: str | None) -> tuple[int, int] | None:
+    """``"WxH"`` -> ``(W, H)``; ``None`` stays ``None``."""
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--resize: expected WxH like 320x240, got '{text}'") from None
+    if w < MIN_RESIZE_PX or h < MIN_RESIZE_PX:
+        raise InputError(f"--resize: {w}x{h} is too small (need at least {MIN_RESIZE_PX}x{MIN_RESIZE_PX})")
+    return (w, h)
