@@ -390,6 +390,19 @@ def _update_disps(disps, dz, kx, config: BAConfig):
     return new.clamp(min=config.min_disp)
 
 
+def _prepare(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, config):
+    """Shared entry of the BA functions: config, indices on the poses' device, input checks, the
+    ``[t0, t1)`` window clamped to ``[0, N]``, and sanitised targets / weights."""
+    cfg = config or BAConfig()
+    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
+    _check_inputs(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj)
+    N = poses_cw.shape[0]
+    t0, t1 = max(int(t0), 0), min(int(t1), N)
+    t1 = max(t1, t0)
+    targets, weights = _sanitise(targets, weights, ii, jj)
+    return cfg, ii, jj, t0, t1, targets, weights
+
+
 def ba_step(
     poses_cw, disps, intrinsics, targets, weights, eta, ii, jj, t0: int, t1: int,
     config: Optional[BAConfig] = None, solver: str = "schur", lm: Optional[float] = None,
@@ -402,13 +415,8 @@ def ba_step(
     Returns:
         ``(dx (P, D), dz (M, h*w), kx (M,))``.
     """
-    cfg = config or BAConfig()
-    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
-    _check_inputs(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj)
-    N = poses_cw.shape[0]
-    t0, t1 = max(int(t0), 0), min(int(t1), N)
-    t1 = max(t1, t0)
-    targets, weights = _sanitise(targets, weights, ii, jj)
+    cfg, ii, jj, t0, t1, targets, weights = _prepare(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj,
+                                                     t0, t1, config)
     neq = linearize(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, cfg)
     lm = cfg.lm if lm is None else lm
     ep = cfg.ep if ep is None else ep
@@ -422,13 +430,8 @@ def ba_step(
 
 
 def _run(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, iters, config, solver):
-    cfg = config or BAConfig()
-    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
-    _check_inputs(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj)
-    N = poses_cw.shape[0]
-    t0, t1 = max(int(t0), 0), min(int(t1), N)
-    t1 = max(t1, t0)
-    targets, weights = _sanitise(targets, weights, ii, jj)
+    cfg, ii, jj, t0, t1, targets, weights = _prepare(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj,
+                                                     t0, t1, config)
     lm, ep = cfg.lm, cfg.ep
     for _ in range(int(iters)):
         neq = linearize(poses_cw, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, cfg)
@@ -507,13 +510,8 @@ def motion_only_ba(
     Returns:
         ``poses_cw (N, 7|8)`` (new tensor; poses outside ``[t0, t1)`` unchanged).
     """
-    cfg = config or BAConfig()
-    ii, jj = _as_index(ii, "ii", poses_cw.device), _as_index(jj, "jj", poses_cw.device)
-    _check_inputs(poses_cw, disps, intrinsics, targets, weights, None, ii, jj)
-    N = poses_cw.shape[0]
-    t0, t1 = max(int(t0), 0), min(int(t1), N)
-    t1 = max(t1, t0)
-    targets, weights = _sanitise(targets, weights, ii, jj)
+    cfg, ii, jj, t0, t1, targets, weights = _prepare(poses_cw, disps, intrinsics, targets, weights, None, ii, jj,
+                                                     t0, t1, config)
     lm, ep = cfg.lm, cfg.ep
     for _ in range(int(iters)):
         neq = linearize(poses_cw, disps, intrinsics, targets, weights, None, ii, jj, t0, t1, cfg, with_depth=False)
