@@ -6,6 +6,13 @@ final) is initialised by SE3 log-linear interpolation in time of the world-to-ca
 motion-only BA (:func:`stvo.geom.ba.motion_only_ba`) on the edges ``a -> frame`` and
 ``b -> frame`` (the keyframes' depths stay fixed), ``filler_iters`` updates, in batches of
 ``filler_batch`` frames. Frames after the last keyframe have only the left bracket.
+
+Project extension (anchors): a keyframe that DROID's keyframe removal deleted from the window
+leaves its last window-BA pose as a pose-only :class:`Anchor`. The initialisation interpolates
+between the nearest anchors-or-brackets in time (piecewise, same formula), so that a long gap
+between two surviving keyframes (e.g. a turn away and back, which the rotation-discounting frame
+distance does not keep keyframes for) starts from poses optimised inside the window; a frame that
+is itself an anchor starts at the anchor's pose.
 """
 from __future__ import annotations
 
@@ -36,7 +43,16 @@ class Bracket:
     frame_index: int = -1  # index in the input stream
 
 
-def interpolate_poses(a: Bracket, b: Bracket | None, times: torch.Tensor) -> torch.Tensor:
+@dataclass
+class Anchor:
+    """A removed keyframe's last window-BA pose (pose only: no depths, no matcher data)."""
+
+    time: float  # timestamp (or frame index)
+    pose_cw: torch.Tensor  # (7,) world-to-camera
+    frame_index: int = -1  # index in the input stream
+
+
+def interpolate_poses(a: Bracket | Anchor, b: Bracket | Anchor | None, times: torch.Tensor) -> torch.Tensor:
     """SE3 log-linear interpolation of world-to-camera poses (DROID filler initialisation).
 
     Args:
@@ -56,6 +72,35 @@ def interpolate_poses(a: Bracket, b: Bracket | None, times: torch.Tensor) -> tor
     return lie.mul(lie.exp(v[None] * s), Pa[None].expand(M, 7)).to(a.pose_cw.dtype)
 
 
+def interpolate_piecewise(a: Bracket | Anchor, b: Bracket | Anchor | None, anchors: Sequence[Anchor], times: torch.Tensor) -> torch.Tensor:
+    """Piecewise SE3 interpolation over the knots ``a``, ``anchors`` (by time) and ``b``.
+
+    Each time is interpolated between the nearest knots before and after it (:func:`interpolate_poses`);
+    after the last knot the pose is constant (as with ``b`` None).
+
+    Args:
+        a, b: bracketing keyframes (``b`` None: no right bracket).
+        anchors: pose-only knots strictly between ``a`` and ``b`` in time.
+        times: (M,) times of the frames.
+    Returns:
+        (M, 7) world-to-camera poses.
+    """
+    knots: list[Bracket | Anchor] = [a] + sorted(anchors, key=lambda k: k.time) + ([] if b is None else [b])
+    kt = torch.tensor([float(k.time) for k in knots], dtype=torch.float64)
+    tc = times.double().cpu()
+    # index of the last knot at or before each time (frames precede no knot: a is the earliest)
+    left = (torch.searchsorted(kt, tc, right=True) - 1).clamp(0, len(knots) - 1)
+    out = torch.empty(times.numel(), 7, dtype=a.pose_cw.dtype, device=a.pose_cw.device)
+    for k in torch.unique(left).tolist():  # loop over knot intervals (few), vectorised inside
+        m = left == k
+        nxt = knots[k + 1] if k + 1 < len(knots) else None
+        pk = knots[k].pose_cw.to(a.pose_cw.device, a.pose_cw.dtype)
+        kk = Anchor(knots[k].time, pk)
+        nn = None if nxt is None else Anchor(nxt.time, nxt.pose_cw.to(a.pose_cw.device, a.pose_cw.dtype))
+        out[m.to(out.device)] = interpolate_poses(kk, nn, times[m.to(times.device)])
+    return out
+
+
 class TrajectoryFiller:
     """Motion-only refinement of non-keyframe poses between final keyframes.
 
@@ -71,21 +116,26 @@ class TrajectoryFiller:
         self.K8 = intrinsics8
         self.n_fallback = 0  # frames that kept the interpolated pose because BA was not finite
 
-    def fill(self, a: Bracket, b: Bracket | None, times: Sequence[float], data: Sequence[FrameData]) -> torch.Tensor:
-        """World-to-camera poses (M, 7) of the frames at ``times`` with matcher ``data``."""
+    def fill(self, a: Bracket, b: Bracket | None, times: Sequence[float], data: Sequence[FrameData],
+             anchors: Sequence[Anchor] = ()) -> torch.Tensor:
+        """World-to-camera poses (M, 7) of the frames at ``times`` with matcher ``data``.
+
+        ``anchors``: poses of removed keyframes between ``a`` and ``b`` (knots of the initialisation).
+        """
         out = []
         bs = self.cfg.filler_batch
         for s in range(0, len(times), bs):
-            out.append(self._fill_batch(a, b, list(times[s:s + bs]), list(data[s:s + bs])))
+            out.append(self._fill_batch(a, b, list(times[s:s + bs]), list(data[s:s + bs]), anchors))
         if not out:
             return torch.zeros(0, 7, dtype=a.pose_cw.dtype, device=a.pose_cw.device)
         return torch.cat(out)
 
-    def _fill_batch(self, a: Bracket, b: Bracket | None, times: list[float], data: list[FrameData]) -> torch.Tensor:
+    def _fill_batch(self, a: Bracket, b: Bracket | None, times: list[float], data: list[FrameData],
+                    anchors: Sequence[Anchor] = ()) -> torch.Tensor:
         dev, dt = a.pose_cw.device, a.pose_cw.dtype
         M = len(times)
         t = torch.tensor(times, dtype=torch.float64, device=dev)
-        init = interpolate_poses(a, b, t)
+        init = interpolate_piecewise(a, b, anchors, t)
         brackets = [a] if b is None else [a, b]
         nb = len(brackets)
         poses = torch.cat([torch.stack([k.pose_cw for k in brackets]), init])  # (nb + M, 7)

@@ -33,7 +33,7 @@ from stvo.geom import lie
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, downsample_intrinsics
 from stvo.vo.buffer import ArchivedKeyframe, KeyframeWindow, SpillStore
 from stvo.vo.config import VOConfig
-from stvo.vo.filler import Bracket, TrajectoryFiller
+from stvo.vo.filler import Anchor, Bracket, TrajectoryFiller
 from stvo.vo.frontend import Frontend
 from stvo.vo.graph import FactorGraph
 from stvo.vo.keyframe_set import KeyframeSet
@@ -110,6 +110,8 @@ class VisualOdometry:
         self.filler: TrajectoryFiller | None = None
         self.motion_filter = MotionFilter(matcher, self.cfg.filter_thresh)
         self.pending = SpillStore(self.cfg.spill_after, prefix="stvo-pending-")  # ordinary frames
+        # removed keyframes' last window poses (frame index -> Anchor), a pose each until filled
+        self.anchors: dict[int, Anchor] = {}
         self.kf_store = SpillStore(self.cfg.spill_after, prefix="stvo-keyframes-")  # archived keyframe arrays
         self.archive: list[ArchivedKeyframe] = []
         self._last_archived: Bracket | None = None
@@ -246,6 +248,9 @@ class VisualOdometry:
         self.motion_filter.reset(w.data[w.n - 1])
         if removed is not None:
             self._add_pending(removed["frame_index"], removed["timestamp"], removed["data"])
+            # its last window-BA pose becomes a pose-only knot of the filler's initialisation
+            self.anchors[removed["frame_index"]] = Anchor(
+                float(removed["timestamp"]), removed["pose"].detach().clone(), removed["frame_index"])
         if fe.initialized:
             self._archive_old()
         return removed is None or removed["frame_index"] != idx
@@ -278,6 +283,7 @@ class VisualOdometry:
         for k in chosen:
             e = self.pending.pop(k)
             self._promotable.discard(k)
+            self.anchors.pop(k, None)
             ts, img = float(e.pop("__timestamp")), e.pop("__image")
             entries.append((k, ts, self.matcher.unpack(e, self.device), img))
         for idx, ts, data, img in sorted(entries, key=lambda x: x[0]):
@@ -339,6 +345,7 @@ class VisualOdometry:
         if a is None:  # frames before the first keyframe cannot exist (frame 0 is a keyframe); be safe
             a, b = b, None
         entries = [self.pending.pop(k) for k in keys]
+        anchors = [self.anchors.pop(k) for k in keys if k in self.anchors]
         times = [float(e.pop("__timestamp")) for e in entries]
         for e in entries:
             e.pop("__image", None)
@@ -347,7 +354,8 @@ class VisualOdometry:
             a = Bracket(float(a.frame_index), a.pose_cw, a.disps, a.data, a.frame_index)
             b = Bracket(float(b.frame_index), b.pose_cw, b.disps, b.data, b.frame_index)
             times = [float(k) for k in keys]
-        poses = self.filler.fill(a, b, times, data)
+            anchors = [Anchor(float(q.frame_index), q.pose_cw, q.frame_index) for q in anchors]
+        poses = self.filler.fill(a, b, times, data, anchors=anchors)
         for k, p in zip(keys, poses):
             self.poses_cw[k] = p.double().cpu().numpy()
         self.seconds["filler"] += time.perf_counter() - t

@@ -33,11 +33,11 @@ def test_dis_vo_synthetic_ate_below_one_percent(trajectory):
 def test_dis_vo_rotation_heavy():
     """Near-pure rotation (135 degrees turned, 7 cm moved): orientation is what is observable.
 
-    Keyframes meet the 1 % bound (measured 0.34 degrees RMS over a 135 degree rotation path).
-    Frames between keyframes are worse (measured 8.7 degrees RMS): DROID's frame distance
-    (beta = 0.3) discounts rotation, keyframe removal leaves a 44-frame gap (frames 25-69) while
-    the camera turns away and back, and the filler's interpolated initialisation cannot bridge
-    it. Known limitation (issue 6 closing note); the bound below is the measurement x 1.5.
+    Keyframes and all frames meet the 1 % bound (measured 0.34 degrees RMS for keyframes,
+    0.47 degrees RMS for all frames, over a 135 degree rotation path). DROID's frame distance
+    (beta = 0.3) discounts rotation, so keyframe removal leaves a 44-frame gap (frames 25-69)
+    while the camera turns away and back; the filler initialises those frames from the removed
+    keyframes' window poses (anchors). Without anchors all frames measured 8.7 degrees RMS.
     """
     seq = synthetic("rotation")
     res = run_vo(seq.images, seq.timestamps, seq.intrinsics)
@@ -45,4 +45,4 @@ def test_dis_vo_rotation_heavy():
     kf = res.keyframes.frame_index
     rot_path = rotation_path_deg(seq.T_wc)
     assert rotation_error_deg(res.T_wc[kf], seq.T_wc[kf]) < MAX_ATE_FRACTION * rot_path
-    assert rotation_error_deg(res.T_wc, seq.T_wc) < 13.0
+    assert rotation_error_deg(res.T_wc, seq.T_wc) < MAX_ATE_FRACTION * rot_path
