@@ -3,7 +3,10 @@
 1. Speed: the synthetic handheld room sequence at 240x320 through ``VisualOdometry`` with the
    ``dis`` matcher and the ``stvo`` matcher (untrained weights: the DROID reference state dict when
    ../shared/reference is present, else a random network; every frame is made a keyframe because an
-   untrained network never passes the motion filter, so this is the matcher's worst case).
+   untrained network never passes the motion filter, so this is the matcher's worst case). The
+   ``stvo`` matcher runs twice: with each edge's correlation pyramid cached (DROID's frontend,
+   the default) and, as the baseline in the same process, with the memory-light on-demand lookup
+   (row ``stvo-od``).
 2. Memory: a long synthetic video (2000 frames; --quick: 600) streamed from disk through the ``dis``
    VO; resident memory (VmRSS) at frame 500 (--quick: 150) and at the last frame. The VO's buffers
    are bounded (window + spill to disk), so the two must agree within 10 %.
@@ -45,7 +48,7 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def speed(matcher_name: str, frames: int, device: str) -> dict:
+def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | None = None) -> dict:
     import torch
 
     from stvo.data.synthetic import SynthConfig, render_sequence
@@ -63,12 +66,13 @@ def speed(matcher_name: str, frames: int, device: str) -> dict:
 
         cfg = preset("default", filter_thresh=0.0, keyframe_thresh=0.0)
         ref = REPO.parent / "shared" / "reference" / "droidnet_seed0_state_dict.pt"
-        if ref.is_file():
-            matcher = STVOMatcher(STVOMatcherConfig(weights=str(ref)), device=device)
-            note = "DROID reference weights (untrained), every frame a keyframe"
-        else:
-            matcher = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), device=device)
-            note = "random init, every frame a keyframe"
+        mcfg = STVOMatcherConfig(weights=str(ref)) if ref.is_file() else STVOMatcherConfig(weights="", allow_random_init=True)
+        if corr_cache_mb is not None:
+            mcfg.corr_cache_mb = corr_cache_mb
+        matcher = STVOMatcher(mcfg, device=device)
+        note = ("DROID reference weights (untrained)" if ref.is_file() else "random init") + ", every frame a keyframe"
+        note += ", cached edge volumes" if matcher.caches_volumes(240 // 8, 320 // 8) else ", on-demand correlation"
+        matcher_name = "stvo" if corr_cache_mb is None else "stvo-od"
     vo = VisualOdometry(cfg, matcher, device, intrinsics=seq.intrinsics)
     base = rss_mb()
     peak = base
@@ -126,23 +130,28 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     n_speed = 40 if args.quick else 120
-    n_stvo = 10 if args.quick else 30
+    n_stvo = 10 if args.quick else 20
     long_n, probe = (600, 150) if args.quick else (2000, 500)
     rows = [speed("dis", n_speed, args.device)]
     if not args.skip_stvo:
         rows.append(speed("stvo", n_stvo, args.device))
+        # baseline in the same process: the memory-light on-demand lookup (no cached volumes)
+        rows.append(speed("stvo", n_stvo, args.device, corr_cache_mb=0.0))
     mem = long_memory(long_n, probe, args.device)
     print(f"{'matcher':8s} {'frames':>6s} {'fps':>8s} {'keyframes':>9s} {'RSS growth MB':>14s}  note")
     for r in rows:
         print(f"{r['matcher']:8s} {r['frames']:6d} {r['fps']:8.2f} {r['keyframes']:9d} {r['rss_growth_mb']:14.1f}  {r['note']}")
-    if len(rows) == 2:
-        print(f"speed ratio dis / stvo: {rows[0]['fps'] / rows[1]['fps']:.1f}x")
+    if len(rows) == 3:
+        print(f"speed ratios: dis / stvo {rows[0]['fps'] / rows[1]['fps']:.1f}x; "
+              f"stvo cached volumes / on-demand {rows[1]['fps'] / rows[2]['fps']:.2f}x")
     print(f"long run ({mem['frames']} frames, dis): RSS {mem['rss_at_probe_mb']:.0f} MB at frame {mem['probe_frame']}, "
           f"{mem['rss_at_end_mb']:.0f} MB at the end (ratio {mem['ratio']:.3f}, "
           f"{'OK' if mem['within_tolerance'] else 'OVER'} the 10 % bound), {mem['fps']:.1f} frames/s")
     out = {"device": args.device, "quick": args.quick, "speed": rows, "long_memory": mem}
+    from stvo.utils.atomic import write_text_atomic
+
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    write_text_atomic(args.json, json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.json}")
     return 0 if mem["within_tolerance"] else 1
 

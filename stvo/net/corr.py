@@ -140,7 +140,9 @@ class CorrPyramid:
         return cls(fmaps[ii], fmaps[jj], **kwargs)
 
     @classmethod
-    def _from_levels(cls, levels, sizes, shape, num_levels, radius) -> "CorrPyramid":
+    def from_levels(cls, levels: list[torch.Tensor], sizes: list[tuple[int, int]], shape: tuple[int, int, int],
+                    num_levels: int, radius: int) -> "CorrPyramid":
+        """A pyramid from already computed levels (each ``(E*h*w, h_l*w_l)``, sizes ``(h_l, w_l)``, shape ``(E, h, w)``)."""
         obj = cls.__new__(cls)
         obj.levels, obj.sizes, obj.shape, obj.num_levels, obj.radius = levels, sizes, shape, num_levels, radius
         return obj
@@ -153,7 +155,7 @@ class CorrPyramid:
         e, h, w = self.shape
         levels = [v.view(e, h * w, -1)[index].reshape(-1, v.shape[-1]) for v in self.levels]
         k = levels[0].shape[0] // (h * w)
-        return CorrPyramid._from_levels(levels, self.sizes, (k, h, w), self.num_levels, self.radius)
+        return CorrPyramid.from_levels(levels, self.sizes, (k, h, w), self.num_levels, self.radius)
 
     @staticmethod
     def cat(pyramids: list["CorrPyramid"]) -> "CorrPyramid":
@@ -161,7 +163,7 @@ class CorrPyramid:
         p0 = pyramids[0]
         levels = [torch.cat([p.levels[k] for p in pyramids]) for k in range(p0.num_levels)]
         e = sum(p.shape[0] for p in pyramids)
-        return CorrPyramid._from_levels(levels, p0.sizes, (e, *p0.shape[1:]), p0.num_levels, p0.radius)
+        return CorrPyramid.from_levels(levels, p0.sizes, (e, *p0.shape[1:]), p0.num_levels, p0.radius)
 
     def __call__(self, coords: torch.Tensor) -> torch.Tensor:
         """Look up the windows.

@@ -78,6 +78,12 @@ class STVOMatcherConfig:
     allow_random_init: bool = False
     # Seed of the random initialisation (only with allow_random_init).
     seed: int = 0
+    # Memory budget (MB) for keeping each active edge's all-pairs correlation pyramid between
+    # updates, as DROID's frontend does (CorrBlock built once when the edge is added). The budget
+    # is checked for a full window of MAX_CACHED_EDGES edges at the image size; above it the
+    # memory-light on-demand lookup is used (same values, about 6x slower on CPU). 240x320 needs
+    # about 370 MB, 384x512 about 2.4 GB. Project choice.
+    corr_cache_mb: float = 4096.0
 
 
 @dataclass

@@ -44,3 +44,30 @@ def test_stvo_matcher_random_init_and_missing_weights(tmp_path):
     _check(res, 10)
     with pytest.raises(InputError, match="weights not found"):
         STVOMatcher(STVOMatcherConfig(weights=str(tmp_path / "none.pth")), "cpu")
+
+
+def test_cached_volumes_match_on_demand_lookup():
+    """Edges that keep DROID's all-pairs pyramid give the same update as the memory-light lookup,
+    also after the graph drops and reorders edges (the cached volumes follow their edges)."""
+    seq = synthetic("handheld", frames=4, height=96, width=128)
+    cached = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), "cpu")
+    light = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True, corr_cache_mb=0.0), "cpu")
+    assert cached.caches_volumes(12, 16) and not light.caches_volumes(12, 16)
+    data = [cached.prepare(im, k) for k, im in enumerate(seq.images)]
+    ii, jj = torch.tensor([0, 1, 2, 3, 1]), torch.tensor([1, 0, 3, 2, 3])
+    s_c, s_l = cached.init_edges(data, ii, jj), light.init_edges(data, ii, jj)
+    assert "corr0" in s_c and "corr0" not in s_l and s_c["corr0"].shape == (5, 12 * 16, 12 * 16)
+    # a subset in a new order, as after removals / renumbering
+    keep = torch.tensor([4, 0, 2])
+    s_c = {k: v[keep] for k, v in s_c.items()}
+    s_l = {k: v[keep] for k, v in s_l.items()}
+    ii, jj = ii[keep], jj[keep]
+    g = torch.Generator().manual_seed(1)
+    coords1 = torch.stack(torch.meshgrid(torch.arange(16.0), torch.arange(12.0), indexing="xy"), -1)
+    coords1 = coords1[None].expand(3, 12, 16, 2) + 3.0 * torch.randn(3, 12, 16, 2, generator=g)
+    valid = torch.ones(3, 12, 16)
+    out_c = cached.step(s_c, data, ii, jj, coords1, valid, temporal=False)
+    out_l = light.step(s_l, data, ii, jj, coords1, valid, temporal=False)
+    assert torch.allclose(out_c.targets, out_l.targets, atol=1e-4)
+    assert torch.allclose(out_c.weights, out_l.weights, atol=1e-4)
+    assert "corr3" in out_c.state and torch.equal(out_c.state["corr0"], s_c["corr0"])

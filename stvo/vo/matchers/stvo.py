@@ -21,8 +21,24 @@ import torch
 
 from stvo.errors import InputError
 from stvo.geom.projective import coords_grid
+from stvo.net.corr import CorrPyramid
 from stvo.vo.config import STVOMatcherConfig
 from stvo.vo.matchers.base import EdgeState, FrameData, Matcher, MatchStep
+
+
+# Edges the volume cache must hold at once: DROID's frontend max_factors (48 active edges).
+MAX_CACHED_EDGES = 48
+# Prefix of the edge-state keys holding the cached correlation pyramid levels.
+_CORR_KEY = "corr"
+
+
+def pyramid_bytes(h: int, w: int, levels: int, bytes_per_value: int = 4) -> int:
+    """Bytes of one edge's all-pairs correlation pyramid at feature size ``h x w``."""
+    total, hl, wl = 0, h, w
+    for _ in range(levels):
+        total += h * w * hl * wl * bytes_per_value
+        hl, wl = hl // 2, wl // 2
+    return total
 
 
 class STVOMatcher(Matcher):
@@ -85,7 +101,7 @@ class STVOMatcher(Matcher):
         fmaps = torch.stack([ref["fmap"], new["fmap"]])
         ii, jj = torch.tensor([0], device=self.device), torch.tensor([1], device=self.device)
         coords0 = coords_grid(h, w, device=self.device)[None]
-        corr = self.model.correlation(fmaps, memory_light=True)(coords0, ii, jj)
+        corr = self.model.correlation(fmaps, memory_light=False)(coords0, ii, jj)  # one small volume
         motion = motion_input(coords0[0], coords0, coords0)
         sam = torch.ones(2, h, w, device=self.device)
         out = self.model.update(ref["net"][None], ref["inp"][None], corr, motion, ii, jj, states=None,
@@ -93,13 +109,45 @@ class STVOMatcher(Matcher):
         return float(out.delta.norm(dim=-1).mean())
 
     # -- edges -------------------------------------------------------------------------------------
+    def caches_volumes(self, h: int, w: int) -> bool:
+        """Whether edges keep their correlation pyramid (a full window of them fits ``corr_cache_mb``)."""
+        need = MAX_CACHED_EDGES * pyramid_bytes(h, w, self.model.config.corr_levels)
+        return need <= self.cfg.corr_cache_mb * 2**20
+
+    @torch.no_grad()
     def init_edges(self, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
                    init_flow: torch.Tensor | None = None, fresh: int | None = None) -> EdgeState:
-        """GRU hidden state per edge: the source frame's context ``net`` (DROID ``add_factors``)."""
+        """Per-edge state (DROID ``add_factors``).
+
+        ``net`` (E, 128, h, w): GRU hidden state, the source frame's context. When
+        :meth:`caches_volumes`: ``corr0..corr{L-1}`` (E, h*w, h_l*w_l), the edge's all-pairs
+        correlation pyramid, built once here (it depends only on the two frames' features).
+        """
         if ii.numel() == 0:
             return {"net": torch.zeros(0, 1, 1, 1, device=self.device)}
         net = torch.stack([data[i]["net"] for i in ii.tolist()])
-        return {"net": net}
+        state = {"net": net}
+        h, w = net.shape[-2:]
+        if self.caches_volumes(h, w):
+            fmaps = torch.stack([d["fmap"] for d in data])
+            cfg = self.model.config
+            pyr = CorrPyramid.from_frames(fmaps, ii.to(self.device), jj.to(self.device),
+                                          num_levels=cfg.corr_levels, radius=cfg.corr_radius)
+            for k, vol in enumerate(pyr.levels):
+                state[f"{_CORR_KEY}{k}"] = vol.view(len(ii), h * w, -1)
+        return state
+
+    def _lookup(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
+                coords1: torch.Tensor) -> torch.Tensor:
+        """Correlation windows ``(E, 196, h, w)``: from the cached pyramids, else on demand."""
+        cfg = self.model.config
+        E, h, w = coords1.shape[:3]
+        if f"{_CORR_KEY}0" in state:
+            levels = [state[f"{_CORR_KEY}{k}"].reshape(E * h * w, -1) for k in range(cfg.corr_levels)]
+            sizes = [(h >> k, w >> k) for k in range(cfg.corr_levels)]
+            return CorrPyramid.from_levels(levels, sizes, (E, h, w), cfg.corr_levels, cfg.corr_radius)(coords1)
+        fmaps = torch.stack([d["fmap"] for d in data])
+        return self.model.correlation(fmaps, memory_light=True)(coords1, ii, jj)
 
     @torch.no_grad()
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
@@ -119,8 +167,7 @@ class STVOMatcher(Matcher):
         N = len(data)
         h, w = coords1.shape[1:3]
         ii_d, jj_d = ii.to(dev), jj.to(dev)
-        fmaps = torch.stack([d["fmap"] for d in data])
-        corr = self.model.correlation(fmaps, memory_light=True)(coords1, ii_d, jj_d)
+        corr = self._lookup(state, data, ii_d, jj_d, coords1)
         coords0 = coords_grid(h, w, device=dev)
         motion = motion_input(coords0, coords1, coords1 if target_prev is None else target_prev)
         inp = torch.stack([data[i]["inp"] for i in ii.tolist()])
@@ -133,7 +180,7 @@ class STVOMatcher(Matcher):
         if temporal:
             self.states = out.states
         targets = coords1 + out.delta
-        new_state = {"net": out.net}
+        new_state = dict(state, net=out.net)
         src = out.sources
         return MatchStep(targets=targets, weights=out.weight, state=new_state, eta=out.eta[src], eta_ix=src,
                          upmask=out.upmask[src])
