@@ -8,8 +8,10 @@
    the default) and, as the baseline in the same process, with the memory-light on-demand lookup
    (row ``stvo-od``).
 2. Memory: a long synthetic video (2000 frames; --quick: 600) streamed from disk through the ``dis``
-   VO; resident memory (VmRSS) at frame 500 (--quick: 150) and at the last frame. The VO's buffers
-   are bounded (window + spill to disk), so the two must agree within 10 %.
+   VO; resident memory in use (VmRSS after ``malloc_trim``, see :func:`in_use_rss_mb`; raw VmRSS is
+   recorded too) at frame 500 (--quick: 150) and at the last frame, and a curve every 100 frames.
+   The VO's buffers are bounded (window + spill to disk), so the two must agree within 10 %. This
+   runs first, before the speed runs, whose freed memory would otherwise hide growth.
 
 Prints a table and writes JSON (``--json``, default ``outputs/bench_vo.json``).
 
@@ -32,6 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 MEMORY_TOLERANCE = 0.10  # issue 6: memory at frame 2000 within 10 % of frame 500
+SAMPLE_EVERY = 100  # frames between memory samples of the long run
 
 
 def rss_mb() -> float:
@@ -46,6 +49,22 @@ def rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def in_use_rss_mb() -> float:
+    """RSS after returning the free heap to the OS (glibc ``malloc_trim(0)``), MiB.
+
+    glibc keeps freed memory in the process (the mmap threshold grows with the largest freed
+    block), so raw RSS at one instant also counts free heap and jumps by hundreds of MB between
+    samples; after the trim it is the memory in use. Raw RSS where ``malloc_trim`` is unavailable.
+    """
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    return rss_mb()
 
 
 def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | None = None) -> dict:
@@ -99,23 +118,37 @@ def long_memory(frames: int, probe: int, device: str) -> dict:
 
     with tempfile.TemporaryDirectory(prefix="bench_vo_") as tmp:
         # rendered in a subprocess so that the sequence never sits in this process's memory
-        subprocess.run([sys.executable, "-m", "stvo_map.cli", "synth", "--out", tmp, "--video", "--frames",
-                        str(frames), "--trajectory", "handheld"], check=True, cwd=REPO,
-                       env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL)
+        proc = subprocess.run([sys.executable, "-m", "stvo_map.cli", "synth", "--out", tmp, "--video", "--frames",
+                               str(frames), "--trajectory", "handheld"], cwd=REPO,
+                              env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)  # its progress bars stay out of the table
+        if proc.returncode != 0:
+            raise RuntimeError(f"stvo-map synth failed ({proc.returncode}): {proc.stderr[-2000:]}")
         src = open_input(tmp)
         cfg = preset("default")
         vo = VisualOdometry(cfg, DISMatcher(cfg.dis, device=device), device, intrinsics=src.intrinsics)
         at_probe = None
+        curve = []  # (frame, raw RSS, in-use RSS, seconds so far) every SAMPLE_EVERY frames
         t = time.perf_counter()
         for i, fr in enumerate(src):
             vo.track(fr.timestamp, fr.image)
-            if i + 1 == probe:
-                at_probe = rss_mb()
-        at_end = rss_mb()
+            if (i + 1) % SAMPLE_EVERY == 0 or i + 1 == probe:
+                raw = rss_mb()
+                curve.append((i + 1, round(raw, 1), round(in_use_rss_mb(), 1), round(time.perf_counter() - t, 1)))
+                if i + 1 == probe:
+                    at_probe = curve[-1]
+        at_end = (frames, round(rss_mb(), 1), round(in_use_rss_mb(), 1))
         dt = time.perf_counter() - t
         res = vo.terminate()
-    return {"frames": frames, "probe_frame": probe, "rss_at_probe_mb": at_probe, "rss_at_end_mb": at_end,
-            "ratio": at_end / at_probe, "within_tolerance": abs(at_end / at_probe - 1) <= MEMORY_TOLERANCE,
+        after_terminate = in_use_rss_mb()  # includes the full-trajectory output (filler, keyframe set)
+    ratio = at_end[2] / at_probe[2]
+    return {"frames": frames, "probe_frame": probe,
+            "rss_at_probe_mb": at_probe[2], "rss_at_end_mb": at_end[2],
+            "raw_rss_at_probe_mb": at_probe[1], "raw_rss_at_end_mb": at_end[1],
+            "rss_after_terminate_mb": after_terminate, "ratio": ratio,
+            "within_tolerance": abs(ratio - 1) <= MEMORY_TOLERANCE, "curve": curve,
+            "window_slots": vo.window.n, "archived_keyframes": len(vo.archive),
+            "seconds_per_stage": {k: round(v, 2) for k, v in vo.seconds.items()},
             "keyframes": len(res.keyframes), "fps": frames / dt, "spilled_to_disk": True}
 
 
@@ -125,6 +158,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", default=str(REPO / "outputs" / "bench_vo.json"))
     p.add_argument("--skip-stvo", action="store_true", help="only the dis matcher")
+    p.add_argument("--skip-speed", action="store_true", help="only the long memory run")
     args = p.parse_args(argv)
     import torch
 
@@ -132,21 +166,26 @@ def main(argv=None) -> int:
     n_speed = 40 if args.quick else 120
     n_stvo = 10 if args.quick else 20
     long_n, probe = (600, 150) if args.quick else (2000, 500)
-    rows = [speed("dis", n_speed, args.device)]
-    if not args.skip_stvo:
-        rows.append(speed("stvo", n_stvo, args.device))
-        # baseline in the same process: the memory-light on-demand lookup (no cached volumes)
-        rows.append(speed("stvo", n_stvo, args.device, corr_cache_mb=0.0))
+    # the long run goes first: memory freed by earlier runs stays in the heap (RSS does not shrink)
+    # and would hide growth
     mem = long_memory(long_n, probe, args.device)
+    rows = []
+    if not args.skip_speed:
+        rows.append(speed("dis", n_speed, args.device))
+        if not args.skip_stvo:
+            rows.append(speed("stvo", n_stvo, args.device))
+            # baseline in the same process: the memory-light on-demand lookup (no cached volumes)
+            rows.append(speed("stvo", n_stvo, args.device, corr_cache_mb=0.0))
     print(f"{'matcher':8s} {'frames':>6s} {'fps':>8s} {'keyframes':>9s} {'RSS growth MB':>14s}  note")
     for r in rows:
         print(f"{r['matcher']:8s} {r['frames']:6d} {r['fps']:8.2f} {r['keyframes']:9d} {r['rss_growth_mb']:14.1f}  {r['note']}")
     if len(rows) == 3:
         print(f"speed ratios: dis / stvo {rows[0]['fps'] / rows[1]['fps']:.1f}x; "
               f"stvo cached volumes / on-demand {rows[1]['fps'] / rows[2]['fps']:.2f}x")
-    print(f"long run ({mem['frames']} frames, dis): RSS {mem['rss_at_probe_mb']:.0f} MB at frame {mem['probe_frame']}, "
-          f"{mem['rss_at_end_mb']:.0f} MB at the end (ratio {mem['ratio']:.3f}, "
-          f"{'OK' if mem['within_tolerance'] else 'OVER'} the 10 % bound), {mem['fps']:.1f} frames/s")
+    print(f"long run ({mem['frames']} frames, dis): RSS in use {mem['rss_at_probe_mb']:.0f} MB at frame {mem['probe_frame']}, "
+          f"{mem['rss_at_end_mb']:.0f} MB at the end (raw {mem['raw_rss_at_probe_mb']:.0f} / {mem['raw_rss_at_end_mb']:.0f} MB) (ratio {mem['ratio']:.3f}, "
+          f"{'OK' if mem['within_tolerance'] else 'OVER'} the 10 % bound), {mem['fps']:.1f} frames/s, "
+          f"{mem['keyframes']} keyframes; {mem['rss_after_terminate_mb']:.0f} MB after terminate (full output)")
     out = {"device": args.device, "quick": args.quick, "speed": rows, "long_memory": mem}
     from stvo.utils.atomic import write_text_atomic
 

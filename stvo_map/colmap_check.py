@@ -344,6 +344,17 @@ def _status(sfm: SfmResult) -> tuple[str, str | None]:
         "use more frames) or too large motion between frames (use a smaller --stride)")
 
 
+def _sfm_report(src, config: ColmapSfmConfig | None, gt, progress: bool):
+    """Run COLMAP on ``src``; the report's common fields (``run_dir`` None, ``inputs`` to be filled)."""
+    cfg = config or ColmapSfmConfig()
+    sfm = run_sfm(src, cfg, progress=progress)
+    status, message = _status(sfm)
+    report = {"command": "stvo-map colmap-check", "status": status, "message": message, "run_dir": None,
+              "inputs": {}, "config": asdict(cfg), "colmap": sfm.summary(), "ground_truth": gt is not None,
+              "comparison": None}
+    return sfm, report
+
+
 def colmap_check_run(
     run_dir: str | os.PathLike,
     out_dir: str | os.PathLike | None = None,
@@ -381,24 +392,13 @@ def colmap_check_run(
         gt = src.ground_truth()
     if gt is not None and gt[0] is None:
         gt = None  # KITTI-style file without timestamps cannot be associated
-    cfg = config or ColmapSfmConfig()
-    sfm = run_sfm(src, cfg, progress=progress)
-    status, message = _status(sfm)
-    report = {
-        "command": "stvo-map colmap-check",
-        "status": status,
-        "message": message,
-        "run_dir": str(run_dir),
-        "inputs": {"input": str(src.path), "format": src.name, "stride_over_run": stride, "max_frames": max_frames,
-                   "source_stride": int(info["inputs"].get("stride") or 1) * stride,
-                   "working_size": list(sfm.image_size),
-                   "intrinsics_from": ("run.json working intrinsics (the run's --intrinsics are not recorded)"
-                                       if isinstance(src, FramesWithIntrinsics) else "the input's camera")},
-        "config": asdict(cfg),
-        "colmap": sfm.summary(),
-        "ground_truth": gt is not None,
-        "comparison": None,
-    }
+    sfm, report = _sfm_report(src, config, gt, progress)
+    report["run_dir"] = str(run_dir)
+    report["inputs"] = {"input": str(src.path), "format": src.name, "stride_over_run": stride, "max_frames": max_frames,
+                        "source_stride": int(info["inputs"].get("stride") or 1) * stride,
+                        "working_size": list(sfm.image_size),
+                        "intrinsics_from": ("run.json working intrinsics (the run's --intrinsics are not recorded)"
+                                            if isinstance(src, FramesWithIntrinsics) else "the input's camera")}
     if sfm.ok:
         c_t, c_T = sfm.registered_trajectory()
         report["comparison"] = compare_trajectories(vo_t, vo_T, c_t, c_T, gt=gt, n_frames=sfm.n_frames)
@@ -435,21 +435,9 @@ def colmap_check_input(
     if len(src) < MIN_FRAMES:
         raise InputError(f"colmap-check: {len(src)} frames selected; COLMAP needs at least {MIN_FRAMES}")
     gt = src.ground_truth() if src.has_ground_truth else None
-    cfg = config or ColmapSfmConfig()
-    sfm = run_sfm(src, cfg, progress=progress)
-    status, message = _status(sfm)
-    report = {
-        "command": "stvo-map colmap-check",
-        "status": status,
-        "message": message,
-        "run_dir": None,
-        "inputs": {"input": str(input_path), "format": src.name, "stride": stride, "max_frames": max_frames,
-                   "resize": resize, "working_size": list(sfm.image_size)},
-        "config": asdict(cfg),
-        "colmap": sfm.summary(),
-        "ground_truth": gt is not None,
-        "comparison": None,
-    }
+    sfm, report = _sfm_report(src, config, gt, progress)
+    report["inputs"] = {"input": str(input_path), "format": src.name, "stride": stride, "max_frames": max_frames,
+                        "resize": resize, "working_size": list(sfm.image_size)}
     if sfm.ok and gt is not None:
         c_t, c_T = sfm.registered_trajectory()
         report["comparison"] = {

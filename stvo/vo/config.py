@@ -16,13 +16,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
 from typing import Any
 
 from stvo.errors import InputError
 
-# Default location of the project's trained STVO checkpoint, relative to the working directory
-# or absolute. The trained checkpoint ships with the training issue; until then pass --weights.
-DEFAULT_STVO_CHECKPOINT = "checkpoints/stvo.pth"
+# Default location of the project's trained STVO checkpoint: checkpoints/stvo.pth in the project
+# root (next to the stvo package), independent of the working directory. The trained checkpoint
+# ships with the training issue; until then pass --weights.
+DEFAULT_STVO_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "stvo.pth")
 
 
 @dataclass

@@ -28,6 +28,25 @@ def _check(res, n):
     assert kf.disps_up.shape[1:] == (96, 128)
 
 
+# The cheap end-to-end variant of the four synthetic trajectories: a few updates per keyframe
+# (an untrained network's revisions carry no information; the test checks that the machinery -
+# init, sliding window, archiving, filler, TPM state bookkeeping - stays finite and poses every frame).
+SMOKE_FRAMES = 12
+SMOKE_ITERS = {"warmup_iters": 2, "iters1": 1, "iters2": 1, "filler_iters": 2, "max_factors": 16}
+
+
+@pytest.mark.parametrize("trajectory", ["handheld", "forward", "rotation", "pause"])
+def test_stvo_matcher_runs_every_synthetic_trajectory(trajectory):
+    seq = synthetic(trajectory, frames=SMOKE_FRAMES, height=96, width=128)
+    m = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), "cpu")
+    cfg = _untrained_config().override(**SMOKE_ITERS)
+    res = run_vo(seq.images, seq.timestamps, seq.intrinsics, matcher=m, config=cfg)
+    _check(res, SMOKE_FRAMES)
+    assert len(res.keyframes) >= cfg.warmup
+    # the motion states follow the window: one per keyframe slot at the end
+    assert m.states is None or len(m.states) <= cfg.frontend_window + 1
+
+
 @pytest.mark.shared_data
 def test_stvo_matcher_with_droid_reference_weights(shared_reference):
     seq = synthetic("handheld", frames=FRAMES, height=96, width=128)
@@ -37,13 +56,15 @@ def test_stvo_matcher_with_droid_reference_weights(shared_reference):
     _check(res, FRAMES)
 
 
-def test_stvo_matcher_random_init_and_missing_weights(tmp_path):
-    seq = synthetic("handheld", frames=10, height=96, width=128)
+def test_stvo_matcher_missing_weights(tmp_path):
+    """No weights file: a clear InputError unless random initialisation is explicitly allowed
+    (the random network itself runs end to end in test_stvo_matcher_runs_every_synthetic_trajectory)."""
     m = STVOMatcher(STVOMatcherConfig(weights=str(tmp_path / "none.pth"), allow_random_init=True), "cpu")
-    res = run_vo(seq.images, seq.timestamps, seq.intrinsics, matcher=m, config=_untrained_config())
-    _check(res, 10)
+    assert m.weights_path is None and m.load_report is None
     with pytest.raises(InputError, match="weights not found"):
         STVOMatcher(STVOMatcherConfig(weights=str(tmp_path / "none.pth")), "cpu")
+    with pytest.raises(InputError, match="--matcher dis"):
+        STVOMatcher(STVOMatcherConfig(), "cpu", weights=str(tmp_path / "none.pth"))
 
 
 def test_cached_volumes_match_on_demand_lookup():
