@@ -145,8 +145,9 @@ class VOConfig:
     # Motion-only update iterations per batch. DROID: 6.
     filler_iters: int = 6
     # --- memory bounds (project decision) -----------------------------------------------------
-    # Frames (pending non-keyframes, archived keyframe images) kept in RAM before spilling to a
-    # temporary folder on disk; bounds memory independently of the sequence length.
+    # Pending non-keyframes (waiting for the filler) kept in RAM before spilling to a temporary
+    # folder on disk; bounds memory independently of the sequence length. (Archived keyframes'
+    # images and depths are spilled at once: stvo.vo.odometry.ARCHIVE_KEEP_IN_RAM.)
     spill_after: int = 32
     # --- matchers ------------------------------------------------------------------------------
     dis: DISConfig = field(default_factory=DISConfig)

@@ -74,6 +74,12 @@ def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
     return lie.to_matrix(lie.inv(poses_cw.double())).cpu().numpy()
 
 
+# Archived keyframes' large arrays kept in RAM: none. They are only read when the output is built,
+# so each goes to the spill folder at once; otherwise RAM grows by ~0.8 MB per keyframe (240x320)
+# until spill_after keyframes are archived (measured: +17 MB between frames 500 and 2000).
+ARCHIVE_KEEP_IN_RAM = 0
+
+
 class VisualOdometry:
     """DROID-VO-style monocular visual odometry with a pluggable matcher.
 
@@ -112,7 +118,8 @@ class VisualOdometry:
         self.pending = SpillStore(self.cfg.spill_after, prefix="stvo-pending-")  # ordinary frames
         # removed keyframes' last window poses (frame index -> Anchor), a pose each until filled
         self.anchors: dict[int, Anchor] = {}
-        self.kf_store = SpillStore(self.cfg.spill_after, prefix="stvo-keyframes-")  # archived keyframe arrays
+        # archived keyframe arrays (image, upsampled depth, confidence): read only by terminate()
+        self.kf_store = SpillStore(ARCHIVE_KEEP_IN_RAM, prefix="stvo-keyframes-")
         self.archive: list[ArchivedKeyframe] = []
         self._last_archived: Bracket | None = None
         self._promotable: set[int] = set()  # pending frames from before initialisation (image kept)
