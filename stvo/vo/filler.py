@@ -85,19 +85,17 @@ def interpolate_piecewise(a: Bracket | Anchor, b: Bracket | Anchor | None, ancho
     Returns:
         (M, 7) world-to-camera poses.
     """
-    knots: list[Bracket | Anchor] = [a] + sorted(anchors, key=lambda k: k.time) + ([] if b is None else [b])
-    kt = torch.tensor([float(k.time) for k in knots], dtype=torch.float64)
-    tc = times.double().cpu()
+    dev, dt = a.pose_cw.device, a.pose_cw.dtype
+    ordered = [a] + sorted(anchors, key=lambda k: k.time) + ([] if b is None else [b])
+    knots = [Anchor(float(k.time), k.pose_cw.to(dev, dt)) for k in ordered]  # on a's device / dtype
+    kt = torch.tensor([k.time for k in knots], dtype=torch.float64)
     # index of the last knot at or before each time (frames precede no knot: a is the earliest)
-    left = (torch.searchsorted(kt, tc, right=True) - 1).clamp(0, len(knots) - 1)
-    out = torch.empty(times.numel(), 7, dtype=a.pose_cw.dtype, device=a.pose_cw.device)
+    left = (torch.searchsorted(kt, times.double().cpu(), right=True) - 1).clamp(0, len(knots) - 1)
+    out = torch.empty(times.numel(), 7, dtype=dt, device=dev)
     for k in torch.unique(left).tolist():  # loop over knot intervals (few), vectorised inside
         m = left == k
         nxt = knots[k + 1] if k + 1 < len(knots) else None
-        pk = knots[k].pose_cw.to(a.pose_cw.device, a.pose_cw.dtype)
-        kk = Anchor(knots[k].time, pk)
-        nn = None if nxt is None else Anchor(nxt.time, nxt.pose_cw.to(a.pose_cw.device, a.pose_cw.dtype))
-        out[m.to(out.device)] = interpolate_poses(kk, nn, times[m.to(times.device)])
+        out[m.to(dev)] = interpolate_poses(knots[k], nxt, times[m.to(times.device)])
     return out
 
 
