@@ -76,6 +76,7 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
     from stvo.vo.odometry import VisualOdometry
 
     seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=frames, height=240, width=320))
+    H, W = seq.images[0].shape[:2]
     if matcher_name == "dis":
         cfg = preset("default")
         matcher = DISMatcher(cfg.dis, device=device)
@@ -90,8 +91,9 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
             mcfg.corr_cache_mb = corr_cache_mb
         matcher = STVOMatcher(mcfg, device=device)
         note = ("DROID reference weights (untrained)" if ref.is_file() else "random init") + ", every frame a keyframe"
-        note += ", cached edge volumes" if matcher.caches_volumes(240 // 8, 320 // 8) else ", on-demand correlation"
-        matcher_name = "stvo" if corr_cache_mb is None else "stvo-od"
+        cached = matcher.caches_volumes(H // 8, W // 8)
+        note += ", cached edge volumes" if cached else ", on-demand correlation"
+        matcher_name = "stvo" if cached else "stvo-od"
     vo = VisualOdometry(cfg, matcher, device, intrinsics=seq.intrinsics)
     base = rss_mb()
     peak = base
@@ -103,7 +105,7 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
         peak = max(peak, rss_mb())
     res = vo.terminate()
     dt = time.perf_counter() - t
-    out = {"matcher": matcher_name, "frames": frames, "size": "240x320", "seconds": dt, "fps": frames / dt,
+    out = {"matcher": matcher_name, "frames": frames, "size": f"{H}x{W}", "seconds": dt, "fps": frames / dt,
            "keyframes": len(res.keyframes), "rss_growth_mb": peak - base, "peak_rss_mb": peak, "note": note}
     if device.startswith("cuda"):
         out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
