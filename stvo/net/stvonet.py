@@ -52,6 +52,7 @@ residuals for the losses.
 """
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -317,7 +318,8 @@ class STVONet(nn.Module):
     def forward(self, images: torch.Tensor, poses_cw: torch.Tensor, disps: torch.Tensor, intrinsics: torch.Tensor,
                 ii: torch.Tensor, jj: torch.Tensor, *, num_steps: int = TRAIN_STEPS, fixedp: int = TRAIN_FIXED_POSES,
                 ba_iters: int = TRAIN_BA_ITERS, sam_disps: torch.Tensor | None = None,
-                memory_light: bool = False, ba_config=None) -> TrainOutput:
+                memory_light: bool = False, ba_config=None, no_grad_steps: int = 0,
+                amp_dtype: torch.dtype | None = None) -> TrainOutput:
         """Training-time forward (DROID's ``DroidNet.forward``) on one clip.
 
         Per step: correlation at ``coords1``, update, ``target = coords1 + delta``, ``ba_iters``
@@ -338,9 +340,18 @@ class STVONet(nn.Module):
                 by default the SAM uses the current BA inverse depth.
             memory_light: use :class:`OnDemandCorr` instead of the all-pairs pyramid.
             ba_config: ``stvo.geom.ba.BAConfig``; default DROID's training BA (``max_disp=10``).
+            no_grad_steps: truncated back-propagation: the first ``no_grad_steps`` of the
+                ``num_steps`` iterations run without autograd (about a third of the cost of a step
+                with its backward pass) and are not returned; only the remaining steps carry
+                gradients and appear in the output lists.
+            amp_dtype: run the encoders and the update operator under ``torch.autocast`` with this
+                dtype (``torch.bfloat16`` / ``torch.float16``); the BA and the geometry always run
+                in float32.
         Returns:
-            :class:`TrainOutput`.
+            :class:`TrainOutput` (``num_steps - no_grad_steps`` entries per list).
         """
+        if not 0 <= no_grad_steps < num_steps:
+            raise ValueError(f"no_grad_steps must lie in [0, num_steps={num_steps}), got {no_grad_steps}")
         n = images.shape[0]
         h, w = images.shape[-2] // 8, images.shape[-1] // 8
         if disps.shape != (n, h, w):
@@ -351,7 +362,10 @@ class STVONet(nn.Module):
         jj = jj.to(device=images.device, dtype=torch.long)
         if ba_config is None:
             ba_config = BAConfig(max_disp=TRAIN_MAX_DISP)
-        feats = self.extract_features(images)
+        amp = (lambda: torch.autocast(images.device.type, dtype=amp_dtype)) if amp_dtype is not None else nullcontext
+        with amp():
+            feats = self.extract_features(images)
+        feats = Features(*(t.float() for t in (feats.fmaps, feats.net, feats.inp)))
         net, inp = feats.net[ii], feats.inp[ii]
         corr_fn = self.correlation(feats.fmaps, memory_light=memory_light)
         coords0 = coords_grid(h, w, dtype=images.dtype, device=images.device)
@@ -359,21 +373,25 @@ class STVONet(nn.Module):
         target = coords1.clone()
         states = self.empty_states(h, w, device=images.device, dtype=images.dtype)
         out_poses, out_disps, out_res, out_low = [], [], [], []
-        for _ in range(num_steps):
+        for step in range(num_steps):
             poses_cw, disps = poses_cw.detach(), disps.detach()
             coords1, target = coords1.detach(), target.detach()
-            corr = corr_fn(coords1, ii, jj)
-            motion = motion_input(coords0, coords1, target)
-            depth = sam_disps if (self.config.sam_depth == "external" and sam_disps is not None) else disps
-            out = self.update(net, inp, corr, motion, ii, jj, states=states, sam_disps=depth, num_frames=n)
-            net, states = out.net, out.states
-            target = coords1 + out.delta
-            poses_cw, disps = dense_ba(poses_cw, disps, intrinsics, target, out.weight, out.eta, ii, jj,
-                                       fixedp, n, iters=ba_iters, config=ba_config)
-            rep = reproject(poses_cw, disps, intrinsics, ii, jj)
-            coords1 = rep.coords
+            with torch.set_grad_enabled(torch.is_grad_enabled() and step >= no_grad_steps):
+                corr = corr_fn(coords1, ii, jj)
+                motion = motion_input(coords0, coords1, target)
+                depth = sam_disps if (self.config.sam_depth == "external" and sam_disps is not None) else disps
+                with amp():
+                    out = self.update(net, inp, corr, motion, ii, jj, states=states, sam_disps=depth, num_frames=n)
+                net, states = out.net.float(), out.states
+                target = coords1 + out.delta.float()
+                poses_cw, disps = dense_ba(poses_cw, disps, intrinsics, target, out.weight.float(), out.eta.float(),
+                                           ii, jj, fixedp, n, iters=ba_iters, config=ba_config)
+                rep = reproject(poses_cw, disps, intrinsics, ii, jj)
+                coords1 = rep.coords
+            if step < no_grad_steps:
+                continue
             out_poses.append(poses_cw)
-            out_disps.append(upsample_disp(disps, out.upmask))
+            out_disps.append(upsample_disp(disps, out.upmask.float()))
             out_res.append(rep.valid.unsqueeze(-1) * (target - coords1))
             out_low.append(disps)
         return TrainOutput(out_poses, out_disps, out_res, out_low, ii, jj)
