@@ -159,6 +159,16 @@ def load_checkpoint(path: str | os.PathLike, model: STVONet | None = None, confi
     return model, report
 
 
+def read_checkpoint_extra(path: str | os.PathLike) -> dict:
+    """The plain-value entries that :func:`save_checkpoint` stored next to the weights (``{}`` for DROID files)."""
+    path = Path(path)
+    read_checkpoint(path)  # same checks and messages as for loading
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    if obj.get("format") != CHECKPOINT_FORMAT:
+        return {}
+    return {k: v for k, v in obj.items() if k not in ("format", "version", "config", "model")}
+
+
 def save_checkpoint(path: str | os.PathLike, model: STVONet, extra: dict | None = None) -> None:
     """Write an STVO checkpoint atomically (config + state dict + ``extra`` plain values)."""
     payload = dict(extra or {})

@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from stvo.errors import InputError
-from stvo.net.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from stvo.net.checkpoint import load_checkpoint, read_checkpoint_extra, save_checkpoint
 from stvo.net.sam import SAMConfig, depth_to_sam_disp
 from stvo.net.stvonet import STVOConfig, STVONet
 from stvo.train.clips import Clip, make_clip, step_rng
@@ -207,8 +207,7 @@ class Trainer:
             return opt, sched, int(st["step"]), float(st.get("best_epe", math.inf))
         fallback = Path(self.cfg.run.resume_from) if self.cfg.run.resume_from else self.ckpt_dir / WEIGHTS_NAME
         if self.cfg.run.resume and fallback.is_file():
-            _, _, extra = read_checkpoint(fallback)
-            step = int(((extra or {}).get("train") or {}).get("step", 0))
+            step = int((read_checkpoint_extra(fallback).get("train") or {}).get("step", 0))
             load_checkpoint(fallback, model=model)
             for _ in range(min(step, self.cfg.optim.steps)):  # the schedule continues where it was
                 sched.step()
