@@ -81,6 +81,10 @@ class OptimConfig:
     w_residual: float = 0.01  # DROID: residual loss weight
     w_flow: float = 0.05  # DROID: flow loss weight
     gamma: float = 0.9  # DROID: step weight gamma ** (n - i - 1)
+    # Flow and residual losses are in pixels, so at a smaller image size they shrink next to the
+    # (scale-free) pose loss. With a reference width > 0 both weights are multiplied by
+    # ref_width / image width, which keeps DROID's balance of the three terms (DROID: 512 px crops).
+    pixel_loss_ref_width: int = 0  # 0: DROID's weights as given
     amp: bool = True  # mixed precision on CUDA (bfloat16 where supported, else float16 with a grad scaler)
     amp_cpu: bool = False  # bfloat16 autocast on CPU (measured 2.8x faster steps on an AVX512-BF16 CPU)
 

@@ -26,6 +26,7 @@ import math
 import os
 import random
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,7 +54,7 @@ TRAIN_LOG = "train_log.csv"
 VAL_LOG = "val_log.csv"
 SUMMARY = "summary.json"
 TRAIN_COLUMNS = ("step", "loss", "geo_t", "geo_r", "residual", "flow_epe", "grad_norm", "lr", "seconds")
-VAL_COLUMNS = ("step", "flow_epe", "ate", "ate_rel", "clips")
+VAL_COLUMNS = ("step", "flow_epe", "flow_epe_init", "ate", "ate_rel", "clips")
 STATE_FORMAT = "stvo-train-state"
 SCHEDULE_EXTRA_STEPS = 1  # OneCycle is built for steps + 1 so the last step never overruns it
 ADAM_EPS = 1e-8  # DROID: Adam epsilon
@@ -166,7 +167,9 @@ class Trainer:
         self.device = dev
         self.out = Path(cfg.run.out)
         self.ckpt_dir = self.out / "checkpoints"
-        self.weights = LossWeights(cfg.optim.w_pose, cfg.optim.w_residual, cfg.optim.w_flow, cfg.optim.gamma)
+        o = cfg.optim
+        px = o.pixel_loss_ref_width / float(cfg.data.image_size[1]) if o.pixel_loss_ref_width > 0 else 1.0
+        self.weights = LossWeights(o.w_pose, o.w_residual * px, o.w_flow * px, o.gamma)
         self.amp_dtype = None
         self.scaler = None
         if cfg.optim.amp and dev.type == "cuda":
@@ -209,8 +212,10 @@ class Trainer:
         if self.cfg.run.resume and fallback.is_file():
             step = int((read_checkpoint_extra(fallback).get("train") or {}).get("step", 0))
             load_checkpoint(fallback, model=model)
-            for _ in range(min(step, self.cfg.optim.steps)):  # the schedule continues where it was
-                sched.step()
+            with warnings.catch_warnings():  # stepping a fresh schedule forward before any optimiser step
+                warnings.simplefilter("ignore", UserWarning)
+                for _ in range(min(step, self.cfg.optim.steps)):  # the schedule continues where it was
+                    sched.step()
             self.log(f"resume state not found ({state_path}): continuing from the weights {fallback} "
                      f"at step {step} with a fresh optimizer")
             return opt, sched, step, math.inf
@@ -245,7 +250,7 @@ class Trainer:
         model.eval()
         rows = [clip_metrics(model, c, self.cfg.model.iters, self._sam_disps(c)) for c in val_clips]
         model.train()
-        return {k: float(np.mean([r[k] for r in rows])) for k in ("flow_epe", "ate", "ate_rel")} | {"clips": len(rows)}
+        return {k: float(np.mean([r[k] for r in rows])) for k in ("flow_epe", "flow_epe_init", "ate", "ate_rel")} | {"clips": len(rows)}
 
     def train_step(self, model, opt, sched, step: int, scenes: list[Scene]) -> dict:
         cfg = self.cfg

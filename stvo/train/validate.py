@@ -16,7 +16,8 @@ def clip_metrics(model, clip: Clip, iters: int, sam_disps=None) -> dict:
     """Run the training forward without gradients and measure the last step.
 
     Returns:
-        ``{"flow_epe": px at full resolution on |i-j| = 1 edges, "ate": Sim(3) ATE in the clip's
+        ``{"flow_epe": px at full resolution on |i-j| = 1 edges, "flow_epe_init": the same for the
+        initial state, "ate": Sim(3) ATE in the clip's
         normalised units, "ate_rel": ATE / ground-truth path length}``.
     """
     net = model.module if hasattr(model, "module") else model
@@ -31,4 +32,7 @@ def clip_metrics(model, clip: Clip, iters: int, sam_disps=None) -> dict:
     t = np.arange(len(T_wc_gt), dtype=np.float64)
     res = ate(t, T_wc_est, t, T_wc_gt, align="sim3")
     path = float(np.linalg.norm(np.diff(T_wc_gt[:, :3, 3], axis=0), axis=1).sum())
-    return {"flow_epe": epe, "ate": res.rmse, "ate_rel": res.rmse / max(path, 1e-9)}
+    # the same error for the initial state (poses of frame 1, inverse depth 1): what "not moving" scores
+    epe0 = float(flow_epe(clip.poses_init, torch.ones_like(clip.disps_gt), clip.poses_gt, clip.disps_gt,
+                          clip.intrinsics, fi, fj))
+    return {"flow_epe": epe, "flow_epe_init": epe0, "ate": res.rmse, "ate_rel": res.rmse / max(path, 1e-9)}
