@@ -142,6 +142,21 @@ def _truncate_csv(path: Path, columns, max_step: int) -> None:
             wr.writerows(rows)
 
 
+def _term_as_interrupt():
+    """Treat SIGTERM like Ctrl-C (save a resumable state, then stop); returns the undo function."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
+
+
 def param_checksum(model: torch.nn.Module) -> float:
     """A float64 fingerprint of every parameter (equal weights -> equal checksum)."""
     with torch.no_grad():
@@ -308,6 +323,7 @@ class Trainer:
                 writer = None
         model.train()
         last_val = {}
+        restore_term = _term_as_interrupt()
         bar = tqdm(total=end, initial=step, desc="train", unit="step", dynamic_ncols=True,
                    disable=not (cfg.run.progress and self.dist.main))
         try:
@@ -343,6 +359,7 @@ class Trainer:
             self.log(f"interrupted: resumable state saved at step {step} in {self.ckpt_dir / STATE_NAME}")
             raise
         finally:
+            restore_term()
             bar.close()
             if writer:
                 writer.close()
