@@ -18,13 +18,10 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.utils.atomic import atomic_path
-from stvo_map.geometry import Mesh, Points
+from stvo.geom.camera_glyphs import FRUSTUM_FRACTION, FRUSTUM_DEPTH_FRACTION, default_frustum_depth, frustum_mesh, time_colors  # noqa: F401
+from stvo.geom.mesh_types import Mesh, Points
 
 MESH_FORMATS = ("ply", "glb", "obj")
-# Default frustum depth as a fraction of the trajectory's bounding-box diagonal ...
-FRUSTUM_FRACTION = 0.05
-# ... or of the median scene depth when the cameras do not move (one keyframe, pure rotation).
-FRUSTUM_DEPTH_FRACTION = 0.1
 _GREY = np.array([180, 180, 180], np.uint8)  # colour of uncoloured geometry
 
 
@@ -85,33 +82,6 @@ def write_point_cloud(path: str | os.PathLike, points: Points) -> Path:
     return Path(path)
 
 
-def frustum_mesh(T_wc: np.ndarray, intrinsics: np.ndarray, image_size: tuple[int, int], depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """A camera pyramid: apex at the camera centre, base = the image corners at ``depth``.
-
-    Args:
-        T_wc: (4, 4) camera-to-world; intrinsics: (4,) fx fy cx cy; image_size: (H, W).
-
-    Returns:
-        vertices (5, 3) world, faces (6, 3): 4 sides and the base (2 triangles).
-    """
-    fx, fy, cx, cy = np.asarray(intrinsics, np.float64).reshape(4)
-    H, W = image_size
-    # image corners (pixel edges: -0.5 .. W-0.5 in OpenCV centres)
-    u = np.array([-0.5, W - 0.5, W - 0.5, -0.5])
-    v = np.array([-0.5, -0.5, H - 0.5, H - 0.5])
-    corners = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, np.full(4, depth)], axis=1)
-    local = np.concatenate([np.zeros((1, 3)), corners])
-    world = local @ T_wc[:3, :3].T + T_wc[:3, 3]
-    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2], [1, 4, 3]])
-    return world, faces
-
-
-def _time_colors(n: int) -> np.ndarray:
-    """(n, 3) uint8 from blue (first) to red (last)."""
-    a = np.linspace(0.0, 1.0, max(n, 1))[:n, None]
-    return np.round(255 * ((1 - a) * np.array([0.1, 0.3, 1.0]) + a * np.array([1.0, 0.2, 0.1]))).astype(np.uint8)
-
-
 def write_camera_scene(
     path: str | os.PathLike,
     T_wc: np.ndarray,
@@ -145,14 +115,8 @@ def write_camera_scene(
     intr = np.broadcast_to(np.asarray(intrinsics, np.float64), (K, 4))
     centres = T_wc[:, :3, 3]
     if frustum_depth is None:
-        extent = float(np.linalg.norm(centres.max(0) - centres.min(0)))
-        if extent > 0:
-            frustum_depth = FRUSTUM_FRACTION * extent
-        elif median_depth is not None and median_depth > 0:
-            frustum_depth = FRUSTUM_DEPTH_FRACTION * median_depth
-        else:
-            frustum_depth = 1.0
-    colors = _time_colors(K)
+        frustum_depth = default_frustum_depth(centres, median_depth)
+    colors = time_colors(K)
     scene = trimesh.Scene()
     for i in range(K):
         v, f = frustum_mesh(T_wc[i], intr[i], image_size, frustum_depth)

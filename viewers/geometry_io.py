@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.geometry import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points
 
 GEOMETRY_SUFFIXES = (".ply", ".glb", ".obj")
 
@@ -35,8 +35,8 @@ def load_geometry(path: str | os.PathLike) -> Mesh | Points:
     Args:
         path: ``.ply``, ``.glb`` or ``.obj``.
     Returns:
-        :class:`stvo_map.geometry.Mesh` (vertex colours or None) or
-        :class:`stvo_map.geometry.Points` (colours or None).
+        :class:`stvo.geom.mesh_types.Mesh` (vertex colours or None) or
+        :class:`stvo.geom.mesh_types.Points` (colours or None).
     Raises:
         InputError: missing file, unsupported suffix, unreadable or empty geometry.
     """

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.geometry import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points
 from viewers.geometry_io import load_geometry
 from viewers.image_io import write_png
 from viewers.overlay import (OverlayStyle, default_frustum_depth, draw_segments, frustum_segments,

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.geometry import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points
 from viewers.raycast_renderer import FrameBuffer, RasterConfig
 from viewers.render_camera import RenderCamera
 

@@ -2,7 +2,7 @@
 
 Segments are clipped to the near plane, sampled at about one point per pixel of their projection
 and depth-tested against the view's z-buffer, so geometry in front of the trajectory hides it.
-Colours go from blue (first pose) to red (last), as in ``cameras.glb`` (:mod:`stvo_map.export`).
+Colours go from blue (first pose) to red (last), as in ``cameras.glb`` (:mod:`stvo.geom.camera_glyphs`).
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.export import FRUSTUM_FRACTION, frustum_mesh
+from stvo.geom.camera_glyphs import FRUSTUM_EDGES, FRUSTUM_FRACTION, frustum_mesh, time_colors
 from viewers.raycast_renderer import FrameBuffer
 from viewers.render_camera import RenderCamera
 
@@ -20,9 +20,6 @@ DEPTH_TOL = 0.01  # a line sample is visible up to 1% behind the surface (it lie
 NEAR = 1e-3  # near-plane clip distance as a fraction of the segment scale
 MAX_SAMPLES_PER_SEGMENT = 4096  # cap of the samples of one (very long, close) segment
 MIN_FRUSTUM_SCENE_FRACTION = 0.04  # frustums stay visible when the cameras hardly move
-FIRST_COLOUR = np.array([0.1, 0.3, 1.0])  # blue, the first pose (stvo_map.export)
-LAST_COLOUR = np.array([1.0, 0.2, 0.1])  # red, the last pose
-FRUSTUM_EDGES = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1]])  # apex 0, corners 1-4
 
 
 @dataclass
@@ -32,12 +29,6 @@ class OverlayStyle:
     line_px: int = LINE_PX
     depth_test: bool = True  # hide lines behind the geometry
     depth_tol: float = DEPTH_TOL
-
-
-def time_colors(n: int) -> np.ndarray:
-    """``(n, 3)`` uint8 RGB from blue (first) to red (last)."""
-    a = np.linspace(0.0, 1.0, max(n, 1))[:n, None]
-    return np.round(255 * ((1 - a) * FIRST_COLOUR + a * LAST_COLOUR)).astype(np.uint8)
 
 
 def polyline_segments(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

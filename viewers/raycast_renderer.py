@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.geometry import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points
 from viewers.render_camera import RenderCamera
 
 BACKGROUND = (255, 255, 255)  # RGB of pixels that see nothing (white: maps go into documents)
