@@ -5,8 +5,11 @@
 * :func:`write_camera_scene`: ``.glb`` scene with one frustum per keyframe (coloured from blue to
   red along time), the trajectory as a polyline, and optionally the mesh or the point cloud.
 
-Coordinates are written as they are (the VO's world frame, OpenCV axes: y points down), so that
-files re-read equal the data; viewers with a y-up convention show the scene upside down.
+PLY and OBJ coordinates are written as they are (the VO's world frame, OpenCV axes: y points down),
+so that files re-read equal the data. ``.glb`` files are written y-up, as glTF defines (+Y up,
+cameras looking down -Z): world points are rotated by
+:data:`stvo.geom.mesh_types.GLTF_FROM_WORLD` (180 degrees about x, recorded in ``map.json``), so
+glTF viewers show the scene upright; :func:`viewers.geometry_io.load_geometry` rotates back.
 Vertex order is preserved (``process=False``: trimesh would otherwise merge vertices).
 """
 from __future__ import annotations
@@ -19,7 +22,7 @@ import numpy as np
 from stvo.errors import InputError
 from stvo.utils.atomic import atomic_path
 from stvo.geom.camera_glyphs import FRUSTUM_FRACTION, FRUSTUM_DEPTH_FRACTION, default_frustum_depth, frustum_mesh, time_colors  # noqa: F401
-from stvo.geom.mesh_types import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points, to_gltf_frame
 
 MESH_FORMATS = ("ply", "glb", "obj")
 _GREY = np.array([180, 180, 180], np.uint8)  # colour of uncoloured geometry
@@ -37,12 +40,13 @@ def _suffix(path: str | os.PathLike, allowed: tuple[str, ...], what: str) -> str
     return ext
 
 
-def to_trimesh(mesh: Mesh):
-    """:class:`Mesh` -> ``trimesh.Trimesh`` (vertex colours RGBA, vertex order kept)."""
+def to_trimesh(mesh: Mesh, gltf: bool = False):
+    """:class:`Mesh` -> ``trimesh.Trimesh`` (vertex colours RGBA, vertex order kept); ``gltf``:
+    in glTF's y-up frame."""
     import trimesh
 
     return trimesh.Trimesh(
-        vertices=mesh.vertices, faces=mesh.faces, vertex_colors=_rgba(mesh.vertex_colors, len(mesh.vertices)), process=False
+        vertices=to_gltf_frame(mesh.vertices) if gltf else mesh.vertices, faces=mesh.faces, vertex_colors=_rgba(mesh.vertex_colors, len(mesh.vertices)), process=False
     )
 
 
@@ -55,7 +59,7 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh) -> Path:
     ext = _suffix(path, MESH_FORMATS, "write_mesh")
     if mesh.is_empty:
         raise InputError(f"write_mesh: the mesh is empty, {path} not written")
-    tm = to_trimesh(mesh)
+    tm = to_trimesh(mesh, gltf=(ext == "glb"))
     with atomic_path(path) as tmp:
         if ext == "obj":
             data = tm.export(file_type="obj", include_color=True, include_texture=False)
@@ -92,7 +96,8 @@ def write_camera_scene(
     points: Points | None = None,
     median_depth: float | None = None,
 ) -> Path:
-    """Write a ``.glb`` scene: camera frustums, the trajectory polyline, optional mesh / points.
+    """Write a ``.glb`` scene: camera frustums, the trajectory polyline, optional mesh / points,
+    in glTF's y-up frame (see the module docstring).
 
     Args:
         path: output ``.glb``.
@@ -120,14 +125,14 @@ def write_camera_scene(
     scene = trimesh.Scene()
     for i in range(K):
         v, f = frustum_mesh(T_wc[i], intr[i], image_size, frustum_depth)
-        tm = trimesh.Trimesh(v, f, vertex_colors=_rgba(np.tile(colors[i], (5, 1)), 5), process=False)
+        tm = trimesh.Trimesh(to_gltf_frame(v), f, vertex_colors=_rgba(np.tile(colors[i], (5, 1)), 5), process=False)
         scene.add_geometry(tm, geom_name=f"camera_{i:04d}")
     if K >= 2:
-        scene.add_geometry(trimesh.load_path(centres), geom_name="trajectory")
+        scene.add_geometry(trimesh.load_path(to_gltf_frame(centres)), geom_name="trajectory")
     if mesh is not None and not mesh.is_empty:
-        scene.add_geometry(to_trimesh(mesh), geom_name="mesh")
+        scene.add_geometry(to_trimesh(mesh, gltf=True), geom_name="mesh")
     if points is not None and len(points):
-        scene.add_geometry(trimesh.PointCloud(points.points, colors=_rgba(points.colors, len(points))), geom_name="points")
+        scene.add_geometry(trimesh.PointCloud(to_gltf_frame(points.points), colors=_rgba(points.colors, len(points))), geom_name="points")
     with atomic_path(path) as tmp:
         tmp.write_bytes(scene.export(file_type="glb"))
     return Path(path)

@@ -106,6 +106,9 @@ def fuse_run(
     Raises:
         InputError: missing / unreadable run folder or keyframes, degenerate keyframe set.
     """
+    import time
+
+    t0 = time.perf_counter()
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise InputError(f"run folder not found: {run_dir}")
@@ -170,6 +173,16 @@ def fuse_run(
     names = fuse_outputs(formats, colmap, nerfstudio)
     removed = remove_stale_outputs(out, previous, names)
     summary["outputs"] = names
+    from stvo.geom.mesh_types import GLTF_FROM_WORLD
+    from stvo.utils.memory import peak_memory_mb
+
+    # .glb files are y-up (glTF): x_gltf = matrix @ x_world (stvo_map.export)
+    summary["gltf_transform"] = {"files": [n for n in names if n.endswith(".glb")],
+                                 "matrix": GLTF_FROM_WORLD.tolist(),
+                                 "from": "world (first camera's OpenCV axes: y down, z forward)",
+                                 "to": "glTF (y up, -z forward)"}
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    summary["peak_memory_mb"] = peak_memory_mb()
     write_text_atomic(out / MAP_JSON, json.dumps(summary, indent=2))
     written.append(out / MAP_JSON)
     summary["files"] = [str(p) for p in written]

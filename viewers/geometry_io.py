@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
-from stvo.geom.mesh_types import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points, from_gltf_frame
 
 GEOMETRY_SUFFIXES = (".ply", ".glb", ".obj")
 
@@ -33,7 +33,8 @@ def load_geometry(path: str | os.PathLike) -> Mesh | Points:
     """Load a mesh (faces present) or a point cloud from ``path``.
 
     Args:
-        path: ``.ply``, ``.glb`` or ``.obj``.
+        path: ``.ply``, ``.glb`` or ``.obj``. A ``.glb`` is y-up by glTF's definition: its
+            coordinates are rotated into the VO's OpenCV world (y down), as ``stvo-map fuse`` wrote them.
     Returns:
         :class:`stvo.geom.mesh_types.Mesh` (vertex colours or None) or
         :class:`stvo.geom.mesh_types.Points` (colours or None).
@@ -71,6 +72,11 @@ def load_geometry(path: str | os.PathLike) -> Mesh | Points:
         geom = Points(v, cols)
     else:
         raise InputError(f"{path}: not a mesh or point cloud ({type(obj).__name__})")
+    if path.suffix.lower() == ".glb":
+        if isinstance(geom, Mesh):
+            geom.vertices = from_gltf_frame(geom.vertices)
+        else:
+            geom.points = from_gltf_frame(geom.points)
     n = len(geom.vertices) if isinstance(geom, Mesh) else len(geom)
     if n == 0:
         raise InputError(f"{path}: the geometry is empty")

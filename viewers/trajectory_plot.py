@@ -43,6 +43,7 @@ def plot_trajectories(
     path: str | os.PathLike,
     trajectories: dict[str, np.ndarray],
     style: PlotStyle | None = None,
+    also: tuple[str, ...] = (),
 ) -> np.ndarray:
     """Draw trajectories to a PNG file (written atomically).
 
@@ -51,6 +52,7 @@ def plot_trajectories(
         trajectories: name -> positions ``(N, 3)`` or poses ``T_wc (N, 4, 4)``; the first entry
             defines the projection plane (put the reference first).
         style: figure options.
+        also: further formats written next to it (``("pdf", "svg")``: vector figures for papers).
     Returns:
         The ``(2, 3)`` projection rows used (for callers that overlay more data).
     Raises:
@@ -101,7 +103,23 @@ def plot_trajectories(
     if style.title:
         fig.suptitle(style.title)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=FIGURE_DPI)
+    save_figure(fig, path, also)
     plt.close(fig)
     return plane
+
+
+def save_figure(fig, path: str | os.PathLike, also: tuple[str, ...] = ()) -> list[str]:
+    """Save a matplotlib figure to ``path`` and to ``path`` with each suffix of ``also``, atomically.
+
+    Returns:
+        the paths written (as strings).
+    """
+    from pathlib import Path
+
+    path = Path(path)
+    written = []
+    for p in [path] + [path.with_suffix("." + ext.lstrip(".")) for ext in also]:
+        with atomic_path(p, suffix=p.suffix) as tmp:
+            fig.savefig(tmp, dpi=FIGURE_DPI, format=p.suffix.lstrip("."))
+        written.append(str(p))
+    return written

@@ -55,3 +55,17 @@ class Points:
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+
+# glTF 2.0 (spec section 3.4 "Coordinate System and Units") is right-handed with +Y up and a camera
+# looking down -Z; the VO world is the first camera's OpenCV frame (+Y down, +Z forward). A 180
+# degree rotation about x maps one onto the other. Applied when writing .glb, undone when reading.
+GLTF_FROM_WORLD = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def to_gltf_frame(X: np.ndarray) -> np.ndarray:
+    """World points ``(..., 3)`` -> glTF (y-up) coordinates; the map is its own inverse."""
+    return np.asarray(X, np.float64) * np.diag(GLTF_FROM_WORLD)[:3]
+
+
+from_gltf_frame = to_gltf_frame  # a 180-degree rotation is its own inverse

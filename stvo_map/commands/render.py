@@ -7,10 +7,19 @@ Reads what ``stvo-map run`` / ``stvo-map fuse`` wrote (``keyframes.npz``, ``traj
   map.png          the mesh (the point cloud if there is no mesh) from above, with the camera
                    trajectory (blue = start, red = end) and the keyframe frustums
   mesh.png         only with --what mesh: the mesh;  points.png: only with --what points
-  trajectory.png   top view + x/y/z over time; the estimate Sim(3)-aligned onto the ground truth
-                   when run.json names a ground-truth file (alignment from ate.json)
+  trajectory.png   top view + x/y/z over time: the ground truth (the --gt file, or the dataset's
+                   own, e.g. KITTI's), the estimate Sim(3)-aligned onto it, and COLMAP's trajectory
+                   when colmap-check ran (also as PDF, see --figure-formats)
+  trajectory_error.png  with ground truth: the aligned estimate coloured by its position error
   depth_NNNNNN.png inverse depth of a few keyframes (NNNNNN = the keyframe's input frame index),
                    one colour range for all of them (near: red, far: blue, no depth: black)
+
+  flythrough.mp4   with --video: the camera path through the mesh (OpenCV MP4)
+  compare_trajectories.png  with --compare: several runs in one figure against the ground truth
+  render.json      seconds, peak memory and warnings of this render
+
+and ``RUN_DIR/report.html`` (unless --no-report): one self-contained page with the run's inputs,
+timings, accuracy, figures, map and warnings, for a browser on a laptop or a phone.
 
 ``--view keyframe:K`` renders the map from keyframe K's pose and intrinsics instead (its exact view).
 """
@@ -18,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,13 +38,21 @@ WHAT = ("map", "mesh", "points", "trajectory", "depth")
 DEFAULT_WHAT = ("map", "trajectory", "depth")
 DEFAULT_OUT = "render"  # sub-folder of the run folder
 DEPTH_KEYFRAMES = 4  # keyframes (evenly spaced) that get a depth image
-MESH_FILES = ("mesh.ply", "mesh.glb", "mesh.obj")  # looked for in this order (stvo-map fuse)
+MESH_FILES = ("mesh.ply", "mesh.obj", "mesh.glb")  # looked for in this order (stvo-map fuse)
 POINTS_FILE = "points.ply"
+RENDER_JSON = "render.json"  # this command's timing record (read by the report)
 EPILOG = """examples:
   stvo-map render runs/kitchen
   stvo-map render runs/kitchen --what map --elevation 90 --size 1280x960
   stvo-map render runs/kitchen --what mesh --view keyframe:5 --out /tmp/kf5
+  stvo-map render runs/kitchen --video --video-size 640x480
+  stvo-map render runs/kitti07_stvo --compare runs/kitti07_dis --figure-formats png,pdf,svg
+  stvo-map render --compare runs/a runs/b --out figures/
 """
+FIGURE_FORMATS = ("png", "pdf", "svg")
+DEFAULT_FIGURE_FORMATS = ("png", "pdf")
+VIDEO_FILE = "flythrough.mp4"
+COMPARE_FILE = "compare_trajectories.png"
 
 
 def _what(text: str) -> list[str]:
@@ -63,7 +81,8 @@ def add_parser(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run_dir", metavar="RUN_DIR", help="folder written by 'stvo-map run' (and 'stvo-map fuse')")
+    p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", default=None,
+                   help="folder written by 'stvo-map run' (and 'stvo-map fuse'); optional with --compare")
     p.add_argument("--out", default=None, metavar="DIR", help=f"output folder (default RUN_DIR/{DEFAULT_OUT})")
     p.add_argument("--what", type=_what, default=None,
                    help=f"comma separated among {','.join(WHAT)} (default {','.join(DEFAULT_WHAT)}: what exists)")
@@ -79,7 +98,25 @@ def add_parser(sub) -> None:
     p.add_argument("--no-cull", action="store_true", help="draw back faces too (meshes not oriented towards the cameras)")
     p.add_argument("--depth-keyframes", type=int, default=DEPTH_KEYFRAMES, metavar="N",
                    help=f"number of keyframes with a depth image (default {DEPTH_KEYFRAMES}; 0: all)")
+    p.add_argument("--figure-formats", type=_figure_formats, default=DEFAULT_FIGURE_FORMATS, metavar="FMT,...",
+                   help=f"trajectory figure formats among {','.join(FIGURE_FORMATS)} (default {','.join(DEFAULT_FIGURE_FORMATS)})")
+    p.add_argument("--compare", nargs="+", default=None, metavar="RUN_DIR",
+                   help=f"also draw these runs (and RUN_DIR) in one figure against the ground truth: OUT/{COMPARE_FILE}")
+    p.add_argument("--video", action="store_true", help=f"also write the fly-through {VIDEO_FILE} (camera path through the mesh)")
+    p.add_argument("--video-size", type=_size, default=None, metavar="WxH", help="fly-through size (default: the keyframes' size)")
+    p.add_argument("--video-frames", type=int, default=None, metavar="N", help="most fly-through frames (default 300)")
+    p.add_argument("--video-fps", type=float, default=None, metavar="FPS", help="fly-through frame rate (default 15)")
+    p.add_argument("--no-report", action="store_true", help="do not write RUN_DIR/report.html")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def _figure_formats(text: str) -> tuple[str, ...]:
+    items = [w.strip().lower().lstrip(".") for w in text.split(",") if w.strip()]
+    bad = [w for w in items if w not in FIGURE_FORMATS]
+    if bad or not items:
+        raise argparse.ArgumentTypeError(f"unknown figure format(s) {bad or text!r}; choose from {','.join(FIGURE_FORMATS)}")
+    return tuple(dict.fromkeys(["png"] + items))  # the PNG is always written (the report embeds it)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -91,62 +128,13 @@ def _read_json(path: Path) -> dict | None:
         raise InputError(f"{path}: cannot read ({e})") from None
 
 
-def _estimate(run_dir: Path, kfs) -> tuple[np.ndarray | None, np.ndarray]:
-    """All-frame trajectory ``(timestamps, T_wc)`` when written, else the keyframes'."""
-    from stvo.data.trajectory_io import read_tum
+def _trajectory_pngs(out: Path, run_dir: Path, formats: tuple[str, ...], warnings: list[str]) -> list[Path]:
+    from viewers.run_trajectories import load_run_trajectories
+    from viewers.trajectory_figures import run_figures
 
-    tum = run_dir / "trajectory_tum.txt"
-    if tum.is_file():
-        return read_tum(tum)
-    if kfs is not None:
-        return kfs.timestamps, kfs.T_wc
-    raise InputError(f"{run_dir}: no trajectory_tum.txt or keyframes.npz to plot")
-
-
-def _ground_truth(run_dir: Path, info: dict | None):
-    """``(timestamps | None, T_wc)`` of the ground-truth file named in run.json, or None."""
-    from stvo.data.trajectory_io import read_trajectory
-
-    gt = ((info or {}).get("inputs") or {}).get("gt")
-    if not gt:
-        return None
-    for cand in (Path(gt), run_dir / gt):
-        if cand.is_file():
-            return read_trajectory(cand)
-    print(f"stvo-map render: warning: ground truth {gt} (from run.json) not found; plotting the estimate only")
-    return None
-
-
-def _trajectory_png(out: Path, run_dir: Path, kfs) -> Path:
-    from viewers.trajectory_plot import PlotStyle, plot_trajectories
-
-    t_est, T_est = _estimate(run_dir, kfs)
-    info = _read_json(run_dir / "run.json")
-    gt = _ground_truth(run_dir, info)
-    title = f"{run_dir.name}: {len(T_est)} poses"
-    if gt is None:
-        trajs = {"estimate": T_est}
-    else:
-        ate = _read_json(run_dir / "ate.json") or {}
-        A = np.asarray(ate["alignment"], np.float64) if "alignment" in ate else None
-        if A is None and gt[0] is not None and t_est is not None:
-            from stvo.eval.ate import ate as compute_ate
-
-            try:
-                r = compute_ate(t_est, T_est, gt[0], gt[1], align="sim3")
-                A, ate = r.alignment, {"rmse": r.rmse}
-            except InputError:
-                A = None
-        if A is not None:
-            est = T_est[:, :3, 3] @ A[:3, :3].T + A[:3, 3]
-            trajs = {"ground truth": gt[1], "estimate (Sim3-aligned)": est}
-            if "rmse" in ate:
-                title += f", ATE {ate['rmse']:.4f}"
-        else:
-            trajs = {"ground truth": gt[1], "estimate (not aligned)": T_est}
-    path = out / "trajectory.png"
-    plot_trajectories(path, trajs, PlotStyle(title=title))
-    return path
+    rt = load_run_trajectories(run_dir)
+    warnings += rt.warnings
+    return run_figures(out, rt, also=tuple(f for f in formats if f != "png"))
 
 
 def _depth_pngs(out: Path, kfs, n: int) -> list[Path]:
@@ -194,16 +182,64 @@ def _parse_view(text: str, kfs):
     raise InputError(f"--view: expected 'overview' or 'keyframe:K', got '{text}'")
 
 
+def _compare(args, out: Path) -> Path:
+    from viewers.run_trajectories import load_run_trajectories
+    from viewers.trajectory_figures import compare_figure
+
+    dirs = ([args.run_dir] if args.run_dir else []) + list(args.compare)
+    dirs = list(dict.fromkeys(dirs))
+    for d in dirs:
+        if not Path(d).is_dir():
+            raise InputError(f"--compare: run folder not found: {d}")
+    runs = [load_run_trajectories(d) for d in dirs]
+    for r in runs:
+        for w in r.warnings:
+            print(f"stvo-map render: warning: {r.label}: {w}")
+    return compare_figure(out / COMPARE_FILE, runs, also=tuple(f for f in args.figure_formats if f != "png"))
+
+
 def run(args: argparse.Namespace) -> int:
+    from stvo.utils.memory import peak_memory_mb
+
+    t0 = time.perf_counter()
+    if args.run_dir is None:
+        if not args.compare:
+            raise InputError("give RUN_DIR (or --compare RUN_DIR...)")
+        out = Path(args.out) if args.out else Path(args.compare[0]) / DEFAULT_OUT
+        path = _compare(args, out)
+        print(f"  wrote {path}")
+        return 0
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise InputError(f"run folder not found: {run_dir}")
+    out = Path(args.out) if args.out else run_dir / DEFAULT_OUT
+    warnings: list[str] = []
+    written = _render_run(args, run_dir, out, warnings)
+    if args.compare:
+        written.append(_compare(args, out))
+    for w in warnings:
+        print(f"stvo-map render: warning: {w}")
+    from stvo.utils.atomic import write_text_atomic
+
+    record = {"command": "stvo-map render", "seconds": round(time.perf_counter() - t0, 3),
+              "peak_memory_mb": peak_memory_mb(), "warnings": warnings,
+              "outputs": [p.name for p in written]}
+    write_text_atomic(out / RENDER_JSON, json.dumps(record, indent=2) + "\n")
+    for p in written:
+        print(f"  wrote {p}")
+    if not args.no_report:
+        from viewers.report import write_report
+
+        print(f"  wrote {write_report(run_dir, render_dir=out)}")
+    return 0
+
+
+def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: list[str]) -> list[Path]:
     from stvo.vo.keyframe_set import KeyframeSet
     from viewers.map_render import KeyframeCameras, MapRenderConfig, render_map
     from viewers.raycast_renderer import SHADING, RasterConfig
     from viewers.render_camera import OVERVIEW_ELEVATION_DEG
 
-    run_dir = Path(args.run_dir)
-    if not run_dir.is_dir():
-        raise InputError(f"run folder not found: {run_dir}")
-    out = Path(args.out) if args.out else run_dir / DEFAULT_OUT
     map_dir = Path(args.map_dir) if args.map_dir else run_dir / "map"
     explicit = args.what is not None
     what = list(dict.fromkeys(args.what or DEFAULT_WHAT))
@@ -257,8 +293,15 @@ def run(args: argparse.Namespace) -> int:
         render_map(src, out / name, camera=cam, trajectory=trajectory, keyframes=frustums, config=cfg)
         written.append(out / name)
     if "trajectory" in what:
-        if (run_dir / "trajectory_tum.txt").is_file() or kfs is not None:
-            written.append(_trajectory_png(out, run_dir, kfs))
+        if (run_dir / "trajectory_tum.txt").is_file():
+            written += _trajectory_pngs(out, run_dir, args.figure_formats, warnings)
+        elif kfs is not None:  # an interrupted run without a full trajectory: the keyframes alone
+            from viewers.trajectory_plot import PlotStyle, plot_trajectories
+
+            plot_trajectories(out / "trajectory.png", {"keyframes": kfs.T_wc},
+                              PlotStyle(title=f"{run_dir.name}: {len(kfs)} keyframes"),
+                              also=tuple(f for f in args.figure_formats if f != "png"))
+            written.append(out / "trajectory.png")
         elif explicit:
             raise InputError(f"{run_dir}: no trajectory_tum.txt or keyframes.npz")
         else:
@@ -270,10 +313,45 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"keyframe file not found: {kf_path}")
         else:
             skipped.append(f"no {kf_path.name}")
+    if args.video:
+        if mesh is None and points is None:
+            raise InputError(f"--video: no mesh or point cloud in {map_dir} (run 'stvo-map fuse {run_dir}' first)")
+        if kfs is None:
+            raise InputError(f"--video: keyframe file not found: {kf_path} (the video uses the keyframes' camera)")
+        written.append(_video(args, out / VIDEO_FILE, mesh or points, run_dir, kfs, scale, cfg))
     if not written:
         raise InputError(f"{run_dir}: nothing to render ({'; '.join(skipped)})")
     for s in skipped:
         print(f"stvo-map render: skipped: {s}")
-    for p in written:
-        print(f"  wrote {p}")
-    return 0
+    return written
+
+
+def _video(args, path: Path, src: Path, run_dir: Path, kfs, scale: float, cfg) -> Path:
+    from viewers.flythrough import FlythroughConfig, write_flythrough
+    from viewers.geometry_io import load_geometry
+
+    tum = run_dir / "trajectory_tum.txt"
+    if tum.is_file():
+        from stvo.data.trajectory_io import read_tum
+
+        T = _scaled(read_tum(tum)[1], scale)
+    else:
+        T = _scaled(kfs.T_wc, scale)
+    fc = FlythroughConfig()
+    if args.video_frames is not None:
+        if args.video_frames < 1:
+            raise InputError(f"--video-frames must be at least 1, got {args.video_frames}")
+        fc.max_frames = args.video_frames
+    if args.video_fps is not None:
+        if not args.video_fps > 0:
+            raise InputError(f"--video-fps must be positive, got {args.video_fps}")
+        fc.fps = args.video_fps
+    if args.video_size is not None:
+        fc.width, fc.height = args.video_size
+    # the keyframe view's look: fused colours as seen (no shading), back faces culled
+    from dataclasses import replace
+
+    vcfg = replace(cfg, raster=replace(cfg.raster, shading=0.0 if args.shading is None else args.shading))
+    write_flythrough(path, load_geometry(src), T, kfs.intrinsics[0], kfs.image_size, fc, vcfg,
+                     progress=not args.quiet)
+    return path

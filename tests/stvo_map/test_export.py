@@ -29,7 +29,9 @@ def test_mesh_round_trip_trimesh_and_open3d(tmp_path, mesh, fmt):
     assert path.is_file()
     assert [p.name for p in tmp_path.iterdir()] == [f"mesh.{fmt}"]  # no temporary files left
     tm = trimesh.load(path, force="mesh", process=False)
-    np.testing.assert_allclose(tm.vertices, mesh.vertices, atol=1e-5)
+    # glTF is y-up: the OpenCV world (y down, z forward) is turned 180 degrees about x
+    want_v = mesh.vertices * ([1, -1, -1] if fmt == "glb" else 1)
+    np.testing.assert_allclose(tm.vertices, want_v, atol=1e-5)
     np.testing.assert_array_equal(tm.faces, mesh.faces)
     np.testing.assert_array_equal(np.asarray(tm.visual.vertex_colors)[:, :3], mesh.vertex_colors)
 
@@ -38,7 +40,7 @@ def test_mesh_round_trip_trimesh_and_open3d(tmp_path, mesh, fmt):
     assert om.has_vertex_colors()
     # Open3D may reorder / duplicate vertices (OBJ, GLB): compare as sets of (position, colour)
     got = np.hstack([np.asarray(om.vertices), np.round(np.asarray(om.vertex_colors) * 255)])
-    want = np.hstack([mesh.vertices, mesh.vertex_colors.astype(np.float64)])
+    want = np.hstack([want_v, mesh.vertex_colors.astype(np.float64)])
     np.testing.assert_allclose(_sorted_rows(np.unique(np.round(got, 5), axis=0)), _sorted_rows(want), atol=1e-4)
 
 
@@ -86,8 +88,24 @@ def test_camera_scene_frustums_match_the_cameras(tmp_path, mesh):
         np.testing.assert_allclose(np.stack([u, vv], 1), [[-0.5, -0.5], [W - 0.5, -0.5], [W - 0.5, H - 0.5], [-0.5, H - 0.5]], atol=1e-9)
         np.testing.assert_allclose(z, 0.5)
         g = scene.geometry[f"camera_{i:04d}"]
-        world = trimesh.transform_points(g.vertices, scene.graph.get(f"camera_{i:04d}")[0])
-        np.testing.assert_allclose(world, v, atol=1e-5)
+        gltf = trimesh.transform_points(g.vertices, scene.graph.get(f"camera_{i:04d}")[0])
+        np.testing.assert_allclose(gltf, v * [1, -1, -1], atol=1e-5)  # y-up glTF frame
     traj = scene.geometry["trajectory"]
     # GLB stores the polyline as segments (inner vertices twice): compare the distinct vertices
-    np.testing.assert_allclose(np.unique(np.round(traj.vertices, 5), axis=0), _sorted_rows(T[:, :3, 3]), atol=1e-5)
+    np.testing.assert_allclose(np.unique(np.round(traj.vertices, 5), axis=0), _sorted_rows(T[:, :3, 3] * [1, -1, -1]), atol=1e-5)
+
+
+def test_gltf_files_are_y_up_and_read_back_into_the_world(tmp_path):
+    """A floor below the cameras (OpenCV world: larger y is lower) is below in glTF too (smaller y)."""
+    from stvo.geom.mesh_types import GLTF_FROM_WORLD
+    from viewers.geometry_io import load_geometry
+
+    floor = Mesh(np.array([[-1.0, 1.5, 1.0], [1.0, 1.5, 1.0], [1.0, 1.5, 3.0], [-1.0, 1.5, 3.0]]),
+                 np.array([[0, 1, 2], [0, 2, 3]]), np.full((4, 3), 128))
+    path = write_mesh(tmp_path / "floor.glb", floor)
+    tm = trimesh.load(path, force="mesh", process=False)
+    camera_y_gltf = (GLTF_FROM_WORLD @ [0.0, 0.0, 0.0, 1.0])[1]
+    assert np.all(tm.vertices[:, 1] < camera_y_gltf)  # below the camera: y up
+    assert np.all(tm.vertices[:, 2] < 0)  # in front of the camera: glTF cameras look down -z
+    assert np.linalg.det(GLTF_FROM_WORLD[:3, :3]) == pytest.approx(1.0)  # a rotation, not a mirror
+    np.testing.assert_allclose(load_geometry(path).vertices, floor.vertices, atol=1e-6)

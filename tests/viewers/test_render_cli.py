@@ -62,7 +62,9 @@ def test_render_writes_map_trajectory_and_depth_images(run_dir, capsys):
     names = sorted(p.name for p in out.glob("*.png"))
     kfs = KeyframeSet.load(run_dir / "keyframes.npz")
     depth_names = [f"depth_{i:06d}.png" for i in (0, 2, 5, 7)]  # 4 evenly spaced of 8
-    assert names == sorted(["map.png", "trajectory.png"] + depth_names)
+    assert names == sorted(["map.png", "trajectory.png", "trajectory_error.png"] + depth_names)
+    assert (out / "trajectory.pdf").is_file() and (out / "trajectory_error.pdf").is_file()  # vector figures
+    assert (run_dir / "report.html").is_file() and (out / "render.json").is_file()
     assert "wrote" in capsys.readouterr().out
 
     # map: the room is in view, the trajectory (blue -> red) and frustums are drawn on it

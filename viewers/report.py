@@ -1,0 +1,261 @@
+"""``report.html``: one self-contained page that shows a run folder (images embedded, no external URL).
+
+Sections (each an element with that ``id``, present when its data is):
+
+  summary    input, frames, keyframes, matcher, ATE, map size, at a glance
+  inputs     the run's inputs and settings (run.json)
+  stages     seconds, frames/s and peak memory per stage (run, fuse, colmap-check, render)
+  accuracy   ATE statistics and the trajectory figures against the ground truth (ate.json, render/)
+  colmap     the COLMAP cross-check (colmap_check.json)
+  map        the map renders and the map's numbers and metrics (map/map.json, render/map.png)
+  depth      the keyframe depth strip (render/depth_*.png)
+  warnings   every warning of every stage
+  files      a link to every output (relative, so the folder can be moved or zipped)
+
+The page is plain HTML + CSS (no script): it reads on a laptop and, with the images scaling to the
+width and tables scrolling sideways, on a phone.
+
+Only files are read: this module does not import the mapping package.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import os
+from pathlib import Path
+
+from stvo.utils.atomic import write_text_atomic
+from viewers.run_trajectories import read_json
+
+REPORT_FILE = "report.html"
+RENDER_DIR = "render"  # stvo-map render's default output folder
+MAP_DIR = "map"  # stvo-map fuse's default output folder
+RENDER_JSON = "render.json"  # stvo-map render's timing record
+# output files of the run folder and what they are (linked in the "files" section)
+KNOWN_FILES = {
+    "trajectory_tum.txt": "camera-to-world pose of every frame (TUM)",
+    "keyframes.npz": "keyframe poses, depths, images, intrinsics",
+    "run.json": "inputs, settings, timings, warnings of the run",
+    "ate.json": "absolute trajectory error against the ground truth",
+    "colmap_check.json": "COLMAP cross-check",
+    "colmap_trajectory_tum.txt": "COLMAP's trajectory",
+    "colmap_sfm": "COLMAP model of the cross-check",
+    "map/mesh.ply": "TSDF mesh (PLY)",
+    "map/mesh.glb": "TSDF mesh (glTF binary, y-up)",
+    "map/mesh.obj": "TSDF mesh (OBJ)",
+    "map/points.ply": "coloured point cloud",
+    "map/cameras.glb": "keyframe cameras and trajectory (glTF binary, y-up)",
+    "map/map.json": "map settings, counts, metrics",
+    "map/colmap": "COLMAP model of the keyframes",
+    "map/nerfstudio": "nerfstudio dataset",
+}
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#222;background:#fafafa;line-height:1.4}
+main{max-width:1100px;margin:0 auto;padding:12px}
+h1{font-size:1.5em;margin:.4em 0}h2{font-size:1.2em;border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.4em}
+section{background:#fff;border:1px solid #e4e4e4;border-radius:6px;padding:8px 14px;margin:12px 0}
+img{max-width:100%;height:auto;display:block;margin:6px 0;border:1px solid #eee}
+.scroll{overflow-x:auto}table{border-collapse:collapse;font-size:.92em}
+td,th{border-bottom:1px solid #eee;padding:3px 10px 3px 0;text-align:left;vertical-align:top}
+th{font-weight:600;color:#555}td.num{text-align:right;font-variant-numeric:tabular-nums}
+.cards{display:flex;flex-wrap:wrap;gap:8px}.card{flex:1 1 140px;background:#f3f6fb;border-radius:6px;padding:6px 10px}
+.card b{display:block;font-size:1.25em}.strip{display:flex;flex-wrap:wrap;gap:6px}
+.strip figure{flex:1 1 200px;margin:0}.strip figcaption{font-size:.85em;color:#555}
+.warn{color:#8a5200}ul{padding-left:1.2em}code{word-break:break-all}
+@media (max-width:600px){main{padding:4px}section{padding:6px 8px}h1{font-size:1.25em}}
+"""
+
+
+def _e(x) -> str:
+    return html.escape(str(x))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)) and len(v) <= 8 and all(isinstance(x, (int, float)) for x in v):
+        return ", ".join(_fmt(x) for x in v)
+    return str(v)
+
+
+def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    rows = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            rows += _flatten(v, key + ".")
+        elif isinstance(v, list) and v and isinstance(v[0], list):
+            continue  # matrices (alignment) are not for reading
+        else:
+            rows.append((key, v))
+    return rows
+
+
+def _table(rows, header: tuple[str, ...] | None = None) -> str:
+    head = "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in header) + "</tr>" if header else ""
+    body = "".join(
+        "<tr>" + "".join(
+            f'<td class="num">{_e(_fmt(c))}</td>' if isinstance(c, (int, float)) and not isinstance(c, bool)
+            else f"<td>{_e(_fmt(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<div class="scroll"><table>{head}{body}</table></div>'
+
+
+def _img(path: Path, alt: str) -> str:
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    mime = "image/png" if path.suffix.lower() == ".png" else "image/jpeg"
+    return f'<img src="data:{mime};base64,{data}" alt="{_e(alt)}" loading="lazy">'
+
+
+def _section(sid: str, title: str, body: str) -> str:
+    return f'<section id="{sid}"><h2>{_e(title)}</h2>{body}</section>'
+
+
+def _stages(run: dict | None, fmap: dict | None, colmap: dict | None, render: dict | None) -> list[tuple]:
+    rows = []
+    if run:
+        s = run.get("seconds") or {}
+        rows.append(("run (visual odometry)", s.get("total"), run.get("frames_per_second"), run.get("peak_memory_mb")))
+    if fmap:
+        sec = fmap.get("seconds")
+        fps = (fmap.get("keyframes") / sec) if sec and fmap.get("keyframes") else None
+        rows.append(("fuse (keyframes/s)", sec, fps, fmap.get("peak_memory_mb")))
+    if colmap:
+        rows.append(("colmap-check", colmap.get("seconds_total"), None, colmap.get("peak_memory_mb")))
+    if render:
+        rows.append(("render", render.get("seconds"), None, render.get("peak_memory_mb")))
+    return [tuple("-" if c is None else c for c in r) for r in rows]
+
+
+def _files(run_dir: Path, out: Path) -> list[tuple[str, str]]:
+    """``(relative href, description)`` of every output in the run folder (and its map/render)."""
+    entries: list[tuple[str, str]] = []
+    seen = set()
+
+    def add(p: Path, what: str):
+        rel = os.path.relpath(p, out.parent).replace(os.sep, "/")
+        if rel not in seen and p.exists():
+            seen.add(rel)
+            entries.append((rel + ("/" if p.is_dir() else ""), what))
+
+    for name, what in KNOWN_FILES.items():
+        add(run_dir / name, what)
+    for folder in (run_dir, run_dir / MAP_DIR, run_dir / RENDER_DIR):
+        if folder.is_dir():
+            for p in sorted(folder.iterdir()):
+                if p.name.startswith(".") or p.name == REPORT_FILE or p.name in (MAP_DIR, RENDER_DIR):
+                    continue
+                add(p, "render" if folder.name == RENDER_DIR else "output")
+    return entries
+
+
+def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
+                 render_dir: str | os.PathLike | None = None, title: str | None = None) -> str:
+    """The report page of ``run_dir`` as an HTML string (links relative to ``out``)."""
+    run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / REPORT_FILE
+    rdir = Path(render_dir) if render_dir is not None else run_dir / RENDER_DIR
+    run = read_json(run_dir / "run.json")
+    ate = read_json(run_dir / "ate.json")
+    fmap = read_json(run_dir / MAP_DIR / "map.json")
+    colmap = read_json(run_dir / "colmap_check.json")
+    render = read_json(rdir / RENDER_JSON)
+    inputs = (run or {}).get("inputs") or {}
+    parts = []
+
+    # summary
+    cards = []
+    if run:
+        cards += [("frames", run.get("frames")), ("keyframes", run.get("keyframes")),
+                  ("matcher", (run.get("matcher") or {}).get("name")), ("frames/s", run.get("frames_per_second"))]
+    if ate and "rmse" in ate:
+        cards.append(("ATE RMSE (Sim3)", ate["rmse"]))
+    if fmap:
+        st = fmap.get("stats") or {}
+        cards += [("mesh faces", st.get("faces")), ("points", st.get("points"))]
+    status = (run or {}).get("status", "no run.json")
+    partial = " (partial: stopped by Ctrl-C)" if (run or {}).get("partial") else ""
+    summary = (f"<p>Input <code>{_e(inputs.get('input', '?'))}</code> ({_e(inputs.get('format', '?'))}), "
+               f"status <b>{_e(status)}</b>{_e(partial)}.</p>")
+    summary += '<div class="cards">' + "".join(
+        f'<div class="card">{_e(k)}<b>{_e(_fmt(v))}</b></div>' for k, v in cards if v is not None) + "</div>"
+    parts.append(_section("summary", "Summary", summary))
+
+    if run:
+        rows = [(k, v) for k, v in _flatten(inputs)]
+        rows += [("matcher", (run.get("matcher") or {}).get("name")), ("matcher choice", (run.get("matcher") or {}).get("why")),
+                 ("preset", run.get("preset")), ("device", run.get("device")), ("version", run.get("version"))]
+        body = _table(rows)
+        if run.get("config"):
+            body += "<details><summary>VO settings</summary>" + _table(_flatten(run["config"])) + "</details>"
+        parts.append(_section("inputs", "Inputs and settings", body))
+    stages = _stages(run, fmap, colmap, render)
+    if stages:
+        body = _table(stages, ("stage", "seconds", "frames/s", "peak memory (MiB)"))
+        sec = (run or {}).get("seconds") or {}
+        inner = [(k, v) for k, v in sec.items() if k not in ("total",)]
+        if inner:
+            body += "<p>Run stages (seconds):</p>" + _table(inner)
+        parts.append(_section("stages", "Time and memory per stage", body))
+
+    figs = [rdir / n for n in ("trajectory.png", "trajectory_error.png") if (rdir / n).is_file()]
+    if ate or figs:
+        body = ""
+        if ate and "rmse" in ate:
+            body += _table([(k, ate[k]) for k in ("rmse", "mean", "median", "max", "n_matched", "scale", "gt_path_length")
+                            if k in ate], ("ATE (Sim3-aligned, ground-truth units)", "value"))
+        elif ate and "error" in ate:
+            body += f'<p class="warn">ATE not computed: {_e(ate["error"])}</p>'
+        else:
+            body += "<p>No ground truth: the trajectory is drawn as estimated.</p>"
+        body += "".join(_img(p, p.stem.replace("_", " ")) for p in figs)
+        parts.append(_section("accuracy", "Trajectory and accuracy", body))
+    if colmap:
+        body = f"<p>Status <b>{_e(colmap.get('status'))}</b>{(': ' + _e(colmap['message'])) if colmap.get('message') else ''}</p>"
+        body += _table(_flatten({"colmap": colmap.get("colmap") or {}, "comparison": colmap.get("comparison") or {}}))
+        parts.append(_section("colmap", "COLMAP cross-check", body))
+    renders = [rdir / n for n in ("map.png", "mesh.png", "points.png") if (rdir / n).is_file()]
+    if fmap or renders:
+        body = "".join(_img(p, p.stem) for p in renders)
+        if (rdir / "flythrough.mp4").is_file():
+            body += f'<p>Fly-through video: <a href="{_e(os.path.relpath(rdir / "flythrough.mp4", out.parent))}">flythrough.mp4</a></p>'
+        if fmap:
+            keep = {k: v for k, v in fmap.items() if k not in ("outputs", "metrics", "warnings")}
+            body += _table(_flatten(keep))
+            if fmap.get("metrics"):
+                body += "<p>Map metrics against the reference:</p>" + _table(_flatten(fmap["metrics"]))
+        parts.append(_section("map", "Map", body))
+    depths = sorted(rdir.glob("depth_*.png"))
+    if depths:
+        body = '<div class="strip">' + "".join(
+            f"<figure>{_img(p, p.stem)}<figcaption>frame {int(p.stem.split('_')[1])}</figcaption></figure>" for p in depths
+        ) + "</div><p>Inverse depth, one colour range for all keyframes (near: red, far: blue, no depth: black).</p>"
+        parts.append(_section("depth", "Keyframe depth", body))
+    warnings = [("run", w) for w in (run or {}).get("warnings") or []]
+    if run and run.get("error"):
+        warnings.append(("run", run["error"]))
+    warnings += [("fuse", w) for w in (fmap or {}).get("warnings") or []]
+    if colmap and colmap.get("status") not in (None, "ok"):
+        warnings.append(("colmap-check", colmap.get("message") or colmap.get("status")))
+    warnings += [("render", w) for w in (render or {}).get("warnings") or []]
+    body = ("<ul>" + "".join(f'<li class="warn"><b>{_e(s)}</b>: {_e(w)}</li>' for s, w in warnings) + "</ul>") if warnings \
+        else "<p>No warnings.</p>"
+    parts.append(_section("warnings", f"Warnings ({len(warnings)})", body))
+    files = _files(run_dir, out)
+    body = "<ul>" + "".join(f'<li><a href="{_e(h)}">{_e(h)}</a> <small>{_e(w)}</small></li>' for h, w in files) + "</ul>"
+    parts.append(_section("files", "Files", body))
+
+    name = title or f"STVO-Map run: {run_dir.resolve().name}"
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
+            f"<title>{_e(name)}</title><style>{CSS}</style></head>"
+            f"<body><main><h1>{_e(name)}</h1>{''.join(parts)}</main></body></html>\n")
+
+
+def write_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
+                 render_dir: str | os.PathLike | None = None) -> Path:
+    """Write ``report.html`` (default ``run_dir/report.html``) atomically; returns its path."""
+    out = Path(out) if out is not None else Path(run_dir) / REPORT_FILE
+    write_text_atomic(out, build_report(run_dir, out, render_dir))
+    return out
