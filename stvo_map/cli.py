@@ -21,6 +21,7 @@ COMMANDS = [
     "fuse",
     "colmap_check",
     "render",
+    "all",
     "demo",
 ]
 

@@ -55,8 +55,8 @@ main{max-width:1100px;margin:0 auto;padding:12px}
 h1{font-size:1.5em;margin:.4em 0}h2{font-size:1.2em;border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.4em}
 section{background:#fff;border:1px solid #e4e4e4;border-radius:6px;padding:8px 14px;margin:12px 0}
 img{max-width:100%;height:auto;display:block;margin:6px 0;border:1px solid #eee}
-.scroll{overflow-x:auto}table{border-collapse:collapse;font-size:.92em}
-td,th{border-bottom:1px solid #eee;padding:3px 10px 3px 0;text-align:left;vertical-align:top}
+.scroll{overflow-x:auto}table{border-collapse:collapse;font-size:.92em;max-width:100%}
+td,th{border-bottom:1px solid #eee;padding:3px 10px 3px 0;text-align:left;vertical-align:top;overflow-wrap:anywhere}
 th{font-weight:600;color:#555}td.num{text-align:right;font-variant-numeric:tabular-nums}
 .cards{display:flex;flex-wrap:wrap;gap:8px}.card{flex:1 1 140px;background:#f3f6fb;border-radius:6px;padding:6px 10px}
 .card b{display:block;font-size:1.25em}.strip{display:flex;flex-wrap:wrap;gap:6px}
@@ -116,11 +116,13 @@ def _stages(run: dict | None, fmap: dict | None, colmap: dict | None, render: di
     rows = []
     if run:
         s = run.get("seconds") or {}
-        rows.append(("run (visual odometry)", s.get("total"), run.get("frames_per_second"), run.get("peak_memory_mb")))
+        fps = run.get("frames_per_second")
+        rows.append(("run (visual odometry)", s.get("total"), None if fps is None else f"{fps:.3g} frames/s",
+                     run.get("peak_memory_mb")))
     if fmap:
         sec = fmap.get("seconds")
-        fps = (fmap.get("keyframes") / sec) if sec and fmap.get("keyframes") else None
-        rows.append(("fuse (keyframes/s)", sec, fps, fmap.get("peak_memory_mb")))
+        kps = f"{fmap['keyframes'] / sec:.3g} keyframes/s" if sec and fmap.get("keyframes") else None
+        rows.append(("fuse", sec, kps, fmap.get("peak_memory_mb")))
     if colmap:
         rows.append(("colmap-check", colmap.get("seconds_total"), None, colmap.get("peak_memory_mb")))
     if render:
@@ -192,7 +194,7 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         parts.append(_section("inputs", "Inputs and settings", body))
     stages = _stages(run, fmap, colmap, render)
     if stages:
-        body = _table(stages, ("stage", "seconds", "frames/s", "peak memory (MiB)"))
+        body = _table(stages, ("stage", "seconds", "rate", "peak memory (MiB)"))
         sec = (run or {}).get("seconds") or {}
         inner = [(k, v) for k, v in sec.items() if k not in ("total",)]
         if inner:

@@ -1,10 +1,10 @@
 """``stvo-map demo``: the whole pipeline on a built-in synthetic scene, end to end.
 
 1. ``synth``: render a textured room with a handheld camera to a lossless video + calib + GT;
-2. ``run``: visual odometry on that video (``dis`` matcher unless ``--matcher``), ATE vs the GT;
-3. ``fuse``: TSDF mesh + point cloud (+ COLMAP model) from the keyframes;
-4. ``render``: headless figures: the map with the keyframe cameras, the trajectory (estimate
-   Sim3-aligned onto the ground truth) and keyframe depth maps.
+2. ``all`` on that video: ``run`` (visual odometry, ``dis`` matcher unless ``--matcher``, ATE vs
+   the GT), ``fuse`` (TSDF mesh + point cloud + COLMAP model of the keyframes), ``render`` (the
+   map with the keyframe cameras, the trajectory against the ground truth, keyframe depth maps,
+   the fly-through video) and ``report.html``, whose path is printed last.
 
 Every step is the same code path as the corresponding subcommand, so the demo is also a smoke test
 of a fresh installation. It needs no weights, data or network access.
@@ -21,6 +21,7 @@ from stvo.errors import InputError
 DEMO_FRAMES = 120  # frames of the demo video (4 s at 30 fps)
 DEMO_SIZE = (320, 240)  # width, height: the working resolution of DROID's TUM setup
 DEMO_SEED = 0
+DEMO_FPS = 30.0
 
 
 def add_parser(sub) -> None:
@@ -37,6 +38,12 @@ def add_parser(sub) -> None:
     p.add_argument("--weights", default=None, help="checkpoint for --matcher stvo")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--seed", type=int, default=DEMO_SEED, help="scene / trajectory seed")
+    p.add_argument("--size", default=f"{DEMO_SIZE[0]}x{DEMO_SIZE[1]}", metavar="WxH",
+                   help=f"video size (default {DEMO_SIZE[0]}x{DEMO_SIZE[1]})")
+    p.add_argument("--fps", type=float, default=DEMO_FPS,
+                   help=f"frame rate of the synthetic video (default {DEMO_FPS:g}; lower: more motion per frame)")
+    p.add_argument("--no-video", action="store_true", help="skip the fly-through video")
+    p.add_argument("--rerun", metavar="FILE.rrd", default=None, help="also write a Rerun recording (needs rerun-sdk)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -61,29 +68,33 @@ def _path_length(T_wc) -> float:
 def run(args: argparse.Namespace) -> int:
     from stvo.data.trajectory_io import read_tum
     from stvo.eval.ate import ate
+    from stvo_map.commands.args import parse_resize
 
     out = Path(args.out)
     scene_dir, run_dir = out / "scene", out / "run"
-    w, h = DEMO_SIZE
+    w, h = parse_resize(args.size)
+    if args.frames < 2:
+        raise InputError(f"--frames must be at least 2, got {args.frames}")
     quiet = ["--quiet"] if args.quiet else []
     timings = {}
     timings["synth"] = _step("synth", [
         "synth", "--out", str(scene_dir), "--scene", "room", "--trajectory", "handheld",
         "--frames", str(args.frames), "--seed", str(args.seed), "--width", str(w), "--height", str(h),
-        "--video",
+        "--fps", str(args.fps), "--video",
     ])
     video = next(iter(sorted(scene_dir.glob("*.mkv"))), None)
     if video is None:
         raise InputError(f"synth wrote no video into {scene_dir}")
-    run_argv = ["run", str(video), "--out", str(run_dir), "--calib", str(scene_dir / "calib.txt"),
+    all_argv = ["all", str(video), "--out", str(run_dir), "--calib", str(scene_dir / "calib.txt"),
                 "--gt", str(scene_dir / "groundtruth.txt"), "--matcher", args.matcher,
-                "--preset", "demo", "--device", args.device] + quiet
+                "--preset", "demo", "--device", args.device, "--exports", "colmap"] + quiet
     if args.weights:
-        run_argv += ["--weights", args.weights]
-    timings["run"] = _step("run", run_argv)
-    fuse_argv = ["fuse", str(run_dir), "--colmap"] + (["--no-progress"] if args.quiet else [])
-    timings["fuse"] = _step("fuse", fuse_argv)
-    timings["render"] = _step("render", ["render", str(run_dir)])
+        all_argv += ["--weights", args.weights]
+    if not args.no_video:
+        all_argv.append("--video")
+    if args.rerun:
+        all_argv += ["--rerun", args.rerun]
+    timings["all"] = _step("all", all_argv)
 
     t_est, T_est = read_tum(run_dir / "trajectory_tum.txt")
     t_gt, T_gt = read_tum(scene_dir / "groundtruth.txt")
@@ -100,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
     summary = {"ate_rmse": res.rmse, "ate_relative_to_path": res.rmse / max(_path_length(T_gt), 1e-12),
                "poses": int(len(T_est)), "seconds": timings}
     from stvo.utils.atomic import write_text_atomic
+    from viewers.report import REPORT_FILE
 
     write_text_atomic(out / "demo_summary.json", json.dumps(summary, indent=2))
+    print(f"[demo] open the report: {(run_dir / REPORT_FILE).resolve()}")
     return 0

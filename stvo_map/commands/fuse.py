@@ -80,6 +80,9 @@ def add_parser(sub) -> None:
     p.add_argument("--reference-frames", type=int, default=None, metavar="N",
                    help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--rerun", metavar="FILE.rrd", default=None,
+                   help="also log the keyframe cameras and depths, the trajectory, the mesh and the point cloud "
+                        "to a Rerun recording (open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]')")
     p.set_defaults(func=run)
 
 
@@ -103,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
     if args.reference_frames is not None and args.reference_frames < 1:
         raise InputError(f"--reference-frames must be at least 1, got {args.reference_frames}")
+    from viewers.rerun_log import rerun_for
+
+    rlog, rlog_owned = rerun_for(args)  # a missing rerun-sdk fails before the fusion
     summary = fuse_run(
         args.run_dir,
         out_dir=args.out,
@@ -123,6 +129,11 @@ def run(args: argparse.Namespace) -> int:
     )
     for p in summary["files"]:
         print(f"  wrote {p}")
+    if rlog is not None:
+        _log_map(rlog, args, summary, shared=not rlog_owned)
+        if rlog_owned:
+            rlog.close()
+        print(f"  wrote {rlog.path}" if rlog_owned else f"  logged the map to {rlog.path}")
     for p in summary["removed"]:
         print(f"  removed stale {p}")
     if "metrics" in summary:
@@ -131,3 +142,27 @@ def run(args: argparse.Namespace) -> int:
         for line in format_metrics(summary["metrics"]):
             print(line)
     return 0
+
+
+def _log_map(rlog, args, summary: dict, shared: bool) -> None:
+    """Log the written map (and, unless the run already logged them, the keyframes) to Rerun."""
+    from pathlib import Path
+
+    from stvo.vo.keyframe_set import KeyframeSet
+    from stvo_map.fuse_run import DEFAULT_OUT
+    from viewers.geometry_io import load_geometry
+
+    run_dir = Path(args.run_dir)
+    out = Path(args.out) if args.out else run_dir / DEFAULT_OUT
+    mesh_file = next((out / f"mesh.{f}" for f in ("ply", "obj", "glb") if (out / f"mesh.{f}").is_file()), None)
+    mesh = load_geometry(mesh_file) if mesh_file is not None else None
+    points = load_geometry(out / "points.ply") if (out / "points.ply").is_file() else None
+    if not shared:  # a fuse of its own: cameras in the map's units (--scale)
+        from stvo_map.fusion import scale_keyframes
+
+        kfs = KeyframeSet.load(run_dir / KEYFRAMES_FILE)
+        if summary.get("scale", 1.0) != 1.0:
+            kfs = scale_keyframes(kfs, summary["scale"])
+        rlog.log_trajectory(kfs.T_wc, kfs.intrinsics[0], kfs.image_size, frame_index=kfs.frame_index)
+        rlog.log_keyframes(kfs)
+    rlog.log_map(mesh=mesh, points=points)

@@ -74,6 +74,9 @@ def add_parser(sub) -> None:
     p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)")
     p.add_argument("--gt", metavar="FILE", help="ground-truth trajectory (TUM, KITTI or EuRoC csv) for ate.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--rerun", metavar="FILE.rrd", default=None,
+                   help="also log frames, keyframe cameras and depths, the trajectory to a Rerun recording "
+                        "(open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]')")
     p.set_defaults(func=run)
 
 
@@ -180,6 +183,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.input}: only {n_total} frames; the VO needs at least {cfg.warmup} "
                          f"(preset '{args.preset}' warmup) to initialise")
     open_s = time.perf_counter() - t
+    from viewers.rerun_log import rerun_for
+
+    rlog, rlog_owned = rerun_for(args)  # before the long part: a missing rerun-sdk fails at once
     matcher_name, matcher_why = _choose_matcher(args.matcher, cfg, args.weights)
     matcher = build_matcher(matcher_name, cfg, device=device, weights=args.weights)
     vo = VisualOdometry(cfg, matcher, device, intrinsics=src.intrinsics)
@@ -213,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
                 vo.track(frame.timestamp, frame.image)
                 n_done += 1
                 bar.update(1)
+                if rlog is not None:
+                    rlog.log_frame(n_done - 1, frame.image)
                 if n_done % 10 == 0:
                     bar.set_postfix(keyframes=vo.n_keyframes)
                 if flag.stop:
@@ -251,6 +259,9 @@ def run(args: argparse.Namespace) -> int:
             kf.source_index = np.asarray(src.source_indices, dtype=np.int64)[kf.frame_index]  # raw frame numbers
         kf.save(out / "keyframes.npz")
         info["outputs"] += ["trajectory_tum.txt", "keyframes.npz"]
+        if rlog is not None:
+            rlog.log_trajectory(result.T_wc, src.intrinsics, (H, W))
+            rlog.log_keyframes(kf)
         gt = None
         if args.gt is not None:
             gt = read_trajectory(args.gt)
@@ -260,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
             info["ate"] = _write_ate(out / "ate.json", result, gt, partial)
             if info["ate"] is not None:
                 info["outputs"].append("ate.json")
+    if rlog is not None and rlog_owned:
+        rlog.close()
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "run.json", json.dumps(info, indent=2, default=_json_default) + "\n")
     if status == "failed":
