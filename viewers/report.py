@@ -1,15 +1,15 @@
 """``report.html``: one self-contained page that shows a run folder (images embedded, no external URL).
 
-Sections (each an element with that ``id``, present when its data is):
+Sections, in this order (each an element with that ``id``, present when its data is):
 
-  summary    input, frames, keyframes, matcher, ATE, map size, at a glance
-  inputs     the run's inputs and settings (run.json)
-  stages     seconds, frames/s and peak memory per stage (run, fuse, colmap-check, render)
-  accuracy   ATE statistics and the trajectory figures against the ground truth (ate.json, render/)
-  colmap     the COLMAP cross-check (colmap_check.json)
+  summary    input, frames, keyframes, matcher, ATE, map size, warning count, at a glance
   map        the map renders and the map's numbers and metrics (map/map.json, render/map.png)
+  accuracy   ATE statistics and the trajectory figures against the ground truth (ate.json, render/)
   depth      the keyframe depth strip (render/depth_*.png)
+  colmap     the COLMAP cross-check (colmap_check.json)
+  stages     seconds, frames/s and peak memory per stage (run, fuse, colmap-check, render)
   warnings   every warning of every stage
+  inputs     the run's inputs and settings (run.json)
   files      a link to every output (relative, so the folder can be moved or zipped)
 
 The page is plain HTML + CSS (no script): it reads on a laptop and, with the images scaling to the
@@ -28,6 +28,8 @@ from stvo.utils.atomic import write_text_atomic
 from viewers.run_trajectories import read_json
 
 REPORT_FILE = "report.html"
+# pictures first (people would rather look than read), then numbers, then the details
+SECTION_ORDER = ("summary", "map", "accuracy", "depth", "colmap", "stages", "warnings", "inputs", "files")
 RENDER_DIR = "render"  # stvo-map render's default output folder
 MAP_DIR = "map"  # stvo-map fuse's default output folder
 RENDER_JSON = "render.json"  # stvo-map render's timing record
@@ -164,8 +166,15 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
     colmap = read_json(run_dir / "colmap_check.json")
     render = read_json(rdir / RENDER_JSON)
     inputs = (run or {}).get("inputs") or {}
-    parts = []
+    parts: dict[str, str] = {}
 
+    warnings = [("run", w) for w in (run or {}).get("warnings") or []]
+    if run and run.get("error"):
+        warnings.append(("run", run["error"]))
+    warnings += [("fuse", w) for w in (fmap or {}).get("warnings") or []]
+    if colmap and colmap.get("status") not in (None, "ok"):
+        warnings.append(("colmap-check", colmap.get("message") or colmap.get("status")))
+    warnings += [("render", w) for w in (render or {}).get("warnings") or []]
     # summary
     cards = []
     if run:
@@ -180,9 +189,11 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
     partial = " (partial: stopped by Ctrl-C)" if (run or {}).get("partial") else ""
     summary = (f"<p>Input <code>{_e(inputs.get('input', '?'))}</code> ({_e(inputs.get('format', '?'))}), "
                f"status <b>{_e(status)}</b>{_e(partial)}.</p>")
+    if warnings:
+        summary += f'<p class="warn"><a href="#warnings">{len(warnings)} warning(s)</a>: see below.</p>'
     summary += '<div class="cards">' + "".join(
         f'<div class="card">{_e(k)}<b>{_e(_fmt(v))}</b></div>' for k, v in cards if v is not None) + "</div>"
-    parts.append(_section("summary", "Summary", summary))
+    parts["summary"] = _section("summary", "Summary", summary)
 
     if run:
         rows = [(k, v) for k, v in _flatten(inputs)]
@@ -191,7 +202,7 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         body = _table(rows)
         if run.get("config"):
             body += "<details><summary>VO settings</summary>" + _table(_flatten(run["config"])) + "</details>"
-        parts.append(_section("inputs", "Inputs and settings", body))
+        parts["inputs"] = _section("inputs", "Inputs and settings", body)
     stages = _stages(run, fmap, colmap, render)
     if stages:
         body = _table(stages, ("stage", "seconds", "rate", "peak memory (MiB)"))
@@ -199,7 +210,7 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         inner = [(k, v) for k, v in sec.items() if k not in ("total",)]
         if inner:
             body += "<p>Run stages (seconds):</p>" + _table(inner)
-        parts.append(_section("stages", "Time and memory per stage", body))
+        parts["stages"] = _section("stages", "Time and memory per stage", body)
 
     figs = [rdir / n for n in ("trajectory.png", "trajectory_error.png") if (rdir / n).is_file()]
     if ate or figs:
@@ -212,11 +223,11 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         else:
             body += "<p>No ground truth: the trajectory is drawn as estimated.</p>"
         body += "".join(_img(p, p.stem.replace("_", " ")) for p in figs)
-        parts.append(_section("accuracy", "Trajectory and accuracy", body))
+        parts["accuracy"] = _section("accuracy", "Trajectory and accuracy", body)
     if colmap:
         body = f"<p>Status <b>{_e(colmap.get('status'))}</b>{(': ' + _e(colmap['message'])) if colmap.get('message') else ''}</p>"
         body += _table(_flatten({"colmap": colmap.get("colmap") or {}, "comparison": colmap.get("comparison") or {}}))
-        parts.append(_section("colmap", "COLMAP cross-check", body))
+        parts["colmap"] = _section("colmap", "COLMAP cross-check", body)
     renders = [rdir / n for n in ("map.png", "mesh.png", "points.png") if (rdir / n).is_file()]
     if fmap or renders:
         body = "".join(_img(p, p.stem) for p in renders)
@@ -227,32 +238,25 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
             body += _table(_flatten(keep))
             if fmap.get("metrics"):
                 body += "<p>Map metrics against the reference:</p>" + _table(_flatten(fmap["metrics"]))
-        parts.append(_section("map", "Map", body))
+        parts["map"] = _section("map", "Map", body)
     depths = sorted(rdir.glob("depth_*.png"))
     if depths:
         body = '<div class="strip">' + "".join(
             f"<figure>{_img(p, p.stem)}<figcaption>frame {int(p.stem.split('_')[1])}</figcaption></figure>" for p in depths
         ) + "</div><p>Inverse depth, one colour range for all keyframes (near: red, far: blue, no depth: black).</p>"
-        parts.append(_section("depth", "Keyframe depth", body))
-    warnings = [("run", w) for w in (run or {}).get("warnings") or []]
-    if run and run.get("error"):
-        warnings.append(("run", run["error"]))
-    warnings += [("fuse", w) for w in (fmap or {}).get("warnings") or []]
-    if colmap and colmap.get("status") not in (None, "ok"):
-        warnings.append(("colmap-check", colmap.get("message") or colmap.get("status")))
-    warnings += [("render", w) for w in (render or {}).get("warnings") or []]
+        parts["depth"] = _section("depth", "Keyframe depth", body)
     body = ("<ul>" + "".join(f'<li class="warn"><b>{_e(s)}</b>: {_e(w)}</li>' for s, w in warnings) + "</ul>") if warnings \
         else "<p>No warnings.</p>"
-    parts.append(_section("warnings", f"Warnings ({len(warnings)})", body))
+    parts["warnings"] = _section("warnings", f"Warnings ({len(warnings)})", body)
     files = _files(run_dir, out)
     body = "<ul>" + "".join(f'<li><a href="{_e(h)}">{_e(h)}</a> <small>{_e(w)}</small></li>' for h, w in files) + "</ul>"
-    parts.append(_section("files", "Files", body))
+    parts["files"] = _section("files", "Files", body)
 
     name = title or f"STVO-Map run: {run_dir.resolve().name}"
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
             f"<title>{_e(name)}</title><style>{CSS}</style></head>"
-            f"<body><main><h1>{_e(name)}</h1>{''.join(parts)}</main></body></html>\n")
+            f"<body><main><h1>{_e(name)}</h1>{''.join(parts[k] for k in SECTION_ORDER if k in parts)}</main></body></html>\n")
 
 
 def write_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,

@@ -30,6 +30,13 @@ class PlotStyle:
     linewidth: float = 1.5
 
 
+def curve_id(name: str) -> str:
+    """A trajectory's name as an SVG id fragment: lower case, runs of other characters -> '-'."""
+    import re
+
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-") or "trajectory"
+
+
 def principal_plane(positions: np.ndarray) -> np.ndarray:
     """``(2, 3)`` rows: the two principal directions of ``positions (N, 3)`` (largest first)."""
     centred = positions - positions.mean(0)
@@ -84,7 +91,8 @@ def plot_trajectories(
     for k, (name, p) in enumerate(pos.items()):
         uv = (p - origin) @ plane.T
         color = TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)]
-        ax.plot(uv[:, 0], uv[:, 1], color=color, lw=style.linewidth, label=name)
+        # gid: the curve's id in SVG output ("traj-<name>-top"), so a reader (or a test) finds its data
+        ax.plot(uv[:, 0], uv[:, 1], color=color, lw=style.linewidth, label=name, gid=f"traj-{curve_id(name)}-top")
         ax.plot(uv[:1, 0], uv[:1, 1], "o", color=color, ms=4)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("principal axis 1")
@@ -96,7 +104,8 @@ def plot_trajectories(
         for i, axis_name in enumerate("xyz"):
             axt = fig.add_subplot(3, 2, 2 * (i + 1))
             for k, (name, p) in enumerate(pos.items()):
-                axt.plot(p[:, i], color=TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)], lw=1.0)
+                axt.plot(p[:, i], color=TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)], lw=1.0,
+                         gid=f"traj-{curve_id(name)}-{axis_name}")
             axt.set_ylabel(axis_name)
             axt.grid(True, alpha=0.3)
         axt.set_xlabel("pose index")
