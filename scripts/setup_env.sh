@@ -2,15 +2,19 @@
 # Sets up everything `make demo` and `make test` need on a fresh machine:
 #   1. the Debian packages Open3D needs (libusb-1.0-0 to import, libvulkan1 + mesa-vulkan-drivers
 #      for offscreen rendering on the CPU), installed with apt-get when running as root;
-#   2. a virtual environment in $VENV (default .venv) with torch==2.13.0 installed FIRST (the CPU
-#      wheel on this machine's disk; any other torch spec would download a multi-GB CUDA build),
-#      then this project with its dev extra.
+#   2. Debian's chromium for the test that opens report.html in a real headless browser (root only;
+#      otherwise that test is skipped outside CI and the command is printed);
+#   3. a virtual environment in $VENV (default .venv) with numpy and torch==2.13.0 installed FIRST
+#      (the CPU wheel on this machine's disk; any other torch spec would download a multi-GB CUDA
+#      build; numpy in the same step, so that torch never starts without it and warns), then this
+#      project with its dev and viewer (rerun-sdk) extras.
 # Re-running is cheap: each step is skipped when already done.
 set -euo pipefail
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 APT_PKGS="libusb-1.0-0 libvulkan1 mesa-vulkan-drivers"
+TEST_APT_PKGS="chromium"  # tests/stvo_map/test_demo_report.py opens report.html in it
 
 missing=""
 for p in $APT_PKGS; do
@@ -24,6 +28,21 @@ if [ -n "$missing" ]; then
   else
     echo "[setup] Open3D needs Debian packages that are missing. Run as root:" >&2
     echo "        apt-get update && apt-get install -y$missing" >&2
+  fi
+fi
+
+missing_test=""
+for p in $TEST_APT_PKGS; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing_test="$missing_test $p"
+done
+if [ -n "$missing_test" ]; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing Debian packages for the tests:$missing_test"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing_test) >/dev/null \
+      || { echo "[setup] apt-get failed; run: apt-get update && apt-get install -y$missing_test" >&2; exit 1; }
+  else
+    echo "[setup] the browser test needs Debian packages (it is skipped without them). Run as root:" >&2
+    echo "        apt-get update && apt-get install -y$missing_test" >&2
   fi
 fi
 
@@ -44,14 +63,14 @@ fi
 PIP="$VENV/bin/python -m pip"
 stamp="$VENV/.stvo-setup-stamp"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  echo "[setup] installing $TORCH_SPEC"
+  echo "[setup] installing numpy and $TORCH_SPEC"
   # (the grep drops pip's noise about optional local index folders; pip's own status decides)
-  $PIP install -q "$TORCH_SPEC" 2>&1 | { grep -v "is ignored: it is neither" || true; }
+  $PIP install -q numpy "$TORCH_SPEC" 2>&1 | { grep -v "is ignored: it is neither" || true; }
   [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install $TORCH_SPEC failed" >&2; exit 1; }
   $VENV/bin/python -c "import torch" || { echo "[setup] torch failed to import" >&2; exit 1; }
-  echo "[setup] installing stvo-map (editable, with dev extra)"
-  $PIP install -q -e '.[dev]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
-  [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev] failed" >&2; exit 1; }
+  echo "[setup] installing stvo-map (editable, with the dev and viewer extras)"
+  $PIP install -q -e '.[dev,viewer]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
+  [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev,viewer] failed" >&2; exit 1; }
   $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest" \
     || { echo "[setup] the project's dependencies failed to import" >&2; exit 1; }
   touch "$stamp"
