@@ -220,3 +220,41 @@ def test_all_bad_input_and_missing_rerun_sdk_are_one_line(tmp_path, capsys, monk
     assert main(["all", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "o"), "--rerun", str(tmp_path / "x.rrd")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install 'stvo-map[viewer]'" in err[0]
+
+
+def test_fuse_rerun_of_its_own_logs_cameras_and_map(demo, tmp_path):
+    if not _has_rerun():
+        pytest.skip("rerun-sdk is not installed (pip install 'stvo-map[viewer]')")
+    from rerun.chunk import RrdReader
+
+    run = demo / "run"
+    rrd = tmp_path / "fuse.rrd"
+    assert main(["fuse", str(run), "--out", str(tmp_path / "map"), "--formats", "ply", "--no-progress",
+                 "--rerun", str(rrd)]) == 0
+    rows: dict[str, int] = {}
+    for ch in RrdReader(rrd).stream():
+        rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.num_rows
+    kfs = KeyframeSet.load(run / "keyframes.npz")
+    # no input frames in fuse: the keyframes are the cameras
+    assert "/world/camera/image" not in rows
+    assert rows["/world/camera"] == rows["/world/keyframe"] == rows["/world/keyframe/depth"] == len(kfs)
+    assert rows["/world/map/mesh"] == rows["/world/map/points"] == 1
+
+
+def test_render_video_options_and_errors(demo, tmp_path, capsys):
+    run = demo / "run"
+    out = tmp_path / "v"
+    assert main(["render", str(run), "--what", "trajectory", "--video", "--video-frames", "3", "--video-size", "64x48",
+                 "--video-fps", "5", "--out", str(out), "--no-report", "--quiet"]) == 0
+    cap = cv2.VideoCapture(str(out / "flythrough.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3 and cap.get(cv2.CAP_PROP_FPS) == pytest.approx(5.0)
+    ok, f = cap.read()
+    assert ok and f.shape == (48, 64, 3)
+    assert main(["render", str(run), "--video", "--video-frames", "0", "--out", str(out)]) == 2
+    assert "--video-frames" in capsys.readouterr().err
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(run / "trajectory_tum.txt", bare)
+    assert main(["render", str(bare), "--video"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stvo-map fuse" in err[0]
