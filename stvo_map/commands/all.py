@@ -101,7 +101,10 @@ def run(args: argparse.Namespace) -> int:
             run_argv.append("--quiet")
         rc = _subcommand("run", run_argv, rlog)
         if rc == EXIT_INTERRUPTED:
+            from viewers.report import write_report
+
             print(f"[all] the run was interrupted: its partial result is in {out}; stopping", flush=True)
+            print(f"[all] report of the partial run: {write_report(out).resolve()}")
             return rc
         if rc != 0:
             raise InputError(f"'stvo-map run' failed with exit code {rc}")

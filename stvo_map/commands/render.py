@@ -1,4 +1,4 @@
-"""``stvo-map render RUN_DIR``: headless PNG images of a run's map, trajectory and keyframe depths.
+"""``stvo-map render RUN_DIR``: headless images of a run's map, trajectory and keyframe depths, and its report.
 
 Reads what ``stvo-map run`` / ``stvo-map fuse`` wrote (``keyframes.npz``, ``trajectory_tum.txt``,
 ``run.json``, ``ate.json``, ``map/mesh.ply`` / ``map/points.ply``) and writes into ``--out``
@@ -13,7 +13,6 @@ Reads what ``stvo-map run`` / ``stvo-map fuse`` wrote (``keyframes.npz``, ``traj
   trajectory_error.png  with ground truth: the aligned estimate coloured by its position error
   depth_NNNNNN.png inverse depth of a few keyframes (NNNNNN = the keyframe's input frame index),
                    one colour range for all of them (near: red, far: blue, no depth: black)
-
   flythrough.mp4   with --video: the camera path through the mesh (OpenCV MP4)
   compare_trajectories.png  with --compare: several runs in one figure against the ground truth
   render.json      seconds, peak memory and warnings of this render
@@ -76,7 +75,7 @@ def _size(text: str) -> tuple[int, int]:
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "render",
-        help="headless PNG images of the map, trajectory and keyframe depths of a run",
+        help="headless images of a run (map, trajectory vs ground truth, depths), fly-through video, report.html",
         description=__doc__,
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
