@@ -33,6 +33,7 @@ import numpy as np
 
 from stvo.errors import InputError, STVOError
 from stvo.utils.atomic import write_text_atomic
+from stvo.utils.memory import peak_memory_mb
 from stvo.utils.atomic import atomic_dir
 from stvo_map.colmap_sfm import (
     DEFAULT_MAX_FEATURES,
@@ -327,12 +328,6 @@ def _write_outputs(out_dir: Path, sfm: SfmResult, report: dict) -> list[str]:
     return written
 
 
-def _peak_memory_mb() -> float:
-    from stvo.utils.memory import peak_memory_mb
-
-    return peak_memory_mb()
-
-
 def _json_default(o):
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         return o.item()
@@ -409,7 +404,7 @@ def colmap_check_run(
         c_t, c_T = sfm.registered_trajectory()
         report["comparison"] = compare_trajectories(vo_t, vo_T, c_t, c_T, gt=gt, n_frames=sfm.n_frames)
     report["seconds_total"] = round(time.perf_counter() - t0, 3)
-    report["peak_memory_mb"] = _peak_memory_mb()
+    report["peak_memory_mb"] = peak_memory_mb()
     _write_outputs(Path(out_dir) if out_dir is not None else run_dir, sfm, report)
     return report
 

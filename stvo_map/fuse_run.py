@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 from stvo.errors import InputError
@@ -106,8 +107,6 @@ def fuse_run(
     Raises:
         InputError: missing / unreadable run folder or keyframes, degenerate keyframe set.
     """
-    import time
-
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
     if not run_dir.is_dir():

@@ -70,7 +70,8 @@ class RerunLog:
         T = np.asarray(T_wc, np.float64)
         fx, fy, cx, cy = np.asarray(intrinsics, np.float64).reshape(4)
         H, W = size_hw
-        # Rerun's pinhole puts pixel (0, 0)'s corner at 0: OpenCV centres shift by half a pixel
+        # Rerun's image coordinates put the image corner at 0 (its default principal point is
+        # (W/2, H/2)); OpenCV's put pixel (0, 0)'s centre there: shift by half a pixel
         K = np.array([[fx, 0.0, cx + 0.5], [0.0, fy, cy + 0.5], [0.0, 0.0, 1.0]])
         self.rec.log(entity, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
                      rr.Pinhole(image_from_camera=K, resolution=[W, H], camera_xyz=rr.ViewCoordinates.RDF))

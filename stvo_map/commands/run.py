@@ -23,8 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
 import signal
 import sys
 import time
@@ -99,12 +97,6 @@ def _parse_overrides(items: list[str]) -> dict:
     return nested
 
 
-def _peak_memory_mb() -> float:
-    """Peak resident memory of this process (MiB)."""
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / 1024.0 if platform.system() != "Darwin" else rss / 2**20
-
-
 def _choose_matcher(name: str, cfg, weights: str | None) -> tuple[str, str]:
     if name != "auto":
         return name, "requested"
@@ -147,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
     from stvo import __version__
     from stvo.data import open_input, read_trajectory, write_tum
     from stvo.utils.device import pick_device
+    from stvo.utils.memory import peak_memory_mb
     from stvo.vo.config import VOConfig, preset
     from stvo.vo.matchers import build_matcher
     from stvo.vo.odometry import VisualOdometry
@@ -245,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
         "seconds": {"open": open_s, "tracking": track_s, "total": total_s,
                     **({} if result is None else {k: round(v, 4) for k, v in result.stats["seconds"].items()})},
         "frames_per_second": n_done / track_s if track_s > 0 else None,
-        "peak_memory_mb": _peak_memory_mb(),
+        "peak_memory_mb": peak_memory_mb(),
         "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
         "warnings": [] if result is None else result.warnings,
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
