@@ -244,7 +244,7 @@ def test_fuse_rerun_of_its_own_logs_cameras_and_map(demo, tmp_path):
 def test_render_video_options_and_errors(demo, tmp_path, capsys):
     run = demo / "run"
     out = tmp_path / "v"
-    assert main(["render", str(run), "--what", "trajectory", "--video", "--video-frames", "3", "--video-size", "64x48",
+    assert main(["render", str(run), "--what", "depth", "--depth-keyframes", "1", "--video", "--video-frames", "3", "--video-size", "64x48",
                  "--video-fps", "5", "--out", str(out), "--no-report", "--quiet"]) == 0
     cap = cv2.VideoCapture(str(out / "flythrough.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3 and cap.get(cv2.CAP_PROP_FPS) == pytest.approx(5.0)

@@ -82,8 +82,12 @@ def test_compare_draws_both_runs_against_the_ground_truth(kitti_run, tmp_path):
     T2 = S @ T
     T2[:, :3, 3] *= 3.0
     write_tum(other / "trajectory_tum.txt", t, T2)
+    # and a COLMAP check of it that registered every second frame, exactly, in COLMAP's own frame
+    T_col = np.linalg.inv(S) @ T_gt[::2]
+    write_tum(other / "colmap_trajectory_tum.txt", t[::2], T_col)
     a, b = load_run_trajectories(run_dir), load_run_trajectories(other)
     np.testing.assert_allclose(b.estimate, a.estimate, atol=1e-6)  # the alignment undoes any Sim(3)
+    np.testing.assert_allclose(b.colmap, T_gt[::2, :3, 3], atol=1e-6)  # COLMAP's path in the ground truth's frame
     assert main(["render", "--compare", str(run_dir), str(other), "--out", str(tmp_path / "fig"),
                  "--figure-formats", "svg"]) == 0
     curves = _curves(tmp_path / "fig" / "compare_trajectories.svg")
@@ -91,6 +95,7 @@ def test_compare_draws_both_runs_against_the_ground_truth(kitti_run, tmp_path):
     assert "traj-ground-truth-top" in tops
     runs = [k for k in tops if k.startswith("traj-dis-dis") or k.startswith("traj-other-dis")]
     assert len(runs) == 2 and all(len(curves[k]) == FRAMES for k in runs)
+    assert len(curves["traj-colmap-other-dis-top"]) == FRAMES // 2
     assert (tmp_path / "fig" / "compare_trajectories.png").is_file()
 
 
