@@ -252,7 +252,8 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
     body = "<ul>" + "".join(f'<li><a href="{_e(h)}">{_e(h)}</a> <small>{_e(w)}</small></li>' for h, w in files) + "</ul>"
     parts["files"] = _section("files", "Files", body)
 
-    name = title or f"STVO-Map run: {run_dir.resolve().name}"
+    src_name = Path(inputs["input"]).name if inputs.get("input") else None
+    name = title or (f"STVO-Map: {src_name} ({run_dir.resolve().name})" if src_name else f"STVO-Map: {run_dir.resolve().name}")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
             f"<title>{_e(name)}</title><style>{CSS}</style></head>"
