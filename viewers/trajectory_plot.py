@@ -30,6 +30,13 @@ class PlotStyle:
     linewidth: float = 1.5
 
 
+def curve_id(name: str) -> str:
+    """A trajectory's name as an SVG id fragment: lower case, runs of other characters -> '-'."""
+    import re
+
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-") or "trajectory"
+
+
 def principal_plane(positions: np.ndarray) -> np.ndarray:
     """``(2, 3)`` rows: the two principal directions of ``positions (N, 3)`` (largest first)."""
     centred = positions - positions.mean(0)
@@ -43,6 +50,7 @@ def plot_trajectories(
     path: str | os.PathLike,
     trajectories: dict[str, np.ndarray],
     style: PlotStyle | None = None,
+    also: tuple[str, ...] = (),
 ) -> np.ndarray:
     """Draw trajectories to a PNG file (written atomically).
 
@@ -51,6 +59,7 @@ def plot_trajectories(
         trajectories: name -> positions ``(N, 3)`` or poses ``T_wc (N, 4, 4)``; the first entry
             defines the projection plane (put the reference first).
         style: figure options.
+        also: further formats written next to it (``("pdf", "svg")``: vector figures for papers).
     Returns:
         The ``(2, 3)`` projection rows used (for callers that overlay more data).
     Raises:
@@ -82,7 +91,8 @@ def plot_trajectories(
     for k, (name, p) in enumerate(pos.items()):
         uv = (p - origin) @ plane.T
         color = TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)]
-        ax.plot(uv[:, 0], uv[:, 1], color=color, lw=style.linewidth, label=name)
+        # gid: the curve's id in SVG output ("traj-<name>-top"), so a reader (or a test) finds its data
+        ax.plot(uv[:, 0], uv[:, 1], color=color, lw=style.linewidth, label=name, gid=f"traj-{curve_id(name)}-top")
         ax.plot(uv[:1, 0], uv[:1, 1], "o", color=color, ms=4)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("principal axis 1")
@@ -94,14 +104,31 @@ def plot_trajectories(
         for i, axis_name in enumerate("xyz"):
             axt = fig.add_subplot(3, 2, 2 * (i + 1))
             for k, (name, p) in enumerate(pos.items()):
-                axt.plot(p[:, i], color=TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)], lw=1.0)
+                axt.plot(p[:, i], color=TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)], lw=1.0,
+                         gid=f"traj-{curve_id(name)}-{axis_name}")
             axt.set_ylabel(axis_name)
             axt.grid(True, alpha=0.3)
         axt.set_xlabel("pose index")
     if style.title:
         fig.suptitle(style.title)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=FIGURE_DPI)
+    save_figure(fig, path, also)
     plt.close(fig)
     return plane
+
+
+def save_figure(fig, path: str | os.PathLike, also: tuple[str, ...] = ()) -> list[str]:
+    """Save a matplotlib figure to ``path`` and to ``path`` with each suffix of ``also``, atomically.
+
+    Returns:
+        the paths written (as strings).
+    """
+    from pathlib import Path
+
+    path = Path(path)
+    written = []
+    for p in [path] + [path.with_suffix("." + ext.lstrip(".")) for ext in also]:
+        with atomic_path(p, suffix=p.suffix) as tmp:
+            fig.savefig(tmp, dpi=FIGURE_DPI, format=p.suffix.lstrip("."))
+        written.append(str(p))
+    return written
