@@ -1,0 +1,164 @@
+"""The paper's ablation at CPU scale: fine-tune every variant from one DROID-VO base, then evaluate.
+
+Rows (same recipe, data, seed and number of fine-tuning steps for every row, all starting from the
+base weights ``--base``; a fresh TPM / SAM starts exactly as DROID-VO, so every row starts equal):
+
+    DROID-VO (base continued)   tpm off, sam off
+    + TPM                       tpm on
+    + SAM (BA depth)            sam on, embedding attention on the BA inverse depth
+    + SAM (literal formula)     sam on, the paper's rank-one q k^T formula
+    STVO                        tpm + sam on (BA depth)
+    STVO (GT depth in SAM)      tpm + sam on, ground-truth depth as the SAM's external depth:
+                                the upper bound of a perfect monocular prior (held-out clips only)
+
+Each row is evaluated on held-out synthetic clips (flow EPE, Sim(3) ATE; the trainer's validation)
+and, unless ``--skip-vo``, by ``stvo-map run --matcher stvo`` on a real TartanAir sequence never
+trained on (ATE, frames posed, frames/s, peak memory). Fine-tuning runs are resumable: re-running the
+script continues where it stopped and skips finished rows.
+
+Writes ``--out/ablation.json`` and ``--out/ablation.md`` (the paper's layout: one row per method).
+
+Usage::
+
+    .venv/bin/python scripts/ablation.py --base runs/train_base/checkpoints/weights.pth \\
+        --config configs/train/cpu.yaml --steps 1000 --out runs/ablation \\
+        --tartanair ../shared/data/tartanair/P000_320x240
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+DEFAULT_VO_SIZE = "128x96"  # the training resolution's scale: the stvo matcher's CPU cost grows with pixels
+
+
+@dataclass(frozen=True)
+class Row:
+    key: str
+    label: str
+    tpm: bool
+    sam: bool
+    sam_mode: str = "embedding"
+    sam_depth: str = "ba"
+
+
+ROWS = (
+    Row("base", "DROID-VO (base continued)", False, False),
+    Row("tpm", "+ TPM", True, False),
+    Row("sam", "+ SAM (BA depth)", False, True),
+    Row("sam_literal", "+ SAM (literal formula)", False, True, sam_mode="literal"),
+    Row("stvo", "STVO", True, True),
+    Row("stvo_gt", "STVO (GT depth in SAM)", True, True, sam_depth="gt"),
+)
+
+
+def finetune(row: Row, args) -> dict:
+    from stvo.train.config import load_config
+    from stvo.train.trainer import Trainer
+
+    cfg = load_config(args.config)
+    cfg.model.tpm, cfg.model.sam = row.tpm, row.sam
+    cfg.model.sam_mode, cfg.model.sam_depth = row.sam_mode, row.sam_depth
+    cfg.model.init = str(args.base)
+    cfg.optim.steps = args.steps
+    cfg.run.out = str(Path(args.out) / row.key)
+    cfg.run.val_every = max(cfg.run.val_every, args.steps)  # validate at the end (same clips for every row)
+    cfg.run.progress = not args.quiet
+    if args.cache_dir:
+        cfg.data.cache_dir = args.cache_dir
+    cfg.run.max_steps = 0
+    cfg.validate()
+    summary_path = Path(cfg.run.out) / "summary.json"
+    if summary_path.is_file():
+        done = json.loads(summary_path.read_text())
+        if done.get("step") == args.steps and done.get("val"):
+            return done
+    return Trainer(cfg, log=(lambda m: None) if args.quiet else print).run()
+
+
+def run_vo(row: Row, args) -> dict:
+    weights = Path(args.out) / row.key / "checkpoints" / "weights.pth"
+    out = Path(args.out) / row.key / "vo_tartanair"
+    cmd = [sys.executable, "-m", "stvo_map.cli", "run", str(args.tartanair), "--matcher", "stvo", "--weights",
+           str(weights), "--resize", args.vo_size, "--out", str(out), "--quiet", "--device", args.device]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        return {"error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
+    info = json.loads((out / "run.json").read_text())
+    ate = json.loads((out / "ate.json").read_text()) if (out / "ate.json").is_file() else {}
+    return {"ate": ate.get("rmse"), "frames": info.get("frames"), "posed": info.get("frames_posed", info.get("frames")),
+            "fps": info.get("frames_per_second"), "peak_mb": info.get("peak_memory_mb")}
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| Method | val flow EPE (px) | val ATE (% of path) | TartanAir ATE (m) | frames posed | FPS | peak memory (MB) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in results:
+        v, vo = r.get("val") or {}, r.get("vo") or {}
+        posed = "-" if not vo.get("frames") else f"{vo.get('posed')}/{vo.get('frames')}"
+        lines.append(f"| {r['label']} | {_fmt(v.get('flow_epe'), '.3f')} | {_fmt(None if v.get('ate_rel') is None else 100 * v['ate_rel'], '.2f')} "
+                     f"| {_fmt(vo.get('ate'), '.3f')} | {posed} | {_fmt(vo.get('fps'), '.2f')} | {_fmt(vo.get('peak_mb'), '.0f')} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--base", required=True, help="DROID-VO base weights (an STVO checkpoint with tpm/sam off)")
+    p.add_argument("--config", default=str(REPO / "configs" / "train" / "cpu.yaml"), help="training recipe (YAML)")
+    p.add_argument("--steps", type=int, default=1000, help="fine-tuning steps per row")
+    p.add_argument("--rows", default=",".join(r.key for r in ROWS), help="comma-separated row keys")
+    p.add_argument("--out", default="runs/ablation")
+    p.add_argument("--cache-dir", default=None, help="override data.cache_dir (rendered scenes)")
+    p.add_argument("--tartanair", default=str(REPO.parent / "shared" / "data" / "tartanair" / "P000_320x240"),
+                   help="real TartanAir sequence for the VO evaluation")
+    p.add_argument("--vo-size", default=DEFAULT_VO_SIZE, help="WxH of the VO evaluation")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--skip-vo", action="store_true", help="only the held-out synthetic validation")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    from stvo.errors import InputError
+    from stvo.utils.atomic import write_text_atomic
+
+    keys = [k.strip() for k in args.rows.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in {r.key for r in ROWS}]
+    if unknown:
+        print(f"ablation: unknown rows {unknown}; known: {[r.key for r in ROWS]}", file=sys.stderr)
+        return 2
+    if not Path(args.base).is_file():
+        print(f"ablation: base weights not found: {args.base}", file=sys.stderr)
+        return 2
+    results = []
+    try:
+        for row in (r for r in ROWS if r.key in keys):
+            s = finetune(row, args)
+            res = {"key": row.key, "label": row.label, "steps": s.get("step"), "val": s.get("val")}
+            if not args.skip_vo and row.sam_depth == "ba" and Path(args.tartanair).is_dir():
+                res["vo"] = run_vo(row, args)
+            results.append(res)
+            print(f"{row.label}: {res['val']}" + (f", VO {res.get('vo')}" if res.get("vo") else ""))
+    except InputError as e:
+        print(f"ablation: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = table(results)
+    write_text_atomic(out / "ablation.json", json.dumps({"base": str(args.base), "steps": args.steps,
+                                                         "config": str(args.config), "rows": results}, indent=2) + "\n")
+    write_text_atomic(out / "ablation.md", md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""scripts/ablation.py: fine-tunes rows from one base and writes the table (tiny settings)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import torch
+import yaml
+
+from stvo.net.checkpoint import load_checkpoint, save_checkpoint
+from stvo.net.stvonet import STVOConfig, STVONet
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("ablation_script", REPO / "scripts" / "ablation.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["ablation_script"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_ablation_rows_start_from_the_base(tiny_scene, tmp_path):
+    torch.manual_seed(3)
+    base = STVONet(STVOConfig.droid_vo())
+    save_checkpoint(tmp_path / "base.pth", base)
+    raw = {"data": {"roots": [str(tiny_scene)], "synthetic_scenes": 0, "val_scenes": 0, "cache_dir": str(tmp_path / "c"),
+                    "image_size": [64, 64], "clip_frames": 3, "max_edges": 4},
+           "model": {"iters": 2},
+           "run": {"save_every": 100, "progress": False, "tensorboard": False}}
+    (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(raw))
+    mod = _script()
+    rc = mod.main(["--base", str(tmp_path / "base.pth"), "--config", str(tmp_path / "cfg.yaml"), "--steps", "1",
+                   "--rows", "base,stvo", "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"])
+    assert rc == 0
+    res = json.loads((tmp_path / "abl" / "ablation.json").read_text())
+    assert [r["key"] for r in res["rows"]] == ["base", "stvo"] and all(r["steps"] == 1 for r in res["rows"])
+    md = (tmp_path / "abl" / "ablation.md").read_text().splitlines()
+    assert md[0].startswith("| Method |") and md[2].startswith("| DROID-VO") and md[3].startswith("| STVO |")
+    # the STVO row was initialised from the base: its DROID parameters moved by one step only
+    stvo, _ = load_checkpoint(tmp_path / "abl" / "stvo" / "checkpoints" / "weights.pth")
+    assert stvo.config.tpm and stvo.config.sam
+    b = base.state_dict()
+    diffs = [float((stvo.state_dict()[k] - b[k]).abs().max()) for k in b if k in stvo.state_dict()]
+    assert max(diffs) < 1e-2  # one AdamW step of lr <= 2.5e-4 ... moves a weight by at most ~lr per step
+    # a re-run reuses finished rows (no training: same weights file)
+    mtime = (tmp_path / "abl" / "stvo" / "checkpoints" / "weights.pth").stat().st_mtime_ns
+    assert mod.main(["--base", str(tmp_path / "base.pth"), "--config", str(tmp_path / "cfg.yaml"), "--steps", "1",
+                     "--rows", "stvo", "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"]) == 0
+    assert (tmp_path / "abl" / "stvo" / "checkpoints" / "weights.pth").stat().st_mtime_ns == mtime
