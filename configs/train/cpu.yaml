@@ -23,7 +23,7 @@ optim:
   pct_start: 0.01
   clip: 2.5
   pixel_loss_ref_width: 512 # flow / residual weights x 512/128: DROID's balance of the loss terms at 1/4 of its width
-  amp_cpu: true            # bfloat16 convolutions: 2.8x faster steps here (docs/training.md)
+  amp_cpu: true            # bfloat16 encoders + update operator: 1.57x faster steps here (docs/training.md)
 run:
   out: runs/train_base
   threads: 1

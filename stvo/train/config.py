@@ -86,7 +86,7 @@ class OptimConfig:
     # ref_width / image width, which keeps DROID's balance of the three terms (DROID: 512 px crops).
     pixel_loss_ref_width: int = 0  # 0: DROID's weights as given
     amp: bool = True  # mixed precision on CUDA (bfloat16 where supported, else float16 with a grad scaler)
-    amp_cpu: bool = False  # bfloat16 autocast on CPU (measured 2.8x faster steps on an AVX512-BF16 CPU)
+    amp_cpu: bool = False  # bfloat16 autocast on CPU (measured 1.57x faster steps on an AVX512-BF16 CPU)
 
 
 @dataclass
