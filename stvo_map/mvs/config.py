@@ -1,0 +1,112 @@
+"""Settings of the multi-view keyframe depth stage (:func:`stvo_map.mvs.refine_keyframe_depths`).
+
+Every constant names its origin; none was tuned on a benchmark sequence.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# --- neighbour selection (MVSNet, Yao et al. ECCV 2018, view selection score) ------------------
+# score(i, j) = sum over points of G(theta), theta the triangulation angle of the point seen from
+# cameras i and j; G peaks at THETA0 and falls off with SIGMA1 below / SIGMA2 above it (degrees).
+VIEW_THETA0_DEG = 5.0
+VIEW_SIGMA1_DEG = 1.0
+VIEW_SIGMA2_DEG = 10.0
+# Source views per keyframe (MVSNet evaluates with N = 5: the reference plus 4 sources).
+NUM_VIEWS = 4
+# Points of the reference keyframe used for the score (a sub-sampled grid of its BA depth).
+VIEW_SCORE_POINTS = 1024
+# A source view must see at least this fraction of those points in front of it and inside its
+# image (below that the planes would mostly project outside it).
+MIN_VIEW_OVERLAP = 0.2
+
+# --- plane sweep --------------------------------------------------------------------------------
+# Fronto-parallel planes, uniform in inverse depth (Collins 1996; Gallup et al. CVPR 2007: uniform
+# disparity steps give uniform image-space steps).
+NUM_PLANES = 64
+# Depth range: the BA depth's [DEPTH_PERCENTILE_LO, 100 - DEPTH_PERCENTILE_LO] percentiles, the
+# near end divided by DEPTH_NEAR_MARGIN and the far end multiplied by DEPTH_RANGE_MARGIN: the
+# 1/8-resolution BA depth blurs thin near structures into the background (near surfaces are where
+# it errs most; on TartanAir P000 its 1st percentile was 2-5 x the true nearest depth).
+DEPTH_PERCENTILE_LO = 1.0
+DEPTH_NEAR_MARGIN = 4.0
+DEPTH_RANGE_MARGIN = 2.0
+# ZNCC window radius in pixels: 7 x 7 windows (COLMAP's PatchMatch default is window_radius 5 at
+# full resolution; 320x240 keyframes are half of that or less).
+NCC_RADIUS = 3
+# Windows whose grey-level standard deviation is below this (grey levels of 255) carry no evidence:
+# 8-bit quantisation plus sensor noise is ~1-2 levels, so ZNCC there correlates noise.
+MIN_TEXTURE_STD = 2.0 / 255.0
+# Cost of a plane no source view sees at a pixel: 1 - ZNCC of uncorrelated patches.
+UNSEEN_COST = 1.0
+# Guided-filter cost aggregation (He et al. 2010; Hosni et al. TPAMI 2013, cost-volume filtering):
+# radius and regularisation eps (Hosni: r = 9, eps = 1e-4 on [0, 1] intensities at ~450x375; the
+# ZNCC window already aggregates 7 x 7, so a smaller box).
+GUIDED_RADIUS = 4
+GUIDED_EPS = 1e-4
+# Planes swept per chunk (bounds the memory of the warped images: V x chunk x H x W floats).
+PLANE_CHUNK = 16
+
+# --- confidence ---------------------------------------------------------------------------------
+# Pixels whose best aggregated ZNCC is below this are unreliable (COLMAP filter_min_ncc = 0.1).
+MIN_NCC = 0.1
+# Peak-ratio confidence (Hu & Mordohai TPAMI 2012): the second minimum is searched outside this many
+# planes around the best one (its own basin).
+PEAK_EXCLUDE = 2
+
+# --- geometric consistency (MVSNet / COLMAP: reprojection error and relative depth error) -------
+GEO_MAX_REPROJ_PX = 1.0  # MVSNet: forward-backward reprojection error < 1 pixel
+GEO_MAX_REL_DEPTH = 0.01  # MVSNet: relative depth difference < 1 %
+# Views that must confirm a pixel. COLMAP's filter_min_num_consistent is 2 with ~20 source images;
+# with NUM_VIEWS sources of a sparse keyframe set a surface is often in only one of them, and
+# fusion's own consistency filter asks for 2 agreeing keyframes again.
+GEO_MIN_VIEWS = 1
+
+# --- edge-aware depth filter -------------------------------------------------------------------
+# Neighbours whose inverse depth differs by more than this (relative) are on the other side of a
+# depth edge and are not averaged (a range test of a joint bilateral filter).
+EDGE_REL_TOL = 0.05
+# A pixel is a flying pixel when the second difference of inverse depth across it (exactly 0 on
+# any plane, at any angle) exceeds this fraction of its inverse depth in some direction.
+FLYING_REL_TOL = 0.1
+
+
+
+@dataclass
+class MVSConfig:
+    """Settings of :func:`stvo_map.mvs.refine_keyframe_depths` (see the constants for origins).
+
+    Attributes:
+        num_views: source keyframes per keyframe.
+        num_planes: depth hypotheses (uniform in inverse depth).
+        depth_margin, near_margin: the BA depth range is widened by these factors (far, near).
+        ncc_radius: ZNCC window radius (pixels).
+        min_texture_std: windows with a lower grey std have no evidence (confidence 0).
+        guided_radius, guided_eps: guided-filter aggregation (radius 0: none).
+        plane_chunk: planes per chunk (memory bound).
+        min_ncc: minimum best ZNCC.
+        geo_max_reproj_px, geo_max_rel_depth, geo_min_views: geometric consistency test.
+        edge_rel_tol, flying_rel_tol: edge-aware filter.
+        fill: fill pixels without evidence (interpolation, then the BA prior; :mod:`.prior`).
+        device: torch device (None: CUDA when present).
+        progress: tqdm bar per keyframe.
+    """
+
+    num_views: int = NUM_VIEWS
+    num_planes: int = NUM_PLANES
+    depth_margin: float = DEPTH_RANGE_MARGIN
+    near_margin: float = DEPTH_NEAR_MARGIN
+    ncc_radius: int = NCC_RADIUS
+    min_texture_std: float = MIN_TEXTURE_STD
+    guided_radius: int = GUIDED_RADIUS
+    guided_eps: float = GUIDED_EPS
+    plane_chunk: int = PLANE_CHUNK
+    min_ncc: float = MIN_NCC
+    geo_max_reproj_px: float = GEO_MAX_REPROJ_PX
+    geo_max_rel_depth: float = GEO_MAX_REL_DEPTH
+    geo_min_views: int = GEO_MIN_VIEWS
+    edge_rel_tol: float = EDGE_REL_TOL
+    flying_rel_tol: float = FLYING_REL_TOL
+    fill: bool = True
+    device: str | None = None
+    progress: bool = True

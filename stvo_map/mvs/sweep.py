@@ -1,0 +1,177 @@
+"""Plane-sweep stereo of one reference keyframe against its source keyframes.
+
+1. fronto-parallel planes of the reference camera, uniform in inverse depth over a range;
+2. each source image is warped onto every plane (the plane-induced homography, evaluated per
+   pixel as ``p_j ~ d K_j R K_i^-1 p + K_j t`` and sampled bilinearly) and compared with the
+   reference by zero-mean normalised cross-correlation (ZNCC) over ``(2 r + 1)^2`` windows,
+   cost ``1 - ZNCC`` in [0, 2] (robust to gain and bias changes between views);
+3. the views are combined per pixel and plane by the mean of the best half of the views that see
+   it (Kang, Szeliski, Chai, CVPR 2001: robust to occlusion in the other half);
+4. each cost slice is aggregated by a guided filter with the reference image as guide (Hosni et
+   al. 2013: edge-preserving, cost independent of the window size);
+5. winner-take-all, then sub-plane refinement by the parabola through the best cost and its two
+   neighbours (in inverse depth, where the planes are uniform);
+6. confidence = (best ZNCC above ``min_ncc``, rescaled to [0, 1]) x peak ratio
+   ``1 - c_best / c_second`` (Hu & Mordohai 2012), and 0 where the reference window has no texture
+   or no source view sees the pixel.
+
+Memory: the warped source images of ``plane_chunk`` planes at a time, plus the aggregated cost
+volume ``(D, H, W)`` float32.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from stvo_map.mvs.config import PEAK_EXCLUDE, UNSEEN_COST, MVSConfig
+from stvo_map.mvs.filters import box_mean, guided_filter
+
+# ZNCC denominator guard (variance units of [0, 1] grey): far below MIN_TEXTURE_STD^2 = 6e-5.
+NCC_EPS = 1e-8
+
+
+@dataclass
+class SweepResult:
+    """Plane-sweep output of one keyframe (torch, on the sweep's device).
+
+    Attributes:
+        depth: (H, W) z-depth (refined; valid everywhere the sweep ran).
+        confidence: (H, W) in [0, 1] (photometric; 0 = no evidence).
+        ncc: (H, W) best aggregated ZNCC.
+        inv_planes: (D,) the inverse depths swept.
+    """
+
+    depth: torch.Tensor
+    confidence: torch.Tensor
+    ncc: torch.Tensor
+    inv_planes: torch.Tensor
+
+
+def to_grey(images_bgr: np.ndarray, device: torch.device) -> torch.Tensor:
+    """(..., H, W, 3) uint8 BGR -> (..., H, W) float32 luma in [0, 1] (ITU-R BT.601 weights)."""
+    x = torch.as_tensor(np.ascontiguousarray(images_bgr), device=device).float() / 255.0
+    return x[..., 0] * 0.114 + x[..., 1] * 0.587 + x[..., 2] * 0.299
+
+
+def depth_range(ba_depth: np.ndarray, valid: np.ndarray, percentile: float, near_margin: float,
+                far_margin: float) -> tuple[float, float]:
+    """Sweep range from the BA depth: its ``[p, 100 - p]`` percentiles, divided by ``near_margin``
+    and multiplied by ``far_margin``."""
+    d = ba_depth[valid]
+    lo, hi = np.percentile(d, [percentile, 100.0 - percentile])
+    return float(lo / near_margin), float(hi * far_margin)
+
+
+def _pixel_rays(H: int, W: int, intr: torch.Tensor) -> torch.Tensor:
+    """(3, H*W) rays ``K^-1 [u, v, 1]`` of every pixel centre."""
+    fx, fy, cx, cy = intr
+    v, u = torch.meshgrid(torch.arange(H, dtype=intr.dtype, device=intr.device),
+                          torch.arange(W, dtype=intr.dtype, device=intr.device), indexing="ij")
+    return torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)]).reshape(3, -1)
+
+
+def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
+                T_src_ref: np.ndarray, d_min: float, d_max: float, cfg: MVSConfig) -> SweepResult:
+    """Depth and confidence of the reference keyframe.
+
+    Args:
+        ref_grey: (H, W) float32 reference image in [0, 1].
+        src_grey: (V, H, W) float32 source images.
+        intr_ref: (4,) fx fy cx cy; intr_src: (V, 4).
+        T_src_ref: (V, 4, 4) reference-camera -> source-camera transforms (``T_cw[j] @ T_wc[i]``).
+        d_min, d_max: sweep range (z-depth, > 0).
+        cfg: :class:`MVSConfig`.
+
+    Returns:
+        :class:`SweepResult`.
+    """
+    dev = ref_grey.device
+    H, W = ref_grey.shape
+    V = src_grey.shape[0]
+    D = cfg.num_planes
+    r = cfg.ncc_radius
+    inv_planes = torch.linspace(1.0 / d_min, 1.0 / d_max, D, device=dev, dtype=torch.float32)  # near -> far
+
+    # reference window statistics (once)
+    mean_I = box_mean(ref_grey, r)
+    var_I = (box_mean(ref_grey * ref_grey, r) - mean_I**2).clamp_min(0.0)
+    textured = var_I >= cfg.min_texture_std**2
+
+    # per source view: A = K_j R K_i^-1 p (3, P) and b = K_j t (3,)
+    intr_r = torch.as_tensor(intr_ref, dtype=torch.float64, device=dev)
+    rays = _pixel_rays(H, W, intr_r)  # (3, P) float64
+    A, b = [], []
+    for v in range(V):
+        fx, fy, cx, cy = (float(x) for x in intr_src[v])
+        Kj = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float64, device=dev)
+        T = torch.as_tensor(T_src_ref[v], dtype=torch.float64, device=dev)
+        A.append((Kj @ T[:3, :3] @ rays).float())
+        b.append((Kj @ T[:3, 3]).float())
+    A = torch.stack(A)  # (V, 3, P)
+    b = torch.stack(b)  # (V, 3)
+
+    cost = torch.empty((D, H, W), dtype=torch.float32, device=dev)
+    seen_any = torch.zeros((H, W), dtype=torch.bool, device=dev)
+    src = src_grey[:, None]  # (V, 1, H, W)
+    for c0 in range(0, D, cfg.plane_chunk):
+        inv = inv_planes[c0:c0 + cfg.plane_chunk]  # (C,)
+        C = inv.numel()
+        d = (1.0 / inv)[None, :, None]  # (1, C, 1)
+        z = d * A[:, None, 2] + b[:, None, 2:3]  # (V, C, P)
+        zs = torch.where(z > 1e-9, z, torch.full_like(z, 1e-9))
+        u = (d * A[:, None, 0] + b[:, None, 0:1]) / zs
+        w = (d * A[:, None, 1] + b[:, None, 1:2]) / zs
+        # the window around the projection inside the source image (its centre r pixels from the border)
+        inside = (z > 1e-9) & (u >= r) & (u <= W - 1 - r) & (w >= r) & (w <= H - 1 - r)
+        grid = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, w * (2.0 / max(H - 1, 1)) - 1.0], -1)  # (V, C, P, 2)
+        grid = grid.reshape(V, C * H, W, 2)
+        J = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (V, 1, C*H, W)
+        J = J.reshape(V, C, H, W)
+        ok = inside.reshape(V, C, H, W)
+        mean_J = box_mean(J, r)
+        var_J = (box_mean(J * J, r) - mean_J**2).clamp_min(0.0)
+        cov = box_mean(J * ref_grey, r) - mean_J * mean_I
+        ncc = cov / torch.sqrt(var_J * var_I + NCC_EPS)
+        c = torch.where(ok, 1.0 - ncc.clamp(-1.0, 1.0), torch.full_like(ncc, float("inf")))
+        # mean of the best half of the views that see the pixel (at least one)
+        n_ok = ok.sum(0)  # (C, H, W)
+        k = torch.clamp((n_ok + 1) // 2, min=1)
+        kmax = (V + 1) // 2
+        c_low = torch.topk(c, kmax, dim=0, largest=False).values  # (kmax, C, H, W) ascending
+        c_low = torch.where(torch.isfinite(c_low), c_low, torch.zeros_like(c_low))
+        csum = torch.cumsum(c_low, 0)
+        best = torch.gather(csum, 0, (k - 1).clamp(max=kmax - 1)[None]).squeeze(0) / k
+        cost[c0:c0 + C] = torch.where(n_ok > 0, best, torch.full_like(best, UNSEEN_COST))
+        seen_any |= (n_ok > 0).any(0)
+
+    cost = guided_filter(mean_I, var_I, ref_grey, cost, cfg.guided_radius, cfg.guided_eps)
+
+    # winner-take-all + parabola sub-plane refinement
+    c_best, idx = cost.min(0)  # (H, W)
+    im = (idx - 1).clamp(0, D - 1)
+    ip = (idx + 1).clamp(0, D - 1)
+    cm = torch.gather(cost, 0, im[None])[0]
+    cp = torch.gather(cost, 0, ip[None])[0]
+    curv = cm - 2 * c_best + cp
+    interior = (idx > 0) & (idx < D - 1) & (curv > 0)
+    offset = torch.where(interior, 0.5 * (cm - cp) / curv.clamp_min(1e-12), torch.zeros_like(curv)).clamp(-0.5, 0.5)
+    step = inv_planes[1] - inv_planes[0] if D > 1 else torch.zeros((), device=dev)
+    inv_best = inv_planes[idx] + offset * step
+    depth = 1.0 / inv_best.clamp_min(1e-12)
+    c_ref = c_best - 0.25 * (cm - cp) * offset  # parabola minimum value
+    c_ref = torch.where(interior, torch.minimum(c_ref, c_best), c_best)
+
+    # confidence: best ZNCC above min_ncc, times peak ratio against the second basin
+    planes = torch.arange(D, device=dev)[:, None, None]
+    far = (planes - idx[None]).abs() > PEAK_EXCLUDE
+    c_second = torch.where(far, cost, torch.full_like(cost, float("inf"))).min(0).values
+    ncc_best = 1.0 - c_ref
+    photo = ((ncc_best - cfg.min_ncc) / (1.0 - cfg.min_ncc)).clamp(0.0, 1.0)
+    pkr = torch.where(torch.isfinite(c_second) & (c_second > 0),
+                      1.0 - c_ref.clamp_min(0.0) / c_second.clamp_min(1e-12), torch.zeros_like(c_ref)).clamp(0.0, 1.0)
+    # a minimum at the end of the range is a clipped one, not a located one
+    conf = photo * pkr * textured * seen_any * interior
+    return SweepResult(depth=depth, confidence=conf, ncc=ncc_best, inv_planes=inv_planes)
