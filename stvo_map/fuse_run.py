@@ -11,6 +11,8 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
+
 from stvo.errors import InputError
 from stvo.utils.atomic import write_text_atomic
 from stvo.vo.keyframe_set import KeyframeSet
@@ -24,11 +26,14 @@ DEFAULT_OUT = "map"  # sub-folder of the run folder for the map files
 MAP_JSON = "map.json"
 COLMAP_DIR = "colmap"
 NERFSTUDIO_DIR = "nerfstudio"
+DEPTHS_FILE = "depths.npz"  # the refined keyframe depths and confidences (fuse --depth mvs)
 
 
-def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = True) -> list[str]:
-    """Names (inside the output folder) that ``fuse`` writes with these options."""
-    names = [f"mesh.{fmt}" for fmt in formats] + ["points.ply", "cameras.glb", MAP_JSON]
+def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = True, depths: bool = True) -> list[str]:
+    """Names (inside the output folder) that ``fuse`` writes with these options (``depths``: the
+    refined keyframe depths of ``--depth mvs``)."""
+    names = [f"mesh.{fmt}" for fmt in formats] + ["points.ply", "cameras.glb"] + ([DEPTHS_FILE] if depths else [])
+    names.append(MAP_JSON)
     return names + ([COLMAP_DIR] if colmap else []) + ([NERFSTUDIO_DIR] if nerfstudio else [])
 
 
@@ -77,6 +82,8 @@ def fuse_run(
     reference: str | os.PathLike | None = None,
     reference_threshold: float | None = None,
     reference_frames: int | None = None,
+    depth: str = "ba",
+    mvs_config=None,
 ) -> dict:
     """Fuse ``run_dir/keyframes.npz`` and write the map files.
 
@@ -98,6 +105,11 @@ def fuse_run(
             (:func:`stvo_map.map_reference.evaluate_against_source`) go to ``map.json["metrics"]``.
         reference_threshold: precision / recall distance in metres (None: 1 % of the extent).
         reference_frames: most ground-truth frames in the reference cloud (None: the default).
+        depth: keyframe depth to fuse: ``"ba"`` (the VO's, as in ``keyframes.npz``) or ``"mvs"``
+            (:func:`stvo_map.mvs.refine_keyframe_depths`; written to ``out/depths.npz``, the
+            consistency filter and TSDF then use its depth and confidence; ``keyframes.npz`` is
+            not changed).
+        mvs_config: :class:`stvo_map.mvs.MVSConfig` for ``depth="mvs"``.
 
     Returns:
         the summary written to ``out/map.json`` plus ``"files"`` (paths written) and
@@ -126,7 +138,16 @@ def fuse_run(
         from stvo_map.map_reference import open_reference
 
         src = open_reference(reference)  # bad reference: fail before fusing
-    result = fuse_keyframes(kfs, cfg)  # raises before anything is written
+    from stvo_map.mvs import DEPTH_METHODS, apply_depths, refine_keyframe_depths
+
+    if depth not in DEPTH_METHODS:
+        raise InputError(f"unknown depth {depth!r}; choose from {', '.join(DEPTH_METHODS)}")
+    kd = None
+    kfs_fuse = kfs
+    if depth == "mvs":
+        kd = refine_keyframe_depths(kfs, mvs_config)
+        kfs_fuse = apply_depths(kfs, kd)  # a copy: poses and images as in keyframes.npz
+    result = fuse_keyframes(kfs_fuse, cfg)  # raises before anything is written
     metrics = None
     if src is not None:
         from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
@@ -144,6 +165,9 @@ def fuse_run(
     written.append(
         write_camera_scene(out / "cameras.glb", kfs.T_wc, kfs.intrinsics, kfs.image_size, median_depth=result.stats["median_depth"])
     )
+    if kd is not None:
+        kd.save(out / DEPTHS_FILE)
+        written.append(out / DEPTHS_FILE)
     summary = {
         "keyframes": len(kfs),
         "voxel_size": result.voxel_size,
@@ -152,11 +176,21 @@ def fuse_run(
         "scale": scale,
         "filter": cfg.filter,
         "stats": result.stats,
+        "depth": {"method": depth},
     }
+    if kd is not None:
+        summary["depth"].update({
+            "file": DEPTHS_FILE,
+            "keyframes_mvs": int(np.sum(kd.method == "mvs")),
+            "confident_fraction": float(np.mean(kd.confidence > 0)),
+            "seconds": kd.seconds,
+            "seconds_per_keyframe": kd.seconds_per_keyframe,
+            "warnings": kd.warnings,
+        })
     if metrics is not None:
         summary["metrics"] = metrics
     if colmap:
-        rec = write_colmap(out / COLMAP_DIR, kfs, masks=result.masks)
+        rec = write_colmap(out / COLMAP_DIR, kfs_fuse, masks=result.masks)
         written.append(out / COLMAP_DIR)
         summary["colmap"] = {
             "images": rec.num_images(),
@@ -167,7 +201,7 @@ def fuse_run(
     if nerfstudio:
         write_nerfstudio(out / NERFSTUDIO_DIR, kfs, points=result.points)
         written.append(out / NERFSTUDIO_DIR)
-    names = fuse_outputs(formats, colmap, nerfstudio)
+    names = fuse_outputs(formats, colmap, nerfstudio, depths=kd is not None)
     removed = remove_stale_outputs(out, previous, names)
     summary["outputs"] = names
     write_text_atomic(out / MAP_JSON, json.dumps(summary, indent=2))

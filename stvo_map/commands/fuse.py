@@ -10,6 +10,16 @@ replaces every output, and deletes the outputs of the earlier fuse (listed in it
 the new options do not produce (e.g. ``mesh.obj`` after ``--formats ply``, ``colmap/`` without
 ``--colmap``); other files in it are kept.
 
+``--depth`` chooses the keyframe depth that is fused: ``ba``, the VO's bundle-adjusted depth as
+stored in ``keyframes.npz`` (1/8 resolution, upsampled), or ``mvs``, dense multi-view stereo on the
+keyframes' full-resolution images with the VO's poses (a plane sweep with ZNCC over the best
+neighbouring keyframes, guided-filter aggregation, sub-plane refinement, multi-view geometric
+consistency, an edge-aware filter against flying pixels; pixels without image evidence are
+interpolated or take the BA depth). With ``mvs`` the refined depths and per-pixel confidences go to
+``OUT/depths.npz`` (keys ``depth``, ``confidence``, ``method``, ``views``, ``source_index``) and
+the consistency filter and TSDF fusion use them; ``keyframes.npz`` is left unchanged. Keyframes
+with no overlapping keyframe (or a one-keyframe run) keep their BA depth, with a warning.
+
 With ``--reference INPUT`` (a TartanAir, TUM RGB-D or ETH3D sequence, or a synthetic one from
 ``stvo-map synth``: ground-truth depth and poses), the map is moved into the ground-truth frame by
 the Sim(3) alignment of the keyframe trajectory to the ground truth, and compared with a cloud
@@ -21,12 +31,18 @@ Chamfer distance (metres), precision / recall / F-score at ``--reference-thresho
 from __future__ import annotations
 
 import argparse
+import sys
 
 from stvo.errors import InputError
 from stvo_map.export import MESH_FORMATS
 from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
+from stvo_map.mvs.config import NUM_PLANES, NUM_VIEWS
+from stvo_map.mvs.pipeline import DEPTH_METHODS
+
+# Depth fused by default (scripts/bench_depth.py decides: see the README).
+DEFAULT_DEPTH = "ba"
 
 
 def _positive(text: str) -> float:
@@ -68,6 +84,13 @@ def add_parser(sub) -> None:
         help="metric scale from a ground-truth trajectory (TUM / KITTI / EuRoC) or a COLMAP model folder",
     )
     p.add_argument("--formats", type=_formats, default=list(MESH_FORMATS), help="mesh formats, comma separated (default ply,glb,obj)")
+    p.add_argument("--depth", choices=list(DEPTH_METHODS), default=DEFAULT_DEPTH,
+                   help=f"keyframe depth to fuse: ba (the VO's) or mvs (multi-view stereo refined; default {DEFAULT_DEPTH})")
+    p.add_argument("--mvs-views", type=int, default=None, metavar="N",
+                   help=f"source keyframes per keyframe for --depth mvs (default {NUM_VIEWS})")
+    p.add_argument("--mvs-planes", type=int, default=None, metavar="N",
+                   help=f"depth planes swept for --depth mvs (default {NUM_PLANES})")
+    p.add_argument("--device", default="auto", help="torch device of --depth mvs: cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
     p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
     p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
@@ -103,6 +126,17 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
     if args.reference_frames is not None and args.reference_frames < 1:
         raise InputError(f"--reference-frames must be at least 1, got {args.reference_frames}")
+    from stvo_map.mvs import MVSConfig
+
+    mvs = MVSConfig(device=args.device, progress=not args.no_progress)
+    if args.mvs_views is not None:
+        if args.mvs_views < 1:
+            raise InputError(f"--mvs-views must be at least 1, got {args.mvs_views}")
+        mvs.num_views = args.mvs_views
+    if args.mvs_planes is not None:
+        if args.mvs_planes < 3:
+            raise InputError(f"--mvs-planes must be at least 3, got {args.mvs_planes}")
+        mvs.num_planes = args.mvs_planes
     summary = fuse_run(
         args.run_dir,
         out_dir=args.out,
@@ -115,8 +149,16 @@ def run(args: argparse.Namespace) -> int:
         reference=args.reference,
         reference_threshold=args.reference_threshold,
         reference_frames=args.reference_frames,
+        depth=args.depth,
+        mvs_config=mvs,
     )
+    for w in summary.get("depth", {}).get("warnings", []):
+        print(f"stvo-map fuse: warning: {w}", file=sys.stderr)
     s = summary["stats"]
+    if args.depth == "mvs":
+        dd = summary["depth"]
+        print(f"MVS depth: {dd['keyframes_mvs']} of {s['keyframes']} keyframes, {100 * dd['confident_fraction']:.1f} % "
+              f"of pixels confident, {dd['seconds_per_keyframe']:.2f} s per keyframe")
     print(
         f"fused {s['keyframes']} keyframes ({s['pixels_fused']} of {s['pixels_valid']} pixels kept), "
         f"voxel {summary['voxel_size']:.4g}: mesh {s['vertices']} vertices / {s['faces']} faces, {s['points']} points"

@@ -87,8 +87,8 @@ def flying_pixels(inv: torch.Tensor, valid: torch.Tensor, rel_tol: float) -> tor
 
     The inverse depth of a plane is affine in the pixel coordinates, so its second difference
     ``inv[p - d] - 2 inv[p] + inv[p + d]`` is 0 on every plane, whatever its slant; a pixel is
-    flagged when, in one of the 4 directions, it exceeds ``rel_tol * inv[p]`` or a neighbour in
-    that direction is invalid while the pixel sits on a jump.
+    flagged when, in one of the 4 directions, it exceeds ``rel_tol * inv[p]``, or when both its
+    neighbours in that direction are flagged (a pixel half-way across a jump).
 
     Args:
         inv: (H, W) inverse depth; valid: (H, W) bool; rel_tol: relative tolerance.
@@ -99,10 +99,11 @@ def flying_pixels(inv: torch.Tensor, valid: torch.Tensor, rel_tol: float) -> tor
     flag = torch.zeros_like(valid)
     for dy, dx in _OFFSETS:
         a, b = _shift(inv, -dy, -dx), _shift(inv, dy, dx)
-        va, vb = _shift(valid, -dy, -dx), _shift(valid, dy, dx)
-        both = va & vb
-        second = (a - 2 * inv + b).abs()
-        flag |= both & (second > rel_tol * inv)
+        both = _shift(valid, -dy, -dx) & _shift(valid, dy, dx)
+        f = both & ((a - 2 * inv + b).abs() > rel_tol * inv)
+        # a pixel half-way across a jump has a zero second difference itself, but both of its
+        # neighbours in that direction are flagged
+        flag |= f | (_shift(f, -dy, -dx) & _shift(f, dy, dx))
     return flag & valid
 
 

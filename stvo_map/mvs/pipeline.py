@@ -98,7 +98,7 @@ def ba_depths(kfs: KeyframeSet) -> tuple[np.ndarray, np.ndarray]:
 def ba_keyframe_depths(kfs: KeyframeSet) -> KeyframeDepths:
     """The BA depth as a :class:`KeyframeDepths` (``fuse --depth ba``)."""
     depth, conf = ba_depths(kfs)
-    return KeyframeDepths(depth, conf, np.array(["ba"] * len(kfs)), [np.zeros(0, np.int64)] * len(kfs),
+    return KeyframeDepths(depth, conf, np.array(["ba"] * len(kfs), dtype="U3"), [np.zeros(0, np.int64)] * len(kfs),
                           kfs.source_index.copy())
 
 

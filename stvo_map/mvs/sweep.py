@@ -73,6 +73,76 @@ def _pixel_rays(H: int, W: int, intr: torch.Tensor) -> torch.Tensor:
     return torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)]).reshape(3, -1)
 
 
+def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Aggregated matching cost of per-pixel inverse-depth hypotheses.
+
+    Args:
+        ref_grey, mean_I, var_I: (H, W) reference image and its window mean / variance.
+        src: (V, 1, H, W) source images; A: (V, 3, P), b: (V, 3) the warp ``p_j ~ d A + b``.
+        hyp: (D, P) inverse depth hypotheses per pixel (planes: the same in every column).
+
+    Returns:
+        cost (D, H, W) after best-half view selection and guided filtering, and seen (H, W) bool:
+        some view saw the pixel at some hypothesis.
+    """
+    H, W = ref_grey.shape
+    V = src.shape[0]
+    D = hyp.shape[0]
+    r = cfg.ncc_radius
+    dev = ref_grey.device
+    cost = torch.empty((D, H, W), dtype=torch.float32, device=dev)
+    seen_any = torch.zeros((H, W), dtype=torch.bool, device=dev)
+    for c0 in range(0, D, cfg.plane_chunk):
+        inv = hyp[c0:c0 + cfg.plane_chunk]  # (C, P)
+        C = inv.shape[0]
+        d = (1.0 / inv.clamp_min(1e-12))[None]  # (1, C, P)
+        z = d * A[:, None, 2] + b[:, None, 2:3]  # (V, C, P)
+        zs = torch.where(z > 1e-9, z, torch.full_like(z, 1e-9))
+        u = (d * A[:, None, 0] + b[:, None, 0:1]) / zs
+        w = (d * A[:, None, 1] + b[:, None, 1:2]) / zs
+        # the window around the projection inside the source image (its centre r pixels from the border)
+        inside = (z > 1e-9) & (u >= r) & (u <= W - 1 - r) & (w >= r) & (w <= H - 1 - r)
+        grid = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, w * (2.0 / max(H - 1, 1)) - 1.0], -1)  # (V, C, P, 2)
+        grid = grid.reshape(V, C * H, W, 2)
+        J = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (V, 1, C*H, W)
+        J = J.reshape(V, C, H, W)
+        ok = inside.reshape(V, C, H, W)
+        mean_J = box_mean(J, r)
+        var_J = (box_mean(J * J, r) - mean_J**2).clamp_min(0.0)
+        cov = box_mean(J * ref_grey, r) - mean_J * mean_I
+        ncc = cov / torch.sqrt(var_J * var_I + NCC_EPS)
+        c = torch.where(ok, 1.0 - ncc.clamp(-1.0, 1.0), torch.full_like(ncc, float("inf")))
+        # mean of the best half of the views that see the pixel (at least one)
+        n_ok = ok.sum(0)  # (C, H, W)
+        k = torch.clamp((n_ok + 1) // 2, min=1)
+        kmax = (V + 1) // 2
+        c_low = torch.topk(c, kmax, dim=0, largest=False).values  # (kmax, C, H, W) ascending
+        c_low = torch.where(torch.isfinite(c_low), c_low, torch.zeros_like(c_low))
+        csum = torch.cumsum(c_low, 0)
+        best = torch.gather(csum, 0, (k - 1).clamp(max=kmax - 1)[None]).squeeze(0) / k
+        cost[c0:c0 + C] = torch.where(n_ok > 0, best, torch.full_like(best, UNSEEN_COST))
+        seen_any |= (n_ok > 0).any(0)
+    return guided_filter(mean_I, var_I, ref_grey, cost, cfg.guided_radius, cfg.guided_eps), seen_any
+
+
+def _parabola(cost: torch.Tensor, c_best: torch.Tensor, idx: torch.Tensor):
+    """Sub-sample minimum of the parabola through the best cost and its two neighbours.
+
+    Returns:
+        offset (H, W) in [-0.5, 0.5] hypothesis steps, the parabola's minimum cost, and interior
+        (H, W) bool: the minimum is not at an end of the hypotheses and the parabola is convex.
+    """
+    D = cost.shape[0]
+    cm = torch.gather(cost, 0, (idx - 1).clamp(0, D - 1)[None])[0]
+    cp = torch.gather(cost, 0, (idx + 1).clamp(0, D - 1)[None])[0]
+    curv = cm - 2 * c_best + cp
+    interior = (idx > 0) & (idx < D - 1) & (curv > 0)
+    offset = torch.where(interior, 0.5 * (cm - cp) / curv.clamp_min(1e-12), torch.zeros_like(curv)).clamp(-0.5, 0.5)
+    c_ref = c_best - 0.25 * (cm - cp) * offset
+    c_ref = torch.where(interior, torch.minimum(c_ref, c_best), c_best)
+    return offset, c_ref, interior
+
+
 def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
                 T_src_ref: np.ndarray, d_min: float, d_max: float, cfg: MVSConfig) -> SweepResult:
     """Depth and confidence of the reference keyframe.
@@ -113,56 +183,15 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     A = torch.stack(A)  # (V, 3, P)
     b = torch.stack(b)  # (V, 3)
 
-    cost = torch.empty((D, H, W), dtype=torch.float32, device=dev)
-    seen_any = torch.zeros((H, W), dtype=torch.bool, device=dev)
     src = src_grey[:, None]  # (V, 1, H, W)
-    for c0 in range(0, D, cfg.plane_chunk):
-        inv = inv_planes[c0:c0 + cfg.plane_chunk]  # (C,)
-        C = inv.numel()
-        d = (1.0 / inv)[None, :, None]  # (1, C, 1)
-        z = d * A[:, None, 2] + b[:, None, 2:3]  # (V, C, P)
-        zs = torch.where(z > 1e-9, z, torch.full_like(z, 1e-9))
-        u = (d * A[:, None, 0] + b[:, None, 0:1]) / zs
-        w = (d * A[:, None, 1] + b[:, None, 1:2]) / zs
-        # the window around the projection inside the source image (its centre r pixels from the border)
-        inside = (z > 1e-9) & (u >= r) & (u <= W - 1 - r) & (w >= r) & (w <= H - 1 - r)
-        grid = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, w * (2.0 / max(H - 1, 1)) - 1.0], -1)  # (V, C, P, 2)
-        grid = grid.reshape(V, C * H, W, 2)
-        J = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (V, 1, C*H, W)
-        J = J.reshape(V, C, H, W)
-        ok = inside.reshape(V, C, H, W)
-        mean_J = box_mean(J, r)
-        var_J = (box_mean(J * J, r) - mean_J**2).clamp_min(0.0)
-        cov = box_mean(J * ref_grey, r) - mean_J * mean_I
-        ncc = cov / torch.sqrt(var_J * var_I + NCC_EPS)
-        c = torch.where(ok, 1.0 - ncc.clamp(-1.0, 1.0), torch.full_like(ncc, float("inf")))
-        # mean of the best half of the views that see the pixel (at least one)
-        n_ok = ok.sum(0)  # (C, H, W)
-        k = torch.clamp((n_ok + 1) // 2, min=1)
-        kmax = (V + 1) // 2
-        c_low = torch.topk(c, kmax, dim=0, largest=False).values  # (kmax, C, H, W) ascending
-        c_low = torch.where(torch.isfinite(c_low), c_low, torch.zeros_like(c_low))
-        csum = torch.cumsum(c_low, 0)
-        best = torch.gather(csum, 0, (k - 1).clamp(max=kmax - 1)[None]).squeeze(0) / k
-        cost[c0:c0 + C] = torch.where(n_ok > 0, best, torch.full_like(best, UNSEEN_COST))
-        seen_any |= (n_ok > 0).any(0)
+    hyp = inv_planes[:, None].expand(D, H * W)
+    cost, seen_any = _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg)
 
-    cost = guided_filter(mean_I, var_I, ref_grey, cost, cfg.guided_radius, cfg.guided_eps)
-
-    # winner-take-all + parabola sub-plane refinement
+    # winner-take-all + parabola sub-plane refinement (in inverse depth, where the planes are uniform)
     c_best, idx = cost.min(0)  # (H, W)
-    im = (idx - 1).clamp(0, D - 1)
-    ip = (idx + 1).clamp(0, D - 1)
-    cm = torch.gather(cost, 0, im[None])[0]
-    cp = torch.gather(cost, 0, ip[None])[0]
-    curv = cm - 2 * c_best + cp
-    interior = (idx > 0) & (idx < D - 1) & (curv > 0)
-    offset = torch.where(interior, 0.5 * (cm - cp) / curv.clamp_min(1e-12), torch.zeros_like(curv)).clamp(-0.5, 0.5)
-    step = inv_planes[1] - inv_planes[0] if D > 1 else torch.zeros((), device=dev)
-    inv_best = inv_planes[idx] + offset * step
+    offset, c_ref, interior = _parabola(cost, c_best, idx)
+    inv_best = inv_planes[idx] + offset * (inv_planes[1] - inv_planes[0])
     depth = 1.0 / inv_best.clamp_min(1e-12)
-    c_ref = c_best - 0.25 * (cm - cp) * offset  # parabola minimum value
-    c_ref = torch.where(interior, torch.minimum(c_ref, c_best), c_best)
 
     # confidence: best ZNCC above min_ncc, times peak ratio against the second basin
     planes = torch.arange(D, device=dev)[:, None, None]
