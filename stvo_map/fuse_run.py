@@ -145,7 +145,7 @@ def fuse_run(
     kd = None
     kfs_fuse = kfs
     if depth == "mvs":
-        kd = refine_keyframe_depths(kfs, mvs_config)
+        kd = refine_keyframe_depths(kfs, mvs_config)  # kd.depth / kd.confidence: (K, H, W)
         kfs_fuse = apply_depths(kfs, kd)  # a copy: poses and images as in keyframes.npz
     result = fuse_keyframes(kfs_fuse, cfg)  # raises before anything is written
     metrics = None

@@ -2,14 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 
 from stvo_map.geometry import invert_poses
 from stvo_map.mvs import MVSConfig, refine_keyframe_depths
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import box_mean, edge_aware_smooth, flying_pixels
-from stvo_map.mvs.metrics import depth_errors
 from stvo_map.mvs.sweep import plane_sweep, to_grey
 from stvo_map.mvs.views import select_views, view_score_matrix
 
