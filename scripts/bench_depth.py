@@ -79,6 +79,8 @@ def main() -> int:
     p.add_argument("--poses", choices=["vo", "gt", "both"], default="both")
     p.add_argument("--depth", choices=["ba", "mvs", "both"], default="both")
     p.add_argument("--no-map", action="store_true", help="depth metrics only (no fusion / F-score)")
+    p.add_argument("--views", type=int, default=None, help="MVS source views (default: MVSConfig's)")
+    p.add_argument("--planes", type=int, default=None, help="MVS depth planes (default: MVSConfig's)")
     p.add_argument("--device", default=None, help="torch device for the MVS (default: CUDA when present)")
     p.add_argument("--json", default=str(REPO / "outputs" / "bench_depth.json"))
     args = p.parse_args()
@@ -116,7 +118,13 @@ def main() -> int:
             row = {"poses": pn, "depth": dn, "keyframes": len(kfs)}
             if dn == "mvs":
                 c0 = time.process_time()
-                kd = refine_keyframe_depths(kfs, MVSConfig(device=args.device, progress=True))
+                mcfg = MVSConfig(device=args.device, progress=True)
+                if args.views is not None:
+                    mcfg.num_views = args.views
+                if args.planes is not None:
+                    mcfg.num_planes = args.planes
+                row["mvs_views"], row["mvs_planes"] = mcfg.num_views, mcfg.num_planes
+                kd = refine_keyframe_depths(kfs, mcfg)
                 row["seconds_per_keyframe"] = kd.seconds_per_keyframe
                 row["cpu_seconds_per_keyframe"] = (time.process_time() - c0) / len(kfs)
                 row["seconds_total"] = kd.seconds
