@@ -70,6 +70,7 @@ def in_use_rss_mb() -> float:
 def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | None = None) -> dict:
     import torch
 
+    from stvo.data.frame import Frame
     from stvo.data.synthetic import SynthConfig, render_sequence
     from stvo.vo.config import STVOMatcherConfig, preset
     from stvo.vo.matchers.dis import DISMatcher
@@ -100,8 +101,8 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     t = time.perf_counter()
-    for ts, im in zip(seq.timestamps, seq.images):
-        vo.track(float(ts), im)
+    for k, (ts, im) in enumerate(zip(seq.timestamps, seq.images)):
+        vo.track(Frame(float(ts), im, seq.intrinsics, index=k, source_index=k))
         peak = max(peak, rss_mb())
     res = vo.terminate()
     dt = time.perf_counter() - t
@@ -133,7 +134,7 @@ def long_memory(frames: int, probe: int, device: str) -> dict:
         curve = []  # (frame, raw RSS, in-use RSS, seconds so far) every SAMPLE_EVERY frames
         t = time.perf_counter()
         for i, fr in enumerate(src):
-            vo.track(fr.timestamp, fr.image)
+            vo.track(fr)
             if (i + 1) % SAMPLE_EVERY == 0 or i + 1 == probe:
                 raw = rss_mb()
                 curve.append((i + 1, round(raw, 1), round(in_use_rss_mb(), 1), round(time.perf_counter() - t, 1)))

@@ -12,6 +12,12 @@ is older than ``n - 4`` become inactive.
 Per new keyframe ``t1 - 1``: age-out old edges, proximity edges from the last ``new_edge_span``
 keyframes to the last ``frontend_window``, ``iters1`` updates, remove keyframe ``t1 - 2`` when
 its distance to ``t1 - 3`` is below ``keyframe_thresh`` (else ``iters2`` more updates).
+
+Matcher-specific steps come from the matcher's :class:`~stvo.vo.matchers.base.FrontendSchedule`
+(``dis``: consecutive edges first at initialisation, motion-only pre-alignment of each new
+keyframe). All slot-indexed state, the graph included, lives in the
+:class:`~stvo.vo.buffer.KeyframeWindow`; :meth:`Frontend.snapshot` / :meth:`Frontend.restore`
+roll back the window and the frontend's own counters together.
 """
 from __future__ import annotations
 
@@ -21,14 +27,11 @@ from stvo.geom import ba as geom_ba
 from stvo.geom.projective import coords_grid, frame_distance, reproject
 from stvo.vo.buffer import KeyframeWindow
 from stvo.vo.config import VOConfig
-from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
+from stvo.vo.graph import neighborhood_edges, proximity_edges
 from stvo.vo.matchers.base import Matcher
 
 # DROID __initialize: after init, edges with a source older than n - 4 are made inactive.
 INIT_KEEP_RECENT = 4
-# Motion-only updates aligning a new keyframe before its edges are built (matchers with
-# wants_prealign): as many as the trajectory filler's motion-only refinement (DROID: 6).
-PREALIGN_ITERS = 6
 
 
 class Frontend:
@@ -37,17 +40,38 @@ class Frontend:
     Args:
         config: VO configuration.
         matcher: correspondence source.
-        window: the keyframe window (poses, inverse depths, per-slot matcher data).
-        graph: the frame graph over the window's slots.
+        window: the keyframe window (all slot-indexed state, the frame graph included).
+
+    Attributes:
+        initialized: the map was initialised (:meth:`initialize` ran).
+        estimate_valid: the poses and depths are an estimate (not the initial values), so the
+            flow they induce is a meaningful hint for new edges.
+        n_updates: number of :meth:`update` calls.
     """
 
-    def __init__(self, config: VOConfig, matcher: Matcher, window: KeyframeWindow, graph: FactorGraph):
+    def __init__(self, config: VOConfig, matcher: Matcher, window: KeyframeWindow):
         self.cfg = config
         self.matcher = matcher
         self.window = window
-        self.graph = graph
         self.initialized = False
+        self.estimate_valid = False
         self.n_updates = 0
+
+    @property
+    def graph(self):
+        """The window's frame graph (:class:`~stvo.vo.graph.FactorGraph`)."""
+        return self.window.graph
+
+    # -- rollback ----------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """Everything an update can change: the window (with the graph) and the counters."""
+        return dict(window=self.window.snapshot(), initialized=self.initialized,
+                    estimate_valid=self.estimate_valid, n_updates=self.n_updates)
+
+    def restore(self, snap: dict) -> None:
+        self.window.restore(snap["window"])
+        self.initialized, self.estimate_valid = snap["initialized"], snap["estimate_valid"]
+        self.n_updates = snap["n_updates"]
 
     # -- helpers ---------------------------------------------------------------------------------
     def distance(self, ii: torch.Tensor, jj: torch.Tensor, bidirectional: bool = True) -> torch.Tensor:
@@ -69,15 +93,16 @@ class Frontend:
         dev = w.device
         rep = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii.to(dev), jj.to(dev))
         grid = coords_grid(w.ht, w.wd, dtype=rep.coords.dtype, device=dev)
-        hint = (rep.coords - grid) * rep.valid[..., None] if self.initialized else None
+        hint = (rep.coords - grid) * rep.valid[..., None] if self.estimate_valid else None
         state = self.matcher.init_edges(w.data[:n], ii, jj, init_flow=hint, fresh=fresh)
         self.graph.add(ii, jj, state, rep.coords, remove_oldest=remove_oldest)
         return int(ii.numel())
 
-    def prealign(self, iters: int = PREALIGN_ITERS) -> None:
+    def prealign(self, iters: int) -> None:
         """Motion-only alignment of the newest keyframe on the edge from the previous one.
 
-        Project decision for matchers that compute correspondences once per edge (``dis``): the
+        Project decision for matchers that compute correspondences once per edge
+        (``FrontendSchedule.prealign_iters``, ``dis``): the
         new keyframe starts at the previous pose (DROID); aligning it first makes the flow
         induced by the estimate a good initialisation for its other edges. Poses of the older
         keyframes and all depths are untouched.
@@ -119,13 +144,9 @@ class Frontend:
         ii, jj = g.ii.to(dev), g.jj.to(dev)
         rep = reproject(w.poses[:n], w.disps[:n], w.intrinsics[:n], ii, jj)
         step = self.matcher.step(g.state, w.data[:n], ii, jj, rep.coords, rep.valid, disps=w.disps[:n],
-                                 target_prev=g.target)
+                                 target_prev=g.target, slot_states=w.slot_states)
         g.state, g.target, g.weight = step.state, step.targets, step.weights
-        if step.eta is not None:
-            w.eta[step.eta_ix.to(dev)] = step.eta
-        if step.upmask is not None:
-            for k, slot in enumerate(step.eta_ix.tolist()):
-                w.extra[slot]["upmask"] = step.upmask[k]
+        w.apply_step(step)
         self._update_confidence(ii, step.weights)
 
         if t0 is None:
@@ -163,22 +184,22 @@ class Frontend:
     def initialize(self) -> None:
         """DROID ``__initialize`` over all keyframes in the window (first pose fixed).
 
-        Matchers that compute correspondences once per edge (``wants_prealign``) first get the
-        consecutive edges alone (their flows were tracked frame by frame), so that the longer
-        edges added next can be initialised with the flow induced by that first estimate.
+        With ``FrontendSchedule.init_consecutive_first`` (``dis``) the consecutive edges come
+        alone first (their flows were tracked frame by frame), so that the longer edges added
+        next can be initialised with the flow induced by that first estimate.
         """
         cfg, n = self.cfg, self.window.n
-        if self.matcher.wants_prealign:
+        if self.matcher.schedule.init_consecutive_first:
             ii, jj = neighborhood_edges(0, n, 1)
             self.add_edges(ii, jj, remove_oldest=False)
             for _ in range(cfg.warmup_iters):
                 self.update(t0=1)
-            self.initialized = True  # from here on the estimate is a meaningful hint
+            self.estimate_valid = True
         ii, jj = neighborhood_edges(0, n, cfg.warmup_radius)
         self.add_edges(ii, jj, remove_oldest=False)
         for _ in range(cfg.warmup_iters):
             self.update(t0=1)
-        self.initialized = True
+        self.initialized = self.estimate_valid = True
         self.add_proximity_edges(0, 0, cfg.warmup_prox_radius, cfg.warmup_prox_nms, remove_oldest=False)
         for _ in range(cfg.warmup_iters):
             self.update(t0=1)
@@ -193,8 +214,8 @@ class Frontend:
         cfg, g = self.cfg, self.graph
         g.remove(g.age > cfg.max_age, store=True)
         t1 = self.window.n
-        if self.matcher.wants_prealign:
-            self.prealign()
+        if self.matcher.schedule.prealign_iters > 0:
+            self.prealign(self.matcher.schedule.prealign_iters)
         self.add_proximity_edges(t1 - cfg.new_edge_span, max(t1 - cfg.frontend_window, 0), cfg.frontend_radius,
                                  cfg.frontend_nms, remove_oldest=True, fresh=t1 - 1)
         for _ in range(cfg.iters1):
@@ -203,9 +224,7 @@ class Frontend:
         if t1 >= 3:
             d = self.distance(torch.tensor([t1 - 3]), torch.tensor([t1 - 2]))
             if float(d[0]) < cfg.keyframe_thresh:
-                g.remove_keyframe(t1 - 2)
                 removed = self.window.remove(t1 - 2)
-                self.matcher.on_slot_removed(t1 - 2)
         if removed is None:
             for _ in range(cfg.iters2):
                 self.update()

@@ -3,7 +3,7 @@
 Example:
     >>> vo = VisualOdometry(preset("default"), DISMatcher(), "cpu", intrinsics=K)
     >>> for frame in open_input("video.mp4"):
-    ...     vo.track(frame.timestamp, frame.image)
+    ...     vo.track(frame)
     >>> res = vo.terminate()          # VOResult: timestamps, T_wc (N, 4, 4), keyframes (KeyframeSet)
 
 Pipeline per frame (DROID-VO): the matcher prepares the frame; the motion filter decides whether
@@ -24,6 +24,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -31,14 +32,16 @@ import torch
 from stvo.errors import InputError, TrackingError
 from stvo.geom import lie
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, downsample_intrinsics
-from stvo.vo.buffer import ArchivedKeyframe, KeyframeWindow, SpillStore
+from stvo.vo.buffer import ArchivedKeyframe, KeyframeWindow, PendingFrame, PendingFrames, SpillStore
 from stvo.vo.config import VOConfig
 from stvo.vo.filler import Anchor, Bracket, TrajectoryFiller
 from stvo.vo.frontend import Frontend
-from stvo.vo.graph import FactorGraph
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.matchers.base import Matcher
 from stvo.vo.motion_filter import MotionFilter
+
+if TYPE_CHECKING:  # only the type: any object with these attributes works
+    from stvo.data.frame import Frame
 
 # Extra window slots beyond those the graph can reference (frontend_window + new_edge_span +
 # inactive_margin): room for keyframes whose edges have not aged out yet.
@@ -102,6 +105,7 @@ class VisualOdometry:
         self.size: tuple[int, int] | None = None  # (H, W)
         # per input frame
         self.timestamps: list[float] = []
+        self.source_index: list[int] = []  # raw input frame number (Frame.source_index)
         self.poses_cw: dict[int, np.ndarray] = {}  # frame index -> (7,) final world-to-camera pose
         self.kf_flag: set[int] = set()
         self.n_frames = 0
@@ -111,11 +115,10 @@ class VisualOdometry:
         self._result: VOResult | None = None
         # created with the first frame
         self.window: KeyframeWindow | None = None
-        self.graph: FactorGraph | None = None
         self.frontend: Frontend | None = None
         self.filler: TrajectoryFiller | None = None
         self.motion_filter = MotionFilter(matcher, self.cfg.filter_thresh)
-        self.pending = SpillStore(self.cfg.spill_after, prefix="stvo-pending-")  # ordinary frames
+        self.pending = PendingFrames(self.cfg.spill_after)  # ordinary frames
         # removed keyframes' last window poses (frame index -> Anchor), a pose each until filled
         self.anchors: dict[int, Anchor] = {}
         # archived keyframe arrays (image, upsampled depth, confidence): read only by terminate()
@@ -154,9 +157,9 @@ class VisualOdometry:
         cfg = self.cfg
         capacity = cfg.frontend_window + cfg.new_edge_span + cfg.inactive_margin + _WINDOW_SLACK
         capacity = max(capacity, cfg.warmup + _WINDOW_SLACK)
-        self.window = KeyframeWindow(capacity, H // f, W // f, K8, self.device)
-        self.graph = FactorGraph(cfg.max_factors, self.device)
-        self.frontend = Frontend(cfg, self.matcher, self.window, self.graph)
+        self.window = KeyframeWindow(capacity, H // f, W // f, K8, self.device, max_factors=cfg.max_factors,
+                                     default_eta=self.matcher.default_eta)
+        self.frontend = Frontend(cfg, self.matcher, self.window)
         self.filler = TrajectoryFiller(cfg, self.matcher, K8.to(self.device))
         self.K8 = K8
 
@@ -164,18 +167,26 @@ class VisualOdometry:
         self.messages.append(msg)
 
     # -- streaming API -----------------------------------------------------------------------------
-    def track(self, timestamp: float, image: np.ndarray, intrinsics=None) -> bool:
+    @property
+    def graph(self):
+        """The keyframe window's frame graph (None before the first frame)."""
+        return None if self.window is None else self.window.graph
+
+    def track(self, frame: Frame) -> bool:
         """Process one frame.
 
         Args:
-            timestamp: frame time (seconds; must not decrease).
-            image: (H, W, 3) uint8 BGR at the working resolution (H, W multiples of 8).
-            intrinsics: (4,) ``fx fy cx cy`` at this resolution (needed once if not given before).
+            frame: a :class:`~stvo.data.frame.Frame`: ``timestamp`` (seconds; must not decrease),
+                ``image`` (H, W, 3) uint8 BGR at the working resolution (H, W multiples of 8),
+                ``intrinsics`` (4,) ``fx fy cx cy`` at this resolution (used when the VO was
+                created without them) and ``source_index`` (the raw input frame number, kept
+                in the keyframe set).
         Returns:
             True when the frame became a keyframe.
         """
         if self._result is not None:
             raise RuntimeError("track() called after terminate()")
+        timestamp, image, intrinsics = frame.timestamp, frame.image, frame.intrinsics
         if intrinsics is not None and self.K is None:
             self.K = self._check_K(intrinsics)
         if self.K is None:
@@ -191,6 +202,7 @@ class VisualOdometry:
         idx = self.n_frames
         self.n_frames += 1
         self.timestamps.append(timestamp)
+        self.source_index.append(int(frame.source_index))
 
         t = time.perf_counter()
         data = self.matcher.prepare(image, idx)
@@ -212,25 +224,21 @@ class VisualOdometry:
         return ok
 
     def _add_pending(self, idx: int, timestamp: float, data: dict, image: np.ndarray | None = None) -> None:
-        entry = self.matcher.pack(data) | {"__timestamp": np.float64(timestamp)}
-        if image is not None and not self.frontend.initialized:
-            entry["__image"] = image  # may still be promoted to a keyframe (see _promote_pending)
-            self._promotable.add(idx)
-        self.pending.put(idx, entry)
+        keep_image = image is not None and not self.frontend.initialized
+        if keep_image:
+            self._promotable.add(idx)  # may still be promoted to a keyframe (see _promote_pending)
+        self.pending.put(PendingFrame(idx, timestamp, self.matcher.pack(data), image if keep_image else None))
 
     def _add_keyframe(self, idx: int, timestamp: float, data: dict, image: np.ndarray) -> bool:
         w, fe = self.window, self.frontend
-        snap_w, snap_g = w.snapshot(), self.graph.snapshot()
-        snap_m = self.matcher.snapshot()
         if w.full:
             self._archive(1, force=True)
-            snap_w, snap_g = w.snapshot(), self.graph.snapshot()
+        snap = fe.snapshot()
         if fe.initialized and w.n > 0:
             # DROID: the new keyframe starts at the last pose and the mean last inverse depth
             w.append(timestamp, idx, data, image, pose=w.poses[w.n - 1].clone(), disp=w.disps[w.n - 1].mean())
         else:
             w.append(timestamp, idx, data, image)
-        w.eta[w.n - 1] = self.matcher.default_eta
         self.matcher.on_keyframe(data)
         removed = None
         try:
@@ -244,10 +252,7 @@ class VisualOdometry:
             self._warn(f"frame {idx}: keyframe update failed ({e}); rolled back")
             ok = False
         if not ok:
-            w.restore(snap_w)
-            self.graph.restore(snap_g)
-            self.matcher.restore(snap_m)
-            fe.initialized = fe.initialized and bool(snap_w["n"] >= self.cfg.warmup)
+            fe.restore(snap)
             self.n_rejected += 1
             self._warn(f"frame {idx}: the update produced NaN/Inf; state rolled back, frame treated as non-keyframe")
             self._add_pending(idx, timestamp, data, image)
@@ -285,17 +290,13 @@ class VisualOdometry:
         if not chosen:
             return 0
         entries = [(s_["frame_index"], s_["timestamp"], s_["data"], s_["image"]) for s_ in w.pop_oldest(w.n)]
-        self.graph.shift(len(entries))
-        self.matcher.on_slots_shifted(len(entries))
         for k in chosen:
             e = self.pending.pop(k)
             self._promotable.discard(k)
             self.anchors.pop(k, None)
-            ts, img = float(e.pop("__timestamp")), e.pop("__image")
-            entries.append((k, ts, self.matcher.unpack(e, self.device), img))
+            entries.append((k, e.timestamp, self.matcher.unpack(e.data, self.device), e.image))
         for idx, ts, data, img in sorted(entries, key=lambda x: x[0]):
             w.append(ts, idx, data, img)
-            w.eta[w.n - 1] = self.matcher.default_eta
         return len(chosen)
 
     # -- archiving and filling -----------------------------------------------------------------
@@ -315,17 +316,14 @@ class VisualOdometry:
     def _archive(self, count: int, force: bool) -> None:
         if count <= 0:
             return
-        slots = self.window.pop_oldest(count)
-        self.graph.shift(len(slots))
-        self.matcher.on_slots_shifted(len(slots))
-        for s in slots:
+        for s in self.window.pop_oldest(count):
             self._finalize_keyframe(s)
 
     def _finalize_keyframe(self, s: dict) -> None:
         t = time.perf_counter()
         pose = s["pose"]
         disps = s["disps"]
-        upmask = s["extra"].get("upmask")
+        upmask = s["upmask"]
         up = self.matcher.upsample(disps[None], None if upmask is None else upmask[None])[0]
         conf8 = s["conf"]
         conf_up = self.matcher.upsample(conf8[None])[0].clamp(0.0, 1.0)
@@ -353,10 +351,8 @@ class VisualOdometry:
             a, b = b, None
         entries = [self.pending.pop(k) for k in keys]
         anchors = [self.anchors.pop(k) for k in keys if k in self.anchors]
-        times = [float(e.pop("__timestamp")) for e in entries]
-        for e in entries:
-            e.pop("__image", None)
-        data = [self.matcher.unpack(e, self.device) for e in entries]
+        times = [e.timestamp for e in entries]
+        data = [self.matcher.unpack(e.data, self.device) for e in entries]
         if b is not None and not b.time > a.time:  # equal timestamps: interpolate by frame index
             a = Bracket(float(a.frame_index), a.pose_cw, a.disps, a.data, a.frame_index)
             b = Bracket(float(b.frame_index), b.pose_cw, b.disps, b.data, b.frame_index)
@@ -438,6 +434,7 @@ class VisualOdometry:
             disps_up=np.stack([d["disps_up"] for d in arrays]),
             confidence=np.stack([d["confidence"] for d in arrays]),
             images=np.stack([d["image"] for d in arrays]),
+            source_index=np.asarray(self.source_index, dtype=np.int64)[[a.frame_index for a in ak]],
         )
         is_kf = np.zeros(N, dtype=bool)
         is_kf[list(self.kf_flag)] = True

@@ -45,7 +45,7 @@ EPILOG = """examples:
 
 
 def add_parser(sub) -> None:
-    from stvo.vo.config import PRESET_NAMES
+    from stvo.vo.config import PRESET_DIR, PRESET_NAMES
 
     p = sub.add_parser(
         "run",
@@ -64,10 +64,12 @@ def add_parser(sub) -> None:
     p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
                    help="correspondence source (default auto: stvo if its weights exist, else dis)")
     p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo")
-    p.add_argument("--preset", choices=PRESET_NAMES, default="default",
-                   help="VO parameters (DROID-SLAM's published values; default: DROID demo)")
+    p.add_argument("--preset", default="default", metavar="NAME|FILE",
+                   help=f"VO parameters: a preset name ({', '.join(PRESET_NAMES)}: DROID-SLAM's published "
+                        f"values, files in {PRESET_DIR}) or the path of your own YAML file; default: DROID demo")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one VO parameter, e.g. --set warmup=12 --set dis.preset=fast (repeatable)")
+                   help="override one VO parameter, e.g. --set warmup=12 --set dis.preset=fast (repeatable; "
+                        "OmegaConf dotlist: unknown keys and badly typed values are errors)")
     p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th frame")
     p.add_argument("--resize", metavar="WxH", help="resize frames to W x H before cropping to multiples of 8")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
@@ -80,20 +82,6 @@ def add_parser(sub) -> None:
 # ----------------------------------------------------------------------------------------------
 def _abspath(path: str | None) -> str | None:
     return None if path is None else os.path.abspath(path)
-
-
-def _parse_overrides(items: list[str]) -> dict:
-    nested: dict = {}
-    for item in items:
-        if "=" not in item:
-            raise InputError(f"--set: expected KEY=VALUE, got '{item}'")
-        key, value = item.split("=", 1)
-        parts = key.strip().replace("__", ".").split(".")
-        d = nested
-        for p in parts[:-1]:
-            d = d.setdefault(p, {})
-        d[parts[-1]] = value.strip()
-    return nested
 
 
 def _peak_memory_mb() -> float:
@@ -144,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     from stvo import __version__
     from stvo.data import open_input, read_trajectory, write_tum
     from stvo.utils.device import pick_device
-    from stvo.vo.config import VOConfig, preset
+    from stvo.vo.config import load_preset
     from stvo.vo.matchers import build_matcher
     from stvo.vo.odometry import VisualOdometry
 
@@ -160,9 +148,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--out {out} exists and is not a folder")
     if args.gt is not None and not os.path.isfile(args.gt):
         raise InputError(f"ground-truth file not found: {args.gt}")
-    cfg = preset(args.preset)
-    if args.set:
-        cfg = VOConfig.from_dict(_parse_overrides(args.set), base=cfg)
+    cfg = load_preset(args.preset, args.set)
     device = pick_device(None if args.device == "auto" else args.device)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -210,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
                    file=sys.stderr)
         try:
             for frame in src:
-                vo.track(frame.timestamp, frame.image)
+                vo.track(frame)
                 n_done += 1
                 bar.update(1)
                 if n_done % 10 == 0:
@@ -222,11 +208,11 @@ def run(args: argparse.Namespace) -> int:
         partial = flag.stop and n_done < n_total
     track_s = time.perf_counter() - t_track
 
-    result = None
+    result, failure = None, None
     try:
         result = vo.terminate(partial=partial)
     except (TrackingError, InputError) as e:
-        status, error = "failed", str(e)
+        status, error, failure = "failed", str(e), e
     total_s = time.perf_counter() - t_start
     info.update({
         "status": status,
@@ -246,10 +232,7 @@ def run(args: argparse.Namespace) -> int:
     if result is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_tum(out / "trajectory_tum.txt", result.timestamps, result.T_wc)
-        kf = result.keyframes
-        if hasattr(kf, "source_index") and hasattr(src, "source_indices"):
-            kf.source_index = np.asarray(src.source_indices, dtype=np.int64)[kf.frame_index]  # raw frame numbers
-        kf.save(out / "keyframes.npz")
+        result.keyframes.save(out / "keyframes.npz")
         info["outputs"] += ["trajectory_tum.txt", "keyframes.npz"]
         gt = None
         if args.gt is not None:
@@ -262,8 +245,8 @@ def run(args: argparse.Namespace) -> int:
                 info["outputs"].append("ate.json")
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "run.json", json.dumps(info, indent=2, default=_json_default) + "\n")
-    if status == "failed":
-        raise TrackingError(error) if "tracking" in (error or "") else InputError(error)
+    if failure is not None:
+        raise failure  # after run.json recorded it
     if not args.quiet:
         ate = info.get("ate")
         msg = f"stvo-map run: {n_done} frames, {info['keyframes']} keyframes, {info['frames_per_second']:.1f} frames/s"

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from stvo.data.frame import Frame
 from stvo.data.synthetic import SynthConfig, render_sequence
 
 _CACHE: dict = {}
@@ -27,8 +28,8 @@ def run_vo(images, timestamps, K, matcher=None, config=None, **overrides):
 
     cfg = config or preset("default", **overrides)
     vo = VisualOdometry(cfg, matcher or DISMatcher(cfg.dis), "cpu", intrinsics=K)
-    for t, im in zip(timestamps, images):
-        vo.track(float(t), im)
+    for k, (t, im) in enumerate(zip(timestamps, images)):
+        vo.track(Frame(float(t), im, np.asarray(K, dtype=np.float64), index=k, source_index=k))
     return vo.terminate()
 
 

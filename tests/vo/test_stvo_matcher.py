@@ -5,9 +5,11 @@ import numpy as np
 import pytest
 import torch
 
+from stvo.data.frame import Frame
 from stvo.errors import InputError
 from stvo.vo.config import STVOMatcherConfig, preset
 from stvo.vo.matchers.stvo import STVOMatcher
+from stvo.vo.odometry import VisualOdometry
 from tests.vo.conftest import run_vo, synthetic
 
 FRAMES = 10
@@ -40,11 +42,15 @@ def test_stvo_matcher_runs_every_synthetic_trajectory(trajectory):
     seq = synthetic(trajectory, frames=SMOKE_FRAMES, height=96, width=128)
     m = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), "cpu")
     cfg = _untrained_config().override(**SMOKE_ITERS)
-    res = run_vo(seq.images, seq.timestamps, seq.intrinsics, matcher=m, config=cfg)
+    vo = VisualOdometry(cfg, m, "cpu", intrinsics=seq.intrinsics)
+    for k, (t, im) in enumerate(zip(seq.timestamps, seq.images)):
+        vo.track(Frame(float(t), im, seq.intrinsics, index=k, source_index=k))
+    # the TPM motion states live in the window and follow its slots (at most one per slot)
+    assert vo.window.slot_states is not None and 0 < len(vo.window.slot_states) <= vo.window.n
+    res = vo.terminate()
+    assert vo.window.slot_states is None  # every slot archived
     _check(res, SMOKE_FRAMES)
     assert len(res.keyframes) >= cfg.warmup
-    # the motion states follow the window: one per keyframe slot at the end
-    assert m.states is None or len(m.states) <= cfg.frontend_window + 1
 
 
 @pytest.mark.shared_data

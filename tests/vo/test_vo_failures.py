@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from stvo.data.frame import Frame
 from stvo.errors import InputError, TrackingError
 from stvo.vo.config import preset
 from stvo.vo.matchers.dis import DISMatcher
@@ -39,12 +40,12 @@ def test_bad_frames_and_intrinsics_are_input_errors():
         VisualOdometry(cfg, DISMatcher(cfg.dis), "cpu", intrinsics=[100.0, -1.0, 50.0, 40.0])
     vo = VisualOdometry(cfg, DISMatcher(cfg.dis), "cpu", intrinsics=K)
     with pytest.raises(InputError, match="multiples of 8"):
-        vo.track(0.0, np.zeros((95, 128, 3), np.uint8))
-    vo.track(0.0, np.zeros((96, 128, 3), np.uint8))
+        vo.track(Frame(0.0, np.zeros((95, 128, 3), np.uint8), K))
+    vo.track(Frame(0.0, np.zeros((96, 128, 3), np.uint8), K))
     with pytest.raises(InputError, match="earlier frames"):
-        vo.track(0.1, np.zeros((104, 128, 3), np.uint8))
+        vo.track(Frame(0.1, np.zeros((104, 128, 3), np.uint8), K))
     with pytest.raises(InputError, match="earlier than"):
-        vo.track(-1.0, np.zeros((96, 128, 3), np.uint8))
+        vo.track(Frame(-1.0, np.zeros((96, 128, 3), np.uint8), K))
 
 
 class _PoisonedDIS(DISMatcher):
@@ -56,9 +57,10 @@ class _PoisonedDIS(DISMatcher):
         self.poison_update = poison_update
         self.poisoned = False
 
-    def step(self, state, data, ii, jj, coords1, valid, *, disps=None, target_prev=None, temporal=True):
+    def step(self, state, data, ii, jj, coords1, valid, *, disps=None, target_prev=None, temporal=True,
+             slot_states=None):
         out = super().step(state, data, ii, jj, coords1, valid, disps=disps, target_prev=target_prev,
-                           temporal=temporal)
+                           temporal=temporal, slot_states=slot_states)
         if temporal and disps is not None:
             self.calls += 1
             if self.calls == self.poison_update:

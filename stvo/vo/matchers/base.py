@@ -41,6 +41,8 @@ class MatchStep:
         eta: (U, h, w) inverse-depth damping for the source frames ``eta_ix`` (None: constant).
         eta_ix: (U,) slots of ``eta``.
         upmask: (U, 576, h, w) convex upsampling masks for the slots ``eta_ix`` (None: bilinear).
+        slot_states: the window's new per-slot matcher state (e.g. TPM motion states) when
+            ``slot_states_updated``; the window stores it (:meth:`KeyframeWindow.apply_step`).
     """
 
     targets: torch.Tensor
@@ -49,6 +51,24 @@ class MatchStep:
     eta: torch.Tensor | None = None
     eta_ix: torch.Tensor | None = None
     upmask: torch.Tensor | None = None
+    slot_states: object | None = None
+    slot_states_updated: bool = False
+
+
+@dataclass(frozen=True)
+class FrontendSchedule:
+    """Matcher-specific steps of the frontend's schedule (the learned matcher needs none: DROID's).
+
+    Matchers that compute correspondences once per edge (``dis``) need a good estimate before an
+    edge is built, because its flow search starts from the flow the estimate induces.
+    """
+
+    # Initialisation first optimises over the consecutive edges alone (their flows were tracked
+    # frame by frame), then adds the longer neighbourhood edges with induced-flow hints.
+    init_consecutive_first: bool = False
+    # Motion-only updates aligning a new keyframe on the edge from the previous keyframe before
+    # its other edges are built (0: none).
+    prealign_iters: int = 0
 
 
 class Matcher(ABC):
@@ -57,9 +77,8 @@ class Matcher(ABC):
     name: str = "base"
     #: constant damping used when :meth:`step` returns no ``eta``
     default_eta: float = 0.0
-    #: the frontend first aligns a new keyframe's pose on the edge from the previous keyframe,
-    #: so that induced-flow hints (``init_flow``) of its other edges are meaningful
-    wants_prealign: bool = False
+    #: matcher-specific frontend steps (:class:`FrontendSchedule`)
+    schedule: FrontendSchedule = FrontendSchedule()
 
     def __init__(self, device: torch.device | str = "cpu"):
         self.device = torch.device(device)
@@ -86,7 +105,8 @@ class Matcher(ABC):
     @abstractmethod
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
              coords1: torch.Tensor, valid: torch.Tensor, *, disps: torch.Tensor | None = None,
-             target_prev: torch.Tensor | None = None, temporal: bool = True) -> MatchStep:
+             target_prev: torch.Tensor | None = None, temporal: bool = True,
+             slot_states: object | None = None) -> MatchStep:
         """One update: targets and weights given the current reprojection.
 
         Args:
@@ -98,6 +118,8 @@ class Matcher(ABC):
             disps: (N, h, w) current inverse depths of the slots.
             target_prev: (E, h, w, 2) the edges' targets before this update.
             temporal: this update belongs to the frontend's stream (False: the filler's graph).
+            slot_states: the window's per-slot matcher state (:attr:`MatchStep.slot_states` of
+                the last temporal update), or None.
         """
 
     def upsample(self, disps: torch.Tensor, upmask: torch.Tensor | None = None) -> torch.Tensor:
@@ -132,20 +154,6 @@ class Matcher(ABC):
 
     def on_keyframe(self, data: FrameData) -> None:
         """Notification: the frame with ``data`` was accepted as a keyframe (default: nothing)."""
-
-    def on_slot_removed(self, k: int) -> None:
-        """Notification: window slot ``k`` was deleted, later slots moved down by one."""
-
-    def on_slots_shifted(self, count: int) -> None:
-        """Notification: the ``count`` oldest window slots were archived, the rest moved down."""
-
-    # -- rollback of internal state (matchers with temporal state override these) ---------------
-    def snapshot(self) -> object:
-        """Opaque copy of the matcher's internal state (for rollback after a failed update)."""
-        return None
-
-    def restore(self, snap: object) -> None:
-        """Restore :meth:`snapshot`."""
 
     def select_state(self, state: EdgeState, mask: torch.Tensor) -> EdgeState:
         """State of a subset of edges (``mask`` (E,) bool)."""

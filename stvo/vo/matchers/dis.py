@@ -14,6 +14,11 @@ texture along its axis (aperture problem). These fixed targets and base weights 
 frame graph and dense BA as the network's; at every update the weights are re-weighted with a
 robust kernel (Huber / Cauchy IRLS) on the current BA residual ``target - reprojection``, so
 outliers (moving objects, occlusions, DIS failures) fade as the geometry converges.
+
+The matcher keeps no slot-indexed state (the keyframe window owns that). Its memory is keyed by
+input frame indices: the motion filter's tracked flow, the tracked keyframe-to-keyframe flows
+(pinned when a frame becomes a keyframe, the most recent ``_PINNED_SIZE``) and a small LRU of
+computed flows, so a pair's flow is computed once and the tracked flows initialise the edges.
 """
 from __future__ import annotations
 
@@ -27,7 +32,8 @@ import torch.nn.functional as F
 
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, coords_grid
 from stvo.vo.config import DISConfig
-from stvo.vo.matchers.base import EdgeState, FrameData, Matcher, MatchStep, pool8, upsample_bilinear8
+from stvo.vo.matchers.base import (EdgeState, FrameData, FrontendSchedule, Matcher, MatchStep, pool8,
+                                   upsample_bilinear8)
 
 _DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -46,6 +52,9 @@ RAYLEIGH_MEDIAN = 1.1774
 # Tracked keyframe-to-keyframe flows (from the motion filter) kept for the edges (t-1 -> t);
 # enough for the largest DROID warmup (EuRoC: 15) plus slack.
 _PINNED_SIZE = 24
+# Motion-only updates aligning a new keyframe before its edges are built: as many as the
+# trajectory filler's motion-only refinement (DROID PoseTrajectoryFiller: 6).
+PREALIGN_ITERS = 6
 
 
 def robust_weight(r: torch.Tensor, kind: str, scale: float) -> torch.Tensor:
@@ -69,7 +78,7 @@ class DISMatcher(Matcher):
     """
 
     name = "dis"
-    wants_prealign = True
+    schedule = FrontendSchedule(init_consecutive_first=True, prealign_iters=PREALIGN_ITERS)
 
     def __init__(self, config: DISConfig | None = None, device: torch.device | str = "cpu"):
         super().__init__(device)
@@ -143,12 +152,6 @@ class DISMatcher(Matcher):
             self._pinned[(self._track[0], self._track[1])] = self._track[2]
             while len(self._pinned) > _PINNED_SIZE:
                 self._pinned.popitem(last=False)
-
-    def snapshot(self) -> object:
-        return self._track, OrderedDict(self._pinned)
-
-    def restore(self, snap: object) -> None:
-        self._track, self._pinned = snap[0], OrderedDict(snap[1])
 
     # -- edges -------------------------------------------------------------------------------------
     def init_edges(self, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
@@ -256,7 +259,8 @@ class DISMatcher(Matcher):
 
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
              coords1: torch.Tensor, valid: torch.Tensor, *, disps: torch.Tensor | None = None,
-             target_prev: torch.Tensor | None = None, temporal: bool = True) -> MatchStep:
+             target_prev: torch.Tensor | None = None, temporal: bool = True,
+             slot_states: object | None = None) -> MatchStep:
         """Fixed DIS targets; weights = base weights x IRLS(|target - coords1|) x valid."""
         target = state["target"]
         r = (target - coords1).norm(dim=-1)  # (E, h, w)

@@ -78,7 +78,6 @@ class STVOMatcher(Matcher):
         self.model = model.to(self.device).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
-        self.states = None  # TPM motion states of the frontend's keyframe slots
 
     # -- frames ------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -152,7 +151,8 @@ class STVOMatcher(Matcher):
     @torch.no_grad()
     def step(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
              coords1: torch.Tensor, valid: torch.Tensor, *, disps: torch.Tensor | None = None,
-             target_prev: torch.Tensor | None = None, temporal: bool = True) -> MatchStep:
+             target_prev: torch.Tensor | None = None, temporal: bool = True,
+             slot_states: object | None = None) -> MatchStep:
         """One network update.
 
         Args:
@@ -160,6 +160,8 @@ class STVOMatcher(Matcher):
             target_prev: (E, h, w, 2) the edges' current targets (DROID's motion input).
             temporal: use and update the frontend's TPM motion states (False for the filler,
                 which works on its own small graph).
+            slot_states: the window's TPM motion states (:class:`~stvo.net.tpm.MotionStates`)
+                from the last temporal update, or None; the new ones are returned in the step.
         """
         from stvo.net.stvonet import motion_input
 
@@ -172,37 +174,19 @@ class STVOMatcher(Matcher):
         motion = motion_input(coords0, coords1, coords1 if target_prev is None else target_prev)
         inp = torch.stack([data[i]["inp"] for i in ii.tolist()])
         sam = disps if disps is not None else torch.ones(N, h, w, device=dev)
-        states = self.states if temporal else None
+        states = slot_states if temporal else None
         if states is not None and len(states) > N:
             states = states.select(torch.arange(N, device=dev))
         out = self.model.update(state["net"], inp, corr, motion, ii_d, jj_d, states=states, sam_disps=sam,
                                 num_frames=N)
-        if temporal:
-            self.states = out.states
         targets = coords1 + out.delta
         new_state = dict(state, net=out.net)
         src = out.sources
         return MatchStep(targets=targets, weights=out.weight, state=new_state, eta=out.eta[src], eta_ix=src,
-                         upmask=out.upmask[src])
+                         upmask=out.upmask[src], slot_states=out.states if temporal else None,
+                         slot_states_updated=temporal)
 
     def upsample(self, disps: torch.Tensor, upmask: torch.Tensor | None = None) -> torch.Tensor:
         if upmask is None:
             return super().upsample(disps)
         return self.model.upsample(disps, upmask.to(disps.dtype))
-
-    # -- slot bookkeeping of the TPM states ----------------------------------------------------------
-    def on_slot_removed(self, k: int) -> None:
-        if self.states is not None and len(self.states) > k:
-            self.states = self.states.remove(k)
-
-    def on_slots_shifted(self, count: int) -> None:
-        if self.states is not None and count > 0:
-            n = len(self.states)
-            self.states = self.states.select(torch.arange(count, max(n, count), device=self.device)) if n > count \
-                else None
-
-    def snapshot(self) -> object:
-        return self.states
-
-    def restore(self, snap: object) -> None:
-        self.states = snap
