@@ -1,9 +1,13 @@
-"""Configuration of the visual odometry: :class:`VOConfig` and the named presets.
+"""Configuration of the visual odometry: :class:`VOConfig` and the presets (YAML files).
 
 Every value is a typed dataclass field with a comment saying where it comes from. The frontend
-values are those of DROID-SLAM's 2022 release (``demo.py`` and ``evaluation_scripts/test_*.py``,
-summarised in ``../shared/reference/IMPLEMENTATION_NOTES.md``); the DIS matcher's values come from
-the optical-flow literature cited next to each field. Presets are never tuned to a test sequence.
+values are those of DROID-SLAM's 2022 release (``demo.py`` and ``evaluation_scripts/test_*.py``;
+see ``docs/droid_constants.md``); the DIS matcher's values come from the optical-flow literature
+cited next to each field. Presets are never tuned to a test sequence.
+
+Presets are YAML files in ``configs/vo/`` (``NAME.yaml``), each merged over the dataclass
+defaults; a user's own file works the same way (``--preset path/to/file.yaml``). Values and
+``KEY=VALUE`` overrides are merged and type-checked by OmegaConf (structured configs).
 
 Distances (``filter_thresh``, ``keyframe_thresh``, ``frontend_thresh``) are mean optical flow in
 pixels of the 1/8 resolution feature grid, as in DROID.
@@ -11,11 +15,12 @@ pixels of the 1/8 resolution feature grid, as in DROID.
 Example:
     >>> cfg = preset("tum", frontend_window=20)        # a preset with one value overridden
     >>> cfg = VOConfig.from_dict({"warmup": 10, "dis": {"preset": "fast"}})
+    >>> cfg = load_preset("configs/vo/kitti.yaml", ["frontend_window=16", "dis.preset=fast"])
 """
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -188,8 +193,12 @@ class VOConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], base: "VOConfig | None" = None) -> "VOConfig":
-        """A config with ``values`` (nested dicts for the matcher sections) applied over ``base``."""
-        return _apply(base if base is not None else cls(), values).validate()
+        """A config with ``values`` (nested dicts for the matcher sections) applied over ``base``.
+
+        Values are converted to the fields' types (``"16"`` -> 16); unknown keys and values of
+        the wrong type raise :class:`InputError`.
+        """
+        return _merge(base if base is not None else cls(), [values])
 
     def override(self, **values: Any) -> "VOConfig":
         """A copy with some values replaced; ``dis__preset="fast"`` reaches into a section."""
@@ -203,83 +212,85 @@ class VOConfig:
         return VOConfig.from_dict(nested, base=self)
 
 
-def _apply(obj: Any, values: dict[str, Any]) -> Any:
-    """Copy of dataclass ``obj`` with ``values`` applied (recursively); unknown keys raise."""
-    names = {f.name: f for f in fields(obj)}
-    changes: dict[str, Any] = {}
-    for key, v in values.items():
-        if key not in names:
-            raise InputError(f"config: unknown option '{key}' (known: {', '.join(sorted(names))})")
-        cur = getattr(obj, key)
-        if is_dataclass(cur):
-            if not isinstance(v, dict):
-                raise InputError(f"config: '{key}' is a section, give a mapping")
-            changes[key] = _apply(cur, v)
-        else:
-            changes[key] = _coerce(key, cur, v)
-    return dataclasses.replace(obj, **changes)
+def _one_line(e: Exception) -> str:
+    """OmegaConf's messages carry ``full_key`` / ``object_type`` lines: keep the first."""
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
 
 
-def _coerce(key: str, cur: Any, v: Any) -> Any:
-    """Convert ``v`` (possibly a string from the command line) to the type of ``cur``."""
+def _merge(base: VOConfig, layers: list[Any]) -> VOConfig:
+    """``base`` with the OmegaConf-compatible ``layers`` (dicts / DictConfigs) merged in order."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
     try:
-        if isinstance(cur, bool):
-            if isinstance(v, str):
-                if v.lower() in ("1", "true", "yes", "on"):
-                    return True
-                if v.lower() in ("0", "false", "no", "off"):
-                    return False
-                raise ValueError(v)
-            return bool(v)
-        if isinstance(cur, int):
-            f = float(v)
-            if f != int(f):
-                raise ValueError(v)
-            return int(f)
-        if isinstance(cur, float):
-            return float(v)
-        return str(v) if cur is not None or isinstance(v, str) else v
-    except (TypeError, ValueError):
-        raise InputError(f"config: bad value {v!r} for '{key}' (expected {type(cur).__name__})") from None
+        merged = OmegaConf.merge(OmegaConf.structured(base), *layers)
+        cfg = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as e:
+        raise InputError(f"config: {_one_line(e)}") from None
+    return cfg.validate()
 
 
 # ----------------------------------------------------------------------------------------------
-# presets: DROID-SLAM's published per-dataset values (IMPLEMENTATION_NOTES "Per-dataset parameters")
+# presets: YAML files (DROID-SLAM's published per-dataset values; see each file's comment)
 # ----------------------------------------------------------------------------------------------
-_PRESETS: dict[str, dict[str, Any]] = {
-    # DROID demo.py argparse defaults (its generic setting for unknown videos).
-    "default": {},
-    # DROID evaluation_scripts/test_tum.py: filter 1.75, warmup 12, keyframe 2.25, frontend 12,
-    # window 25, beta 0.6.
-    "tum": dict(filter_thresh=1.75, warmup=12, keyframe_thresh=2.25, frontend_thresh=12.0,
-                frontend_window=25, beta=0.6),
-    # DROID test_euroc.py: filter 2.4, warmup 15, keyframe 3.5, frontend 17.5, window 20, beta 0.3.
-    "euroc": dict(filter_thresh=2.4, warmup=15, keyframe_thresh=3.5, frontend_thresh=17.5,
-                  frontend_window=20, beta=0.3),
-    # DROID test_eth3d.py: filter 2.0, warmup 8, keyframe 3.5, frontend 16, window 16, beta 0.5.
-    "eth3d": dict(filter_thresh=2.0, warmup=8, keyframe_thresh=3.5, frontend_thresh=16.0,
-                  frontend_window=16, beta=0.5),
-    # DROID publishes no KITTI setting; DROID demo values are used (DPVO evaluates KITTI with
-    # input stride 2, DROID with stride 3: choose it with --stride). Forward driving makes the
-    # translation-only flow the informative part of the distance: DROID demo beta 0.3 kept.
-    "kitti": {},
-    # DROID demo.py as run by its README demo command (same values as its defaults).
-    "demo": {},
-}
+# The project's preset folder: configs/vo/ in the project root (next to the stvo package).
+PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "vo"
+PRESET_SUFFIXES = (".yaml", ".yml")
+PRESET_NAMES = tuple(sorted(p.stem for p in PRESET_DIR.glob("*.yaml")))
 
-PRESET_NAMES = tuple(_PRESETS)
+
+def preset_path(name: str) -> Path:
+    """The YAML file of preset ``name`` (a name in :data:`PRESET_NAMES` or a path to a file)."""
+    p = Path(name)
+    if p.suffix in PRESET_SUFFIXES or p.is_file():
+        if not p.is_file():
+            raise InputError(f"preset file not found: {name}")
+        return p
+    q = PRESET_DIR / f"{name}.yaml"
+    if not q.is_file():
+        raise InputError(f"unknown preset '{name}' (choose from {', '.join(PRESET_NAMES)}, or give a .yaml file)")
+    return q
+
+
+def load_preset(name: str, dotlist: list[str] | None = None) -> VOConfig:
+    """Preset ``name`` (name or YAML path) with ``KEY=VALUE`` overrides (OmegaConf dotlist).
+
+    Example: ``load_preset("kitti", ["frontend_window=16", "dis.preset=fast"])``.
+    Raises:
+        InputError: unknown preset, unreadable file, unknown key or badly typed value.
+    """
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    path = preset_path(name)
+    try:
+        values = OmegaConf.load(path)
+    except (OSError, ValueError, OmegaConfBaseException) as e:  # yaml errors are ValueErrors here
+        raise InputError(f"preset {path}: cannot read it ({_one_line(e)})") from None
+    except Exception as e:  # yaml.YAMLError
+        raise InputError(f"preset {path}: not valid YAML ({_one_line(e)})") from None
+    if values is None:
+        values = {}
+    layers = [values]
+    for item in dotlist or []:
+        if "=" not in item:
+            raise InputError(f"--set: expected KEY=VALUE, got '{item}'")
+    if dotlist:
+        try:
+            layers.append(OmegaConf.from_dotlist(list(dotlist)))
+        except OmegaConfBaseException as e:
+            raise InputError(f"--set: {_one_line(e)}") from None
+    return _merge(VOConfig(), layers)
 
 
 def preset(name: str = "default", **overrides: Any) -> VOConfig:
-    """The named preset (``default``, ``tum``, ``euroc``, ``eth3d``, ``kitti``, ``demo``) with overrides.
+    """The named preset (``default``, ``tum``, ``euroc``, ``eth3d``, ``kitti``, ``demo``, or a YAML path).
 
     Args:
-        name: preset name.
+        name: preset name (a file ``configs/vo/NAME.yaml``) or the path of a YAML file.
         overrides: field values to replace (``dis__preset="fast"`` for a section field).
     Raises:
         InputError: unknown preset or bad override.
     """
-    if name not in _PRESETS:
-        raise InputError(f"unknown preset '{name}' (choose from {', '.join(PRESET_NAMES)})")
-    cfg = VOConfig.from_dict(_PRESETS[name])
+    cfg = load_preset(name)
     return cfg.override(**overrides) if overrides else cfg

@@ -132,3 +132,19 @@ def test_help_lists_options():
     for opt in ("--calib", "--intrinsics", "--matcher", "--weights", "--preset", "--stride", "--resize",
                 "--device", "--max-frames", "--gt", "trajectory_tum.txt", "keyframes.npz"):
         assert opt in res.stdout
+
+
+def test_preset_file_and_bad_overrides_exit_2_with_one_line(tmp_path, video):
+    # a user's own preset file: an unknown key in it, or in --set, is one line and exit 2
+    bad_yaml = tmp_path / "mine.yaml"
+    bad_yaml.write_text("warmup: 8\nfrontend_windw: 12\n")
+    msg = _one_line_error(_cli("run", video, "--out", tmp_path / "p1", "--preset", bad_yaml, "--quiet"))
+    assert "frontend_windw" in msg
+    msg = _one_line_error(_cli("run", video, "--out", tmp_path / "p2", "--set", "dis.prest=fast", "--quiet"))
+    assert "prest" in msg
+    msg = _one_line_error(_cli("run", video, "--out", tmp_path / "p3", "--set", "warmup=eight", "--quiet"))
+    assert "eight" in msg
+    msg = _one_line_error(_cli("run", video, "--out", tmp_path / "p4", "--preset", "nope", "--quiet"))
+    assert "unknown preset" in msg
+    msg = _one_line_error(_cli("run", video, "--out", tmp_path / "p5", "--preset", tmp_path / "no.yaml", "--quiet"))
+    assert "no.yaml" in msg

@@ -7,7 +7,7 @@ import torch
 
 from stvo.errors import InputError
 from stvo.vo.buffer import KeyframeWindow, SpillStore
-from stvo.vo.config import PRESET_NAMES, VOConfig, preset
+from stvo.vo.config import PRESET_DIR, PRESET_NAMES, VOConfig, load_preset, preset
 from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
 
 
@@ -32,14 +32,32 @@ def test_every_value_overridable_and_checked():
     cfg2 = VOConfig.from_dict({"frontend_window": "16", "dis": {"robust": "cauchy"}, "stvo": {"weights": "x.pth"}})
     assert cfg2.frontend_window == 16 and cfg2.dis.robust == "cauchy" and cfg2.stvo.weights == "x.pth"
     assert VOConfig.from_dict(cfg2.to_dict()) == cfg2  # round trip through plain dicts (run.json)
-    with pytest.raises(InputError, match="unknown option"):
+    with pytest.raises(InputError, match="Key 'warmupp' not in 'VOConfig'"):
         VOConfig.from_dict({"warmupp": 3})
     with pytest.raises(InputError, match="warmup"):
         preset("default", warmup=1)
-    with pytest.raises(InputError, match="bad value"):
+    with pytest.raises(InputError, match="'eight'.*could not be converted"):
         VOConfig.from_dict({"warmup": "eight"})
     with pytest.raises(InputError, match="unknown preset"):
         preset("nope")
+
+
+def test_preset_files_are_yaml_over_the_defaults(tmp_path):
+    # every shipped preset is a YAML file in configs/vo/; default/demo/kitti are DROID's demo values
+    assert all((PRESET_DIR / f"{n}.yaml").is_file() for n in PRESET_NAMES)
+    assert preset("default") == preset("demo") == preset("kitti") == VOConfig()
+    # a copied and edited file works as --preset PATH, with dotlist overrides on top
+    mine = tmp_path / "mine.yaml"
+    mine.write_text((PRESET_DIR / "tum.yaml").read_text() + "dis:\n  preset: fast\n")
+    cfg = load_preset(str(mine), ["frontend_window=16", "dis.robust=huber"])
+    assert cfg == preset("tum", frontend_window=16, dis__preset="fast", dis__robust="huber")
+    with pytest.raises(InputError, match="expected KEY=VALUE"):
+        load_preset("default", ["warmup"])
+    with pytest.raises(InputError, match="ba_iter"):
+        load_preset("default", ["ba_iter=3"])
+    mine.write_text("warmup: [1, 2\n")
+    with pytest.raises(InputError, match="mine.yaml"):
+        load_preset(str(mine))
 
 
 # -- graph -------------------------------------------------------------------------------------
@@ -156,14 +174,22 @@ def test_keyframe_window_remove_pop_snapshot():
     for k in range(5):
         w.append(float(k), 10 * k, {"i": k}, np.zeros((24, 32, 3), np.uint8), disp=float(k + 1))
     assert w.n == 5 and torch.allclose(w.disps[:5, 0, 0], torch.tensor([1.0, 2, 3, 4, 5]))
+    # the window owns the graph over its slots: removing / popping slots renumbers the edges
+    ii, jj = torch.tensor([0, 1, 2, 3, 4]), torch.tensor([1, 2, 3, 4, 3])
+    z = torch.zeros(5, 3, 4, 2)
+    w.graph.add(ii, jj, {"s": torch.arange(5.0)}, z, remove_oldest=False)
     snap = w.snapshot()
     removed = w.remove(2)
     assert removed["frame_index"] == 20 and w.frame_index == [0, 10, 30, 40]
+    assert w.graph.ii.tolist() == [0, 2, 3] and w.graph.jj.tolist() == [1, 3, 2]
+    assert w.graph.state["s"].tolist() == [0.0, 3.0, 4.0]
     assert torch.allclose(w.disps[:4, 0, 0], torch.tensor([1.0, 2, 4, 5]))
     old = w.pop_oldest(2)
     assert [o["frame_index"] for o in old] == [0, 10] and w.frame_index == [30, 40]
+    assert w.graph.ii.tolist() == [0, 1] and w.graph.jj.tolist() == [1, 0]
     assert torch.allclose(w.disps[:2, 0, 0], torch.tensor([4.0, 5]))
     w.disps[0] = float("nan")
     assert not w.is_finite()
     w.restore(snap)
     assert w.n == 5 and w.frame_index == [0, 10, 20, 30, 40] and w.is_finite()
+    assert w.graph.ii.tolist() == [0, 1, 2, 3, 4] and w.graph.jj.tolist() == [1, 2, 3, 4, 3]

@@ -1,0 +1,6 @@
+# DROID-SLAM demo.py defaults: its generic setting for unknown videos.
+# Every VO parameter can be set in a preset file; fields left out keep the defaults of
+# stvo.vo.config.VOConfig (documented there, with their origin). Copy a file, edit it and pass
+# it with `stvo-map run ... --preset my.yaml`; `--set KEY=VALUE` (e.g. `--set dis.preset=fast`)
+# overrides single values on top.
+{}
