@@ -36,7 +36,7 @@ from stvo_map.geometry import backproject, invert_poses, project, transform_poin
 
 # Image file names: the frame's number in the raw input (stvo_map.colmap_sfm.NAME_FORMAT is this one).
 IMAGE_NAME_FORMAT = "{:06d}.png"
-# COLMAP pixel centres are OpenCV's + 0.5 (LIBRARY_NOTES, pycolmap 4.2.1).
+# COLMAP pixel centres are OpenCV's + 0.5 (docs/library_notes.md, pycolmap 4.2.1).
 COLMAP_PIXEL_OFFSET = 0.5
 # Host pixels are sampled every POINT_STRIDE pixels in u and v (~1200 points per 240x320 keyframe).
 POINT_STRIDE = 8

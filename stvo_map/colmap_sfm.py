@@ -43,7 +43,7 @@ MIN_FRAMES = 3
 # Keep COLMAP models from this size on (COLMAP's default is 10, which would drop every model of a
 # short sequence; the largest model is taken anyway).
 MIN_MODEL_SIZE = MIN_REGISTERED
-# glog level while COLMAP runs: 3 = fatal only (LIBRARY_NOTES suggests 2 = errors; 3 also hides COLMAP's
+# glog level while COLMAP runs: 3 = fatal only (docs/library_notes.md: 2 = errors; 3 also hides COLMAP's
 # "Failed to create any sparse model", which the result reports itself).
 COLMAP_LOG_LEVEL = 3
 # Image file names of the frames given to COLMAP: the frame's number in the raw input (the same names

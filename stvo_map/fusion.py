@@ -21,7 +21,7 @@ The voxel size and truncation follow the scene's depth statistics unless given (
 has an arbitrary scale): ``voxel = median depth * VOXEL_PER_MEDIAN_DEPTH``,
 ``truncation = trunc_voxels * voxel``.
 
-Conventions (see ``../shared/reference/LIBRARY_NOTES.md``): Open3D's integrate takes the
+Conventions (see ``docs/library_notes.md``): Open3D's integrate takes the
 world-to-camera extrinsic ``T_cw``, and VoxelBlockGrid projects with a half-pixel truncation, so it
 is given ``cx + 0.5, cy + 0.5`` for OpenCV pixel centres.
 
@@ -391,7 +391,7 @@ def integrate_tsdf(
             continue
         d = np.where(masks[i], depths[i], 0.0).astype(np.float32)
         Kmat = camera_matrix(intrinsics[i])
-        Kmat[0, 2] += 0.5  # VoxelBlockGrid's half-pixel convention (LIBRARY_NOTES)
+        Kmat[0, 2] += 0.5  # VoxelBlockGrid's half-pixel convention (docs/library_notes.md)
         Kmat[1, 2] += 0.5
         K_t = o3c.Tensor(Kmat, o3c.float64)
         E_t = o3c.Tensor(np.ascontiguousarray(T_cw[i]), o3c.float64)  # world-to-camera extrinsic

@@ -4,7 +4,7 @@ Two failure modes make it unsafe to call in-process, so every render runs in a c
 (:mod:`viewers.o3d_worker`) with a timeout:
 
 * without a usable Vulkan / EGL device, creating an ``OffscreenRenderer`` ABORTS the process
-  (SIGABRT, not catchable; LIBRARY_NOTES), and two live renderers in one process abort at exit;
+  (SIGABRT, not catchable; docs/library_notes.md), and two live renderers in one process abort at exit;
 * measured here (Open3D 0.20, llvmpipe, 2 busy cores): ``render_to_image`` never returned in about
   1 of 6 fresh processes (64x48 to 800x600 alike), a deadlock rather than slowness.
 

@@ -34,7 +34,7 @@ def render(src: str, dst: str) -> None:
         g.colors = o3d.utility.Vector3dVector(colors)
         mat.point_size = float(a["point_px"])
     r = R.OffscreenRenderer(W, H)  # the only renderer of this process
-    r.scene.view.set_post_processing(False)  # exact colours (LIBRARY_NOTES)
+    r.scene.view.set_post_processing(False)  # exact colours (docs/library_notes.md)
     r.scene.set_background(np.append(a["background"] / 255.0, 1.0).astype(np.float32))
     r.scene.add_geometry("map", g, mat)
     K = a["K"].copy()

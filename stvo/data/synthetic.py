@@ -457,7 +457,7 @@ def write_tartanair(seq: SyntheticSequence, out_dir: str | os.PathLike, progress
     return out
 
 
-VIDEO_CODECS = {  # codec name -> (fourcc, file name); FFV1 is lossless (LIBRARY_NOTES)
+VIDEO_CODECS = {  # codec name -> (fourcc, file name); FFV1 is lossless (docs/library_notes.md)
     "ffv1": ("FFV1", "video.mkv"),
     "mp4v": ("mp4v", "video.mp4"),
     "mjpg": ("MJPG", "video.avi"),

@@ -9,7 +9,7 @@ applied to the context feature and the motion feature of every edge leaving the 
 with learned scalars ``alpha_c``, ``alpha_f`` initialised to 0, so that an STVO model loaded from
 DROID weights starts exactly as DROID-VO.
 
-Query / key (project decision, IMPLEMENTATION_NOTES): the paper's literal ``q = D W_q``,
+Query / key (project decision, docs/stvo_design.md): the paper's literal ``q = D W_q``,
 ``k = D W_k`` with ``W in R^{1 x D_in}`` on a scalar depth makes ``q k^T = s d_i d_j`` (rank one:
 every pixel attends to the extreme depths). The default ``mode="embedding"`` instead maps
 ``[normalised inverse depth, x, y]`` through two 3x3 convs and 1x1 projections to ``q, k``, so

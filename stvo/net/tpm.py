@@ -6,14 +6,14 @@ by the VO frontend). In each update iteration, for every edge ``(m, n)``:
 
 1. ``M_{m->n} = Warp(m_m; f_mn)``: bilinear sampling of ``m_m`` at the edge's current
    correspondence ``coords1 = coords0 + f_mn`` (zero outside the image). This is the paper's
-   literal ``Warp(m_m; f_{m->n})`` (IMPLEMENTATION_NOTES).
+   literal ``Warp(m_m; f_{m->n})`` (docs/stvo_design.md).
 2. ``M_T = cat[m_m, M_{m->n}, m_n]`` ``(3 D_m)``.
 3. ``TemporalEncoder`` (two 3x3 convs) on ``cat[F_corr, M_T]`` gives the motion feature ``F_motion``
    (fed to the GRU in place of ``F_corr``) and a local state ``m_{m->n}`` per edge.
 4. ``m_m <- mean over the edges of E_m of m_{m->n}`` (the Source Edge Set of frame m), vectorised
    with ``index_add``.
 
-Design decisions (the paper leaves them open; see IMPLEMENTATION_NOTES):
+Design decisions (the paper leaves them open; see docs/stvo_design.md):
 
 * The motion feature is a residual ``F_motion = F_corr + dF`` whose ``dF`` output rows of the second
   conv are zero-initialised: with DROID weights the GRU sees exactly DROID's corr feature. The
@@ -23,7 +23,7 @@ Design decisions (the paper leaves them open; see IMPLEMENTATION_NOTES):
   (the paper's random init would make inference non-deterministic).
 * The paper also feeds ``M_T`` itself to the GRU. Here the GRU keeps DROID's 320 input channels
   (so ``droid.pth`` loads unchanged) and ``M_T`` reaches it through ``F_motion``, which replaces the
-  corr feature (IMPLEMENTATION_NOTES).
+  corr feature (docs/stvo_design.md).
 * The local state goes through ``tanh`` so that states stay bounded over long sequences.
 * Edges are processed in temporal order (sorted by source, then target, see ``STVONet.update``),
   so results do not depend on the order of the edge list.
