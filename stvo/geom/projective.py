@@ -144,16 +144,26 @@ def _point_jacobians(X1: torch.Tensor, intrinsics: torch.Tensor, t: torch.Tensor
     d = 1.0 / Zc
     dZ = torch.where(clamped, torch.zeros_like(d), -d * d)
     fx, fy = intrinsics[..., 0], intrinsics[..., 1]
-    o = torch.zeros_like(d)
-    Xd, Yd = X * dZ, Y * dZ  # d(x/Z)/dZ-style terms
-    row_x = [d * W, o, Xd * W, Xd * Y, d * Z - Xd * X, -d * Y]
-    row_y = [o, d * W, Yd * W, Yd * Y - d * Z, -Yd * X, d * X]
+    fxd, fyd = fx * d, fy * d
+    Xd, Yd = fx * X * dZ, fy * Y * dZ  # fx d(X/Z)/dZ, fy d(Y/Z)/dZ
+    D = 7 if sim3 else 6
+    # written entry by entry into one buffer (no per-row stacks); CopySlices keeps autograd exact
+    Jj = torch.zeros(X.shape + (2, D), dtype=X.dtype, device=X.device)
+    Jj[..., 0, 0] = fxd * W
+    Jj[..., 0, 2] = Xd * W
+    Jj[..., 0, 3] = Xd * Y
+    Jj[..., 0, 4] = fxd * Z - Xd * X
+    Jj[..., 0, 5] = -fxd * Y
+    Jj[..., 1, 1] = fyd * W
+    Jj[..., 1, 2] = Yd * W
+    Jj[..., 1, 3] = Yd * Y - fyd * Z
+    Jj[..., 1, 4] = -Yd * X
+    Jj[..., 1, 5] = fyd * X
     if sim3:
-        row_x.append(d * X + Xd * Z)
-        row_y.append(d * Y + Yd * Z)
-    Jj = torch.stack([fx[..., None] * torch.stack(row_x, -1), fy[..., None] * torch.stack(row_y, -1)], dim=-2)
+        Jj[..., 0, 6] = fxd * X + Xd * Z
+        Jj[..., 1, 6] = fyd * Y + Yd * Z
     tx, ty, tz = t[..., 0], t[..., 1], t[..., 2]
-    Jz = torch.stack([fx * (d * tx + Xd * tz), fy * (d * ty + Yd * tz)], dim=-1)[..., None]
+    Jz = torch.stack([fxd * tx + Xd * tz, fyd * ty + Yd * tz], dim=-1)[..., None]
     return Jj, Jz
 
 
@@ -167,6 +177,23 @@ def _translation_only(G: torch.Tensor) -> torch.Tensor:
     if G.shape[-1] == lie.SIM3_DIM:
         rest[..., 4] = 1.0  # s
     return torch.cat([G[..., :3], rest], dim=-1)
+
+
+def _transform_points(G: torch.Tensor, X0: torch.Tensor) -> torch.Tensor:
+    """``lie.act(G[:, None, None], X0)`` for ``G (E, 7|8)``, ``X0 (E, h, w, 4)`` -> ``(E, h, w, 4)``.
+
+    The same ``[s R xyz + t W, W]``, computed with one rotation matrix per edge and one batched
+    matrix product (``baddbmm``) instead of per-pixel quaternion cross products.
+    """
+    E, h, w, _ = X0.shape
+    t, q = G[:, :3], G[:, 3:7]
+    R = lie.quat_to_matrix(q)  # (E, 3, 3)
+    if G.shape[-1] == lie.SIM3_DIM:
+        R = R * G[:, 7:8, None]
+    xyz = X0[..., :3].reshape(E, h * w, 3)
+    W = X0[..., 3:].reshape(E, h * w, 1)
+    out = torch.baddbmm(W * t[:, None, :], xyz, R.transpose(1, 2))  # W t + (R xyz)^T
+    return torch.cat([out, W], dim=-1).reshape(E, h, w, 4)
 
 
 def _check_reproject_inputs(poses_cw, disps, intrinsics, ii, jj) -> None:
@@ -216,7 +243,7 @@ def reproject(
     if translation_only:
         Gij = _translation_only(Gij)
     X0 = backproject(disps[ii], intrinsics[ii])  # (E, h, w, 4)
-    X1 = lie.act(Gij[:, None, None], X0)  # (E, h, w, 4)
+    X1 = _transform_points(Gij, X0)  # (E, h, w, 4)
     Kj = intrinsics[jj][:, None, None]  # (E, 1, 1, 4)
     coords = project(X1, Kj)
     valid = ((X1[..., 2] > MIN_DEPTH) & (X0[..., 2] > MIN_DEPTH)).to(disps.dtype)
