@@ -13,9 +13,19 @@
    The VO's buffers are bounded (window + spill to disk), so the two must agree within 10 %. This
    runs first, before the speed runs, whose freed memory would otherwise hide growth.
 
-Prints a table and writes JSON (``--json``, default ``outputs/bench_vo.json``).
+3. ``--vs-colmap``: the VO (``dis``) and COLMAP (pycolmap SfM, SIFT, sequential matching, fixed
+   pinhole camera, largest model, 2 threads) on the same frames of every shared real sequence
+   (KITTI 06 frames 0-50, KITTI 07 frames 0-159 at stride 1 and 2, all at 616x184; TartanAir
+   P000, 100 frames), in this one process: Sim(3) ATE against ground truth, frames posed, wall
+   and CPU seconds, and the ratio of throughputs. ``--vo-preset`` / ``--vo-set`` choose the VO
+   configuration; ``--baseline-preset P`` also runs preset P (e.g. ``droid``) for a same-process
+   comparison; ``--no-colmap`` skips COLMAP.
+
+Prints a table and writes JSON (``--json``, default ``outputs/bench_vo.json``, with
+``--vs-colmap`` ``outputs/bench_vo_vs_colmap.json``).
 
 Usage: ``.venv/bin/python scripts/bench_vo.py [--quick] [--device cpu|cuda] [--json PATH]``
+       ``.venv/bin/python scripts/bench_vo.py --vs-colmap [--only kitti07] [--baseline-preset droid]``
 """
 from __future__ import annotations
 
@@ -155,6 +165,113 @@ def long_memory(frames: int, probe: int, device: str) -> dict:
             "keyframes": len(res.keyframes), "fps": frames / dt, "spilled_to_disk": True}
 
 
+# --vs-colmap sequences: name -> (folder under the shared data, open_input keywords, VO preset)
+REAL_SEQUENCES = {
+    "kitti06": ("kitti/sequences/06", dict(resize=(616, 184), end=51), "kitti"),
+    "kitti07": ("kitti/sequences/07", dict(resize=(616, 184), end=160), "kitti"),
+    "kitti07_s2": ("kitti/sequences/07", dict(resize=(616, 184), end=160, stride=2), "kitti"),
+    "tartanair_p000": ("tartanair/P000_320x240", dict(end=100), "default"),
+}
+COLMAP_THREADS = 2  # the issue's COLMAP setting (and the machine's core count)
+
+
+def _ate(t, T, gt) -> float | None:
+    from stvo.errors import STVOError
+    from stvo.eval.ate import ate
+
+    try:
+        return float(ate(t, T, gt[0], gt[1], align="sim3").rmse)
+    except STVOError:
+        return None
+
+
+def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
+    """The dis VO over a frame source: ATE, frames posed, wall and CPU seconds."""
+    import torch
+
+    from stvo.vo.config import load_preset
+    from stvo.vo.matchers.dis import DISMatcher
+    from stvo.vo.odometry import VisualOdometry
+
+    cfg = load_preset(preset_name, overrides)
+    torch.manual_seed(cfg.seed)
+    frames = list(src)
+    t, c = time.perf_counter(), time.process_time()
+    vo = VisualOdometry(cfg, DISMatcher(cfg.dis, device=device), device, intrinsics=src.intrinsics)
+    for fr in frames:
+        vo.track(fr)
+    res = vo.terminate()
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    gt = src.ground_truth()
+    return {"preset": preset_name, "set": overrides, "frames": len(frames), "posed": int(len(res.timestamps)),
+            "keyframes": len(res.keyframes), "ate": _ate(res.timestamps, res.T_wc, gt) if gt else None,
+            "seconds": wall, "cpu_seconds": cpu, "fps": len(frames) / wall,
+            "mean_ba_edges": res.stats.get("mean_ba_edges"), "stages": {k: round(v, 2) for k, v in vo.seconds.items()}}
+
+
+def colmap_real(src) -> dict:
+    from stvo_map.colmap_check import ColmapSfmConfig, run_sfm
+
+    t, c = time.perf_counter(), time.process_time()
+    sfm = run_sfm(src, ColmapSfmConfig(num_threads=COLMAP_THREADS), progress=False)
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    gt = src.ground_truth()
+    out = {"frames": sfm.n_frames, "posed": sfm.n_registered, "seconds": wall, "cpu_seconds": cpu, "ate": None}
+    if sfm.ok and gt:
+        ct, cT = sfm.registered_trajectory()
+        out["ate"] = _ate(ct, cT, gt)
+    return out
+
+
+def vs_colmap(args) -> int:
+    from stvo.data import open_input
+
+    data = Path(args.data)
+    rows = []
+    for name, (rel, kw, preset_name) in REAL_SEQUENCES.items():
+        if args.only and name not in args.only:
+            continue
+        path = data / rel
+        if not path.exists():
+            print(f"{name}: skipped ({path} not found)")
+            continue
+        row = {"sequence": name, "selection": {k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()}}
+        row["vo"] = vo_real(open_input(str(path), **kw), args.vo_preset or preset_name, args.vo_set, args.device)
+        if args.baseline_preset:
+            row["vo_baseline"] = vo_real(open_input(str(path), **kw), args.baseline_preset, [], args.device)
+        if not args.no_colmap:
+            row["colmap"] = colmap_real(open_input(str(path), **kw))
+        rows.append(row)
+        _print_row(row)
+    out = {"device": args.device, "rows": rows}
+    from stvo.utils.atomic import write_text_atomic
+
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.json, json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.json}")
+    return 0
+
+
+def _fmt(v, f="{:.3f}") -> str:
+    return "-" if v is None else f.format(v)
+
+
+def _print_row(row: dict) -> None:
+    def line(label, r):
+        n = r["frames"]
+        return (f"{row['sequence']:15s} {label:18s} ATE {_fmt(r['ate'])} m  posed {r['posed']:3d}/{n:3d}  "
+                f"{r['seconds']:7.1f} s wall  {r['cpu_seconds']:7.1f} s CPU  {n / r['seconds']:6.2f} frames/s")
+    print(line("vo " + row["vo"]["preset"], row["vo"]))
+    if "vo_baseline" in row:
+        b = row["vo_baseline"]
+        print(line("vo " + b["preset"], b) + f"   CPU speed-up vs {b['preset']}: "
+              f"{b['cpu_seconds'] / row['vo']['cpu_seconds']:.2f}x")
+    if "colmap" in row:
+        c = row["colmap"]
+        print(line("colmap", c) + f"   throughput VO / COLMAP: wall {c['seconds'] / row['vo']['seconds']:.2f}x, "
+              f"CPU {c['cpu_seconds'] / row['vo']['cpu_seconds']:.2f}x")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="fewer frames (CI smoke run)")
@@ -162,8 +279,21 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=str(REPO / "outputs" / "bench_vo.json"))
     p.add_argument("--skip-stvo", action="store_true", help="only the dis matcher")
     p.add_argument("--skip-speed", action="store_true", help="only the long memory run")
+    p.add_argument("--vs-colmap", action="store_true", help="VO vs COLMAP on the shared real sequences")
+    p.add_argument("--data", default=os.environ.get("STVO_SHARED_DATA", str(REPO.parent / "shared" / "data")))
+    p.add_argument("--only", nargs="*", choices=list(REAL_SEQUENCES), help="--vs-colmap: these sequences")
+    p.add_argument("--vo-preset", help="--vs-colmap: VO preset (default: kitti for KITTI, default otherwise)")
+    p.add_argument("--vo-set", action="append", default=[], metavar="KEY=VALUE", help="--vs-colmap: VO override")
+    p.add_argument("--baseline-preset", help="--vs-colmap: also run the VO with this preset (e.g. droid)")
+    p.add_argument("--no-colmap", action="store_true", help="--vs-colmap: VO only")
     args = p.parse_args(argv)
     import torch
+
+    if args.vs_colmap:
+        torch.set_num_threads(1)  # the VO on one thread (COLMAP gets COLMAP_THREADS)
+        if args.json == str(REPO / "outputs" / "bench_vo.json"):
+            args.json = str(REPO / "outputs" / "bench_vo_vs_colmap.json")
+        return vs_colmap(args)
 
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     n_speed = 40 if args.quick else 120
