@@ -1,4 +1,5 @@
-# DROID-SLAM demo.py defaults: its generic setting for unknown videos.
+# DROID-SLAM demo.py values: its generic setting for unknown videos (with the project's frontend
+# change, see stvo.vo.config.VOConfig.unique_inactive; droid.yaml turns it off).
 # Every VO parameter can be set in a preset file; fields left out keep the defaults of
 # stvo.vo.config.VOConfig (documented there, with their origin). Copy a file, edit it and pass
 # it with `stvo-map run ... --preset my.yaml`; `--set KEY=VALUE` (e.g. `--set dis.preset=fast`)

@@ -214,10 +214,12 @@ class KeyframeWindow:
         max_factors: maximum number of active edges of the graph (DROID 48).
         default_eta: damping of a new slot until the matcher predicts one (the matcher's
             ``default_eta``).
+        unique_inactive, readd_inactive: see :class:`~stvo.vo.graph.FactorGraph`.
     """
 
     def __init__(self, capacity: int, ht: int, wd: int, intrinsics8: torch.Tensor, device: torch.device,
-                 max_factors: int = 48, default_eta: float = 0.0):
+                 max_factors: int = 48, default_eta: float = 0.0, unique_inactive: bool = False,
+                 readd_inactive: bool = True):
         self.capacity = capacity
         self.ht, self.wd = ht, wd
         self.device = device
@@ -235,7 +237,7 @@ class KeyframeWindow:
         self.images: list[np.ndarray] = []  # (H, W, 3) uint8 BGR per slot
         self.upmask: list[torch.Tensor | None] = []  # (576, h, w) convex upsampling mask per slot, or None
         self.slot_states: SlotStates | None = None  # matcher's batched per-slot state
-        self.graph = FactorGraph(max_factors, device)
+        self.graph = FactorGraph(max_factors, device, unique_inactive=unique_inactive, readd_inactive=readd_inactive)
 
     def __len__(self) -> int:
         return self.n

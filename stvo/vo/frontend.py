@@ -56,6 +56,7 @@ class Frontend:
         self.initialized = False
         self.estimate_valid = False
         self.n_updates = 0
+        self.n_ba_edges = 0  # edges (active + inactive) summed over the BA calls of update()
 
     @property
     def graph(self):
@@ -135,8 +136,13 @@ class Frontend:
         return self.add_edges(ii, jj, remove_oldest, fresh=fresh)
 
     # -- one update ------------------------------------------------------------------------------
-    def update(self, t0: int | None = None, t1: int | None = None, use_inactive: bool = True) -> None:
-        """One matcher update followed by ``ba_iters`` iterations of dense BA (DROID ``update``)."""
+    def update(self, t0: int | None = None, t1: int | None = None, use_inactive: bool = True,
+               inactive_lo: int | None = None) -> None:
+        """One matcher update followed by ``ba_iters`` iterations of dense BA (DROID ``update``).
+
+        ``inactive_lo``: inactive edges with both ends ``>= inactive_lo`` take part (default
+        DROID's ``t0 - inactive_margin``).
+        """
         g, w, n = self.graph, self.window, self.window.n
         if not g.has_edges():
             return
@@ -154,7 +160,7 @@ class Frontend:
         t1 = n if t1 is None else t1
         targets, weights = step.targets, step.weights
         if use_inactive and g.ii_inac.numel() > 0:
-            m = g.inactive_in(t0 - self.cfg.inactive_margin)
+            m = g.inactive_in(t0 - self.cfg.inactive_margin if inactive_lo is None else inactive_lo)
             if m.any():
                 md = m.to(dev)
                 ii = torch.cat([g.ii_inac[m].to(dev), ii])
@@ -168,6 +174,7 @@ class Frontend:
         w.disps[:n] = disps.detach()
         g.age = g.age + 1
         self.n_updates += 1
+        self.n_ba_edges += int(ii.numel())
 
     def _update_confidence(self, ii: torch.Tensor, weights: torch.Tensor) -> None:
         """Per-slot confidence (1/8): mean over a slot's outgoing edges of the smaller weight component."""
@@ -204,6 +211,24 @@ class Frontend:
         for _ in range(cfg.warmup_iters):
             self.update(t0=1)
         self.graph.remove(self.graph.ii < n - INIT_KEEP_RECENT, store=True)
+
+    def final_ba(self, updates: int) -> None:
+        """Joint optimisation of the whole window when the stream ends (project decision).
+
+        ``updates`` updates with only the first slot's pose fixed and every stored edge (active and
+        inactive) in the BA: the sliding window never optimised the oldest keyframes together
+        with the newest ones, which lets the scale drift along the sequence; at the end all of
+        them can be. Poses / depths that come out non-finite are discarded (the window keeps
+        its previous values).
+        """
+        if updates <= 0 or not self.graph.has_edges() or self.window.n < 3:
+            return
+        w, n = self.window, self.window.n
+        poses, disps = w.poses[:n].clone(), w.disps[:n].clone()
+        for _ in range(updates):
+            self.update(t0=1, inactive_lo=0)
+        if not w.is_finite():
+            w.poses[:n], w.disps[:n] = poses, disps
 
     def add_keyframe(self) -> dict | None:
         """Optimise after a new keyframe was appended (DROID ``__update``).

@@ -123,11 +123,19 @@ class FactorGraph:
     Args:
         max_factors: maximum number of active edges (DROID 48).
         device: device of the per-edge tensors.
+        unique_inactive: an edge made inactive replaces an inactive edge with the same ``(i, j)``
+            instead of being appended (see ``VOConfig.unique_inactive``); False is DROID's
+            behaviour, where re-added edges accumulate as duplicate inactive measurements.
+        readd_inactive: :meth:`filter_new` keeps new edges that exist as inactive edges (DROID);
+            False drops them (see ``VOConfig.readd_inactive``).
     """
 
-    def __init__(self, max_factors: int, device: torch.device | str = "cpu"):
+    def __init__(self, max_factors: int, device: torch.device | str = "cpu", unique_inactive: bool = False,
+                 readd_inactive: bool = True):
         self.max_factors = max_factors
         self.device = torch.device(device)
+        self.unique_inactive = unique_inactive
+        self.readd_inactive = readd_inactive
         self.ii = torch.zeros(0, dtype=torch.long)
         self.jj = torch.zeros(0, dtype=torch.long)
         self.age = torch.zeros(0, dtype=torch.long)
@@ -158,19 +166,25 @@ class FactorGraph:
         return self.ii.numel() > 0
 
     def filter_new(self, ii: torch.Tensor, jj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Drop self-loops, duplicates within (ii, jj) and edges already active."""
+        """Drop self-loops, duplicates within (ii, jj), edges already active (and, without
+        ``readd_inactive``, edges stored as inactive)."""
         ii, jj = ii.reshape(-1).cpu(), jj.reshape(-1).cpu()
         keep = ii != jj
         ii, jj = ii[keep], jj[keep]
         if ii.numel() == 0:
             return ii, jj
-        n = int(max(ii.max(), jj.max(), self.ii.max() if self.ii.numel() else 0, self.jj.max() if self.jj.numel() else 0)) + 1
+        n = int(max(ii.max(), jj.max(), self.ii.max() if self.ii.numel() else 0, self.jj.max() if self.jj.numel() else 0,
+                    self.ii_inac.max() if self.ii_inac.numel() else 0,
+                    self.jj_inac.max() if self.jj_inac.numel() else 0)) + 1
         key = ii * n + jj
         uniq, first = _unique_first(key)
         ii, jj, key = ii[first], jj[first], key[first]
         if self.ii.numel():
             old = self.ii * n + self.jj
             fresh = ~torch.isin(key, old)
+            ii, jj, key = ii[fresh], jj[fresh], key[fresh]
+        if not self.readd_inactive and self.ii_inac.numel():
+            fresh = ~torch.isin(key, self.ii_inac * n + self.jj_inac)
             ii, jj = ii[fresh], jj[fresh]
         return ii, jj
 
@@ -213,6 +227,10 @@ class FactorGraph:
             return
         if store:
             m = mask.to(self.target.device)
+            if self.unique_inactive and self.ii_inac.numel() > 0:
+                n = int(max(self.ii.max(), self.jj.max(), self.ii_inac.max(), self.jj_inac.max())) + 1
+                stale = torch.isin(self.ii_inac * n + self.jj_inac, self.ii[mask] * n + self.jj[mask])
+                self._remove_inactive(stale)
             self.ii_inac = torch.cat([self.ii_inac, self.ii[mask]])
             self.jj_inac = torch.cat([self.jj_inac, self.jj[mask]])
             t, w = self.target[m], self.weight[m]

@@ -158,7 +158,8 @@ class VisualOdometry:
         capacity = cfg.frontend_window + cfg.new_edge_span + cfg.inactive_margin + _WINDOW_SLACK
         capacity = max(capacity, cfg.warmup + _WINDOW_SLACK)
         self.window = KeyframeWindow(capacity, H // f, W // f, K8, self.device, max_factors=cfg.max_factors,
-                                     default_eta=self.matcher.default_eta)
+                                     default_eta=self.matcher.default_eta, unique_inactive=cfg.unique_inactive,
+                                     readd_inactive=cfg.readd_inactive)
         self.frontend = Frontend(cfg, self.matcher, self.window)
         self.filler = TrajectoryFiller(cfg, self.matcher, K8.to(self.device))
         self.K8 = K8
@@ -404,6 +405,9 @@ class VisualOdometry:
             self.seconds["frontend"] += time.perf_counter() - t
             if not self.window.is_finite():
                 raise TrackingError("tracking could not start: the initial optimisation diverged (NaN/Inf)")
+        t = time.perf_counter()
+        self.frontend.final_ba(cfg.final_ba_updates)
+        self.seconds["frontend"] += time.perf_counter() - t
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             self._archive(self.window.n, force=True)
@@ -440,6 +444,7 @@ class VisualOdometry:
         is_kf[list(self.kf_flag)] = True
         stats = dict(frames=N, keyframes=len(ak), rejected_frames=self.n_rejected,
                      filler_fallbacks=self.filler.n_fallback, seconds=dict(self.seconds),
-                     frontend_updates=self.frontend.n_updates)
+                     frontend_updates=self.frontend.n_updates,
+                     mean_ba_edges=self.frontend.n_ba_edges / max(self.frontend.n_updates, 1))
         return VOResult(timestamps=np.asarray(self.timestamps, dtype=np.float64), T_wc=T_wc, is_keyframe=is_kf,
                         keyframes=kf, partial=partial, warnings=list(self.messages), stats=stats)

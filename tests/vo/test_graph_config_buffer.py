@@ -23,7 +23,9 @@ def test_presets_carry_droid_values():
     assert (e.filter_thresh, e.warmup, e.keyframe_thresh, e.frontend_thresh, e.frontend_window, e.beta) == (2.4, 15, 3.5, 17.5, 20, 0.3)
     h = preset("eth3d")
     assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
-    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo"}
+    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid"}
+    dr = preset("droid")  # DROID's frontend without the project's edge / flow-reuse changes
+    assert not dr.unique_inactive and dr.readd_inactive
 
 
 def test_every_value_overridable_and_checked():
@@ -166,6 +168,39 @@ def test_spill_store_bounded_ram_roundtrip(tmp_path):
     folder = s._dir
     s.close()
     assert len(s) == 0 and not __import__("os").path.exists(folder)
+
+
+def _age_out(g, ii, jj, target, weight):
+    """Add edges (ii, jj) with the given target / weight values, then make them inactive."""
+    ii, jj = g.filter_new(ii, jj)
+    if ii.numel():
+        g.add(ii, jj, {"s": torch.zeros(len(ii))}, torch.full((len(ii), 3, 4, 2), target), remove_oldest=False)
+        g.weight = torch.full_like(g.target, weight)
+        g.remove(torch.ones(len(g), dtype=torch.bool), store=True)
+    return int(ii.numel())
+
+
+@pytest.mark.parametrize("unique", [False, True])
+def test_inactive_edges_unique_or_duplicated(unique):
+    # DROID (unique=False) stores a re-added edge a second time; unique_inactive replaces it
+    g = FactorGraph(max_factors=8, unique_inactive=unique)
+    e = (torch.tensor([0, 1]), torch.tensor([1, 2]))
+    assert _age_out(g, *e, target=1.0, weight=0.5) == 2
+    assert _age_out(g, torch.tensor([0]), torch.tensor([1]), target=2.0, weight=0.9) == 1  # re-added
+    pairs = list(zip(g.ii_inac.tolist(), g.jj_inac.tolist()))
+    if unique:
+        assert sorted(pairs) == [(0, 1), (1, 2)]
+        k = pairs.index((0, 1))
+        assert float(g.target_inac[k].min()) == 2.0 and float(g.weight_inac[k].min()) == pytest.approx(0.9)  # newest
+    else:
+        assert sorted(pairs) == [(0, 1), (0, 1), (1, 2)]
+
+
+def test_readd_inactive_off_keeps_the_stored_measurement():
+    g = FactorGraph(max_factors=8, readd_inactive=False)
+    _age_out(g, torch.tensor([0]), torch.tensor([1]), target=1.0, weight=0.5)
+    ii, jj = g.filter_new(torch.tensor([0, 1, 1]), torch.tensor([1, 0, 2]))
+    assert list(zip(ii.tolist(), jj.tolist())) == [(1, 0), (1, 2)]  # (0, 1) exists as inactive
 
 
 def test_keyframe_window_remove_pop_snapshot():
