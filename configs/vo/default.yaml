@@ -1,5 +1,6 @@
 # DROID-SLAM demo.py values: its generic setting for unknown videos (with the project's frontend
-# change, see stvo.vo.config.VOConfig.unique_inactive; droid.yaml turns it off).
+# changes, see stvo.vo.config.VOConfig.unique_inactive and DISConfig.reuse_tracked_flow;
+# droid.yaml turns them off).
 # Every VO parameter can be set in a preset file; fields left out keep the defaults of
 # stvo.vo.config.VOConfig (documented there, with their origin). Copy a file, edit it and pass
 # it with `stvo-map run ... --preset my.yaml`; `--set KEY=VALUE` (e.g. `--set dis.preset=fast`)

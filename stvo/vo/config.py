@@ -72,6 +72,11 @@ class DISConfig:
     eta: float = 0.0069
     # Pixels whose pooled weight is below this count as unreliable in the confidence map.
     min_confidence: float = 0.05
+    # The motion filter tracks every frame's flow from the last keyframe (frame by frame, a
+    # better initialisation than any single DIS call); keep it with the pending frame so that the
+    # trajectory filler's edge keyframe -> frame uses it instead of computing a new flow (one of
+    # the filler's four DIS calls per frame). Project decision; False recomputes it.
+    reuse_tracked_flow: bool = True
 
 
 @dataclass

@@ -109,3 +109,25 @@ def test_pool_and_upsample_follow_k_over_8():
     up = upsample_bilinear8(g)[0]
     xs = torch.arange(W - 7, dtype=torch.float32) / 8.0
     assert torch.allclose(up[:, : W - 7], xs.expand(H, -1), atol=1e-5)
+
+
+@pytest.mark.parametrize("reuse", [True, False])
+def test_tracked_flow_travels_with_the_pending_frame(reuse):
+    # the motion filter's tracked flow keyframe -> frame is packed with the pending frame and
+    # reused by the filler's edge from that keyframe (no second DIS call); off: recomputed
+    im0, im1 = _pair(3, -2)
+    m = DISMatcher(DISConfig(reuse_tracked_flow=reuse))
+    kf, fr = m.prepare(im0, 0), m.prepare(im1, 1)
+    m.motion(kf, fr)
+    tracked = m._track[2]
+    packed = m.pack(fr)
+    assert ("n:track_flow" in packed) == reuse
+    data = m.unpack(packed)
+    calls = m.flow_calls
+    flow = m._flow(kf, data)
+    assert m.flow_calls == calls + (0 if reuse else 1)
+    if reuse:
+        assert flow is tracked or np.array_equal(flow, tracked)
+    # the translation is found either way (DIS at 1/8-pixel precision of the pooled target)
+    inner = flow[16:-16, 16:-16]
+    assert np.allclose(np.median(inner.reshape(-1, 2), axis=0), [3.0, -2.0], atol=0.25)

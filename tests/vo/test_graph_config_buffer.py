@@ -25,7 +25,7 @@ def test_presets_carry_droid_values():
     assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
     assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid"}
     dr = preset("droid")  # DROID's frontend without the project's edge / flow-reuse changes
-    assert not dr.unique_inactive and dr.readd_inactive
+    assert not dr.unique_inactive and dr.readd_inactive and not dr.dis.reuse_tracked_flow
 
 
 def test_every_value_overridable_and_checked():

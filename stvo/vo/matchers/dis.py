@@ -112,6 +112,8 @@ class DISMatcher(Matcher):
             init: optional initial flow (H, W, 2) float32: DIS refines it coarse-to-fine instead of
                 starting from zero, which makes large displacements tractable.
         """
+        if b.get("track_ref") == a["index"]:  # b's flow tracked from a by the motion filter (see pack)
+            return b["track_flow"]
         key = (a["index"], b["index"])
         if key in self._pinned:
             return self._pinned[key]
@@ -145,6 +147,26 @@ class DISMatcher(Matcher):
         f = FEATURE_DOWNSAMPLE
         pooled = F.avg_pool2d(flow, f, f)  # (1, 2, h, w)
         return float(pooled.norm(dim=1).mean()) / f
+
+    def _tracked_to(self, index: int) -> tuple[int, np.ndarray] | None:
+        """``(keyframe index, flow keyframe -> frame)`` tracked by the motion filter, if kept."""
+        if self._track is not None and self._track[1] == index:
+            return self._track[0], self._track[2]
+        for (ref, idx), flow in reversed(self._pinned.items()):
+            if idx == index:
+                return ref, flow
+        return None
+
+    def pack(self, data: FrameData) -> dict[str, np.ndarray]:
+        """Frame data for the pending store; with ``reuse_tracked_flow`` also the frame's flow
+        tracked from its keyframe (``track_ref``, ``track_flow`` (H, W, 2)), which the filler's
+        edge from that keyframe then uses instead of computing it again."""
+        out = super().pack(data)
+        tr = self._tracked_to(data["index"]) if self.cfg.reuse_tracked_flow else None
+        if tr is not None:
+            out["n:track_ref"] = np.int64(tr[0])
+            out["n:track_flow"] = tr[1]
+        return out
 
     def on_keyframe(self, data: FrameData) -> None:
         """``data`` became a keyframe: keep its tracked flow from the previous keyframe."""
