@@ -75,8 +75,9 @@ class DISConfig:
     # The motion filter tracks every frame's flow from the last keyframe (frame by frame, a
     # better initialisation than any single DIS call); keep it with the pending frame so that the
     # trajectory filler's edge keyframe -> frame uses it instead of computing a new flow (one of
-    # the filler's four DIS calls per frame). Project decision; False recomputes it.
-    reuse_tracked_flow: bool = True
+    # the filler's four DIS calls per frame). Project option (configs/vo/fast.yaml); off (DROID's
+    # filler computes it again).
+    reuse_tracked_flow: bool = False
 
 
 @dataclass
@@ -144,8 +145,9 @@ class VOConfig:
     # appended. DROID (False) re-adds the forced radius edges of the last new_edge_span keyframes
     # after they aged out and stores each copy again, so the BA ends up with many copies of the
     # same measurement (measured: ~1100 inactive edges in BA at steady state on KITTI, most of them
-    # duplicates), which costs time linearly and over-weights the oldest pairs. Project decision.
-    unique_inactive: bool = True
+    # duplicates), which costs time linearly and over-weights the oldest pairs. Project option
+    # (configs/vo/fast.yaml); off by default (DROID).
+    unique_inactive: bool = False
     # Edges that exist as inactive edges may be added again as new active edges (DROID: True; its
     # forced radius edges come back every keyframe). False keeps the stored measurement instead:
     # for a matcher whose measurement of a pair is fixed (dis) a re-added edge repeats the same

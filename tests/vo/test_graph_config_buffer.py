@@ -23,8 +23,10 @@ def test_presets_carry_droid_values():
     assert (e.filter_thresh, e.warmup, e.keyframe_thresh, e.frontend_thresh, e.frontend_window, e.beta) == (2.4, 15, 3.5, 17.5, 20, 0.3)
     h = preset("eth3d")
     assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
-    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid"}
-    dr = preset("droid")  # DROID's frontend without the project's edge / flow-reuse changes
+    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid", "fast"}
+    fa = preset("fast")
+    assert fa.unique_inactive and fa.dis.reuse_tracked_flow and fa.final_ba_updates == 0
+    dr = preset("droid")  # DROID's frontend behaviour spelled out (the defaults)
     assert not dr.unique_inactive and dr.readd_inactive and not dr.dis.reuse_tracked_flow
 
 
