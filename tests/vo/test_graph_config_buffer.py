@@ -7,7 +7,7 @@ import torch
 
 from stvo.errors import InputError
 from stvo.vo.buffer import KeyframeWindow, SpillStore
-from stvo.vo.config import PRESET_NAMES, VOConfig, preset
+from stvo.vo.config import PRESET_DIR, PRESET_NAMES, VOConfig, load_preset, preset
 from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
 
 
@@ -23,7 +23,11 @@ def test_presets_carry_droid_values():
     assert (e.filter_thresh, e.warmup, e.keyframe_thresh, e.frontend_thresh, e.frontend_window, e.beta) == (2.4, 15, 3.5, 17.5, 20, 0.3)
     h = preset("eth3d")
     assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
-    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo"}
+    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid", "fast"}
+    fa = preset("fast")
+    assert fa.unique_inactive and fa.dis.reuse_tracked_flow and fa.final_ba_updates == 0
+    dr = preset("droid")  # DROID's frontend behaviour spelled out (the defaults)
+    assert not dr.unique_inactive and dr.readd_inactive and not dr.dis.reuse_tracked_flow
 
 
 def test_every_value_overridable_and_checked():
@@ -32,14 +36,32 @@ def test_every_value_overridable_and_checked():
     cfg2 = VOConfig.from_dict({"frontend_window": "16", "dis": {"robust": "cauchy"}, "stvo": {"weights": "x.pth"}})
     assert cfg2.frontend_window == 16 and cfg2.dis.robust == "cauchy" and cfg2.stvo.weights == "x.pth"
     assert VOConfig.from_dict(cfg2.to_dict()) == cfg2  # round trip through plain dicts (run.json)
-    with pytest.raises(InputError, match="unknown option"):
+    with pytest.raises(InputError, match="Key 'warmupp' not in 'VOConfig'"):
         VOConfig.from_dict({"warmupp": 3})
     with pytest.raises(InputError, match="warmup"):
         preset("default", warmup=1)
-    with pytest.raises(InputError, match="bad value"):
+    with pytest.raises(InputError, match="'eight'.*could not be converted"):
         VOConfig.from_dict({"warmup": "eight"})
     with pytest.raises(InputError, match="unknown preset"):
         preset("nope")
+
+
+def test_preset_files_are_yaml_over_the_defaults(tmp_path):
+    # every shipped preset is a YAML file in configs/vo/; default/demo/kitti are DROID's demo values
+    assert all((PRESET_DIR / f"{n}.yaml").is_file() for n in PRESET_NAMES)
+    assert preset("default") == preset("demo") == preset("kitti") == VOConfig()
+    # a copied and edited file works as --preset PATH, with dotlist overrides on top
+    mine = tmp_path / "mine.yaml"
+    mine.write_text((PRESET_DIR / "tum.yaml").read_text() + "dis:\n  preset: fast\n")
+    cfg = load_preset(str(mine), ["frontend_window=16", "dis.robust=huber"])
+    assert cfg == preset("tum", frontend_window=16, dis__preset="fast", dis__robust="huber")
+    with pytest.raises(InputError, match="expected KEY=VALUE"):
+        load_preset("default", ["warmup"])
+    with pytest.raises(InputError, match="ba_iter"):
+        load_preset("default", ["ba_iter=3"])
+    mine.write_text("warmup: [1, 2\n")
+    with pytest.raises(InputError, match="mine.yaml"):
+        load_preset(str(mine))
 
 
 # -- graph -------------------------------------------------------------------------------------
@@ -150,20 +172,61 @@ def test_spill_store_bounded_ram_roundtrip(tmp_path):
     assert len(s) == 0 and not __import__("os").path.exists(folder)
 
 
+def _age_out(g, ii, jj, target, weight):
+    """Add edges (ii, jj) with the given target / weight values, then make them inactive."""
+    ii, jj = g.filter_new(ii, jj)
+    if ii.numel():
+        g.add(ii, jj, {"s": torch.zeros(len(ii))}, torch.full((len(ii), 3, 4, 2), target), remove_oldest=False)
+        g.weight = torch.full_like(g.target, weight)
+        g.remove(torch.ones(len(g), dtype=torch.bool), store=True)
+    return int(ii.numel())
+
+
+@pytest.mark.parametrize("unique", [False, True])
+def test_inactive_edges_unique_or_duplicated(unique):
+    # DROID (unique=False) stores a re-added edge a second time; unique_inactive replaces it
+    g = FactorGraph(max_factors=8, unique_inactive=unique)
+    e = (torch.tensor([0, 1]), torch.tensor([1, 2]))
+    assert _age_out(g, *e, target=1.0, weight=0.5) == 2
+    assert _age_out(g, torch.tensor([0]), torch.tensor([1]), target=2.0, weight=0.9) == 1  # re-added
+    pairs = list(zip(g.ii_inac.tolist(), g.jj_inac.tolist()))
+    if unique:
+        assert sorted(pairs) == [(0, 1), (1, 2)]
+        k = pairs.index((0, 1))
+        assert float(g.target_inac[k].min()) == 2.0 and float(g.weight_inac[k].min()) == pytest.approx(0.9)  # newest
+    else:
+        assert sorted(pairs) == [(0, 1), (0, 1), (1, 2)]
+
+
+def test_readd_inactive_off_keeps_the_stored_measurement():
+    g = FactorGraph(max_factors=8, readd_inactive=False)
+    _age_out(g, torch.tensor([0]), torch.tensor([1]), target=1.0, weight=0.5)
+    ii, jj = g.filter_new(torch.tensor([0, 1, 1]), torch.tensor([1, 0, 2]))
+    assert list(zip(ii.tolist(), jj.tolist())) == [(1, 0), (1, 2)]  # (0, 1) exists as inactive
+
+
 def test_keyframe_window_remove_pop_snapshot():
     K8 = torch.tensor([40.0, 40.0, 20.0, 15.0])
     w = KeyframeWindow(6, 3, 4, K8, torch.device("cpu"))
     for k in range(5):
         w.append(float(k), 10 * k, {"i": k}, np.zeros((24, 32, 3), np.uint8), disp=float(k + 1))
     assert w.n == 5 and torch.allclose(w.disps[:5, 0, 0], torch.tensor([1.0, 2, 3, 4, 5]))
+    # the window owns the graph over its slots: removing / popping slots renumbers the edges
+    ii, jj = torch.tensor([0, 1, 2, 3, 4]), torch.tensor([1, 2, 3, 4, 3])
+    z = torch.zeros(5, 3, 4, 2)
+    w.graph.add(ii, jj, {"s": torch.arange(5.0)}, z, remove_oldest=False)
     snap = w.snapshot()
     removed = w.remove(2)
     assert removed["frame_index"] == 20 and w.frame_index == [0, 10, 30, 40]
+    assert w.graph.ii.tolist() == [0, 2, 3] and w.graph.jj.tolist() == [1, 3, 2]
+    assert w.graph.state["s"].tolist() == [0.0, 3.0, 4.0]
     assert torch.allclose(w.disps[:4, 0, 0], torch.tensor([1.0, 2, 4, 5]))
     old = w.pop_oldest(2)
     assert [o["frame_index"] for o in old] == [0, 10] and w.frame_index == [30, 40]
+    assert w.graph.ii.tolist() == [0, 1] and w.graph.jj.tolist() == [1, 0]
     assert torch.allclose(w.disps[:2, 0, 0], torch.tensor([4.0, 5]))
     w.disps[0] = float("nan")
     assert not w.is_finite()
     w.restore(snap)
     assert w.n == 5 and w.frame_index == [0, 10, 20, 30, 40] and w.is_finite()
+    assert w.graph.ii.tolist() == [0, 1, 2, 3, 4] and w.graph.jj.tolist() == [1, 2, 3, 4, 3]
