@@ -32,8 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError, STVOError
-from stvo.utils.atomic import write_text_atomic
-from stvo.utils.atomic import atomic_dir
+from stvo.data.poses import MAX_TIME_DIFF, nearest_indices
+from stvo.data.preprocess import parse_resize
+from stvo.eval.align import transform_poses_by
+from stvo.utils.atomic import atomic_dir, write_json_atomic
 from stvo_map.colmap_sfm import (
     DEFAULT_MAX_FEATURES,
     DEFAULT_OVERLAP,
@@ -44,9 +46,6 @@ from stvo_map.colmap_sfm import (
     run_sfm,
 )
 
-# Association tolerance between trajectories (s): the same frames carry the same timestamps, so
-# only file rounding separates them (evo's default, stvo.eval.ate.DEFAULT_MAX_DIFF).
-MAX_TIME_DIFF = 0.01
 # Camera for opening an input that has none, when only the run's working intrinsics are known (any
 # distortion-free value gives the same pixels; the working intrinsics replace it).
 PLACEHOLDER_INTRINSICS = [1.0, 1.0, 0.0, 0.0]
@@ -89,16 +88,7 @@ def ate_summary(est_t, est_T, ref_t, ref_T, ref_name: str) -> dict:
 def _nearest(t: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each of ``wanted`` (K,), the index of the nearest time in ``t`` (N,) and whether it is
     within :data:`MAX_TIME_DIFF`: ``(index (K,), ok (K,) bool)``."""
-    t = np.asarray(t, np.float64).reshape(-1)
-    wanted = np.asarray(wanted, np.float64).reshape(-1)
-    if len(t) == 0:
-        return np.zeros(len(wanted), np.int64), np.zeros(len(wanted), bool)
-    order = np.argsort(t, kind="stable")
-    ts = t[order]
-    j = np.clip(np.searchsorted(ts, wanted), 0, len(ts) - 1)
-    jm = np.clip(j - 1, 0, len(ts) - 1)
-    j = np.where(np.abs(ts[jm] - wanted) <= np.abs(ts[j] - wanted), jm, j)
-    return order[j], np.abs(ts[j] - wanted) <= MAX_TIME_DIFF
+    return nearest_indices(wanted, t, MAX_TIME_DIFF)
 
 
 def _select(t: np.ndarray, T: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -112,16 +102,6 @@ def _common(a_t, a_T, b_t, b_T):
     a_t = np.asarray(a_t, np.float64).reshape(-1)
     idx, ok = _nearest(b_t, a_t)
     return a_t[ok], np.asarray(a_T)[ok], np.asarray(b_T)[idx[ok]]
-
-
-def _apply_sim3(S: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
-    """Map camera-to-world poses by a similarity ``S = [[s R, t], [0, 1]]`` (positions and rotations)."""
-    s = np.cbrt(np.linalg.det(S[:3, :3]))
-    R = S[:3, :3] / s
-    out = np.array(T_wc, dtype=np.float64, copy=True)
-    out[:, :3, :3] = R @ out[:, :3, :3]
-    out[:, :3, 3] = out[:, :3, 3] @ S[:3, :3].T + S[:3, 3]
-    return out
 
 
 def compare_trajectories(
@@ -167,7 +147,7 @@ def compare_trajectories(
     out["vo_vs_gt_common"] = ate_summary(t_common, vo_common, g_t, g_T, "gt")
     out["vo_vs_gt"] = ate_summary(vo_t, vo_T, g_t, g_T, "gt")
     if "alignment" in out["colmap_vs_gt"]:
-        c_metric = _apply_sim3(np.asarray(out["colmap_vs_gt"]["alignment"]), c_common)
+        c_metric = transform_poses_by(np.asarray(out["colmap_vs_gt"]["alignment"]), c_common)
         out["vo_vs_colmap_metric"] = ate_summary(t_common, vo_common, t_common, c_metric, "colmap aligned to gt")
     return out
 
@@ -188,20 +168,6 @@ def _read_run(run_dir: Path) -> dict:
     if not (run_dir / "trajectory_tum.txt").is_file():
         raise InputError(f"{run_dir}: trajectory_tum.txt is missing (the run failed?)")
     return info
-
-
-def _parse_resize(value):
-    if value is None:
-        return None
-    if isinstance(value, (list, tuple)) and len(value) == 2:
-        return (int(value[0]), int(value[1]))
-    if isinstance(value, int):
-        return value
-    try:
-        w, h = (int(v) for v in str(value).lower().split("x"))
-    except ValueError:
-        raise InputError(f"resize: expected WxH like 320x240, got '{value}'") from None
-    return (w, h)
 
 
 def open_run_frames(
@@ -254,7 +220,7 @@ def open_run_frames(
     if intrinsics is None and calib is None and inp.get("intrinsics_arg") is not None:
         intrinsics = inp["intrinsics_arg"]  # the run's own --intrinsics, distortion included
     working = inp.get("intrinsics")
-    kw = dict(calib=calib, intrinsics=intrinsics, stride=total_stride, end=end, resize=_parse_resize(inp.get("resize")))
+    kw = dict(calib=calib, intrinsics=intrinsics, stride=total_stride, end=end, resize=parse_resize(inp.get("resize")))
     try:
         src = open_input(path, **kw)
     except InputError as e:
@@ -323,16 +289,8 @@ def _write_outputs(out_dir: Path, sfm: SfmResult, report: dict) -> list[str]:
         written.append("colmap_trajectory_tum.txt")
     written.append("colmap_check.json")
     report["outputs"] = written
-    write_text_atomic(out_dir / "colmap_check.json", json.dumps(report, indent=2, default=_json_default) + "\n")
+    write_json_atomic(out_dir / "colmap_check.json", report)
     return written
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def _status(sfm: SfmResult) -> tuple[str, str | None]:
@@ -431,7 +389,7 @@ def colmap_check_input(
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
     end = None if max_frames is None else max_frames * stride
     src = open_input(input_path, calib=calib, intrinsics=intrinsics, stride=stride, end=end,
-                     resize=_parse_resize(resize))
+                     resize=parse_resize(resize))
     if len(src) < MIN_FRAMES:
         raise InputError(f"colmap-check: {len(src)} frames selected; COLMAP needs at least {MIN_FRAMES}")
     gt = src.ground_truth() if src.has_ground_truth else None

@@ -23,6 +23,7 @@ import os
 
 import numpy as np
 
+from stvo.data.poses import MAX_TIME_DIFF
 from stvo.errors import InputError
 from stvo.eval.align import apply_sim3
 from stvo.vo.keyframe_set import KeyframeSet
@@ -35,7 +36,8 @@ from stvo_map.map_metrics import (
     map_distances,
     reference_from_source,
 )
-from stvo_map.metric_scale import MAX_TIME_DIFF, MIN_MATCHED
+from stvo_map.metric_scale import MIN_MATCHED
+
 
 def open_reference(path: str | os.PathLike, calib: str | os.PathLike | None = None):
     """Open a dataset input with ground-truth depth and poses at its native resolution.

@@ -11,12 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
+from stvo.data.poses import MAX_TIME_DIFF
 from stvo.errors import InputError
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.fusion import scale_from_trajectory
 
-# Largest keyframe-to-ground-truth timestamp gap (s): the TUM RGB-D association tolerance.
-MAX_TIME_DIFF = 0.02
 # Fewest matched keyframes for a scale (3 non-collinear centres fix a Sim(3)).
 MIN_MATCHED = 3
 

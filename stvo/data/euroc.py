@@ -17,12 +17,11 @@ import yaml
 from stvo.data.calib import resolve_camera
 from stvo.data.frame import FrameSource
 from stvo.data.image_folder import check_same_size, list_images, read_image
-from stvo.data.poses import associate_poses
+from stvo.data.poses import MAX_TIME_DIFF, associate_poses
 from stvo.data.preprocess import PreprocessConfig
 from stvo.data.trajectory_io import NS_PER_S, read_euroc_csv, read_tum
 from stvo.errors import InputError
 
-GT_MAX_DIFF = 0.02  # s; EuRoC ground truth is 200 Hz (Vicon / Leica), so gaps are ~5 ms
 
 
 def read_sensor_yaml(path: Path) -> dict:
@@ -102,7 +101,7 @@ class EurocSource(FrameSource):
         T = None
         if gt is not None:
             gt_ts, T_WB = read_euroc_csv(gt) if gt.suffix == ".csv" else read_tum(gt)
-            T, _ = associate_poses(ts, gt_ts, T_WB @ self.T_BS, max_diff=GT_MAX_DIFF)
+            T, _ = associate_poses(ts, gt_ts, T_WB @ self.T_BS, max_diff=MAX_TIME_DIFF)  # 200 Hz ground truth: ~5 ms gaps
         self._setup(root, native_size=size, native_intrinsics=K, distortion=dist, raw_timestamps=ts,
                     raw_T_wc=T, start=start, end=end, stride=stride, preprocess=preprocess)
 

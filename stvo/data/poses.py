@@ -8,9 +8,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-# Default largest timestamp gap (seconds) between a frame and the ground-truth samples used for it.
-# 0.02 s is the TUM RGB-D benchmark's association tolerance (associate.py, max_difference=0.02).
-DEFAULT_MAX_DIFF = 0.02
+# THE timestamp association tolerance of the project (seconds): the largest gap between two
+# timestamps that are taken to be the same instant, for ground truth to frames, depth to frames,
+# estimate to reference (ATE / RPE / KITTI drift, through evo), keyframes to references and VO to
+# COLMAP. 0.02 s is the TUM RGB-D benchmark's association tolerance (associate.py,
+# max_difference=0.02); EuRoC's 200 Hz ground truth has ~5 ms gaps, and poses of the same frames
+# differ only by file rounding, so one value serves every case.
+MAX_TIME_DIFF = 0.02
 
 
 def quat_to_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
@@ -65,7 +69,7 @@ def associate_poses(
     query_ts: np.ndarray,
     ref_ts: np.ndarray,
     ref_T: np.ndarray,
-    max_diff: float = DEFAULT_MAX_DIFF,
+    max_diff: float = MAX_TIME_DIFF,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth pose at each query timestamp.
 
@@ -113,4 +117,27 @@ def associate_poses(
     return out, valid
 
 
-__all__ = ["quat_to_matrix", "matrix_to_quat", "check_poses", "associate_poses", "DEFAULT_MAX_DIFF"]
+def nearest_indices(query: np.ndarray, ref: np.ndarray, max_diff: float = MAX_TIME_DIFF) -> tuple[np.ndarray, np.ndarray]:
+    """For each ``query`` timestamp, the index of the nearest ``ref`` timestamp and whether it is close enough.
+
+    Args:
+        query: ``(M,)`` timestamps (seconds).
+        ref: ``(N,)`` timestamps, any order.
+        max_diff: largest accepted gap (seconds).
+    Returns:
+        ``index (M,)`` int64 into ``ref`` (0 where ``ref`` is empty) and ``ok (M,)`` bool
+        (``|ref[index] - query| <= max_diff``). Ties go to the earlier reference time.
+    """
+    query = np.asarray(query, dtype=np.float64).reshape(-1)
+    ref = np.asarray(ref, dtype=np.float64).reshape(-1)
+    if len(ref) == 0:
+        return np.zeros(len(query), np.int64), np.zeros(len(query), bool)
+    order = np.argsort(ref, kind="stable")
+    r = ref[order]
+    hi = np.clip(np.searchsorted(r, query), 0, len(r) - 1)
+    lo = np.clip(hi - 1, 0, len(r) - 1)
+    pick = np.where(np.abs(r[lo] - query) <= np.abs(r[hi] - query), lo, hi)
+    return order[pick].astype(np.int64), np.abs(r[pick] - query) <= max_diff
+
+
+__all__ = ["quat_to_matrix", "matrix_to_quat", "check_poses", "associate_poses", "nearest_indices", "MAX_TIME_DIFF"]

@@ -150,14 +150,18 @@ class Preprocessor:
         return np.ascontiguousarray(depth[:h, :w])
 
 
-def parse_resize(text: str | None) -> tuple[int, int] | int | None:
-    """Parse a command-line resize value: ``"WxH"`` -> ``(W, H)``, ``"N"`` -> area ``N``, empty -> None.
+def parse_resize(text) -> tuple[int, int] | int | None:
+    """The project's one resize parser (command line and ``run.json``).
+
+    ``"WxH"`` or ``[W, H]`` -> ``(W, H)``, ``"N"`` or ``N`` -> area ``N``, ``None`` / empty -> None.
 
     Raises:
-        InputError: anything else.
+        InputError: anything else (non-positive sizes included).
     """
     if text is None or str(text).strip() == "":
         return None
+    if isinstance(text, (list, tuple)) and len(text) == 2:
+        text = f"{text[0]}x{text[1]}"
     t = str(text).strip().lower()
     try:
         if "x" in t:

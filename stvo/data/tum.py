@@ -2,7 +2,7 @@
 
 ``rgb.txt`` / ``depth.txt`` rows are ``timestamp filename``; depth PNGs are uint16 with
 :data:`DEPTH_SCALE` units per metre. Depth and ground truth are associated to every RGB frame by
-nearest timestamp within :data:`MAX_DIFF` (ground truth is interpolated between the two samples
+nearest timestamp within :data:`stvo.data.poses.MAX_TIME_DIFF` (ground truth is interpolated between the two samples
 around the frame, TUM's 100 Hz mocap). Intrinsics: ``calib=`` / ``intrinsics=``, else
 ``calib.txt`` in the folder, else TUM's published calibration of the freiburg1/2/3 camera named in
 the folder name, else TUM's "ROS default" (flagged by ``intrinsics_guessed``).
@@ -17,13 +17,12 @@ import numpy as np
 from stvo.data.calib import resolve_camera
 from stvo.data.frame import FrameSource
 from stvo.data.image_folder import CALIB_NAME, check_same_size, read_image
-from stvo.data.poses import associate_poses
+from stvo.data.poses import MAX_TIME_DIFF, associate_poses, nearest_indices
 from stvo.data.preprocess import PreprocessConfig
 from stvo.data.trajectory_io import read_tum
 from stvo.errors import InputError
 
 DEPTH_SCALE = 5000.0  # TUM RGB-D and ETH3D SLAM: depth PNG value / 5000 = metres
-MAX_DIFF = 0.02  # s, TUM's associate.py default
 # TUM RGB-D published colour camera calibrations (fx fy cx cy d0 d1 d2 d3 d4), from
 # https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats#intrinsic_camera_calibration_of_the_kinect
 TUM_CAMERAS = {
@@ -52,17 +51,10 @@ def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.array(ts, np.float64), names
 
 
-def nearest(query: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:
+def nearest(query: np.ndarray, ref: np.ndarray, max_diff: float = MAX_TIME_DIFF) -> np.ndarray:
     """Index of the nearest ``ref`` timestamp for each ``query`` (-1 when farther than ``max_diff``)."""
-    if len(ref) == 0:
-        return np.full(len(query), -1, np.int64)
-    order = np.argsort(ref)
-    r = ref[order]
-    hi = np.clip(np.searchsorted(r, query), 0, len(r) - 1)
-    lo = np.clip(hi - 1, 0, len(r) - 1)
-    pick = np.where(np.abs(r[lo] - query) <= np.abs(r[hi] - query), lo, hi)
-    ok = np.abs(r[pick] - query) <= max_diff
-    return np.where(ok, order[pick], -1)
+    idx, ok = nearest_indices(query, ref, max_diff)
+    return np.where(ok, idx, -1)
 
 
 class TumSource(FrameSource):
@@ -90,7 +82,7 @@ class TumSource(FrameSource):
         self.depth_files = None
         if depth and (path / "depth.txt").is_file():
             dts, dnames = read_file_list(path / "depth.txt")
-            idx = nearest(ts, dts, MAX_DIFF)
+            idx = nearest(ts, dts)
             self.depth_files = [path / dnames[i] if i >= 0 else None for i in idx]
         self.intrinsics_guessed = False
         K, dist = self._camera(path, calib, intrinsics)
@@ -98,7 +90,7 @@ class TumSource(FrameSource):
         gt = path / "groundtruth.txt"
         if gt.is_file():
             gt_ts, gt_T = read_tum(gt)
-            T, _ = associate_poses(ts, gt_ts, gt_T, max_diff=MAX_DIFF)
+            T, _ = associate_poses(ts, gt_ts, gt_T, max_diff=MAX_TIME_DIFF)
         self._setup(path, native_size=size, native_intrinsics=K, distortion=dist, raw_timestamps=ts,
                     raw_T_wc=T, has_depth=self.depth_files is not None, start=start, end=end, stride=stride,
                     preprocess=preprocess)

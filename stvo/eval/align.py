@@ -1,8 +1,12 @@
-"""Closed-form least-squares alignment of two point sets (Umeyama 1991).
+"""Least-squares alignment of two point sets (Umeyama 1991), through evo's implementation.
 
 Finds the similarity (or rigid) transform minimising ``sum_i || dst_i - (s R src_i + t) ||^2``.
 Used to align an estimated trajectory to ground truth (Sim(3) for monocular VO, whose scale is
-arbitrary; SE(3) for metric methods) and to bring a VO map into the ground-truth frame.
+arbitrary; SE(3) for metric methods) and to bring a VO map into the ground-truth frame. The
+solver is evo's ``evo.core.geometry.umeyama_alignment`` (the one ``evo_ape --align`` and
+:func:`stvo.eval.ate.ate` use), so trajectory metrics and map alignment share one implementation;
+this module adds input checks with one-line :class:`~stvo.errors.InputError` messages and the
+helpers that apply a similarity to points and to camera-to-world poses.
 
 Reference: S. Umeyama, "Least-squares estimation of transformation parameters between two point
 patterns", IEEE TPAMI 13(4), 1991 (eqs. 34-43).
@@ -49,24 +53,18 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     if not (np.isfinite(src).all() and np.isfinite(dst).all()):
         raise InputError("umeyama: points contain NaN or inf")
 
-    mu_src = src.mean(axis=0)
-    mu_dst = dst.mean(axis=0)
-    xs = src - mu_src
-    xd = dst - mu_dst
+    xs = src - src.mean(axis=0)
     var_src = float((xs**2).sum() / n)  # Umeyama eq. 36 (sigma_x^2)
     scale_ref = max(float((src**2).sum() / n), 1.0)
     if var_src <= _DEGENERATE_VAR * scale_ref:
         raise InputError("umeyama: the source points all coincide (degenerate, e.g. a static trajectory)")
+    from evo.core.geometry import GeometryException, umeyama_alignment
 
-    cov = xd.T @ xs / n  # eq. 38 (Sigma_xy), (3, 3)
-    U, d, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:  # eq. 39: reflection -> flip the smallest axis
-        S[2, 2] = -1.0
-    R = U @ S @ Vt  # eq. 40
-    s = float(np.trace(np.diag(d) @ S) / var_src) if with_scale else 1.0  # eq. 42
-    t = mu_dst - s * R @ mu_src  # eq. 41
-    return s, R, t
+    try:
+        R, t, s = umeyama_alignment(src.T, dst.T, with_scale=with_scale)  # evo takes (3, N) arrays
+    except GeometryException as e:  # rank-deficient cross-covariance (e.g. collinear points)
+        raise InputError(f"umeyama: {e}") from None
+    return (float(s) if with_scale else 1.0), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
 
 
 def sim3_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -93,3 +91,15 @@ def transform_poses(s: float, R: np.ndarray, t: np.ndarray, T_wc: np.ndarray) ->
     out[..., :3, :3] = np.asarray(R) @ T_wc[..., :3, :3]
     out[..., :3, 3] = apply_sim3(s, R, t, T_wc[..., :3, 3].reshape(-1, 3)).reshape(T_wc[..., :3, 3].shape)
     return out
+
+
+def split_sim3(S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """``[[s R, t], [0, 1]]`` (4, 4) -> ``(s, R (3, 3), t (3,))`` (inverse of :func:`sim3_matrix`)."""
+    S = np.asarray(S, dtype=np.float64)
+    s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+    return s, S[:3, :3] / s, S[:3, 3].copy()
+
+
+def transform_poses_by(S: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
+    """:func:`transform_poses` with the similarity given as a (4, 4) matrix ``[[s R, t], [0, 1]]``."""
+    return transform_poses(*split_sim3(S), T_wc)

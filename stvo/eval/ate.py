@@ -13,18 +13,14 @@ Example:
 """
 from __future__ import annotations
 
-import copy
-import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from stvo.errors import InputError
+from stvo.data.poses import MAX_TIME_DIFF
+from stvo.eval.pairs import ALIGN_MODES, MIN_MATCHED, align_pair, associated_pair, statistics
 
-ALIGN_MODES = ("sim3", "se3", "none")
-DEFAULT_MAX_DIFF = 0.01  # seconds; evo's default association tolerance (evo_ape --t_max_diff)
-# Fewest associated poses that can be aligned: 3 non-collinear positions fix a Sim(3).
-MIN_MATCHED = 3
+__all__ = ["AteResult", "ate", "ALIGN_MODES", "MIN_MATCHED"]
 
 
 @dataclass
@@ -63,37 +59,13 @@ class AteResult:
         }
 
 
-def _check_poses(name: str, timestamps: np.ndarray, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
-    T_wc = np.asarray(T_wc, dtype=np.float64)
-    if T_wc.ndim != 3 or T_wc.shape[1:] != (4, 4):
-        raise InputError(f"ate: {name} poses must be (N, 4, 4) camera-to-world matrices, got {T_wc.shape}")
-    if T_wc.shape[0] != timestamps.shape[0]:
-        raise InputError(f"ate: {name} has {timestamps.shape[0]} timestamps but {T_wc.shape[0]} poses")
-    if not np.isfinite(T_wc).all() or not np.isfinite(timestamps).all():
-        raise InputError(f"ate: {name} poses or timestamps contain NaN or inf")
-    return timestamps, T_wc
-
-
-def _to_evo(timestamps: np.ndarray, T_wc: np.ndarray):
-    from evo.core.trajectory import PoseTrajectory3D
-
-    # re-orthonormalise rotations (evo checks SE(3) validity; files carry ~1e-7 rounding)
-    T = T_wc.copy()
-    U, _, Vt = np.linalg.svd(T[:, :3, :3])
-    D = np.ones((T.shape[0], 3))
-    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
-    T[:, :3, :3] = (U * D[:, None, :]) @ Vt
-    return PoseTrajectory3D(poses_se3=list(T), timestamps=timestamps)
-
-
 def ate(
     est_timestamps: np.ndarray,
     est_T_wc: np.ndarray,
     ref_timestamps: np.ndarray,
     ref_T_wc: np.ndarray,
     align: str = "sim3",
-    max_diff: float = DEFAULT_MAX_DIFF,
+    max_diff: float = MAX_TIME_DIFF,
 ) -> AteResult:
     """Absolute trajectory error of estimated camera positions against a reference.
 
@@ -111,45 +83,15 @@ def ate(
     Raises:
         InputError: bad shapes, unknown ``align``, or fewer than 3 associated poses.
     """
-    from evo.core import metrics, sync
+    from evo.core import metrics
 
-    if align not in ALIGN_MODES:
-        raise InputError(f"ate: align must be one of {ALIGN_MODES}, got {align!r}")
-    est_timestamps, est_T_wc = _check_poses("estimate", est_timestamps, est_T_wc)
-    ref_timestamps, ref_T_wc = _check_poses("reference", ref_timestamps, ref_T_wc)
-
-    traj_est = _to_evo(est_timestamps, est_T_wc)
-    traj_ref = _to_evo(ref_timestamps, ref_T_wc)
-    logging.getLogger("evo").setLevel(logging.WARNING)
-    try:
-        traj_ref, traj_est = sync.associate_trajectories(traj_ref, traj_est, max_diff=max_diff)
-    except sync.SyncException as e:
-        raise InputError(f"ate: {e}") from None
-    n = traj_est.num_poses
-    if n < MIN_MATCHED:
-        raise InputError(f"ate: only {n} poses matched within {max_diff} s; need at least {MIN_MATCHED}")
-
-    alignment = np.eye(4)
-    scale = 1.0
-    if align != "none":
-        traj_est = copy.deepcopy(traj_est)
-        try:
-            r_a, t_a, s = traj_est.align(traj_ref, correct_scale=(align == "sim3"))
-        except Exception as e:  # evo GeometryException: degenerate (e.g. static) trajectory
-            raise InputError(f"ate: alignment failed ({e})") from None
-        scale = float(s) if align == "sim3" else 1.0
-        alignment[:3, :3] = scale * np.asarray(r_a)
-        alignment[:3, 3] = np.asarray(t_a)
-
+    traj_ref, traj_est = associated_pair(est_timestamps, est_T_wc, ref_timestamps, ref_T_wc, max_diff, "ate")
+    traj_est, alignment, scale = align_pair(traj_est, traj_ref, align, "ate")
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((traj_ref, traj_est))
-    stat = metrics.StatisticsType
     return AteResult(
-        rmse=float(ape.get_statistic(stat.rmse)),
-        mean=float(ape.get_statistic(stat.mean)),
-        median=float(ape.get_statistic(stat.median)),
-        max=float(ape.get_statistic(stat.max)),
-        n_matched=int(n),
+        **statistics(ape),
+        n_matched=int(traj_est.num_poses),
         scale=scale,
         alignment=alignment,
         errors=np.asarray(ape.error, dtype=np.float64).copy(),

@@ -97,3 +97,23 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def json_default(o):
+    """``json.dumps(default=...)`` for numpy values: scalars (``np.bool_`` included) and arrays
+    become Python values and lists; anything else (paths, enums) its ``str``. The project's one
+    JSON encoder."""
+    import numpy as np
+
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
+    """Write ``obj`` as JSON (numpy values allowed, see :func:`json_default`) atomically, newline-terminated."""
+    import json
+
+    write_text_atomic(path, json.dumps(obj, indent=indent, default=json_default) + "\n")

@@ -19,14 +19,20 @@ def parse_intrinsics(text: str | None) -> list[float] | None:
     return vals
 
 
-def parse_resize(text: str | None) -> tuple[int, int] | None:
-    """``"WxH"`` -> ``(W, H)``; ``None`` stays ``None``."""
-    if text is None:
-        return None
+def parse_resize(text: str | None) -> tuple[int, int] | int | None:
+    """``--resize``: ``"WxH"`` -> ``(W, H)``, ``"N"`` -> pixel area; ``None`` stays ``None``.
+
+    Parsed by :func:`stvo.data.preprocess.parse_resize` (the one parser); this adds the size floor
+    of a working image (:data:`MIN_RESIZE_PX` per side).
+    """
+    from stvo.data.preprocess import parse_resize as parse
+
     try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--resize: expected WxH like 320x240, got '{text}'") from None
-    if w < MIN_RESIZE_PX or h < MIN_RESIZE_PX:
-        raise InputError(f"--resize: {w}x{h} is too small (need at least {MIN_RESIZE_PX}x{MIN_RESIZE_PX})")
-    return (w, h)
+        size = parse(text)
+    except InputError as e:
+        raise InputError(f"--resize: {e}") from None
+    if isinstance(size, tuple) and min(size) < MIN_RESIZE_PX:
+        raise InputError(f"--resize: {size[0]}x{size[1]} is too small (need at least {MIN_RESIZE_PX}x{MIN_RESIZE_PX})")
+    if isinstance(size, int) and size < MIN_RESIZE_PX**2:
+        raise InputError(f"--resize: an area of {size} pixels is too small (need at least {MIN_RESIZE_PX**2})")
+    return size

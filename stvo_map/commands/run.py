@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
-from stvo.utils.atomic import write_text_atomic
+from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo_map.commands.args import parse_intrinsics, parse_resize
 
 EPILOG = """examples:
@@ -261,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
             if info["ate"] is not None:
                 info["outputs"].append("ate.json")
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "run.json", json.dumps(info, indent=2, default=_json_default) + "\n")
+    write_json_atomic(out / "run.json", info)
     if status == "failed":
         raise TrackingError(error) if "tracking" in (error or "") else InputError(error)
     if not args.quiet:
@@ -288,10 +288,3 @@ def _write_ate(path: Path, result, gt, partial: bool) -> dict | None:
     write_text_atomic(path, json.dumps(d, indent=2) + "\n")
     return d
 
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

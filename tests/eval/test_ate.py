@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from stvo.data.poses import MAX_TIME_DIFF
 from stvo.errors import InputError
 from stvo.eval.align import umeyama
 from stvo.eval.ate import ate
@@ -109,7 +110,7 @@ def test_ate_se3_matches_evo_on_rgbdslam(shared_data):
     traj_ref, traj_est = sync.associate_trajectories(
         file_interface.read_tum_trajectory_file(str(gt_path)),
         file_interface.read_tum_trajectory_file(str(est_path)),
-        max_diff=0.01,
+        max_diff=MAX_TIME_DIFF,  # ate's default: the project's one association tolerance
     )
     res = ape(traj_ref, traj_est, metrics.PoseRelation.translation_part, align=True, correct_scale=False)
     assert ours.rmse == pytest.approx(res.stats["rmse"], rel=1e-6)
