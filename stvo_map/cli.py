@@ -22,6 +22,7 @@ COMMANDS = [
     "colmap_check",
     "render",
     "demo",
+    "bench",
 ]
 
 

@@ -1,0 +1,1 @@
+"""Benchmarks in the paper's layout (``stvo-map bench``): protocols, runner, tables and charts."""

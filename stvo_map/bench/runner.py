@@ -1,0 +1,212 @@
+"""Run a benchmark: every method on every sequence, several runs each, scored against ground truth.
+
+Each VO run IS an ``stvo-map run`` (the subcommand's own code, called in-process with the
+protocol's options), so the benchmark's numbers are the ones ``run`` gives for the same sequence
+and options; its outputs stay in ``OUT/runs/<method>/<sequence>/run<k>/``. COLMAP (``--colmap``)
+runs once per sequence on the same frames (:func:`stvo_map.colmap_sfm.run_sfm`); the share of
+frames it registers is its posed fraction.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from stvo.errors import EXIT_INTERRUPTED, STVOError
+from stvo_map.bench.protocols import PROTOCOLS, Protocol, Sequence, find_sequences
+from stvo_map.bench.scoring import score_trajectory
+
+COLMAP_METHOD = "colmap"
+# Row labels of the methods (the paper's "STVO(Ours)"; DIS is this project's classical matcher).
+METHOD_LABELS = {"stvo": "STVO", "dis": "DIS-VO", COLMAP_METHOD: "COLMAP"}
+
+
+@dataclass
+class BenchOptions:
+    """What ``stvo-map bench`` runs.
+
+    Attributes:
+        dataset, root: benchmark name and root folder.
+        sequences: labels / folder names (``None``: the paper's list, or all TartanAir trajectories).
+        matchers: VO matchers, one table row each (``dis``, ``stvo``, ``auto``).
+        runs: runs per sequence and matcher, averaged (the paper: 5).
+        colmap: add a COLMAP row.
+        out: output folder.
+        max_frames: cap on frames per sequence (after the stride), for quick checks.
+        resize, stride: override the protocol's (``None``: the protocol's).
+        weights, device, calib: passed to ``stvo-map run`` (``calib="auto"``: self-calibration).
+        overrides: ``--set KEY=VALUE`` items for ``run``.
+        quiet: no progress output.
+    """
+
+    dataset: str
+    root: Path
+    sequences: list[str] | None = None
+    matchers: list[str] = field(default_factory=lambda: ["auto"])
+    runs: int = 5
+    colmap: bool = False
+    out: Path = Path("bench")
+    max_frames: int | None = None
+    resize: str | None = None
+    stride: int | None = None
+    weights: str | None = None
+    device: str = "auto"
+    calib: str | None = None
+    overrides: list[str] = field(default_factory=list)
+    quiet: bool = False
+
+    def protocol(self) -> Protocol:
+        return PROTOCOLS[self.dataset]
+
+    def effective_stride(self) -> int:
+        return self.stride if self.stride is not None else self.protocol().stride
+
+    def resize_arg(self) -> str | None:
+        if self.resize is not None:
+            return self.resize
+        r = self.protocol().resize
+        if r is None:
+            return None
+        return f"{r[0]}x{r[1]}" if isinstance(r, tuple) else str(r)
+
+
+def _open(seq: Sequence, opt: BenchOptions):
+    from stvo.data import open_input
+    from stvo.data.preprocess import parse_resize
+
+    stride = opt.effective_stride()
+    end = None if opt.max_frames is None else opt.max_frames * stride
+    return open_input(seq.path, stride=stride, end=end, resize=parse_resize(opt.resize_arg()))
+
+
+def _run_args(seq: Sequence, matcher: str, run_dir: Path, k: int, opt: BenchOptions) -> list[str]:
+    argv = ["run", str(seq.path), "--out", str(run_dir), "--matcher", matcher, "--preset", opt.protocol().preset,
+            "--stride", str(opt.effective_stride()), "--device", opt.device, "--quiet"]
+    if opt.resize_arg():
+        argv += ["--resize", opt.resize_arg()]
+    if opt.max_frames is not None:
+        argv += ["--max-frames", str(opt.max_frames)]
+    if opt.weights:
+        argv += ["--weights", opt.weights]
+    if opt.calib:
+        argv += ["--calib", opt.calib]
+    for item in opt.overrides:
+        argv += ["--set", item]
+    if k > 0:  # runs differ by their seed (the first keeps the preset's), as repeated paper runs do
+        argv += ["--set", f"seed={k}"]
+    return argv
+
+
+def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
+    """One ``stvo-map run`` of ``seq``, scored. Returns the score dict plus ``run_dir``, ``seconds``, ``rc``."""
+    from stvo.data import read_tum
+    from stvo_map.cli import build_parser
+
+    run_dir = opt.out / "runs" / matcher / seq.label.replace("/", "_") / f"run{k}"
+    args = build_parser(only="run").parse_args(_run_args(seq, matcher, run_dir, k, opt))
+    t0 = time.perf_counter()
+    rc, error = 0, None
+    try:
+        rc = int(args.func(args) or 0)
+    except STVOError as e:  # tracking lost / could not start, bad calibration...: the row shows "-"
+        error = str(e)
+    seconds = time.perf_counter() - t0
+    rec = {"run_dir": str(run_dir), "seconds": seconds, "rc": rc}
+    traj = run_dir / "trajectory_tum.txt"
+    if error is not None or not traj.is_file():
+        rec.update(status="failed", error=error or "no trajectory written")
+        return rec
+    if rc == EXIT_INTERRUPTED:
+        rec.update(status="interrupted", error="stopped by Ctrl-C")
+        return rec
+    t, T = read_tum(traj)
+    rec.update(score_trajectory(t, T, gt, opt.protocol(), opt.effective_stride()))
+    return rec
+
+
+def run_colmap(seq: Sequence, gt, opt: BenchOptions) -> dict:
+    """COLMAP SfM on the same frames, scored like a VO run (posed fraction = registered fraction)."""
+    from stvo_map.colmap_sfm import run_sfm
+
+    t0 = time.perf_counter()
+    try:
+        sfm = run_sfm(_open(seq, opt), progress=not opt.quiet)
+    except STVOError as e:
+        return {"status": "failed", "error": str(e), "seconds": time.perf_counter() - t0}
+    rec = {"seconds": time.perf_counter() - t0, "registered": sfm.n_registered, "frames": sfm.n_frames}
+    if not sfm.ok:
+        rec.update(status="failed", error=f"COLMAP registered {sfm.n_registered} of {sfm.n_frames} frames")
+        return rec
+    t, T = sfm.registered_trajectory()
+    rec.update(score_trajectory(t, T, gt, opt.protocol(), opt.effective_stride()))
+    return rec
+
+
+def run_benchmark(opt: BenchOptions) -> dict:
+    """Run every method on every sequence; returns the benchmark record (see :mod:`stvo_map.bench.report`).
+
+    A missing sequence is recorded under ``missing`` and skipped; a failed run is recorded with
+    ``status="failed"``; Ctrl-C stops after the current run (``interrupted: true``).
+    """
+    from tqdm import tqdm
+
+    proto = opt.protocol()
+    seqs = find_sequences(opt.dataset, opt.root, opt.sequences)
+    present = [s for s in seqs if s.path is not None]
+    methods = list(opt.matchers) + ([COLMAP_METHOD] if opt.colmap else [])
+    record = {
+        "dataset": opt.dataset, "root": str(Path(opt.root).resolve()),
+        "protocol": {"resize": opt.resize_arg(), "stride": opt.effective_stride(), "preset": proto.preset,
+                     "align": "se3" if proto.scale_known else "sim3", "origin": proto.origin,
+                     "max_frames": opt.max_frames, "runs": opt.runs},
+        "sequences": [s.label for s in present],
+        "missing": {s.label: s.reason for s in seqs if s.path is None},
+        "methods": methods, "results": {m: {} for m in methods}, "interrupted": False,
+    }
+    for label, why in record["missing"].items():
+        print(f"stvo-map bench: sequence {label} skipped: {why}", file=sys.stderr)
+    jobs = [(m, s, k) for s in present for m in methods for k in range(1 if m == COLMAP_METHOD else opt.runs)]
+    bar = tqdm(total=len(jobs), desc=f"bench {opt.dataset}", unit="run", disable=opt.quiet, file=sys.stderr,
+               dynamic_ncols=True)
+    gts: dict[str, object] = {}
+    try:
+        for m, s, k in jobs:
+            bar.set_postfix_str(f"{METHOD_LABELS.get(m, m)} {s.label} #{k + 1}")
+            if s.label not in gts:
+                try:
+                    src = _open(s, opt)
+                    gts[s.label] = src.ground_truth()
+                except STVOError as e:
+                    gts[s.label] = None
+                    record["missing"][s.label] = str(e)
+            gt = gts[s.label]
+            runs = record["results"][m].setdefault(s.label, [])
+            if gt is None:
+                runs.append({"status": "failed", "error": record["missing"].get(s.label, "no ground truth")})
+            elif m == COLMAP_METHOD:
+                runs.append(run_colmap(s, gt, opt))
+            else:
+                rec = run_vo(s, m, k, gt, opt)
+                runs.append(rec)
+                if rec.get("status") == "interrupted":
+                    record["interrupted"] = True
+                    break
+            bar.update(1)
+    except KeyboardInterrupt:
+        record["interrupted"] = True
+    finally:
+        bar.close()
+    return record
+
+
+def aggregate(runs: list[dict], key: str) -> float | None:
+    """Mean of ``key`` over the runs; ``None`` ("-") when any run failed; NaN ("n/a") when the runs
+    succeeded but the metric does not apply (e.g. KITTI drift on a trajectory shorter than 100 m)."""
+    if not runs or any(r.get("status") != "ok" for r in runs):
+        return None
+    if any(r.get(key) is None for r in runs):
+        return float("nan")
+    return float(np.mean([r[key] for r in runs]))

@@ -1,0 +1,96 @@
+"""``stvo-map bench``: run the VO on a benchmark in its own layout and print the paper's tables.
+
+Datasets and their protocols (DROID-SLAM's evaluation settings, which the paper follows; see
+docs/benchmarks.md):
+
+  tum        ROOT/rgbd_dataset_freiburg1_<seq>/    320x240, stride 2, preset tum
+  euroc      ROOT/<V1_01_easy>/mav0/...             512x320, stride 1, preset euroc
+  eth3d      ROOT/<cables_1>/                       area 384*512, stride 1, preset eth3d
+  kitti      ROOT/sequences/NN + ROOT/poses/NN.txt  area 384*512, stride 3, preset kitti
+  tartanair  ROOT/.../<trajectory>/image_left/      native size, stride 1, preset default
+
+Every run is an ``stvo-map run`` with those options (outputs under OUT/runs/); each sequence is
+run --runs times (the paper averages 5 runs) and scored with evo: ATE (Sim(3)-aligned), RPE per
+frame and, on KITTI, translation drift [%] and rotation drift [deg/100 m] over 100..800 m. A
+sequence that fails (tracking lost, or under 90% of its frames posed) shows "-". A sequence not
+found under ROOT is reported and skipped.
+
+Writes into --out: bench.md (the tables), bench.json, bench_<metric>.csv (same layout),
+bench_runs.csv (every run), bench_ate.png (bar chart). Ctrl-C stops after the current frame
+and still writes the tables of the runs finished so far (exit code 130).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from stvo.errors import EXIT_INTERRUPTED, InputError
+
+EPILOG = """examples:
+  stvo-map bench kitti /data/kitti --matcher stvo --runs 5 --out bench/kitti
+  stvo-map bench tum /data/tum --sequences xyz desk --matcher dis stvo --colmap
+  stvo-map bench tartanair ../shared/data/tartanair --matcher dis --runs 1 --max-frames 60
+"""
+
+
+def add_parser(sub) -> None:
+    from stvo_map.bench.protocols import DATASETS, PAPER_RUNS
+
+    p = sub.add_parser(
+        "bench",
+        help="benchmark: VO (and COLMAP) on TUM / EuRoC / ETH3D / KITTI / TartanAir -> the paper's tables",
+        description=__doc__,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("dataset", choices=DATASETS, help="benchmark name")
+    p.add_argument("root", metavar="ROOT", help="the benchmark's root folder, in its own layout")
+    p.add_argument("--sequences", nargs="+", metavar="SEQ",
+                   help="sequences to run (column labels such as 07 or xyz, or folder names; default: the paper's)")
+    p.add_argument("--matcher", nargs="+", default=["auto"], choices=["auto", "dis", "stvo"],
+                   help="VO matcher(s), one table row each (default auto: stvo if its weights exist, else dis)")
+    p.add_argument("--runs", type=int, default=PAPER_RUNS,
+                   help=f"runs per sequence, averaged (default {PAPER_RUNS}, as the paper)")
+    p.add_argument("--colmap", action="store_true", help="add a COLMAP row (pycolmap SfM on the same frames)")
+    p.add_argument("--out", default="bench", metavar="DIR", help="output folder (default ./bench)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="use at most N frames per sequence (quick checks)")
+    p.add_argument("--resize", metavar="WxH", help="override the protocol's resize (WxH or a pixel area)")
+    p.add_argument("--stride", type=int, metavar="N", help="override the protocol's frame stride")
+    p.add_argument("--weights", metavar="PATH", help="STVO checkpoint for --matcher stvo")
+    p.add_argument("--calib", choices=["auto"], help="auto: self-calibrate each sequence (for data without calibration)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="VO override, as for run")
+    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or table on stdout")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from stvo_map.bench.report import markdown, write_reports
+    from stvo_map.bench.runner import BenchOptions, run_benchmark
+    from stvo_map.commands.args import parse_resize
+
+    if args.runs < 1:
+        raise InputError(f"--runs must be >= 1, got {args.runs}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.stride is not None and args.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {args.stride}")
+    parse_resize(args.resize)  # one-line error now, not once per run
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder")
+    opt = BenchOptions(dataset=args.dataset, root=Path(args.root), sequences=args.sequences,
+                       matchers=list(dict.fromkeys(args.matcher)), runs=args.runs, colmap=args.colmap, out=out,
+                       max_frames=args.max_frames, resize=args.resize, stride=args.stride, weights=args.weights,
+                       device=args.device, calib=args.calib, overrides=list(args.set), quiet=args.quiet)
+    record = run_benchmark(opt)
+    if not record["sequences"]:
+        write_reports(record, out)
+        raise InputError(f"no sequence of {args.dataset} found under {args.root}: "
+                         + "; ".join(f"{k}: {v}" for k, v in record["missing"].items()))
+    write_reports(record, out)
+    if not args.quiet:
+        print(markdown(record))
+        print(f"stvo-map bench: tables in {out / 'bench.md'}", file=sys.stderr)
+    return EXIT_INTERRUPTED if record["interrupted"] else 0
