@@ -75,6 +75,14 @@ class ColmapSfmConfig:
     num_threads: int = -1
     seed: int = 0
     max_runtime_seconds: int = -1
+    # Self-calibration (stvo_map.self_calib): "PINHOLE" with the frames' intrinsics held fixed is the
+    # cross-check; "SIMPLE_RADIAL" / "PINHOLE" with refine_intrinsics=True lets bundle adjustment
+    # refine the focal length (and the radial coefficient), starting from the frames' intrinsics.
+    camera_model: str = "PINHOLE"
+    refine_intrinsics: bool = False
+    # None: COLMAP's defaults (SIFT peak threshold 0.0067; initial-pair triangulation angle 16 deg)
+    sift_peak_threshold: float | None = None
+    init_min_tri_angle: float | None = None
 
 
 @dataclass
@@ -93,6 +101,10 @@ class SfmResult:
         n_points3D, mean_reprojection_error, mean_track_length: of the kept reconstruction.
         seconds: wall time per stage (``write_images``, ``features``, ``matching``, ``mapping``).
         reconstruction: the kept ``pycolmap.Reconstruction`` (None when there is none).
+        camera_model: COLMAP camera model used.
+        camera_params: the kept reconstruction's camera parameters in COLMAP's order and pixel
+            convention (``PINHOLE``: fx fy cx cy; ``SIMPLE_RADIAL``: f cx cy k; centres at +0.5),
+            refined when ``refine_intrinsics`` (None without a reconstruction).
     """
 
     names: list[str]
@@ -108,6 +120,8 @@ class SfmResult:
     mean_track_length: float | None = None
     seconds: dict = field(default_factory=dict)
     reconstruction: object = field(default=None, repr=False)
+    camera_model: str = "PINHOLE"
+    camera_params: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -232,13 +246,20 @@ def run_sfm(
 
         fx, fy, cx, cy = K
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(repr(float(v)) for v in
-                                        (fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET))
+        reader.camera_model = cfg.camera_model
+        if cfg.camera_model == "PINHOLE":
+            params = (fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET)
+        elif cfg.camera_model == "SIMPLE_RADIAL":
+            params = (0.5 * (fx + fy), cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET, 0.0)
+        else:
+            raise InputError(f"colmap: camera model must be PINHOLE or SIMPLE_RADIAL, got {cfg.camera_model!r}")
+        reader.camera_params = ",".join(repr(float(v)) for v in params)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.use_gpu = False
         extraction.num_threads = cfg.num_threads
         extraction.sift.max_num_features = cfg.max_num_features
+        if cfg.sift_peak_threshold is not None:
+            extraction.sift.peak_threshold = cfg.sift_peak_threshold
         matching = pycolmap.FeatureMatchingOptions()
         matching.use_gpu = False
         matching.num_threads = cfg.num_threads
@@ -246,12 +267,14 @@ def run_sfm(
         pairing.overlap = cfg.overlap
         pairing.loop_detection = cfg.loop_detection
         pipeline = pycolmap.IncrementalPipelineOptions()
-        pipeline.ba_refine_focal_length = False
-        pipeline.ba_refine_principal_point = False
-        pipeline.ba_refine_extra_params = False
-        pipeline.mapper.abs_pose_refine_focal_length = False
-        pipeline.mapper.abs_pose_refine_extra_params = False
+        pipeline.ba_refine_focal_length = cfg.refine_intrinsics
+        pipeline.ba_refine_principal_point = False  # COLMAP's default: ill-conditioned from video
+        pipeline.ba_refine_extra_params = cfg.refine_intrinsics
+        pipeline.mapper.abs_pose_refine_focal_length = cfg.refine_intrinsics
+        pipeline.mapper.abs_pose_refine_extra_params = cfg.refine_intrinsics
         pipeline.min_num_matches = cfg.min_num_matches
+        if cfg.init_min_tri_angle is not None:
+            pipeline.mapper.init_min_tri_angle = cfg.init_min_tri_angle
         pipeline.min_model_size = cfg.min_model_size
         pipeline.num_threads = cfg.num_threads
         pipeline.random_seed = cfg.seed
@@ -315,6 +338,9 @@ def run_sfm(
             mean_track_length=float(best.compute_mean_track_length()) if has_points else None,
             seconds={k: round(v, 3) for k, v in seconds.items()},
             reconstruction=best,
+            camera_model=cfg.camera_model,
+            camera_params=(np.asarray(next(iter(best.cameras.values())).params, np.float64).copy()
+                           if best is not None and len(best.cameras) else None),
         )
     finally:
         if own_tmp:

@@ -166,6 +166,8 @@ def run_benchmark(opt: BenchOptions) -> dict:
         "missing": {s.label: s.reason for s in seqs if s.path is None},
         "methods": methods, "results": {m: {} for m in methods}, "interrupted": False,
     }
+    if not present:  # nothing to run: the command says so in one line
+        return record
     for label, why in record["missing"].items():
         print(f"stvo-map bench: sequence {label} skipped: {why}", file=sys.stderr)
     jobs = [(m, s, k) for s in present for m in methods for k in range(1 if m == COLMAP_METHOD else opt.runs)]

@@ -8,6 +8,8 @@ Writes into ``--out`` (each file atomically, ``run.json`` last):
                        images, intrinsics (keys: see stvo.vo.keyframe_set)
   run.json             inputs, configuration, version, frame / keyframe counts, seconds per
                        stage, frames/s, peak memory, warnings, "partial" (stopped by Ctrl-C)
+  calib_estimated.txt  only with --calib auto: the self-calibrated camera 'fx fy cx cy k1 k2 p1 p2'
+                       (run.json "calib_auto": its checks and confidence)
   ate.json             only with ground truth (--gt, or a dataset that has it): Sim(3)-aligned
                        absolute trajectory error (evo)
 
@@ -36,11 +38,15 @@ from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo_map.commands.args import parse_intrinsics, parse_resize
 
+CALIB_AUTO = "auto"  # --calib auto: self-calibration
+CALIB_ESTIMATED = "calib_estimated.txt"  # its result, in the calibration-file format
+
 EPILOG = """examples:
   stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
   stvo-map run ../shared/data/kitti/sequences/07 --out out/kitti07 --preset kitti --resize 613x185
   stvo-map run frames/ --out out/ --calib calib.txt --matcher stvo --weights stvo.pth --device cuda
   stvo-map run video.mp4 --out out/ --set frontend_window=16 --set dis.preset=fast
+  stvo-map run phone_clip.mp4 --out out/ --calib auto
 """
 
 
@@ -58,8 +64,10 @@ def add_parser(sub) -> None:
                    help="video file, image folder, or a TUM / EuRoC / KITTI / ETH3D / TartanAir sequence folder")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
     cam = p.add_mutually_exclusive_group()
-    cam.add_argument("--calib", metavar="FILE", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
-                     "(default: the dataset's, or calib.txt next to a video / in an image folder)")
+    cam.add_argument("--calib", metavar="FILE|auto", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
+                     "(default: the dataset's, or calib.txt next to a video / in an image folder); 'auto': "
+                     "estimate the camera with COLMAP self-calibration on a short subset of frames, checked "
+                     "and written to calib_estimated.txt (exit 2 when it cannot be trusted)")
     cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images")
     p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
                    help="correspondence source (default auto: stvo if its weights exist, else dis)")
@@ -171,7 +179,14 @@ def run(args: argparse.Namespace) -> int:
 
     t = time.perf_counter()
     end = None if args.max_frames is None else args.max_frames * args.stride
-    src = open_input(args.input, calib=args.calib, intrinsics=parse_intrinsics(args.intrinsics),
+    calib, intrinsics, calib_auto = args.calib, parse_intrinsics(args.intrinsics), None
+    if calib == CALIB_AUTO:  # self-calibration (stvo_map.self_calib); untrusted -> InputError, exit 2
+        from stvo_map.self_calib import calibrate_input
+
+        calib_auto = calibrate_input(args.input, stride=args.stride, end=end, resize=parse_resize(args.resize),
+                                     progress=not args.quiet)
+        calib, intrinsics = None, calib_auto["calib"]
+    src = open_input(args.input, calib=calib, intrinsics=intrinsics,
                      stride=args.stride, end=end, resize=parse_resize(args.resize))
     n_total = len(src)
     if n_total == 0:
@@ -192,8 +207,8 @@ def run(args: argparse.Namespace) -> int:
             # absolute paths, so that later commands (colmap-check, render) work from any folder
             "input": _abspath(args.input), "format": src.name, "frames_selected": n_total, "stride": args.stride,
             "max_frames": args.max_frames, "resize": args.resize, "working_size": [W, H],
-            "intrinsics": [float(v) for v in src.intrinsics], "calib": _abspath(args.calib), "gt": _abspath(args.gt),
-            "intrinsics_arg": parse_intrinsics(args.intrinsics),  # raw --intrinsics (with distortion)
+            "intrinsics": [float(v) for v in src.intrinsics], "calib": _abspath(calib), "gt": _abspath(args.gt),
+            "intrinsics_arg": intrinsics,  # raw --intrinsics (with distortion), or the --calib auto estimate
             "native_intrinsics": [float(v) for v in src.native_intrinsics],
             "distortion": [float(v) for v in src.distortion],
         },
@@ -202,6 +217,8 @@ def run(args: argparse.Namespace) -> int:
         "config": cfg.to_dict(),
         "device": str(device),
     }
+    if calib_auto is not None:
+        info["calib_auto"] = calib_auto
     n_done = 0
     t_track = time.perf_counter()
     status, error = "ok", None
@@ -261,6 +278,11 @@ def run(args: argparse.Namespace) -> int:
             if info["ate"] is not None:
                 info["outputs"].append("ate.json")
     out.mkdir(parents=True, exist_ok=True)
+    if calib_auto is not None:
+        from stvo.data.calib import write_calib
+
+        write_calib(out / CALIB_ESTIMATED, calib_auto["native_intrinsics"], calib_auto["calib"][4:])
+        info["outputs"].append(CALIB_ESTIMATED)
     write_json_atomic(out / "run.json", info)
     if status == "failed":
         raise TrackingError(error) if "tracking" in (error or "") else InputError(error)
