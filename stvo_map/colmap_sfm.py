@@ -103,7 +103,8 @@ class SfmResult:
         reconstruction: the kept ``pycolmap.Reconstruction`` (None when there is none).
         camera_model: COLMAP camera model used.
         camera_params: the kept reconstruction's camera parameters in COLMAP's order and pixel
-            convention (``PINHOLE``: fx fy cx cy; ``SIMPLE_RADIAL``: f cx cy k; centres at +0.5),
+            convention (``PINHOLE``: fx fy cx cy; ``SIMPLE_PINHOLE``: f cx cy; ``SIMPLE_RADIAL``: f cx cy k;
+            centres at +0.5),
             refined when ``refine_intrinsics`` (None without a reconstruction).
     """
 
@@ -249,10 +250,13 @@ def run_sfm(
         reader.camera_model = cfg.camera_model
         if cfg.camera_model == "PINHOLE":
             params = (fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET)
+        elif cfg.camera_model == "SIMPLE_PINHOLE":
+            params = (0.5 * (fx + fy), cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET)
         elif cfg.camera_model == "SIMPLE_RADIAL":
             params = (0.5 * (fx + fy), cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET, 0.0)
         else:
-            raise InputError(f"colmap: camera model must be PINHOLE or SIMPLE_RADIAL, got {cfg.camera_model!r}")
+            raise InputError(f"colmap: camera model must be PINHOLE, SIMPLE_PINHOLE or SIMPLE_RADIAL, "
+                             f"got {cfg.camera_model!r}")
         reader.camera_params = ",".join(repr(float(v)) for v in params)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.use_gpu = False

@@ -1,10 +1,13 @@
 """``--calib auto``: estimate the camera of an uncalibrated video with COLMAP self-calibration.
 
 A short, evenly spaced subset of the frames (:attr:`SelfCalibConfig.n_frames`) goes through COLMAP
-incremental SfM (:func:`stvo_map.colmap_sfm.run_sfm`) with a ``SIMPLE_RADIAL`` camera (one focal
-length, principal point, one radial coefficient) starting from COLMAP's own prior (focal
-``1.2 max(W, H)``, principal point at the image centre); bundle adjustment refines the focal length
-and the radial coefficient. The principal point stays at the image centre, as COLMAP does by
+incremental SfM (:func:`stvo_map.colmap_sfm.run_sfm`) with a pinhole camera (``SIMPLE_PINHOLE``:
+one focal length and the principal point; ``SIMPLE_RADIAL`` adds one radial coefficient) starting
+from COLMAP's own prior (focal ``1.2 max(W, H)``, principal point at the image centre); bundle
+adjustment refines the focal length (and the radial coefficient). The pinhole is the default:
+on a short clip the focal length and a radial coefficient trade off against each other (measured
+on a synthetic 16-frame clip with f = 180 px: SIMPLE_PINHOLE 182.6 px in two runs, SIMPLE_RADIAL
+175 to 199 px from run to run of COLMAP's multi-threaded mapper). The principal point stays at the image centre, as COLMAP does by
 default (from a video it is poorly constrained; real cameras have it within a few % of the centre).
 
 The estimate is checked before it is used:
@@ -64,13 +67,13 @@ class SelfCalibConfig:
 
     Attributes:
         n_frames: frames of the subset given to COLMAP (evenly spaced over the input).
-        camera_model: ``SIMPLE_RADIAL`` (focal + one radial coefficient) or ``PINHOLE`` (fx, fy).
+        camera_model: ``SIMPLE_PINHOLE`` (one focal length) or ``SIMPLE_RADIAL`` (+ one radial coefficient).
         overlap: COLMAP sequential matching neighbours.
         seed: COLMAP's random seed.
     """
 
     n_frames: int = DEFAULT_CALIB_FRAMES
-    camera_model: str = "SIMPLE_RADIAL"
+    camera_model: str = "SIMPLE_PINHOLE"
     overlap: int = 10
     seed: int = 0
 
@@ -81,7 +84,7 @@ class CalibEstimate:
 
     Attributes:
         intrinsics: (4,) ``fx fy cx cy`` (OpenCV pixel centres).
-        distortion: (4,) OpenCV ``k1 k2 p1 p2`` (``k1`` from SIMPLE_RADIAL, others 0).
+        distortion: (4,) OpenCV ``k1 k2 p1 p2`` (``k1`` from SIMPLE_RADIAL, others 0; all 0 for the pinhole).
         image_size: (W, H) of those frames.
         confidence: ``high``, ``medium``, ``low`` or ``untrusted``.
         checks: each check's value, bound and outcome.
@@ -168,10 +171,11 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     dist = np.zeros(4)
     if sfm.camera_params is not None and sfm.n_registered >= 2:
         p = sfm.camera_params
-        if cfg.camera_model == "SIMPLE_RADIAL":
+        if cfg.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):  # f cx cy [k]
             K = np.array([p[0], p[0], p[1] - COLMAP_PIXEL_OFFSET, p[2] - COLMAP_PIXEL_OFFSET])
-            dist[0] = p[3]
-        else:
+            if cfg.camera_model == "SIMPLE_RADIAL":
+                dist[0] = p[3]
+        else:  # PINHOLE: fx fy cx cy
             K = np.array([p[0], p[1], p[2] - COLMAP_PIXEL_OFFSET, p[3] - COLMAP_PIXEL_OFFSET])
         lo, hi = focal_bounds(W)
         f = 0.5 * (K[0] + K[1])

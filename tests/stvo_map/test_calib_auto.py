@@ -1,0 +1,66 @@
+"""``stvo-map run --calib auto``: COLMAP self-calibration recovers the synthetic generator's known
+focal length; a static clip exits 2 with one line."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stvo.data.calib import read_calib
+from stvo.data.synthetic import SynthConfig, render_sequence, write_video
+
+REPO = Path(__file__).resolve().parents[2]
+W, H, F = 256, 192, 180.0  # focal 180 px: a 71 degree horizontal field of view (not the generator's default)
+FRAMES = 16
+
+
+def _cli(*args) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "stvo_map.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO, env=env, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    return render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=3 * FRAMES, width=W, height=H,
+                                       fx=F, fy=F, seed=3))
+
+
+def test_calib_auto_recovers_synthetic_focal(rendered, tmp_path):
+    video = write_video(rendered, tmp_path / "video", codec="ffv1")
+    (video.parent / "calib.txt").unlink()  # an uncalibrated clip: nothing but the pixels
+    out = tmp_path / "run"
+    res = _cli("run", video, "--out", out, "--calib", "auto", "--matcher", "dis", "--device", "cpu", "--quiet",
+               "--stride", 3, "--max-frames", FRAMES)
+    assert res.returncode == 0, res.stderr
+    K, dist = read_calib(out / "calib_estimated.txt")
+    assert abs(K[0] - F) / F < 0.05 and abs(K[1] - F) / F < 0.05  # the issue's bound: 5%
+    true_c = np.array([(W - 1) / 2.0, (H - 1) / 2.0])  # the generator's principal point
+    assert np.all(np.abs(K[2:] - true_c) / np.array([W, H]) < 0.05)
+    assert not np.any(dist)  # the default model is a pinhole
+    info = json.loads((out / "run.json").read_text())
+    ca = info["calib_auto"]
+    assert ca["confidence"] in ("high", "medium") and all(c["ok"] for c in ca["checks"].values())
+    assert "calib_estimated.txt" in info["outputs"]
+    # the run used the estimate: its working intrinsics are the estimated ones (no resize here)
+    np.testing.assert_allclose(info["inputs"]["intrinsics"], K, rtol=1e-9)
+
+
+def test_calib_auto_static_clip_exits_2_with_one_line(rendered, tmp_path):
+    import dataclasses
+
+    n = 8  # above the self-calibration's minimum of 6 frames, so COLMAP itself has to fail
+    still = dataclasses.replace(rendered, images=np.repeat(rendered.images[:1], n, axis=0),
+                                timestamps=rendered.timestamps[:n], T_wc=np.repeat(rendered.T_wc[:1], n, axis=0),
+                                depths=np.repeat(rendered.depths[:1], n, axis=0))
+    video = write_video(still, tmp_path / "still", codec="ffv1")
+    res = _cli("run", video, "--out", tmp_path / "run", "--calib", "auto", "--matcher", "dis", "--quiet")
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--calib auto" in lines[0] and "--intrinsics" in lines[0]
+    assert not (tmp_path / "run" / "trajectory_tum.txt").exists()
