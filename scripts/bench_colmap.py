@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stvo.data import open_input, read_tum  # noqa: E402
 from stvo.errors import STVOError  # noqa: E402
-from stvo.utils.atomic import write_text_atomic  # noqa: E402
+from stvo.utils.atomic import write_json_atomic  # noqa: E402
 from stvo_map.colmap_check import ColmapSfmConfig, ate_summary, compare_trajectories, path_length, run_sfm  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -142,7 +142,7 @@ def main() -> int:
                   f"COLMAP/VO seconds {_f(v, 'colmap_over_vo_seconds', '.2f')}")
     result = {"benchmark": "bench_colmap", "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
               "config": cfg.__dict__, "results": rows, "time": time.strftime("%Y-%m-%d %H:%M:%S")}
-    write_text_atomic(args.out, json.dumps(result, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)) + "\n")
+    write_json_atomic(args.out, result)
     print(f"\nwrote {args.out}")
     return 0
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.utils.atomic import atomic_path, write_json_atomic, write_text_atomic
-from stvo_map.bench.runner import METHOD_LABELS, aggregate
+from stvo_map.bench.runner import aggregate, method_label
 from stvo_map.bench.scoring import METRICS
 
 FAILED = "-"  # the paper's mark for a failed sequence
@@ -75,14 +75,14 @@ def markdown(record: dict) -> str:
         lines += [f"## {title} [{unit}]", "", "| | " + " | ".join(cols + ["Avg"]) + " |",
                   "|---" * (len(cols) + 2) + "|"]
         for m, row in t.items():
-            lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(_fmt(row[c], dec) for c in cols + ["Avg"]) + " |")
+            lines.append(f"| {method_label(record, m)} | " + " | ".join(_fmt(row[c], dec) for c in cols + ["Avg"]) + " |")
         lines.append("")
     if record["missing"]:
         lines += ["## Missing sequences", ""] + [f"- {s}: {why}" for s, why in record["missing"].items()] + [""]
     fails = [(m, s, i, r.get("error")) for m in record["methods"] for s, runs in record["results"][m].items()
              for i, r in enumerate(runs) if r.get("status") != "ok" and s not in record["missing"]]
     if fails:
-        lines += ["## Failed runs", ""] + [f"- {METHOD_LABELS.get(m, m)} {s} run {i}: {e}" for m, s, i, e in fails] + [""]
+        lines += ["## Failed runs", ""] + [f"- {method_label(record, m)} {s} run {i}: {e}" for m, s, i, e in fails] + [""]
     if record.get("interrupted"):
         lines += ["**Interrupted (Ctrl-C): the tables hold the runs finished so far.**", ""]
     return "\n".join(lines)
@@ -116,7 +116,7 @@ def bar_chart(record: dict, path: Path) -> None:
     for i, m in enumerate(methods):
         vals = [t[m][c] for c in cols]
         xs = x - 0.4 + width * (i + 0.5)
-        ax.bar(xs, [0.0 if v is None or np.isnan(v) else v for v in vals], width, label=METHOD_LABELS.get(m, m))
+        ax.bar(xs, [0.0 if v is None or np.isnan(v) else v for v in vals], width, label=method_label(record, m))
         for xi, v in zip(xs, vals):
             if v is None or np.isnan(v):
                 ax.text(xi, 0.0, FAILED if v is None else NOT_APPLICABLE, ha="center", va="bottom",
@@ -145,7 +145,7 @@ def write_reports(record: dict, out: Path) -> list[str]:
         # JSON: null for a failed cell ("-"), "n/a" where the metric does not apply (NaN is not JSON)
         tables[key] = {m: {c: (NOT_APPLICABLE if v is not None and np.isnan(v) else v) for c, v in row.items()}
                        for m, row in t.items()}
-        rows = [["method"] + cols + ["Avg"]] + [[METHOD_LABELS.get(m, m)] + [_csv_cell(row[c])
+        rows = [["method"] + cols + ["Avg"]] + [[method_label(record, m)] + [_csv_cell(row[c])
                                                                            for c in cols + ["Avg"]] for m, row in t.items()]
         write_text_atomic(out / f"bench_{key}.csv", _csv_text(rows))
         written.append(f"bench_{key}.csv")

@@ -8,6 +8,7 @@ frames it registers is its posed fraction.
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -122,6 +123,10 @@ def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
     if rc == EXIT_INTERRUPTED:
         rec.update(status="interrupted", error="stopped by Ctrl-C")
         return rec
+    try:  # the matcher "auto" resolved to (the row label says which)
+        rec["matcher"] = json.loads((run_dir / "run.json").read_text())["matcher"]["name"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
     t, T = read_tum(traj)
     rec.update(score_trajectory(t, T, gt, opt.protocol(), opt.effective_stride()))
     return rec
@@ -202,6 +207,15 @@ def run_benchmark(opt: BenchOptions) -> dict:
     finally:
         bar.close()
     return record
+
+
+def method_label(record: dict, method: str) -> str:
+    """Row label: the paper's name of the method (``auto`` shows the matcher it resolved to)."""
+    if method == "auto":
+        names = {r.get("matcher") for runs in record["results"].get(method, {}).values() for r in runs} - {None}
+        if len(names) == 1:
+            return METHOD_LABELS.get(names.pop(), method)
+    return METHOD_LABELS.get(method, method)
 
 
 def aggregate(runs: list[dict], key: str) -> float | None:
