@@ -16,7 +16,7 @@ from stvo.data.synthetic import SynthConfig, render_sequence, write_video
 
 REPO = Path(__file__).resolve().parents[2]
 W, H, F = 256, 192, 180.0  # focal 180 px: a 71 degree horizontal field of view (not the generator's default)
-FRAMES = 16
+FRAMES = 24  # two interleaved halves of 12 frames for the two self-calibration estimates
 
 
 def _cli(*args) -> subprocess.CompletedProcess:
@@ -27,7 +27,7 @@ def _cli(*args) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def rendered():
-    return render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=3 * FRAMES, width=W, height=H,
+    return render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=2 * FRAMES, width=W, height=H,
                                        fx=F, fy=F, seed=3))
 
 
@@ -36,7 +36,7 @@ def test_calib_auto_recovers_synthetic_focal(rendered, tmp_path):
     (video.parent / "calib.txt").unlink()  # an uncalibrated clip: nothing but the pixels
     out = tmp_path / "run"
     res = _cli("run", video, "--out", out, "--calib", "auto", "--matcher", "dis", "--device", "cpu", "--quiet",
-               "--stride", 3, "--max-frames", FRAMES)
+               "--stride", 2, "--max-frames", FRAMES)
     assert res.returncode == 0, res.stderr
     K, dist = read_calib(out / "calib_estimated.txt")
     assert abs(K[0] - F) / F < 0.05 and abs(K[1] - F) / F < 0.05  # the bound: 5%
@@ -46,6 +46,7 @@ def test_calib_auto_recovers_synthetic_focal(rendered, tmp_path):
     info = json.loads((out / "run.json").read_text())
     ca = info["calib_auto"]
     assert ca["confidence"] in ("high", "medium") and all(c["ok"] for c in ca["checks"].values())
+    assert "focal_agreement" in ca["checks"]  # the two halves were both reconstructed and agree
     assert "calib_estimated.txt" in info["outputs"]
     # the run used the estimate: its working intrinsics are the estimated ones (no resize here)
     np.testing.assert_allclose(info["inputs"]["intrinsics"], K, rtol=1e-9)
