@@ -192,30 +192,30 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     checks, problems = {}, []
     frac = sfm.n_registered / max(sfm.n_frames, 1)
     checks["registered_fraction"] = {"value": frac, "min": MIN_REGISTERED_FRACTION,
-                                     "ok": frac >= MIN_REGISTERED_FRACTION and sfm.n_registered >= MIN_REGISTERED_IMAGES}
+                                     "ok": bool(frac >= MIN_REGISTERED_FRACTION and sfm.n_registered >= MIN_REGISTERED_IMAGES)}
     if not checks["registered_fraction"]["ok"]:
         problems.append(f"COLMAP registered only {sfm.n_registered} of {sfm.n_frames} frames "
                         "(static camera, too little texture, or too fast motion)")
     f = 0.5 * (K[0] + K[1])
     if sfm.camera_params is not None and sfm.n_registered >= 2:
         lo, hi = focal_bounds(W)
-        checks["focal_px"] = {"value": f, "min": lo, "max": hi, "ok": lo <= f <= hi}
+        checks["focal_px"] = {"value": f, "min": lo, "max": hi, "ok": bool(lo <= f <= hi)}
         if not checks["focal_px"]["ok"]:
             problems.append(f"focal length {f:.1f} px is outside {lo:.0f}..{hi:.0f} px "
                             f"(a {FOV_RANGE_DEG[0]:.0f}..{FOV_RANGE_DEG[1]:.0f} degree field of view)")
         change = abs(f - prior[0]) / prior[0]
-        checks["focal_refined"] = {"value": change, "min": MIN_FOCAL_CHANGE, "ok": change >= MIN_FOCAL_CHANGE}
+        checks["focal_refined"] = {"value": change, "min": MIN_FOCAL_CHANGE, "ok": bool(change >= MIN_FOCAL_CHANGE)}
         if not checks["focal_refined"]["ok"]:
             problems.append("bundle adjustment did not refine the focal length (it stayed at COLMAP's prior)")
         if cfg.camera_model == "SIMPLE_RADIAL":
-            checks["k1"] = {"value": float(dist[0]), "max_abs": MAX_ABS_K1, "ok": abs(dist[0]) <= MAX_ABS_K1}
+            checks["k1"] = {"value": float(dist[0]), "max_abs": MAX_ABS_K1, "ok": bool(abs(dist[0]) <= MAX_ABS_K1)}
             if not checks["k1"]["ok"]:
                 problems.append(f"radial distortion k1={dist[0]:.2f} is beyond {MAX_ABS_K1} (a fisheye lens?)")
     else:
         problems.append("COLMAP built no model")
     err = sfm.mean_reprojection_error
     checks["reprojection_error_px"] = {"value": err, "max": MAX_REPROJECTION_PX,
-                                       "ok": err is not None and err <= MAX_REPROJECTION_PX}
+                                       "ok": bool(err is not None and err <= MAX_REPROJECTION_PX)}
     if err is not None and err > MAX_REPROJECTION_PX:
         problems.append(f"mean reprojection error {err:.2f} px > {MAX_REPROJECTION_PX} px")
     confirmed = False
@@ -227,7 +227,7 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         if sfm2.n_registered >= MIN_REGISTERED_IMAGES and sfm2.camera_params is not None:
             spread = abs(f - f2) / (0.5 * (f + f2))
             checks["focal_agreement"] = {"value": spread, "max": MAX_FOCAL_DISAGREEMENT, "f_other_px": f2,
-                                         "ok": spread <= MAX_FOCAL_DISAGREEMENT}
+                                         "ok": bool(spread <= MAX_FOCAL_DISAGREEMENT)}
             if spread > MAX_FOCAL_DISAGREEMENT:
                 problems.append(f"the focal length is not determined by these frames: two halves of them give "
                                 f"{f:.1f} and {f2:.1f} px")
