@@ -191,8 +191,8 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     seconds = float(sum(sfm.seconds.values()))
     checks, problems = {}, []
     frac = sfm.n_registered / max(sfm.n_frames, 1)
-    checks["registered_fraction"] = {"value": frac, "min": MIN_REGISTERED_FRACTION,
-                                     "ok": bool(frac >= MIN_REGISTERED_FRACTION and sfm.n_registered >= MIN_REGISTERED_IMAGES)}
+    enough = frac >= MIN_REGISTERED_FRACTION and sfm.n_registered >= MIN_REGISTERED_IMAGES
+    checks["registered_fraction"] = {"value": frac, "min": MIN_REGISTERED_FRACTION, "ok": bool(enough)}
     if not checks["registered_fraction"]["ok"]:
         problems.append(f"COLMAP registered only {sfm.n_registered} of {sfm.n_frames} frames "
                         "(static camera, too little texture, or too fast motion)")
