@@ -52,8 +52,8 @@ DEFAULT_CALIB_FRAMES = 30  # per estimate; two estimates (see MAX_FOCAL_DISAGREE
 # Sanity bounds (see the module docstring).
 # Registered images: the focal length is fixed by the views' geometry, not their share; on a
 # low-texture sequence (TartanAir P000) COLMAP registered 7 of 40 frames and still got the focal
-# length within 1% (SIMPLE_RADIAL: 159.4 px for 160), so the floor is an absolute count plus a small
-# share, and the share sets the confidence.
+# length within 1% (SIMPLE_RADIAL, SIFT peak threshold 0.002: 159.4 px for 160), so the floor is an
+# absolute count plus a small share, and the share sets the confidence.
 MIN_REGISTERED_FRACTION = 0.15
 MIN_REGISTERED_IMAGES = 6
 MEDIUM_REGISTERED_FRACTION = 0.5
