@@ -117,11 +117,11 @@ def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
     seconds = time.perf_counter() - t0
     rec = {"run_dir": str(run_dir), "seconds": seconds, "rc": rc}
     traj = run_dir / "trajectory_tum.txt"
-    if error is not None or not traj.is_file():
-        rec.update(status="failed", error=error or "no trajectory written")
-        return rec
     if rc == EXIT_INTERRUPTED:
         rec.update(status="interrupted", error="stopped by Ctrl-C")
+        return rec
+    if error is not None or not traj.is_file():
+        rec.update(status="failed", error=error or "no trajectory written")
         return rec
     try:  # the matcher "auto" resolved to (the row label says which)
         rec["matcher"] = json.loads((run_dir / "run.json").read_text())["matcher"]["name"]
