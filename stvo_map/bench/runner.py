@@ -221,6 +221,7 @@ def method_label(record: dict, method: str) -> str:
 def aggregate(runs: list[dict], key: str) -> float | None:
     """Mean of ``key`` over the runs; ``None`` ("-") when any run failed; NaN ("n/a") when the runs
     succeeded but the metric does not apply (e.g. KITTI drift on a trajectory shorter than 100 m)."""
+    runs = [r for r in runs if r.get("status") != "interrupted"]  # Ctrl-C: only the finished runs count
     if not runs or any(r.get("status") != "ok" for r in runs):
         return None
     if any(r.get(key) is None for r in runs):
