@@ -24,6 +24,7 @@ COMMANDS = [
     "all",
     "demo",
     "train",
+    "bench",
 ]
 
 
