@@ -13,6 +13,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -41,6 +42,9 @@ class BenchOptions:
         weights, device, calib: passed to ``stvo-map run`` (``calib="auto"``: self-calibration).
         overrides: ``--set KEY=VALUE`` items for ``run``.
         quiet: no progress output.
+        run_command: runs one ``stvo-map run`` from its argument list and returns its exit code
+            (given by the command-line layer, ``stvo_map.commands.bench``: the mapping library never
+            imports the CLI).
     """
 
     dataset: str
@@ -57,6 +61,7 @@ class BenchOptions:
     device: str = "auto"
     calib: str | None = None
     overrides: list[str] = field(default_factory=list)
+    run_command: Callable[[list[str]], int] | None = None
     quiet: bool = False
 
     def protocol(self) -> Protocol:
@@ -104,14 +109,15 @@ def _run_args(seq: Sequence, matcher: str, run_dir: Path, k: int, opt: BenchOpti
 def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
     """One ``stvo-map run`` of ``seq``, scored. Returns the score dict plus ``run_dir``, ``seconds``, ``rc``."""
     from stvo.data import read_tum
-    from stvo_map.cli import build_parser
 
+    if opt.run_command is None:
+        raise ValueError("BenchOptions.run_command is not set (the CLI layer provides it)")
     run_dir = opt.out / "runs" / matcher / seq.label.replace("/", "_") / f"run{k}"
-    args = build_parser(only="run").parse_args(_run_args(seq, matcher, run_dir, k, opt))
+    argv = _run_args(seq, matcher, run_dir, k, opt)
     t0 = time.perf_counter()
     rc, error = 0, None
     try:
-        rc = int(args.func(args) or 0)
+        rc = int(opt.run_command(argv) or 0)
     except STVOError as e:  # tracking lost / could not start, bad calibration...: the row shows "-"
         error = str(e)
     seconds = time.perf_counter() - t0

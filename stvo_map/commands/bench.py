@@ -65,6 +65,14 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _run_subcommand(argv: list[str]) -> int:
+    """One ``stvo-map run`` in this process (``argv`` starts with "run")."""
+    from stvo_map.cli import build_parser
+
+    sub_args = build_parser(only="run").parse_args(argv)
+    return int(sub_args.func(sub_args) or 0)
+
+
 def run(args: argparse.Namespace) -> int:
     from stvo_map.bench.report import markdown, write_reports
     from stvo_map.bench.runner import BenchOptions, run_benchmark
@@ -83,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
     opt = BenchOptions(dataset=args.dataset, root=Path(args.root), sequences=args.sequences,
                        matchers=list(dict.fromkeys(args.matcher)), runs=args.runs, colmap=args.colmap, out=out,
                        max_frames=args.max_frames, resize=args.resize, stride=args.stride, weights=args.weights,
-                       device=args.device, calib=args.calib, overrides=list(args.set), quiet=args.quiet)
+                       device=args.device, calib=args.calib, overrides=list(args.set), quiet=args.quiet,
+                       run_command=_run_subcommand)
     record = run_benchmark(opt)
     if not record["sequences"]:
         write_reports(record, out)
