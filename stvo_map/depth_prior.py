@@ -176,3 +176,31 @@ def fill_depth(depth: np.ndarray, confidence: np.ndarray, prior_inv_depth: np.nd
     out[fill] = 1.0 / inv[fill]
     stats["filled"] = int(fill.sum())
     return PriorFill(out, confident | fill, fill, fit, stats)
+
+
+def apply_prior(depths: np.ndarray, valid: np.ndarray, confidence: np.ndarray, prior_inv_depth: np.ndarray,
+                config: DepthPriorConfig | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """:func:`fill_depth` for every keyframe of a set.
+
+    Args:
+        depths: (K, H, W) depth; valid: (K, H, W) bool; confidence: (K, H, W);
+        prior_inv_depth: (K, H, W) prior relative inverse depth.
+    Returns:
+        filled depths (K, H, W), valid (K, H, W), and statistics: ``pixels_from_prior``, per
+        keyframe ``fits`` (scale, shift, inlier fraction; None without a fit) and ``_from_prior``
+        (the (K, H, W) mask of prior pixels).
+    """
+    prior_inv_depth = np.asarray(prior_inv_depth)
+    if prior_inv_depth.shape != depths.shape:
+        raise InputError(f"depth prior: {prior_inv_depth.shape} prior maps for {depths.shape} keyframe depths")
+    out_d = np.zeros_like(depths)
+    out_v = np.zeros_like(valid)
+    from_prior = np.zeros_like(valid)
+    fits = []
+    for k in range(depths.shape[0]):  # per keyframe: each has its own scale and shift
+        r = fill_depth(np.where(valid[k], depths[k], 0.0), confidence[k], prior_inv_depth[k], config)
+        out_d[k], out_v[k], from_prior[k] = r.depth, r.valid, r.from_prior
+        fits.append(None if r.fit is None else {"scale": r.fit.scale, "shift": r.fit.shift,
+                                                "inliers": r.fit.inliers, "n": r.fit.n})
+    stats = {"pixels_from_prior": int(from_prior.sum()), "fits": fits, "_from_prior": from_prior}
+    return out_d, out_v, stats

@@ -77,6 +77,7 @@ def fuse_run(
     reference: str | os.PathLike | None = None,
     reference_threshold: float | None = None,
     reference_frames: int | None = None,
+    depth_prior=None,
 ) -> dict:
     """Fuse ``run_dir/keyframes.npz`` and write the map files.
 
@@ -98,6 +99,10 @@ def fuse_run(
             (:func:`stvo_map.map_reference.evaluate_against_source`) go to ``map.json["metrics"]``.
         reference_threshold: precision / recall distance in metres (None: 1 % of the extent).
         reference_frames: most ground-truth frames in the reference cloud (None: the default).
+        depth_prior: a monocular depth model with ``infer(images_bgr) -> (K, H, W)`` relative
+            inverse depth (:class:`stvo.net.depth_anything.DepthAnything`), run once on the
+            keyframe images and used where the keyframe depth has low confidence
+            (:mod:`stvo_map.depth_prior`); None: the keyframe depth only.
 
     Returns:
         the summary written to ``out/map.json`` plus ``"files"`` (paths written) and
@@ -126,7 +131,10 @@ def fuse_run(
         from stvo_map.map_reference import open_reference
 
         src = open_reference(reference)  # bad reference: fail before fusing
-    result = fuse_keyframes(kfs, cfg)  # raises before anything is written
+    prior = None
+    if depth_prior is not None:
+        prior = depth_prior.infer(kfs.images, progress=cfg.progress)  # once per keyframe
+    result = fuse_keyframes(kfs, cfg, prior_inv_depth=prior)  # raises before anything is written
     metrics = None
     if src is not None:
         from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
@@ -153,6 +161,10 @@ def fuse_run(
         "filter": cfg.filter,
         "stats": result.stats,
     }
+    if depth_prior is not None:
+        from stvo_map.commands.depth_args import depth_prior_info
+
+        summary["depth_prior"] = depth_prior_info(depth_prior)
     if metrics is not None:
         summary["metrics"] = metrics
     if colmap:

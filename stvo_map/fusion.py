@@ -478,12 +478,17 @@ def _check_keyframes(kfs: KeyframeSet) -> None:
         raise InputError("the keyframe poses are not rigid transforms (rotation part is not orthonormal)")
 
 
-def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None) -> FusionResult:
+def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_inv_depth: np.ndarray | None = None,
+                   prior_config=None) -> FusionResult:
     """Filter, back-project and TSDF-fuse a keyframe set.
 
     Args:
         kfs: keyframes (poses ``T_wc``, inverse depths ``disps_up``, images, intrinsics, confidence).
         config: :class:`FusionConfig` (defaults derive voxel size and depth cut from the data).
+        prior_inv_depth: optional (K, H, W) monocular relative inverse depth (e.g. Depth Anything
+            V2): per keyframe fitted to the confident depth and used where confidence is low
+            (:func:`stvo_map.depth_prior.fill_depth`, settings ``prior_config``), before the
+            consistency filter. Voxel size and depth cut still come from the keyframes' own depth.
 
     Returns:
         :class:`FusionResult`.
@@ -503,6 +508,12 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None) -> Fusi
     if not (np.isfinite(voxel) and voxel > 0):
         raise InputError(f"voxel size must be a positive number, got {voxel}")
     truncation = cfg.trunc_voxels * voxel
+    prior_stats = None
+    if prior_inv_depth is not None:
+        from stvo_map.depth_prior import apply_prior
+
+        depths, valid, prior_stats = apply_prior(depths, valid, kfs.confidence, prior_inv_depth, prior_config)
+        valid &= depths <= depth_max
 
     if cfg.filter and len(kfs) > 1:
         masks = consistency_filter(
@@ -538,4 +549,7 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None) -> Fusi
         "components_removed": removed,
         "tsdf_blocks": int(vbg.hashmap().size()),
     }
+    if prior_stats is not None:
+        prior_stats["pixels_fused_from_prior"] = int((masks & prior_stats.pop("_from_prior")).sum())
+        stats["depth_prior"] = prior_stats
     return FusionResult(mesh, points, masks, voxel, truncation, depth_max, stats)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 
 from stvo.errors import InputError
+from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
 from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
@@ -80,6 +81,9 @@ def add_parser(sub) -> None:
     p.add_argument("--reference-frames", type=int, default=None, metavar="N",
                    help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_depth_prior_args(p, "fitted per keyframe to the confident keyframe depth and used where that "
+                         "depth has low confidence (the consistency filter still applies)")
+    p.add_argument("--device", default="auto", help="device of --depth-prior: cpu, cuda, cuda:N or auto (default)")
     p.set_defaults(func=run)
 
 
@@ -103,6 +107,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
     if args.reference_frames is not None and args.reference_frames < 1:
         raise InputError(f"--reference-frames must be at least 1, got {args.reference_frames}")
+    prior = None
+    if args.depth_prior != "none" or args.depth_weights is not None:
+        from stvo.utils.device import pick_device
+        from stvo_map.commands.depth_args import load_depth_prior
+
+        prior = load_depth_prior(args, pick_device(None if args.device == "auto" else args.device))
     summary = fuse_run(
         args.run_dir,
         out_dir=args.out,
@@ -115,12 +125,16 @@ def run(args: argparse.Namespace) -> int:
         reference=args.reference,
         reference_threshold=args.reference_threshold,
         reference_frames=args.reference_frames,
+        depth_prior=prior,
     )
     s = summary["stats"]
     print(
         f"fused {s['keyframes']} keyframes ({s['pixels_fused']} of {s['pixels_valid']} pixels kept), "
         f"voxel {summary['voxel_size']:.4g}: mesh {s['vertices']} vertices / {s['faces']} faces, {s['points']} points"
     )
+    if "depth_prior" in s:
+        print(f"depth prior: {s['depth_prior']['pixels_from_prior']} pixels filled, "
+              f"{s['depth_prior']['pixels_fused_from_prior']} of them fused")
     for p in summary["files"]:
         print(f"  wrote {p}")
     for p in summary["removed"]:

@@ -15,6 +15,10 @@ Matchers: ``dis`` (classical DIS optical flow, no weights file, runs anywhere) a
 STVO network; --weights PATH, default the project checkpoint). ``auto`` picks ``stvo`` when its
 weights file exists, else ``dis``.
 
+SAM depth: the STVO network's Spatial Activation Module attends with the BA inverse depth, or with
+``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` with Depth Anything V2 (the
+paper's default), run once per keyframe (``--matcher stvo`` only).
+
 Ctrl-C stops after the current frame and still writes what was estimated so far (run.json says
 "partial": true; exit code 130).
 """
@@ -35,6 +39,7 @@ import numpy as np
 from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
 from stvo.utils.atomic import write_text_atomic
 from stvo_map.commands.args import parse_intrinsics, parse_resize
+from stvo_map.commands.depth_args import add_depth_prior_args, depth_prior_info, load_depth_prior
 
 EPILOG = """examples:
   stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
@@ -74,6 +79,7 @@ def add_parser(sub) -> None:
     p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)")
     p.add_argument("--gt", metavar="FILE", help="ground-truth trajectory (TUM, KITTI or EuRoC csv) for ate.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_depth_prior_args(p, "the SAM's depth for --matcher stvo, once per keyframe (default: the BA depth)")
     p.set_defaults(func=run)
 
 
@@ -181,7 +187,11 @@ def run(args: argparse.Namespace) -> int:
                          f"(preset '{args.preset}' warmup) to initialise")
     open_s = time.perf_counter() - t
     matcher_name, matcher_why = _choose_matcher(args.matcher, cfg, args.weights)
-    matcher = build_matcher(matcher_name, cfg, device=device, weights=args.weights)
+    if args.depth_prior != "none" and matcher_name != "stvo":
+        raise InputError(f"--depth-prior is the SAM's depth of the stvo matcher; the matcher is {matcher_name} "
+                         f"({matcher_why}): pass --matcher stvo --weights PATH")
+    depth_prior = load_depth_prior(args, device)
+    matcher = build_matcher(matcher_name, cfg, device=device, weights=args.weights, depth_prior=depth_prior)
     vo = VisualOdometry(cfg, matcher, device, intrinsics=src.intrinsics)
 
     W, H = src.image_size
@@ -198,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
             "distortion": [float(v) for v in src.distortion],
         },
         "matcher": {"name": matcher_name, "why": matcher_why, "weights": getattr(matcher, "weights_path", None)},
+        "depth_prior": depth_prior_info(depth_prior),
         "preset": args.preset,
         "config": cfg.to_dict(),
         "device": str(device),
@@ -239,6 +250,7 @@ def run(args: argparse.Namespace) -> int:
         "frames_per_second": n_done / track_s if track_s > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
         "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
+        "sam_depth_keyframes": getattr(matcher, "n_prior_keyframes", None) if depth_prior is not None else None,
         "warnings": [] if result is None else result.warnings,
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
         "outputs": [],

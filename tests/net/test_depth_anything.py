@@ -214,3 +214,93 @@ def test_config_checks():
         m = DepthAnythingV2("vits")
     with pytest.raises(InputError):
         DepthAnything(m, "meta", DepthAnythingConfig(input_size=10))
+
+
+# ----------------------------------------------------------------------------------------------
+# the SAM's external depth in the stvo matcher, and `stvo-map run --depth-prior dav2`
+# ----------------------------------------------------------------------------------------------
+def _small_dav2(seed: int = 0) -> DepthAnything:
+    torch.manual_seed(seed)  # random weights: the wiring is under test, not the depth
+    return DepthAnything(DepthAnythingV2("vits"), "cpu", DepthAnythingConfig(input_size=70, batch_size=1))
+
+
+def test_stvo_matcher_feeds_dav2_depth_to_the_sam():
+    from stvo.vo.config import STVOMatcherConfig, preset
+    from stvo.vo.matchers.stvo import STVOMatcher
+    from tests.vo.conftest import run_vo, synthetic
+
+    torch.set_num_threads(1)
+    dav2 = _small_dav2()
+    seq = synthetic("handheld", frames=8, height=96, width=128)
+    m = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), "cpu", depth_prior=dav2)
+    seen = []
+    hook = m.model.sam.register_forward_pre_hook(lambda mod, a: seen.append(a[0].clone()))
+    calls = {"n": 0}
+    infer = dav2.infer
+
+    def counting(images, progress=False):
+        calls["n"] += len(images)
+        return infer(images, progress)
+
+    dav2.infer = counting
+    cfg = preset("default", filter_thresh=0.0, keyframe_thresh=0.0, warmup=5, frontend_window=6).override(
+        warmup_iters=1, iters1=1, iters2=1, filler_iters=1, max_factors=12)
+    try:
+        res = run_vo(seq.images, seq.timestamps, seq.intrinsics, matcher=m, config=cfg)
+    finally:
+        hook.remove()
+    kf = res.keyframes
+    assert np.isfinite(res.T_wc).all()
+    assert calls["n"] == m.n_prior_keyframes >= len(kf)  # once per keyframe, never per frame / update
+    h, w = kf.disps.shape[1:]
+    expected = sam_disp_from_inverse_depth(torch.from_numpy(infer(kf.images)), (h, w))  # (K, h, w)
+    rows = torch.cat(seen)
+    rows = rows[~(rows == 1.0).all(dim=(1, 2))]  # the motion filter's constant depth
+    assert len(rows) > 0
+    dist = (rows[:, None] - expected[None]).abs().amax(dim=(2, 3))  # (rows, K)
+    assert (dist.min(dim=1).values < 1e-5).all()  # every SAM input is a keyframe's DAv2 map
+    assert (dist.min(dim=0).values < 1e-5).sum() >= 2  # ... of several keyframes
+
+
+def test_stvo_matcher_depth_prior_needs_a_sam():
+    from stvo.net.stvonet import STVOConfig, STVONet
+    from stvo.vo.matchers.stvo import STVOMatcher
+
+    with pytest.raises(InputError, match="Spatial Activation Module"):
+        STVOMatcher(model=STVONet(STVOConfig.droid_vo()), depth_prior=_small_dav2())
+
+
+def _run_cli(args, capsys):
+    from stvo_map.cli import main
+
+    rc = main(["run", *map(str, args)])
+    return rc, capsys.readouterr().err.strip()
+
+
+def test_run_depth_prior_bad_inputs(shared_data, tmp_path, capsys):
+    seq = shared_data / "tartanair" / "P000_320x240"
+    base = [seq, "--out", tmp_path / "o", "--max-frames", 12, "--quiet", "--device", "cpu"]
+    cases = [
+        (["--matcher", "stvo", "--depth-prior", "dav2"], "needs --depth-weights.*depth_anything_v2_vits.pth"),
+        (["--matcher", "stvo", "--depth-prior", "dav2", "--depth-weights", tmp_path / "none.pth"],
+         "not found.*depth_anything_v2_vits.pth"),
+        (["--matcher", "dis", "--depth-prior", "dav2", "--depth-weights", tmp_path / "none.pth"], "stvo matcher"),
+        (["--matcher", "stvo", "--depth-weights", tmp_path / "none.pth"], "needs --depth-prior dav2"),
+    ]
+    text = tmp_path / "depth_anything_v2_vits.pth"
+    text.write_text("not a checkpoint")
+    cases.append((["--matcher", "stvo", "--depth-prior", "dav2", "--depth-weights", text],
+                  "not a PyTorch state dict.*depth_anything_v2_vits.pth"))
+    with torch.device("meta"):
+        shapes = {k: tuple(v.shape) for k, v in DepthAnythingV2("vits").state_dict().items()}
+    vits = tmp_path / "small.pth"
+    torch.save({k: torch.zeros(s) for k, s in shapes.items()}, vits)
+    cases.append((["--matcher", "stvo", "--depth-prior", "dav2", "--depth-weights", vits, "--depth-encoder", "vitl"],
+                  "ViT-S.*depth_anything_v2_vitl.pth"))
+    import re
+
+    for extra, pattern in cases:
+        rc, err = _run_cli(base + extra, capsys)
+        assert rc == 2, (extra, err)
+        assert len(err.splitlines()) == 1 and re.search(pattern, err), (extra, err)
+    assert not (tmp_path / "o").exists()  # nothing written

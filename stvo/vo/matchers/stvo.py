@@ -7,6 +7,13 @@ Propagation Module's per-keyframe motion states and the Spatial Activation Modul
 BA inverse depth when the checkpoint has them), ``target = coords1 + delta`` with the predicted
 weights, damping ``eta`` and convex-upsampling masks.
 
+SAM depth: the current BA inverse depth of the slots, or, with ``depth_prior`` (a monocular model
+such as :class:`stvo.net.depth_anything.DepthAnything`), an external inverse depth per keyframe:
+computed once when a frame becomes a keyframe (:meth:`STVOMatcher.on_keyframe`), area-averaged
+to the 1/8 grid and mean-normalised (:func:`stvo.net.depth_anything.sam_disp_from_inverse_depth`),
+kept in the keyframe's data as ``sam_disp`` (h, w). A slot without one (a frame promoted to a
+keyframe at a late initialisation) falls back to its BA inverse depth.
+
 Weights: a checkpoint path (``STVOMatcherConfig.weights``; the project's trained checkpoint by
 default, any DROID-compatible state dict works). A randomly initialised network is only used
 when explicitly allowed (tests, smoke runs).
@@ -49,12 +56,14 @@ class STVOMatcher(Matcher):
         device: torch device.
         weights: checkpoint path overriding ``config.weights``.
         model: an already built network (overrides the checkpoint; for tests / training code).
+        depth_prior: monocular depth model with ``infer(images_bgr (N, H, W, 3)) -> (N, H, W)``
+            relative inverse depth, the SAM's external depth (None: the BA inverse depth).
     """
 
     name = "stvo"
 
     def __init__(self, config: STVOMatcherConfig | None = None, device: torch.device | str = "cpu",
-                 weights: str | None = None, model=None):
+                 weights: str | None = None, model=None, depth_prior=None):
         super().__init__(device)
         from stvo.net.checkpoint import load_checkpoint
         from stvo.net.stvonet import STVOConfig, STVONet
@@ -79,6 +88,12 @@ class STVOMatcher(Matcher):
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.states = None  # TPM motion states of the frontend's keyframe slots
+        self.depth_prior = depth_prior
+        if depth_prior is not None and self.model.sam is None:
+            raise InputError("an external SAM depth (--depth-prior) needs an STVO checkpoint with the Spatial "
+                             "Activation Module; these weights have none (DROID-VO)")
+        self._last_frame: tuple[int, np.ndarray] | None = None  # (index, image) for on_keyframe
+        self.n_prior_keyframes = 0  # keyframes whose SAM depth came from depth_prior
 
     # -- frames ------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -86,7 +101,32 @@ class STVOMatcher(Matcher):
         """Features ``fmap``, context ``net`` / ``inp`` (128, h, w) of a BGR uint8 image."""
         x = torch.from_numpy(np.ascontiguousarray(image)).to(self.device).permute(2, 0, 1)[None].float()
         f = self.model.extract_features(x)
+        if self.depth_prior is not None:
+            self._last_frame = (int(frame_index), image)  # the monocular depth is for keyframes only
         return {"fmap": f.fmaps[0], "net": f.net[0], "inp": f.inp[0], "index": int(frame_index)}
+
+    @torch.no_grad()
+    def on_keyframe(self, data: FrameData) -> None:
+        """With ``depth_prior``: the keyframe's SAM inverse depth ``sam_disp`` (h, w), once."""
+        from stvo.net.depth_anything import sam_disp_from_inverse_depth
+
+        if self.depth_prior is None or "sam_disp" in data:
+            return
+        if self._last_frame is None or self._last_frame[0] != data["index"]:
+            return  # not the frame prepared last: the slot falls back to its BA inverse depth
+        inv = self.depth_prior.infer(self._last_frame[1][None])  # (1, H, W)
+        h, w = data["fmap"].shape[-2:]
+        data["sam_disp"] = sam_disp_from_inverse_depth(torch.from_numpy(inv).to(self.device), (h, w))[0]
+        self._last_frame = None
+        self.n_prior_keyframes += 1
+
+    def sam_depth(self, data: Sequence[FrameData], disps: torch.Tensor | None, h: int, w: int) -> torch.Tensor:
+        """The SAM's inverse depth of the slots ``(N, h, w)``: ``sam_disp`` where a slot has one, else
+        ``disps`` (BA), else ones."""
+        sam = disps if disps is not None else torch.ones(len(data), h, w, device=self.device)
+        if self.depth_prior is None or not any("sam_disp" in d for d in data):
+            return sam
+        return torch.stack([d["sam_disp"].to(sam.dtype) if "sam_disp" in d else sam[k] for k, d in enumerate(data)])
 
     def pack(self, data: FrameData) -> dict[str, np.ndarray]:
         """Ordinary frames only need their matching features (as DROID's filler)."""
@@ -171,7 +211,7 @@ class STVOMatcher(Matcher):
         coords0 = coords_grid(h, w, device=dev)
         motion = motion_input(coords0, coords1, coords1 if target_prev is None else target_prev)
         inp = torch.stack([data[i]["inp"] for i in ii.tolist()])
-        sam = disps if disps is not None else torch.ones(N, h, w, device=dev)
+        sam = self.sam_depth(data, disps, h, w)
         states = self.states if temporal else None
         if states is not None and len(states) > N:
             states = states.select(torch.arange(N, device=dev))
