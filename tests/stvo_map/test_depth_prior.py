@@ -88,3 +88,118 @@ def test_fill_needs_enough_confident_pixels_and_never_negative():
 def test_fill_rejects_mismatched_shapes():
     with pytest.raises(InputError):
         fill_depth(np.ones((4, 5)), np.ones((4, 5)), np.ones((5, 4)))
+
+
+# ----------------------------------------------------------------------------------------------
+# in fuse
+# ----------------------------------------------------------------------------------------------
+def stand_in_prior(depths: np.ndarray, rng, noise: float = 0.01) -> np.ndarray:
+    """A monocular network's output stand-in: per keyframe ``a / z + b`` (random affine) + noise."""
+    K = len(depths)
+    a = rng.uniform(0.5, 5.0, (K, 1, 1))
+    b = rng.uniform(-0.3, 0.3, (K, 1, 1))
+    inv = np.where(depths > 0, 1.0 / np.maximum(depths, 1e-6), 0.0)
+    p = a * inv + b
+    return p + rng.normal(0.0, noise, p.shape) * p.std(axis=(1, 2), keepdims=True)
+
+
+def _low_confidence_right(kfs, frac=0.4):
+    from dataclasses import replace
+
+    conf = kfs.confidence.copy()
+    W = conf.shape[2]
+    conf[:, :, int(W * (1 - frac)):] = 0.0  # e.g. a textureless wall: no multi-view depth
+    return replace(kfs, confidence=conf)
+
+
+def test_fuse_with_stand_in_prior_completes_the_map(synth_scene):
+    from stvo_map.fusion import FusionConfig, fuse_keyframes
+    from stvo_map.geometry import Mesh
+    from stvo_map.map_metrics import evaluate_map
+
+    kfs = _low_confidence_right(synth_scene.kfs)
+    prior = stand_in_prior(synth_scene.depths, np.random.default_rng(0))
+    cfg = FusionConfig(progress=False)
+    base = fuse_keyframes(kfs, cfg)
+    withp = fuse_keyframes(kfs, cfg, prior_inv_depth=prior)
+    gt = Mesh(synth_scene.seq.mesh_vertices, synth_scene.seq.mesh_faces)
+    m0 = evaluate_map(base.mesh, reference_mesh=gt, threshold=0.05, n_samples=20_000)
+    m1 = evaluate_map(withp.mesh, reference_mesh=gt, threshold=0.05, n_samples=20_000)
+    dp = withp.stats["depth_prior"]
+    assert all(f is not None for f in dp["fits"]) and len(dp["fits"]) == len(kfs)
+    assert dp["pixels_fused_from_prior"] > 0.5 * dp["pixels_from_prior"] > 0
+    assert withp.stats["pixels_fused"] > 1.3 * base.stats["pixels_fused"]
+    # the same voxel size / depth cut (from the keyframes' own depth), more surface, still accurate
+    assert withp.voxel_size == base.voxel_size and withp.depth_max == base.depth_max
+    assert m1.recall > m0.recall + 0.05
+    assert m1.precision > 0.95
+    print(f"recall {m0.recall:.3f} -> {m1.recall:.3f}, precision {m0.precision:.3f} -> {m1.precision:.3f}")
+
+
+def test_consistency_filter_still_applies_to_prior_pixels(synth_scene):
+    """A prior that is wrong (not affine in the true inverse depth) where it fills is rejected by
+    the multi-view filter, as wrong multi-view depth would be."""
+    from stvo_map.fusion import FusionConfig, fuse_keyframes
+
+    kfs = _low_confidence_right(synth_scene.kfs)
+    rng = np.random.default_rng(1)
+    prior = stand_in_prior(synth_scene.depths, rng)
+    W = prior.shape[2]
+    right = slice(int(W * 0.6), None)
+    prior[:, :, right] = rng.uniform(prior.min(), prior.max(), prior[:, :, right].shape)  # noise where it fills
+    withp = fuse_keyframes(kfs, FusionConfig(progress=False), prior_inv_depth=prior)
+    dp = withp.stats["depth_prior"]
+    assert dp["pixels_from_prior"] > 0
+    assert dp["pixels_fused_from_prior"] < 0.2 * dp["pixels_from_prior"]
+
+
+def _dav2_file(tmp_path, encoder="vits"):
+    import torch
+
+    from stvo.net.depth_anything import DepthAnythingV2
+
+    torch.manual_seed(0)  # random weights in the official layout: the wiring is under test
+    path = tmp_path / f"depth_anything_v2_{encoder}.pth"
+    torch.save(DepthAnythingV2(encoder).state_dict(), path)
+    return path
+
+
+def test_fuse_cli_depth_prior(tmp_path, synth_scene, capsys):
+    import json
+    import re
+
+    import torch
+
+    from stvo_map.cli import main
+
+    torch.set_num_threads(1)
+    k = 6
+    kfs = _low_confidence_right(synth_scene.kfs).select(np.arange(k))
+    run = tmp_path / "run"
+    kfs.save(run / "keyframes.npz")
+    weights = _dav2_file(tmp_path)
+    rc = main(["fuse", str(run), "--formats", "ply", "--no-progress", "--depth-prior", "dav2",
+               "--depth-weights", str(weights), "--depth-input-size", "70", "--device", "cpu"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "depth prior:" in out
+    summary = json.loads((run / "map" / "map.json").read_text())
+    assert summary["depth_prior"] == {"model": "depth_anything_v2", "encoder": "vits", "input_size": 70,
+                                      "device": "cpu"}
+    assert len(summary["stats"]["depth_prior"]["fits"]) == k
+    # bad inputs: one line, exit 2, naming the file expected
+    with open(tmp_path / "notes.pth", "w") as f:
+        f.write("hello")
+    cases = [
+        (["--depth-prior", "dav2"], "needs --depth-weights.*depth_anything_v2_vits.pth"),
+        (["--depth-prior", "dav2", "--depth-weights", str(tmp_path / "missing.pth")], "not found.*depth_anything_v2_vits"),
+        (["--depth-prior", "dav2", "--depth-weights", str(tmp_path / "notes.pth")], "not a PyTorch state dict"),
+        (["--depth-prior", "dav2", "--depth-weights", str(weights), "--depth-encoder", "vitb"],
+         "ViT-S.*depth_anything_v2_vitb.pth"),
+        (["--depth-weights", str(weights)], "needs --depth-prior dav2"),
+    ]
+    for extra, pattern in cases:
+        rc = main(["fuse", str(run), "--out", str(tmp_path / "bad"), "--no-progress", *extra])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1 and re.search(pattern, err), (extra, err)
+    assert not (tmp_path / "bad").exists()
