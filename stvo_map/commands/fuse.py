@@ -17,6 +17,12 @@ back-projected from the ground-truth depth over the keyframes' time span: accura
 Chamfer distance (metres), precision / recall / F-score at ``--reference-threshold`` metres (default
 1 % of the reference's extent), for the mesh and the point cloud; printed and written to
 ``map.json`` under ``metrics``.
+
+With ``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` (your copy of the official
+Depth Anything V2 Small checkpoint; nothing is downloaded), the monocular prior is run once per
+keyframe, its scale and shift are fitted robustly to the keyframe's confident depth, and it fills
+the pixels whose depth has low confidence (textureless walls, sky, far road); the consistency
+filter still applies. ``map.json`` reports the fits and how many prior pixels were fused.
 """
 from __future__ import annotations
 

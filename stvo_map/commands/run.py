@@ -46,6 +46,8 @@ EPILOG = """examples:
   stvo-map run ../shared/data/kitti/sequences/07 --out out/kitti07 --preset kitti --resize 613x185
   stvo-map run frames/ --out out/ --calib calib.txt --matcher stvo --weights stvo.pth --device cuda
   stvo-map run video.mp4 --out out/ --set frontend_window=16 --set dis.preset=fast
+  stvo-map run video.mp4 --out out/ --matcher stvo --weights stvo.pth --depth-prior dav2 \
+      --depth-weights depth_anything_v2_vits.pth
 """
 
 
