@@ -9,7 +9,13 @@ unknown ``a > 0`` and ``b`` per image. Per keyframe:
    median absolute deviation, so that wrong multi-view depths and wrong prior pixels (20 % and more)
    do not bias the fit;
 3. every pixel without confident depth gets ``z = 1 / (s p + t)`` where that is positive
-   (:func:`fill_depth`).
+   (:func:`fill_depth`); other pixels keep their depth.
+
+What "confident" means is the caller's: in ``fuse`` (:func:`stvo_map.fusion.fuse_keyframes`) it
+is the multi-view consistency of the keyframe depth (pixels that pass the consistency filter;
+the matchers' confidences are not on one scale: the network's are sigmoid weights, DIS's are
+products of texture and robust weights, median ~1e-4 on TartanAir), or, without the filter, the
+keyframe confidence against ``min_confidence``.
 
 The input is three ``(H, W)`` arrays (depth, confidence, prior inverse depth), so any depth source
 with a confidence plugs in (the BA depth of ``stvo-map run`` today, multi-view stereo depth later).
@@ -69,7 +75,7 @@ class PriorFill:
 
     Attributes:
         depth: (H, W) depth, 0 where still unknown.
-        valid: (H, W) bool, depth known (confident original or prior).
+        valid: (H, W) bool, depth known (original or prior).
         from_prior: (H, W) bool, pixels filled from the prior.
         fit: the affine fit, or None when the keyframe had too few confident pixels (no fill).
     """
@@ -150,7 +156,7 @@ def fill_depth(depth: np.ndarray, confidence: np.ndarray, prior_inv_depth: np.nd
         config: :class:`DepthPriorConfig`.
     Returns:
         :class:`PriorFill`; when fewer than ``min_fit_pixels`` are confident, nothing is filled
-        (the confident pixels are returned as they are and ``fit`` is None).
+        (the depth is returned as it is and ``fit`` is None).
     """
     cfg = config or DepthPriorConfig()
     depth = np.asarray(depth, dtype=np.float64)
@@ -162,20 +168,22 @@ def fill_depth(depth: np.ndarray, confidence: np.ndarray, prior_inv_depth: np.nd
     known = np.isfinite(depth) & (depth > 0)
     prior_ok = np.isfinite(prior)
     confident = known & (conf >= cfg.min_confidence) & prior_ok
-    out = np.where(confident, depth, 0.0)
+    out = np.where(known, depth, 0.0)
     n_conf = int(confident.sum())
     stats = {"confident": n_conf, "filled": 0}
-    if n_conf < max(cfg.min_fit_pixels, 2):
-        return PriorFill(out, confident.copy(), np.zeros_like(confident), None, stats)
+    if n_conf < max(cfg.min_fit_pixels, 2):  # nothing to anchor the prior: the depth as it is
+        return PriorFill(out, known.copy(), np.zeros_like(known), None, stats)
     idx = np.flatnonzero(confident)
     step = max(1, -(-idx.size // cfg.max_fit_pixels))  # ceil: at most max_fit_pixels samples
     idx = idx[::step]
     fit = fit_scale_shift(prior.ravel()[idx], 1.0 / depth.ravel()[idx])
     inv = fit.scale * prior + fit.shift
+    # low-confidence (or unknown) depth is replaced where the fitted prior gives a positive depth;
+    # elsewhere the depth stays as it was (the consistency filter decides)
     fill = ~confident & prior_ok & np.isfinite(inv) & (inv > 0) & (fit.scale > 0)
     out[fill] = 1.0 / inv[fill]
     stats["filled"] = int(fill.sum())
-    return PriorFill(out, confident | fill, fill, fit, stats)
+    return PriorFill(out, known | fill, fill, fit, stats)
 
 
 def apply_prior(depths: np.ndarray, valid: np.ndarray, confidence: np.ndarray, prior_inv_depth: np.ndarray,

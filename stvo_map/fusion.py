@@ -487,8 +487,10 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
         config: :class:`FusionConfig` (defaults derive voxel size and depth cut from the data).
         prior_inv_depth: optional (K, H, W) monocular relative inverse depth (e.g. Depth Anything
             V2): per keyframe fitted to the confident depth and used where confidence is low
-            (:func:`stvo_map.depth_prior.fill_depth`, settings ``prior_config``), before the
-            consistency filter. Voxel size and depth cut still come from the keyframes' own depth.
+            (:func:`stvo_map.depth_prior.fill_depth`, settings ``prior_config``): "confident"
+            are the pixels that pass the consistency filter (without the filter: keyframe
+            confidence >= ``prior_config.min_confidence``); the filled depth is filtered again.
+            Voxel size and depth cut still come from the keyframes' own depth.
 
     Returns:
         :class:`FusionResult`.
@@ -508,19 +510,26 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
     if not (np.isfinite(voxel) and voxel > 0):
         raise InputError(f"voxel size must be a positive number, got {voxel}")
     truncation = cfg.trunc_voxels * voxel
+    filtered = cfg.filter and len(kfs) > 1
+
+    def _filter(depths, valid):
+        if not filtered:
+            return valid.copy()
+        return consistency_filter(
+            depths, valid, kfs.T_wc, kfs.intrinsics, cfg.neighbor_radius, cfg.min_consistent, cfg.rel_depth_tol, cfg.progress
+        )
+
+    masks = _filter(depths, valid)
     prior_stats = None
     if prior_inv_depth is not None:
         from stvo_map.depth_prior import apply_prior
 
-        depths, valid, prior_stats = apply_prior(depths, valid, kfs.confidence, prior_inv_depth, prior_config)
+        # confident = multi-view consistent (without the filter: the keyframe confidence); the
+        # filled depth is filtered again, so prior pixels must agree across keyframes as well
+        conf = masks.astype(np.float32) if filtered else kfs.confidence
+        depths, valid, prior_stats = apply_prior(depths, valid, conf, prior_inv_depth, prior_config)
         valid &= depths <= depth_max
-
-    if cfg.filter and len(kfs) > 1:
-        masks = consistency_filter(
-            depths, valid, kfs.T_wc, kfs.intrinsics, cfg.neighbor_radius, cfg.min_consistent, cfg.rel_depth_tol, cfg.progress
-        )
-    else:
-        masks = valid.copy()
+        masks = _filter(depths, valid)
     n_kept = int(masks.sum())
     if n_kept == 0:
         raise InputError(

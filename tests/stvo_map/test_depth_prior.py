@@ -74,14 +74,20 @@ def test_fill_needs_enough_confident_pixels_and_never_negative():
     conf = np.zeros_like(z)
     conf[0, :10] = 1.0  # 10 confident pixels < min_fit_pixels
     res = fill_depth(z, conf, prior)
-    assert res.fit is None and res.from_prior.sum() == 0 and res.valid.sum() == 10
-    # a prior that maps to negative inverse depth somewhere: those pixels stay unknown
+    assert res.fit is None and res.from_prior.sum() == 0 and res.valid.all()
+    np.testing.assert_array_equal(res.depth, z)  # the depth as it was
+    # a prior that maps to negative inverse depth somewhere: those pixels keep their own depth,
+    # or stay unknown when they had none
     conf = np.ones_like(z)
     conf[:, :20] = 0.0
+    depth = z * 1.3
+    depth[:3] = 0.0
     prior2 = 1.0 / z
     prior2[:, :5] = -10.0
-    res = fill_depth(z, conf, prior2)
-    assert not res.valid[:, :5].any()
+    res = fill_depth(depth, conf, prior2)
+    assert not res.from_prior[:, :5].any() and res.from_prior[:, 5:20].all()
+    np.testing.assert_array_equal(res.depth[3:, :5], depth[3:, :5])
+    assert not res.valid[:3, :5].any()
     assert res.valid[:, 5:].all() and (res.depth[res.valid] > 0).all()
 
 
