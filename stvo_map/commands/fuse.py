@@ -20,9 +20,9 @@ Chamfer distance (metres), precision / recall / F-score at ``--reference-thresho
 
 With ``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` (your copy of the official
 Depth Anything V2 Small checkpoint; nothing is downloaded), the monocular prior is run once per
-keyframe, its scale and shift are fitted robustly to the keyframe's confident depth, and it fills
-the pixels whose depth has low confidence (textureless walls, sky, far road); the consistency
-filter still applies. ``map.json`` reports the fits and how many prior pixels were fused.
+keyframe, its scale and shift are fitted robustly to the keyframe's multi-view consistent depth,
+and it fills the other pixels (textureless walls, sky, far road: low confidence); the consistency
+filter then runs again on the filled depth. ``map.json`` reports the fits and how many prior pixels were fused.
 """
 from __future__ import annotations
 
@@ -87,8 +87,8 @@ def add_parser(sub) -> None:
     p.add_argument("--reference-frames", type=int, default=None, metavar="N",
                    help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    add_depth_prior_args(p, "fitted per keyframe to the confident keyframe depth and used where that "
-                         "depth has low confidence (the consistency filter still applies)")
+    add_depth_prior_args(p, "fitted per keyframe to the multi-view consistent keyframe depth and used "
+                         "where the depth is not (the consistency filter then runs again)")
     p.add_argument("--device", default="auto", help="device of --depth-prior: cpu, cuda, cuda:N or auto (default)")
     p.set_defaults(func=run)
 
