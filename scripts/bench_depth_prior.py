@@ -56,7 +56,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--input", default=str(DEFAULT_INPUT), help="sequence with GT depth + poses (default TartanAir P000)")
     ap.add_argument("--run-dir", default="outputs/bench_depth_prior/run", help="run folder (made if it has no keyframes.npz)")
-    ap.add_argument("--noise", default="0.02,0.05,0.1", help="noise levels of the stand-in prior, comma separated")
+    ap.add_argument("--noise", default="0.05,0.2", help="noise levels of the stand-in prior, comma separated")
     ap.add_argument("--out", default="outputs/bench_depth_prior.json")
     args = ap.parse_args()
 
@@ -96,8 +96,12 @@ def main() -> int:
         t = time.perf_counter()
         res = fuse_keyframes(kfs, FusionConfig(progress=False), prior_inv_depth=prior)
         fuse_s = time.perf_counter() - t
+        t = time.perf_counter()
         m = evaluate_against_source(res, kfs, ref_src)
+        eval_s = time.perf_counter() - t
         dp = res.stats.get("depth_prior", {})
+        print(f"  {'no prior' if noise is None else f'noise {noise:g}'}: fuse {fuse_s:.1f} s, metrics {eval_s:.1f} s, "
+              f"mesh F {m['mesh']['fscore']:.3f}", flush=True)
         rows.append({
             "prior": "none" if noise is None else f"stand-in, noise {noise:g}",
             "noise": noise,
