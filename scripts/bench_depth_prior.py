@@ -88,6 +88,9 @@ def main() -> int:
 
     valid = (kfs.disps_up > 0) & (kfs.confidence > 0)
     low = valid & (kfs.confidence < MIN_CONFIDENCE)
+    info = {"input": str(args.input), "run_dir": str(run), "keyframes": len(kfs), "run_seconds": run_s,
+            "low_confidence_fraction": float(low.sum() / max(valid.sum(), 1)), "min_confidence": MIN_CONFIDENCE,
+            "scale_range": SCALE_RANGE, "shift_range": SHIFT_RANGE, "seed": SEED}
     rows = []
     rng = np.random.default_rng(SEED)
     levels = [None] + [float(v) for v in args.noise.split(",") if v.strip()]
@@ -101,7 +104,8 @@ def main() -> int:
         eval_s = time.perf_counter() - t
         dp = res.stats.get("depth_prior", {})
         print(f"  {'no prior' if noise is None else f'noise {noise:g}'}: fuse {fuse_s:.1f} s, metrics {eval_s:.1f} s, "
-              f"mesh F {m['mesh']['fscore']:.3f}", flush=True)
+              f"mesh F {m['mesh']['fscore']:.3f}, completeness {m['mesh']['completeness']:.4f} m, "
+              f"{dp.get('pixels_fused_from_prior', 0)} prior pixels fused", flush=True)
         rows.append({
             "prior": "none" if noise is None else f"stand-in, noise {noise:g}",
             "noise": noise,
@@ -111,6 +115,7 @@ def main() -> int:
             "fuse_seconds": fuse_s,
             "mesh": m["mesh"], "points": m["points"], "threshold_m": m["threshold"],
         })
+        _write(args.out, info | {"rows": rows})  # after every row: long runs keep what they measured
     print(f"{args.input}: {len(kfs)} keyframes {kfs.image_size[1]}x{kfs.image_size[0]}; "
           f"{low.sum() / max(valid.sum(), 1):.1%} of the valid BA pixels have confidence < {MIN_CONFIDENCE}")
     print(f"metrics in metres, threshold {rows[0]['threshold_m']:.4f} m; mesh | points")
@@ -121,14 +126,15 @@ def main() -> int:
         print(f"{r['prior']:<24} {r['pixels_fused']:>9} {r['pixels_fused_from_prior']:>10} {me['accuracy']:>7.4f} "
               f"{me['completeness']:>7.4f} {me['precision']:>6.3f} {me['recall']:>6.3f} {me['fscore']:>6.3f} | "
               f"{pt['completeness']:>7.4f} {pt['fscore']:>6.3f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    info = {"input": str(args.input), "run_dir": str(run), "keyframes": len(kfs), "run_seconds": run_s,
-            "low_confidence_fraction": float(low.sum() / max(valid.sum(), 1)), "min_confidence": MIN_CONFIDENCE,
-            "scale_range": SCALE_RANGE, "shift_range": SHIFT_RANGE, "seed": SEED, "rows": rows}
-    write_text_atomic(out, json.dumps(info, indent=2) + "\n")
-    print(f"wrote {out}")
+    print(f"wrote {_write(args.out, info | {'rows': rows})}")
     return 0
+
+
+def _write(path: str, info: dict) -> Path:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out, json.dumps(info, indent=2) + "\n")
+    return out
 
 
 if __name__ == "__main__":
