@@ -85,6 +85,7 @@ def fuse_run(
     reference_frames: int | None = None,
     depth: str = "ba",
     mvs_config=None,
+    depth_prior=None,
 ) -> dict:
     """Fuse ``run_dir/keyframes.npz`` and write the map files.
 
@@ -111,6 +112,10 @@ def fuse_run(
             consistency filter and TSDF then use its depth and confidence; ``keyframes.npz`` is
             not changed).
         mvs_config: :class:`stvo_map.mvs.MVSConfig` for ``depth="mvs"``.
+        depth_prior: a monocular depth model with ``infer(images_bgr) -> (K, H, W)`` relative
+            inverse depth (:class:`stvo.net.depth_anything.DepthAnything`), run once on the
+            keyframe images and used where the keyframe depth has low confidence
+            (:mod:`stvo_map.depth_prior`); None: the keyframe depth only.
 
     Returns:
         the summary written to ``out/map.json`` plus ``"files"`` (paths written) and
@@ -149,7 +154,10 @@ def fuse_run(
     if depth == "mvs":
         kd = refine_keyframe_depths(kfs, mvs_config)  # kd.depth / kd.confidence: (K, H, W)
         kfs_fuse = apply_depths(kfs, kd)  # a copy: poses and images as in keyframes.npz
-    result = fuse_keyframes(kfs_fuse, cfg)  # raises before anything is written
+    prior = None
+    if depth_prior is not None:
+        prior = depth_prior.infer(kfs.images, progress=cfg.progress)  # once per keyframe
+    result = fuse_keyframes(kfs_fuse, cfg, prior_inv_depth=prior)  # raises before anything is written
     metrics = None
     if src is not None:
         from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
@@ -189,6 +197,10 @@ def fuse_run(
             "seconds_per_keyframe": kd.seconds_per_keyframe,
             "warnings": kd.warnings,
         })
+    if depth_prior is not None:
+        from stvo_map.depth_prior import depth_prior_info
+
+        summary["depth_prior"] = depth_prior_info(depth_prior)
     if metrics is not None:
         summary["metrics"] = metrics
     if colmap:

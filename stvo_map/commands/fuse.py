@@ -27,6 +27,12 @@ back-projected from the ground-truth depth over the keyframes' time span: accura
 Chamfer distance (metres), precision / recall / F-score at ``--reference-threshold`` metres (default
 1 % of the reference's extent), for the mesh and the point cloud; printed and written to
 ``map.json`` under ``metrics``.
+
+With ``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` (your copy of the official
+Depth Anything V2 Small checkpoint; nothing is downloaded), the monocular prior is run once per
+keyframe, its scale and shift are fitted robustly to the keyframe's multi-view consistent depth,
+and it fills the other pixels (textureless walls, sky, far road: low confidence); the consistency
+filter then runs again on the filled depth. ``map.json`` reports the fits and how many prior pixels were fused.
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ import argparse
 import sys
 
 from stvo.errors import InputError
+from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
 from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
@@ -90,7 +97,7 @@ def add_parser(sub) -> None:
                    help=f"source keyframes per keyframe for --depth mvs (default {NUM_VIEWS})")
     p.add_argument("--mvs-planes", type=int, default=None, metavar="N",
                    help=f"depth planes swept for --depth mvs (default {NUM_PLANES})")
-    p.add_argument("--device", default="auto", help="torch device of --depth mvs: cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--device", default="auto", help="torch device of --depth mvs and --depth-prior: cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
     p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
     p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
@@ -106,6 +113,8 @@ def add_parser(sub) -> None:
     p.add_argument("--rerun", metavar="FILE.rrd", default=None,
                    help="also log the keyframe cameras and depths, the trajectory, the mesh and the point cloud "
                         "to a Rerun recording (open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]')")
+    add_depth_prior_args(p, "fitted per keyframe to the multi-view consistent keyframe depth and used "
+                         "where the depth is not (the consistency filter then runs again)")
     p.set_defaults(func=run)
 
 
@@ -143,6 +152,12 @@ def run(args: argparse.Namespace) -> int:
         if args.mvs_planes < 3:
             raise InputError(f"--mvs-planes must be at least 3, got {args.mvs_planes}")
         mvs.num_planes = args.mvs_planes
+    prior = None
+    if args.depth_prior != "none" or args.depth_weights is not None:
+        from stvo.utils.device import pick_device
+        from stvo_map.commands.depth_args import load_depth_prior
+
+        prior = load_depth_prior(args, pick_device(None if args.device == "auto" else args.device))
     summary = fuse_run(
         args.run_dir,
         out_dir=args.out,
@@ -157,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
         reference_frames=args.reference_frames,
         depth=args.depth,
         mvs_config=mvs,
+        depth_prior=prior,
     )
     for w in summary.get("depth", {}).get("warnings", []):
         print(f"stvo-map fuse: warning: {w}", file=sys.stderr)
@@ -169,6 +185,9 @@ def run(args: argparse.Namespace) -> int:
         f"fused {s['keyframes']} keyframes ({s['pixels_fused']} of {s['pixels_valid']} pixels kept), "
         f"voxel {summary['voxel_size']:.4g}: mesh {s['vertices']} vertices / {s['faces']} faces, {s['points']} points"
     )
+    if "depth_prior" in s:
+        print(f"depth prior: {s['depth_prior']['pixels_from_prior']} pixels filled, "
+              f"{s['depth_prior']['pixels_fused_from_prior']} of them fused")
     for p in summary["files"]:
         print(f"  wrote {p}")
     if rlog is not None:
