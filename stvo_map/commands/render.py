@@ -119,12 +119,9 @@ def _figure_formats(text: str) -> tuple[str, ...]:
 
 
 def _read_json(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
+    from viewers.run_trajectories import read_json
+
+    return read_json(path)
 
 
 def _trajectory_pngs(out: Path, run_dir: Path, formats: tuple[str, ...], warnings: list[str]) -> list[Path]:
