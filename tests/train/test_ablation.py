@@ -34,10 +34,13 @@ def test_ablation_rows_start_from_the_base(tiny_scene, tmp_path):
     (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(raw))
     mod = _script()
     rc = mod.main(["--base", str(tmp_path / "base.pth"), "--config", str(tmp_path / "cfg.yaml"), "--steps", "1",
-                   "--rows", "base,stvo", "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"])
+                   "--rows", "base,stvo,stvo_gt", "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"])
     assert rc == 0
     res = json.loads((tmp_path / "abl" / "ablation.json").read_text())
-    assert [r["key"] for r in res["rows"]] == ["base", "stvo"] and all(r["steps"] == 1 for r in res["rows"])
+    assert [r["key"] for r in res["rows"]] == ["base", "stvo", "stvo_gt"] and all(r["steps"] == 1 for r in res["rows"])
+    # the ground-truth-depth row trained with the SAM on external depth (the perfect-prior upper bound)
+    gt_net, _ = load_checkpoint(tmp_path / "abl" / "stvo_gt" / "checkpoints" / "weights.pth")
+    assert gt_net.config.sam and gt_net.config.sam_depth == "external"
     md = (tmp_path / "abl" / "ablation.md").read_text().splitlines()
     assert md[0].startswith("| Method |") and md[2].startswith("| DROID-VO") and md[3].startswith("| STVO |")
     # the STVO row was initialised from the base: its DROID parameters moved by one step only
