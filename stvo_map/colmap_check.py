@@ -18,7 +18,7 @@ When COLMAP registers fewer than :data:`MIN_REGISTERED` images the report says s
 Example:
     >>> report = colmap_check_run("out/room", stride=2)
     >>> report["comparison"]["vo_vs_colmap"]["rmse_relative"]
-    >>> sfm = run_sfm(open_input("../shared/data/tartanair/P000_320x240", end=60))
+    >>> sfm = run_sfm(open_input("datasets/tartanair/P000", end=60))
     >>> compare_trajectories(vo_t, vo_T_wc, *sfm.registered_trajectory(), gt=gt)
 """
 from __future__ import annotations

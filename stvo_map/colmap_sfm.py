@@ -8,7 +8,7 @@ fragment). Its world-to-camera poses (``image.cam_from_world()``, a method) are 
 camera-to-world ``T_wc`` and mapped back to frames by image name (image ids are not in file order).
 
 Example:
-    >>> sfm = run_sfm(open_input("../shared/data/tartanair/P000_320x240", end=60))
+    >>> sfm = run_sfm(open_input("datasets/tartanair/P000", end=60))
     >>> print(sfm.n_registered, "of", sfm.n_frames, "frames registered")
     >>> t, T_wc = sfm.registered_trajectory()
 """

@@ -107,7 +107,7 @@ def open_input(
         InputError: unknown format, missing or malformed files.
 
     Example:
-        >>> src = open_input("../shared/data/kitti/sequences/07", resize=(616, 184))
+        >>> src = open_input("datasets/kitti/sequences/07", resize=(616, 184))
         >>> for frame in src: ...
     """
     fmt = fmt or detect_format(path)

@@ -30,7 +30,7 @@ from stvo.errors import EXIT_INTERRUPTED, InputError
 EPILOG = """examples:
   stvo-map bench kitti /data/kitti --matcher stvo --runs 5 --out bench/kitti
   stvo-map bench tum /data/tum --sequences xyz desk --matcher dis stvo --colmap
-  stvo-map bench tartanair ../shared/data/tartanair --matcher dis --runs 1 --max-frames 60
+  stvo-map bench tartanair datasets/tartanair --matcher dis --runs 1 --max-frames 60
 """
 
 

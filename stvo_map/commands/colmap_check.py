@@ -29,7 +29,7 @@ from stvo_map.commands.args import parse_intrinsics, parse_resize
 EPILOG = """examples:
   stvo-map colmap-check out/kitti07 --stride 2
   stvo-map colmap-check out/room --max-frames 60 --out out/room/check
-  stvo-map colmap-check --input ../shared/data/tartanair/P000_320x240 --out out/p000_colmap
+  stvo-map colmap-check --input datasets/tartanair/P000 --out out/p000_colmap
   stvo-map colmap-check --input video.mp4 --intrinsics 525,525,319.5,239.5 --resize 320x240 --out out/v
 """
 
