@@ -13,7 +13,7 @@
    reference's bounding-box diagonal).
 
 Example:
-    >>> src = open_reference("../shared/data/tartanair/P000_320x240")
+    >>> src = open_reference("datasets/tartanair/P000")
     >>> report = evaluate_against_source(result, kfs, src)
     >>> report["mesh"]["fscore"]
 """

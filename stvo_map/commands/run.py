@@ -46,7 +46,7 @@ CALIB_ESTIMATED = "calib_estimated.txt"  # its result, in the calibration-file f
 
 EPILOG = """examples:
   stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
-  stvo-map run ../shared/data/kitti/sequences/07 --out out/kitti07 --preset kitti --resize 613x185
+  stvo-map run datasets/kitti/sequences/07 --out out/kitti07 --preset kitti --resize 613x185
   stvo-map run frames/ --out out/ --calib calib.txt --matcher stvo --weights stvo.pth --device cuda
   stvo-map run video.mp4 --out out/ --set frontend_window=16 --set dis.preset=fast
   stvo-map run phone_clip.mp4 --out out/ --calib auto
