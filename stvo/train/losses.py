@@ -49,8 +49,15 @@ def residual_loss(residual: torch.Tensor) -> torch.Tensor:
     return residual.abs().mean()
 
 
+def gt_flow(poses_gt: torch.Tensor, disps_gt: torch.Tensor, intrinsics: torch.Tensor, ii: torch.Tensor,
+            jj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground-truth reprojection ``(coords (E, H, W, 2), valid (E, H, W))`` of edges ``ii -> jj``."""
+    gt = reproject(poses_gt, disps_gt, intrinsics, ii, jj)
+    return gt.coords, gt.valid * (disps_gt[ii] > 0).to(gt.valid.dtype)
+
+
 def flow_epe(poses_est: torch.Tensor, disps_est: torch.Tensor, poses_gt: torch.Tensor, disps_gt: torch.Tensor,
-             intrinsics: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor) -> torch.Tensor:
+             intrinsics: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, gt=None) -> torch.Tensor:
     """Mean end-point error (px) of the induced flow on the given edges, over ground-truth-valid pixels.
 
     Args:
@@ -58,11 +65,11 @@ def flow_epe(poses_est: torch.Tensor, disps_est: torch.Tensor, poses_gt: torch.T
         disps_est, disps_gt: ``(N, H, W)`` inverse depths (``disps_gt`` 0 = invalid).
         intrinsics: ``(N, 4)`` at ``(H, W)``.
         ii, jj: ``(E,)`` edges.
+        gt: :func:`gt_flow` of the same edges, when already computed (it does not change between steps).
     """
-    gt = reproject(poses_gt, disps_gt, intrinsics, ii, jj)
+    gt_coords, valid = gt if gt is not None else gt_flow(poses_gt, disps_gt, intrinsics, ii, jj)
     est = reproject(poses_est, disps_est, intrinsics, ii, jj)
-    valid = gt.valid * (disps_gt[ii] > 0).to(gt.valid.dtype)
-    epe = (est.coords - gt.coords).norm(dim=-1)
+    epe = (est.coords - gt_coords).norm(dim=-1)
     return (valid * epe).sum() / valid.sum().clamp(min=1.0)
 
 
@@ -86,13 +93,14 @@ def sequence_loss(out, poses_gt: torch.Tensor, disps_gt: torch.Tensor, intrinsic
     w = weights or LossWeights()
     n = len(out.poses_cw)
     fi, fj = neighbour_edges(out.ii, out.jj)
+    gt = gt_flow(poses_gt, disps_gt, intrinsics, fi, fj) if len(fi) else None  # the same for every step
     total = poses_gt.new_zeros(())
     last = {}
     for k in range(n):
         gk = w.gamma ** (n - k - 1)
         tau, phi = geodesic_loss(out.poses_cw[k], poses_gt, out.ii, out.jj)
         res = residual_loss(out.residuals[k])
-        flow = flow_epe(out.poses_cw[k], out.disps_up[k], poses_gt, disps_gt, intrinsics, fi, fj) if len(fi) else res.new_zeros(())
+        flow = flow_epe(out.poses_cw[k], out.disps_up[k], poses_gt, disps_gt, intrinsics, fi, fj, gt) if len(fi) else res.new_zeros(())
         total = total + gk * (w.pose * (tau + phi) + w.residual * res + w.flow * flow)
         if k == n - 1:
             last = {k: float(v.detach()) for k, v in (("geo_t", tau), ("geo_r", phi), ("residual", res), ("flow_epe", flow))}
