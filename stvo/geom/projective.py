@@ -282,17 +282,16 @@ def induced_flow(
 
 def _frame_distance_oneway(poses_cw, disps, intrinsics, ii, jj, beta: float) -> torch.Tensor:
     h, w = disps.shape[-2:]
-    flow_f, valid_f = induced_flow(poses_cw, disps, intrinsics, ii, jj)
-    flow_t, valid_t = induced_flow(poses_cw, disps, intrinsics, ii, jj, translation_only=True)
 
-    def summed(flow, valid):
+    def summed(translation_only: bool):
+        flow, valid = induced_flow(poses_cw, disps, intrinsics, ii, jj, translation_only=translation_only)
         mag = torch.where(valid > 0, flow.norm(dim=-1), torch.zeros_like(valid))
         return mag.sum(dim=(-2, -1)), valid.sum(dim=(-2, -1))
 
-    acc_f, cnt_f = summed(flow_f, valid_f)
-    acc_t, cnt_t = summed(flow_t, valid_t)
-    acc = beta * acc_f + (1.0 - beta) * acc_t
-    cnt = beta * cnt_f + (1.0 - beta) * cnt_t
+    # a term whose weight is 0 (beta = 1: full motion only; beta = 0: translation only) is not computed
+    parts = [(wt, summed(t)) for wt, t in ((beta, False), (1.0 - beta, True)) if wt != 0.0]
+    acc = sum(wt * a for wt, (a, _) in parts)
+    cnt = sum(wt * c for wt, (_, c) in parts)
     total = float(h * w)  # beta * hw + (1 - beta) * hw
     far = torch.full_like(acc, FRAME_DISTANCE_FAR)
     ok = cnt / total >= FRAME_DISTANCE_MIN_VALID
