@@ -100,6 +100,9 @@ class RunConfig:
     resume_from: str = ""  # weights to continue from when last.pt is gone (default: out/checkpoints/weights.pth)
     save_every: int = 50  # resumable checkpoint every N steps
     val_every: int = 250  # validation every N steps (and at the end)
+    # Update iterations of the validation clips (0: model.iters). Fixed for a run, so that a recipe
+    # change of model.iters on resume keeps the validation curve comparable. Project choice.
+    val_iters: int = 0
     log_every: int = 1  # CSV row every N steps
     max_steps: int = 0  # stop this process after this many steps (0: run to optim.steps); the schedule still spans optim.steps
     tensorboard: bool = True  # also log to TensorBoard when it is installed
@@ -127,6 +130,8 @@ class TrainConfig:
             raise InputError(f"model.sam_depth must be one of {SAM_DEPTH_SOURCES}, got {m.sam_depth!r}")
         if not 0 <= m.no_grad_iters < m.iters:
             raise InputError(f"model.no_grad_iters must lie in [0, iters={m.iters}), got {m.no_grad_iters}")
+        if self.run.val_iters < 0:
+            raise InputError(f"run.val_iters must be >= 0 (0: model.iters), got {self.run.val_iters}")
         if self.optim.steps < 1 or self.optim.batch < 1:
             raise InputError("optim.steps and optim.batch must be >= 1")
 

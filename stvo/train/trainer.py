@@ -263,7 +263,8 @@ class Trainer:
 
     def validate(self, model, val_clips: list[Clip]) -> dict:
         model.eval()
-        rows = [clip_metrics(model, c, self.cfg.model.iters, self._sam_disps(c)) for c in val_clips]
+        iters = self.cfg.run.val_iters or self.cfg.model.iters
+        rows = [clip_metrics(model, c, iters, self._sam_disps(c)) for c in val_clips]
         model.train()
         return {k: float(np.mean([r[k] for r in rows])) for k in ("flow_epe", "flow_epe_init", "ate", "ate_rel")} | {"clips": len(rows)}
 
