@@ -14,8 +14,9 @@ data:
 model:
   tpm: false                # the DROID-VO base; the ablation fine-tunes +TPM / +SAM from it
   sam: false
-  iters: 8                  # DROID: 15
-  no_grad_iters: 2          # truncated back-propagation through the first 2 iterations
+  iters: 6                  # DROID: 15
+  no_grad_iters: 0          # every iteration back-propagated: the VO's motion filter measures the FIRST
+                            # update from the identity, which truncated back-propagation leaves untrained
 optim:
   steps: 10000
   lr: 2.5e-4
@@ -29,3 +30,4 @@ run:
   threads: 1
   save_every: 25
   val_every: 250
+  val_iters: 8              # validation clips always run 8 iterations (comparable across recipes)
