@@ -97,6 +97,15 @@ class STVOMatcherConfig:
     # memory-light on-demand lookup is used (same values, about 6x slower on CPU). 240x320 needs
     # about 370 MB, 384x512 about 2.4 GB. Project choice.
     corr_cache_mb: float = 4096.0
+    # How the motion filter measures the flow from the last keyframe: "network" is DROID's (mean
+    # |delta| of one update from the identity); "dis" measures it with tracked DIS flow
+    # (stvo.vo.matchers.dis_motion). Project default "dis": the project's CPU-trained networks
+    # estimate that first update far too small (TartanAir P000 at 128x96, step 4,250: 0.43-0.53
+    # for true mean flows of 0.16-2.2, docs/training.md), so tracking never starts with DROID's
+    # threshold; the droid preset keeps "network".
+    motion: str = "dis"
+    # OpenCV DIS preset of motion="dis" (as DISConfig.preset).
+    motion_dis_preset: str = "medium"
 
 
 @dataclass
@@ -209,6 +218,10 @@ class VOConfig:
             raise InputError(f"config: dis.preset must be ultrafast|fast|medium, got '{self.dis.preset}'")
         if self.dis.robust not in ("huber", "cauchy", "none"):
             raise InputError(f"config: dis.robust must be huber|cauchy|none, got '{self.dis.robust}'")
+        if self.stvo.motion not in ("network", "dis"):
+            raise InputError(f"config: stvo.motion must be network|dis, got '{self.stvo.motion}'")
+        if self.stvo.motion_dis_preset not in ("ultrafast", "fast", "medium"):
+            raise InputError(f"config: stvo.motion_dis_preset must be ultrafast|fast|medium, got '{self.stvo.motion_dis_preset}'")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -98,3 +98,45 @@ def test_cached_volumes_match_on_demand_lookup():
     assert torch.allclose(out_c.targets, out_l.targets, atol=1e-4)
     assert torch.allclose(out_c.weights, out_l.weights, atol=1e-4)
     assert "corr3" in out_c.state and torch.equal(out_c.state["corr0"], s_c["corr0"])
+
+
+def _shifted_pair(dx: int, dy: int, seed: int = 0):
+    """Two 96x128 crops of one smooth random texture, the second ``(dx, dy)`` pixels further on:
+    the content moves by ``(-dx, -dy)``, a mean flow of ``hypot(dx, dy) / 8`` grid pixels."""
+    rng = np.random.default_rng(seed)
+    import cv2
+    big = cv2.GaussianBlur((rng.random((160, 200)) * 255).astype(np.uint8), (0, 0), 2.0)
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX)
+    ref = big[20:116, 20:148]
+    new = big[20 + dy:116 + dy, 20 + dx:148 + dx]
+    return np.repeat(ref[..., None], 3, -1), np.repeat(new[..., None], 3, -1)
+
+
+def test_motion_filter_by_tracked_dis_flow_measures_the_shift():
+    from stvo.vo.matchers.dis_motion import TrackedDISMotion
+
+    torch.manual_seed(0)
+    m = STVOMatcher(STVOMatcherConfig(allow_random_init=True, weights="", motion="dis"))
+    ref, new = _shifted_pair(12, 4)
+    truth = np.hypot(12, 4) / 8
+    got = m.motion(m.prepare(ref, 0), m.prepare(new, 1))
+    assert got == pytest.approx(truth, rel=0.05)
+    # tracked: the next frame starts from the last flow and still measures the full shift from the keyframe
+    _, far = _shifted_pair(20, 6)
+    assert m.motion(m.prepare(ref, 0), m.prepare(far, 2)) == pytest.approx(np.hypot(20, 6) / 8, rel=0.05)
+    assert m._dis_motion.flow_calls == 2
+    # the network's own measurement (DROID) is another number; a pending frame keeps its grey image
+    net = STVOMatcher(STVOMatcherConfig(allow_random_init=True, weights="", motion="network"))
+    assert np.isfinite(net.motion(net.prepare(ref, 0), net.prepare(new, 1)))
+    assert "gray" not in net.prepare(ref, 0)
+    packed = m.unpack(m.pack(m.prepare(new, 1)))
+    assert np.array_equal(packed["gray"], new[..., 0])
+    with pytest.raises(ValueError):
+        TrackedDISMotion("slow")
+
+
+def test_stvo_motion_option_is_validated():
+    with pytest.raises(InputError, match="stvo.motion"):
+        preset("default", stvo__motion="both")
+    assert preset("droid").stvo.motion == "network"
+    assert preset("default").stvo.motion == "dis"

@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 from typing import Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -31,6 +32,7 @@ from stvo.geom.projective import coords_grid
 from stvo.net.corr import CorrPyramid
 from stvo.vo.config import STVOMatcherConfig
 from stvo.vo.matchers.base import EdgeState, FrameData, Matcher, MatchStep
+from stvo.vo.matchers.dis_motion import TrackedDISMotion
 
 
 # Edges the volume cache must hold at once: DROID's frontend max_factors (48 active edges).
@@ -92,17 +94,23 @@ class STVOMatcher(Matcher):
             raise InputError("an external SAM depth (--depth-prior) needs an STVO checkpoint with the Spatial "
                              "Activation Module; these weights have none (DROID-VO)")
         self._last_frame: tuple[int, np.ndarray] | None = None  # (index, image) for on_keyframe
+        # motion filter by tracked DIS flow instead of the network's first update (config.motion)
+        self._dis_motion = TrackedDISMotion(self.cfg.motion_dis_preset) if self.cfg.motion == "dis" else None
         self.n_prior_keyframes = 0  # keyframes whose SAM depth came from depth_prior
 
     # -- frames ------------------------------------------------------------------------------------
     @torch.no_grad()
     def prepare(self, image: np.ndarray, frame_index: int) -> FrameData:
-        """Features ``fmap``, context ``net`` / ``inp`` (128, h, w) of a BGR uint8 image."""
+        """Features ``fmap``, context ``net`` / ``inp`` (128, h, w) of a BGR uint8 image; with
+        ``motion="dis"`` also the grey image ``gray`` (H, W) uint8 the motion filter tracks."""
         x = torch.from_numpy(np.ascontiguousarray(image)).to(self.device).permute(2, 0, 1)[None].float()
         f = self.model.extract_features(x)
         if self.depth_prior is not None:
             self._last_frame = (int(frame_index), image)  # the monocular depth is for keyframes only
-        return {"fmap": f.fmaps[0], "net": f.net[0], "inp": f.inp[0], "index": int(frame_index)}
+        data = {"fmap": f.fmaps[0], "net": f.net[0], "inp": f.inp[0], "index": int(frame_index)}
+        if self._dis_motion is not None:
+            data["gray"] = np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image)
+        return data
 
     @torch.no_grad()
     def on_keyframe(self, data: FrameData) -> None:
@@ -128,14 +136,21 @@ class STVOMatcher(Matcher):
         return torch.stack([d["sam_disp"].to(sam.dtype) if "sam_disp" in d else sam[k] for k, d in enumerate(data)])
 
     def pack(self, data: FrameData) -> dict[str, np.ndarray]:
-        """Ordinary frames only need their matching features (as DROID's filler)."""
-        return super().pack({"fmap": data["fmap"], "index": data["index"]})
+        """Ordinary frames only need their matching features (as DROID's filler), and the grey
+        image when the motion filter tracks DIS flow (a pending frame may become its reference)."""
+        keep = {"fmap": data["fmap"], "index": data["index"]}
+        if "gray" in data:
+            keep["gray"] = data["gray"]
+        return super().pack(keep)
 
     @torch.no_grad()
     def motion(self, ref: FrameData, new: FrameData) -> float:
-        """DROID's motion filter: mean |delta| of one update from the identity (zero motion input)."""
+        """DROID's motion filter: mean |delta| of one update from the identity (zero motion input);
+        with ``motion="dis"`` the mean tracked DIS flow (:class:`TrackedDISMotion`), 1/8 pixels."""
         from stvo.net.stvonet import motion_input
 
+        if self._dis_motion is not None:
+            return self._dis_motion.measure(ref["gray"], ref["index"], new["gray"], new["index"])
         h, w = ref["fmap"].shape[-2:]
         fmaps = torch.stack([ref["fmap"], new["fmap"]])
         ii, jj = torch.tensor([0], device=self.device), torch.tensor([1], device=self.device)
