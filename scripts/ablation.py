@@ -91,8 +91,10 @@ def run_vo(row: Row, args) -> dict:
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         return {"error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
-    info = json.loads((out / "run.json").read_text())
-    ate = json.loads((out / "ate.json").read_text()) if (out / "ate.json").is_file() else {}
+    from stvo.io.run_dir import RunDir
+
+    info = RunDir(out).read_info() or {}
+    ate = RunDir(out).read_ate() or {}
     return {"ate": ate.get("rmse"), "frames": info.get("frames"), "posed": info.get("frames_posed", info.get("frames")),
             "fps": info.get("frames_per_second"), "peak_mb": info.get("peak_memory_mb")}
 

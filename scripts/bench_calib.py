@@ -25,6 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stvo.data import open_input  # noqa: E402
+from stvo.io.run_dir import RunDir  # noqa: E402
 from stvo.utils.atomic import write_json_atomic  # noqa: E402
 from stvo_map.cli import main as cli_main  # noqa: E402
 
@@ -61,7 +62,7 @@ def main() -> int:
             row[f"{mode}_rc"] = rc
             if rc != 0:
                 continue
-            info = json.loads((out / "run.json").read_text())
+            info = RunDir(out).read_info()
             row[f"{mode}_ate"] = info.get("ate", {}).get("rmse")
             if mode == "auto":
                 ca = info["calib_auto"]

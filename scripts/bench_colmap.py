@@ -31,8 +31,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stvo.data import open_input, read_tum  # noqa: E402
+from stvo.data import open_input  # noqa: E402
 from stvo.errors import STVOError  # noqa: E402
+from stvo.io.run_dir import RUN_JSON, RunDir  # noqa: E402
 from stvo.utils.atomic import write_json_atomic  # noqa: E402
 from stvo_map.colmap_check import ColmapSfmConfig, ate_summary, compare_trajectories, path_length, run_sfm  # noqa: E402
 
@@ -52,14 +53,14 @@ def find_runs(runs_dir: Path, seq_path: Path) -> list[Path]:
     out = []
     if not runs_dir.is_dir():
         return out
-    for rj in sorted(runs_dir.glob("**/run.json")):
+    for rj in sorted(runs_dir.glob(f"**/{RUN_JSON}")):
         try:
             inp = Path(json.loads(rj.read_text())["inputs"]["input"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
         for cand in (inp, REPO / inp, rj.parent / inp):
             if cand.exists() and cand.resolve() == seq_path.resolve():
-                if (rj.parent / "trajectory_tum.txt").is_file():
+                if RunDir(rj.parent).trajectory.is_file():
                     out.append(rj.parent)
                 break
     return out
@@ -85,12 +86,12 @@ def bench_one(name: str, rel: str, kw: dict, note: str, cfg: ColmapSfmConfig, ru
         row["vo_runs"] = []
         for run in find_runs(runs_dir, path):
             try:
-                vo_t, vo_T = read_tum(run / "trajectory_tum.txt")
+                vo_t, vo_T = RunDir(run).read_trajectory()
                 cmp = compare_trajectories(vo_t, vo_T, c_t, c_T, gt=gt, n_frames=sfm.n_frames)
             except STVOError as e:
                 row["vo_runs"].append({"run": str(run), "error": str(e)})
                 continue
-            info = json.loads((run / "run.json").read_text())
+            info = RunDir(run).read_info()
             vo_s = (info.get("seconds") or {}).get("total")
             cmp.update(run=str(run), vo_seconds=vo_s,
                        colmap_over_vo_seconds=(total_s / vo_s) if vo_s else None)

@@ -38,6 +38,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from stvo.io.run_dir import RunDir  # noqa: E402
 from stvo.utils.atomic import write_text_atomic  # noqa: E402
 from stvo.vo.keyframe_set import KeyframeSet  # noqa: E402
 
@@ -95,12 +96,12 @@ def main() -> int:
     from stvo_map.mvs import MVSConfig, apply_depths, ba_keyframe_depths, refine_keyframe_depths
 
     run = Path(args.run)
-    if not (run / "keyframes.npz").is_file():
+    if not RunDir(run).keyframes.is_file():
         print(f"running the dis VO on {args.sequence} -> {run}")
         rc = cli_main(["run", args.sequence, "--out", str(run), "--matcher", "dis", "--quiet"])
         if rc != 0:
             return rc
-    kfs_vo = KeyframeSet.load(run / "keyframes.npz")
+    kfs_vo = RunDir(run).load_keyframes()
     src = open_input(args.sequence)
     frames = [src[int(i)] for i in kfs_vo.source_index]  # the whole sequence: index = raw frame number
     if any(fr.source_index != i or fr.depth is None for fr, i in zip(frames, kfs_vo.source_index)):

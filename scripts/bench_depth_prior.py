@@ -32,6 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stvo.io.run_dir import KEYFRAMES_FILE, RunDir  # noqa: E402
 from stvo.utils.atomic import write_text_atomic  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,7 +56,7 @@ def stand_in_prior(depths: np.ndarray, noise: float, rng: np.random.Generator) -
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--input", default=str(DEFAULT_INPUT), help="sequence with GT depth + poses (default TartanAir P000)")
-    ap.add_argument("--run-dir", default="outputs/bench_depth_prior/run", help="run folder (made if it has no keyframes.npz)")
+    ap.add_argument("--run-dir", default="outputs/bench_depth_prior/run", help=f"run folder (made if it has no {KEYFRAMES_FILE})")
     ap.add_argument("--noise", default="0.05,0.2", help="noise levels of the stand-in prior, comma separated")
     ap.add_argument("--out", default="outputs/bench_depth_prior.json")
     args = ap.parse_args()
@@ -64,7 +65,6 @@ def main() -> int:
 
     torch.set_num_threads(1)
     from stvo.data import open_input
-    from stvo.vo.keyframe_set import KeyframeSet
     from stvo_map.cli import main as cli
     from stvo_map.depth_prior import MIN_CONFIDENCE
     from stvo_map.fusion import FusionConfig, fuse_keyframes
@@ -72,13 +72,13 @@ def main() -> int:
 
     run = Path(args.run_dir)
     t = time.perf_counter()
-    if not (run / "keyframes.npz").is_file():
+    if not RunDir(run).keyframes.is_file():
         rc = cli(["run", args.input, "--out", str(run), "--matcher", "dis", "--device", "cpu", "--quiet"])
         if rc != 0:
             return rc
     run_s = time.perf_counter() - t
-    kfs = KeyframeSet.load(run / "keyframes.npz")
-    run_info = json.loads((run / "run.json").read_text()) if (run / "run.json").is_file() else {}
+    kfs = RunDir(run).load_keyframes()
+    run_info = RunDir(run).read_info() or {}
     stride = int(run_info.get("inputs", {}).get("stride", 1))
     src = open_input(args.input, stride=stride)
     gt = np.stack([src[int(i)].depth for i in kfs.frame_index])

@@ -24,7 +24,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-OUTPUTS = ("trajectory_tum.txt", "keyframes.npz")
+sys.path.insert(0, str(REPO))
+
+from stvo.io.run_dir import KEYFRAMES_FILE, TRAJECTORY_FILE  # noqa: E402
+
+OUTPUTS = (TRAJECTORY_FILE, KEYFRAMES_FILE)
 
 
 def sequences(data: Path, synth_dir: Path) -> dict[str, list[str]]:

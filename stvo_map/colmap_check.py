@@ -23,7 +23,6 @@ Example:
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import asdict
@@ -35,7 +34,8 @@ from stvo.errors import InputError, STVOError
 from stvo.data.poses import MAX_TIME_DIFF, nearest_indices
 from stvo.data.preprocess import parse_resize
 from stvo.eval.align import transform_poses_by
-from stvo.utils.atomic import atomic_dir, write_json_atomic, write_text_atomic
+from stvo.io.run_dir import COLMAP_CHECK_JSON, COLMAP_SFM_DIR, COLMAP_TRAJECTORY_FILE, RUN_JSON, TRAJECTORY_FILE, RunDir
+from stvo.utils.atomic import atomic_dir, write_json_atomic
 from stvo.utils.memory import peak_memory_mb
 from stvo_map.colmap_sfm import (
     DEFAULT_MAX_FEATURES,
@@ -157,17 +157,15 @@ def compare_trajectories(
 def _read_run(run_dir: Path) -> dict:
     if not run_dir.is_dir():
         raise InputError(f"run folder not found: {run_dir}")
-    path = run_dir / "run.json"
-    if not path.is_file():
-        raise InputError(f"{run_dir} is not a finished `stvo-map run` output: run.json is missing")
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
+    rd = RunDir(run_dir)
+    path = rd.info
+    info = rd.read_info()
+    if info is None:
+        raise InputError(f"{run_dir} is not a finished `stvo-map run` output: {RUN_JSON} is missing")
     if not isinstance(info, dict) or not isinstance(info.get("inputs"), dict) or "input" not in info["inputs"]:
         raise InputError(f"{path}: no 'inputs.input' entry (not written by `stvo-map run`?)")
-    if not (run_dir / "trajectory_tum.txt").is_file():
-        raise InputError(f"{run_dir}: trajectory_tum.txt is missing (the run failed?)")
+    if not rd.trajectory.is_file():
+        raise InputError(f"{run_dir}: {TRAJECTORY_FILE} is missing (the run failed?)")
     return info
 
 
@@ -280,17 +278,18 @@ def _write_outputs(out_dir: Path, sfm: SfmResult, report: dict) -> list[str]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
+    od = RunDir(out_dir)
     if sfm.reconstruction is not None:
-        with atomic_dir(out_dir / "colmap_sfm") as tmp:
+        with atomic_dir(od.colmap_sfm) as tmp:
             sfm.reconstruction.write(str(tmp))
-        written.append("colmap_sfm")
+        written.append(COLMAP_SFM_DIR)
     if sfm.n_registered > 0:
         t, T = sfm.registered_trajectory()
-        write_tum(out_dir / "colmap_trajectory_tum.txt", t, T)
-        written.append("colmap_trajectory_tum.txt")
-    written.append("colmap_check.json")
+        write_tum(od.colmap_trajectory, t, T)
+        written.append(COLMAP_TRAJECTORY_FILE)
+    written.append(COLMAP_CHECK_JSON)
     report["outputs"] = written
-    write_json_atomic(out_dir / "colmap_check.json", report)
+    write_json_atomic(od.colmap_check, report)
     return written
 
 
@@ -335,14 +334,14 @@ def colmap_check_run(
         ``"too_few_registered"``), ``message``, ``colmap`` (:meth:`SfmResult.summary`),
         ``comparison`` (:func:`compare_trajectories`, None unless ok), inputs and settings.
     """
-    from stvo.data import read_trajectory, read_tum
+    from stvo.data import read_trajectory
 
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
     src, info = open_run_frames(run_dir, stride, max_frames, input_path, calib, intrinsics)
     if len(src) < MIN_FRAMES:
         raise InputError(f"colmap-check: {len(src)} frames selected; COLMAP needs at least {MIN_FRAMES}")
-    vo_t, vo_T = read_tum(run_dir / "trajectory_tum.txt")
+    vo_t, vo_T = RunDir(run_dir).read_trajectory()
     gt = None
     gt_file = info["inputs"].get("gt")
     if gt_file and Path(gt_file).is_file():
@@ -356,7 +355,7 @@ def colmap_check_run(
     report["inputs"] = {"input": str(src.path), "format": src.name, "stride_over_run": stride, "max_frames": max_frames,
                         "source_stride": int(info["inputs"].get("stride") or 1) * stride,
                         "working_size": list(sfm.image_size),
-                        "intrinsics_from": ("run.json working intrinsics (the run's --intrinsics are not recorded)"
+                        "intrinsics_from": (f"{RUN_JSON} working intrinsics (the run's --intrinsics are not recorded)"
                                             if isinstance(src, FramesWithIntrinsics) else "the input's camera")}
     if sfm.ok:
         c_t, c_T = sfm.registered_trajectory()

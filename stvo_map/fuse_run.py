@@ -15,25 +15,19 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.io.run_dir import (CAMERAS_FILE, COLMAP_DIR, DEPTHS_FILE, MAP_JSON, NERFSTUDIO_DIR, POINTS_FILE, MapDir,
+                             RunDir, mesh_file)
 from stvo.utils.atomic import write_text_atomic
-from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.colmap_export import write_colmap
 from stvo_map.export import MESH_FORMATS, write_camera_scene, write_mesh, write_point_cloud
 from stvo_map.fusion import FusionConfig, fuse_keyframes, scale_keyframes
 from stvo_map.nerfstudio_export import write_nerfstudio
 
-KEYFRAMES_FILE = "keyframes.npz"  # what `stvo-map run` writes into its run folder
-DEFAULT_OUT = "map"  # sub-folder of the run folder for the map files
-MAP_JSON = "map.json"
-COLMAP_DIR = "colmap"
-NERFSTUDIO_DIR = "nerfstudio"
-DEPTHS_FILE = "depths.npz"  # the refined keyframe depths and confidences (fuse --depth mvs)
-
 
 def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = True, depths: bool = True) -> list[str]:
     """Names (inside the output folder) that ``fuse`` writes with these options (``depths``: the
     refined keyframe depths of ``--depth mvs``)."""
-    names = [f"mesh.{fmt}" for fmt in formats] + ["points.ply", "cameras.glb"] + ([DEPTHS_FILE] if depths else [])
+    names = [mesh_file(fmt) for fmt in formats] + [POINTS_FILE, CAMERAS_FILE] + ([DEPTHS_FILE] if depths else [])
     names.append(MAP_JSON)
     return names + ([COLMAP_DIR] if colmap else []) + ([NERFSTUDIO_DIR] if nerfstudio else [])
 
@@ -41,7 +35,7 @@ def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = T
 def previous_outputs(out: Path) -> list[str]:
     """Names an earlier fuse wrote into ``out``, from its ``map.json`` (``outputs``; a map.json of
     an older version without that list: every name fuse can write); none without a map.json."""
-    path = out / MAP_JSON
+    path = MapDir(out).summary
     if not path.is_file():
         return []
     try:
@@ -131,8 +125,10 @@ def fuse_run(
     bad = [f for f in formats if f not in MESH_FORMATS]
     if bad:
         raise InputError(f"unknown mesh format(s) {bad}; choose from {', '.join(MESH_FORMATS)}")
-    kfs = KeyframeSet.load(run_dir / KEYFRAMES_FILE)
-    out = Path(out_dir) if out_dir is not None else run_dir / DEFAULT_OUT
+    rd = RunDir(run_dir)
+    kfs = rd.load_keyframes()
+    md = rd.map_dir(out_dir)
+    out = md.path
     cfg = config or FusionConfig()
     if scale_from is not None:
         from stvo_map.metric_scale import scale_from_reference
@@ -170,14 +166,14 @@ def fuse_run(
         )
 
     previous = previous_outputs(out)  # before map.json is replaced
-    written = [write_mesh(out / f"mesh.{fmt}", result.mesh) for fmt in formats]
-    written.append(write_point_cloud(out / "points.ply", result.points))
+    written = [write_mesh(md.mesh(fmt), result.mesh) for fmt in formats]
+    written.append(write_point_cloud(md.points, result.points))
     written.append(
-        write_camera_scene(out / "cameras.glb", kfs.T_wc, kfs.intrinsics, kfs.image_size, median_depth=result.stats["median_depth"])
+        write_camera_scene(md.cameras, kfs.T_wc, kfs.intrinsics, kfs.image_size, median_depth=result.stats["median_depth"])
     )
     if kd is not None:
-        kd.save(out / DEPTHS_FILE)
-        written.append(out / DEPTHS_FILE)
+        kd.save(md.depths)
+        written.append(md.depths)
     summary = {
         "keyframes": len(kfs),
         "voxel_size": result.voxel_size,
@@ -204,8 +200,8 @@ def fuse_run(
     if metrics is not None:
         summary["metrics"] = metrics
     if colmap:
-        rec = write_colmap(out / COLMAP_DIR, kfs_fuse, masks=result.masks)
-        written.append(out / COLMAP_DIR)
+        rec = write_colmap(md.colmap, kfs_fuse, masks=result.masks)
+        written.append(md.colmap)
         summary["colmap"] = {
             "images": rec.num_images(),
             "points3D": rec.num_points3D(),
@@ -213,8 +209,8 @@ def fuse_run(
             "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
         }
     if nerfstudio:
-        write_nerfstudio(out / NERFSTUDIO_DIR, kfs, points=result.points)
-        written.append(out / NERFSTUDIO_DIR)
+        write_nerfstudio(md.nerfstudio, kfs, points=result.points)
+        written.append(md.nerfstudio)
     names = fuse_outputs(formats, colmap, nerfstudio, depths=kd is not None)
     removed = remove_stale_outputs(out, previous, names)
     summary["outputs"] = names
@@ -228,8 +224,8 @@ def fuse_run(
                                  "to": "glTF (y up, -z forward)"}
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     summary["peak_memory_mb"] = peak_memory_mb()
-    write_text_atomic(out / MAP_JSON, json.dumps(summary, indent=2))
-    written.append(out / MAP_JSON)
+    write_text_atomic(md.summary, json.dumps(summary, indent=2))
+    written.append(md.summary)
     summary["files"] = [str(p) for p in written]
     summary["removed"] = [str(p) for p in removed]
     return summary

@@ -25,32 +25,10 @@ import os
 from pathlib import Path
 
 from stvo.utils.atomic import write_text_atomic
-from viewers.run_trajectories import read_json
+from stvo.io.run_dir import MAP_DIR, MAP_RENDERS, OUTPUT_DESCRIPTIONS, RENDER_DIR, REPORT_FILE, RunDir
 
-REPORT_FILE = "report.html"
 # pictures first (people would rather look than read), then numbers, then the details
 SECTION_ORDER = ("summary", "map", "accuracy", "depth", "colmap", "stages", "warnings", "inputs", "files")
-RENDER_DIR = "render"  # stvo-map render's default output folder
-MAP_DIR = "map"  # stvo-map fuse's default output folder
-RENDER_JSON = "render.json"  # stvo-map render's timing record
-# output files of the run folder and what they are (linked in the "files" section)
-KNOWN_FILES = {
-    "trajectory_tum.txt": "camera-to-world pose of every frame (TUM)",
-    "keyframes.npz": "keyframe poses, depths, images, intrinsics",
-    "run.json": "inputs, settings, timings, warnings of the run",
-    "ate.json": "absolute trajectory error against the ground truth",
-    "colmap_check.json": "COLMAP cross-check",
-    "colmap_trajectory_tum.txt": "COLMAP's trajectory",
-    "colmap_sfm": "COLMAP model of the cross-check",
-    "map/mesh.ply": "TSDF mesh (PLY)",
-    "map/mesh.glb": "TSDF mesh (glTF binary, y-up)",
-    "map/mesh.obj": "TSDF mesh (OBJ)",
-    "map/points.ply": "coloured point cloud",
-    "map/cameras.glb": "keyframe cameras and trajectory (glTF binary, y-up)",
-    "map/map.json": "map settings, counts, metrics",
-    "map/colmap": "COLMAP model of the keyframes",
-    "map/nerfstudio": "nerfstudio dataset",
-}
 CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#222;background:#fafafa;line-height:1.4}
 main{max-width:1100px;margin:0 auto;padding:12px}
@@ -143,9 +121,10 @@ def _files(run_dir: Path, out: Path) -> list[tuple[str, str]]:
             seen.add(rel)
             entries.append((rel + ("/" if p.is_dir() else ""), what))
 
-    for name, what in KNOWN_FILES.items():
+    for name, what in OUTPUT_DESCRIPTIONS.items():
         add(run_dir / name, what)
-    for folder in (run_dir, run_dir / MAP_DIR, run_dir / RENDER_DIR):
+    rd = RunDir(run_dir)
+    for folder in (run_dir, rd.map_dir().path, rd.render_dir().path):
         if folder.is_dir():
             for p in sorted(folder.iterdir()):
                 if p.name.startswith(".") or p.name == REPORT_FILE or p.name in (MAP_DIR, RENDER_DIR):
@@ -158,13 +137,14 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
                  render_dir: str | os.PathLike | None = None, title: str | None = None) -> str:
     """The report page of ``run_dir`` as an HTML string (links relative to ``out``)."""
     run_dir = Path(run_dir)
-    out = Path(out) if out is not None else run_dir / REPORT_FILE
-    rdir = Path(render_dir) if render_dir is not None else run_dir / RENDER_DIR
-    run = read_json(run_dir / "run.json")
-    ate = read_json(run_dir / "ate.json")
-    fmap = read_json(run_dir / MAP_DIR / "map.json")
-    colmap = read_json(run_dir / "colmap_check.json")
-    render = read_json(rdir / RENDER_JSON)
+    rd = RunDir(run_dir)
+    out = Path(out) if out is not None else rd.report
+    rend = rd.render_dir(render_dir)
+    run = rd.read_info()
+    ate = rd.read_ate()
+    fmap = rd.map_dir().read_summary()
+    colmap = rd.read_colmap_check()
+    render = rend.read_record()
     inputs = (run or {}).get("inputs") or {}
     parts: dict[str, str] = {}
 
@@ -185,7 +165,7 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
     if fmap:
         st = fmap.get("stats") or {}
         cards += [("mesh faces", st.get("faces")), ("points", st.get("points"))]
-    status = (run or {}).get("status", "no run.json")
+    status = (run or {}).get("status", f"no {rd.info.name}")
     partial = " (partial: stopped by Ctrl-C)" if (run or {}).get("partial") else ""
     summary = (f"<p>Input <code>{_e(inputs.get('input', '?'))}</code> ({_e(inputs.get('format', '?'))}), "
                f"status <b>{_e(status)}</b>{_e(partial)}.</p>")
@@ -212,7 +192,7 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
             body += "<p>Run stages (seconds):</p>" + _table(inner)
         parts["stages"] = _section("stages", "Time and memory per stage", body)
 
-    figs = [rdir / n for n in ("trajectory.png", "trajectory_error.png") if (rdir / n).is_file()]
+    figs = [p for p in (rend.trajectory, rend.trajectory_error) if p.is_file()]
     if ate or figs:
         body = ""
         if ate and "rmse" in ate:
@@ -228,18 +208,19 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         body = f"<p>Status <b>{_e(colmap.get('status'))}</b>{(': ' + _e(colmap['message'])) if colmap.get('message') else ''}</p>"
         body += _table(_flatten({"colmap": colmap.get("colmap") or {}, "comparison": colmap.get("comparison") or {}}))
         parts["colmap"] = _section("colmap", "COLMAP cross-check", body)
-    renders = [rdir / n for n in ("map.png", "mesh.png", "points.png") if (rdir / n).is_file()]
+    renders = [p for p in map(rend.image, MAP_RENDERS) if p.is_file()]
     if fmap or renders:
         body = "".join(_img(p, p.stem) for p in renders)
-        if (rdir / "flythrough.mp4").is_file():
-            body += f'<p>Fly-through video: <a href="{_e(os.path.relpath(rdir / "flythrough.mp4", out.parent))}">flythrough.mp4</a></p>'
+        if rend.video.is_file():
+            body += (f'<p>Fly-through video: <a href="{_e(os.path.relpath(rend.video, out.parent))}">'
+                     f'{_e(rend.video.name)}</a></p>')
         if fmap:
             keep = {k: v for k, v in fmap.items() if k not in ("outputs", "metrics", "warnings")}
             body += _table(_flatten(keep))
             if fmap.get("metrics"):
                 body += "<p>Map metrics against the reference:</p>" + _table(_flatten(fmap["metrics"]))
         parts["map"] = _section("map", "Map", body)
-    depths = sorted(rdir.glob("depth_*.png"))
+    depths = rend.depth_images()
     if depths:
         body = '<div class="strip">' + "".join(
             f"<figure>{_img(p, p.stem)}<figcaption>frame {int(p.stem.split('_')[1])}</figcaption></figure>" for p in depths
@@ -263,6 +244,6 @@ def build_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = Non
 def write_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
                  render_dir: str | os.PathLike | None = None) -> Path:
     """Write ``report.html`` (default ``run_dir/report.html``) atomically; returns its path."""
-    out = Path(out) if out is not None else Path(run_dir) / REPORT_FILE
+    out = Path(out) if out is not None else RunDir(run_dir).report
     write_text_atomic(out, build_report(run_dir, out, render_dir))
     return out

@@ -11,7 +11,6 @@ Only files are read: this module does not import the mapping package.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,9 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
-
-TRAJECTORY_FILE = "trajectory_tum.txt"  # stvo-map run
-COLMAP_TRAJECTORY_FILE = "colmap_trajectory_tum.txt"  # stvo-map colmap-check
+from stvo.io.run_dir import RunDir
 
 
 @dataclass
@@ -51,16 +48,6 @@ class RunTrajectories:
     warnings: list[str] = field(default_factory=list)
 
 
-def read_json(path: Path) -> dict | None:
-    """A JSON file as a dict; None when absent. Raises InputError when unreadable."""
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
-
-
 def _apply(A: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ A[:3, :3].T + A[:3, 3]
 
@@ -75,9 +62,9 @@ def ground_truth_of(run_dir: Path, info: dict | None, warnings: list[str]):
         for cand in (Path(gt), run_dir / gt):
             if cand.is_file():
                 return read_trajectory(cand)
-        warnings.append(f"ground truth {gt} (from run.json) not found")
+        warnings.append(f"ground truth {gt} (from {RunDir(run_dir).info.name}) not found")
         return None
-    ate = read_json(run_dir / "ate.json")
+    ate = RunDir(run_dir).read_ate()
     src = inputs.get("input")
     if not ate or "error" in ate or not src:
         return None
@@ -111,15 +98,12 @@ def load_run_trajectories(run_dir: str | os.PathLike, label: str | None = None) 
     Raises:
         InputError: no ``trajectory_tum.txt`` in ``run_dir``.
     """
-    from stvo.data.trajectory_io import read_tum
     from stvo.eval.ate import ate
 
     run_dir = Path(run_dir)
-    tum = run_dir / TRAJECTORY_FILE
-    if not tum.is_file():
-        raise InputError(f"{run_dir}: no {TRAJECTORY_FILE} (not a finished 'stvo-map run' folder)")
-    t_est, T_est = read_tum(tum)
-    info = read_json(run_dir / "run.json") or {}
+    rd = RunDir(run_dir)
+    t_est, T_est = rd.read_trajectory()
+    info = rd.read_info() or {}
     matcher = (info.get("matcher") or {}).get("name")
     out = RunTrajectories(label=label or (f"{run_dir.name} ({matcher})" if matcher else run_dir.name),
                           estimate=T_est[:, :3, 3].copy())
@@ -140,9 +124,9 @@ def load_run_trajectories(run_dir: str | os.PathLike, label: str | None = None) 
                 out.ate_rmse = r.rmse
         else:
             out.warnings.append("the ground truth has no timestamps: estimate drawn unaligned")
-    col = run_dir / COLMAP_TRAJECTORY_FILE
-    if col.is_file():
-        t_c, T_c = read_tum(col)
+    col = rd.read_colmap_trajectory()
+    if col is not None:
+        t_c, T_c = col
         # onto the ground truth when there is one, else onto the (unaligned) estimate
         ref_t, ref_T = (gt if out.aligned else (t_est, T_est))
         try:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.io.run_dir import RenderDir
 from viewers.run_trajectories import RunTrajectories
 from viewers.trajectory_plot import FIGURE_DPI, PlotStyle, plot_trajectories, principal_plane, save_figure
 
@@ -37,16 +38,16 @@ def _entries(rt: RunTrajectories, estimate_label: str) -> dict[str, np.ndarray]:
 def run_figures(out_dir: str | os.PathLike, rt: RunTrajectories, also: tuple[str, ...] = (),
                 style: PlotStyle | None = None) -> list[Path]:
     """Write a run's trajectory figure(s) into ``out_dir``; returns the PNG paths written."""
-    out_dir = Path(out_dir)
+    rend = RenderDir(out_dir)
     style = style or PlotStyle()
     title = f"{rt.label}: {len(rt.estimate)} poses" + (f", ATE {rt.ate_rmse:.4f}" if rt.ate_rmse is not None else "")
     est_label = "estimate (Sim3-aligned)" if rt.aligned else ("estimate (not aligned)" if rt.ground_truth is not None else "estimate")
-    plot_trajectories(out_dir / "trajectory.png", _entries(rt, est_label),
+    plot_trajectories(rend.trajectory, _entries(rt, est_label),
                       PlotStyle(**{**style.__dict__, "title": title}), also=also)
-    written = [out_dir / "trajectory.png"]
+    written = [rend.trajectory]
     if len(rt.errors):
-        error_figure(out_dir / "trajectory_error.png", rt, also=also, width_px=style.width_px, height_px=style.height_px)
-        written.append(out_dir / "trajectory_error.png")
+        error_figure(rend.trajectory_error, rt, also=also, width_px=style.width_px, height_px=style.height_px)
+        written.append(rend.trajectory_error)
     return written
 
 

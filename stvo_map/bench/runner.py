@@ -8,7 +8,6 @@ frames it registers is its posed fraction.
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -17,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from stvo.errors import EXIT_INTERRUPTED, STVOError
+from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError
 from stvo_map.bench.protocols import PROTOCOLS, Protocol, Sequence, find_sequences
 from stvo_map.bench.scoring import score_trajectory
 
@@ -108,7 +107,7 @@ def _run_args(seq: Sequence, matcher: str, run_dir: Path, k: int, opt: BenchOpti
 
 def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
     """One ``stvo-map run`` of ``seq``, scored. Returns the score dict plus ``run_dir``, ``seconds``, ``rc``."""
-    from stvo.data import read_tum
+    from stvo.io.run_dir import RunDir
 
     if opt.run_command is None:
         raise ValueError("BenchOptions.run_command is not set (the CLI layer provides it)")
@@ -122,18 +121,18 @@ def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
         error = str(e)
     seconds = time.perf_counter() - t0
     rec = {"run_dir": str(run_dir), "seconds": seconds, "rc": rc}
-    traj = run_dir / "trajectory_tum.txt"
+    rd = RunDir(run_dir)
     if rc == EXIT_INTERRUPTED:
         rec.update(status="interrupted", error="stopped by Ctrl-C")
         return rec
-    if error is not None or not traj.is_file():
+    if error is not None or not rd.trajectory.is_file():
         rec.update(status="failed", error=error or "no trajectory written")
         return rec
     try:  # the matcher "auto" resolved to (the row label says which)
-        rec["matcher"] = json.loads((run_dir / "run.json").read_text())["matcher"]["name"]
-    except (OSError, ValueError, KeyError, TypeError):
+        rec["matcher"] = rd.read_info()["matcher"]["name"]
+    except (InputError, KeyError, TypeError):
         pass
-    t, T = read_tum(traj)
+    t, T = rd.read_trajectory()
     rec.update(score_trajectory(t, T, gt, opt.protocol(), opt.effective_stride()))
     return rec
 

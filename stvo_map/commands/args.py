@@ -1,7 +1,12 @@
-"""Argument parsers shared by subcommands (camera intrinsics, resize), with one-line errors."""
+"""Arguments shared by subcommands: value parsers (camera intrinsics, resize) with one-line errors,
+and the option groups that several subcommands define (``run`` and ``all``: the VO options;
+``run``, ``fuse`` and ``all``: ``--rerun``; ``fuse`` and ``all``: the exports)."""
 from __future__ import annotations
 
+import argparse
+
 from stvo.errors import InputError
+from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR
 
 MIN_RESIZE_PX = 32  # smallest working side: 4 cells of the network's 1/8 feature grid
 
@@ -36,3 +41,84 @@ def parse_resize(text: str | None) -> tuple[int, int] | int | None:
     if isinstance(size, int) and size < MIN_RESIZE_PX**2:
         raise InputError(f"--resize: an area of {size} pixels is too small (need at least {MIN_RESIZE_PX**2})")
     return size
+
+
+# ----------------------------------------------------------------------------------------------
+# Option groups shared by several subcommands (one definition: same flags, defaults and help).
+CALIB_AUTO = "auto"  # --calib auto: self-calibration (stvo_map.self_calib)
+RERUN_NEEDS = "open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]'"
+# fuse --colmap / --nerfstudio (all --exports colmap,nerfstudio): what each writes, and where
+EXPORTS = {"colmap": ("a COLMAP model", COLMAP_DIR), "nerfstudio": ("a nerfstudio dataset", NERFSTUDIO_DIR)}
+
+
+def add_input_arg(p: argparse.ArgumentParser) -> argparse.Action:
+    """The ``INPUT`` positional of ``run`` and ``all``."""
+    return p.add_argument("input", metavar="INPUT",
+                          help="video file, image folder, or a TUM / EuRoC / KITTI / ETH3D / TartanAir sequence folder")
+
+
+def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
+    """The options of ``stvo-map run`` that ``stvo-map all`` passes on to it: camera, matcher,
+    preset and overrides, frame selection, device, ground truth. Returns their actions, in the
+    order :func:`forward_argv` rebuilds them."""
+    from stvo.vo.config import PRESET_DIR, PRESET_NAMES
+
+    cam = p.add_mutually_exclusive_group()
+    return [
+        cam.add_argument("--calib", metavar="FILE|auto", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
+                         "(default: the dataset's, or calib.txt next to a video / in an image folder); 'auto': "
+                         "estimate the camera with COLMAP self-calibration on a short subset of frames, checked "
+                         f"and written to {CALIB_ESTIMATED_FILE} (exit 2 when it cannot be trusted)"),
+        cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images"),
+        p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
+                       help="correspondence source (default auto: stvo if its weights exist, else dis)"),
+        p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo"),
+        p.add_argument("--preset", default="default", metavar="NAME|FILE",
+                       help=f"VO parameters: a preset name ({', '.join(PRESET_NAMES)}: DROID-SLAM's published "
+                            f"values, files in {PRESET_DIR}) or the path of your own YAML file; default: DROID demo"),
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override one VO parameter, e.g. --set warmup=12 --set dis.preset=fast (repeatable; "
+                            "OmegaConf dotlist: unknown keys and badly typed values are errors)"),
+        p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th frame"),
+        p.add_argument("--resize", metavar="WxH", help="resize frames to W x H before cropping to multiples of 8"),
+        p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)"),
+        p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)"),
+        p.add_argument("--gt", metavar="FILE", help=f"ground-truth trajectory (TUM, KITTI or EuRoC csv) for {ATE_JSON}"),
+    ]
+
+
+def forward_argv(args: argparse.Namespace, actions: list[argparse.Action]) -> list[str]:
+    """The command-line words that give another subcommand the values ``args`` holds for
+    ``actions`` (options left at their default are left out: the other parser defaults them the same)."""
+    argv: list[str] = []
+    for a in actions:
+        flag, value = a.option_strings[0], getattr(args, a.dest)
+        if isinstance(a, argparse._AppendAction):
+            for v in value or []:
+                argv += [flag, str(v)]
+        elif isinstance(a, argparse._StoreTrueAction):
+            argv += [flag] if value else []
+        elif value is not None and value != a.default:
+            argv += [flag, str(value)]
+    return argv
+
+
+def add_rerun_arg(p: argparse.ArgumentParser, logged: str) -> argparse.Action:
+    """``--rerun FILE.rrd``; ``logged`` says what the subcommand logs (help text)."""
+    return p.add_argument("--rerun", metavar="FILE.rrd", default=None,
+                          help=f"also log {logged} to a Rerun recording ({RERUN_NEEDS})")
+
+
+def parse_exports(text: str) -> list[str]:
+    """``--exports colmap,nerfstudio`` (``stvo-map all``) -> the names, each a ``fuse --NAME``."""
+    items = [w.strip().lower() for w in text.split(",") if w.strip()]
+    bad = [w for w in items if w not in EXPORTS]
+    if bad or not items:
+        raise argparse.ArgumentTypeError(f"unknown export(s) {bad or text!r}; choose from {','.join(EXPORTS)}")
+    return items
+
+
+def add_export_args(p: argparse.ArgumentParser, folder: str = "OUT") -> None:
+    """``fuse --colmap`` / ``--nerfstudio``: also write the keyframes as a COLMAP model / nerfstudio dataset."""
+    for name, (what, sub) in EXPORTS.items():
+        p.add_argument(f"--{name}", action="store_true", help=f"also write {what} ({folder}/{sub})")

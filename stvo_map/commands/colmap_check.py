@@ -24,6 +24,7 @@ import argparse
 import sys
 
 from stvo.errors import InputError
+from stvo.io.run_dir import RUN_JSON, TRAJECTORY_FILE
 from stvo_map.commands.args import parse_intrinsics, parse_resize
 
 EPILOG = """examples:
@@ -45,10 +46,10 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", default=None,
-                   help="output folder of 'stvo-map run' (run.json, trajectory_tum.txt)")
+                   help=f"output folder of 'stvo-map run' ({RUN_JSON}, {TRAJECTORY_FILE})")
     p.add_argument("--input", metavar="PATH", default=None,
                    help="without RUN_DIR: run COLMAP on this video / image folder / sequence; with RUN_DIR: "
-                        "the run's input when the path recorded in run.json does not resolve from here")
+                        f"the run's input when the path recorded in {RUN_JSON} does not resolve from here")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--calib", metavar="FILE", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' of the raw images")
     cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images")
@@ -106,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
         out = args.out
     c = report["colmap"]
     if report["status"] != "ok":
-        print(f"stvo-map colmap-check: {report['message']} -> {out}/colmap_check.json", file=sys.stderr)
+        from stvo.io.run_dir import RunDir
+
+        print(f"stvo-map colmap-check: {report['message']} -> {RunDir(out).colmap_check}", file=sys.stderr)
         return 1
     msg = f"stvo-map colmap-check: COLMAP registered {c['registered']}/{c['frames']} frames"
     cmp = report["comparison"] or {}

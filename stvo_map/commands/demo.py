@@ -96,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
         all_argv += ["--rerun", args.rerun]
     timings["all"] = _step("all", all_argv)
 
-    t_est, T_est = read_tum(run_dir / "trajectory_tum.txt")
+    from stvo.io.run_dir import RunDir
+
+    t_est, T_est = RunDir(run_dir).read_trajectory()
     t_gt, T_gt = read_tum(scene_dir / "groundtruth.txt")
     res = ate(t_est, T_est, t_gt, T_gt, align="sim3")
 
@@ -111,8 +113,7 @@ def run(args: argparse.Namespace) -> int:
     summary = {"ate_rmse": res.rmse, "ate_relative_to_path": res.rmse / max(_path_length(T_gt), 1e-12),
                "poses": int(len(T_est)), "seconds": timings}
     from stvo.utils.atomic import write_text_atomic
-    from viewers.report import REPORT_FILE
 
     write_text_atomic(out / "demo_summary.json", json.dumps(summary, indent=2))
-    print(f"[demo] open the report: {(run_dir / REPORT_FILE).resolve()}")
+    print(f"[demo] open the report: {RunDir(run_dir).report.resolve()}")
     return 0

@@ -40,9 +40,10 @@ import argparse
 import sys
 
 from stvo.errors import InputError
+from stvo_map.commands.args import add_export_args, add_rerun_arg
 from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
-from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
+from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
 from stvo_map.mvs.config import NUM_PLANES, NUM_VIEWS
@@ -78,7 +79,7 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help=f"folder with {KEYFRAMES_FILE} (from 'stvo-map run')")
-    p.add_argument("--out", default=None, help=f"output folder (default RUN_DIR/{DEFAULT_OUT}); it keeps the latest "
+    p.add_argument("--out", default=None, help=f"output folder (default RUN_DIR/{MAP_DIR}); it keeps the latest "
                    "fuse's outputs only: stale formats / colmap / nerfstudio of an earlier fuse are deleted")
     p.add_argument("--voxel", type=_positive, default=None, help="TSDF voxel size in scene units (default: from depth statistics)")
     p.add_argument("--depth-max", type=_positive, default=None, help=f"ignore depths beyond this (default: {DEPTH_MAX_PERCENTILE:g}th percentile)")
@@ -101,8 +102,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
     p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
     p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
-    p.add_argument("--colmap", action="store_true", help="also write a COLMAP model (OUT/colmap)")
-    p.add_argument("--nerfstudio", action="store_true", help="also write a nerfstudio dataset (OUT/nerfstudio)")
+    add_export_args(p)
     p.add_argument("--reference", metavar="INPUT", default=None,
                    help="dataset with ground-truth depth + poses (TartanAir, TUM, ETH3D, synthetic): report map metrics")
     p.add_argument("--reference-threshold", type=_positive, default=None, metavar="M",
@@ -110,9 +110,7 @@ def add_parser(sub) -> None:
     p.add_argument("--reference-frames", type=int, default=None, metavar="N",
                    help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--rerun", metavar="FILE.rrd", default=None,
-                   help="also log the keyframe cameras and depths, the trajectory, the mesh and the point cloud "
-                        "to a Rerun recording (open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]')")
+    add_rerun_arg(p, "the keyframe cameras and depths, the trajectory, the mesh and the point cloud")
     add_depth_prior_args(p, "fitted per keyframe to the multi-view consistent keyframe depth and used "
                          "where the depth is not (the consistency filter then runs again)")
     p.set_defaults(func=run)
@@ -207,21 +205,18 @@ def run(args: argparse.Namespace) -> int:
 
 def _log_map(rlog, args, summary: dict, shared: bool) -> None:
     """Log the written map (and, unless the run already logged them, the keyframes) to Rerun."""
-    from pathlib import Path
-
-    from stvo.vo.keyframe_set import KeyframeSet
-    from stvo_map.fuse_run import DEFAULT_OUT
+    from stvo.io.run_dir import RunDir
     from viewers.geometry_io import load_geometry
 
-    run_dir = Path(args.run_dir)
-    out = Path(args.out) if args.out else run_dir / DEFAULT_OUT
-    mesh_file = next((out / f"mesh.{f}" for f in ("ply", "obj", "glb") if (out / f"mesh.{f}").is_file()), None)
+    rd = RunDir(args.run_dir)
+    md = rd.map_dir(args.out)
+    mesh_file, points_file = md.find_mesh(), md.find_points()
     mesh = load_geometry(mesh_file) if mesh_file is not None else None
-    points = load_geometry(out / "points.ply") if (out / "points.ply").is_file() else None
+    points = load_geometry(points_file) if points_file is not None else None
     if not shared:  # a fuse of its own: cameras in the map's units (--scale)
         from stvo_map.fusion import scale_keyframes
 
-        kfs = KeyframeSet.load(run_dir / KEYFRAMES_FILE)
+        kfs = rd.load_keyframes()
         if summary.get("scale", 1.0) != 1.0:
             kfs = scale_keyframes(kfs, summary["scale"])
         rlog.log_trajectory(kfs.T_wc, kfs.intrinsics[0], kfs.image_size, frame_index=kfs.frame_index)

@@ -32,14 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.io.run_dir import (COMPARE_FILE, KEYFRAMES_FILE, MAP_DIR, POINTS_FILE, RENDER_DIR, REPORT_FILE, VIDEO_FILE,
+                             RenderDir, RunDir, mesh_file)
 
 WHAT = ("map", "mesh", "points", "trajectory", "depth")
 DEFAULT_WHAT = ("map", "trajectory", "depth")
-DEFAULT_OUT = "render"  # sub-folder of the run folder
 DEPTH_KEYFRAMES = 4  # keyframes (evenly spaced) that get a depth image
-MESH_FILES = ("mesh.ply", "mesh.obj", "mesh.glb")  # looked for in this order (stvo-map fuse)
-POINTS_FILE = "points.ply"
-RENDER_JSON = "render.json"  # this command's timing record (read by the report)
 EPILOG = """examples:
   stvo-map render runs/kitchen
   stvo-map render runs/kitchen --what map --elevation 90 --size 1280x960
@@ -50,8 +48,6 @@ EPILOG = """examples:
 """
 FIGURE_FORMATS = ("png", "pdf", "svg")
 DEFAULT_FIGURE_FORMATS = ("png", "pdf")
-VIDEO_FILE = "flythrough.mp4"
-COMPARE_FILE = "compare_trajectories.png"
 
 
 def _what(text: str) -> list[str]:
@@ -75,17 +71,17 @@ def _size(text: str) -> tuple[int, int]:
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "render",
-        help="headless images of a run (map, trajectory vs ground truth, depths), fly-through video, report.html",
+        help=f"headless images of a run (map, trajectory vs ground truth, depths), fly-through video, {REPORT_FILE}",
         description=__doc__,
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", default=None,
                    help="folder written by 'stvo-map run' (and 'stvo-map fuse'); optional with --compare")
-    p.add_argument("--out", default=None, metavar="DIR", help=f"output folder (default RUN_DIR/{DEFAULT_OUT})")
+    p.add_argument("--out", default=None, metavar="DIR", help=f"output folder (default RUN_DIR/{RENDER_DIR})")
     p.add_argument("--what", type=_what, default=None,
                    help=f"comma separated among {','.join(WHAT)} (default {','.join(DEFAULT_WHAT)}: what exists)")
-    p.add_argument("--map-dir", default=None, metavar="DIR", help="folder with mesh.ply / points.ply (default RUN_DIR/map)")
+    p.add_argument("--map-dir", default=None, metavar="DIR", help=f"folder with {mesh_file('ply')} / {POINTS_FILE} (default RUN_DIR/{MAP_DIR})")
     p.add_argument("--view", default="overview", help="'overview' (default) or 'keyframe:K' (keyframe K's own view)")
     p.add_argument("--size", type=_size, default=(960, 720), metavar="WxH", help="overview image size (default 960x720)")
     p.add_argument("--elevation", type=float, default=None, help="overview angle above the horizon in degrees (90: bird's-eye)")
@@ -105,7 +101,7 @@ def add_parser(sub) -> None:
     p.add_argument("--video-size", type=_size, default=None, metavar="WxH", help="fly-through size (default: the keyframes' size)")
     p.add_argument("--video-frames", type=int, default=None, metavar="N", help="most fly-through frames (default 300)")
     p.add_argument("--video-fps", type=float, default=None, metavar="FPS", help="fly-through frame rate (default 15)")
-    p.add_argument("--no-report", action="store_true", help="do not write RUN_DIR/report.html")
+    p.add_argument("--no-report", action="store_true", help=f"do not write RUN_DIR/{REPORT_FILE}")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -116,12 +112,6 @@ def _figure_formats(text: str) -> tuple[str, ...]:
     if bad or not items:
         raise argparse.ArgumentTypeError(f"unknown figure format(s) {bad or text!r}; choose from {','.join(FIGURE_FORMATS)}")
     return tuple(dict.fromkeys(["png"] + items))  # the PNG is always written (the report embeds it)
-
-
-def _read_json(path: Path) -> dict | None:
-    from viewers.run_trajectories import read_json
-
-    return read_json(path)
 
 
 def _trajectory_pngs(out: Path, run_dir: Path, formats: tuple[str, ...], warnings: list[str]) -> list[Path]:
@@ -142,12 +132,12 @@ def _depth_pngs(out: Path, kfs, n: int) -> list[Path]:
     disps = kfs.disps_up[idx]
     valid = np.isfinite(disps) & (disps > 0)
     if not valid.any():
-        raise InputError("keyframes.npz: the keyframes have no valid inverse depth")
+        raise InputError(f"{KEYFRAMES_FILE}: the keyframes have no valid inverse depth")
     lo, hi = np.percentile(disps[valid], DEPTH_PERCENTILES)
     hi = hi if hi > lo else lo + 1.0
     paths = []
     for k in idx:
-        p = out / f"depth_{int(kfs.source_index[k]):06d}.png"  # raw input frame number
+        p = RenderDir(out).depth(kfs.source_index[k])  # raw input frame number
         write_png(p, inverse_depth_to_color(kfs.disps_up[k], vmin=float(lo), vmax=float(hi)))
         paths.append(p)
     return paths
@@ -167,7 +157,7 @@ def _parse_view(text: str, kfs):
         return None
     if text.startswith("keyframe:"):
         if kfs is None:
-            raise InputError("--view keyframe:K needs RUN_DIR/keyframes.npz")
+            raise InputError(f"--view keyframe:K needs RUN_DIR/{KEYFRAMES_FILE}")
         try:
             k = int(text.split(":", 1)[1])
         except ValueError:
@@ -191,7 +181,7 @@ def _compare(args, out: Path) -> Path:
     for r in runs:
         for w in r.warnings:
             print(f"stvo-map render: warning: {r.label}: {w}")
-    return compare_figure(out / COMPARE_FILE, runs, also=tuple(f for f in args.figure_formats if f != "png"))
+    return compare_figure(RenderDir(out).compare, runs, also=tuple(f for f in args.figure_formats if f != "png"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -201,14 +191,14 @@ def run(args: argparse.Namespace) -> int:
     if args.run_dir is None:
         if not args.compare:
             raise InputError("give RUN_DIR (or --compare RUN_DIR...)")
-        out = Path(args.out) if args.out else Path(args.compare[0]) / DEFAULT_OUT
+        out = RunDir(args.compare[0]).render_dir(args.out).path
         path = _compare(args, out)
         print(f"  wrote {path}")
         return 0
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         raise InputError(f"run folder not found: {run_dir}")
-    out = Path(args.out) if args.out else run_dir / DEFAULT_OUT
+    out = RunDir(run_dir).render_dir(args.out).path
     warnings: list[str] = []
     written = _render_run(args, run_dir, out, warnings)
     if args.compare:
@@ -220,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     record = {"command": "stvo-map render", "seconds": round(time.perf_counter() - t0, 3),
               "peak_memory_mb": peak_memory_mb(), "warnings": warnings,
               "outputs": [p.name for p in written]}
-    write_text_atomic(out / RENDER_JSON, json.dumps(record, indent=2) + "\n")
+    write_text_atomic(RenderDir(out).record, json.dumps(record, indent=2) + "\n")
     for p in written:
         print(f"  wrote {p}")
     if not args.no_report:
@@ -231,18 +221,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: list[str]) -> list[Path]:
-    from stvo.vo.keyframe_set import KeyframeSet
     from viewers.map_render import KeyframeCameras, MapRenderConfig, render_map
     from viewers.raycast_renderer import SHADING, RasterConfig
     from viewers.render_camera import OVERVIEW_ELEVATION_DEG
 
-    map_dir = Path(args.map_dir) if args.map_dir else run_dir / "map"
+    rd = RunDir(run_dir)
+    md = rd.map_dir(args.map_dir)
+    rend = rd.render_dir(out)
+    map_dir = md.path
     explicit = args.what is not None
     what = list(dict.fromkeys(args.what or DEFAULT_WHAT))
-    kf_path = run_dir / "keyframes.npz"
-    kfs = KeyframeSet.load(kf_path) if kf_path.is_file() else None
-    mesh = next((map_dir / f for f in MESH_FILES if (map_dir / f).is_file()), None)
-    points = map_dir / POINTS_FILE if (map_dir / POINTS_FILE).is_file() else None
+    kf_path = rd.keyframes
+    kfs = rd.load_keyframes() if kf_path.is_file() else None
+    mesh = md.find_mesh()
+    points = md.find_points()
     cam = _parse_view(args.view, kfs)
     # a keyframe view shows the fused colours as the keyframe saw them; overviews get shape cues
     shading = args.shading if args.shading is not None else (SHADING if cam is None else 0.0)
@@ -254,14 +246,11 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
         azimuth_deg=args.azimuth, backend=args.backend, raster=RasterConfig(shading=shading, cull_backfaces=not args.no_cull),
     )
     # `stvo-map fuse --scale` scales the map: draw the cameras in the map's units
-    scale = float((_read_json(map_dir / "map.json") or {}).get("scale", 1.0))
+    scale = md.scale()
     trajectory = frustums = None
     if cam is None:  # the trajectory and frustums are drawn on overviews only
-        tum = run_dir / "trajectory_tum.txt"
-        if tum.is_file():
-            from stvo.data.trajectory_io import read_tum
-
-            trajectory = _scaled(read_tum(tum)[1], scale)
+        if rd.trajectory.is_file():
+            trajectory = _scaled(rd.read_trajectory()[1], scale)
         elif kfs is not None:
             trajectory = _scaled(kfs.T_wc, scale)
         if kfs is not None:
@@ -269,39 +258,33 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
     elif scale != 1.0:
         cam.T_wc = _scaled(cam.T_wc[None], scale)[0]
 
-    jobs: list[tuple[str, Path | None, str]] = []  # (item, source, output name)
-    for item in what:
-        if item == "map":
-            jobs.append((item, mesh or points, "map.png"))
-        elif item == "mesh":
-            jobs.append((item, mesh, "mesh.png"))
-        elif item == "points":
-            jobs.append((item, points, "points.png"))
+    sources = {"map": mesh or points, "mesh": mesh, "points": points}
+    jobs = [(item, sources[item]) for item in what if item in sources]  # (item, source)
     written: list[Path] = []
     skipped: list[str] = []
-    for item, src, name in jobs:
+    for item, src in jobs:
         if src is None:
             msg = f"no {'mesh or point cloud' if item == 'map' else item} in {map_dir} (run 'stvo-map fuse {run_dir}' first)"
             if explicit:
                 raise InputError(msg)
             skipped.append(msg)
             continue
-        render_map(src, out / name, camera=cam, trajectory=trajectory, keyframes=frustums, config=cfg)
-        written.append(out / name)
+        render_map(src, rend.image(item), camera=cam, trajectory=trajectory, keyframes=frustums, config=cfg)
+        written.append(rend.image(item))
     if "trajectory" in what:
-        if (run_dir / "trajectory_tum.txt").is_file():
+        if rd.trajectory.is_file():
             written += _trajectory_pngs(out, run_dir, args.figure_formats, warnings)
         elif kfs is not None:  # an interrupted run without a full trajectory: the keyframes alone
             from viewers.trajectory_plot import PlotStyle, plot_trajectories
 
-            plot_trajectories(out / "trajectory.png", {"keyframes": kfs.T_wc},
+            plot_trajectories(rend.trajectory, {"keyframes": kfs.T_wc},
                               PlotStyle(title=f"{run_dir.name}: {len(kfs)} keyframes"),
                               also=tuple(f for f in args.figure_formats if f != "png"))
-            written.append(out / "trajectory.png")
+            written.append(rend.trajectory)
         elif explicit:
-            raise InputError(f"{run_dir}: no trajectory_tum.txt or keyframes.npz")
+            raise InputError(f"{run_dir}: no {rd.trajectory.name} or {rd.keyframes.name}")
         else:
-            skipped.append("no trajectory_tum.txt or keyframes.npz")
+            skipped.append(f"no {rd.trajectory.name} or {rd.keyframes.name}")
     if "depth" in what:
         if kfs is not None:
             written += _depth_pngs(out, kfs, args.depth_keyframes)
@@ -314,7 +297,7 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
             raise InputError(f"--video: no mesh or point cloud in {map_dir} (run 'stvo-map fuse {run_dir}' first)")
         if kfs is None:
             raise InputError(f"--video: keyframe file not found: {kf_path} (the video uses the keyframes' camera)")
-        written.append(_video(args, out / VIDEO_FILE, mesh or points, run_dir, kfs, scale, cfg))
+        written.append(_video(args, rend.video, mesh or points, rd, kfs, scale, cfg))
     if not written:
         raise InputError(f"{run_dir}: nothing to render ({'; '.join(skipped)})")
     for s in skipped:
@@ -322,15 +305,12 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
     return written
 
 
-def _video(args, path: Path, src: Path, run_dir: Path, kfs, scale: float, cfg) -> Path:
+def _video(args, path: Path, src: Path, rd: RunDir, kfs, scale: float, cfg) -> Path:
     from viewers.flythrough import FlythroughConfig, write_flythrough
     from viewers.geometry_io import load_geometry
 
-    tum = run_dir / "trajectory_tum.txt"
-    if tum.is_file():
-        from stvo.data.trajectory_io import read_tum
-
-        T = _scaled(read_tum(tum)[1], scale)
+    if rd.trajectory.is_file():
+        T = _scaled(rd.read_trajectory()[1], scale)
     else:
         T = _scaled(kfs.T_wc, scale)
     fc = FlythroughConfig()

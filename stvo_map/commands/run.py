@@ -37,12 +37,11 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
+from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, TRAJECTORY_FILE, RunDir
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
-from stvo_map.commands.args import parse_intrinsics, parse_resize
+from stvo_map.commands.args import CALIB_AUTO, add_input_arg, add_rerun_arg, add_vo_args, parse_intrinsics, parse_resize
 from stvo_map.commands.depth_args import add_depth_prior_args, depth_prior_info, load_depth_prior
 
-CALIB_AUTO = "auto"  # --calib auto: self-calibration
-CALIB_ESTIMATED = "calib_estimated.txt"  # its result, in the calibration-file format
 
 EPILOG = """examples:
   stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
@@ -56,8 +55,6 @@ EPILOG = """examples:
 
 
 def add_parser(sub) -> None:
-    from stvo.vo.config import PRESET_DIR, PRESET_NAMES
-
     p = sub.add_parser(
         "run",
         help="visual odometry: video / images / dataset -> trajectory + keyframes",
@@ -65,33 +62,11 @@ def add_parser(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("input", metavar="INPUT",
-                   help="video file, image folder, or a TUM / EuRoC / KITTI / ETH3D / TartanAir sequence folder")
+    add_input_arg(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
-    cam = p.add_mutually_exclusive_group()
-    cam.add_argument("--calib", metavar="FILE|auto", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
-                     "(default: the dataset's, or calib.txt next to a video / in an image folder); 'auto': "
-                     "estimate the camera with COLMAP self-calibration on a short subset of frames, checked "
-                     "and written to calib_estimated.txt (exit 2 when it cannot be trusted)")
-    cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images")
-    p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
-                   help="correspondence source (default auto: stvo if its weights exist, else dis)")
-    p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo")
-    p.add_argument("--preset", default="default", metavar="NAME|FILE",
-                   help=f"VO parameters: a preset name ({', '.join(PRESET_NAMES)}: DROID-SLAM's published "
-                        f"values, files in {PRESET_DIR}) or the path of your own YAML file; default: DROID demo")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one VO parameter, e.g. --set warmup=12 --set dis.preset=fast (repeatable; "
-                        "OmegaConf dotlist: unknown keys and badly typed values are errors)")
-    p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th frame")
-    p.add_argument("--resize", metavar="WxH", help="resize frames to W x H before cropping to multiples of 8")
-    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
-    p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)")
-    p.add_argument("--gt", metavar="FILE", help="ground-truth trajectory (TUM, KITTI or EuRoC csv) for ate.json")
+    add_vo_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--rerun", metavar="FILE.rrd", default=None,
-                   help="also log frames, keyframe cameras and depths, the trajectory to a Rerun recording "
-                        "(open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]')")
+    add_rerun_arg(p, "frames, keyframe cameras and depths, the trajectory")
     add_depth_prior_args(p, "the SAM's depth for --matcher stvo, once per keyframe (default: the BA depth)")
     p.set_defaults(func=run)
 
@@ -158,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
     out = Path(args.out)
+    rd = RunDir(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
     if args.gt is not None and not os.path.isfile(args.gt):
@@ -265,9 +241,9 @@ def run(args: argparse.Namespace) -> int:
     })
     if result is not None:
         out.mkdir(parents=True, exist_ok=True)
-        write_tum(out / "trajectory_tum.txt", result.timestamps, result.T_wc)
-        result.keyframes.save(out / "keyframes.npz")
-        info["outputs"] += ["trajectory_tum.txt", "keyframes.npz"]
+        write_tum(rd.trajectory, result.timestamps, result.T_wc)
+        result.keyframes.save(rd.keyframes)
+        info["outputs"] += [TRAJECTORY_FILE, KEYFRAMES_FILE]
         if rlog is not None:
             rlog.log_trajectory(result.T_wc, src.intrinsics, (H, W))
             rlog.log_keyframes(result.keyframes)
@@ -277,18 +253,18 @@ def run(args: argparse.Namespace) -> int:
         elif src.has_ground_truth:
             gt = src.ground_truth()
         if gt is not None and gt[0] is not None:
-            info["ate"] = _write_ate(out / "ate.json", result, gt, partial)
+            info["ate"] = _write_ate(rd.ate, result, gt, partial)
             if info["ate"] is not None:
-                info["outputs"].append("ate.json")
+                info["outputs"].append(ATE_JSON)
     if rlog is not None and rlog_owned:
         rlog.close()
     out.mkdir(parents=True, exist_ok=True)
     if calib_auto is not None:
         from stvo.data.calib import write_calib
 
-        write_calib(out / CALIB_ESTIMATED, calib_auto["native_intrinsics"], calib_auto["calib"][4:])
-        info["outputs"].append(CALIB_ESTIMATED)
-    write_json_atomic(out / "run.json", info)
+        write_calib(rd.calib_estimated, calib_auto["native_intrinsics"], calib_auto["calib"][4:])
+        info["outputs"].append(CALIB_ESTIMATED_FILE)
+    write_json_atomic(rd.info, info)
     if failure is not None:
         raise failure  # after run.json recorded it
     if not args.quiet:

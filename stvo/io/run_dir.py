@@ -1,0 +1,291 @@
+"""The run folder: every file name that ``stvo-map run / fuse / colmap-check / render`` write, and their readers.
+
+One place owns the layout, so that the commands (writers), the viewers and the benchmarks
+(readers) cannot disagree on a name::
+
+    RUN_DIR/
+      trajectory_tum.txt         run: a camera-to-world pose of every frame (TUM)
+      keyframes.npz              run: keyframe poses, depths, images, intrinsics
+      run.json                   run: inputs, settings, timings, warnings (written last)
+      ate.json                   run, with ground truth: Sim(3) ATE
+      calib_estimated.txt        run --calib auto: the self-calibrated camera
+      colmap_check.json          colmap-check: report (written last)
+      colmap_trajectory_tum.txt  colmap-check: COLMAP's trajectory
+      colmap_sfm/                colmap-check: COLMAP's model
+      report.html                render: the report page
+      map/                       fuse (MapDir): mesh.{ply,glb,obj}, points.ply, cameras.glb, map.json,
+                                 depths.npz (--depth mvs), colmap/, nerfstudio/
+      render/                    render (RenderDir): map.png, mesh.png, points.png, trajectory.png,
+                                 trajectory_error.png, depth_NNNNNN.png, flythrough.mp4,
+                                 compare_trajectories.png, render.json
+
+Example:
+    >>> rd = RunDir("runs/kitchen")
+    >>> t, T_wc = rd.read_trajectory()          # (N,), (N, 4, 4)
+    >>> mesh = rd.map_dir().find_mesh()         # runs/kitchen/map/mesh.ply, or None
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from stvo.errors import InputError
+
+# run folder (stvo-map run)
+TRAJECTORY_FILE = "trajectory_tum.txt"
+KEYFRAMES_FILE = "keyframes.npz"
+RUN_JSON = "run.json"
+ATE_JSON = "ate.json"
+CALIB_ESTIMATED_FILE = "calib_estimated.txt"
+# stvo-map colmap-check (into the run folder by default)
+COLMAP_CHECK_JSON = "colmap_check.json"
+COLMAP_TRAJECTORY_FILE = "colmap_trajectory_tum.txt"
+COLMAP_SFM_DIR = "colmap_sfm"
+# stvo-map render
+REPORT_FILE = "report.html"
+MAP_DIR = "map"  # stvo-map fuse's default output folder
+RENDER_DIR = "render"  # stvo-map render's default output folder
+# map folder (stvo-map fuse)
+MESH_STEM = "mesh"  # mesh.ply / mesh.glb / mesh.obj
+MESH_LOOKUP = ("ply", "obj", "glb")  # order a reader takes the first existing mesh in
+POINTS_FILE = "points.ply"
+CAMERAS_FILE = "cameras.glb"
+MAP_JSON = "map.json"
+DEPTHS_FILE = "depths.npz"  # fuse --depth mvs: refined keyframe depths and confidences
+COLMAP_DIR = "colmap"
+NERFSTUDIO_DIR = "nerfstudio"
+# render folder (stvo-map render)
+RENDER_JSON = "render.json"
+TRAJECTORY_PNG = "trajectory.png"
+TRAJECTORY_ERROR_PNG = "trajectory_error.png"
+VIDEO_FILE = "flythrough.mp4"
+COMPARE_FILE = "compare_trajectories.png"
+DEPTH_PNG_PREFIX = "depth_"  # depth_NNNNNN.png, NNNNNN = the keyframe's input frame index
+MAP_RENDERS = ("map", "mesh", "points")  # render --what items drawn as <item>.png
+
+# what each output is (the report's file list), by path relative to the run folder
+OUTPUT_DESCRIPTIONS = {
+    TRAJECTORY_FILE: "camera-to-world pose of every frame (TUM)",
+    KEYFRAMES_FILE: "keyframe poses, depths, images, intrinsics",
+    RUN_JSON: "inputs, settings, timings, warnings of the run",
+    ATE_JSON: "absolute trajectory error against the ground truth",
+    COLMAP_CHECK_JSON: "COLMAP cross-check",
+    COLMAP_TRAJECTORY_FILE: "COLMAP's trajectory",
+    COLMAP_SFM_DIR: "COLMAP model of the cross-check",
+    f"{MAP_DIR}/{MESH_STEM}.ply": "TSDF mesh (PLY)",
+    f"{MAP_DIR}/{MESH_STEM}.glb": "TSDF mesh (glTF binary, y-up)",
+    f"{MAP_DIR}/{MESH_STEM}.obj": "TSDF mesh (OBJ)",
+    f"{MAP_DIR}/{POINTS_FILE}": "coloured point cloud",
+    f"{MAP_DIR}/{CAMERAS_FILE}": "keyframe cameras and trajectory (glTF binary, y-up)",
+    f"{MAP_DIR}/{MAP_JSON}": "map settings, counts, metrics",
+    f"{MAP_DIR}/{COLMAP_DIR}": "COLMAP model of the keyframes",
+    f"{MAP_DIR}/{NERFSTUDIO_DIR}": "nerfstudio dataset",
+}
+
+
+def read_json(path: str | os.PathLike) -> dict | None:
+    """A JSON file as a dict; None when absent. Raises InputError when unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+
+
+def mesh_file(fmt: str) -> str:
+    """``"ply"`` -> ``"mesh.ply"``: the map folder's mesh in one format."""
+    return f"{MESH_STEM}.{fmt}"
+
+
+def depth_png(source_index: int) -> str:
+    """Name of the inverse-depth image of the keyframe taken from input frame ``source_index``."""
+    return f"{DEPTH_PNG_PREFIX}{int(source_index):06d}.png"
+
+
+@dataclass(frozen=True)
+class MapDir:
+    """The output folder of ``stvo-map fuse`` (default ``RUN_DIR/map``)."""
+
+    path: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", Path(self.path))
+
+    def mesh(self, fmt: str) -> Path:
+        return self.path / mesh_file(fmt)
+
+    @property
+    def points(self) -> Path:
+        return self.path / POINTS_FILE
+
+    @property
+    def cameras(self) -> Path:
+        return self.path / CAMERAS_FILE
+
+    @property
+    def summary(self) -> Path:
+        return self.path / MAP_JSON
+
+    @property
+    def depths(self) -> Path:
+        return self.path / DEPTHS_FILE
+
+    @property
+    def colmap(self) -> Path:
+        return self.path / COLMAP_DIR
+
+    @property
+    def nerfstudio(self) -> Path:
+        return self.path / NERFSTUDIO_DIR
+
+    def find_mesh(self) -> Path | None:
+        """The first existing mesh file (order :data:`MESH_LOOKUP`), or None."""
+        return next((p for p in (self.mesh(f) for f in MESH_LOOKUP) if p.is_file()), None)
+
+    def find_points(self) -> Path | None:
+        return self.points if self.points.is_file() else None
+
+    def read_summary(self) -> dict | None:
+        """``map.json`` (settings, counts, metrics, ``scale``), or None without one."""
+        return read_json(self.summary)
+
+    def scale(self) -> float:
+        """The scale ``fuse --scale`` applied to the map (1 without a ``map.json``)."""
+        return float((self.read_summary() or {}).get("scale", 1.0))
+
+
+@dataclass(frozen=True)
+class RenderDir:
+    """The output folder of ``stvo-map render`` (default ``RUN_DIR/render``)."""
+
+    path: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", Path(self.path))
+
+    @property
+    def record(self) -> Path:
+        """``render.json``: seconds, peak memory and warnings of the render."""
+        return self.path / RENDER_JSON
+
+    def image(self, item: str) -> Path:
+        """``map`` / ``mesh`` / ``points`` -> ``<item>.png``."""
+        return self.path / f"{item}.png"
+
+    def depth(self, source_index: int) -> Path:
+        return self.path / depth_png(source_index)
+
+    def depth_images(self) -> list[Path]:
+        """The keyframe inverse-depth images present, in input-frame order."""
+        return sorted(self.path.glob(f"{DEPTH_PNG_PREFIX}*.png"))
+
+    @property
+    def trajectory(self) -> Path:
+        return self.path / TRAJECTORY_PNG
+
+    @property
+    def trajectory_error(self) -> Path:
+        return self.path / TRAJECTORY_ERROR_PNG
+
+    @property
+    def video(self) -> Path:
+        return self.path / VIDEO_FILE
+
+    @property
+    def compare(self) -> Path:
+        return self.path / COMPARE_FILE
+
+    def read_record(self) -> dict | None:
+        return read_json(self.record)
+
+
+@dataclass(frozen=True)
+class RunDir:
+    """A run folder (see the module docstring): its file paths and readers."""
+
+    path: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", Path(self.path))
+
+    # files of stvo-map run
+    @property
+    def trajectory(self) -> Path:
+        return self.path / TRAJECTORY_FILE
+
+    @property
+    def keyframes(self) -> Path:
+        return self.path / KEYFRAMES_FILE
+
+    @property
+    def info(self) -> Path:
+        """``run.json``."""
+        return self.path / RUN_JSON
+
+    @property
+    def ate(self) -> Path:
+        return self.path / ATE_JSON
+
+    @property
+    def calib_estimated(self) -> Path:
+        return self.path / CALIB_ESTIMATED_FILE
+
+    # files of stvo-map colmap-check and render
+    @property
+    def colmap_check(self) -> Path:
+        return self.path / COLMAP_CHECK_JSON
+
+    @property
+    def colmap_trajectory(self) -> Path:
+        return self.path / COLMAP_TRAJECTORY_FILE
+
+    @property
+    def colmap_sfm(self) -> Path:
+        return self.path / COLMAP_SFM_DIR
+
+    @property
+    def report(self) -> Path:
+        return self.path / REPORT_FILE
+
+    def map_dir(self, out: str | os.PathLike | None = None) -> MapDir:
+        """The map folder: ``out`` when given (``fuse --out``), else ``RUN_DIR/map``."""
+        return MapDir(Path(out) if out is not None else self.path / MAP_DIR)
+
+    def render_dir(self, out: str | os.PathLike | None = None) -> RenderDir:
+        """The render folder: ``out`` when given (``render --out``), else ``RUN_DIR/render``."""
+        return RenderDir(Path(out) if out is not None else self.path / RENDER_DIR)
+
+    # readers
+    def read_info(self) -> dict | None:
+        """``run.json`` as a dict, or None without one (InputError when unreadable)."""
+        return read_json(self.info)
+
+    def read_ate(self) -> dict | None:
+        return read_json(self.ate)
+
+    def read_colmap_check(self) -> dict | None:
+        return read_json(self.colmap_check)
+
+    def read_trajectory(self):
+        """``(timestamps (N,), T_wc (N, 4, 4))`` of ``trajectory_tum.txt`` (InputError when absent)."""
+        from stvo.data.trajectory_io import read_tum
+
+        if not self.trajectory.is_file():
+            raise InputError(f"{self.path}: no {TRAJECTORY_FILE} (not a finished 'stvo-map run' folder)")
+        return read_tum(self.trajectory)
+
+    def read_colmap_trajectory(self):
+        """``(timestamps, T_wc)`` of COLMAP's registered frames, or None before ``colmap-check``."""
+        from stvo.data.trajectory_io import read_tum
+
+        return read_tum(self.colmap_trajectory) if self.colmap_trajectory.is_file() else None
+
+    def load_keyframes(self):
+        """The run's :class:`~stvo.vo.keyframe_set.KeyframeSet` (InputError when absent or broken)."""
+        from stvo.vo.keyframe_set import KeyframeSet
+
+        return KeyframeSet.load(self.keyframes)
