@@ -38,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stvo.errors import InputError
-from stvo.eval.align import umeyama
+from stvo.eval.align import scale_poses, umeyama
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.geometry import Mesh, Points, backproject, bgr_to_rgb, camera_matrix, invert_poses, project, transform_points
 
@@ -92,7 +92,6 @@ class FusionConfig:
         min_weight: mesh voxels must be integrated at least this many times.
         min_component_fraction: remove mesh components smaller than this fraction of all triangles.
         point_voxel: voxel size for down-sampling the point cloud; None: ``voxel_size / 2``; 0: keep all.
-        scale: multiply depths and camera positions by this (metric scale) before fusing.
         device: Open3D device ("CPU:0", "CUDA:0"); None: CUDA when Open3D was built with it.
         progress: show tqdm progress bars.
     """
@@ -108,7 +107,6 @@ class FusionConfig:
     min_weight: int = MIN_WEIGHT
     min_component_fraction: float = MIN_COMPONENT_FRACTION
     point_voxel: float | None = None
-    scale: float = 1.0
     device: str | None = None
     progress: bool = True
 
@@ -155,8 +153,7 @@ def scale_keyframes(kfs: KeyframeSet, s: float) -> KeyframeSet:
     """Keyframes with depths and camera positions multiplied by ``s`` (e.g. a metric scale)."""
     if not (np.isfinite(s) and s > 0):
         raise InputError(f"scale must be a positive number, got {s}")
-    T = kfs.T_wc.copy()
-    T[:, :3, 3] *= s
+    T = scale_poses(kfs.T_wc, s)  # T_wc is float64: bit-identical to T[:, :3, 3] *= s
     return replace(kfs, T_wc=T, disps=kfs.disps / s, disps_up=kfs.disps_up / s)
 
 
@@ -485,6 +482,8 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
     Args:
         kfs: keyframes (poses ``T_wc``, inverse depths ``disps_up``, images, intrinsics, confidence).
         config: :class:`FusionConfig` (defaults derive voxel size and depth cut from the data).
+            The map is in the keyframes' units; for another scale (a metric one), scale the
+            keyframes first (:func:`scale_keyframes`; ``fuse_run(scale=...)`` does).
         prior_inv_depth: optional (K, H, W) monocular relative inverse depth (e.g. Depth Anything
             V2): per keyframe fitted to the confident depth and used where confidence is low
             (:func:`stvo_map.depth_prior.fill_depth`, settings ``prior_config``): "confident"
@@ -500,8 +499,6 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
     """
     cfg = config or FusionConfig()
     _check_keyframes(kfs)
-    if cfg.scale != 1.0:
-        kfs = scale_keyframes(kfs, cfg.scale)
     depths, valid = keyframe_depths(kfs, cfg.min_confidence)
     stats_d = depth_statistics(depths, valid)
     depth_max = float(cfg.depth_max) if cfg.depth_max is not None else stats_d[f"p{DEPTH_MAX_PERCENTILE:g}"]

@@ -100,6 +100,11 @@ def split_sim3(S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     return s, S[:3, :3] / s, S[:3, 3].copy()
 
 
+def scale_poses(T_wc: np.ndarray, s: float) -> np.ndarray:
+    """Poses ``(N, 4, 4)`` with camera positions multiplied by ``s`` (the similarity ``(s, I, 0)``)."""
+    return transform_poses(s, np.eye(3), np.zeros(3), T_wc)
+
+
 def transform_poses_by(S: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
     """:func:`transform_poses` with the similarity given as a (4, 4) matrix ``[[s R, t], [0, 1]]``."""
     return transform_poses(*split_sim3(S), T_wc)

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.eval.align import scale_poses
 from stvo.io.run_dir import (COMPARE_FILE, KEYFRAMES_FILE, MAP_DIR, POINTS_FILE, RENDER_DIR, REPORT_FILE, VIDEO_FILE,
                              RenderDir, RunDir, mesh_file)
 
@@ -143,13 +144,6 @@ def _depth_pngs(out: Path, kfs, n: int) -> list[Path]:
     return paths
 
 
-def _scaled(T_wc: np.ndarray, scale: float) -> np.ndarray:
-    """Poses ``(N, 4, 4)`` with positions multiplied by ``scale`` (a copy)."""
-    T = np.array(T_wc, np.float64)
-    T[:, :3, 3] *= scale
-    return T
-
-
 def _parse_view(text: str, kfs):
     from viewers.map_render import keyframe_camera
 
@@ -250,13 +244,13 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
     trajectory = frustums = None
     if cam is None:  # the trajectory and frustums are drawn on overviews only
         if rd.trajectory.is_file():
-            trajectory = _scaled(rd.read_trajectory()[1], scale)
+            trajectory = scale_poses(rd.read_trajectory()[1], scale)
         elif kfs is not None:
-            trajectory = _scaled(kfs.T_wc, scale)
+            trajectory = scale_poses(kfs.T_wc, scale)
         if kfs is not None:
-            frustums = KeyframeCameras(_scaled(kfs.T_wc, scale), kfs.intrinsics, kfs.image_size)
+            frustums = KeyframeCameras(scale_poses(kfs.T_wc, scale), kfs.intrinsics, kfs.image_size)
     elif scale != 1.0:
-        cam.T_wc = _scaled(cam.T_wc[None], scale)[0]
+        cam.T_wc = scale_poses(cam.T_wc[None], scale)[0]
 
     sources = {"map": mesh or points, "mesh": mesh, "points": points}
     jobs = [(item, sources[item]) for item in what if item in sources]  # (item, source)
@@ -310,9 +304,9 @@ def _video(args, path: Path, src: Path, rd: RunDir, kfs, scale: float, cfg) -> P
     from viewers.geometry_io import load_geometry
 
     if rd.trajectory.is_file():
-        T = _scaled(rd.read_trajectory()[1], scale)
+        T = scale_poses(rd.read_trajectory()[1], scale)
     else:
-        T = _scaled(kfs.T_wc, scale)
+        T = scale_poses(kfs.T_wc, scale)
     fc = FlythroughConfig()
     if args.video_frames is not None:
         if args.video_frames < 1:

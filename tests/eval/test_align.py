@@ -86,3 +86,17 @@ def test_transform_poses_moves_centres_and_rotations():
 def test_umeyama_rejects_degenerate_input(src, dst):
     with pytest.raises(InputError):
         umeyama(src, dst)
+
+
+def test_scale_poses_moves_positions_only():
+    from scipy.spatial.transform import Rotation
+
+    from stvo.eval.align import scale_poses
+
+    T = np.tile(np.eye(4), (20, 1, 1))
+    T[:, :3, :3] = Rotation.random(20, random_state=4).as_matrix()
+    T[:, :3, 3] = np.random.default_rng(4).normal(size=(20, 3))
+    S = scale_poses(T, 0.37)
+    np.testing.assert_array_equal(S[:, :3, :3], T[:, :3, :3])
+    np.testing.assert_array_equal(S[:, :3, 3], T[:, :3, 3] * 0.37)  # bit for bit: the identity rotation is exact
+    np.testing.assert_array_equal(S[:, 3], T[:, 3])
