@@ -42,7 +42,7 @@ from stvo_map.fusion import (  # noqa: E402
     integrate_tsdf,
     keyframe_depths,
 )
-from stvo_map.geometry import Mesh  # noqa: E402
+from stvo.geom.mesh_types import Mesh  # noqa: E402
 from stvo_map.map_metrics import evaluate_map, observed_mesh_samples, scene_extent  # noqa: E402
 
 

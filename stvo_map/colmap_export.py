@@ -32,7 +32,7 @@ from stvo.errors import InputError
 from stvo.utils.atomic import atomic_dir
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.fusion import NEIGHBOR_RADIUS, REL_DEPTH_TOL, keyframe_depths
-from stvo_map.geometry import backproject, invert_poses, project, transform_points
+from stvo.geom.pinhole import backproject, invert_poses, project, transform_points
 
 # Image file names: the frame's number in the raw input (stvo_map.colmap_sfm.NAME_FORMAT is this one).
 IMAGE_NAME_FORMAT = "{:06d}.png"

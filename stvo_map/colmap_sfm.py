@@ -28,7 +28,7 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
-from stvo_map.geometry import invert_poses
+from stvo.geom.pinhole import invert_poses
 
 # COLMAP sequential matching: each image is matched with its next OVERLAP images (brief; COLMAP's
 # default is also 10).

@@ -39,8 +39,9 @@ from tqdm import tqdm
 
 from stvo.errors import InputError
 from stvo.eval.align import scale_poses, umeyama
+from stvo.geom.mesh_types import Mesh, Points
+from stvo.geom.pinhole import backproject, camera_matrix, invert_poses, project, transform_points
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.geometry import Mesh, Points, backproject, bgr_to_rgb, camera_matrix, invert_poses, project, transform_points
 
 # Voxel edge = median scene depth * this: at 320x240 (fx ~ 160-250) about 2.5-4 pixel footprints at
 # the median depth, a scale the VO's depth (upsampled from 1/8 resolution) resolves. Measured with
@@ -394,7 +395,7 @@ def integrate_tsdf(
         E_t = o3c.Tensor(np.ascontiguousarray(T_cw[i]), o3c.float64)  # world-to-camera extrinsic
         depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(dev)
         if images_bgr is not None:
-            rgb = bgr_to_rgb(images_bgr[i]).astype(np.float32) / 255.0
+            rgb = np.ascontiguousarray(images_bgr[i][..., ::-1]).astype(np.float32) / 255.0  # BGR -> RGB
         else:
             rgb = np.full(d.shape + (3,), 0.7, np.float32)
         color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))).to(dev)

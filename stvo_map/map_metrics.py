@@ -30,7 +30,8 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.eval.align import apply_sim3, umeyama
-from stvo_map.geometry import Mesh, Points, backproject, transform_points
+from stvo.geom.mesh_types import Mesh, Points
+from stvo.geom.pinhole import backproject, transform_points
 
 # Samples drawn on a mesh that represents it for precision / recall (area-uniform).
 DEFAULT_MESH_SAMPLES = 200_000
@@ -262,7 +263,7 @@ def observed_mesh_samples(
     Returns:
         (M, 3) samples, M <= n.
     """
-    from stvo_map.geometry import invert_poses, project
+    from stvo.geom.pinhole import invert_poses, project
 
     pts = sample_mesh(mesh, n, seed)
     depths = np.asarray(depths, dtype=np.float64)

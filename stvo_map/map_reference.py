@@ -28,7 +28,7 @@ from stvo.errors import InputError
 from stvo.eval.align import apply_sim3
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.fusion import FusionResult
-from stvo_map.geometry import Points
+from stvo.geom.mesh_types import Points
 from stvo_map.map_metrics import (
     DEFAULT_MESH_SAMPLES,
     DEFAULT_REFERENCE_FRAMES,

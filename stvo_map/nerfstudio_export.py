@@ -31,7 +31,7 @@ from stvo.utils.atomic import atomic_dir
 from stvo_map.colmap_export import image_names
 from stvo_map.export import write_point_cloud
 from stvo_map.fusion import keyframe_depths
-from stvo_map.geometry import Points
+from stvo.geom.mesh_types import Points
 
 # OpenCV camera axes -> OpenGL camera axes (flip y and z), right-multiplied onto T_wc.
 OPENCV_TO_OPENGL_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.geom.pinhole import backproject, camera_matrix, invert_poses, project, transform_points
 
 DEFAULT_WORLD_UP = np.array([0.0, -1.0, 0.0])  # OpenCV world (first camera's axes): y points down
 OVERVIEW_FOV_DEG = 50.0  # horizontal field of view of the overview camera (a "normal" lens)
@@ -53,35 +54,22 @@ class RenderCamera:
     @property
     def T_cw(self) -> np.ndarray:
         """(4, 4) world-to-camera."""
-        R, t = self.T_wc[:3, :3], self.T_wc[:3, 3]
-        out = np.eye(4)
-        out[:3, :3] = R.T
-        out[:3, 3] = -R.T @ t
-        return out
+        return invert_poses(self.T_wc)
 
     @property
     def K(self) -> np.ndarray:
         """(3, 3) camera matrix (OpenCV pixel centres)."""
-        fx, fy, cx, cy = self.intrinsics
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return camera_matrix(self.intrinsics)
 
     def project(self, X_w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World points ``(..., 3)`` -> pixel ``u (...)``, ``v (...)`` and z-depth ``z (...)``
         (``u = v = nan`` where ``z <= 0``)."""
-        T = self.T_cw
-        Xc = np.asarray(X_w, np.float64) @ T[:3, :3].T + T[:3, 3]
-        fx, fy, cx, cy = self.intrinsics
-        z = Xc[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            zs = np.where(z > 0, z, np.nan)
-            return fx * Xc[..., 0] / zs + cx, fy * Xc[..., 1] / zs + cy, z
+        return project(transform_points(self.T_cw, np.asarray(X_w, np.float64)), self.intrinsics)
 
     def ray_directions(self) -> np.ndarray:
         """``(H*W, 3)`` world ray directions through every pixel centre, scaled so that the ray
         parameter equals the z-depth (``d = R_wc [(u - cx) / fx, (v - cy) / fy, 1]``), row-major."""
-        fx, fy, cx, cy = self.intrinsics
-        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
-        d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
+        d = backproject(np.ones((self.height, self.width)), self.intrinsics).reshape(-1, 3)
         return d @ self.T_wc[:3, :3].T
 
 

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.geom.pinhole import camera_matrix
 from stvo.geom.projective import scale_intrinsics  # exact for cv2.resize: cx -> s (cx + 0.5) - 0.5
 
 DEFAULT_CROP_MULTIPLE = 8  # DROID: feature maps at 1/8 resolution need H, W divisible by 8
@@ -43,12 +44,6 @@ class PreprocessConfig:
     resize: tuple[int, int] | int | None = None
     crop_multiple: int = DEFAULT_CROP_MULTIPLE
     undistort: bool = True
-
-
-def camera_matrix(K: np.ndarray) -> np.ndarray:
-    """``fx fy cx cy`` -> the 3x3 camera matrix."""
-    fx, fy, cx, cy = (float(v) for v in np.asarray(K).reshape(-1)[:4])
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from stvo.errors import InputError
 from stvo.utils.atomic import atomic_path
 from stvo.utils.device import pick_device
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.geometry import invert_poses
+from stvo.geom.pinhole import invert_poses
 from stvo_map.mvs.config import DEPTH_PERCENTILE_LO, MVSConfig
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import edge_aware_smooth, flying_pixels

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stvo_map.geometry import backproject, invert_poses, project, transform_points
+from stvo.geom.pinhole import backproject, invert_poses, project, transform_points
 from stvo_map.mvs.config import (
     MIN_VIEW_OVERLAP,
     VIEW_SCORE_POINTS,

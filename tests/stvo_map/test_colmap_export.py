@@ -10,7 +10,7 @@ import pytest
 
 from stvo.errors import InputError
 from stvo_map.colmap_export import read_colmap_poses, write_colmap
-from stvo_map.geometry import invert_poses
+from stvo.geom.pinhole import invert_poses
 
 
 def _subset(kfs, n=8):

@@ -120,7 +120,7 @@ def _low_confidence_right(kfs, frac=0.4):
 
 def test_fuse_with_stand_in_prior_completes_the_map(synth_scene):
     from stvo_map.fusion import FusionConfig, fuse_keyframes
-    from stvo_map.geometry import Mesh
+    from stvo.geom.mesh_types import Mesh
     from stvo_map.map_metrics import evaluate_map
 
     kfs = _low_confidence_right(synth_scene.kfs)

@@ -8,7 +8,8 @@ import trimesh
 
 from stvo.errors import InputError
 from stvo_map.export import frustum_mesh, write_camera_scene, write_mesh, write_point_cloud
-from stvo_map.geometry import Mesh, Points, invert_poses, project, transform_points
+from stvo.geom.mesh_types import Mesh, Points
+from stvo.geom.pinhole import invert_poses, project, transform_points
 
 
 @pytest.fixture

@@ -12,7 +12,7 @@ import trimesh
 
 from stvo.errors import EXIT_USAGE
 from stvo_map.cli import main
-from stvo_map.geometry import Mesh
+from stvo.geom.mesh_types import Mesh
 from stvo_map.map_metrics import evaluate_map
 
 

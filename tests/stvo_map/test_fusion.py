@@ -15,7 +15,7 @@ from stvo_map.fusion import (
     scale_from_trajectory,
     scale_keyframes,
 )
-from stvo_map.geometry import Mesh
+from stvo.geom.mesh_types import Mesh
 from stvo_map.map_metrics import (
     evaluate_map,
     map_distances,

@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from stvo.errors import InputError
-from stvo_map.geometry import Mesh, Points
+from stvo.geom.mesh_types import Mesh, Points
 from stvo_map.map_metrics import (
     align_to_reference,
     evaluate_map,

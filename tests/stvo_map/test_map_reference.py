@@ -15,7 +15,7 @@ from stvo.data.calib import write_calib
 from stvo.data.trajectory_io import write_tum
 from stvo.errors import EXIT_USAGE, InputError
 from stvo_map.cli import main
-from stvo_map.geometry import Mesh
+from stvo.geom.mesh_types import Mesh
 from stvo_map.map_metrics import point_to_mesh_distance, reference_from_source, reference_points_from_depth
 
 TUM_DEPTH_SCALE = 5000.0  # TUM RGB-D: depth PNG value / 5000 = metres

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stvo_map.geometry import invert_poses
+from stvo.geom.pinhole import invert_poses
 from stvo_map.mvs import MVSConfig, refine_keyframe_depths
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import box_mean, edge_aware_smooth, flying_pixels
@@ -191,7 +191,7 @@ def test_fuse_cli_depth_mvs(tmp_path, synth_scene, kf_from_depth, capsys):
     import open3d as o3d
 
     from stvo_map.cli import main
-    from stvo_map.geometry import Mesh
+    from stvo.geom.mesh_types import Mesh
     from stvo_map.map_metrics import evaluate_map
 
     k = synth_scene.kfs.select(np.array([0, 5, 10, 15, 19]))

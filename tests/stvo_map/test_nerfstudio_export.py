@@ -7,7 +7,8 @@ import numpy as np
 import trimesh
 
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.geometry import Points, invert_poses, project, transform_points
+from stvo.geom.mesh_types import Points
+from stvo.geom.pinhole import invert_poses, project, transform_points
 from stvo_map.nerfstudio_export import (
     OPENCV_TO_Z_UP,
     nerfstudio_to_opencv,

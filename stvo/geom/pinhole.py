@@ -1,4 +1,5 @@
-"""Small numpy pinhole-camera helpers shared by the mapping modules.
+"""Numpy pinhole-camera helpers, one implementation for the mapping library and the viewers
+(the torch versions for the VO and BA are in :mod:`stvo.geom.projective`).
 
 Intrinsics are ``(fx, fy, cx, cy)`` with OpenCV pixel centres (the centre of pixel ``(0, 0)`` is at
 ``(0.0, 0.0)``); poses are camera-to-world ``T_wc`` (OpenCV camera axes: x right, y down, z forward).
@@ -7,14 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-# The map types live in the core package, below both stvo_map and viewers (one-way layers);
-# re-exported here for the mapping modules.
-from stvo.geom.mesh_types import Mesh, Points  # noqa: F401
-
 
 def camera_matrix(intrinsics: np.ndarray) -> np.ndarray:
-    """``(fx, fy, cx, cy)`` -> 3x3 ``K`` (OpenCV pixel centres)."""
-    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics).reshape(4))
+    """``(fx, fy, cx, cy)`` (further entries, e.g. distortion, are ignored) -> 3x3 ``K`` (OpenCV pixel centres)."""
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics).reshape(-1)[:4])
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
@@ -71,8 +68,3 @@ def project(X_cam: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.n
         u = fx * X_cam[..., 0] / zs + cx
         v = fy * X_cam[..., 1] / zs + cy
     return u, v, z
-
-
-def bgr_to_rgb(images: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` BGR -> RGB (C-contiguous copy)."""
-    return np.ascontiguousarray(np.asarray(images)[..., ::-1])
