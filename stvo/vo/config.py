@@ -5,8 +5,8 @@ values are those of DROID-SLAM's 2022 release (``demo.py`` and ``evaluation_scri
 see ``docs/droid_constants.md``); the DIS matcher's values come from the optical-flow literature
 cited next to each field. Presets are never tuned to a test sequence.
 
-Presets are YAML files in ``configs/vo/`` (``NAME.yaml``), each merged over the dataclass
-defaults; a user's own file works the same way (``--preset path/to/file.yaml``). Values and
+Presets are YAML files ``NAME.yaml`` (shipped in the package as ``stvo/vo/presets/``, the
+same files as ``configs/vo/`` of the repository), each merged over the dataclass defaults; a user's own file works the same way (``--preset path/to/file.yaml``). Values and
 ``KEY=VALUE`` overrides are merged and type-checked by OmegaConf (structured configs).
 
 Distances (``filter_thresh``, ``keyframe_thresh``, ``frontend_thresh``) are mean optical flow in
@@ -257,8 +257,10 @@ def _merge(base: VOConfig, layers: list[Any]) -> VOConfig:
 # ----------------------------------------------------------------------------------------------
 # presets: YAML files (DROID-SLAM's published per-dataset values; see each file's comment)
 # ----------------------------------------------------------------------------------------------
-# The project's preset folder: configs/vo/ in the project root (next to the stvo package).
-PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "vo"
+# The shipped presets: package data next to this module (stvo/vo/presets/, in the wheel too:
+# pyproject.toml [tool.setuptools.package-data]); configs/vo/ in the repository holds the same
+# files for users to read, copy and edit (tests/vo/test_presets_packaged.py keeps them equal).
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
 PRESET_SUFFIXES = (".yaml", ".yml")
 PRESET_NAMES = tuple(sorted(p.stem for p in PRESET_DIR.glob("*.yaml")))
 

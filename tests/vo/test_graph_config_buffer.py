@@ -47,7 +47,7 @@ def test_every_value_overridable_and_checked():
 
 
 def test_preset_files_are_yaml_over_the_defaults(tmp_path):
-    # every shipped preset is a YAML file in configs/vo/; default/demo/kitti are DROID's demo values
+    # every shipped preset is a YAML file (stvo/vo/presets/ = configs/vo/); default/demo/kitti are DROID's demo values
     assert all((PRESET_DIR / f"{n}.yaml").is_file() for n in PRESET_NAMES)
     assert preset("default") == preset("demo") == preset("kitti") == VOConfig()
     # a copied and edited file works as --preset PATH, with dotlist overrides on top

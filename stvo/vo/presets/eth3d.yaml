@@ -1,0 +1,7 @@
+# DROID-SLAM evaluation_scripts/test_eth3d.py.
+filter_thresh: 2.0
+warmup: 8
+keyframe_thresh: 3.5
+frontend_thresh: 16.0
+frontend_window: 16
+beta: 0.5

@@ -1,0 +1,4 @@
+# DROID-SLAM publishes no KITTI setting: its demo values are used (DPVO evaluates KITTI with
+# input stride 2, DROID with stride 3: choose it with --stride). Forward driving makes the
+# translation-only flow the informative part of the frame distance: DROID demo beta 0.3 kept.
+{}

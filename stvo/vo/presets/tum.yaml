@@ -1,0 +1,7 @@
+# DROID-SLAM evaluation_scripts/test_tum.py.
+filter_thresh: 1.75
+warmup: 12
+keyframe_thresh: 2.25
+frontend_thresh: 12.0
+frontend_window: 25
+beta: 0.6
