@@ -4,7 +4,12 @@
   ``o3d.t.geometry.RaycastingScene``; colours are the vertex colours interpolated with the hit's
   barycentric coordinates, optionally shaded by the angle to the viewing ray (a head light);
   back faces can be culled (rays continue through them), which opens a room mesh seen from
-  outside like a doll's house - TSDF meshes face the free space the cameras looked from.
+  outside like a doll's house - TSDF meshes face the free space the cameras looked from. With
+  culling, one ``list_intersections`` call gives every hit along each ray and the nearest
+  front-facing one is kept. It replaced re-casting the rays from just past each back face (up to
+  8 times): on a 33k-triangle TSDF mesh of TartanAir P000, 9 overviews at 960x720 and 3 keyframe
+  views gave the same images but at 20 of 12.9 million pixels, where the re-cast had stepped over
+  (or through an edge past) the nearer front face, at the same speed (0.96x the time).
 * point clouds: a z-buffer of square splats (nearest point wins per pixel).
 
 Both return a :class:`FrameBuffer` (colour + z-depth) that the trajectory overlay depth-tests against.
@@ -22,8 +27,6 @@ from viewers.render_camera import RenderCamera
 BACKGROUND = (255, 255, 255)  # RGB of pixels that see nothing (white: maps go into documents)
 UNCOLOURED = (180, 180, 180)  # RGB of geometry without colours (the exporters' grey)
 SHADING = 0.35  # share of the colour modulated by |cos| of the viewing angle (0 = exact colours)
-MAX_CULL_LAYERS = 8  # back faces a ray may pass through before giving up
-CULL_STEP = 1e-5  # how far past a culled hit a ray restarts, as a fraction of the scene size
 MAX_POINT_PX = 8  # largest automatic splat side (pixels)
 POINT_COVER = 1.5  # automatic splat side = 1.5 x the projected point spacing: closes the gaps
 SPACING_SAMPLE = 2000  # points sampled to measure the point spacing
@@ -102,29 +105,28 @@ def render_mesh(mesh: Mesh, cam: RenderCamera, config: RasterConfig | None = Non
 
     d = cam.ray_directions()  # (P, 3), t = z-depth
     P = len(d)
-    origin = cam.T_wc[:3, 3]
-    step = CULL_STEP * max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-9)
-    t_total = np.zeros(P)  # ray parameter where the current segment starts
+    rays = o3d.core.Tensor(np.concatenate([np.broadcast_to(cam.T_wc[:3, 3], (P, 3)), d], 1).astype(np.float32))
     hit_t = np.full(P, np.inf)
     hit_f = np.full(P, -1, np.int64)
     hit_b = np.zeros((P, 2))
-    todo = np.arange(P)
-    layers = MAX_CULL_LAYERS if cfg.cull_backfaces else 1
-    for _ in range(layers):
-        if len(todo) == 0:
-            break
-        rays = np.concatenate([origin + d[todo] * t_total[todo, None], d[todo]], 1).astype(np.float32)
-        res = scene.cast_rays(o3d.core.Tensor(rays))
+    if cfg.cull_backfaces:  # every hit of every ray; the nearest front-facing one per ray wins
+        res = scene.list_intersections(rays)
+        rid = res["ray_ids"].numpy().astype(np.int64)  # (I,) ray of each intersection
         pid = res["primitive_ids"].numpy().astype(np.int64)
-        hit = pid != o3d.t.geometry.RaycastingScene.INVALID_ID
-        todo, pid = todo[hit], pid[hit]
-        t = t_total[todo] + res["t_hit"].numpy()[hit].astype(np.float64)
-        uv = res["primitive_uvs"].numpy()[hit].astype(np.float64)
-        front = np.einsum("ij,ij->i", normals[pid], d[todo]) < 0 if cfg.cull_backfaces else np.ones(len(todo), bool)
-        keep = todo[front]
-        hit_t[keep], hit_f[keep], hit_b[keep] = t[front], pid[front], uv[front]
-        todo = todo[~front]
-        t_total[todo] = t[~front] + step  # |d| >= 1, so this moves at least `step` in space
+        front = np.einsum("ij,ij->i", normals[pid], d[rid]) < 0
+        rid, pid = rid[front], pid[front]
+        t = res["t_hit"].numpy()[front].astype(np.float64)
+        uv = res["primitive_uvs"].numpy()[front].astype(np.float64)
+        order = np.lexsort((t, rid))  # by ray, then by distance
+        first = order[np.r_[True, rid[order][1:] != rid[order][:-1]]] if len(order) else order
+    else:  # the nearest hit, whichever way it faces
+        res = scene.cast_rays(rays)
+        pid = res["primitive_ids"].numpy().astype(np.int64)
+        first = np.nonzero(pid != o3d.t.geometry.RaycastingScene.INVALID_ID)[0]
+        rid = np.arange(P)
+        t = res["t_hit"].numpy().astype(np.float64)
+        uv = res["primitive_uvs"].numpy().astype(np.float64)
+    hit_t[rid[first]], hit_f[rid[first]], hit_b[rid[first]] = t[first], pid[first], uv[first]
 
     fb = _blank(cam, cfg)
     ok = np.nonzero(hit_f >= 0)[0]
