@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from stvo.data.poses import MAX_TIME_DIFF, associate_poses
 from stvo.errors import InputError
 from stvo.eval.align import apply_sim3, umeyama
 from stvo.geom.mesh_types import Mesh, Points
@@ -314,7 +315,7 @@ def align_to_ground_truth(
     est_T_wc: np.ndarray,
     gt_timestamps: np.ndarray,
     gt_T_wc: np.ndarray,
-    max_diff: float = 0.02,
+    max_diff: float = MAX_TIME_DIFF,
     with_scale: bool = True,
 ) -> tuple[np.ndarray | Mesh | Points, tuple[float, np.ndarray, np.ndarray]]:
     """:func:`align_to_reference` with the ground-truth poses found by timestamp.
@@ -328,8 +329,6 @@ def align_to_ground_truth(
     Returns:
         the aligned geometry and ``(s, R, t)``.
     """
-    from stvo.data.poses import associate_poses
-
     T_gt, ok = associate_poses(est_timestamps, gt_timestamps, gt_T_wc, max_diff)
     if ok.sum() < 3:
         raise InputError(f"align_to_ground_truth: only {int(ok.sum())} poses matched within {max_diff} s; need 3")

@@ -85,19 +85,13 @@ def ground_truth_of(run_dir: Path, info: dict | None, warnings: list[str]):
     return reader.ground_truth()
 
 
-def _nearest(t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
-    """Index into sorted ``t_from`` of the timestamp nearest each of ``t_to``."""
-    i = np.clip(np.searchsorted(t_from, t_to), 1, max(len(t_from) - 1, 1))
-    left = np.abs(t_to - t_from[i - 1]) <= np.abs(t_from[np.minimum(i, len(t_from) - 1)] - t_to)
-    return np.where(left, i - 1, i).clip(0, len(t_from) - 1)
-
-
 def load_run_trajectories(run_dir: str | os.PathLike, label: str | None = None) -> RunTrajectories:
     """The trajectories of a run folder in one frame (see the module docstring).
 
     Raises:
         InputError: no ``trajectory_tum.txt`` in ``run_dir``.
     """
+    from stvo.data.poses import nearest_indices
     from stvo.eval.ate import ate
 
     run_dir = Path(run_dir)
@@ -120,7 +114,7 @@ def load_run_trajectories(run_dir: str | os.PathLike, label: str | None = None) 
                 out.estimate = _apply(r.alignment, out.estimate)
                 out.aligned = True
                 out.errors = r.errors
-                out.error_positions = out.estimate[_nearest(t_est, r.timestamps)]
+                out.error_positions = out.estimate[nearest_indices(r.timestamps, t_est, max_diff=np.inf)[0]]
                 out.ate_rmse = r.rmse
         else:
             out.warnings.append("the ground truth has no timestamps: estimate drawn unaligned")
