@@ -4,6 +4,7 @@ and the option groups that several subcommands define (``run`` and ``all``: the 
 from __future__ import annotations
 
 import argparse
+from typing import Callable
 
 from stvo.errors import InputError
 from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR
@@ -109,13 +110,25 @@ def add_rerun_arg(p: argparse.ArgumentParser, logged: str) -> argparse.Action:
                           help=f"also log {logged} to a Rerun recording ({RERUN_NEEDS})")
 
 
-def parse_exports(text: str) -> list[str]:
-    """``--exports colmap,nerfstudio`` (``stvo-map all``) -> the names, each a ``fuse --NAME``."""
-    items = [w.strip().lower() for w in text.split(",") if w.strip()]
-    bad = [w for w in items if w not in EXPORTS]
-    if bad or not items:
-        raise argparse.ArgumentTypeError(f"unknown export(s) {bad or text!r}; choose from {','.join(EXPORTS)}")
-    return items
+def choice_list(choices, what: str, file_suffixes: bool = False) -> Callable[[str], list[str]]:
+    """An argparse ``type``: ``"a,b"`` -> ``["a", "b"]``, each among ``choices`` (lower-cased;
+    ``file_suffixes``: a leading dot is dropped, ``.ply`` = ``ply``); otherwise one line
+    ``unknown <what>(s) ...; choose from ...``."""
+    choices = tuple(choices)
+
+    def parse(text: str) -> list[str]:
+        items = [w.strip().lower() for w in text.split(",") if w.strip()]
+        items = [w.lstrip(".") for w in items] if file_suffixes else items
+        bad = [w for w in items if w not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"unknown {what}(s) {bad or text!r}; choose from {','.join(choices)}")
+        return items
+
+    return parse
+
+
+# ``--exports colmap,nerfstudio`` (``stvo-map all``) -> the names, each a ``fuse --NAME``
+parse_exports = choice_list(EXPORTS, "export")
 
 
 def add_export_args(p: argparse.ArgumentParser, folder: str = "OUT") -> None:

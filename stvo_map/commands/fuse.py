@@ -40,7 +40,7 @@ import argparse
 import sys
 
 from stvo.errors import InputError
-from stvo_map.commands.args import add_export_args, add_rerun_arg
+from stvo_map.commands.args import add_export_args, add_rerun_arg, choice_list
 from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
 from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
@@ -63,12 +63,7 @@ def _positive(text: str) -> float:
     return v
 
 
-def _formats(text: str) -> list[str]:
-    fmts = [f.strip().lower().lstrip(".") for f in text.split(",") if f.strip()]
-    bad = [f for f in fmts if f not in MESH_FORMATS]
-    if bad or not fmts:
-        raise argparse.ArgumentTypeError(f"unknown mesh format(s) {bad or text!r}; choose from {','.join(MESH_FORMATS)}")
-    return fmts
+_formats = choice_list(MESH_FORMATS, "mesh format", file_suffixes=True)
 
 
 def add_parser(sub) -> None:

@@ -33,6 +33,7 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.eval.align import scale_poses
+from stvo_map.commands.args import choice_list
 from stvo.io.run_dir import (COMPARE_FILE, KEYFRAMES_FILE, MAP_DIR, POINTS_FILE, RENDER_DIR, REPORT_FILE, VIDEO_FILE,
                              RenderDir, RunDir, mesh_file)
 
@@ -49,23 +50,24 @@ EPILOG = """examples:
 """
 FIGURE_FORMATS = ("png", "pdf", "svg")
 DEFAULT_FIGURE_FORMATS = ("png", "pdf")
+MIN_IMAGE_PX = 16  # smallest rendered side: a frustum or a trajectory still reads at 16 pixels
 
 
-def _what(text: str) -> list[str]:
-    items = [w.strip().lower() for w in text.split(",") if w.strip()]
-    bad = [w for w in items if w not in WHAT]
-    if bad or not items:
-        raise argparse.ArgumentTypeError(f"unknown item(s) {bad or text!r}; choose from {','.join(WHAT)}")
-    return items
+_what = choice_list(WHAT, "item")
 
 
 def _size(text: str) -> tuple[int, int]:
+    from stvo.data.preprocess import parse_resize  # the one WxH parser
+
     try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH like 960x720, got {text!r}") from None
-    if w < 16 or h < 16:
-        raise argparse.ArgumentTypeError(f"image size {w}x{h} is too small (at least 16x16)")
+        size = parse_resize(text)
+    except InputError:
+        size = None
+    if not isinstance(size, tuple):
+        raise argparse.ArgumentTypeError(f"expected WxH like 960x720, got {text!r}")
+    w, h = size
+    if w < MIN_IMAGE_PX or h < MIN_IMAGE_PX:
+        raise argparse.ArgumentTypeError(f"image size {w}x{h} is too small (at least {MIN_IMAGE_PX}x{MIN_IMAGE_PX})")
     return w, h
 
 
@@ -108,10 +110,7 @@ def add_parser(sub) -> None:
 
 
 def _figure_formats(text: str) -> tuple[str, ...]:
-    items = [w.strip().lower().lstrip(".") for w in text.split(",") if w.strip()]
-    bad = [w for w in items if w not in FIGURE_FORMATS]
-    if bad or not items:
-        raise argparse.ArgumentTypeError(f"unknown figure format(s) {bad or text!r}; choose from {','.join(FIGURE_FORMATS)}")
+    items = choice_list(FIGURE_FORMATS, "figure format", file_suffixes=True)(text)
     return tuple(dict.fromkeys(["png"] + items))  # the PNG is always written (the report embeds it)
 
 
