@@ -25,7 +25,6 @@ timings, accuracy, figures, map and warnings, for a browser on a laptop or a pho
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -198,12 +197,12 @@ def run(args: argparse.Namespace) -> int:
         written.append(_compare(args, out))
     for w in warnings:
         print(f"stvo-map render: warning: {w}")
-    from stvo.utils.atomic import write_text_atomic
+    from stvo.utils.atomic import write_json_atomic
 
     record = {"command": "stvo-map render", "seconds": round(time.perf_counter() - t0, 3),
               "peak_memory_mb": peak_memory_mb(), "warnings": warnings,
               "outputs": [p.name for p in written]}
-    write_text_atomic(RenderDir(out).record, json.dumps(record, indent=2) + "\n")
+    write_json_atomic(RenderDir(out).record, record)
     for p in written:
         print(f"  wrote {p}")
     if not args.no_report:
