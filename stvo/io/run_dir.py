@@ -106,41 +106,33 @@ def depth_png(source_index: int) -> str:
     return f"{DEPTH_PNG_PREFIX}{int(source_index):06d}.png"
 
 
+def _child(name: str, doc: str | None = None) -> property:
+    """A read-only property: the path ``name`` inside the folder (``self.path``)."""
+    return property(lambda self: self.path / name, doc=doc or f"``{name}`` in the folder.")
+
+
 @dataclass(frozen=True)
-class MapDir:
-    """The output folder of ``stvo-map fuse`` (default ``RUN_DIR/map``)."""
+class _Folder:
+    """A folder of the layout (``path``, any path-like, stored as a :class:`~pathlib.Path`)."""
 
     path: Path
 
     def __post_init__(self):
         object.__setattr__(self, "path", Path(self.path))
 
+
+class MapDir(_Folder):
+    """The output folder of ``stvo-map fuse`` (default ``RUN_DIR/map``)."""
+
     def mesh(self, fmt: str) -> Path:
         return self.path / mesh_file(fmt)
 
-    @property
-    def points(self) -> Path:
-        return self.path / POINTS_FILE
-
-    @property
-    def cameras(self) -> Path:
-        return self.path / CAMERAS_FILE
-
-    @property
-    def summary(self) -> Path:
-        return self.path / MAP_JSON
-
-    @property
-    def depths(self) -> Path:
-        return self.path / DEPTHS_FILE
-
-    @property
-    def colmap(self) -> Path:
-        return self.path / COLMAP_DIR
-
-    @property
-    def nerfstudio(self) -> Path:
-        return self.path / NERFSTUDIO_DIR
+    points = _child(POINTS_FILE)
+    cameras = _child(CAMERAS_FILE)
+    summary = _child(MAP_JSON)
+    depths = _child(DEPTHS_FILE)
+    colmap = _child(COLMAP_DIR)
+    nerfstudio = _child(NERFSTUDIO_DIR)
 
     def find_mesh(self) -> Path | None:
         """The first existing mesh file (order :data:`MESH_LOOKUP`), or None."""
@@ -158,19 +150,10 @@ class MapDir:
         return float((self.read_summary() or {}).get("scale", 1.0))
 
 
-@dataclass(frozen=True)
-class RenderDir:
+class RenderDir(_Folder):
     """The output folder of ``stvo-map render`` (default ``RUN_DIR/render``)."""
 
-    path: Path
-
-    def __post_init__(self):
-        object.__setattr__(self, "path", Path(self.path))
-
-    @property
-    def record(self) -> Path:
-        """``render.json``: seconds, peak memory and warnings of the render."""
-        return self.path / RENDER_JSON
+    record = _child(RENDER_JSON, '``render.json``: seconds, peak memory and warnings of the render.')
 
     def image(self, item: str) -> Path:
         """``map`` / ``mesh`` / ``points`` -> ``<item>.png``."""
@@ -183,73 +166,30 @@ class RenderDir:
         """The keyframe inverse-depth images present, in input-frame order."""
         return sorted(self.path.glob(f"{DEPTH_PNG_PREFIX}*.png"))
 
-    @property
-    def trajectory(self) -> Path:
-        return self.path / TRAJECTORY_PNG
-
-    @property
-    def trajectory_error(self) -> Path:
-        return self.path / TRAJECTORY_ERROR_PNG
-
-    @property
-    def video(self) -> Path:
-        return self.path / VIDEO_FILE
-
-    @property
-    def compare(self) -> Path:
-        return self.path / COMPARE_FILE
+    trajectory = _child(TRAJECTORY_PNG)
+    trajectory_error = _child(TRAJECTORY_ERROR_PNG)
+    video = _child(VIDEO_FILE)
+    compare = _child(COMPARE_FILE)
 
     def read_record(self) -> dict | None:
         return read_json(self.record)
 
 
-@dataclass(frozen=True)
-class RunDir:
+class RunDir(_Folder):
     """A run folder (see the module docstring): its file paths and readers."""
 
-    path: Path
-
-    def __post_init__(self):
-        object.__setattr__(self, "path", Path(self.path))
-
     # files of stvo-map run
-    @property
-    def trajectory(self) -> Path:
-        return self.path / TRAJECTORY_FILE
-
-    @property
-    def keyframes(self) -> Path:
-        return self.path / KEYFRAMES_FILE
-
-    @property
-    def info(self) -> Path:
-        """``run.json``."""
-        return self.path / RUN_JSON
-
-    @property
-    def ate(self) -> Path:
-        return self.path / ATE_JSON
-
-    @property
-    def calib_estimated(self) -> Path:
-        return self.path / CALIB_ESTIMATED_FILE
+    trajectory = _child(TRAJECTORY_FILE)
+    keyframes = _child(KEYFRAMES_FILE)
+    info = _child(RUN_JSON, '``run.json``.')
+    ate = _child(ATE_JSON)
+    calib_estimated = _child(CALIB_ESTIMATED_FILE)
 
     # files of stvo-map colmap-check and render
-    @property
-    def colmap_check(self) -> Path:
-        return self.path / COLMAP_CHECK_JSON
-
-    @property
-    def colmap_trajectory(self) -> Path:
-        return self.path / COLMAP_TRAJECTORY_FILE
-
-    @property
-    def colmap_sfm(self) -> Path:
-        return self.path / COLMAP_SFM_DIR
-
-    @property
-    def report(self) -> Path:
-        return self.path / REPORT_FILE
+    colmap_check = _child(COLMAP_CHECK_JSON)
+    colmap_trajectory = _child(COLMAP_TRAJECTORY_FILE)
+    colmap_sfm = _child(COLMAP_SFM_DIR)
+    report = _child(REPORT_FILE)
 
     def map_dir(self, out: str | os.PathLike | None = None) -> MapDir:
         """The map folder: ``out`` when given (``fuse --out``), else ``RUN_DIR/map``."""
