@@ -6,3 +6,5 @@ readd_inactive: true
 final_ba_updates: 0
 dis:
   reuse_tracked_flow: false
+stvo:
+  motion: network           # DROID's motion filter: one network update from the identity
