@@ -37,6 +37,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 DEFAULT_VO_SIZE = "128x96"  # the training resolution's scale: the stvo matcher's CPU cost grows with pixels
+# VO parameters of the evaluation: DROID's flow distances scaled from its 384x512 working size to
+# the evaluation size (VOConfig.thresh_ref_pixels); at 128x96 DROID's raw values keep only 8 of 100
+# TartanAir P000 frames as keyframes (dis: ATE 1.36 m raw, 0.33 m scaled, measured).
+VO_SET = ("thresh_ref_pixels=196608",)
 
 
 @dataclass(frozen=True)
@@ -83,11 +87,18 @@ def finetune(row: Row, args) -> dict:
     return Trainer(cfg, log=(lambda m: None) if args.quiet else print).run()
 
 
-def run_vo(row: Row, args) -> dict:
-    weights = Path(args.out) / row.key / "checkpoints" / "weights.pth"
-    out = Path(args.out) / row.key / "vo_tartanair"
-    cmd = [sys.executable, "-m", "stvo_map.cli", "run", str(args.tartanair), "--matcher", "stvo", "--weights",
-           str(weights), "--resize", args.vo_size, "--out", str(out), "--quiet", "--device", args.device]
+def run_vo(row: Row | None, args) -> dict:
+    """``stvo-map run`` on the real sequence with the row's fine-tuned weights (``None``: the
+    classical ``dis`` matcher with the same VO parameters, the reference row)."""
+    if row is None:
+        out, matcher = Path(args.out) / "dis" / "vo_tartanair", ["--matcher", "dis"]
+    else:
+        out = Path(args.out) / row.key / "vo_tartanair"
+        matcher = ["--matcher", "stvo", "--weights", str(Path(args.out) / row.key / "checkpoints" / "weights.pth")]
+    cmd = [sys.executable, "-m", "stvo_map.cli", "run", str(args.tartanair), *matcher, "--resize", args.vo_size,
+           "--out", str(out), "--quiet", "--device", args.device]
+    for kv in VO_SET:
+        cmd += ["--set", kv]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         return {"error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
@@ -149,6 +160,9 @@ def main(argv=None) -> int:
                 res["vo"] = run_vo(row, args)
             results.append(res)
             print(f"{row.label}: {res['val']}" + (f", VO {res.get('vo')}" if res.get("vo") else ""))
+        if not args.skip_vo and Path(args.tartanair).is_dir():
+            results.append({"key": "dis", "label": "classical dis matcher (reference, no training)", "steps": 0,
+                            "val": None, "vo": run_vo(None, args)})
     except InputError as e:
         print(f"ablation: error: {e}", file=sys.stderr)
         return 2

@@ -116,6 +116,12 @@ class VOConfig:
     # A frame becomes a keyframe when its mean flow from the last keyframe exceeds this
     # (1/8 pixels). DROID demo.py default 2.4.
     filter_thresh: float = 2.4
+    # The three distances (filter_thresh, keyframe_thresh, frontend_thresh) are DROID's values for
+    # its working size: demo.py resizes every input to about 384x512 = 196,608 pixels. When > 0,
+    # they are scaled by sqrt(H * W / thresh_ref_pixels) for an H x W input, so that they mean the
+    # same image-relative motion at any resolution (at 128x96 DROID's 2.4 would be 15 % of the
+    # image width). 0: used as given, whatever the size (DROID). Project option.
+    thresh_ref_pixels: int = 0
     # --- initialisation (DROID DroidFrontend.__initialize) -----------------------------------
     # Number of keyframes collected before the first joint optimisation. DROID demo.py: 8.
     warmup: int = 8
@@ -194,6 +200,15 @@ class VOConfig:
     seed: int = 0
 
     # ------------------------------------------------------------------------------------------
+    def for_image_size(self, height: int, width: int) -> "VOConfig":
+        """This config with the flow distances scaled to an ``height x width`` input (a copy when
+        ``thresh_ref_pixels`` > 0, else ``self``)."""
+        if self.thresh_ref_pixels <= 0:
+            return self
+        k = (height * width / self.thresh_ref_pixels) ** 0.5
+        return dataclasses.replace(self, filter_thresh=self.filter_thresh * k, keyframe_thresh=self.keyframe_thresh * k,
+                                   frontend_thresh=self.frontend_thresh * k)
+
     def validate(self) -> "VOConfig":
         """Check value ranges; raises :class:`InputError` naming the bad field."""
         positive = ["filter_thresh", "keyframe_thresh", "frontend_thresh"]
@@ -203,7 +218,7 @@ class VOConfig:
         ints_min = {
             "warmup": 2, "warmup_radius": 1, "warmup_iters": 1, "frontend_window": 2, "frontend_radius": 1,
             "max_factors": 2, "iters1": 1, "iters2": 0, "ba_iters": 1, "filler_batch": 1, "filler_iters": 1,
-            "final_ba_updates": 0,
+            "final_ba_updates": 0, "thresh_ref_pixels": 0,
             "min_init_keyframes": 2, "spill_after": 1, "new_edge_span": 2, "max_age": 1,
         }
         for name, lo in ints_min.items():

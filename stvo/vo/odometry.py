@@ -154,7 +154,8 @@ class VisualOdometry:
         H, W = self.size
         f = FEATURE_DOWNSAMPLE
         K8 = torch.as_tensor(downsample_intrinsics(self.K.copy(), f), dtype=torch.float32)
-        cfg = self.cfg
+        cfg = self.cfg = self.cfg.for_image_size(H, W)
+        self.motion_filter.thresh = float(cfg.filter_thresh)
         capacity = cfg.frontend_window + cfg.new_edge_span + cfg.inactive_margin + _WINDOW_SLACK
         capacity = max(capacity, cfg.warmup + _WINDOW_SLACK)
         self.window = KeyframeWindow(capacity, H // f, W // f, K8, self.device, max_factors=cfg.max_factors,
