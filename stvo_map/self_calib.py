@@ -1,39 +1,44 @@
 """``--calib auto``: estimate the camera of an uncalibrated video with COLMAP self-calibration.
 
-Up to ``2 n_frames`` frames evenly spaced over the input (:attr:`SelfCalibConfig.n_frames`) are
-split into two interleaved halves, and each half goes through COLMAP incremental SfM
-(:func:`stvo_map.colmap_sfm.run_sfm`) with a pinhole camera (``SIMPLE_PINHOLE``: one focal length
-and the principal point; ``SIMPLE_RADIAL`` adds one radial coefficient) starting from COLMAP's own
-prior (focal ``1.2 max(W, H)``, principal point at the image centre); bundle adjustment refines
-the focal length (and the radial coefficient). The two independent estimates must agree within
-:data:`MAX_FOCAL_DISAGREEMENT`; the result is their mean. The principal point stays at the image
-centre, as COLMAP does by default (from a video it is poorly constrained; real cameras have it
-within a few % of the centre). The pinhole is the default: on a short clip the focal length and a
-radial coefficient trade off against each other (measured on a synthetic 16-frame clip with
-f = 180 px: SIMPLE_PINHOLE 182.6 px in two runs, SIMPLE_RADIAL 175 to 199 px from run to run of
-COLMAP's multi-threaded mapper).
+1. **Tracks**: corners are tracked through the clip (KLT, :mod:`stvo_map.klt_tracks`; up to
+   :data:`MAX_TRACK_FRAMES` frames evenly spaced over the input): frame-to-frame tracking finds
+   correspondences on low-texture, repetitive scenes where SIFT matching does not (TartanAir P000:
+   COLMAP's SIFT registered 9 of 50 frames, the tracks 54 of 60).
+2. **Keyframes by image motion**: a frame is kept when the tracks moved far enough since the
+   previous keyframe (parallax, :data:`stvo_map.klt_tracks.KEYFRAME_PARALLAX`), up to
+   ``2 n_frames`` (:attr:`SelfCalibConfig.n_frames`).
+3. **SfM from several focal priors**: COLMAP incremental SfM on the tracks
+   (:func:`stvo_map.track_sfm.run_track_sfm`) with a ``SIMPLE_PINHOLE`` camera (one focal length;
+   ``SIMPLE_RADIAL`` adds one radial coefficient), bundle adjustment refining the focal length from
+   each prior of :data:`PRIOR_FOCAL_FACTORS` ``x max(W, H)``; the model with the most registered
+   images, then the lowest reprojection error, is kept (:func:`choose_model`).
+4. **Consistency**: the interleaved halves of the keyframes are reconstructed again from the kept
+   prior; their focal lengths must agree within :data:`MAX_FOCAL_DISAGREEMENT`.
+
+The principal point stays at the image centre, as COLMAP does by default (from a video it is
+poorly constrained; real cameras have it within a few % of the centre). The pinhole is the
+default: on a short clip the focal length and a radial coefficient trade off against each other.
 
 The estimate is checked before it is used:
 
-* registered images: at least :data:`MIN_REGISTERED_FRACTION` of the subset and
+* registered images: at least :data:`MIN_REGISTERED_FRACTION` of the keyframes and
   :data:`MIN_REGISTERED_IMAGES`; a static or textureless clip fails here;
 * focal length inside the field-of-view bounds :data:`FOV_RANGE_DEG` (horizontal);
 * radial coefficient ``|k| <=`` :data:`MAX_ABS_K1`;
 * mean reprojection error ``<=`` :data:`MAX_REPROJECTION_PX`;
-* the focal length moved away from the prior (BA that cannot refine it leaves it at the prior);
+* the focal length moved away from its prior (BA that cannot refine it leaves it at the prior);
 * the two halves' focal lengths agree within :data:`MAX_FOCAL_DISAGREEMENT` (a focal length the
-  frames do not determine - low texture, little parallax - shows up here: on TartanAir P000,
-  subsets of 40 and 60 frames gave 180 and 191 px for a true 160 px).
+  frames do not determine shows up here).
 
 Confidence: ``high`` when every check passes with margin (registered fraction
 ``>=`` :data:`HIGH_REGISTERED_FRACTION`, reprojection error ``<=`` :data:`HIGH_REPROJECTION_PX`),
 ``medium`` when they pass with at least :data:`MEDIUM_REGISTERED_FRACTION` registered, ``low``
-when they pass with fewer or the second half could not be reconstructed (the estimate is used, and
+when they pass with fewer or a half could not be reconstructed (the estimate is used, and
 run.json says so), ``untrusted`` when a check fails: then :func:`self_calibrate` raises
 :class:`~stvo.errors.InputError` with a line saying what to do.
 
 Example:
-    >>> est = self_calibrate(open_input("clip.mp4", intrinsics=guess_intrinsics((W, H))))
+    >>> est = self_calibrate(open_input("clip.mp4", intrinsics=[1, 1, 0, 0]))
     >>> est.intrinsics, est.distortion, est.confidence
 """
 from __future__ import annotations
@@ -46,14 +51,20 @@ import numpy as np
 from stvo.errors import InputError
 from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET
 
-# Frames given to COLMAP: enough views for a stable focal length, few enough for seconds on a CPU
-# (LIBRARY_NOTES: 60 frames of 320x240 in ~16 s).
-DEFAULT_CALIB_FRAMES = 30  # per estimate; two estimates (see MAX_FOCAL_DISAGREEMENT)
+# Keyframes given to COLMAP: enough views for a stable focal length, few enough for seconds per
+# reconstruction on a CPU (60 keyframes of 320x240: ~10 s).
+DEFAULT_CALIB_FRAMES = 30  # per half; two halves (see MAX_FOCAL_DISAGREEMENT)
+# Frames tracked (KLT), evenly spaced over the input: a long video is thinned to this many (300
+# frames of a 30 fps clip: every 3rd frame of a 30 s clip; small steps keep the tracker reliable).
+MAX_TRACK_FRAMES = 300
+# Focal priors that SfM starts from, times max(W, H): COLMAP's default 1.2 (a 45 degree field of view
+# across the long side) and wider lenses down to 0.35 (110 degrees): bundle adjustment started far
+# from the true focal length can stop in another minimum (on TartanAir P000, 90 degrees, priors of
+# 0.8 .. 1.2 end at 260 .. 269 px for a true 160 px). The best-fitting model is kept (choose_model).
+PRIOR_FOCAL_FACTORS = (0.35, 0.5, 0.8, 1.2)
 # Sanity bounds (see the module docstring).
-# Registered images: the focal length is fixed by the views' geometry, not their share; on a
-# low-texture sequence (TartanAir P000) COLMAP registered 7 of 40 frames and still got the focal
-# length within 1% (SIMPLE_RADIAL, SIFT peak threshold 0.002: 159.4 px for 160), so the floor is an
-# absolute count plus a small share, and the share sets the confidence.
+# Registered images: the focal length is fixed by the views' geometry, not their share, so the floor
+# is an absolute count plus a small share, and the share sets the confidence.
 MIN_REGISTERED_FRACTION = 0.15
 MIN_REGISTERED_IMAGES = 6
 MEDIUM_REGISTERED_FRACTION = 0.5
@@ -77,12 +88,15 @@ class SelfCalibConfig:
     """Settings of :func:`self_calibrate`.
 
     Attributes:
-        n_frames: frames of the subset given to COLMAP (evenly spaced over the input).
+        n_frames: keyframes per half (up to ``2 n_frames`` keyframes are reconstructed).
         camera_model: ``SIMPLE_PINHOLE`` (one focal length) or ``SIMPLE_RADIAL`` (+ one radial coefficient).
-        overlap: COLMAP sequential matching neighbours.
+        overlap: each keyframe is matched with its next ``overlap`` keyframes.
         seed: COLMAP's random seed.
-        consistency_check: estimate twice, on two interleaved halves of ``2 n_frames`` candidate
-            frames, and require the focal lengths to agree (the result is their mean).
+        consistency_check: also reconstruct the two interleaved halves of the keyframes and require
+            their focal lengths to agree (:data:`MAX_FOCAL_DISAGREEMENT`).
+        prior_factors: focal priors, times ``max(W, H)``, that SfM starts from (:data:`PRIOR_FOCAL_FACTORS`).
+        max_track_frames: frames tracked, evenly spaced over the input.
+        num_threads: COLMAP threads.
     """
 
     n_frames: int = DEFAULT_CALIB_FRAMES
@@ -90,6 +104,9 @@ class SelfCalibConfig:
     overlap: int = 10
     seed: int = 0
     consistency_check: bool = True
+    prior_factors: tuple = PRIOR_FOCAL_FACTORS
+    max_track_frames: int = MAX_TRACK_FRAMES
+    num_threads: int = 1
 
 
 @dataclass
@@ -106,6 +123,8 @@ class CalibEstimate:
         registered, frames: images registered / given.
         reprojection_error_px: mean reprojection error of the model.
         seconds: COLMAP wall time.
+        keyframes: the frames reconstructed (numbers in the raw input).
+        candidates: per focal prior: registered images, refined focal length, reprojection error.
     """
 
     intrinsics: np.ndarray
@@ -118,6 +137,8 @@ class CalibEstimate:
     frames: int = 0
     reprojection_error_px: float | None = None
     seconds: float = 0.0
+    keyframes: list = field(default_factory=list)
+    candidates: list = field(default_factory=list)
 
     @property
     def trusted(self) -> bool:
@@ -127,7 +148,8 @@ class CalibEstimate:
         return {"intrinsics": [float(v) for v in self.intrinsics], "distortion": [float(v) for v in self.distortion],
                 "image_size": list(self.image_size), "confidence": self.confidence, "checks": self.checks,
                 "problems": self.problems, "registered": self.registered, "frames": self.frames,
-                "reprojection_error_px": self.reprojection_error_px, "seconds": round(self.seconds, 3)}
+                "reprojection_error_px": self.reprojection_error_px, "seconds": round(self.seconds, 3),
+                "keyframes": self.keyframes, "candidates": self.candidates}
 
 
 def focal_bounds(width: int) -> tuple[float, float]:
@@ -141,102 +163,132 @@ def subset_indices(n: int, k: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n - 1, min(n, k))).astype(np.int64))
 
 
+def _grey(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def _focal(params, camera_model: str) -> tuple[np.ndarray, np.ndarray]:
+    """``K (4,)`` (OpenCV centres) and ``dist (4,)`` from COLMAP's ``f cx cy [k]``."""
+    p = np.asarray(params, np.float64)
+    K = np.array([p[0], p[0], p[1] - COLMAP_PIXEL_OFFSET, p[2] - COLMAP_PIXEL_OFFSET])
+    dist = np.zeros(4)
+    if camera_model == "SIMPLE_RADIAL":
+        dist[0] = p[3]
+    return K, dist
+
+
+def choose_model(results: list) -> int:
+    """Index of the reconstruction to keep: the most registered images, then the lowest mean
+    reprojection error (bundle adjustment from a prior far from the truth can stop in another
+    minimum, which fits the tracks worse: TartanAir P000, 38 keyframes, priors 0.35 .. 1.2 max(W, H):
+    169 px at 0.72 px error vs 224 .. 269 px at 0.86 .. 0.95 px, for a true 160 px)."""
+    def key(i):
+        r = results[i]
+        ok = r.camera_params is not None and r.mean_reprojection_error is not None
+        return (ok, r.n_registered, -(r.mean_reprojection_error if ok else np.inf))
+    return max(range(len(results)), key=key)
+
+
 def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool = True,
                    raise_untrusted: bool = True) -> CalibEstimate:
-    """Estimate the pinhole (+ radial) camera of ``source`` with COLMAP.
+    """Estimate the pinhole (+ radial) camera of ``source`` with COLMAP on KLT tracks.
 
     Args:
         source: a :class:`~stvo.data.FrameSource` opened with any distortion-free placeholder
-            camera (its intrinsics only seed COLMAP: :func:`stvo.data.calib.guess_intrinsics`).
+            camera (its intrinsics are not used: :func:`calibrate_input`).
         config: :class:`SelfCalibConfig`.
-        progress: COLMAP progress on stderr.
+        progress: progress on stderr.
         raise_untrusted: raise when the estimate cannot be trusted (else return it with
             ``confidence="untrusted"``).
     Raises:
         InputError: too few frames, or (``raise_untrusted``) an untrusted estimate; the message
             says what failed and what to do.
     """
-    from stvo.data.calib import guess_intrinsics
-    from stvo_map.colmap_sfm import ColmapSfmConfig, run_sfm
+    import sys
+
+    from stvo_map.klt_tracks import select_keyframes, track_frames
+    from stvo_map.track_sfm import run_track_sfm
 
     cfg = config or SelfCalibConfig()
     n = len(source)
     if n < MIN_REGISTERED_IMAGES:
         raise InputError(f"--calib auto: {n} frames; self-calibration needs at least {MIN_REGISTERED_IMAGES}; {ADVICE}")
     W, H = source.image_size
-    prior = guess_intrinsics((W, H))  # COLMAP's prior: f = 1.2 max(W, H), centred principal point
-    cand = subset_indices(n, 2 * cfg.n_frames)
-    halves = (cand[0::2], cand[1::2]) if cfg.consistency_check and len(cand) >= 2 * MIN_REGISTERED_IMAGES else (cand,)
+    centre = ((W - 1) / 2.0, (H - 1) / 2.0)  # the principal point stays at the image centre (module docstring)
+    tracked = subset_indices(n, cfg.max_track_frames)
+    grey, source_index = [], []
+    for i in tracked:
+        fr = source[int(i)]
+        grey.append(_grey(fr.image))
+        source_index.append(int(getattr(fr, "source_index", i)))
+    tracks = track_frames(grey, progress=progress)
+    kf = select_keyframes(tracks, 2 * cfg.n_frames if cfg.consistency_check else cfg.n_frames,
+                          min_keyframes=2 * MIN_REGISTERED_IMAGES if cfg.consistency_check else MIN_REGISTERED_IMAGES)
+    seconds = 0.0
 
-    def estimate(idx):
-        frames = []
-        for i in idx:
-            fr = source[int(i)]
-            fr.intrinsics = prior  # COLMAP starts from its prior whatever placeholder opened the source
-            frames.append(fr)
-        sfm = run_sfm(frames, ColmapSfmConfig(overlap=cfg.overlap, seed=cfg.seed, camera_model=cfg.camera_model,
-                                              refine_intrinsics=True), progress=progress)
-        K, dist = prior.copy(), np.zeros(4)
-        if sfm.camera_params is not None and sfm.n_registered >= 2:
-            p = sfm.camera_params
-            if cfg.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):  # f cx cy [k]
-                K = np.array([p[0], p[0], p[1] - COLMAP_PIXEL_OFFSET, p[2] - COLMAP_PIXEL_OFFSET])
-                if cfg.camera_model == "SIMPLE_RADIAL":
-                    dist[0] = p[3]
-            else:  # PINHOLE: fx fy cx cy
-                K = np.array([p[0], p[1], p[2] - COLMAP_PIXEL_OFFSET, p[3] - COLMAP_PIXEL_OFFSET])
-        return sfm, K, dist
+    def sfm(keyframes, f0):
+        r = run_track_sfm(grey, tracks, keyframes, [f0, f0, *centre], camera_model=cfg.camera_model,
+                          overlap=cfg.overlap, seed=cfg.seed, num_threads=cfg.num_threads)
+        if progress:
+            f = "-" if r.camera_params is None else f"{r.camera_params[0]:.1f} px"
+            print(f"calib: prior {f0:.0f} px -> {r.n_registered}/{r.n_frames} registered, focal {f}, "
+                  f"reprojection {r.mean_reprojection_error or float('nan'):.2f} px ({r.seconds:.0f} s)",
+                  file=sys.stderr)
+        return r
 
-    sfm, K, dist = estimate(halves[0])
-    seconds = float(sum(sfm.seconds.values()))
+    results = []
+    for fac in cfg.prior_factors:
+        results.append(sfm(kf, fac * max(W, H)))
+        seconds += results[-1].seconds
+    best = results[choose_model(results)]
+    K, dist = np.array([best.prior_focal, best.prior_focal, *centre]), np.zeros(4)
     checks, problems = {}, []
-    frac = sfm.n_registered / max(sfm.n_frames, 1)
-    enough = frac >= MIN_REGISTERED_FRACTION and sfm.n_registered >= MIN_REGISTERED_IMAGES
+    frac = best.n_registered / max(best.n_frames, 1)
+    enough = frac >= MIN_REGISTERED_FRACTION and best.n_registered >= MIN_REGISTERED_IMAGES
     checks["registered_fraction"] = {"value": frac, "min": MIN_REGISTERED_FRACTION, "ok": bool(enough)}
-    if not checks["registered_fraction"]["ok"]:
-        problems.append(f"COLMAP registered only {sfm.n_registered} of {sfm.n_frames} frames "
+    if not enough:
+        problems.append(f"COLMAP registered only {best.n_registered} of {best.n_frames} frames "
                         "(static camera, too little texture, or too fast motion)")
-    f = 0.5 * (K[0] + K[1])
-    if sfm.camera_params is not None and sfm.n_registered >= 2:
+    if best.camera_params is not None and best.n_registered >= 2:
+        K, dist = _focal(best.camera_params, cfg.camera_model)
+        f = float(K[0])
         lo, hi = focal_bounds(W)
         checks["focal_px"] = {"value": f, "min": lo, "max": hi, "ok": bool(lo <= f <= hi)}
         if not checks["focal_px"]["ok"]:
             problems.append(f"focal length {f:.1f} px is outside {lo:.0f}..{hi:.0f} px "
                             f"(a {FOV_RANGE_DEG[0]:.0f}..{FOV_RANGE_DEG[1]:.0f} degree field of view)")
-        change = abs(f - prior[0]) / prior[0]
+        change = abs(f - best.prior_focal) / best.prior_focal
         checks["focal_refined"] = {"value": change, "min": MIN_FOCAL_CHANGE, "ok": bool(change >= MIN_FOCAL_CHANGE)}
         if not checks["focal_refined"]["ok"]:
-            problems.append("bundle adjustment did not refine the focal length (it stayed at COLMAP's prior)")
+            problems.append("bundle adjustment did not refine the focal length (it stayed at its prior)")
         if cfg.camera_model == "SIMPLE_RADIAL":
             checks["k1"] = {"value": float(dist[0]), "max_abs": MAX_ABS_K1, "ok": bool(abs(dist[0]) <= MAX_ABS_K1)}
             if not checks["k1"]["ok"]:
                 problems.append(f"radial distortion k1={dist[0]:.2f} is beyond {MAX_ABS_K1} (a fisheye lens?)")
     else:
         problems.append("COLMAP built no model")
-    err = sfm.mean_reprojection_error
+    err = best.mean_reprojection_error
     checks["reprojection_error_px"] = {"value": err, "max": MAX_REPROJECTION_PX,
                                        "ok": bool(err is not None and err <= MAX_REPROJECTION_PX)}
     if err is not None and err > MAX_REPROJECTION_PX:
         problems.append(f"mean reprojection error {err:.2f} px > {MAX_REPROJECTION_PX} px")
     confirmed = False
-    if not problems and len(halves) == 2:
-        # the same estimate from the other, interleaved half of the frames: agreement = confidence
-        sfm2, K2, dist2 = estimate(halves[1])
-        seconds += float(sum(sfm2.seconds.values()))
-        f2 = 0.5 * (K2[0] + K2[1])
-        if sfm2.n_registered >= MIN_REGISTERED_IMAGES and sfm2.camera_params is not None:
-            spread = abs(f - f2) / (0.5 * (f + f2))
-            checks["focal_agreement"] = {"value": spread, "max": MAX_FOCAL_DISAGREEMENT, "f_other_px": f2,
+    if not problems and cfg.consistency_check and len(kf) >= 2 * MIN_REGISTERED_IMAGES:
+        # two independent estimates from the interleaved halves of the keyframes, from the kept prior
+        halves = [sfm(h, best.prior_focal) for h in (kf[0::2], kf[1::2])]
+        seconds += sum(h.seconds for h in halves)
+        if all(h.camera_params is not None and h.n_registered >= MIN_REGISTERED_IMAGES for h in halves):
+            fh = [float(h.camera_params[0]) for h in halves]
+            spread = abs(fh[0] - fh[1]) / (0.5 * (fh[0] + fh[1]))
+            checks["focal_agreement"] = {"value": spread, "max": MAX_FOCAL_DISAGREEMENT, "f_halves_px": fh,
                                          "ok": bool(spread <= MAX_FOCAL_DISAGREEMENT)}
             if spread > MAX_FOCAL_DISAGREEMENT:
                 problems.append(f"the focal length is not determined by these frames: two halves of them give "
-                                f"{f:.1f} and {f2:.1f} px")
+                                f"{fh[0]:.1f} and {fh[1]:.1f} px")
             else:
                 confirmed = True
-                K, dist = 0.5 * (K + K2), 0.5 * (dist + dist2)
-                sfm_frac2 = sfm2.n_registered / max(sfm2.n_frames, 1)
-                frac = min(frac, sfm_frac2)
-                err = max(err, sfm2.mean_reprojection_error or err)
     if problems or not all(c["ok"] for c in checks.values()):
         confidence = "untrusted"
     elif confirmed and frac >= HIGH_REGISTERED_FRACTION and err <= HIGH_REPROJECTION_PX:
@@ -245,9 +297,15 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         confidence = "medium"
     else:
         confidence = "low"
+    candidates = [{"prior_focal_px": r.prior_focal, "registered": r.n_registered, "frames": r.n_frames,
+                   "focal_px": None if r.camera_params is None else float(r.camera_params[0]),
+                   "reprojection_error_px": r.mean_reprojection_error, "seconds": round(r.seconds, 3)}
+                  for r in results]
     est = CalibEstimate(intrinsics=K, distortion=dist, image_size=(W, H), confidence=confidence, checks=checks,
-                        problems=problems, registered=sfm.n_registered, frames=sfm.n_frames,
-                        reprojection_error_px=err, seconds=seconds)
+                        problems=problems, registered=best.n_registered, frames=best.n_frames,
+                        reprojection_error_px=err, seconds=seconds,
+                        keyframes=[source_index[int(k)] for k in kf],
+                        candidates=candidates)
     if raise_untrusted and not est.trusted:
         raise InputError(f"--calib auto: the estimated camera cannot be trusted ({'; '.join(problems)}); {ADVICE}")
     return est

@@ -97,6 +97,19 @@ def test_bench_kitti_numbers_are_runs(kitti_bench, kitti_root):
     assert r98["status"] == "failed" and "tracking" in r98["error"]
 
 
+def test_bench_kitti_number_equals_a_separate_run(kitti_bench, kitti_root, tmp_path):
+    """A user's own `stvo-map run` of the sequence with the protocol's options (a separate process)
+    gives the table's number: on the CPU the VO is deterministic."""
+    res, out = kitti_bench
+    rec = json.loads((out / "bench.json").read_text())
+    run = _cli("run", kitti_root / "sequences" / "06", "--out", tmp_path / "run", "--matcher", "dis",
+               "--preset", "kitti", "--stride", 3, "--resize", KITTI_SMALL, "--max-frames", FRAMES,
+               "--device", "cpu", "--quiet")
+    assert run.returncode == 0, run.stderr
+    own = json.loads((tmp_path / "run" / "ate.json").read_text())["rmse"]
+    assert rec["tables"]["ate"]["dis"]["06"] == pytest.approx(own, rel=1e-9)
+
+
 def test_bench_tartanair(shared_data, tmp_path):
     res = _cli("bench", "tartanair", shared_data / "tartanair", "--matcher", "dis", "--runs", "1",
                "--max-frames", FRAMES, "--device", "cpu", "--out", tmp_path, "--quiet")
