@@ -7,7 +7,9 @@ length and principal point against the true ones (relative to the true focal / t
 confidence, COLMAP seconds, and both runs' Sim(3) ATE (ratio estimated / true).
 
 * KITTI 07, frames 0-159 at half resolution (``--resize 613x185``), stride 1;
-* TartanAir P000 (320x240), 100 frames.
+* TartanAir P000 (320x240), 100 frames;
+* the synthetic generator's video (room scene, handheld trajectory, 256x192, f = 180 px, 48
+  frames; written to the work folder without its calib.txt being used by the auto run).
 
 Usage:
     .venv/bin/python scripts/bench_calib.py                      # table + outputs/bench_calib.json
@@ -33,7 +35,21 @@ SHARED = Path(os.environ.get("STVO_SHARED_DATA", REPO.parent / "shared" / "data"
 SEQUENCES = {
     "kitti07": (SHARED / "kitti" / "sequences" / "07", ["--resize", "613x185"]),
     "tartanair": (SHARED / "tartanair" / "P000_320x240", []),
+    "synthetic": (None, []),  # rendered on the fly (synthetic_video)
 }
+SYNTH_SIZE, SYNTH_F, SYNTH_FRAMES = (256, 192), 180.0, 48  # as tests/stvo_map/test_calib_auto.py
+
+
+def synthetic_video(work: Path) -> Path:
+    """The synthetic generator's video with its ground truth (``--gt``) and true ``calib.txt``."""
+    from stvo.data.synthetic import SynthConfig, render_sequence, write_video
+
+    d = work / "synthetic_video"
+    if not (d / "video.mkv").is_file():
+        seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=SYNTH_FRAMES,
+                                          width=SYNTH_SIZE[0], height=SYNTH_SIZE[1], fx=SYNTH_F, fy=SYNTH_F, seed=3))
+        return write_video(seq, d, codec="ffv1")
+    return d / "video.mkv"
 
 
 def main() -> int:
@@ -46,7 +62,10 @@ def main() -> int:
     rows = []
     for name in args.only or sorted(SEQUENCES):
         path, extra = SEQUENCES[name]
-        if not path.is_dir():
+        if path is None:
+            path = synthetic_video(Path(args.work))
+            extra = ["--gt", str(path.parent / "groundtruth.txt")]
+        if not path.exists():
             print(f"{name}: {path} not found, skipped", file=sys.stderr)
             continue
         opts = ["--matcher", "dis", "--device", "cpu", "--quiet", *extra]
@@ -65,7 +84,8 @@ def main() -> int:
             row[f"{mode}_ate"] = info.get("ate", {}).get("rmse")
             if mode == "auto":
                 ca = info["calib_auto"]
-                src = open_input(path)  # the dataset's own calibration
+                # the dataset's own calibration (the synthetic video's calib.txt next to it)
+                src = open_input(path)
                 K = src.native_intrinsics
                 W, H = src.native_size
                 est = ca["native_intrinsics"]

@@ -1,7 +1,7 @@
 """``--calib auto``: estimate the camera of an uncalibrated video with COLMAP self-calibration.
 
 1. **Tracks**: corners are tracked through the clip (KLT, :mod:`stvo_map.klt_tracks`; up to
-   :data:`MAX_TRACK_FRAMES` frames evenly spaced over the input): frame-to-frame tracking finds
+   :data:`MAX_TRACK_FRAMES` consecutive frames of the input): frame-to-frame tracking finds
    correspondences on low-texture, repetitive scenes where SIFT matching does not (TartanAir P000:
    COLMAP's SIFT registered 9 of 50 frames, the tracks 54 of 60).
 2. **Keyframes by image motion**: a frame is kept when the tracks moved far enough since the
@@ -54,8 +54,8 @@ from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET
 # Keyframes given to COLMAP: enough views for a stable focal length, few enough for seconds per
 # reconstruction on a CPU (60 keyframes of 320x240: ~10 s).
 DEFAULT_CALIB_FRAMES = 30  # per half; two halves (see MAX_FOCAL_DISAGREEMENT)
-# Frames tracked (KLT), evenly spaced over the input: a long video is thinned to this many (300
-# frames of a 30 fps clip: every 3rd frame of a 30 s clip; small steps keep the tracker reliable).
+# Frames tracked (KLT): the first this many of the input, consecutive (the tracker needs small steps;
+# 10 s of a 30 fps clip, 30 s of KITTI's 10 Hz; thinning a long video instead would break the tracks).
 MAX_TRACK_FRAMES = 300
 # Focal priors that SfM starts from, times max(W, H): COLMAP's default 1.2 (a 45 degree field of view
 # across the long side) and wider lenses down to 0.35 (110 degrees): bundle adjustment started far
@@ -95,7 +95,7 @@ class SelfCalibConfig:
         consistency_check: also reconstruct the two interleaved halves of the keyframes and require
             their focal lengths to agree (:data:`MAX_FOCAL_DISAGREEMENT`).
         prior_factors: focal priors, times ``max(W, H)``, that SfM starts from (:data:`PRIOR_FOCAL_FACTORS`).
-        max_track_frames: frames tracked, evenly spaced over the input.
+        max_track_frames: frames tracked (the first ones of the input).
         num_threads: COLMAP threads.
     """
 
@@ -158,11 +158,6 @@ def focal_bounds(width: int) -> tuple[float, float]:
     return width / 2.0 / math.tan(math.radians(hi) / 2.0), width / 2.0 / math.tan(math.radians(lo) / 2.0)
 
 
-def subset_indices(n: int, k: int) -> np.ndarray:
-    """``min(n, k)`` frame indices evenly spaced over ``0 .. n-1`` (first and last included)."""
-    return np.unique(np.round(np.linspace(0, n - 1, min(n, k))).astype(np.int64))
-
-
 def _grey(image: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -182,8 +177,9 @@ def _focal(params, camera_model: str) -> tuple[np.ndarray, np.ndarray]:
 def choose_model(results: list) -> int:
     """Index of the reconstruction to keep: the most registered images, then the lowest mean
     reprojection error (bundle adjustment from a prior far from the truth can stop in another
-    minimum, which fits the tracks worse: TartanAir P000, 38 keyframes, priors 0.35 .. 1.2 max(W, H):
-    169 px at 0.72 px error vs 224 .. 269 px at 0.86 .. 0.95 px, for a true 160 px)."""
+    minimum, which fits the tracks worse: TartanAir P000, 60 keyframes, priors 0.35 / 0.5 max(W, H):
+    165.7 / 165.5 px at 0.68 / 0.69 px error, priors 0.8 / 1.2: 259.8 / 261.3 px at 0.85 px, for a
+    true 160 px)."""
     def key(i):
         r = results[i]
         ok = r.camera_params is not None and r.mean_reprojection_error is not None
@@ -217,7 +213,7 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         raise InputError(f"--calib auto: {n} frames; self-calibration needs at least {MIN_REGISTERED_IMAGES}; {ADVICE}")
     W, H = source.image_size
     centre = ((W - 1) / 2.0, (H - 1) / 2.0)  # the principal point stays at the image centre (module docstring)
-    tracked = subset_indices(n, cfg.max_track_frames)
+    tracked = np.arange(min(n, cfg.max_track_frames))  # contiguous: the tracker needs small steps
     grey, source_index = [], []
     for i in tracked:
         fr = source[int(i)]

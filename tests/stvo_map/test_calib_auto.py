@@ -65,3 +65,33 @@ def test_calib_auto_static_clip_exits_2_with_one_line(rendered, tmp_path):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "--calib auto" in lines[0] and "--intrinsics" in lines[0]
     assert not (tmp_path / "run" / "trajectory_tum.txt").exists()
+
+
+def test_calib_auto_textureless_clip_exits_2_with_one_line(rendered, tmp_path):
+    import dataclasses
+
+    n = 12
+    flat = dataclasses.replace(rendered, images=np.full_like(rendered.images[:n], 128),
+                               timestamps=rendered.timestamps[:n], T_wc=rendered.T_wc[:n], depths=rendered.depths[:n])
+    video = write_video(flat, tmp_path / "flat", codec="ffv1")
+    res = _cli("run", video, "--out", tmp_path / "run", "--calib", "auto", "--matcher", "dis", "--quiet")
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--calib auto" in lines[0] and "registered" in lines[0]
+    assert not (tmp_path / "run" / "trajectory_tum.txt").exists()
+
+
+def test_calib_auto_tartanair_p000(shared_data):
+    """Low texture, repetitive tiles, a 90 degree field of view (far from COLMAP's prior 1.2 max(W, H)):
+    the KLT tracks and the several focal priors recover the camera (true fx = fy = 160, c = (160, 120))."""
+    from stvo_map.self_calib import calibrate_input
+
+    est = calibrate_input(shared_data / "tartanair" / "P000_320x240", progress=False)
+    fx, fy, cx, cy = est["native_intrinsics"]
+    assert abs(fx - 160.0) / 160.0 < 0.05 and abs(fy - 160.0) / 160.0 < 0.05
+    assert abs(cx - 160.0) / 320 < 0.05 and abs(cy - 120.0) / 240 < 0.05
+    assert est["confidence"] in ("high", "medium") and est["checks"]["focal_agreement"]["ok"]
+    # the kept model is the best-fitting of the priors' (most registered, then lowest reprojection error)
+    cands = [c for c in est["candidates"] if c["focal_px"] is not None]
+    top = max(c["registered"] for c in cands)
+    assert est["reprojection_error_px"] == min(c["reprojection_error_px"] for c in cands if c["registered"] == top)
