@@ -83,10 +83,16 @@ def test_calib_auto_textureless_clip_exits_2_with_one_line(rendered, tmp_path):
 
 def test_calib_auto_tartanair_p000(shared_data):
     """Low texture, repetitive tiles, a 90 degree field of view (far from COLMAP's prior 1.2 max(W, H)):
-    the KLT tracks and the several focal priors recover the camera (true fx = fy = 160, c = (160, 120))."""
-    from stvo_map.self_calib import calibrate_input
+    the KLT tracks and the focal priors recover the camera (true fx = fy = 160, c = (160, 120)).
 
-    est = calibrate_input(shared_data / "tartanair" / "P000_320x240", progress=False)
+    Two of the default priors (test time): the widest and COLMAP's own 1.2 max(W, H), from which
+    bundle adjustment ends in a worse-fitting minimum (~260 px) that the choice must reject."""
+    from stvo_map.self_calib import PRIOR_FOCAL_FACTORS, SelfCalibConfig, calibrate_input
+
+    priors = (PRIOR_FOCAL_FACTORS[0], PRIOR_FOCAL_FACTORS[-1])
+    est = calibrate_input(shared_data / "tartanair" / "P000_320x240", progress=False,
+                          config=SelfCalibConfig(prior_factors=priors))
+    assert len(est["candidates"]) == 2
     fx, fy, cx, cy = est["native_intrinsics"]
     assert abs(fx - 160.0) / 160.0 < 0.05 and abs(fy - 160.0) / 160.0 < 0.05
     assert abs(cx - 160.0) / 320 < 0.05 and abs(cy - 120.0) / 240 < 0.05
