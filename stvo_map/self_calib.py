@@ -79,6 +79,9 @@ MIN_FOCAL_CHANGE = 1e-3  # relative: a focal length still at its prior was not e
 # frames do not determine (low texture, little parallax) shows up as disagreement.
 MAX_FOCAL_DISAGREEMENT = 0.05
 
+# --calib-model names of the COLMAP camera models
+CALIB_MODELS = {"pinhole": "SIMPLE_PINHOLE", "radial": "SIMPLE_RADIAL"}
+
 ADVICE = ("pass the camera with --intrinsics fx,fy,cx,cy or --calib FILE (e.g. from an OpenCV checkerboard "
           "calibration), or use a clip where the camera moves (translates) through a textured scene")
 

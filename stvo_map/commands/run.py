@@ -71,9 +71,12 @@ def add_parser(sub) -> None:
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--calib", metavar="FILE|auto", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
                      "(default: the dataset's, or calib.txt next to a video / in an image folder); 'auto': "
-                     "estimate the camera with COLMAP self-calibration on a short subset of frames, checked "
+                     "estimate the camera with COLMAP self-calibration on tracked keyframes, checked "
                      "and written to calib_estimated.txt (exit 2 when it cannot be trusted)")
     cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images")
+    p.add_argument("--calib-model", choices=["pinhole", "radial"], default="pinhole",
+                   help="camera model of --calib auto: pinhole (one focal length, default) or radial "
+                        "(+ one radial distortion coefficient)")
     p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
                    help="correspondence source (default auto: stvo if its weights exist, else dis)")
     p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo")
@@ -173,9 +176,10 @@ def run(args: argparse.Namespace) -> int:
     end = None if args.max_frames is None else args.max_frames * args.stride
     calib, intrinsics, calib_auto = args.calib, parse_intrinsics(args.intrinsics), None
     if calib == CALIB_AUTO:  # self-calibration (stvo_map.self_calib); untrusted -> InputError, exit 2
-        from stvo_map.self_calib import calibrate_input
+        from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
 
         calib_auto = calibrate_input(args.input, stride=args.stride, end=end, resize=parse_resize(args.resize),
+                                     config=SelfCalibConfig(camera_model=CALIB_MODELS[args.calib_model]),
                                      progress=not args.quiet)
         calib, intrinsics = None, calib_auto["calib"]
     src = open_input(args.input, calib=calib, intrinsics=intrinsics,

@@ -101,3 +101,19 @@ def test_calib_auto_tartanair_p000(shared_data):
     cands = [c for c in est["candidates"] if c["focal_px"] is not None]
     top = max(c["registered"] for c in cands)
     assert est["reprojection_error_px"] == min(c["reprojection_error_px"] for c in cands if c["registered"] == top)
+
+
+def test_calib_auto_radial_model(rendered, tmp_path):
+    """``--calib-model radial`` (SIMPLE_RADIAL): the focal length within 5 % and a small radial
+    coefficient for the generator's distortion-free camera (one prior, one model: test time)."""
+    from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
+
+    video = write_video(rendered, tmp_path / "video", codec="ffv1")
+    (video.parent / "calib.txt").unlink()
+    cfg = SelfCalibConfig(camera_model=CALIB_MODELS["radial"], prior_factors=(0.8,), consistency_check=False)
+    est = calibrate_input(video, config=cfg, progress=False)  # all 48 frames: the radial term needs the views
+    f = est["native_intrinsics"][0]
+    assert abs(f - F) / F < 0.05
+    k1 = est["calib"][4]
+    assert k1 != 0.0 and abs(k1) < 0.05 and est["calib"][5:] == [0.0, 0.0, 0.0]
+    assert est["confidence"] == "low"  # no second estimate to confirm it
