@@ -13,7 +13,8 @@
    each prior of :data:`PRIOR_FOCAL_FACTORS` ``x max(W, H)``; the model with the most registered
    images, then the lowest reprojection error, is kept (:func:`choose_model`).
 4. **Consistency**: the interleaved halves of the keyframes are reconstructed again from the kept
-   prior; their focal lengths must agree within :data:`MAX_FOCAL_DISAGREEMENT`.
+   prior; their focal lengths and the one from all keyframes must agree within
+   :data:`MAX_FOCAL_DISAGREEMENT` (largest minus smallest, over their mean).
 
 The principal point stays at the image centre, as COLMAP does by default (from a video it is
 poorly constrained; real cameras have it within a few % of the centre). The pinhole is the
@@ -27,8 +28,9 @@ The estimate is checked before it is used:
 * radial coefficient ``|k| <=`` :data:`MAX_ABS_K1`;
 * mean reprojection error ``<=`` :data:`MAX_REPROJECTION_PX`;
 * the focal length moved away from its prior (BA that cannot refine it leaves it at the prior);
-* the two halves' focal lengths agree within :data:`MAX_FOCAL_DISAGREEMENT` (a focal length the
-  frames do not determine shows up here).
+* the two halves' focal lengths and the full estimate agree within :data:`MAX_FOCAL_DISAGREEMENT`
+  (a focal length the frames do not determine shows up here: on the first 80 frames of KITTI 07,
+  forward motion, all keyframes gave 572 px and the halves 454 / 466 px for a true 351 px).
 
 Confidence: ``high`` when every check passes with margin (registered fraction
 ``>=`` :data:`HIGH_REGISTERED_FRACTION`, reprojection error ``<=`` :data:`HIGH_REPROJECTION_PX`),
@@ -177,16 +179,19 @@ def _focal(params, camera_model: str) -> tuple[np.ndarray, np.ndarray]:
     return K, dist
 
 
-def choose_model(results: list) -> int:
-    """Index of the reconstruction to keep: the most registered images, then the lowest mean
-    reprojection error (bundle adjustment from a prior far from the truth can stop in another
-    minimum, which fits the tracks worse: TartanAir P000, 60 keyframes, priors 0.35 / 0.5 max(W, H):
-    165.7 / 165.5 px at 0.68 / 0.69 px error, priors 0.8 / 1.2: 259.8 / 261.3 px at 0.85 px, for a
-    true 160 px)."""
+def choose_model(results: list, focal_range: tuple[float, float] | None = None) -> int:
+    """Index of the reconstruction to keep: one with a focal length inside ``focal_range`` (when
+    any has: bundle adjustment can also collapse to a focal length no lens has, e.g. 79 px on the
+    first 80 frames of KITTI 07 at 608x184, forward motion, true 351 px), then the most registered
+    images, then the lowest mean reprojection error (bundle adjustment from a prior far from the
+    truth can stop in another minimum, which fits the tracks worse: TartanAir P000, 60 keyframes,
+    priors 0.35 / 0.5 max(W, H): 165.7 / 165.5 px at 0.68 / 0.69 px error, priors 0.8 / 1.2:
+    259.8 / 261.3 px at 0.85 px, for a true 160 px)."""
     def key(i):
         r = results[i]
         ok = r.camera_params is not None and r.mean_reprojection_error is not None
-        return (ok, r.n_registered, -(r.mean_reprojection_error if ok else np.inf))
+        inside = ok and (focal_range is None or focal_range[0] <= r.camera_params[0] <= focal_range[1])
+        return (ok, inside, r.n_registered, -(r.mean_reprojection_error if ok else np.inf))
     return max(range(len(results)), key=key)
 
 
@@ -241,7 +246,7 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     for fac in cfg.prior_factors:
         results.append(sfm(kf, fac * max(W, H)))
         seconds += results[-1].seconds
-    best = results[choose_model(results)]
+    best = results[choose_model(results, focal_bounds(W))]
     K, dist = np.array([best.prior_focal, best.prior_focal, *centre]), np.zeros(4)
     checks, problems = {}, []
     frac = best.n_registered / max(best.n_frames, 1)
@@ -280,12 +285,14 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         seconds += sum(h.seconds for h in halves)
         if all(h.camera_params is not None and h.n_registered >= MIN_REGISTERED_IMAGES for h in halves):
             fh = [float(h.camera_params[0]) for h in halves]
-            spread = abs(fh[0] - fh[1]) / (0.5 * (fh[0] + fh[1]))
+            # the halves must agree with each other and with the estimate from all keyframes
+            fs = np.array([float(K[0]), *fh])
+            spread = float((fs.max() - fs.min()) / fs.mean())
             checks["focal_agreement"] = {"value": spread, "max": MAX_FOCAL_DISAGREEMENT, "f_halves_px": fh,
                                          "ok": bool(spread <= MAX_FOCAL_DISAGREEMENT)}
             if spread > MAX_FOCAL_DISAGREEMENT:
-                problems.append(f"the focal length is not determined by these frames: two halves of them give "
-                                f"{fh[0]:.1f} and {fh[1]:.1f} px")
+                problems.append(f"the focal length is not determined by these frames: all of them give "
+                                f"{K[0]:.1f} px, two halves of them {fh[0]:.1f} and {fh[1]:.1f} px")
             else:
                 confirmed = True
     if problems or not all(c["ok"] for c in checks.values()):

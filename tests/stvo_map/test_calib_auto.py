@@ -117,3 +117,19 @@ def test_calib_auto_radial_model(rendered, tmp_path):
     k1 = est["calib"][4]
     assert k1 != 0.0 and abs(k1) < 0.05 and est["calib"][5:] == [0.0, 0.0, 0.0]
     assert est["confidence"] == "low"  # no second estimate to confirm it
+
+
+def test_choose_model_rule():
+    """Inside the field-of-view bounds first, then most registered, then lowest reprojection error."""
+    from stvo_map.self_calib import choose_model
+    from stvo_map.track_sfm import TrackSfmResult
+
+    def res(f, reg, err):
+        return TrackSfmResult(n_frames=60, n_registered=reg, camera_params=np.array([f, 160.5, 120.5]),
+                              mean_reprojection_error=err)
+
+    results = [res(80.0, 60, 0.5), res(262.0, 54, 0.85), res(166.0, 54, 0.68), res(170.0, 50, 0.3),
+               TrackSfmResult(n_frames=60)]
+    assert choose_model(results, (100.0, 900.0)) == 2  # 80 px is outside; 54 registered; 0.68 < 0.85 px
+    assert choose_model(results) == 0  # without bounds the most registered wins
+    assert choose_model([TrackSfmResult(n_frames=60), res(300.0, 3, 1.5)], (100.0, 900.0)) == 1
