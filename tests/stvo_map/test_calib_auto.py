@@ -1,5 +1,6 @@
-"""``stvo-map run --calib auto``: COLMAP self-calibration recovers the synthetic generator's known
-focal length; a static clip exits 2 with one line."""
+"""``stvo-map run --calib auto``: COLMAP self-calibration on KLT tracks recovers the synthetic
+generator's known focal length (pinhole and radial models) and TartanAir P000's; static and
+textureless clips exit 2 with one line; the rule that picks among the focal priors' models."""
 from __future__ import annotations
 
 import json
