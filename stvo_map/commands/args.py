@@ -68,9 +68,12 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
     return [
         cam.add_argument("--calib", metavar="FILE|auto", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
                          "(default: the dataset's, or calib.txt next to a video / in an image folder); 'auto': "
-                         "estimate the camera with COLMAP self-calibration on a short subset of frames, checked "
+                         "estimate the camera with COLMAP self-calibration on tracked keyframes, checked "
                          f"and written to {CALIB_ESTIMATED_FILE} (exit 2 when it cannot be trusted)"),
         cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images"),
+        p.add_argument("--calib-model", choices=["pinhole", "radial"], default="pinhole",
+                       help="camera model of --calib auto: pinhole (one focal length, default) or radial "
+                            "(+ one radial distortion coefficient)"),
         p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
                        help="correspondence source (default auto: stvo if its weights exist, else dis)"),
         p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo"),

@@ -149,9 +149,10 @@ def run(args: argparse.Namespace) -> int:
     end = None if args.max_frames is None else args.max_frames * args.stride
     calib, intrinsics, calib_auto = args.calib, parse_intrinsics(args.intrinsics), None
     if calib == CALIB_AUTO:  # self-calibration (stvo_map.self_calib); untrusted -> InputError, exit 2
-        from stvo_map.self_calib import calibrate_input
+        from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
 
         calib_auto = calibrate_input(args.input, stride=args.stride, end=end, resize=parse_resize(args.resize),
+                                     config=SelfCalibConfig(camera_model=CALIB_MODELS[args.calib_model]),
                                      progress=not args.quiet)
         calib, intrinsics = None, calib_auto["calib"]
     src = open_input(args.input, calib=calib, intrinsics=intrinsics,
