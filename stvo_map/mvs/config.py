@@ -44,6 +44,18 @@ UNSEEN_COST = 1.0
 # ZNCC window already aggregates 7 x 7, so a smaller box).
 GUIDED_RADIUS = 4
 GUIDED_EPS = 1e-4
+# Coarse-to-fine (the cascade of CasMVSNet, Gu et al. CVPR 2020, with plane sweeps): the planes are
+# swept at half resolution (a quarter of the pixels), then every full-resolution pixel searches
+# 2 FINE_BAND + 1 hypotheses FINE_STEP coarse plane steps apart around the up-sampled coarse
+# inverse depth: +-2 coarse steps, the error of a coarse winner off by one plane plus the
+# bilinear up-sampling, at twice the coarse sampling density (one plane step at half resolution
+# is half the image motion of one at full resolution).
+COARSE_TO_FINE = True
+FINE_BAND = 4
+FINE_STEP = 0.5
+# Images smaller than 2 x this a side are swept at full resolution only (the half-resolution
+# image must still hold a few ZNCC windows).
+MIN_COARSE_SIZE = 32
 # Planes swept per chunk (bounds the memory of the warped images: V x chunk x H x W floats).
 PLANE_CHUNK = 16
 
@@ -84,6 +96,7 @@ class MVSConfig:
         min_texture_std: windows with a lower grey std have no evidence (confidence 0).
         guided_radius, guided_eps: guided-filter aggregation (radius 0: none).
         plane_chunk: planes per chunk (memory bound).
+        coarse_to_fine: sweep at half resolution, then a narrow band at full resolution.
         min_ncc: minimum best ZNCC.
         geo_max_reproj_px, geo_max_rel_depth, geo_min_views: geometric consistency test.
         edge_rel_tol, flying_rel_tol: edge-aware filter.
@@ -101,6 +114,7 @@ class MVSConfig:
     guided_radius: int = GUIDED_RADIUS
     guided_eps: float = GUIDED_EPS
     plane_chunk: int = PLANE_CHUNK
+    coarse_to_fine: bool = COARSE_TO_FINE
     min_ncc: float = MIN_NCC
     geo_max_reproj_px: float = GEO_MAX_REPROJ_PX
     geo_max_rel_depth: float = GEO_MAX_REL_DEPTH

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from stvo_map.mvs.config import PEAK_EXCLUDE, UNSEEN_COST, MVSConfig
+from stvo_map.mvs.config import FINE_BAND, FINE_STEP, MIN_COARSE_SIZE, PEAK_EXCLUDE, UNSEEN_COST, MVSConfig
 from stvo_map.mvs.filters import box_mean, guided_filter
 
 # ZNCC denominator guard (variance units of [0, 1] grey): far below MIN_TEXTURE_STD^2 = 6e-5.
@@ -143,9 +143,85 @@ def _parabola(cost: torch.Tensor, c_best: torch.Tensor, idx: torch.Tensor):
     return offset, c_ref, interior
 
 
+def _warp_params(H: int, W: int, intr_ref: np.ndarray, intr_src: np.ndarray, T_src_ref: np.ndarray,
+                 dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The plane warp ``p_j ~ d A + b`` of every reference pixel into every source view.
+
+    Returns:
+        A (V, 3, H*W) ``K_j R K_i^-1 p`` and b (V, 3) ``K_j t``, float32.
+    """
+    intr_r = torch.as_tensor(np.asarray(intr_ref, np.float64), device=dev)
+    rays = _pixel_rays(H, W, intr_r)  # (3, P) float64
+    A, b = [], []
+    for v in range(len(T_src_ref)):
+        fx, fy, cx, cy = (float(x) for x in intr_src[v])
+        Kj = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float64, device=dev)
+        T = torch.as_tensor(T_src_ref[v], dtype=torch.float64, device=dev)
+        A.append((Kj @ T[:3, :3] @ rays).float())
+        b.append((Kj @ T[:3, 3]).float())
+    return torch.stack(A), torch.stack(b)
+
+
+@dataclass
+class _Level:
+    """Winner-take-all result of one sweep level, (H, W) each."""
+
+    inv: torch.Tensor  # refined inverse depth
+    photo: torch.Tensor  # best ZNCC above min_ncc, rescaled to [0, 1]
+    pkr: torch.Tensor  # peak ratio against the second basin (1 when not computed)
+    ok: torch.Tensor  # textured, seen, minimum inside the hypotheses
+
+
+def _sweep_level(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
+                 T_src_ref: np.ndarray, hyp: torch.Tensor, step: torch.Tensor, cfg: MVSConfig,
+                 peak_ratio: bool) -> _Level:
+    """Cost volume, winner-take-all and parabola refinement over hypotheses ``hyp`` (D, H*W)
+    spaced ``step`` apart in inverse depth ((H*W,) or scalar)."""
+    H, W = ref_grey.shape
+    r = cfg.ncc_radius
+    mean_I = box_mean(ref_grey, r)
+    var_I = (box_mean(ref_grey * ref_grey, r) - mean_I**2).clamp_min(0.0)
+    textured = var_I >= cfg.min_texture_std**2
+    A, b = _warp_params(H, W, intr_ref, intr_src, T_src_ref, ref_grey.device)
+    cost, seen_any = _cost_volume(ref_grey, mean_I, var_I, src_grey[:, None], A, b, hyp, cfg)
+    D = cost.shape[0]
+    c_best, idx = cost.min(0)  # (H, W)
+    offset, c_ref, interior = _parabola(cost, c_best, idx)
+    hyp3 = hyp.reshape(D, H, W)
+    inv = torch.gather(hyp3, 0, idx[None])[0] + offset * step.reshape(-1).expand(H * W).reshape(H, W)
+    photo = ((1.0 - c_ref - cfg.min_ncc) / (1.0 - cfg.min_ncc)).clamp(0.0, 1.0)
+    if peak_ratio:
+        planes = torch.arange(D, device=cost.device)[:, None, None]
+        far = (planes - idx[None]).abs() > PEAK_EXCLUDE
+        c_second = torch.where(far, cost, torch.full_like(cost, float("inf"))).min(0).values
+        pkr = torch.where(torch.isfinite(c_second) & (c_second > 0),
+                          1.0 - c_ref.clamp_min(0.0) / c_second.clamp_min(1e-12), torch.zeros_like(c_ref)).clamp(0.0, 1.0)
+    else:
+        pkr = torch.ones_like(photo)
+    # a minimum at the end of the hypotheses is a clipped one, not a located one
+    return _Level(inv=inv, photo=photo, pkr=pkr, ok=textured & seen_any & interior)
+
+
+def half_resolution(grey: torch.Tensor, intr: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+    """2 x 2 area down-sampling of ``(..., H, W)`` images and their ``(..., 4)`` intrinsics
+    (pixel centres: ``c -> (c - 0.5) / 2``, the convention ``s (c + 0.5) - 0.5`` with s = 1/2)."""
+    H, W = grey.shape[-2:]
+    small = F.avg_pool2d(grey.reshape(-1, 1, H, W), 2).reshape(*grey.shape[:-2], H // 2, W // 2)
+    intr = np.asarray(intr, np.float64).copy()
+    intr[..., :2] *= 0.5
+    intr[..., 2:] = (intr[..., 2:] - 0.5) * 0.5
+    return small, intr
+
+
 def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
                 T_src_ref: np.ndarray, d_min: float, d_max: float, cfg: MVSConfig) -> SweepResult:
     """Depth and confidence of the reference keyframe.
+
+    With ``cfg.coarse_to_fine`` (and images of at least ``2 * MIN_COARSE_SIZE`` pixels a side) the
+    planes are swept at half resolution, then each full-resolution pixel searches a narrow band of
+    ``2 * FINE_BAND + 1`` inverse depths, ``FINE_STEP`` plane steps apart, around the up-sampled
+    coarse inverse depth; the peak ratio comes from the coarse sweep (the band is too narrow for a
+    second basin), the ZNCC and the sub-plane refinement from the full-resolution one.
 
     Args:
         ref_grey: (H, W) float32 reference image in [0, 1].
@@ -160,47 +236,29 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     """
     dev = ref_grey.device
     H, W = ref_grey.shape
-    V = src_grey.shape[0]
     D = cfg.num_planes
-    r = cfg.ncc_radius
     inv_planes = torch.linspace(1.0 / d_min, 1.0 / d_max, D, device=dev, dtype=torch.float32)  # near -> far
+    step = inv_planes[1] - inv_planes[0]  # negative: near -> far
+    if not (cfg.coarse_to_fine and min(H, W) >= 2 * MIN_COARSE_SIZE):
+        lv = _sweep_level(ref_grey, src_grey, intr_ref, intr_src, T_src_ref, inv_planes[:, None].expand(D, H * W),
+                          step, cfg, peak_ratio=True)
+        conf = lv.photo * lv.pkr * lv.ok
+        return SweepResult(depth=1.0 / lv.inv.clamp_min(1e-12), confidence=conf, ncc=lv.photo, inv_planes=inv_planes)
 
-    # reference window statistics (once)
-    mean_I = box_mean(ref_grey, r)
-    var_I = (box_mean(ref_grey * ref_grey, r) - mean_I**2).clamp_min(0.0)
-    textured = var_I >= cfg.min_texture_std**2
+    ref_c, intr_ref_c = half_resolution(ref_grey, intr_ref)
+    src_c, intr_src_c = half_resolution(src_grey, intr_src)
+    Hc, Wc = ref_c.shape
+    co = _sweep_level(ref_c, src_c, intr_ref_c, intr_src_c, T_src_ref, inv_planes[:, None].expand(D, Hc * Wc), step,
+                      cfg, peak_ratio=True)
 
-    # per source view: A = K_j R K_i^-1 p (3, P) and b = K_j t (3,)
-    intr_r = torch.as_tensor(intr_ref, dtype=torch.float64, device=dev)
-    rays = _pixel_rays(H, W, intr_r)  # (3, P) float64
-    A, b = [], []
-    for v in range(V):
-        fx, fy, cx, cy = (float(x) for x in intr_src[v])
-        Kj = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float64, device=dev)
-        T = torch.as_tensor(T_src_ref[v], dtype=torch.float64, device=dev)
-        A.append((Kj @ T[:3, :3] @ rays).float())
-        b.append((Kj @ T[:3, 3]).float())
-    A = torch.stack(A)  # (V, 3, P)
-    b = torch.stack(b)  # (V, 3)
+    def up(x):  # (Hc, Wc) -> (H, W), pixel centres aligned (align_corners=False is the 2 x 2 pooling's)
+        return F.interpolate(x[None, None].float(), size=(H, W), mode="bilinear", align_corners=False)[0, 0]
 
-    src = src_grey[:, None]  # (V, 1, H, W)
-    hyp = inv_planes[:, None].expand(D, H * W)
-    cost, seen_any = _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg)
-
-    # winner-take-all + parabola sub-plane refinement (in inverse depth, where the planes are uniform)
-    c_best, idx = cost.min(0)  # (H, W)
-    offset, c_ref, interior = _parabola(cost, c_best, idx)
-    inv_best = inv_planes[idx] + offset * (inv_planes[1] - inv_planes[0])
-    depth = 1.0 / inv_best.clamp_min(1e-12)
-
-    # confidence: best ZNCC above min_ncc, times peak ratio against the second basin
-    planes = torch.arange(D, device=dev)[:, None, None]
-    far = (planes - idx[None]).abs() > PEAK_EXCLUDE
-    c_second = torch.where(far, cost, torch.full_like(cost, float("inf"))).min(0).values
-    ncc_best = 1.0 - c_ref
-    photo = ((ncc_best - cfg.min_ncc) / (1.0 - cfg.min_ncc)).clamp(0.0, 1.0)
-    pkr = torch.where(torch.isfinite(c_second) & (c_second > 0),
-                      1.0 - c_ref.clamp_min(0.0) / c_second.clamp_min(1e-12), torch.zeros_like(c_ref)).clamp(0.0, 1.0)
-    # a minimum at the end of the range is a clipped one, not a located one
-    conf = photo * pkr * textured * seen_any * interior
-    return SweepResult(depth=depth, confidence=conf, ncc=ncc_best, inv_planes=inv_planes)
+    inv_c = up(co.inv)
+    pkr_c = up(co.pkr * co.ok)
+    fine_step = step * FINE_STEP
+    k = torch.arange(-FINE_BAND, FINE_BAND + 1, device=dev, dtype=torch.float32)
+    hyp = (inv_c.reshape(1, -1) + k[:, None] * fine_step).clamp_min(float(1.0 / d_max) * 0.5)
+    fi = _sweep_level(ref_grey, src_grey, intr_ref, intr_src, T_src_ref, hyp, fine_step, cfg, peak_ratio=False)
+    conf = fi.photo * pkr_c * fi.ok
+    return SweepResult(depth=1.0 / fi.inv.clamp_min(1e-12), confidence=conf, ncc=fi.photo, inv_planes=inv_planes)
