@@ -2,16 +2,23 @@
 
 Two sources, in this order:
 
-1. interpolation of the confident MVS inverse depth from around the pixel: normalised convolution
-   (Knutsson & Westin, CVPR 1993) ``sum(c * inv) / sum(c)`` over windows of radius 2, 4, 8, ...
-   (a push-pull pyramid, Gortler et al. 1996), taking at each pixel the smallest window in which at
-   least ``FILL_MIN_SUPPORT`` of the pixels are confident. Inverse depth is affine on planes, so a
-   textureless wall bounded by confident edges is interpolated close to its plane. The filled
-   confidence is the normalised-convolution output certainty (the mean confidence in that window)
-   times ``r0 / r``: support from farther away counts less;
-2. the BA depth as prior where no window has support: ``d_ba`` times the median ratio of the MVS
-   to the BA depth over the confident pixels (monocular BA depth and MVS depth share the VO's
-   scale only roughly), confidence 0.
+1. interpolation of the confident MVS inverse depth from around the pixel by first-order
+   normalised convolution (Westin, Knutsson & Kikinis 1994; Knutsson & Westin, CVPR 1993 for the
+   zeroth order): in a window around the pixel, the confidence-weighted least-squares plane
+   ``inv = a + g_u u + g_v v`` through the confident pixels, evaluated at the pixel. Inverse depth
+   is affine in the pixel coordinates on every 3D plane, so a textureless wall, floor or ceiling
+   bounded by confident pixels (its edges, a few texture patches) is extrapolated along its own
+   slant, where a weighted mean (zeroth order) would flatten it to the mean depth of its
+   neighbours. The moments are box sums (cost independent of the window). Where the confident
+   pixels of the window do not determine a plane (they lie on a line: the smallest spread of
+   their positions below ``FILL_MIN_SPREAD`` window radii), the weighted mean is used. Windows of
+   radius 2, 4, 8, ... (a push-pull pyramid, Gortler et al. 1996) are tried in turn, taking at each
+   pixel the smallest window in which at least ``FILL_MIN_SUPPORT`` of the pixels are confident.
+   The filled confidence is the window's mean confidence (the normalised-convolution output
+   certainty) times ``r0 / r``: support from farther away counts less;
+2. the BA depth as prior where no window has support (last resort): ``d_ba`` times the median
+   ratio of the MVS to the BA depth over the confident pixels (monocular BA depth and MVS depth
+   share the VO's scale only roughly), confidence 0.
 """
 from __future__ import annotations
 
@@ -19,52 +26,76 @@ import torch
 
 from stvo_map.mvs.filters import box_mean
 
-# Radii of the normalised-convolution windows, doubling (push-pull levels).
-FILL_RADII = (2, 4, 8, 16, 32)
-# A window supports a fill when at least this share of its pixels is confident (a tenth: e.g. a
-# one-pixel-wide confident edge across a 5 x 5 window is a fifth).
-FILL_MIN_SUPPORT = 0.1
+# Radii of the normalised-convolution windows, doubling (push-pull levels) up to 256, the side of
+# a 320 x 240 keyframe (a window can reach the confident pixels at the far end of the image).
+FILL_RADII = (2, 4, 8, 16, 32, 64, 128, 256)
+# A window supports a fill when at least this share of its pixels is confident: a twentieth, one
+# confident line crossing a 21 x 21 window (r = 10, the middle of the radii).
+FILL_MIN_SUPPORT = 0.05
+# The plane fit needs confident pixels spread in both image directions: the standard deviation of
+# their positions along the thinnest direction at least this many window radii (a tenth; a window
+# full of confident pixels has r / sqrt(3) = 0.58 r). Below it: the weighted mean (zeroth order).
+FILL_MIN_SPREAD = 0.1
 
 
 def fill_depth(depth: torch.Tensor, confidence: torch.Tensor, prior: torch.Tensor,
-               radii: tuple[int, ...] = FILL_RADII, min_support: float = FILL_MIN_SUPPORT) -> tuple[torch.Tensor, torch.Tensor]:
+               radii: tuple[int, ...] = FILL_RADII, min_support: float = FILL_MIN_SUPPORT,
+               min_spread: float = FILL_MIN_SPREAD) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth and confidence with the zero-confidence pixels filled.
 
     Args:
         depth: (H, W) MVS depth (used where ``confidence > 0``).
         confidence: (H, W) in [0, 1].
         prior: (H, W) prior depth (BA), <= 0 where unknown.
+        radii, min_support, min_spread: see the module constants.
 
     Returns:
         depth (H, W) (0 where nothing is known) and confidence (H, W): the input's where it was
         positive, the interpolation's certainty where interpolated, 0 where the prior was used.
     """
-    conf = confidence.clamp_min(0.0)
+    dt = torch.float64  # second moments of pixel coordinates (up to 1e5) in the plane fit
+    H, W = depth.shape
+    dev = depth.device
+    conf = confidence.to(dt).clamp_min(0.0)
     have = (conf > 0) & (depth > 0)
     w = torch.where(have, conf, torch.zeros_like(conf))
-    inv = torch.where(have, 1.0 / depth.clamp_min(1e-12), torch.zeros_like(depth))
-    out_inv = torch.zeros_like(depth)
-    out_conf = torch.zeros_like(depth)
+    inv = torch.where(have, 1.0 / depth.to(dt).clamp_min(1e-12), torch.zeros_like(conf))
+    v, u = torch.meshgrid(torch.arange(H, dtype=dt, device=dev), torch.arange(W, dtype=dt, device=dev), indexing="ij")
+    out_inv = torch.zeros_like(conf)
+    out_conf = torch.zeros_like(conf)
     todo = ~have
-    occupied = have.to(depth.dtype)
+    occupied = have.to(dt)
+    # the weighted products whose window means are the moments of the fit, stacked: one box filter
+    prods = torch.stack([occupied, w, w * u, w * v, w * u * u, w * u * v, w * v * v, w * inv, w * inv * u, w * inv * v])
     for r in radii:
         if not bool(todo.any()):
             break
-        support = box_mean(occupied, r)
-        num = box_mean(w * inv, r)
-        den = box_mean(w, r)
-        use = todo & (support >= min_support) & (den > 0)
-        out_inv = torch.where(use, num / den.clamp_min(1e-12), out_inv)
-        out_conf = torch.where(use, den * (radii[0] / r), out_conf)
+        support, S, Su, Sv, Suu, Suv, Svv, Si, Siu, Siv = box_mean(prods, r)
+        Sc = S.clamp_min(1e-12)
+        mu, mv, mi = Su / Sc, Sv / Sc, Si / Sc
+        cuu, cuv, cvv = Suu / Sc - mu * mu, Suv / Sc - mu * mv, Svv / Sc - mv * mv  # position covariance
+        ciu, civ = Siu / Sc - mi * mu, Siv / Sc - mi * mv
+        det = cuu * cvv - cuv * cuv
+        tr = cuu + cvv
+        lam_min = 0.5 * (tr - torch.sqrt((tr * tr - 4.0 * det).clamp_min(0.0)))
+        plane = lam_min >= (min_spread * r) ** 2
+        det_s = torch.where(plane, det, torch.ones_like(det))
+        g_u = (cvv * ciu - cuv * civ) / det_s
+        g_v = (cuu * civ - cuv * ciu) / det_s
+        val = torch.where(plane, mi + g_u * (u - mu) + g_v * (v - mv), mi)
+        use = todo & (support >= min_support) & (S > 0) & (val > 0)
+        out_inv = torch.where(use, val, out_inv)
+        out_conf = torch.where(use, S * (radii[0] / r), out_conf)
         todo = todo & ~use
     filled = torch.where(out_inv > 0, 1.0 / out_inv.clamp_min(1e-12), torch.zeros_like(out_inv))
+    prior = prior.to(dt)
     both = have & (prior > 0)
     if bool(both.any()):
-        ratio = torch.median(depth[both] / prior[both])
+        ratio = torch.median(depth.to(dt)[both] / prior[both])
     else:
-        ratio = torch.ones((), dtype=depth.dtype, device=depth.device)
+        ratio = torch.ones((), dtype=dt, device=dev)
     from_prior = todo & (prior > 0)
     filled = torch.where(from_prior, prior * ratio, filled)
-    depth_out = torch.where(have, depth, filled)
-    conf_out = torch.where(have, conf, out_conf)
+    depth_out = torch.where(have, depth.to(dt), filled).to(depth.dtype)
+    conf_out = torch.where(have, conf, out_conf).to(confidence.dtype)
     return depth_out, conf_out
