@@ -93,6 +93,7 @@ def main() -> int:
     from stvo_map.fusion import FusionConfig, fuse_keyframes
     from stvo_map.map_reference import evaluate_against_source
     from stvo_map.mvs import MVSConfig, apply_depths, ba_keyframe_depths, refine_keyframe_depths
+    from stvo_map.mvs.config import FUSION_MIN_CONSISTENT
 
     run = Path(args.run)
     if not (run / "keyframes.npz").is_file():
@@ -133,7 +134,10 @@ def main() -> int:
                 kd = ba_keyframe_depths(kfs)
             row.update(_depth_rows(kd, gt_depths))
             if not args.no_map:
-                result = fuse_keyframes(apply_depths(kfs, kd), FusionConfig(progress=False))
+                fcfg = FusionConfig(progress=False)
+                if dn == "mvs":  # as `fuse --depth mvs`: the MVS depth is cross-checked already
+                    fcfg.min_consistent = FUSION_MIN_CONSISTENT
+                result = fuse_keyframes(apply_depths(kfs, kd), fcfg)
                 m = evaluate_against_source(result, kfs, src)
                 row["map_fscore_mesh"] = m["mesh"]["fscore"]
                 row["map_fscore_points"] = m["points"]["fscore"]

@@ -45,7 +45,7 @@ from stvo_map.export import MESH_FORMATS
 from stvo_map.fuse_run import DEFAULT_OUT, KEYFRAMES_FILE
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
-from stvo_map.mvs.config import NUM_PLANES, NUM_VIEWS
+from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
 from stvo_map.mvs.pipeline import DEPTH_METHODS
 
 # Depth fused by default (scripts/bench_depth.py decides: see the README).
@@ -100,7 +100,8 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="auto", help="torch device of --depth mvs and --depth-prior: cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
     p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
-    p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
+    p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT}; "
+                   f"{FUSION_MIN_CONSISTENT} with --depth mvs, whose depth is cross-checked already)")
     p.add_argument("--colmap", action="store_true", help="also write a COLMAP model (OUT/colmap)")
     p.add_argument("--nerfstudio", action="store_true", help="also write a nerfstudio dataset (OUT/nerfstudio)")
     p.add_argument("--reference", metavar="INPUT", default=None,
@@ -134,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
         if args.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {args.min_views}")
         cfg.min_consistent = args.min_views
+    elif args.depth == "mvs":
+        cfg.min_consistent = FUSION_MIN_CONSISTENT  # MVS depth is cross-checked already
     if args.reference is None and (args.reference_threshold is not None or args.reference_frames is not None):
         raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
     if args.reference_frames is not None and args.reference_frames < 1:

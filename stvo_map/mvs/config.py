@@ -74,6 +74,12 @@ GEO_MAX_REL_DEPTH = 0.01  # MVSNet: relative depth difference < 1 %
 # fusion's own consistency filter asks for 2 agreeing keyframes again.
 GEO_MIN_VIEWS = 1
 
+# Agreeing neighbour keyframes that fusion's consistency filter asks of MVS depth (``fuse --depth
+# mvs`` without --min-views): the MVS stage has already cross-checked its confident pixels against
+# its source views (GEO_MIN_VIEWS), so one more agreeing keyframe is the same evidence that
+# fusion's default of 2 (MIN_CONSISTENT, made for the single-view BA depth) asks for.
+FUSION_MIN_CONSISTENT = 1
+
 # --- edge-aware depth filter -------------------------------------------------------------------
 # Neighbours whose inverse depth differs by more than this (relative) are on the other side of a
 # depth edge and are not averaged (a range test of a joint bilateral filter).

@@ -9,11 +9,12 @@ Two sources, in this order:
    is affine in the pixel coordinates on every 3D plane, so a textureless wall, floor or ceiling
    bounded by confident pixels (its edges, a few texture patches) is extrapolated along its own
    slant, where a weighted mean (zeroth order) would flatten it to the mean depth of its
-   neighbours. The moments are box sums (cost independent of the window). Where the confident
-   pixels of the window do not determine a plane (they lie on a line: the smallest spread of
-   their positions below ``FILL_MIN_SPREAD`` window radii), the weighted mean is used. Windows of
-   radius 2, 4, 8, ... (a push-pull pyramid, Gortler et al. 1996) are tried in turn, taking at each
-   pixel the smallest window in which at least ``FILL_MIN_SUPPORT`` of the pixels are confident.
+   neighbours. The moments are box sums (cost independent of the window). Windows of radius 2, 4,
+   8, ... (a push-pull pyramid, Gortler et al. 1996) are tried in turn, taking at each pixel the
+   smallest window in which at least ``FILL_MIN_SUPPORT`` of the pixels are confident and whose
+   confident pixels determine a plane (spread in both directions: the smallest spread of their
+   positions at least ``FILL_MIN_SPREAD`` window radii). Where no window determines a plane (the
+   confident pixels lie on a line), the weighted mean of the smallest supporting window is used.
    The filled confidence is the window's mean confidence (the normalised-convolution output
    certainty) times ``r0 / r``: support from farther away counts less;
 2. the BA depth as prior where no window has support (last resort): ``d_ba`` times the median
@@ -63,6 +64,8 @@ def fill_depth(depth: torch.Tensor, confidence: torch.Tensor, prior: torch.Tenso
     v, u = torch.meshgrid(torch.arange(H, dtype=dt, device=dev), torch.arange(W, dtype=dt, device=dev), indexing="ij")
     out_inv = torch.zeros_like(conf)
     out_conf = torch.zeros_like(conf)
+    mean_inv = torch.zeros_like(conf)  # zeroth-order fallback
+    mean_conf = torch.zeros_like(conf)
     todo = ~have
     occupied = have.to(dt)
     # the weighted products whose window means are the moments of the fit, stacked: one box filter
@@ -82,11 +85,21 @@ def fill_depth(depth: torch.Tensor, confidence: torch.Tensor, prior: torch.Tenso
         det_s = torch.where(plane, det, torch.ones_like(det))
         g_u = (cvv * ciu - cuv * civ) / det_s
         g_v = (cuu * civ - cuv * ciu) / det_s
-        val = torch.where(plane, mi + g_u * (u - mu) + g_v * (v - mv), mi)
-        use = todo & (support >= min_support) & (S > 0) & (val > 0)
+        ok = todo & (support >= min_support) & (S > 0)
+        # the plane where the window determines one, else the first supporting window's weighted mean
+        # (kept as a fallback while larger windows are tried for a plane)
+        mean_new = ok & (mean_inv == 0) & (mi > 0)
+        mean_inv = torch.where(mean_new, mi, mean_inv)
+        mean_conf = torch.where(mean_new, S * (radii[0] / r), mean_conf)
+        val = mi + g_u * (u - mu) + g_v * (v - mv)
+        use = ok & plane & (val > 0)
         out_inv = torch.where(use, val, out_inv)
         out_conf = torch.where(use, S * (radii[0] / r), out_conf)
         todo = todo & ~use
+    use_mean = todo & (mean_inv > 0)
+    out_inv = torch.where(use_mean, mean_inv, out_inv)
+    out_conf = torch.where(use_mean, mean_conf, out_conf)
+    todo = todo & ~use_mean
     filled = torch.where(out_inv > 0, 1.0 / out_inv.clamp_min(1e-12), torch.zeros_like(out_inv))
     prior = prior.to(dt)
     both = have & (prior > 0)

@@ -2,13 +2,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from stvo_map.geometry import invert_poses
 from stvo_map.mvs import MVSConfig, refine_keyframe_depths
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import box_mean, edge_aware_smooth, flying_pixels
-from stvo_map.mvs.sweep import plane_sweep, to_grey
+from stvo_map.mvs.prior import fill_depth
+from stvo_map.mvs.sweep import half_resolution, plane_sweep, to_grey
 from stvo_map.mvs.views import select_views, view_score_matrix
 
 CPU = torch.device("cpu")
@@ -18,8 +20,8 @@ REF = 10  # reference keyframe of the synthetic set (20 keyframes, every 2nd fra
 WIDE = np.array([0, 4, 16, 19])
 
 
-def _sweep(kfs, depths, i, views, images=None):
-    cfg = MVSConfig(device="cpu", progress=False)
+def _sweep(kfs, depths, i, views, images=None, coarse_to_fine=True):
+    cfg = MVSConfig(device="cpu", progress=False, coarse_to_fine=coarse_to_fine)
     grey = to_grey(kfs.images if images is None else images, CPU)
     T_cw = invert_poses(kfs.T_wc)
     gt = depths[i][depths[i] > 0]
@@ -40,6 +42,46 @@ def test_box_mean_matches_direct_window_mean():
     assert torch.allclose(box_mean(x, r), ref, atol=1e-12)
 
 
+def test_half_resolution_keeps_the_pixel_centre_convention():
+    """A 2 x 2 pooled image of a linear ramp is the ramp sampled at the pooled pixel centres, and the
+    halved intrinsics project a 3D point onto the same place of the ramp."""
+    H, W = 8, 12
+    ramp = torch.arange(W, dtype=torch.float64)[None].repeat(H, 1) * 0.1 + torch.arange(H, dtype=torch.float64)[:, None]
+    intr = np.array([100.0, 90.0, 5.3, 3.7])
+    small, intr2 = half_resolution(ramp, intr)
+    X = np.array([0.02, -0.01, 1.0])
+    u, v = intr[0] * X[0] + intr[2], intr[1] * X[1] + intr[3]
+    u2, v2 = intr2[0] * X[0] + intr2[2], intr2[1] * X[1] + intr2[3]
+    # the ramp's value at the full-resolution projection = the pooled image's (linear) value at the
+    # half-resolution projection
+    val_full = 0.1 * u + v
+    ys, xs = np.arange(H // 2), np.arange(W // 2)
+    gx = (small[0, 1] - small[0, 0]).item()  # value step per pooled pixel along x
+    gy = (small[1, 0] - small[0, 0]).item()
+    val_small = small[0, 0].item() + gx * u2 + gy * v2
+    assert abs(val_full - val_small) < 1e-9 and len(ys) == small.shape[0] and len(xs) == small.shape[1]
+
+
+def test_fill_extrapolates_a_slanted_plane():
+    """First-order normalised convolution: a textureless slanted plane, confident only in a border
+    frame and a few patches, is filled on its plane (inverse depth affine in the pixel)."""
+    H, W = 60, 80
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    inv = 0.5 + 0.004 * u - 0.003 * v  # a slanted plane: depth 1.4 - 3.6
+    depth = (1.0 / inv).float()
+    conf = torch.zeros(H, W)
+    conf[:4], conf[-4:], conf[:, :4], conf[:, -4:] = 1.0, 1.0, 1.0, 1.0  # its confident border
+    conf[28:32, 38:42] = 1.0
+    prior = torch.full((H, W), 2.0)  # a wrong prior: must not be used
+    d, c = fill_depth(torch.where(conf > 0, depth, torch.zeros_like(depth)), conf, prior)
+    inner = conf == 0
+    rel = ((d - depth).abs() / depth)[inner]
+    assert (c[inner] > 0).all() and float(rel.max()) < 1e-3
+    # the zeroth order (weighted mean) cannot follow the slant: its error is far larger
+    d0, _ = fill_depth(torch.where(conf > 0, depth, torch.zeros_like(depth)), conf, prior, min_spread=1e9)
+    assert float(((d0 - depth).abs() / depth)[inner].mean()) > 10 * float(rel.mean()) + 0.01
+
+
 def test_view_selection_prefers_parallax_neighbours(synth_scene):
     kfs, depths = synth_scene.kfs, synth_scene.depths
     score, overlap = view_score_matrix(depths, depths > 0, kfs.T_wc, kfs.intrinsics)
@@ -51,9 +93,10 @@ def test_view_selection_prefers_parallax_neighbours(synth_scene):
     assert score[REF, views[REF]].min() >= score[REF, others].max()
 
 
-def test_plane_sweep_recovers_depth_on_textured_surfaces(synth_scene):
+@pytest.mark.parametrize("coarse_to_fine", [True, False])
+def test_plane_sweep_recovers_depth_on_textured_surfaces(synth_scene, coarse_to_fine):
     kfs, depths = synth_scene.kfs, synth_scene.depths
-    res, cfg = _sweep(kfs, depths, REF, WIDE)
+    res, cfg = _sweep(kfs, depths, REF, WIDE, coarse_to_fine=coarse_to_fine)
     d = res.depth.numpy()
     conf = res.confidence.numpy()
     gt = depths[REF]
