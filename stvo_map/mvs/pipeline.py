@@ -4,7 +4,8 @@ For every keyframe (:func:`refine_keyframe_depths`):
 
 1. source views: the best ``num_views`` keyframes by baseline and overlap (:mod:`.views`);
 2. plane sweep with ZNCC, best-half view selection, guided-filter aggregation, sub-plane
-   refinement and a photometric confidence (:mod:`.sweep`), over the BA depth's range;
+   refinement and a photometric confidence (:mod:`.sweep`), over the BA depth's range, coarse to
+   fine (planes at half resolution, a narrow band at full resolution);
 
 then, once every keyframe has its sweep depth:
 
@@ -12,9 +13,10 @@ then, once every keyframe has its sweep depth:
    than ``geo_min_views`` views get confidence 0;
 4. edge-aware filter (:mod:`.filters`): a range-gated smoothing of inverse depth within surfaces
    and removal (confidence 0) of flying pixels at depth discontinuities;
-5. the pixels left without evidence are filled (:mod:`.prior`): interpolated from confident
-   neighbours (low confidence), else the BA depth as prior (confidence 0); flying pixels of the
-   filled map get confidence 0 too.
+5. the pixels left without evidence are filled (:mod:`.prior`): the plane (affine inverse depth)
+   through the confident pixels of the smallest window around them that determines one (low
+   confidence, falling with the window size), else the BA depth as prior (confidence 0); flying
+   pixels of the filled map get confidence 0 too.
 
 Keyframes without a usable source view (a one-keyframe run, no overlap) keep the BA depth, with a
 warning in :attr:`KeyframeDepths.warnings`. The keyframe set itself is not modified;

@@ -15,6 +15,12 @@
    ``1 - c_best / c_second`` (Hu & Mordohai 2012), and 0 where the reference window has no texture
    or no source view sees the pixel.
 
+Coarse-to-fine (``MVSConfig.coarse_to_fine``, the default): steps 1-5 run on 2 x 2 area-averaged
+images with the planes, then at full resolution each pixel searches a narrow band of hypotheses
+around the up-sampled coarse inverse depth (steps 2-5 again with per-pixel hypotheses; the guided
+filter aggregates each band slice, an offset from the coarse surface). A quarter of the pixels
+see all the planes: about a third of the single-level cost.
+
 Memory: the warped source images of ``plane_chunk`` planes at a time, plus the aggregated cost
 volume ``(D, H, W)`` float32.
 """
