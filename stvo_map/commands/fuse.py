@@ -46,7 +46,7 @@ from stvo_map.export import MESH_FORMATS
 from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
-from stvo_map.mvs.config import NUM_PLANES, NUM_VIEWS
+from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
 from stvo_map.mvs.pipeline import DEPTH_METHODS
 
 # Depth fused by default (scripts/bench_depth.py decides: see the README).
@@ -96,7 +96,8 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="auto", help="torch device of --depth mvs and --depth-prior: cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
     p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
-    p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT})")
+    p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT}; "
+                   f"{FUSION_MIN_CONSISTENT} with --depth mvs, whose depth is cross-checked already)")
     add_export_args(p)
     p.add_argument("--reference", metavar="INPUT", default=None,
                    help="dataset with ground-truth depth + poses (TartanAir, TUM, ETH3D, synthetic): report map metrics")
@@ -127,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
         if args.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {args.min_views}")
         cfg.min_consistent = args.min_views
+    elif args.depth == "mvs":
+        cfg.min_consistent = FUSION_MIN_CONSISTENT  # MVS depth is cross-checked already
     if args.reference is None and (args.reference_threshold is not None or args.reference_frames is not None):
         raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
     if args.reference_frames is not None and args.reference_frames < 1:
