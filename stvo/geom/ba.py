@@ -189,23 +189,24 @@ def linearize(
     h, w = disps.shape[-2:]
     HW = h * w
     P = t1 - t0
-    rp = projective.reproject(poses_cw, disps, intrinsics, ii, jj, jacobian=True, jacobian_i=False)
-    D = rp.Jj.shape[-1]
-    r = targets - rp.coords  # (E, h, w, 2)
-    wt = config.weight_scale * rp.valid[..., None] * weights
-    ok = torch.isfinite(r).all(dim=-1, keepdim=True)
+    rp = projective.reproject_planar(poses_cw, disps, intrinsics, ii, jj)
+    D = rp.Jj.shape[1]
+    # planar layout (pixels last, see projective.PlanarLinearization): r, wt (E, 2, HW)
+    r = targets.reshape(E, HW, 2).transpose(1, 2) - rp.coords
+    wt = config.weight_scale * rp.valid[:, None, :] * weights.reshape(E, HW, 2).transpose(1, 2)
+    ok = torch.isfinite(r).all(dim=1, keepdim=True)
     r = torch.where(ok, r, torch.zeros_like(r))
     wt = torch.where(ok, wt, torch.zeros_like(wt))
 
     # Everything about pose i follows from pose j through the adjoint: Ji = -Jj Ad(G_ij), hence
     # Hii = Ad^T Hjj Ad, Hij = -Ad^T Hjj, vi = -Ad^T vj, Ei = -Ej Ad (DROID's CUDA kernel forms
     # Ji per pixel instead).
-    Ad = lie.adjoint_matrix(lie.mul(poses_cw[jj], lie.inv(poses_cw[ii])))  # (E, D, D)
+    Ad = lie.adjoint_matrix(rp.Gij)  # (E, D, D)
     AdT = Ad.transpose(1, 2)
-    Jj = rp.Jj.reshape(E, HW * 2, D)
-    wJj_T = (wt.reshape(E, HW * 2, 1) * Jj).transpose(1, 2)  # (E, D, 2HW)
-    Hv = wJj_T @ torch.cat([Jj, r.reshape(E, HW * 2, 1)], dim=-1)  # (E, D, D + 1): [Hjj | vj]
-    Hjj, vj = Hv[..., :D], Hv[..., D]
+    Jj = rp.Jj.reshape(E, D, 2 * HW)
+    wJj = Jj * wt.reshape(E, 1, 2 * HW)  # (E, D, 2HW)
+    Hjj = wJj @ Jj.transpose(1, 2)  # (E, D, D)
+    vj = (wJj @ r.reshape(E, 2 * HW, 1))[..., 0]  # (E, D)
     Hij = -(AdT @ Hjj)
     Hii = -(Hij @ Ad)
     vi = -(AdT @ vj[..., None])[..., 0]
@@ -228,14 +229,13 @@ def linearize(
         return NormalEquations(H, v, empty, none, none, torch.ones(M, HW, dtype=dtype, device=device),
                                torch.zeros(M, HW, dtype=dtype, device=device), kx)
 
-    Jz = rp.Jz.reshape(E, HW, 2)
-    wJz = wt.reshape(E, HW, 2) * Jz  # (E, HW, 2)
-    Ck = (wJz * Jz).sum(-1)  # (E, HW)
-    wk = (wJz * r.reshape(E, HW, 2)).sum(-1)
-    # per-pixel coupling of the edge's two poses with the depth of frame ii: (E, HW, D)
-    Jj2 = rp.Jj.reshape(E, HW, 2, D)
-    Ej = wJz[..., 0:1] * Jj2[:, :, 0] + wJz[..., 1:2] * Jj2[:, :, 1]
-    Ei = -(Ej @ Ad)
+    Jz = rp.Jz  # (E, 2, HW)
+    wJz = wt * Jz
+    Ck = (wJz * Jz).sum(1)  # (E, HW)
+    wk = (wJz * r).sum(1)
+    # per-pixel coupling of the edge's two poses with the depth of frame ii, planar (E, D, HW)
+    Ej = (rp.Jj * wJz[:, None]).sum(2)
+    Ei = -(AdT @ Ej)
 
     C = scatter_sum(Ck, kk, M)
     wz = scatter_sum(wk, kk, M)
@@ -254,7 +254,8 @@ def linearize(
     B = ukey.shape[0]
     slot = torch.full_like(keys, -1)
     slot[keys >= 0] = inv
-    Eb = scatter_sum(Ei, slot[:E], B) + scatter_sum(Ej, slot[E:], B)
+    # (B, HW, D) as a transposed view of the planar (B, D, HW) blocks
+    Eb = (scatter_sum(Ei, slot[:E], B) + scatter_sum(Ej, slot[E:], B)).transpose(1, 2)
     block_depth = torch.div(ukey, Pk, rounding_mode="floor")
     block_pose = ukey - block_depth * Pk
     return NormalEquations(H, v, Eb, block_pose, block_depth, C, wz, kx)
@@ -313,9 +314,9 @@ def schur_solve(neq: NormalEquations, ep: float, lm: float) -> Tuple[torch.Tenso
         L = int(counts.max())
         offsets = torch.cumsum(counts, 0) - counts
         slot = torch.arange(nB, device=bm.device) - offsets[bm]
-        Epad = torch.zeros(M, L, HW, D, dtype=Eb.dtype, device=Eb.device).index_put((bm, slot), Eb)
+        Epad = torch.zeros(M, L, D, HW, dtype=Eb.dtype, device=Eb.device).index_put((bm, slot), Eb.transpose(1, 2))
         ppad = torch.full((M, L), -1, dtype=torch.long, device=bm.device).index_put((bm, slot), bp)
-        Ef = Epad.permute(0, 1, 3, 2).reshape(M, L * D, HW)  # (M, L*D, HW)
+        Ef = Epad.reshape(M, L * D, HW)  # (M, L*D, HW)
         QEf = Ef * Q[:, None, :]
         SE = (QEf @ Ef.transpose(1, 2)).view(M, L, D, L, D).permute(0, 1, 3, 2, 4)  # (M, L, L, D, D)
         pa = ppad[:, :, None].expand(M, L, L)

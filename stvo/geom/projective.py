@@ -260,6 +260,91 @@ def reproject(
     return Reprojection(coords, valid, Ji, Jj, Jz)
 
 
+class PlanarLinearization(NamedTuple):
+    """Output of :func:`reproject_planar`: reprojection and Jacobians as contiguous pixel planes.
+
+    ``HW = h * w`` pixels are the last (contiguous) axis, so that every entry of the Jacobians is
+    one dense plane: the BA's products and sums then run over contiguous memory instead of the
+    stride-``2 D`` last axes of :class:`Reprojection` (measured on CPU, one thread, same process,
+    float32, 66 edges of a 23 x 77 grid as in the KITTI window: :func:`stvo.geom.ba.linearize`
+    1.35-1.47x faster, two iterations of :func:`stvo.geom.ba.dense_ba` 1.24-1.57x).
+
+    Attributes:
+        coords: ``(E, 2, HW)`` pixel coordinates ``[x, y]`` in frame ``jj``.
+        valid: ``(E, HW)`` float in ``{0, 1}`` (as :attr:`Reprojection.valid`).
+        Jj: ``(E, D, 2, HW)``: ``Jj[e, k, c, p]`` = d coordinate ``c`` / d left perturbation ``k``
+            of pose ``jj`` (the transpose of :attr:`Reprojection.Jj`).
+        Jz: ``(E, 2, HW)`` d coordinates / d inverse depth of frame ``ii``.
+        Gij: ``(E, 7|8)`` relative poses ``T_jj T_ii^-1``.
+    """
+
+    coords: torch.Tensor
+    valid: torch.Tensor
+    Jj: torch.Tensor
+    Jz: torch.Tensor
+    Gij: torch.Tensor
+
+
+def reproject_planar(
+    poses_cw: torch.Tensor,
+    disps: torch.Tensor,
+    intrinsics: torch.Tensor,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+) -> PlanarLinearization:
+    """:func:`reproject` with ``jacobian=True, jacobian_i=False`` in the planar layout of the BA.
+
+    The same values as :func:`reproject` (same formulas, DROID's depth clamp and validity), laid
+    out with the pixels last: see :class:`PlanarLinearization`.
+
+    Args: as :func:`reproject`.
+    """
+    _check_reproject_inputs(poses_cw, disps, intrinsics, ii, jj)
+    sim3 = poses_cw.shape[-1] == lie.SIM3_DIM
+    E = ii.shape[0]
+    h, w = disps.shape[-2:]
+    HW = h * w
+    dtype, device = disps.dtype, disps.device
+    Gij = lie.mul(poses_cw[jj], lie.inv(poses_cw[ii]))  # (E, 7|8)
+    Ki, Kj = intrinsics[ii], intrinsics[jj]  # (E, 4)
+    grid = coords_grid(h, w, dtype=dtype, device=device).reshape(HW, 2)
+    x0 = (grid[None, :, 0] - Ki[:, 2:3]) / Ki[:, 0:1]  # (E, HW)
+    y0 = (grid[None, :, 1] - Ki[:, 3:4]) / Ki[:, 1:2]
+    W = disps[ii].reshape(E, HW)
+    R = lie.quat_to_matrix(Gij[:, 3:7])  # (E, 3, 3)
+    if sim3:
+        R = R * Gij[:, 7:8, None]
+    t = Gij[:, :3]
+    # X1 = R [x0, y0, 1] + t W, as three planes (E, HW)
+    P0 = torch.stack([x0, y0, torch.ones_like(x0)], dim=1)  # (E, 3, HW)
+    X1 = torch.baddbmm(t[:, :, None] * W[:, None, :], R, P0)  # (E, 3, HW)
+    X, Y, Z = X1.unbind(1)
+    Zc, clamped = _clamped_inverse_depth(Z)
+    d = 1.0 / Zc
+    fx, fy, cx, cy = (Kj[:, k:k + 1] for k in range(4))
+    coords = torch.stack([fx * X * d + cx, fy * Y * d + cy], dim=1)  # (E, 2, HW)
+    valid = (Z > MIN_DEPTH).to(dtype)  # the source point's homogeneous depth is 1 > MIN_DEPTH
+    dZ = torch.where(clamped, torch.zeros_like(d), -d * d)
+    fxd, fyd = fx * d, fy * d
+    Xd, Yd = fx * X * dZ, fy * Y * dZ
+    zero = torch.zeros_like(d)
+    # rows (x, y) of [W I, -[xyz]x (, xyz)] through the projection, as in _point_jacobians
+    cols = [
+        (fxd * W, zero),
+        (zero, fyd * W),
+        (Xd * W, Yd * W),
+        (Xd * Y, Yd * Y - fyd * Z),
+        (fxd * Z - Xd * X, -Yd * X),
+        (-fxd * Y, fyd * X),
+    ]
+    if sim3:
+        cols.append((fxd * X + Xd * Z, fyd * Y + Yd * Z))
+    Jj = torch.stack([p for c in cols for p in c], dim=1).view(E, len(cols), 2, HW)  # (E, D, 2, HW)
+    tx, ty, tz = (t[:, k:k + 1] for k in range(3))
+    Jz = torch.stack([fxd * tx + Xd * tz, fyd * ty + Yd * tz], dim=1)  # (E, 2, HW)
+    return PlanarLinearization(coords, valid, Jj, Jz, Gij)
+
+
 def induced_flow(
     poses_cw: torch.Tensor,
     disps: torch.Tensor,

@@ -290,3 +290,22 @@ def test_tartanair_ground_truth_warp_is_photo_consistent(shared_data, pair):
     werr, _, wvalid, _ = _tartanair_warp_errors(root, poses_txt, *pair, _tartanair_T_wc_ned_as_cv)
     wtex = wvalid & (gm > np.percentile(gm, 75))
     assert wvalid.mean() < 0.5 or float(np.median(werr[wtex])) > 1.3 * med_tex
+
+
+@pytest.mark.parametrize("sim3", [False, True])
+def test_reproject_planar_equals_reproject(sim3):
+    """The BA's planar layout holds the same values as reproject(jacobian=True), clamped points included."""
+    poses, disps, K, ii, jj = _random_problem(sim3, seed=7)
+    tz = float(lie.mul(poses[1], lie.inv(poses[0]))[2])
+    disps[0, 0, 0] = -5.0 / tz  # homogeneous depth ~1 - 5 in camera 1: clamp and validity exercised
+    ref = P.reproject(poses, disps, K, ii, jj, jacobian=True)
+    out = P.reproject_planar(poses, disps, K, ii, jj)
+    E, h, w = ref.coords.shape[:3]
+    D = ref.Jj.shape[-1]
+    assert out.Jj.shape == (E, D, 2, h * w) and out.Jz.shape == (E, 2, h * w)
+    torch.testing.assert_close(out.coords, ref.coords.reshape(E, h * w, 2).transpose(1, 2), rtol=0, atol=1e-12)
+    torch.testing.assert_close(out.valid, ref.valid.reshape(E, h * w), rtol=0, atol=0)
+    assert float(ref.valid.min()) == 0.0  # the clamped point is exercised
+    torch.testing.assert_close(out.Jj, ref.Jj.reshape(E, h * w, 2, D).permute(0, 3, 2, 1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(out.Jz, ref.Jz.reshape(E, h * w, 2).transpose(1, 2), rtol=0, atol=1e-12)
+    torch.testing.assert_close(lie.to_matrix(out.Gij), lie.to_matrix(lie.mul(poses[jj], lie.inv(poses[ii]))))
