@@ -163,10 +163,12 @@ class VOConfig:
     damping_scale: float = 0.2
     damping_eps: float = 1e-7
     # Updates of a final joint optimisation of the whole keyframe window (all stored edges,
-    # first pose fixed) when the stream ends; 0 = none (DROID). Project decision: as many
-    # updates as one stage of DROID's initialisation (warmup_iters = 8), which also optimises
-    # a whole window jointly.
-    final_ba_updates: int = 0
+    # first pose fixed) when the stream ends; 0 = none (DROID, configs/vo/droid.yaml). Project
+    # decision: as many updates as one stage of DROID's initialisation (warmup_iters = 8), which
+    # also optimises a whole window jointly. On by default: it lowered the ATE on every shared
+    # sequence (KITTI 06 0-50 0.237 -> 0.208 m, KITTI 07 0-159 0.595 -> 0.499 m, stride 2
+    # 0.455 -> 0.380 m, TartanAir P000 0.264 -> 0.258 m) for 3 % more CPU (docs/vo_accuracy.md).
+    final_ba_updates: int = 8
     # --- trajectory filler (DROID PoseTrajectoryFiller) --------------------------------------
     # Non-keyframes are posed in batches of this size. DROID: 16.
     filler_batch: int = 16

@@ -25,9 +25,10 @@ def test_presets_carry_droid_values():
     assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
     assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid", "fast"}
     fa = preset("fast")
-    assert fa.unique_inactive and fa.dis.reuse_tracked_flow and fa.final_ba_updates == 0
-    dr = preset("droid")  # DROID's frontend behaviour spelled out (the defaults)
+    assert fa.unique_inactive and fa.dis.reuse_tracked_flow and fa.final_ba_updates == d.final_ba_updates == 8
+    dr = preset("droid")  # DROID's frontend behaviour spelled out (no final joint BA)
     assert not dr.unique_inactive and dr.readd_inactive and not dr.dis.reuse_tracked_flow
+    assert dr.final_ba_updates == 0
 
 
 def test_every_value_overridable_and_checked():
