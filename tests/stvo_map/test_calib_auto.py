@@ -53,6 +53,16 @@ def test_calib_auto_recovers_synthetic_focal(rendered, tmp_path):
     np.testing.assert_allclose(info["inputs"]["intrinsics"], K, rtol=1e-9)
 
 
+
+def _assert_refused_with_one_line(clip, video_dir, run_dir, needle: str) -> None:
+    """``run --calib auto`` on ``clip`` exits 2 with one stderr line naming ``needle``, writing no trajectory."""
+    video = write_video(clip, video_dir, codec="ffv1")
+    res = _cli("run", video, "--out", run_dir, "--calib", "auto", "--matcher", "dis", "--quiet")
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--calib auto" in lines[0] and needle in lines[0]
+    assert not (run_dir / "trajectory_tum.txt").exists()
+
 def test_calib_auto_static_clip_exits_2_with_one_line(rendered, tmp_path):
     import dataclasses
 
@@ -60,12 +70,7 @@ def test_calib_auto_static_clip_exits_2_with_one_line(rendered, tmp_path):
     still = dataclasses.replace(rendered, images=np.repeat(rendered.images[:1], n, axis=0),
                                 timestamps=rendered.timestamps[:n], T_wc=np.repeat(rendered.T_wc[:1], n, axis=0),
                                 depths=np.repeat(rendered.depths[:1], n, axis=0))
-    video = write_video(still, tmp_path / "still", codec="ffv1")
-    res = _cli("run", video, "--out", tmp_path / "run", "--calib", "auto", "--matcher", "dis", "--quiet")
-    assert res.returncode == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--calib auto" in lines[0] and "--intrinsics" in lines[0]
-    assert not (tmp_path / "run" / "trajectory_tum.txt").exists()
+    _assert_refused_with_one_line(still, tmp_path / "still", tmp_path / "run", "--intrinsics")
 
 
 def test_calib_auto_textureless_clip_exits_2_with_one_line(rendered, tmp_path):
@@ -74,12 +79,7 @@ def test_calib_auto_textureless_clip_exits_2_with_one_line(rendered, tmp_path):
     n = 12
     flat = dataclasses.replace(rendered, images=np.full_like(rendered.images[:n], 128),
                                timestamps=rendered.timestamps[:n], T_wc=rendered.T_wc[:n], depths=rendered.depths[:n])
-    video = write_video(flat, tmp_path / "flat", codec="ffv1")
-    res = _cli("run", video, "--out", tmp_path / "run", "--calib", "auto", "--matcher", "dis", "--quiet")
-    assert res.returncode == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--calib auto" in lines[0] and "registered" in lines[0]
-    assert not (tmp_path / "run" / "trajectory_tum.txt").exists()
+    _assert_refused_with_one_line(flat, tmp_path / "flat", tmp_path / "run", "registered")
 
 
 def test_calib_auto_tartanair_p000(shared_data):
