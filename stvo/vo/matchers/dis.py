@@ -34,12 +34,8 @@ from stvo.geom.projective import FEATURE_DOWNSAMPLE, coords_grid
 from stvo.vo.config import DISConfig
 from stvo.vo.matchers.base import (EdgeState, FrameData, FrontendSchedule, Matcher, MatchStep, pool8,
                                    upsample_bilinear8)
+from stvo.vo.matchers.dis_motion import DIS_PRESETS, grid_motion
 
-_DIS_PRESETS = {
-    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
-}
 # Pooled reliability (mean over the 9x9 window) is divided by at least this before being used
 # as a normaliser, so cells with no reliable pixel give flow 0 and weight 0 (not 0/0).
 _EPS = 1e-6
@@ -84,7 +80,7 @@ class DISMatcher(Matcher):
         super().__init__(device)
         self.cfg = config or DISConfig()
         self.default_eta = self.cfg.eta
-        self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.cfg.preset])
+        self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.cfg.preset])
         self._cache: "OrderedDict[tuple[int, int], np.ndarray]" = OrderedDict()  # flows by frame indices
         self._track: tuple[int, int, np.ndarray] | None = None  # (keyframe, last frame, tracked flow)
         self._pinned: "OrderedDict[tuple[int, int], np.ndarray]" = OrderedDict()  # keyframe -> next keyframe
@@ -143,10 +139,7 @@ class DISMatcher(Matcher):
             flow_np = self._dis.calc(ref["gray"], new["gray"], None)
         self.flow_calls += 1
         self._track = (ref["index"], new["index"], flow_np)
-        flow = torch.from_numpy(flow_np).permute(2, 0, 1)[None]
-        f = FEATURE_DOWNSAMPLE
-        pooled = F.avg_pool2d(flow, f, f)  # (1, 2, h, w)
-        return float(pooled.norm(dim=1).mean()) / f
+        return grid_motion(flow_np)
 
     def _tracked_to(self, index: int) -> tuple[int, np.ndarray] | None:
         """``(keyframe index, flow keyframe -> frame)`` tracked by the motion filter, if kept."""
