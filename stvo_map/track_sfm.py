@@ -25,7 +25,7 @@ import numpy as np
 from stvo.errors import InputError
 from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
 from stvo_map.colmap_sfm import COLMAP_LOG_LEVEL, DEFAULT_OVERLAP, MIN_MODEL_SIZE, _colmap_log_level
-from stvo_map.klt_tracks import Tracks
+from stvo.vo.klt import Tracks
 
 # Fewest shared tracks for a pair of images to be matched (COLMAP's min_num_matches default, 15).
 MIN_PAIR_MATCHES = 15

@@ -109,6 +109,38 @@ class STVOMatcherConfig:
 
 
 @dataclass
+class TrackRefineConfig:
+    """Track refinement (:mod:`stvo.vo.track_refine`): when the stream ends, every frame's pose is
+    refined by a sparse bundle adjustment over anchored KLT corner tracks at the working
+    resolution, and the keyframes' inverse depths are rescaled to the refined poses.
+
+    Project option, off by default: it is not better everywhere (``dis`` VO, ATE in m, measured
+    with these defaults: KITTI 06 0-50 0.208 -> 0.057, KITTI 07 0-159 0.499 -> 0.370, but KITTI 07
+    0-159 at stride 2 0.380 -> 0.707 and TartanAir P000 0.258 -> 0.397); started from the
+    ground-truth poses the same bundle adjustment moves to 0.10-0.66 m, so the corner tracks
+    themselves carry a bias of that size on real video (docs/vo_accuracy.md). Turn it on with
+    ``--set refine.enabled=true``.
+    """
+
+    enabled: bool = False
+    # Corners per frame (stvo.vo.klt.MAX_CORNERS, 800: one per 8 px cell spacing on 320x240).
+    max_corners: int = 800
+    # Anchored tracking (stvo.vo.klt): the largest move of a re-aligned point from its
+    # frame-to-frame position, px. One pixel: beyond the KLT's sub-pixel precision, so a larger
+    # correction means the template no longer matches (scale change, occlusion), not drift.
+    anchor_max_shift: float = 1.0
+    # A track takes part when it is seen in at least this many frames (two views triangulate but
+    # cannot reveal a wrong match; three can).
+    min_observations: int = 3
+    # Levenberg-Marquardt iterations per window (stvo.geom.point_ba).
+    iterations: int = 30
+    # Frames per BA window: up to this many frames are refined jointly; longer streams are refined
+    # in windows of this size, each keeping its first half fixed at the previous window's result
+    # (memory and time stay linear in the stream length: the dense Schur system is 6 x window).
+    window: int = 200
+
+
+@dataclass
 class VOConfig:
     """All parameters of the visual odometry (DROID-VO frontend + filler + matchers)."""
 
@@ -194,6 +226,8 @@ class VOConfig:
     # folder on disk; bounds memory independently of the sequence length. (Archived keyframes'
     # images and depths are spilled at once: stvo.vo.odometry.ARCHIVE_KEEP_IN_RAM.)
     spill_after: int = 32
+    # --- track refinement (project stage after the VO) ----------------------------------------
+    refine: TrackRefineConfig = field(default_factory=TrackRefineConfig)
     # --- matchers ------------------------------------------------------------------------------
     dis: DISConfig = field(default_factory=DISConfig)
     stvo: STVOMatcherConfig = field(default_factory=STVOMatcherConfig)
@@ -227,6 +261,11 @@ class VOConfig:
             v = getattr(self, name)
             if int(v) != v or v < lo:
                 raise InputError(f"config: {name} must be an integer >= {lo}, got {v}")
+        r = self.refine
+        if int(r.max_corners) != r.max_corners or r.max_corners < 8 or r.min_observations < 2 or r.iterations < 1 \
+                or r.window < 4 or not r.anchor_max_shift > 0:
+            raise InputError("config: refine needs max_corners >= 8, min_observations >= 2, iterations >= 1, "
+                             "window >= 4 and anchor_max_shift > 0")
         if self.min_init_keyframes > self.warmup:
             raise InputError("config: min_init_keyframes must not exceed warmup")
         if not 0.0 <= self.beta <= 1.0:

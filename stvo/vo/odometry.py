@@ -26,6 +26,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 import torch
 
@@ -37,8 +38,10 @@ from stvo.vo.config import VOConfig
 from stvo.vo.filler import Anchor, Bracket, TrajectoryFiller
 from stvo.vo.frontend import Frontend
 from stvo.vo.keyframe_set import KeyframeSet
+from stvo.vo.klt import KLTTracker
 from stvo.vo.matchers.base import Matcher
 from stvo.vo.motion_filter import MotionFilter
+from stvo.vo.track_refine import refine_trajectory
 
 if TYPE_CHECKING:  # only the type: any object with these attributes works
     from stvo.data.frame import Frame
@@ -111,7 +114,8 @@ class VisualOdometry:
         self.n_frames = 0
         self.n_rejected = 0
         self.messages: list[str] = []
-        self.seconds = {"prepare": 0.0, "motion_filter": 0.0, "frontend": 0.0, "filler": 0.0, "finalize": 0.0}
+        self.seconds = {"prepare": 0.0, "motion_filter": 0.0, "frontend": 0.0, "filler": 0.0, "finalize": 0.0,
+                        "tracks": 0.0, "refine": 0.0}
         self._result: VOResult | None = None
         # created with the first frame
         self.window: KeyframeWindow | None = None
@@ -126,6 +130,9 @@ class VisualOdometry:
         self.archive: list[ArchivedKeyframe] = []
         self._last_archived: Bracket | None = None
         self._promotable: set[int] = set()  # pending frames from before initialisation (image kept)
+        # corner tracks of every frame for the track refinement (stvo.vo.track_refine)
+        rc = self.cfg.refine
+        self.tracker = KLTTracker(rc.max_corners, rc.anchor_max_shift) if rc.enabled else None
 
     # -- input checks ----------------------------------------------------------------------------
     @staticmethod
@@ -205,6 +212,11 @@ class VisualOdometry:
         self.n_frames += 1
         self.timestamps.append(timestamp)
         self.source_index.append(int(frame.source_index))
+
+        if self.tracker is not None:
+            t = time.perf_counter()
+            self.tracker.push(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+            self.seconds["tracks"] += time.perf_counter() - t
 
         t = time.perf_counter()
         data = self.matcher.prepare(image, idx)
@@ -415,7 +427,19 @@ class VisualOdometry:
             self._fill_between(self._last_archived, None)
         for wmsg in caught:
             self._warn(str(wmsg.message))
-        self._result = self._build(partial)
+        result = self._build(partial)
+        if self.tracker is not None:
+            t = time.perf_counter()
+            T_wc, kf, info = refine_trajectory(result.T_wc, self.tracker.tracks, self.K, result.keyframes, cfg.refine)
+            self.seconds["refine"] += time.perf_counter() - t
+            result.T_wc, result.keyframes = T_wc, kf
+            result.stats["refine"] = info
+            result.stats["seconds"] = dict(self.seconds)
+            if "warning" in info:
+                self._warn(info["warning"])
+                result.warnings = list(self.messages)
+            self.tracker = None  # the tracks are no longer needed
+        self._result = result
         self.pending.close()
         self.kf_store.close()
         return self._result

@@ -1,0 +1,233 @@
+"""Sparse bundle adjustment of camera poses and 3D points from pixel observations (numpy, float64).
+
+The VO's own BA (:mod:`stvo.geom.ba`) works on dense 1/8-resolution flow; this one works on
+full-resolution point tracks (e.g. KLT corners), the classical SfM problem:
+
+    minimise  sum_m  rho( || pi(K, T_cw[f_m] X[p_m]) - uv_m ||^2 )
+
+over the world-to-camera poses ``T_cw`` of the free frames and the world points ``X``, with
+``rho`` Huber's loss (iteratively re-weighted least squares). Levenberg-Marquardt on the normal
+equations; the point blocks (3 x 3 each) are eliminated by the Schur complement, so each step
+solves one dense ``6 F x 6 F`` system for the ``F`` free poses (Triggs et al., "Bundle Adjustment -
+A Modern Synthesis", 2000, section 6.1; the same reduction as COLMAP's and Ceres' Schur solver).
+
+Pose updates are left-multiplied: ``T_cw <- exp(xi) T_cw`` with ``xi = (omega, v)`` (rotation
+vector first). Monocular gauge: the caller fixes at least one pose; the global scale is held by
+LM's damping (the update is the minimum-norm-like damped step, so the scale direction, which the
+cost does not see, does not move).
+
+Example:
+    >>> res = point_ba(T_cw, X, frame_of_obs, point_of_obs, uv, intrinsics, fixed=[0])
+    >>> res.T_cw.shape, res.X.shape, res.rms_px
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.linalg import cho_factor, cho_solve
+
+# Huber threshold in pixels: KLT corners are accurate to a few tenths of a pixel (forward-backward
+# checked); residuals beyond ~1 px are outliers or moving objects and get weight 1/|r|.
+HUBER_PX = 1.0
+# Levenberg-Marquardt (Nocedal & Wright, "Numerical Optimization", 2006, section 10.3): initial
+# damping relative to the mean diagonal, and the factors it changes by on success / failure.
+LM_INIT = 1e-4
+LM_DOWN = 1.0 / 3.0
+LM_UP = 4.0
+# Stop when the relative cost decrease of an accepted step falls below this.
+REL_TOL = 1e-6
+# Points closer than this (camera z, in the map's units) have no useful Jacobian; they are dropped
+# from a step's normal equations.
+MIN_DEPTH = 1e-6
+
+
+@dataclass
+class PointBAResult:
+    """Output of :func:`point_ba`.
+
+    Attributes:
+        T_cw: (N, 4, 4) refined world-to-camera poses (fixed ones unchanged).
+        X: (P, 3) refined world points.
+        rms_px: (2,) robust-weighted RMS reprojection error before / after, pixels.
+        iterations: LM iterations run.
+        accepted: accepted LM steps.
+    """
+
+    T_cw: np.ndarray
+    X: np.ndarray
+    rms_px: tuple[float, float]
+    iterations: int
+    accepted: int
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(M, 3) -> (M, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1),
+                     np.stack([v[:, 2], z, -v[:, 0]], -1),
+                     np.stack([-v[:, 1], v[:, 0], z], -1)], -2)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(F, 6) twists ``(omega, v)`` -> (F, 4, 4) transforms (closed-form SE(3) exponential)."""
+    w, v = xi[:, :3], xi[:, 3:]
+    th = np.linalg.norm(w, axis=1)
+    W = _skew(w)
+    W2 = W @ W
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    c = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
+    eye = np.eye(3)[None]
+    R = eye + a[:, None, None] * W + b[:, None, None] * W2
+    V = eye + b[:, None, None] * W + c[:, None, None] * W2
+    T = np.repeat(np.eye(4)[None], len(xi), axis=0)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = (V @ v[:, :, None])[:, :, 0]
+    return T
+
+
+def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray,
+                 intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals ``(M, 2)`` (projection minus observation, px) and camera depths ``(M,)``."""
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics)[:4])
+    Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], X[p_obs]) + T_cw[f_obs, :3, 3]
+    z = Xc[:, 2]
+    zs = np.where(np.abs(z) < MIN_DEPTH, MIN_DEPTH, z)
+    r = np.stack([fx * Xc[:, 0] / zs + cx, fy * Xc[:, 1] / zs + cy], -1) - uv
+    return r, z
+
+
+def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """``out[i] = sum of values[m] with index[m] == i``: ``(M, ...)`` -> ``(n, ...)`` (bincount per
+    component; much faster than ``np.add.at``)."""
+    flat = values.reshape(len(index), -1)
+    out = np.empty((n, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
+    return out.reshape((n,) + values.shape[1:])
+
+
+def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
+    n = np.linalg.norm(r, axis=1)
+    return np.where(n <= delta, 1.0, delta / np.maximum(n, 1e-12))
+
+
+def _robust_cost(r: np.ndarray, delta: float) -> float:
+    n = np.linalg.norm(r, axis=1)
+    return float(np.sum(np.where(n <= delta, 0.5 * n ** 2, delta * (n - 0.5 * delta))))
+
+
+def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intrinsics,
+             fixed, iterations: int = 20, huber_px: float = HUBER_PX) -> PointBAResult:
+    """Refine poses and points by robust Levenberg-Marquardt with the points eliminated (Schur).
+
+    Args:
+        T_cw: (N, 4, 4) initial world-to-camera poses.
+        X: (P, 3) initial world points.
+        f_obs: (M,) int frame index of each observation.
+        p_obs: (M,) int point index of each observation (a point is seen at most once per frame).
+        uv: (M, 2) observed pixel positions (the convention of ``intrinsics``).
+        intrinsics: (4,) ``fx fy cx cy`` shared by all frames.
+        fixed: frame indices whose poses stay as given (at least one: the gauge).
+        iterations: LM iterations at most.
+        huber_px: Huber threshold (pixels).
+    Returns:
+        :class:`PointBAResult`.
+    """
+    T_cw = np.array(T_cw, dtype=np.float64)
+    X = np.array(X, dtype=np.float64)
+    f_obs, p_obs = np.asarray(f_obs, np.int64), np.asarray(p_obs, np.int64)
+    uv = np.asarray(uv, np.float64)
+    N, P, M = len(T_cw), len(X), len(f_obs)
+    fx, fy = (float(v) for v in np.asarray(intrinsics)[:2])
+    is_fixed = np.zeros(N, bool)
+    is_fixed[np.asarray(list(fixed), np.int64)] = True
+    if not is_fixed.any():
+        raise ValueError("point_ba: fix at least one pose (the monocular gauge)")
+    col = np.cumsum(~is_fixed) - 1  # free pose -> block column
+    col[is_fixed] = -1
+    F = int((~is_fixed).sum())
+    r, _ = reprojection(T_cw, X, f_obs, p_obs, uv, intrinsics)
+    cost = _robust_cost(r, huber_px)
+    rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
+    lam, accepted, it = None, 0, 0
+    for it in range(1, iterations + 1):
+        Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], X[p_obs]) + T_cw[f_obs, :3, 3]
+        z = Xc[:, 2]
+        good = z > MIN_DEPTH
+        iz = np.where(good, 1.0 / np.where(good, z, 1.0), 0.0)
+        # d(u, v) / d Xc: (M, 2, 3)
+        Jproj = np.zeros((M, 2, 3))
+        Jproj[:, 0, 0] = fx * iz
+        Jproj[:, 0, 2] = -fx * Xc[:, 0] * iz ** 2
+        Jproj[:, 1, 1] = fy * iz
+        Jproj[:, 1, 2] = -fy * Xc[:, 1] * iz ** 2
+        # d Xc / d xi = [-[Xc]x | I] (left perturbation), d Xc / d X = R
+        dXc = np.concatenate([-_skew(Xc), np.broadcast_to(np.eye(3), (M, 3, 3))], axis=2)
+        Jc = Jproj @ dXc  # (M, 2, 6)
+        Jp = Jproj @ T_cw[f_obs, :3, :3]  # (M, 2, 3)
+        w = _huber_weights(r, huber_px) * good
+        Jc_w = Jc * w[:, None, None]
+        Jp_w = Jp * w[:, None, None]
+        Jc_wT, Jp_wT = np.swapaxes(Jc_w, 1, 2), np.swapaxes(Jp_w, 1, 2)
+        Hcc_m = Jc_wT @ Jc  # (M, 6, 6)
+        Hpp_m = Jp_wT @ Jp  # (M, 3, 3)
+        Hcp_m = Jc_wT @ Jp  # (M, 6, 3)
+        gc_m = (Jc_wT @ r[:, :, None])[..., 0]  # (M, 6)
+        gp_m = (Jp_wT @ r[:, :, None])[..., 0]  # (M, 3)
+        Hpp = _segment_sum(p_obs, Hpp_m, P)
+        gp = _segment_sum(p_obs, gp_m, P)
+        fc = col[f_obs]
+        free_m = fc >= 0
+        Hcc = _segment_sum(fc[free_m], Hcc_m[free_m], F)
+        gc = _segment_sum(fc[free_m], gc_m[free_m], F)
+        if lam is None:
+            diag_mean = np.mean(np.concatenate([np.einsum("fii->fi", Hcc).ravel(), np.einsum("pii->pi", Hpp).ravel()]))
+            lam = LM_INIT * max(diag_mean, 1e-12)
+        # Hcp as a sparse (6F, 3P) matrix: the Schur complement is one sparse product per damping
+        om = np.nonzero(free_m)[0]  # observations in free frames: the Schur coupling
+        om = om[np.lexsort((p_obs[om], fc[om]))]  # block-row order, as BSR wants
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(fc[om], minlength=F))])
+        Hcp = sparse.bsr_matrix((Hcp_m[om], p_obs[om], indptr), shape=(6 * F, 3 * P))
+        HpcT = Hcp.T.tobsr(blocksize=(3, 6))
+        Hcc_dense = np.zeros((6 * F, 6 * F))  # block diagonal
+        idx = np.arange(F)[:, None] * 6 + np.arange(6)[None, :]
+        Hcc_dense[idx[:, :, None], idx[:, None, :]] = Hcc
+        improved = False
+        for _ in range(10):  # LM retries with larger damping
+            Hpp_inv = np.linalg.inv(Hpp + lam * np.eye(3)[None])
+            Hinv = sparse.bsr_matrix((Hpp_inv, np.arange(P), np.arange(P + 1)), shape=(3 * P, 3 * P))
+            HcpHinv = Hcp @ Hinv
+            # reduced camera system S = Hcc - Hcp Hpp^-1 Hpc (cost: sum over points of (6 L)^2, L its observations)
+            Sm = Hcc_dense - (HcpHinv @ HpcT).toarray()
+            Sm[np.diag_indices(6 * F)] += lam
+            rhs = gc.reshape(-1) - HcpHinv @ gp.reshape(-1)
+            try:  # the damped reduced system is symmetric positive definite
+                dc = -cho_solve(cho_factor(Sm, check_finite=False), rhs, check_finite=False).reshape(F, 6)
+            except (np.linalg.LinAlgError, ValueError):
+                lam *= LM_UP
+                continue
+            # back-substitution: dX = -Hpp^-1 (gp + Hpc dc)
+            t = gp.reshape(-1) + HpcT @ dc.reshape(-1)
+            dX = -(Hpp_inv @ t.reshape(P, 3)[:, :, None])[..., 0]
+            T_new = T_cw.copy()
+            T_new[~is_fixed] = se3_exp(dc) @ T_cw[~is_fixed]
+            X_new = X + dX
+            r_new, _ = reprojection(T_new, X_new, f_obs, p_obs, uv, intrinsics)
+            cost_new = _robust_cost(r_new, huber_px)
+            if np.isfinite(cost_new) and cost_new < cost:
+                rel = (cost - cost_new) / max(cost, 1e-12)
+                T_cw, X, r, cost = T_new, X_new, r_new, cost_new
+                lam *= LM_DOWN
+                accepted += 1
+                improved = True
+                break
+            lam *= LM_UP
+        if not improved or rel < REL_TOL:
+            break
+    return PointBAResult(T_cw=T_cw, X=X, rms_px=(rms0, float(np.sqrt(2.0 * cost / max(M, 1)))),
+                         iterations=it, accepted=accepted)

@@ -1,0 +1,203 @@
+"""Corner tracks through a video (KLT), online: one frame at a time, bounded memory.
+
+Shi-Tomasi corners followed by pyramidal Lucas-Kanade (OpenCV), forward-backward checked (Kalal
+et al., "Forward-Backward Error", ICPR 2010). Each track keeps one id along the frames it survives;
+correspondences between two frames are the tracks they share. Used by the self-calibration
+(:mod:`stvo_map.self_calib`) and by the VO's track refinement (:mod:`stvo.vo.track_refine`).
+
+**Anchored tracking** (``anchor_max_shift``): a track followed frame to frame drifts (each LK step
+adds a small error that nothing corrects; on TartanAir P000 with ground-truth poses the median
+reprojection error of such tracks is 0.65 px, of anchored ones 0.27 px, measured). With anchoring,
+every tracked point is re-aligned in each new frame against its *first* frame's image (the
+template), starting from the frame-to-frame estimate (``OPTFLOW_USE_INITIAL_FLOW``, one pyramid
+level: the start is already within a pixel or two). A point whose re-aligned position moves more
+than ``anchor_max_shift`` pixels from the frame-to-frame one, or that fails to converge, has
+changed appearance too much (scale, occlusion): its track ends there and a new track starts at
+its frame-to-frame position (with the current frame as its template). The first frames' grey
+images are kept only while a live track refers to them.
+
+Example:
+    >>> tr = KLTTracker(anchor_max_shift=1.0)
+    >>> for grey in greys:                  # (H, W) uint8
+    ...     ids, xy = tr.push(grey)
+    >>> tracks = tr.tracks                  # Tracks: ids / xy per frame
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Shi-Tomasi corners (cv2.goodFeaturesToTrack): the number kept per frame and OpenCV's usual quality
+# level (0.01 of the strongest corner's response).
+MAX_CORNERS = 800
+CORNER_QUALITY = 0.01
+# Minimum distance between corners, as a fraction of max(W, H): 8 px on a 320-pixel-wide image.
+CORNER_SPACING = 1.0 / 40.0
+# Pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK): OpenCV's default 21x21 window and 3 pyramid levels
+# (on top of the base), 30 iterations or 0.01 px.
+LK_WINDOW = 21
+LK_LEVELS = 3
+LK_ITERATIONS = 30
+LK_EPS = 0.01
+# Forward-backward check (Kalal et al. 2010): a point tracked forward and back must return within this (px).
+MAX_FB_ERROR_PX = 0.5
+# Anchored re-alignment starts within a pixel or two of the answer: the base level and one more.
+ANCHOR_LK_LEVELS = 1
+
+
+@dataclass
+class Tracks:
+    """Corner tracks through a sequence of frames.
+
+    Attributes:
+        ids: per frame, ``(M_k,)`` int64 track ids visible in frame ``k``.
+        xy: per frame, ``(M_k, 2)`` float32 pixel positions (OpenCV pixel centres) of those tracks.
+        image_size: (W, H).
+    """
+
+    ids: list = field(default_factory=list)
+    xy: list = field(default_factory=list)
+    image_size: tuple[int, int] = (0, 0)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def shared(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices ``(ia (S,), ib (S,))`` into frames ``a`` and ``b`` of the tracks both see."""
+        _, ia, ib = np.intersect1d(self.ids[a], self.ids[b], assume_unique=True, return_indices=True)
+        return ia, ib
+
+
+def _lk_params(levels: int = LK_LEVELS) -> dict:
+    import cv2
+
+    return dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=levels,
+                criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, LK_ITERATIONS, LK_EPS))
+
+
+class KLTTracker:
+    """Online KLT tracker (module docstring).
+
+    Args:
+        max_corners: corners kept per frame (new ones are added up to this number).
+        anchor_max_shift: ``None``: frame-to-frame tracking only; a number (px): anchored tracking.
+    """
+
+    def __init__(self, max_corners: int = MAX_CORNERS, anchor_max_shift: float | None = None):
+        self.max_corners = int(max_corners)
+        self.anchor_max_shift = anchor_max_shift
+        self.tracks = Tracks()
+        self._prev: np.ndarray | None = None
+        self._ids = np.zeros(0, np.int64)
+        self._pts = np.zeros((0, 2), np.float32)
+        self._anchor_frame = np.zeros(0, np.int64)  # frame where each live track started
+        self._anchor_xy = np.zeros((0, 2), np.float32)  # its position there
+        self._templates: dict[int, np.ndarray] = {}  # frame -> grey image, while a live track starts there
+        self._next_id = 0
+        self._k = 0
+        self._spacing = 2
+
+    def push(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Track into the next frame ``grey`` ((H, W) uint8); returns its ``(ids (M,), xy (M, 2))``."""
+        import cv2
+
+        grey = np.ascontiguousarray(grey)
+        H, W = grey.shape[:2]
+        k = self._k
+        if k == 0:
+            self.tracks.image_size = (W, H)
+            self._spacing = max(2, int(round(CORNER_SPACING * max(W, H))))
+        elif len(self._pts):
+            lk = _lk_params()
+            p0 = self._pts.reshape(-1, 1, 2)
+            fwd, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, grey, p0, None, **lk)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev, fwd, None, **lk)
+            fwd, back = fwd.reshape(-1, 2), back.reshape(-1, 2)
+            ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - self._pts, axis=1) < MAX_FB_ERROR_PX)
+            ok &= (fwd[:, 0] >= 0) & (fwd[:, 0] <= W - 1) & (fwd[:, 1] >= 0) & (fwd[:, 1] <= H - 1)
+            self._keep(ok)
+            self._pts = fwd[ok].astype(np.float32)
+            if self.anchor_max_shift is not None:
+                self._realign(grey, W, H)
+        self._add_corners(grey, k)
+        if self.anchor_max_shift is not None:
+            self._templates[k] = grey
+            live = set(np.unique(self._anchor_frame).tolist())
+            for f in [f for f in self._templates if f not in live]:
+                del self._templates[f]
+        self._prev = grey
+        self._k += 1
+        self.tracks.ids.append(self._ids.copy())
+        self.tracks.xy.append(self._pts.copy())
+        return self.tracks.ids[-1], self.tracks.xy[-1]
+
+    def _keep(self, ok: np.ndarray) -> None:
+        self._ids = self._ids[ok]
+        self._anchor_frame = self._anchor_frame[ok]
+        self._anchor_xy = self._anchor_xy[ok]
+
+    def _realign(self, grey: np.ndarray, W: int, H: int) -> None:
+        """Anchored tracking: re-align each point against its first frame (module docstring)."""
+        import cv2
+
+        lk = _lk_params(ANCHOR_LK_LEVELS)
+        k = self._k
+        refined = self._pts.copy()
+        good = np.ones(len(self._pts), bool)
+        for f in np.unique(self._anchor_frame):
+            if f == k - 1:  # the frame-to-frame step already aligned against this template
+                continue
+            m = np.nonzero(self._anchor_frame == f)[0]
+            start = self._pts[m].reshape(-1, 1, 2).copy()
+            out, st, _ = cv2.calcOpticalFlowPyrLK(self._templates[int(f)], grey, self._anchor_xy[m].reshape(-1, 1, 2),
+                                                  start, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+            out = out.reshape(-1, 2)
+            ok = (st.ravel() == 1) & (np.linalg.norm(out - self._pts[m], axis=1) < self.anchor_max_shift)
+            ok &= (out[:, 0] >= 0) & (out[:, 0] <= W - 1) & (out[:, 1] >= 0) & (out[:, 1] <= H - 1)
+            refined[m[ok]] = out[ok]
+            good[m[~ok]] = False
+        self._pts = refined.astype(np.float32)
+        # tracks that lost their template restart here: a new id, this frame as the template
+        bad = np.nonzero(~good)[0]
+        if len(bad):
+            self._ids[bad] = np.arange(self._next_id, self._next_id + len(bad), dtype=np.int64)
+            self._next_id += len(bad)
+            self._anchor_frame[bad] = k
+            self._anchor_xy[bad] = self._pts[bad]
+
+    def _add_corners(self, grey: np.ndarray, k: int) -> None:
+        import cv2
+
+        if len(self._pts) >= self.max_corners:
+            return
+        H, W = grey.shape[:2]
+        mask = np.full((H, W), 255, np.uint8)
+        for x, y in np.round(self._pts).astype(int):  # keep new corners away from tracked ones (<= max_corners circles)
+            cv2.circle(mask, (int(x), int(y)), self._spacing, 0, -1)
+        new = cv2.goodFeaturesToTrack(grey, self.max_corners - len(self._pts), CORNER_QUALITY, self._spacing, mask=mask)
+        if new is None:
+            return
+        new = new.reshape(-1, 2).astype(np.float32)
+        n = len(new)
+        self._ids = np.concatenate([self._ids, np.arange(self._next_id, self._next_id + n, dtype=np.int64)])
+        self._pts = np.concatenate([self._pts, new])
+        self._anchor_frame = np.concatenate([self._anchor_frame, np.full(n, k, np.int64)])
+        self._anchor_xy = np.concatenate([self._anchor_xy, new])
+        self._next_id += n
+
+
+def track_frames(images, progress: bool = False, anchor_max_shift: float | None = None) -> Tracks:
+    """KLT tracks through ``images`` (list of ``(H, W)`` uint8 grey frames, in time order).
+
+    Each frame: the previous frame's points are tracked forward, checked backward
+    (:data:`MAX_FB_ERROR_PX`) and dropped when they fail or leave the image; new corners are added
+    away from the surviving ones (:data:`CORNER_SPACING`) up to :data:`MAX_CORNERS`. With
+    ``anchor_max_shift``: anchored tracking (module docstring).
+    """
+    from tqdm import tqdm
+
+    tr = KLTTracker(anchor_max_shift=anchor_max_shift)
+    for img in tqdm(list(images), desc="calib: tracking", unit="frame", disable=not progress):
+        tr.push(img)
+    return tr.tracks

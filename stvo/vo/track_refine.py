@@ -1,0 +1,237 @@
+"""Track refinement: every frame's pose refined by a sparse BA over anchored KLT corner tracks.
+
+Why: the VO's BA sees the scene at 1/8 resolution, through dense flow whose error grows with the
+frame gap (docs/vo_accuracy.md), and its window spans a few keyframes, so the scale drifts along
+the track. Corners tracked at the working resolution through every frame, anchored to their first
+frame's appearance (:mod:`stvo.vo.klt`), constrain the same poses with sub-pixel observations
+over tens of frames. The stage runs when the stream ends:
+
+1. observations: the tracks seen in at least ``min_observations`` frames;
+2. points: each track triangulated from the VO's poses (least-squares midpoint of its rays);
+   points behind a camera or reprojecting worse than :data:`MAX_INIT_ERROR_PX` are dropped;
+3. bundle adjustment (:func:`stvo.geom.point_ba.point_ba`: Huber, Levenberg-Marquardt, Schur
+   complement) of all frame poses and points, frame 0 fixed; streams longer than ``window``
+   frames in overlapping windows (each keeps its first half fixed at the previous result);
+4. keyframes: their poses become the refined frames' poses, and each keyframe's inverse depth is
+   rescaled by the median ratio of the refined to the VO depth of the track points it sees (the
+   BA depth stays consistent with the new poses for mapping).
+
+Off by default (:class:`~stvo.vo.config.TrackRefineConfig`): measured on the shared real
+sequences it helps on two and hurts on two, because the tracks themselves are biased on real video
+(docs/vo_accuracy.md, section 5).
+
+The refined trajectory is rejected (VO poses kept, a warning returned) when the BA did not
+lower the reprojection error or when too few points support it.
+
+Example:
+    >>> tracker = KLTTracker(anchor_max_shift=1.0)         # fed every frame by the VO
+    >>> T_wc, kf, info = refine_trajectory(T_wc, tracker.tracks, K, keyframes, TrackRefineConfig())
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from stvo.geom.pinhole import invert_poses
+from stvo.geom.point_ba import point_ba, reprojection
+from stvo.vo.config import TrackRefineConfig
+from stvo.vo.keyframe_set import KeyframeSet
+from stvo.vo.klt import Tracks
+
+# Observations kept per track (thinned evenly beyond): consecutive frames of a long track add
+# little (tiny baselines) while the Schur complement costs (6 L)^2 per track of length L; the
+# first, last and evenly spaced observations keep its long-range constraint.
+MAX_TRACK_OBSERVATIONS = 16
+# Initial triangulation gate (px): the VO poses are good to a pixel or two at the working
+# resolution; a point reprojecting worse than this from its own initial position is a bad track.
+MAX_INIT_ERROR_PX = 3.0
+# Observations reprojecting worse than this after the first BA pass are outliers (px): about 3x
+# the spread of good KLT corners (0.3-0.6 px RMS measured after BA on the shared sequences).
+OUTLIER_PX = 2.0
+# Fewest triangulated points for a refinement (a window needs ~6 constraints per free pose; with
+# fewer points the poses are not determined better than the VO's).
+MIN_POINTS = 30
+# Fewest track points a keyframe needs for its own depth scale (else the nearest keyframe's).
+MIN_SCALE_POINTS = 10
+
+
+def observations(tracks: Tracks, min_obs: int, max_obs: int = MAX_TRACK_OBSERVATIONS
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flatten tracks into ``frame (M,)``, ``point (M,)`` (dense 0..P-1), ``uv (M, 2)`` float64,
+    keeping the tracks seen in at least ``min_obs`` frames; a track seen in more than ``max_obs``
+    frames keeps every ``ceil(L / max_obs)``-th observation and its last one."""
+    if len(tracks) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
+    f = np.concatenate([np.full(len(i), k, np.int64) for k, i in enumerate(tracks.ids)])
+    ids = np.concatenate(tracks.ids).astype(np.int64)
+    uv = np.concatenate(tracks.xy).astype(np.float64).reshape(-1, 2)
+    order = np.lexsort((f, ids))  # by track, then frame
+    f, ids, uv = f[order], ids[order], uv[order]
+    _, inv, counts = np.unique(ids, return_inverse=True, return_counts=True)
+    keep = counts[inv] >= min_obs
+    if len(ids):  # thin long tracks: position along the track, step per track
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pos = np.arange(len(ids)) - start[inv]
+        step = -(-counts // max_obs)
+        keep &= (pos % step[inv] == 0) | (pos == counts[inv] - 1)
+    _, pid = np.unique(inv[keep], return_inverse=True)
+    return f[keep], pid.astype(np.int64), uv[keep]
+
+
+def triangulate(T_cw: np.ndarray, intrinsics, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Least-squares midpoint of each point's rays: ``X (P, 3)`` minimising the summed squared
+    distances to the rays through its observations (closed form, one 3x3 solve per point)."""
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics)[:4])
+    P = int(p_obs.max()) + 1 if len(p_obs) else 0
+    rays = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], -1)
+    R = T_cw[f_obs, :3, :3]
+    t = T_cw[f_obs, :3, 3]
+    centre = -np.einsum("mji,mj->mi", R, t)  # camera centres in the world
+    d = np.einsum("mji,mj->mi", R, rays)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projector orthogonal to each ray
+    A = np.zeros((P, 3, 3))
+    b = np.zeros((P, 3))
+    np.add.at(A, p_obs, proj)
+    np.add.at(b, p_obs, np.einsum("mij,mj->mi", proj, centre))
+    return np.linalg.solve(A + 1e-12 * np.eye(3)[None], b[..., None])[..., 0]
+
+
+def _windows(n: int, size: int) -> list[tuple[int, int, int]]:
+    """``(start, first_free, end)`` frame ranges: one window when ``n <= size``, else windows of
+    ``size`` frames whose first half is fixed at the previous window's result."""
+    if n <= size:
+        return [(0, 1, n)]
+    half = size // 2
+    out, start = [(0, 1, size)], half
+    while start + half < n:
+        end = min(start + size, n)
+        out.append((start, start + half, end))
+        start += half
+    return out
+
+
+def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRefineConfig):
+    """Windowed BA (module docstring, step 3). Returns ``(T_cw (N, 4, 4), rms before, rms after,
+    points)`` (rms: mean over the windows, px) or ``None`` when no window had enough points."""
+    n = len(T_cw)
+    T = T_cw.copy()
+    rms0, rms1, n_pts = [], [], 0
+    for start, first_free, end in _windows(n, cfg.window):
+        sel = (f_obs >= start) & (f_obs < end)
+        fo, po, uo = f_obs[sel] - start, p_obs[sel], uv[sel]
+        counts = np.bincount(po, minlength=int(p_obs.max()) + 1)
+        ok = counts[po] >= cfg.min_observations
+        fo, po, uo = fo[ok], po[ok], uo[ok]
+        if len(po) == 0:
+            continue
+        uniq, pl = np.unique(po, return_inverse=True)
+        Tw = T[start:end]
+        X = triangulate(Tw, intrinsics, fo, pl, uo)
+        r, z = reprojection(Tw, X, fo, pl, uo, intrinsics)
+        bad = np.zeros(len(uniq), bool)
+        np.logical_or.at(bad, pl, (z <= 0) | (np.linalg.norm(r, axis=1) > MAX_INIT_ERROR_PX) | ~np.isfinite(r).all(1))
+        good_pts = ~bad
+        if good_pts.sum() < MIN_POINTS:
+            continue
+        keep = good_pts[pl]
+        remap = np.cumsum(good_pts) - 1
+        fo, pl, uo = fo[keep], remap[pl[keep]], uo[keep]
+        fixed = range(first_free - start)
+        res = point_ba(Tw, X[good_pts], fo, pl, uo, intrinsics, fixed=fixed, iterations=cfg.iterations)
+        # second pass without the observations the first one could not explain (COLMAP-style
+        # filtering between BA runs): wrong matches on repetitive texture, T-junction corners
+        r1, z1 = reprojection(res.T_cw, res.X, fo, pl, uo, intrinsics)
+        inl = (np.linalg.norm(r1, axis=1) < OUTLIER_PX) & (z1 > 0)
+        cnt = np.bincount(pl[inl], minlength=len(res.X))
+        inl &= cnt[pl] >= cfg.min_observations
+        if inl.sum() < len(inl) and (cnt >= cfg.min_observations).sum() >= MIN_POINTS:
+            used = np.nonzero(cnt >= cfg.min_observations)[0]
+            remap2 = -np.ones(len(res.X), np.int64)
+            remap2[used] = np.arange(len(used))
+            rms_first = res.rms_px[0]
+            res = point_ba(res.T_cw, res.X[used], fo[inl], remap2[pl[inl]], uo[inl], intrinsics, fixed=fixed,
+                           iterations=cfg.iterations)
+            res.rms_px = (rms_first, res.rms_px[1])
+        T[start:end] = res.T_cw
+        rms0.append(res.rms_px[0])
+        rms1.append(res.rms_px[1])
+        n_pts += int(good_pts.sum())
+    if not rms0:
+        return None
+    return T, float(np.mean(rms0)), float(np.mean(rms1)), n_pts
+
+
+def _depth_scales(T_new_cw: np.ndarray, intrinsics, f_obs, p_obs, uv,
+                  keyframes: KeyframeSet) -> np.ndarray:
+    """Per keyframe: median over its track points of (depth under the refined poses) / (its BA
+    depth at that pixel). Points are re-triangulated from the refined poses."""
+    K = len(keyframes.frame_index)
+    scales = np.full(K, np.nan)
+    if len(p_obs) == 0:
+        return np.ones(K)
+    X = triangulate(T_new_cw, intrinsics, f_obs, p_obs, uv)
+    H, W = keyframes.disps_up.shape[1:]
+    for i, fi in enumerate(keyframes.frame_index):
+        m = f_obs == int(fi)
+        if m.sum() < MIN_SCALE_POINTS:
+            continue
+        Xc = np.einsum("ij,mj->mi", T_new_cw[int(fi), :3, :3], X[p_obs[m]]) + T_new_cw[int(fi), :3, 3]
+        u = np.clip(np.round(uv[m, 0]).astype(int), 0, W - 1)
+        v = np.clip(np.round(uv[m, 1]).astype(int), 0, H - 1)
+        disp = keyframes.disps_up[i, v, u].astype(np.float64)
+        ok = (disp > 0) & (Xc[:, 2] > 0)
+        if ok.sum() >= MIN_SCALE_POINTS:
+            scales[i] = float(np.median(Xc[ok, 2] * disp[ok]))  # z_new / z_ba
+    have = np.nonzero(np.isfinite(scales))[0]
+    if len(have) == 0:
+        return np.ones(K)
+    for i in np.nonzero(~np.isfinite(scales))[0]:  # nearest keyframe with a scale
+        scales[i] = scales[have[np.argmin(np.abs(have - i))]]
+    return scales
+
+
+def refine_trajectory(T_wc: np.ndarray, tracks: Tracks, intrinsics, keyframes: KeyframeSet,
+                      cfg: TrackRefineConfig) -> tuple[np.ndarray, KeyframeSet, dict]:
+    """Refine every frame's pose by BA over the tracks (module docstring).
+
+    Args:
+        T_wc: (N, 4, 4) the VO's camera-to-world poses of every frame.
+        tracks: the tracks of the same N frames (working resolution).
+        intrinsics: (4,) ``fx fy cx cy`` at the working resolution.
+        keyframes: the VO's keyframes (their ``frame_index`` index into the N frames).
+        cfg: :class:`~stvo.vo.config.TrackRefineConfig`.
+    Returns:
+        ``(T_wc (N, 4, 4), keyframes, info)``: the refined poses and keyframes (inverse depths
+        rescaled), or the inputs unchanged with ``info["warning"]`` when the refinement was
+        rejected. ``info``: points, observations, rms_px before / after, applied.
+    """
+    N = len(T_wc)
+    info = {"applied": False, "frames": N}
+    if len(tracks) != N:
+        info["warning"] = f"track refinement skipped: {len(tracks)} tracked frames for {N} poses"
+        return T_wc, keyframes, info
+    f_obs, p_obs, uv = observations(tracks, cfg.min_observations)
+    info["observations"] = int(len(f_obs))
+    if N < 3 or len(f_obs) == 0:
+        info["warning"] = "track refinement skipped: no corner was tracked through enough frames"
+        return T_wc, keyframes, info
+    T_cw = invert_poses(T_wc)
+    out = _bundle_adjust(T_cw, intrinsics, f_obs, p_obs, uv, cfg)
+    if out is None:
+        info["warning"] = f"track refinement skipped: fewer than {MIN_POINTS} corner tracks could be triangulated"
+        return T_wc, keyframes, info
+    T_new, rms0, rms1, n_pts = out
+    info.update(points=n_pts, rms_px=[rms0, rms1])
+    if not (np.isfinite(T_new).all() and rms1 < rms0):
+        info["warning"] = "track refinement rejected: the bundle adjustment did not lower the reprojection error"
+        return T_wc, keyframes, info
+    scales = _depth_scales(T_new, intrinsics, f_obs, p_obs, uv, keyframes)
+    T_wc_new = invert_poses(T_new)
+    kf_idx = keyframes.frame_index.astype(np.int64)
+    s = scales.astype(np.float32)
+    kf = dataclasses.replace(keyframes, T_wc=T_wc_new[kf_idx], disps=keyframes.disps / s[:, None, None],
+                             disps_up=keyframes.disps_up / s[:, None, None])
+    info.update(applied=True, depth_scale_median=float(np.median(scales)))
+    return T_wc_new, kf, info

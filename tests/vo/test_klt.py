@@ -1,0 +1,76 @@
+"""Online KLT tracking (stvo.vo.klt): frame-to-frame tracks drift, anchored ones do not."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from stvo.vo.klt import KLTTracker, track_frames
+
+W, H = 160, 120
+MARGIN = 40
+
+
+def _texture(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = rng.uniform(0, 255, (H + 2 * MARGIN, W + 2 * MARGIN)).astype(np.float32)
+    return cv2.GaussianBlur(img, (0, 0), 2.0)
+
+
+def _frame(base: np.ndarray, dx: float, dy: float, gain: float = 1.0) -> np.ndarray:
+    """The view ``(dx, dy)`` px further right / down (content moves by ``(-dx, -dy)``)."""
+    M = np.array([[1.0, 0.0, -(MARGIN + dx)], [0.0, 1.0, -(MARGIN + dy)]])
+    return np.clip(gain * cv2.warpAffine(base, M, (W, H), flags=cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
+
+
+def _positions_error(tracks, offsets) -> float:
+    """Median error of the frame-0 tracks still alive in the last frame (true motion is -offset)."""
+    ia, ib = tracks.shared(0, len(tracks) - 1)
+    assert len(ia) > 50
+    pred = tracks.xy[0][ia] - offsets[-1]
+    return float(np.median(np.linalg.norm(tracks.xy[-1][ib] - pred, axis=1)))
+
+
+def test_anchored_tracks_do_not_accumulate_drift():
+    """A slow pan whose sharpness changes from frame to frame (motion blur, focus): each LK step
+    between two differently blurred frames errs a little, and chained steps add the errors up."""
+    base = _texture()
+    offsets = np.cumsum(np.tile([[0.37, 0.21]], (40, 1)), axis=0) - [0.37, 0.21]
+    frames = [np.clip(cv2.GaussianBlur(_frame(base, dx, dy).astype(np.float32), (0, 0), 0.5 + 0.6 * (k % 3)), 0, 255)
+              .astype(np.uint8) for k, (dx, dy) in enumerate(offsets)]
+    chained = _positions_error(track_frames(frames), offsets)
+    anchored = _positions_error(track_frames(frames, anchor_max_shift=1.0), offsets)
+    # measured: chained 0.26 px, anchored 0.05 px
+    assert anchored < 0.1
+    assert anchored < 0.4 * chained
+
+
+def test_without_anchoring_the_online_tracker_equals_track_frames():
+    base = _texture(2)
+    frames = [_frame(base, 0.8 * k, -0.3 * k) for k in range(6)]
+    tr = KLTTracker()
+    for f in frames:
+        tr.push(f)
+    ref = track_frames(frames)
+    assert len(tr.tracks) == len(ref) == 6
+    for a, b, c, d in zip(tr.tracks.ids, ref.ids, tr.tracks.xy, ref.xy):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(c, d)
+
+
+def test_a_track_whose_template_no_longer_matches_restarts_with_a_new_id():
+    base = _texture(3)
+    frames = [_frame(base, 0.5 * k, 0.0) for k in range(4)]
+    # frame 4: the same view, but the left half replaced by another texture (the template is gone)
+    other = _frame(_texture(4), 2.0, 0.0)
+    last = _frame(base, 2.0, 0.0)
+    last[:, : W // 2] = other[:, : W // 2]
+    tr = KLTTracker(anchor_max_shift=1.0)
+    for f in frames + [last]:
+        tr.push(f)
+    ids0 = set(tr.tracks.ids[0].tolist())
+    xy, ids = tr.tracks.xy[-1], tr.tracks.ids[-1]
+    right = xy[:, 0] > W // 2 + 15
+    kept_right = np.mean([i in ids0 for i in ids[right]])
+    left_old = [i for i, x in zip(ids, xy[:, 0]) if x < W // 2 - 15 and i in ids0]
+    assert kept_right > 0.8  # unchanged content keeps its tracks
+    assert len(left_old) <= 0.05 * max(1, (xy[:, 0] < W // 2 - 15).sum())

@@ -1,0 +1,124 @@
+"""Track refinement (stvo.vo.track_refine): BA over corner tracks on a scene with known geometry."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stvo.eval.ate import ate
+from stvo.vo.config import TrackRefineConfig, preset
+from stvo.vo.keyframe_set import KeyframeSet
+from stvo.vo.klt import Tracks
+from stvo.vo.track_refine import refine_trajectory
+from tests.vo.conftest import path_length, run_vo, synthetic
+
+K = np.array([300.0, 300.0, 160.0, 120.0])
+W, H = 320, 240
+KF_EVERY = 4
+
+
+def _scene(n_frames=30, n_points=800, seed=0):
+    """Camera moving sideways / forward past random points; per frame the visible points as tracks
+    (+0.2 px noise), ground-truth depth per observation."""
+    rng = np.random.default_rng(seed)
+    T_wc = np.repeat(np.eye(4)[None], n_frames, 0)
+    for k in range(n_frames):
+        T_wc[k, :3, :3] = Rotation.from_rotvec([0.0, 0.01 * k, 0.003 * k]).as_matrix()
+        T_wc[k, :3, 3] = [0.08 * k, 0.02 * np.sin(k / 4), 0.04 * k]
+    T_cw = np.linalg.inv(T_wc)
+    X = np.c_[rng.uniform(-3, 6, n_points), rng.uniform(-2, 2, n_points), rng.uniform(4, 12, n_points)]
+    tracks, depth = Tracks(image_size=(W, H)), []
+    for k in range(n_frames):
+        Xc = X @ T_cw[k, :3, :3].T + T_cw[k, :3, 3]
+        uv = K[:2] * Xc[:, :2] / Xc[:, 2:] + K[2:]
+        ok = (Xc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        tracks.ids.append(np.nonzero(ok)[0].astype(np.int64))
+        tracks.xy.append((uv[ok] + rng.normal(0, 0.2, (ok.sum(), 2))).astype(np.float32))
+        depth.append(Xc[ok, 2])
+    return T_wc, tracks, depth, rng
+
+
+def _drifted(T_wc, rng):
+    """A VO-like estimate: the step length drifts by 2 % per frame, plus small rotation noise."""
+    out = T_wc.copy()
+    steps = np.diff(T_wc[:, :3, 3], axis=0) * (1.0 + 0.02 * np.arange(1, len(T_wc)))[:, None]
+    out[1:, :3, 3] = T_wc[0, :3, 3] + np.cumsum(steps, axis=0)
+    for k in range(1, len(T_wc)):
+        out[k, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix() @ T_wc[k, :3, :3]
+    return out
+
+
+def _keyframes(tracks, depth, scales):
+    """Keyframes every KF_EVERY frames whose inverse depth at the track pixels is 1 / (c_k z)."""
+    idx = np.arange(0, len(tracks), KF_EVERY)
+    disps_up = np.zeros((len(idx), H, W), np.float32)
+    for i, k in enumerate(idx):
+        u, v = np.round(tracks.xy[k]).astype(int).clip([0, 0], [W - 1, H - 1]).T
+        disps_up[i, v, u] = 1.0 / (scales[i] * depth[k])
+    n = len(idx)
+    return KeyframeSet(timestamps=idx.astype(float), frame_index=idx, T_wc=np.repeat(np.eye(4)[None], n, 0),
+                       intrinsics=np.repeat(K[None], n, 0), disps=np.ones((n, H // 8, W // 8), np.float32),
+                       disps_up=disps_up, confidence=np.ones((n, H, W), np.float32),
+                       images=np.zeros((n, H, W, 3), np.uint8))
+
+
+def _ate(T, T_gt):
+    ts = np.arange(len(T), dtype=float)
+    return ate(ts, T, ts, T_gt, align="sim3").rmse
+
+
+def test_refinement_removes_scale_drift_and_makes_keyframe_depths_consistent():
+    T_gt, tracks, depth, rng = _scene()
+    T_vo = _drifted(T_gt, rng)
+    scales = rng.uniform(0.5, 2.0, len(range(0, len(tracks), KF_EVERY)))  # inconsistent VO depth scales
+    kf = _keyframes(tracks, depth, scales)
+    T_ref, kf_ref, info = refine_trajectory(T_vo, tracks, K, kf, TrackRefineConfig())
+    assert info["applied"] and "warning" not in info
+    assert info["rms_px"][1] < info["rms_px"][0]
+    before, after = _ate(T_vo, T_gt), _ate(T_ref, T_gt)
+    assert after < 0.2 * before, (before, after)
+    np.testing.assert_allclose(kf_ref.T_wc, T_ref[kf.frame_index])
+    # every keyframe's inverse depth now follows one scale: disp * z_true is the same constant
+    ratios = []
+    for i, k in enumerate(kf.frame_index):
+        u, v = np.round(tracks.xy[k]).astype(int).clip([0, 0], [W - 1, H - 1]).T
+        ratios.append(np.median(kf_ref.disps_up[i, v, u] * depth[k]))
+    ratios = np.array(ratios)
+    assert np.std(np.log(ratios)) < 0.03, ratios  # before: std of log(1 / scales) ~ 0.4
+    assert np.std(np.log(1.0 / scales)) > 0.2
+
+
+def test_windowed_refinement_of_a_long_stream():
+    T_gt, tracks, depth, rng = _scene(n_frames=40)
+    T_vo = _drifted(T_gt, rng)
+    kf = _keyframes(tracks, depth, np.ones(10))
+    cfg = dataclasses.replace(TrackRefineConfig(), window=12)  # 40 frames: 6 windows of 12, half overlapping
+    T_ref, _, info = refine_trajectory(T_vo, tracks, K, kf, cfg)
+    assert info["applied"]
+    assert _ate(T_ref, T_gt) < 0.3 * _ate(T_vo, T_gt)
+
+
+def test_too_few_tracks_keep_the_vo_poses_with_a_warning():
+    T_gt, tracks, depth, rng = _scene(n_frames=10, n_points=800)
+    short = Tracks(image_size=tracks.image_size)
+    for k in range(len(tracks)):  # every track lives two frames only: nothing to triangulate robustly
+        keep = (tracks.ids[k] % 5) == (k // 2) % 5
+        short.ids.append(tracks.ids[k][keep] + 1000 * (k // 2))
+        short.xy.append(tracks.xy[k][keep])
+    kf = _keyframes(tracks, depth, np.ones(3))
+    T_vo = _drifted(T_gt, rng)
+    T_ref, kf_ref, info = refine_trajectory(T_vo, short, K, kf, TrackRefineConfig())
+    assert not info["applied"] and "skipped" in info["warning"]
+    assert T_ref is T_vo and kf_ref is kf
+
+
+def test_the_vo_runs_the_refinement_when_enabled():
+    seq = synthetic("forward", frames=40)
+    res = run_vo(seq.images, seq.timestamps, seq.intrinsics, config=preset("default", refine__enabled=True))
+    info = res.stats["refine"]
+    assert info["applied"] and info["frames"] == 40, info
+    assert res.stats["seconds"]["tracks"] > 0 and res.stats["seconds"]["refine"] > 0
+    r = ate(res.timestamps, res.T_wc, seq.timestamps, seq.T_wc, align="sim3")
+    assert r.rmse < 0.01 * path_length(seq.T_wc)
+    np.testing.assert_allclose(res.keyframes.T_wc, res.T_wc[res.keyframes.frame_index])
