@@ -75,7 +75,8 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
                        help="camera model of --calib auto: pinhole (one focal length, default) or radial "
                             "(+ one radial distortion coefficient)"),
         p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
-                       help="correspondence source (default auto: stvo if its weights exist, else dis)"),
+                       help="correspondence source (default auto: stvo with --weights, or when the project "
+                            "checkpoint beat dis in its recorded evaluation; else dis)"),
         p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo"),
         p.add_argument("--preset", default="default", metavar="NAME|FILE",
                        help=f"VO parameters: a preset name ({', '.join(PRESET_NAMES)}: DROID-SLAM's published "

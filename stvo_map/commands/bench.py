@@ -49,7 +49,8 @@ def add_parser(sub) -> None:
     p.add_argument("--sequences", nargs="+", metavar="SEQ",
                    help="sequences to run (column labels such as 07 or xyz, or folder names; default: the paper's)")
     p.add_argument("--matcher", nargs="+", default=["auto"], choices=["auto", "dis", "stvo"],
-                   help="VO matcher(s), one table row each (default auto: stvo if its weights exist, else dis)")
+                   help="VO matcher(s), one table row each (default auto: stvo with --weights, or when "
+                        "the project checkpoint beat dis in its recorded evaluation; else dis)")
     p.add_argument("--runs", type=int, default=PAPER_RUNS,
                    help=f"runs per sequence, averaged (default {PAPER_RUNS}, as the paper)")
     p.add_argument("--colmap", action="store_true", help="add a COLMAP row (pycolmap SfM on the same frames)")

@@ -14,8 +14,10 @@ Writes into ``--out`` (each file atomically, ``run.json`` last):
                        absolute trajectory error (evo)
 
 Matchers: ``dis`` (classical DIS optical flow, no weights file, runs anywhere) and ``stvo`` (the
-STVO network; --weights PATH, default the project checkpoint). ``auto`` picks ``stvo`` when its
-weights file exists, else ``dis``.
+STVO network; --weights PATH, default the project checkpoint). ``auto`` picks ``stvo`` when
+--weights is given, or when the project checkpoint exists and its record (``stvo.json`` beside
+it) shows it more accurate than ``dis`` on its real evaluation sequence; otherwise ``dis``.
+run.json "matcher" says which was used and why.
 
 SAM depth: the STVO network's Spatial Activation Module attends with the BA inverse depth, or with
 ``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` with Depth Anything V2 (the
@@ -38,6 +40,7 @@ import numpy as np
 
 from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
 from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, TRAJECTORY_FILE, RunDir
+from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo_map.commands.args import CALIB_AUTO, add_input_arg, add_rerun_arg, add_vo_args, parse_intrinsics, parse_resize
 from stvo_map.commands.depth_args import add_depth_prior_args, depth_prior_info, load_depth_prior
@@ -79,12 +82,20 @@ def _abspath(path: str | None) -> str | None:
 
 
 def _choose_matcher(name: str, cfg, weights: str | None) -> tuple[str, str]:
+    """Resolve ``--matcher auto`` (module docstring): ``(matcher, why)``."""
     if name != "auto":
         return name, "requested"
     path = weights or cfg.stvo.weights
-    if path and os.path.isfile(path):
+    if not (path and os.path.isfile(path)):
+        return "dis", f"no STVO weights at {path}: using the classical dis matcher"
+    if weights:  # a checkpoint the user chose
+        return "stvo", f"weights given: {path}"
+    record = read_checkpoint_record(path)
+    verdict = auto_verdict(record)
+    if verdict is None:
         return "stvo", f"weights found at {path}"
-    return "dis", f"no STVO weights at {path}: using the classical dis matcher"
+    pick, why = verdict
+    return ("stvo" if pick else "dis"), why
 
 
 class _StopFlag:

@@ -1,0 +1,49 @@
+"""The record kept next to a trained checkpoint (``stvo.json`` beside ``stvo.pth``).
+
+Training tools write it (config, steps, data, validation, ablation row). Its ``auto_select``
+entry is what ``--matcher auto`` decides by for the project's own checkpoint: the checkpoint's
+evaluation against the classical ``dis`` matcher on a real sequence it was never trained on::
+
+    "auto_select": {"sequence": "TartanAir P000 (320x240, 100 frames)",
+                    "stvo_ate_m": 0.31, "dis_ate_m": 0.258}
+
+``auto`` uses the network only when it was the more accurate of the two there (lower ATE with
+every frame posed); a checkpoint without the entry is used whenever it exists.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+RECORD_SUFFIX = ".json"
+
+
+def record_path(weights: str | Path) -> Path:
+    """``stvo.pth`` -> ``stvo.json`` (same folder, same stem)."""
+    return Path(weights).with_suffix(RECORD_SUFFIX)
+
+
+def read_checkpoint_record(weights: str | Path) -> dict | None:
+    """The record of ``weights``, or None when there is none or it is not a JSON object."""
+    p = record_path(weights)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def auto_verdict(record: dict | None) -> tuple[bool, str] | None:
+    """``(use the network, why)`` from the record's ``auto_select`` entry, or None without one."""
+    sel = (record or {}).get("auto_select")
+    if not isinstance(sel, dict):
+        return None
+    try:
+        net, dis = float(sel["stvo_ate_m"]), float(sel["dis_ate_m"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    where = sel.get("sequence", "its evaluation sequence")
+    if net < dis:
+        return True, f"the project checkpoint beat dis on {where} (ATE {net:.3f} vs {dis:.3f} m)"
+    return False, (f"the project checkpoint is less accurate than dis on {where} (ATE {net:.3f} vs {dis:.3f} m, "
+                   "recorded next to it): using dis; --matcher stvo uses the network anyway")
