@@ -33,6 +33,7 @@ import dataclasses
 
 import numpy as np
 
+from stvo.eval.align import umeyama
 from stvo.geom.pinhole import invert_poses
 from stvo.geom.point_ba import point_ba, reprojection
 from stvo.vo.config import TrackRefineConfig
@@ -227,8 +228,15 @@ def refine_trajectory(T_wc: np.ndarray, tracks: Tracks, intrinsics, keyframes: K
     if not (np.isfinite(T_new).all() and rms1 < rms0):
         info["warning"] = "track refinement rejected: the bundle adjustment did not lower the reprojection error"
         return T_wc, keyframes, info
-    scales = _depth_scales(T_new, intrinsics, f_obs, p_obs, uv, keyframes)
+    # keep the VO's scale: the monocular BA leaves the global scale free (frame 0 fixes only the
+    # rigid gauge), so scale the refined positions about frame 0 by the Sim(3) that maps them to
+    # the VO's (Umeyama); the map units stay those of the VO run
     T_wc_new = invert_poses(T_new)
+    scale = umeyama(T_wc_new[:, :3, 3], T_wc[:, :3, 3], with_scale=True)[0]
+    c0 = T_wc_new[0, :3, 3].copy()
+    T_wc_new[:, :3, 3] = c0 + scale * (T_wc_new[:, :3, 3] - c0)
+    T_new = invert_poses(T_wc_new)
+    scales = _depth_scales(T_new, intrinsics, f_obs, p_obs, uv, keyframes)
     kf_idx = keyframes.frame_index.astype(np.int64)
     s = scales.astype(np.float32)
     kf = dataclasses.replace(keyframes, T_wc=T_wc_new[kf_idx], disps=keyframes.disps / s[:, None, None],
