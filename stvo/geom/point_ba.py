@@ -92,13 +92,13 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray,
                  intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals ``(M, 2)`` (projection minus observation, px) and camera depths ``(M,)``."""
+    """Residuals ``(M, 2)`` (projection minus observation, px) and camera-frame points ``(M, 3)``."""
     fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics)[:4])
     Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], X[p_obs]) + T_cw[f_obs, :3, 3]
     z = Xc[:, 2]
     zs = np.where(np.abs(z) < MIN_DEPTH, MIN_DEPTH, z)
     r = np.stack([fx * Xc[:, 0] / zs + cx, fy * Xc[:, 1] / zs + cy], -1) - uv
-    return r, z
+    return r, Xc
 
 
 def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
@@ -151,13 +151,12 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     col = np.cumsum(~is_fixed) - 1  # free pose -> block column
     col[is_fixed] = -1
     F = int((~is_fixed).sum())
-    r, _ = reprojection(T_cw, X, f_obs, p_obs, uv, intrinsics)
+    r, Xc = reprojection(T_cw, X, f_obs, p_obs, uv, intrinsics)
     cost = _robust_cost(r, huber_px)
     rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
     lam, accepted, it = None, 0, 0
     for it in range(1, iterations + 1):
-        Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], X[p_obs]) + T_cw[f_obs, :3, 3]
-        z = Xc[:, 2]
+        z = Xc[:, 2]  # camera-frame points of the current estimate (from its reprojection)
         good = z > MIN_DEPTH
         iz = np.where(good, 1.0 / np.where(good, z, 1.0), 0.0)
         # d(u, v) / d Xc: (M, 2, 3)
@@ -217,11 +216,11 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
             T_new = T_cw.copy()
             T_new[~is_fixed] = se3_exp(dc) @ T_cw[~is_fixed]
             X_new = X + dX
-            r_new, _ = reprojection(T_new, X_new, f_obs, p_obs, uv, intrinsics)
+            r_new, Xc_new = reprojection(T_new, X_new, f_obs, p_obs, uv, intrinsics)
             cost_new = _robust_cost(r_new, huber_px)
             if np.isfinite(cost_new) and cost_new < cost:
                 rel = (cost - cost_new) / max(cost, 1e-12)
-                T_cw, X, r, cost = T_new, X_new, r_new, cost_new
+                T_cw, X, r, Xc, cost = T_new, X_new, r_new, Xc_new, cost_new
                 lam *= LM_DOWN
                 accepted += 1
                 improved = True

@@ -130,7 +130,8 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
         uniq, pl = np.unique(po, return_inverse=True)
         Tw = T[start:end]
         X = triangulate(Tw, intrinsics, fo, pl, uo)
-        r, z = reprojection(Tw, X, fo, pl, uo, intrinsics)
+        r, Xc = reprojection(Tw, X, fo, pl, uo, intrinsics)
+        z = Xc[:, 2]
         bad = np.zeros(len(uniq), bool)
         np.logical_or.at(bad, pl, (z <= 0) | (np.linalg.norm(r, axis=1) > MAX_INIT_ERROR_PX) | ~np.isfinite(r).all(1))
         good_pts = ~bad
@@ -143,7 +144,8 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
         res = point_ba(Tw, X[good_pts], fo, pl, uo, intrinsics, fixed=fixed, iterations=cfg.iterations)
         # second pass without the observations the first one could not explain (COLMAP-style
         # filtering between BA runs): wrong matches on repetitive texture, T-junction corners
-        r1, z1 = reprojection(res.T_cw, res.X, fo, pl, uo, intrinsics)
+        r1, Xc1 = reprojection(res.T_cw, res.X, fo, pl, uo, intrinsics)
+        z1 = Xc1[:, 2]
         inl = (np.linalg.norm(r1, axis=1) < OUTLIER_PX) & (z1 > 0)
         cnt = np.bincount(pl[inl], minlength=len(res.X))
         inl &= cnt[pl] >= cfg.min_observations
