@@ -6,30 +6,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from stvo.geom.point_ba import point_ba, reprojection, se3_exp
-
-K = np.array([300.0, 300.0, 160.0, 120.0])
-W, H = 320, 240
+from tests.geom.point_scene import K, point_scene
 
 
 def _scene(n_frames=25, n_points=500, seed=0):
-    """A camera moving sideways and forward past random points; observations of every visible point."""
-    rng = np.random.default_rng(seed)
-    T_wc = np.repeat(np.eye(4)[None], n_frames, 0)
-    for k in range(n_frames):
-        T_wc[k, :3, :3] = Rotation.from_rotvec([0.0, 0.012 * k, 0.004 * k]).as_matrix()
-        T_wc[k, :3, 3] = [0.1 * k, 0.02 * np.sin(k / 4), 0.05 * k]
-    T_cw = np.linalg.inv(T_wc)
-    X = np.c_[rng.uniform(-3, 6, n_points), rng.uniform(-2, 2, n_points), rng.uniform(4, 12, n_points)]
-    f, p, uv = [], [], []
-    for k in range(n_frames):
-        Xc = X @ T_cw[k, :3, :3].T + T_cw[k, :3, 3]
-        u = K[0] * Xc[:, 0] / Xc[:, 2] + K[2]
-        v = K[1] * Xc[:, 1] / Xc[:, 2] + K[3]
-        ok = (Xc[:, 2] > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        f.append(np.full(ok.sum(), k))
-        p.append(np.nonzero(ok)[0])
-        uv.append(np.c_[u, v][ok])
-    return T_cw, X, np.concatenate(f), np.concatenate(p), np.concatenate(uv), rng
+    """World-to-camera poses, points and every visible point's exact observation, flattened."""
+    T_wc, X, views, rng = point_scene(n_frames, n_points, seed)
+    f = np.concatenate([np.full(len(ids), k) for k, (ids, _, _) in enumerate(views)])
+    p = np.concatenate([ids for ids, _, _ in views])
+    uv = np.concatenate([uv for _, uv, _ in views])
+    return np.linalg.inv(T_wc), X, f, p, uv, rng
 
 
 def test_se3_exp_rotation_matches_scipy_and_small_angle_is_continuous():

@@ -11,31 +11,20 @@ from stvo.vo.config import TrackRefineConfig, preset
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import Tracks
 from stvo.vo.track_refine import refine_trajectory
+from tests.geom.point_scene import H, K, W, point_scene
 from tests.vo.conftest import path_length, run_vo, synthetic
 
-K = np.array([300.0, 300.0, 160.0, 120.0])
-W, H = 320, 240
 KF_EVERY = 4
 
 
 def _scene(n_frames=30, n_points=800, seed=0):
-    """Camera moving sideways / forward past random points; per frame the visible points as tracks
-    (+0.2 px noise), ground-truth depth per observation."""
-    rng = np.random.default_rng(seed)
-    T_wc = np.repeat(np.eye(4)[None], n_frames, 0)
-    for k in range(n_frames):
-        T_wc[k, :3, :3] = Rotation.from_rotvec([0.0, 0.01 * k, 0.003 * k]).as_matrix()
-        T_wc[k, :3, 3] = [0.08 * k, 0.02 * np.sin(k / 4), 0.04 * k]
-    T_cw = np.linalg.inv(T_wc)
-    X = np.c_[rng.uniform(-3, 6, n_points), rng.uniform(-2, 2, n_points), rng.uniform(4, 12, n_points)]
+    """The point scene's visible points as tracks (+0.2 px noise), ground-truth depth per observation."""
+    T_wc, _, views, rng = point_scene(n_frames, n_points, seed, rot_rate=(0.01, 0.003), step=(0.08, 0.04))
     tracks, depth = Tracks(image_size=(W, H)), []
-    for k in range(n_frames):
-        Xc = X @ T_cw[k, :3, :3].T + T_cw[k, :3, 3]
-        uv = K[:2] * Xc[:, :2] / Xc[:, 2:] + K[2:]
-        ok = (Xc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-        tracks.ids.append(np.nonzero(ok)[0].astype(np.int64))
-        tracks.xy.append((uv[ok] + rng.normal(0, 0.2, (ok.sum(), 2))).astype(np.float32))
-        depth.append(Xc[ok, 2])
+    for ids, uv, z in views:
+        tracks.ids.append(ids.astype(np.int64))
+        tracks.xy.append((uv + rng.normal(0, 0.2, uv.shape)).astype(np.float32))
+        depth.append(z)
     return T_wc, tracks, depth, rng
 
 
