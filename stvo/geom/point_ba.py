@@ -60,6 +60,10 @@ class PointBAResult:
     rms_px: tuple[float, float]
     iterations: int
     accepted: int
+    # with a prior: (G, 2) per group its rotation / translation cost 0.5 e^T info e and redundancy at the
+    # solution (_prior_redundancy); None without
+    prior_cost: np.ndarray | None = None
+    prior_redundancy: np.ndarray | None = None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -104,11 +108,29 @@ def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
 def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """``out[i] = sum of values[m] with index[m] == i``: ``(M, ...)`` -> ``(n, ...)`` (bincount per
     component; much faster than ``np.add.at``)."""
-    flat = values.reshape(len(index), -1)
+    flat = values.reshape(len(index), int(np.prod(values.shape[1:])))
     out = np.empty((n, flat.shape[1]))
     for c in range(flat.shape[1]):
         out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
     return out.reshape((n,) + values.shape[1:])
+
+
+def _add_prior(H: np.ndarray, g: np.ndarray, col: np.ndarray, prior: RelativePosePrior, e, Ji, Jj) -> None:
+    """Add the priors' Gauss-Newton blocks ``J^T info J`` / ``J^T info e`` to the reduced camera
+    system ``H (6F, 6F)``, ``g (6F,)`` in place (fixed frames, ``col < 0``, drop out)."""
+    for a_J, a_idx in ((Ji, prior.pairs[:, 0]), (Jj, prior.pairs[:, 1])):
+        ca = col[a_idx]
+        JaT_info = np.swapaxes(a_J, 1, 2) @ prior.info  # (Q, 6, 6)
+        ga = (JaT_info @ e[:, :, None])[..., 0]
+        for b_J, b_idx in ((Ji, prior.pairs[:, 0]), (Jj, prior.pairs[:, 1])):
+            cb = col[b_idx]
+            blk = JaT_info @ b_J
+            ok = (ca >= 0) & (cb >= 0)
+            ra = ca[ok][:, None, None] * 6 + np.arange(6)[None, :, None]
+            rb = cb[ok][:, None, None] * 6 + np.arange(6)[None, None, :]
+            np.add.at(H, (ra, rb), blk[ok])
+        ok = ca >= 0
+        np.add.at(g, (ca[ok][:, None] * 6 + np.arange(6)[None, :]), ga[ok])
 
 
 def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
@@ -121,8 +143,76 @@ def _robust_cost(r: np.ndarray, delta: float) -> float:
     return float(np.sum(np.where(n <= delta, 0.5 * n ** 2, delta * (n - 0.5 * delta))))
 
 
+@dataclass
+class RelativePosePrior:
+    """Gaussian priors on relative poses: ``0.5 e_q^T info_q e_q`` with
+    ``e_q = log(T_cw[j_q] T_cw[i_q]^-1 T_rel[q]^-1)`` (rotation first), e.g. the motion another
+    estimator (the dense VO) measured between frames ``i_q`` and ``j_q``.
+
+    Attributes:
+        pairs: (Q, 2) int frame indices ``(i, j)``.
+        T_rel: (Q, 4, 4) measured ``T_cw[j] T_cw[i]^-1``.
+        info: (Q, 6, 6) information matrices (inverse covariances of ``e``, in the cost's units:
+            squared pixels per squared radian / map unit).
+        group: optional (Q,) int group of each prior: the result's prior cost and redundancy are
+            reported per group (variance component estimation).
+    """
+
+    pairs: np.ndarray
+    T_rel: np.ndarray
+    info: np.ndarray
+    group: np.ndarray | None = None
+
+    def groups(self) -> np.ndarray:
+        """(Q,) group of each prior (all 0 when ``group`` is None)."""
+        return np.zeros(len(self.pairs), np.int64) if self.group is None else np.asarray(self.group, np.int64)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(Q, 4, 4) transforms -> (Q, 6) twists ``(omega, v)``, the inverse of :func:`se3_exp`."""
+    R = T[:, :3, :3]
+    cos = np.clip((np.einsum("qii->q", R) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(cos)
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    s = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
+    V = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
+    w = V / (2.0 * s[:, None])
+    W = _skew(w)
+    # V^-1 = I - W / 2 + c W^2, c = (1 - th sin th / (2 (1 - cos th))) / th^2
+    c = np.where(small, 1.0 / 12.0, (1.0 - ths * np.sin(ths) / (2.0 * np.maximum(1.0 - np.cos(ths), 1e-300))) / ths ** 2)
+    Vinv = np.eye(3)[None] - 0.5 * W + c[:, None, None] * (W @ W)
+    v = (Vinv @ T[:, :3, 3:4])[..., 0]
+    return np.concatenate([w, v], 1)
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """(Q, 4, 4) -> (Q, 6, 6) adjoints for ``(omega, v)`` twists: ``[[R, 0], [t^ R, R]]``."""
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    A = np.zeros((len(T), 6, 6))
+    A[:, :3, :3] = R
+    A[:, 3:, 3:] = R
+    A[:, 3:, :3] = _skew(t) @ R
+    return A
+
+
+def _prior_terms(T_cw: np.ndarray, prior: RelativePosePrior | None):
+    """Residuals ``e (Q, 6)``, Jacobians ``J_i, J_j (Q, 6, 6)`` (left perturbations, first order)
+    and cost ``sum 0.5 e^T info e`` of the relative-pose priors."""
+    if prior is None or len(prior.pairs) == 0:
+        return None, None, None, 0.0
+    i, j = prior.pairs[:, 0], prior.pairs[:, 1]
+    A = T_cw[j] @ np.linalg.inv(T_cw[i])
+    e = se3_log(A @ np.linalg.inv(prior.T_rel))
+    # exp(xi_j) A exp(-xi_i) = exp(xi_j - Ad_A xi_i) A
+    Ji, Jj = -_adjoint(A), np.broadcast_to(np.eye(6), (len(i), 6, 6))
+    cost = 0.5 * float(np.einsum("qa,qab,qb->", e, prior.info, e))
+    return e, Ji, Jj, cost
+
+
 def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intrinsics,
-             fixed, iterations: int = 20, huber_px: float = HUBER_PX) -> PointBAResult:
+             fixed, iterations: int = 20, huber_px: float = HUBER_PX,
+             prior: RelativePosePrior | None = None) -> PointBAResult:
     """Refine poses and points by robust Levenberg-Marquardt with the points eliminated (Schur).
 
     Args:
@@ -135,6 +225,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
         fixed: frame indices whose poses stay as given (at least one: the gauge).
         iterations: LM iterations at most.
         huber_px: Huber threshold (pixels).
+        prior: optional :class:`RelativePosePrior` terms added to the cost.
     Returns:
         :class:`PointBAResult`.
     """
@@ -152,9 +243,10 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     col[is_fixed] = -1
     F = int((~is_fixed).sum())
     r, Xc = reprojection(T_cw, X, f_obs, p_obs, uv, intrinsics)
+    e_pr, Ji_pr, Jj_pr, cost_pr = _prior_terms(T_cw, prior)
     cost = _robust_cost(r, huber_px)
     rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
-    lam, accepted, it = None, 0, 0
+    lam, accepted, it, last_chol = None, 0, 0, None
     for it in range(1, iterations + 1):
         z = Xc[:, 2]  # camera-frame points of the current estimate (from its reprojection)
         good = z > MIN_DEPTH
@@ -196,6 +288,9 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
         Hcc_dense = np.zeros((6 * F, 6 * F))  # block diagonal
         idx = np.arange(F)[:, None] * 6 + np.arange(6)[None, :]
         Hcc_dense[idx[:, :, None], idx[:, None, :]] = Hcc
+        gc_all = gc.reshape(-1).copy()
+        if e_pr is not None:
+            _add_prior(Hcc_dense, gc_all, col, prior, e_pr, Ji_pr, Jj_pr)
         improved = False
         for _ in range(10):  # LM retries with larger damping
             Hpp_inv = np.linalg.inv(Hpp + lam * np.eye(3)[None])
@@ -204,9 +299,10 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
             # reduced camera system S = Hcc - Hcp Hpp^-1 Hpc (cost: sum over points of (6 L)^2, L its observations)
             Sm = Hcc_dense - (HcpHinv @ HpcT).toarray()
             Sm[np.diag_indices(6 * F)] += lam
-            rhs = gc.reshape(-1) - HcpHinv @ gp.reshape(-1)
+            rhs = gc_all - HcpHinv @ gp.reshape(-1)
             try:  # the damped reduced system is symmetric positive definite
-                dc = -cho_solve(cho_factor(Sm, check_finite=False), rhs, check_finite=False).reshape(F, 6)
+                chol = cho_factor(Sm, check_finite=False)
+                dc = -cho_solve(chol, rhs, check_finite=False).reshape(F, 6)
             except (np.linalg.LinAlgError, ValueError):
                 lam *= LM_UP
                 continue
@@ -217,10 +313,13 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
             T_new[~is_fixed] = se3_exp(dc) @ T_cw[~is_fixed]
             X_new = X + dX
             r_new, Xc_new = reprojection(T_new, X_new, f_obs, p_obs, uv, intrinsics)
+            pr_new = _prior_terms(T_new, prior)
             cost_new = _robust_cost(r_new, huber_px)
-            if np.isfinite(cost_new) and cost_new < cost:
-                rel = (cost - cost_new) / max(cost, 1e-12)
+            if np.isfinite(cost_new + pr_new[3]) and cost_new + pr_new[3] < cost + cost_pr:
+                rel = (cost + cost_pr - cost_new - pr_new[3]) / max(cost + cost_pr, 1e-12)
                 T_cw, X, r, Xc, cost = T_new, X_new, r_new, Xc_new, cost_new
+                e_pr, Ji_pr, Jj_pr, cost_pr = pr_new
+                last_chol = chol
                 lam *= LM_DOWN
                 accepted += 1
                 improved = True
@@ -228,5 +327,100 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
             lam *= LM_UP
         if not improved or rel < REL_TOL:
             break
-    return PointBAResult(T_cw=T_cw, X=X, rms_px=(rms0, float(np.sqrt(2.0 * cost / max(M, 1)))),
-                         iterations=it, accepted=accepted)
+    out = PointBAResult(T_cw=T_cw, X=X, rms_px=(rms0, float(np.sqrt(2.0 * cost / max(M, 1)))),
+                        iterations=it, accepted=accepted)
+    if e_pr is not None and last_chol is not None:
+        g = prior.groups()
+        parts = [0.5 * np.einsum("qa,qab,qb->q", e_pr[:, k], prior.info[:, k][:, :, k], e_pr[:, k])
+                 for k in (slice(0, 3), slice(3, 6))]
+        out.prior_cost = np.stack([np.bincount(g, weights=c, minlength=int(g.max()) + 1) for c in parts], 1)
+        out.prior_redundancy = _prior_redundancy(last_chol, col, prior, Ji_pr, Jj_pr)
+    return out
+
+
+def _prior_redundancy(chol, col: np.ndarray, prior: RelativePosePrior, Ji: np.ndarray, Jj: np.ndarray) -> np.ndarray:
+    """Redundancy ``(G, 2)`` per prior group of the rotation and translation parts, ``3 Q - tr(info J S^-1 J^T)``
+    over each part's diagonal (``info`` block diagonal in rotation / translation) with ``S`` the reduced camera
+    system (its inverse is the poses' covariance after eliminating the points): how many of the
+    priors' 6 Q equations the solution does not simply follow (Foerstner, "Ein Verfahren zur
+    Schaetzung von Varianz- und Kovarianzkomponenten", 1979; used for variance component
+    estimation)."""
+    n = chol[0].shape[0]
+    Sinv = cho_solve(chol, np.eye(n), check_finite=False)
+    Q = len(prior.pairs)
+    cov_e = np.zeros((Q, 6, 6))  # J S^-1 J^T per prior
+    Js = ((Ji, prior.pairs[:, 0]), (Jj, prior.pairs[:, 1]))
+    for a_J, a_idx in Js:
+        ca = col[a_idx]
+        for b_J, b_idx in Js:
+            cb = col[b_idx]
+            ok = (ca >= 0) & (cb >= 0)
+            ra = ca[ok][:, None, None] * 6 + np.arange(6)[None, :, None]
+            rb = cb[ok][:, None, None] * 6 + np.arange(6)[None, None, :]
+            cov_e[ok] += a_J[ok] @ Sinv[ra, rb] @ np.swapaxes(b_J[ok], 1, 2)
+    M = np.einsum("qab,qbc->qac", prior.info, cov_e)
+    g = prior.groups()
+    G = int(g.max()) + 1
+    out = np.zeros((G, 2))
+    out[:, 0] = np.bincount(g, weights=3.0 - np.einsum("qaa->q", M[:, :3, :3]), minlength=G)
+    out[:, 1] = np.bincount(g, weights=3.0 - np.einsum("qaa->q", M[:, 3:, 3:]), minlength=G)
+    return out
+
+
+# Variance component estimation: stop when every component's correction is within this factor of 1,
+# and never change a weight by more than VCE_MAX_STEP per round (a component with almost no
+# redundancy has an unreliable estimate).
+VCE_TOL = 0.05
+VCE_MAX_STEP = 100.0
+# A component is re-estimated only with at least this redundancy (the relative standard deviation
+# of a variance estimate from r redundant equations is sqrt(2 / r): 0.8 at r = 3, 0.45 at r = 10).
+VCE_MIN_REDUNDANCY = 10.0
+
+
+def point_ba_vce(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray,
+                 intrinsics, fixed, prior: RelativePosePrior, rounds: int = 5, iterations: int = 20,
+                 huber_px: float = HUBER_PX) -> tuple[PointBAResult, RelativePosePrior, list]:
+    """:func:`point_ba` with the priors' weights estimated from the data (variance component
+    estimation, Foerstner 1979; Koch, "Parameter Estimation and Hypothesis Testing in Linear
+    Models", 1999, section 3.6).
+
+    The reprojections and each prior group's rotation and translation parts are four (or more)
+    observation groups with unknown variance factors. After each solve, a group's factor is its
+    weighted squared residual over its redundancy (the part of its equations the solution does
+    not simply follow, :func:`_prior_redundancy`); the priors' information is rescaled by the
+    ratio of the reprojections' factor to theirs, and the problem solved again from the last
+    solution, until the factors agree (:data:`VCE_TOL`) or after ``rounds`` rounds. So the
+    priors weigh what the data say they are worth relative to the pixels, not a guessed number.
+
+    Returns:
+        ``(result, prior with the estimated information, log)``; ``log`` holds per round the
+        reprojection RMS (px) and the ``(G, 2)`` weight corrections.
+    """
+    T, Xw = np.asarray(T_cw, np.float64), np.asarray(X, np.float64)
+    g = prior.groups()
+    M, P = len(f_obs), len(Xw)
+    F = len(T) - len(set(int(i) for i in fixed))
+    log, res, rms_start = [], None, None
+    for _ in range(max(1, rounds)):
+        res = point_ba(T, Xw, f_obs, p_obs, uv, intrinsics, fixed, iterations, huber_px, prior=prior)
+        rms_start = res.rms_px[0] if rms_start is None else rms_start
+        res.rms_px = (rms_start, res.rms_px[1])  # before the first round, after the last
+        T, Xw = res.T_cw, res.X
+        if res.prior_redundancy is None:  # no accepted step: nothing to estimate from
+            break
+        red_prior = np.maximum(res.prior_redundancy, 1e-9)
+        red_reproj = 2 * M + 6 * len(prior.pairs) - 3 * P - 6 * F - float(res.prior_redundancy.sum())
+        if red_reproj <= 0:
+            break
+        s_reproj = (res.rms_px[1] ** 2) * M / red_reproj  # 2 * cost / redundancy
+        s_prior = 2.0 * res.prior_cost / red_prior
+        fac = np.clip(s_reproj / np.maximum(s_prior, 1e-300), 1.0 / VCE_MAX_STEP, VCE_MAX_STEP)
+        fac = np.where(res.prior_redundancy >= VCE_MIN_REDUNDANCY, fac, 1.0)
+        log.append({"rms_px": res.rms_px[1], "weight_factor": fac.tolist()})
+        info = prior.info.copy()
+        info[:, :3, :3] *= fac[g, 0][:, None, None]
+        info[:, 3:, 3:] *= fac[g, 1][:, None, None]
+        prior = RelativePosePrior(prior.pairs, prior.T_rel, info, prior.group)
+        if np.all(np.abs(fac - 1.0) < VCE_TOL):
+            break
+    return res, prior, log

@@ -138,6 +138,14 @@ class TrackRefineConfig:
     # in windows of this size, each keeping its first half fixed at the previous window's result
     # (memory and time stay linear in the stream length: the dense Schur system is 6 x window).
     window: int = 200
+    # Priors on the VO's own motion between consecutive keyframes, weighted by variance component
+    # estimation (stvo.geom.point_ba.point_ba_vce): the tracks alone leave directions of the
+    # trajectory almost unobserved (scale along the track; from the ground truth the tracks alone
+    # drift 0.4-0.7 m on TartanAir P000 and KITTI 07 at stride 2), and there the VO decides.
+    motion_prior: bool = True
+    # Rounds of variance component estimation (each a full BA from the last solution; it settles
+    # in 3-5 on the shared sequences).
+    vce_rounds: int = 5
 
 
 @dataclass

@@ -11,14 +11,20 @@ over tens of frames. The stage runs when the stream ends:
    points behind a camera or reprojecting worse than :data:`MAX_INIT_ERROR_PX` are dropped;
 3. bundle adjustment (:func:`stvo.geom.point_ba.point_ba`: Huber, Levenberg-Marquardt, Schur
    complement) of all frame poses and points, frame 0 fixed; streams longer than ``window``
-   frames in overlapping windows (each keeps its first half fixed at the previous result);
+   frames in overlapping windows (each keeps its first half fixed at the previous result).
+   With ``motion_prior`` (default) the VO's own motion between consecutive keyframes enters as
+   relative-pose priors (:func:`motion_prior`), weighted against the pixels by variance component
+   estimation (:func:`stvo.geom.point_ba.point_ba_vce`). Why: the tracks alone leave some
+   directions of the trajectory almost unobserved (the scale along a forward or rotating path);
+   started from the ground-truth poses, a BA over the tracks alone drifts to 0.37 m ATE on
+   TartanAir P000 and 0.66 m on KITTI 07 at stride 2 while lowering its cost by a few thousandths
+   of a pixel. The VO's dense measurements observe those directions; the priors let them decide
+   there and the tracks elsewhere, each with the weight its own residuals support;
 4. keyframes: their poses become the refined frames' poses, and each keyframe's inverse depth is
    rescaled by the median ratio of the refined to the VO depth of the track points it sees (the
    BA depth stays consistent with the new poses for mapping).
 
-Off by default (:class:`~stvo.vo.config.TrackRefineConfig`): measured on the shared real
-sequences it helps on two and hurts on two, because the tracks themselves are biased on real video
-(docs/vo_accuracy.md, section 5).
+Measured on the shared real sequences: docs/vo_accuracy.md, section 5.
 
 The refined trajectory is rejected (VO poses kept, a warning returned) when the BA did not
 lower the reprojection error or when too few points support it.
@@ -35,7 +41,7 @@ import numpy as np
 
 from stvo.eval.align import umeyama
 from stvo.geom.pinhole import invert_poses
-from stvo.geom.point_ba import point_ba, reprojection
+from stvo.geom.point_ba import RelativePosePrior, point_ba, point_ba_vce, reprojection
 from stvo.vo.config import TrackRefineConfig
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import Tracks
@@ -55,6 +61,16 @@ OUTLIER_PX = 2.0
 MIN_POINTS = 30
 # Fewest track points a keyframe needs for its own depth scale (else the nearest keyframe's).
 MIN_SCALE_POINTS = 10
+# Starting weights of the VO's relative-motion priors (variance component estimation re-estimates
+# both from the data, so they only set where it starts): the step between consecutive frames
+# known to 50 % of its length and 1 degree (the VO's per-step scale varies by 10-50 % on KITTI,
+# docs/vo_accuracy.md), with the pixels at KLT's ~0.5 px.
+PRIOR_INIT_STEP_FRACTION = 0.5
+PRIOR_INIT_ROT_RAD = np.deg2rad(1.0)
+PRIOR_INIT_PX = 0.5
+# A step shorter than this fraction of the median step (the camera at rest) gets the median step's
+# translation uncertainty, not a near-zero one.
+PRIOR_MIN_STEP_FRACTION = 0.1
 
 
 def observations(tracks: Tracks, min_obs: int, max_obs: int = MAX_TRACK_OBSERVATIONS
@@ -99,6 +115,59 @@ def triangulate(T_cw: np.ndarray, intrinsics, f_obs: np.ndarray, p_obs: np.ndarr
     return np.linalg.solve(A + 1e-12 * np.eye(3)[None], b[..., None])[..., 0]
 
 
+def motion_prior(T_cw: np.ndarray, frames: np.ndarray) -> RelativePosePrior:
+    """Priors on the VO's motion between consecutive keyframes of ``T_cw (N, 4, 4)``, with the
+    starting weights above (module docstring, step 3).
+
+    Between keyframes, not between all frames: the VO measures the keyframes' poses (its BA); the
+    other frames are filled in from their neighbouring keyframes, so their errors are those of the
+    keyframes, and priors between them would count the same information many times.
+
+    Args:
+        frames: (K,) sorted frame indices of the keyframes.
+    """
+    frames = np.asarray(frames, np.int64)
+    i, j = frames[:-1], frames[1:]
+    n = len(i)
+    T_rel = T_cw[j] @ invert_poses(T_cw[i])
+    step = np.linalg.norm(T_rel[:, :3, 3], axis=1)
+    med = float(np.median(step)) if len(step) else 1.0
+    sig_t = PRIOR_INIT_STEP_FRACTION * np.maximum(step, PRIOR_MIN_STEP_FRACTION * max(med, 1e-12))
+    info = np.zeros((n, 6, 6))
+    info[:, [0, 1, 2], [0, 1, 2]] = (PRIOR_INIT_PX / PRIOR_INIT_ROT_RAD) ** 2
+    info[:, [3, 4, 5], [3, 4, 5]] = ((PRIOR_INIT_PX / sig_t) ** 2)[:, None]
+    return RelativePosePrior(np.stack([i, j], 1), T_rel, info)
+
+
+def _window_prior(prior: RelativePosePrior | None, start: int, end: int, scale: float = 1.0
+                  ) -> RelativePosePrior | None:
+    """The priors between frames of the window ``[start, end)``, in its frame numbering, their
+    translations multiplied by ``scale`` (the refined trajectory's scale relative to the VO's
+    there: a later window starts from frames an earlier one refined, whose scale has moved)."""
+    if prior is None:
+        return None
+    m = (prior.pairs[:, 0] >= start) & (prior.pairs[:, 1] < end)
+    if not m.any():
+        return None
+    T_rel = prior.T_rel[m].copy()
+    T_rel[:, :3, 3] *= scale
+    info = prior.info[m].copy()
+    info[:, 3:, 3:] /= scale ** 2
+    return RelativePosePrior(prior.pairs[m] - start, T_rel, info, None)
+
+
+def _overlap_scale(T_cw_now: np.ndarray, T_cw_vo: np.ndarray) -> float:
+    """Scale of the refined camera centres relative to the VO's over the same frames (Umeyama),
+    1 when fewer than three frames or no motion."""
+    if len(T_cw_now) < 3:
+        return 1.0
+    c_now, c_vo = invert_poses(T_cw_now)[:, :3, 3], invert_poses(T_cw_vo)[:, :3, 3]
+    if np.linalg.norm(c_vo - c_vo.mean(0)) < 1e-12:
+        return 1.0
+    s = umeyama(c_vo, c_now, with_scale=True)[0]
+    return float(s) if np.isfinite(s) and s > 0 else 1.0
+
+
 def _windows(n: int, size: int) -> list[tuple[int, int, int]]:
     """``(start, first_free, end)`` frame ranges: one window when ``n <= size``, else windows of
     ``size`` frames whose first half is fixed at the previous window's result."""
@@ -113,12 +182,34 @@ def _windows(n: int, size: int) -> list[tuple[int, int, int]]:
     return out
 
 
-def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRefineConfig):
-    """Windowed BA (module docstring, step 3). Returns ``(T_cw (N, 4, 4), rms before, rms after,
+def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRefineConfig, kf_frames=None):
+    """Windowed BA (module docstring, step 3); ``kf_frames`` (K,): the keyframes' frame indices,
+    for the motion priors. Returns ``(T_cw (N, 4, 4), rms before, rms after,
     points)`` (rms: mean over the windows, px) or ``None`` when no window had enough points."""
     n = len(T_cw)
     T = T_cw.copy()
     rms0, rms1, n_pts = [], [], 0
+    prior_all = motion_prior(T_cw, kf_frames) if cfg.motion_prior and kf_frames is not None and len(kf_frames) > 1 \
+        else None
+    vce_log = []
+
+    weight = np.ones(2)  # the priors' rotation / translation weights as estimated so far
+
+    def solve(Tw, Xw, fo, pl, uo, fixed, prior):
+        nonlocal weight
+        if prior is None:
+            return point_ba(Tw, Xw, fo, pl, uo, intrinsics, fixed=fixed, iterations=cfg.iterations), None
+        info0 = prior.info
+        start_info = info0.copy()  # a later window starts from the weights the earlier ones estimated
+        start_info[:, :3, :3] *= weight[0]
+        start_info[:, 3:, 3:] *= weight[1]
+        prior = RelativePosePrior(prior.pairs, prior.T_rel, start_info, prior.group)
+        res, prior, log = point_ba_vce(Tw, Xw, fo, pl, uo, intrinsics, fixed, prior, rounds=cfg.vce_rounds,
+                                       iterations=cfg.iterations)
+        weight = np.array([prior.info[0, 0, 0] / info0[0, 0, 0], prior.info[0, 3, 3] / info0[0, 3, 3]])
+        vce_log.append(log)
+        return res, RelativePosePrior(prior.pairs, prior.T_rel, info0, prior.group)
+
     for start, first_free, end in _windows(n, cfg.window):
         sel = (f_obs >= start) & (f_obs < end)
         fo, po, uo = f_obs[sel] - start, p_obs[sel], uv[sel]
@@ -141,7 +232,8 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
         remap = np.cumsum(good_pts) - 1
         fo, pl, uo = fo[keep], remap[pl[keep]], uo[keep]
         fixed = range(first_free - start)
-        res = point_ba(Tw, X[good_pts], fo, pl, uo, intrinsics, fixed=fixed, iterations=cfg.iterations)
+        scale = _overlap_scale(T[start:first_free], T_cw[start:first_free]) if start > 0 else 1.0
+        res, prior = solve(Tw, X[good_pts], fo, pl, uo, fixed, _window_prior(prior_all, start, end, scale))
         # second pass without the observations the first one could not explain (COLMAP-style
         # filtering between BA runs): wrong matches on repetitive texture, T-junction corners
         r1, Xc1 = reprojection(res.T_cw, res.X, fo, pl, uo, intrinsics)
@@ -154,8 +246,7 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
             remap2 = -np.ones(len(res.X), np.int64)
             remap2[used] = np.arange(len(used))
             rms_first = res.rms_px[0]
-            res = point_ba(res.T_cw, res.X[used], fo[inl], remap2[pl[inl]], uo[inl], intrinsics, fixed=fixed,
-                           iterations=cfg.iterations)
+            res, _ = solve(res.T_cw, res.X[used], fo[inl], remap2[pl[inl]], uo[inl], fixed, prior)
             res.rms_px = (rms_first, res.rms_px[1])
         T[start:end] = res.T_cw
         rms0.append(res.rms_px[0])
@@ -163,7 +254,7 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
         n_pts += int(good_pts.sum())
     if not rms0:
         return None
-    return T, float(np.mean(rms0)), float(np.mean(rms1)), n_pts
+    return T, float(np.mean(rms0)), float(np.mean(rms1)), n_pts, vce_log
 
 
 def _depth_scales(T_new_cw: np.ndarray, intrinsics, f_obs, p_obs, uv,
@@ -221,12 +312,12 @@ def refine_trajectory(T_wc: np.ndarray, tracks: Tracks, intrinsics, keyframes: K
         info["warning"] = "track refinement skipped: no corner was tracked through enough frames"
         return T_wc, keyframes, info
     T_cw = invert_poses(T_wc)
-    out = _bundle_adjust(T_cw, intrinsics, f_obs, p_obs, uv, cfg)
+    out = _bundle_adjust(T_cw, intrinsics, f_obs, p_obs, uv, cfg, np.unique(keyframes.frame_index.astype(np.int64)))
     if out is None:
         info["warning"] = f"track refinement skipped: fewer than {MIN_POINTS} corner tracks could be triangulated"
         return T_wc, keyframes, info
-    T_new, rms0, rms1, n_pts = out
-    info.update(points=n_pts, rms_px=[rms0, rms1])
+    T_new, rms0, rms1, n_pts, vce_log = out
+    info.update(points=n_pts, rms_px=[rms0, rms1], vce_rounds=[len(v) for v in vce_log])
     if not (np.isfinite(T_new).all() and rms1 < rms0):
         info["warning"] = "track refinement rejected: the bundle adjustment did not lower the reprojection error"
         return T_wc, keyframes, info

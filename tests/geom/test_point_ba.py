@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stvo.geom.point_ba import point_ba, reprojection, se3_exp
+from stvo.geom.point_ba import (RelativePosePrior, _prior_terms, point_ba, point_ba_vce, reprojection, se3_exp,
+                                   se3_log)
 from tests.geom.point_scene import K, point_scene
 
 
@@ -68,3 +69,76 @@ def test_needs_a_fixed_pose():
     T_cw, X, f, p, uv, _ = _scene(n_frames=5, n_points=50)
     with pytest.raises(ValueError, match="fix at least one pose"):
         point_ba(T_cw, X, f, p, uv, K, fixed=[])
+
+
+def _prior_from(T_cw, pairs, rng=None, sig_rot=0.0, sig_t=0.0):
+    """Relative-motion priors ``T_cw[j] T_cw[i]^-1`` of the true poses, optionally with noise."""
+    T_rel = T_cw[pairs[:, 1]] @ np.linalg.inv(T_cw[pairs[:, 0]])
+    if rng is not None:
+        n = np.c_[rng.normal(0, sig_rot, (len(pairs), 3)), rng.normal(0, sig_t, (len(pairs), 3))]
+        T_rel = se3_exp(n) @ T_rel
+    return T_rel
+
+
+def test_se3_log_inverts_exp():
+    rng = np.random.default_rng(3)
+    xi = np.r_[rng.normal(0, 0.8, (20, 6)), [[1e-9, 0, 0, 0.2, 0.1, 0], [0, 0, 0, 1.0, 2.0, 3.0], [0, 2.9, 0, 1, 0, 0]]]
+    np.testing.assert_allclose(se3_log(se3_exp(xi)), xi, atol=1e-8)
+
+
+def test_relative_pose_prior_jacobians_match_finite_differences():
+    T_cw, *_ = _scene(n_frames=6, n_points=10)
+    pairs = np.array([[0, 1], [1, 2], [4, 2], [3, 5]])
+    prior = RelativePosePrior(pairs, _prior_from(T_cw, pairs), np.repeat(np.eye(6)[None], 4, 0))
+    e, Ji, Jj, cost = _prior_terms(T_cw, prior)
+    assert np.abs(e).max() < 1e-9 and cost < 1e-15
+    h = 1e-7
+    for q, (i, j) in enumerate(pairs):
+        for k in range(6):
+            d = np.zeros((1, 6))
+            d[0, k] = h
+            for frame, J in ((i, Ji), (j, Jj)):
+                T2 = T_cw.copy()
+                T2[frame] = se3_exp(d)[0] @ T_cw[frame]
+                np.testing.assert_allclose((_prior_terms(T2, prior)[0][q] - e[q]) / h, J[q][:, k], atol=1e-5)
+
+
+def test_prior_fixes_what_the_points_cannot_see():
+    """Two halves of a sequence that share no point: the scale and pose of the second half are
+    free for the reprojection cost; exact relative-motion priors put it back on the truth."""
+    T_cw, X, f, p, uv, rng = _scene(n_frames=20, n_points=600, seed=4)
+    second = f >= 10
+    p = np.where(second, p + len(X), p)  # the second half sees other (copied) points
+    X2 = np.r_[X, X]
+    seen = np.bincount(p, minlength=len(X2)) >= 2
+    T0 = se3_exp(np.r_[np.zeros((10, 6)), np.tile([[0.0, 0.02, 0.0, 0.3, 0.0, 0.1]], (10, 1))]) @ T_cw
+    X0 = X2.copy()
+    X0[len(X):] = (np.linalg.inv(T0[10]) @ T_cw[10] @ np.c_[X, np.ones(len(X))].T).T[:, :3]  # consistent with T0
+    pairs = np.c_[np.arange(19), np.arange(1, 20)]
+    prior = RelativePosePrior(pairs, _prior_from(T_cw, pairs), np.repeat(np.eye(6)[None] * 1e2, 19, 0))
+    without = point_ba(T0, X0, f, p, uv, K, fixed=[0, 1], iterations=30)
+    with_prior = point_ba(T0, X0, f, p, uv, K, fixed=[0, 1], iterations=50, prior=prior)
+    assert np.abs(without.T_cw[10:] - T_cw[10:]).max() > 0.1  # the reprojections alone keep the wrong half
+    np.testing.assert_allclose(with_prior.T_cw, T_cw, atol=1e-5)
+    assert with_prior.rms_px[1] < 1e-5 and seen.sum() > 0
+
+
+def test_variance_components_recover_the_true_weight_of_noisy_priors():
+    """Pixels with 0.5 px noise, priors with known rotation / translation noise: the estimated
+    information of each part comes within 30 % of the true (0.5 px / sigma)^2, from a start 100x
+    too strong and from one 100x too weak."""
+    T_cw, X, f, p, uv, rng = _scene(n_frames=30, n_points=150, seed=5)
+    sig_px, sig_rot, sig_t = 0.5, 0.002, 0.01
+    noisy = uv + rng.normal(0, sig_px, uv.shape)
+    pairs = np.c_[np.arange(29), np.arange(1, 30)]
+    T_rel = _prior_from(T_cw, pairs, rng, sig_rot, sig_t)
+    truth = np.array([(sig_px / sig_rot) ** 2, (sig_px / sig_t) ** 2])
+    for start in (100.0, 0.01):
+        info = np.zeros((29, 6, 6))
+        info[:, [0, 1, 2], [0, 1, 2]] = truth[0] * start
+        info[:, [3, 4, 5], [3, 4, 5]] = truth[1] * start
+        res, est, log = point_ba_vce(T_cw, X, f, p, noisy, K, [0], RelativePosePrior(pairs, T_rel, info),
+                                     rounds=10, iterations=30)
+        got = np.array([est.info[0, 0, 0], est.info[0, 3, 3]])
+        assert len(log) >= 2
+        np.testing.assert_allclose(got / truth, 1.0, atol=0.3)

@@ -82,7 +82,9 @@ def test_windowed_refinement_of_a_long_stream():
     T_gt, tracks, depth, rng = _scene(n_frames=40)
     T_vo = _drifted(T_gt, rng)
     kf = _keyframes(tracks, depth, np.ones(10))
-    cfg = dataclasses.replace(TrackRefineConfig(), window=12)  # 40 frames: 6 windows of 12, half overlapping
+    # 40 frames: 6 windows of 12, half overlapping (2-3 keyframes per window: too little redundancy
+    # to estimate the motion priors' weights, which keep their starting values)
+    cfg = dataclasses.replace(TrackRefineConfig(), window=12)
     T_ref, _, info = refine_trajectory(T_vo, tracks, K, kf, cfg)
     assert info["applied"]
     assert _ate(T_ref, T_gt) < 0.3 * _ate(T_vo, T_gt)
