@@ -142,3 +142,27 @@ def test_variance_components_recover_the_true_weight_of_noisy_priors():
         got = np.array([est.info[0, 0, 0], est.info[0, 3, 3]])
         assert len(log) >= 2
         np.testing.assert_allclose(got / truth, 1.0, atol=0.3)
+
+
+def test_variance_components_tell_two_prior_groups_apart():
+    """Two groups of priors, one three times noisier than the other: each gets its own weight,
+    within 40 % of its true (0.5 px / sigma)^2 (about 20 redundant equations per component)."""
+    T_cw, X, f, p, uv, rng = _scene(n_frames=40, n_points=200, seed=6)
+    sig_px = 0.5
+    noisy = uv + rng.normal(0, sig_px, uv.shape)
+    pairs = np.c_[np.arange(39), np.arange(1, 40)]
+    group = np.arange(39) % 2
+    sig_rot, sig_t = np.array([0.002, 0.006])[group], np.array([0.01, 0.03])[group]
+    T_rel = T_cw[pairs[:, 1]] @ np.linalg.inv(T_cw[pairs[:, 0]])
+    n = np.c_[rng.normal(0, 1, (39, 3)) * sig_rot[:, None], rng.normal(0, 1, (39, 3)) * sig_t[:, None]]
+    T_rel = se3_exp(n) @ T_rel
+    info = np.zeros((39, 6, 6))
+    info[:, [0, 1, 2], [0, 1, 2]] = 1e4  # the same wrong start for both groups
+    info[:, [3, 4, 5], [3, 4, 5]] = 1e3
+    res, est, log = point_ba_vce(T_cw, X, f, p, noisy, K, [0], RelativePosePrior(pairs, T_rel, info, group),
+                                 rounds=10, iterations=30)
+    for g in (0, 1):
+        q = int(np.nonzero(group == g)[0][0])
+        got = np.array([est.info[q, 0, 0], est.info[q, 3, 3]])
+        truth = np.array([(sig_px / sig_rot[q]) ** 2, (sig_px / sig_t[q]) ** 2])
+        np.testing.assert_allclose(got / truth, 1.0, atol=0.4)

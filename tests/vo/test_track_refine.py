@@ -113,3 +113,19 @@ def test_the_vo_runs_the_refinement_when_enabled():
     r = ate(res.timestamps, res.T_wc, seq.timestamps, seq.T_wc, align="sim3")
     assert r.rmse < 0.01 * path_length(seq.T_wc)
     np.testing.assert_allclose(res.keyframes.T_wc, res.T_wc[res.keyframes.frame_index])
+
+
+def test_motion_prior_links_consecutive_keyframes():
+    from stvo.geom.point_ba import se3_exp
+    from stvo.vo.track_refine import motion_prior
+
+    rng = np.random.default_rng(2)
+    T_cw = se3_exp(rng.normal(0, 0.3, (10, 6)))
+    pr = motion_prior(T_cw, np.array([0, 3, 7]))
+    assert pr.pairs.tolist() == [[0, 3], [3, 7]]
+    for (i, j), T_rel in zip(pr.pairs, pr.T_rel):
+        np.testing.assert_allclose(T_rel @ T_cw[i], T_cw[j], atol=1e-12)
+    # starting weights: 1 degree and half the step length against 0.5 px
+    step = np.linalg.norm(pr.T_rel[:, :3, 3], axis=1)
+    np.testing.assert_allclose(pr.info[:, 0, 0], (0.5 / np.deg2rad(1.0)) ** 2)
+    np.testing.assert_allclose(pr.info[:, 3, 3], (0.5 / (0.5 * np.maximum(step, 0.1 * np.median(step)))) ** 2)
