@@ -114,12 +114,11 @@ class TrackRefineConfig:
     refined by a sparse bundle adjustment over anchored KLT corner tracks at the working
     resolution, and the keyframes' inverse depths are rescaled to the refined poses.
 
-    Project option, off by default: it is not better everywhere (``dis`` VO, ATE in m, measured
-    with these defaults: KITTI 06 0-50 0.208 -> 0.057, KITTI 07 0-159 0.499 -> 0.370, but KITTI 07
-    0-159 at stride 2 0.380 -> 0.707 and TartanAir P000 0.258 -> 0.397); started from the
-    ground-truth poses the same bundle adjustment moves to 0.10-0.66 m, so the corner tracks
-    themselves carry a bias of that size on real video (docs/vo_accuracy.md). Turn it on with
-    ``--set refine.enabled=true``.
+    Project option: off in the dataclass (DROID's behaviour plus the final BA) and in the
+    ``droid``, ``fast`` and ``demo`` presets, **on in the presets for real video** (``default``,
+    ``kitti``, ``tum``, ``euroc``, ``eth3d``). Measured with the ``dis`` VO (ATE in m): KITTI 06
+    0-50 0.208 -> 0.155, TartanAir P000 0.258 -> 0.115, KITTI 07 0-159 0.499 -> 0.490, at stride 2
+    0.380 -> 0.384 (docs/vo_accuracy.md, section 5). Turn it off with ``--set refine.enabled=false``.
     """
 
     enabled: bool = False

@@ -428,6 +428,10 @@ class VisualOdometry:
         for wmsg in caught:
             self._warn(str(wmsg.message))
         result = self._build(partial)
+        if self.tracker is not None and partial:  # cut short (Ctrl-C): save what there is, at once
+            self._warn("track refinement skipped: the stream was cut short")
+            result.warnings = list(self.messages)
+            self.tracker = None
         if self.tracker is not None:
             t = time.perf_counter()
             T_wc, kf, info = refine_trajectory(result.T_wc, self.tracker.tracks, self.K, result.keyframes, cfg.refine)

@@ -21,12 +21,16 @@ def synthetic(trajectory: str, frames: int = 120, height: int = 240, width: int 
 
 
 def run_vo(images, timestamps, K, matcher=None, config=None, **overrides):
-    """Run the VO over frames; returns the :class:`VOResult`."""
+    """Run the VO over frames; returns the :class:`VOResult`.
+
+    Without ``config``: the ``default`` preset with the track refinement off (these tests measure
+    the frontend on the generator's frames; the refinement has its own tests in
+    test_track_refine.py and runs on the real sequences in test_vo_real_data.py)."""
     from stvo.vo.config import preset
     from stvo.vo.matchers.dis import DISMatcher
     from stvo.vo.odometry import VisualOdometry
 
-    cfg = config or preset("default", **overrides)
+    cfg = config or preset("default", **{"refine__enabled": False, **overrides})
     vo = VisualOdometry(cfg, matcher or DISMatcher(cfg.dis), "cpu", intrinsics=K)
     for k, (t, im) in enumerate(zip(timestamps, images)):
         vo.track(Frame(float(t), im, np.asarray(K, dtype=np.float64), index=k, source_index=k))

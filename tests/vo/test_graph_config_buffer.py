@@ -48,9 +48,13 @@ def test_every_value_overridable_and_checked():
 
 
 def test_preset_files_are_yaml_over_the_defaults(tmp_path):
-    # every shipped preset is a YAML file (stvo/vo/presets/ = configs/vo/); default/demo/kitti are DROID's demo values
+    # every shipped preset is a YAML file (stvo/vo/presets/ = configs/vo/); default/demo/kitti are DROID's demo
+    # values; the presets for real video add the track refinement, demo and droid leave it off
     assert all((PRESET_DIR / f"{n}.yaml").is_file() for n in PRESET_NAMES)
-    assert preset("default") == preset("demo") == preset("kitti") == VOConfig()
+    assert preset("demo") == VOConfig() and not VOConfig().refine.enabled
+    assert preset("default") == preset("kitti") == VOConfig().override(refine__enabled=True)
+    assert all(preset(n).refine.enabled for n in ("default", "kitti", "tum", "euroc", "eth3d"))
+    assert not preset("droid").refine.enabled and not preset("fast").refine.enabled
     # a copied and edited file works as --preset PATH, with dotlist overrides on top
     mine = tmp_path / "mine.yaml"
     mine.write_text((PRESET_DIR / "tum.yaml").read_text() + "dis:\n  preset: fast\n")

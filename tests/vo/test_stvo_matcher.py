@@ -19,7 +19,7 @@ def _untrained_config():
     # an untrained network predicts ~zero flow revisions: with DROID's motion filter nothing would
     # become a keyframe; accept every frame (filter 0) and never remove keyframes to exercise the
     # full frontend (init, sliding window, archiving, filler).
-    return preset("default", filter_thresh=0.0, keyframe_thresh=0.0, warmup=6, frontend_window=8)
+    return preset("default", filter_thresh=0.0, keyframe_thresh=0.0, warmup=6, frontend_window=8, refine__enabled=False)
 
 
 def _check(res, n):

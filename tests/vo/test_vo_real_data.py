@@ -14,12 +14,13 @@ from stvo.data import open_input
 from stvo.eval.ate import ate
 from tests.vo.conftest import path_length, run_vo
 
-# Measured with the default config (2026-12-15, with the final joint BA): KITTI 07 0-159 at
-# 608x184, preset kitti: 0.508 m over 90.6 m (42 keyframes; 0.625 m without it); TartanAir P000
-# 100 frames 320x240, preset default: 0.258 m over 6.65 m (16 keyframes; 0.263 m without).
+# Measured with the presets (2026-12-15, final joint BA and track refinement on): KITTI 07 0-159
+# at 608x184, preset kitti: 0.523 m over 90.6 m (42 keyframes; 0.508 m without the refinement,
+# 0.625 m without either); TartanAir P000 100 frames 320x240, preset default: 0.115 m over 6.65 m
+# (16 keyframes; 0.258 m without the refinement).
 # Bounds: measured x 1.5 (margin for platform differences).
-KITTI07_MAX_ATE_M = 0.76
-TARTANAIR_MAX_ATE_M = 0.39
+KITTI07_MAX_ATE_M = 0.78
+TARTANAIR_MAX_ATE_M = 0.17
 
 
 def _run(src, preset_name):
