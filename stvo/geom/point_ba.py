@@ -115,14 +115,15 @@ def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out.reshape((n,) + values.shape[1:])
 
 
-def _add_prior(H: np.ndarray, g: np.ndarray, col: np.ndarray, prior: RelativePosePrior, e, Ji, Jj) -> None:
+def _add_prior(H: np.ndarray, g: np.ndarray, col: np.ndarray, info: np.ndarray, pairs: np.ndarray, e, Ji, Jj) -> None:
     """Add the priors' Gauss-Newton blocks ``J^T info J`` / ``J^T info e`` to the reduced camera
-    system ``H (6F, 6F)``, ``g (6F,)`` in place (fixed frames, ``col < 0``, drop out)."""
-    for a_J, a_idx in ((Ji, prior.pairs[:, 0]), (Jj, prior.pairs[:, 1])):
+    system ``H (6F, 6F)``, ``g (6F,)`` in place (fixed frames, ``col < 0``, drop out); ``info``
+    (Q, 6, 6) already carries the robust weights."""
+    for a_J, a_idx in ((Ji, pairs[:, 0]), (Jj, pairs[:, 1])):
         ca = col[a_idx]
-        JaT_info = np.swapaxes(a_J, 1, 2) @ prior.info  # (Q, 6, 6)
+        JaT_info = np.swapaxes(a_J, 1, 2) @ info  # (Q, 6, 6)
         ga = (JaT_info @ e[:, :, None])[..., 0]
-        for b_J, b_idx in ((Ji, prior.pairs[:, 0]), (Jj, prior.pairs[:, 1])):
+        for b_J, b_idx in ((Ji, pairs[:, 0]), (Jj, pairs[:, 1])):
             cb = col[b_idx]
             blk = JaT_info @ b_J
             ok = (ca >= 0) & (cb >= 0)
@@ -156,12 +157,16 @@ class RelativePosePrior:
             squared pixels per squared radian / map unit).
         group: optional (Q,) int group of each prior: the result's prior cost and redundancy are
             reported per group (variance component estimation).
+        huber: optional threshold on the Mahalanobis distance ``sqrt(e^T info e)`` beyond which a
+            prior's cost grows linearly (Huber): one wrong measurement among the priors does
+            not pull its frames with its full quadratic weight.
     """
 
     pairs: np.ndarray
     T_rel: np.ndarray
     info: np.ndarray
     group: np.ndarray | None = None
+    huber: float | None = None
 
     def groups(self) -> np.ndarray:
         """(Q,) group of each prior (all 0 when ``group`` is None)."""
@@ -197,17 +202,23 @@ def _adjoint(T: np.ndarray) -> np.ndarray:
 
 
 def _prior_terms(T_cw: np.ndarray, prior: RelativePosePrior | None):
-    """Residuals ``e (Q, 6)``, Jacobians ``J_i, J_j (Q, 6, 6)`` (left perturbations, first order)
-    and cost ``sum 0.5 e^T info e`` of the relative-pose priors."""
+    """Residuals ``e (Q, 6)``, Jacobians ``J_i, J_j (Q, 6, 6)`` (left perturbations, first order),
+    cost (``sum 0.5 e^T info e``, or Huber's in the Mahalanobis distance ``d = sqrt(e^T info e)``
+    when ``prior.huber`` is set) and the IRLS weights ``w (Q,)`` (1, or ``huber / d`` beyond it)."""
     if prior is None or len(prior.pairs) == 0:
-        return None, None, None, 0.0
+        return None, None, None, 0.0, None
     i, j = prior.pairs[:, 0], prior.pairs[:, 1]
     A = T_cw[j] @ np.linalg.inv(T_cw[i])
     e = se3_log(A @ np.linalg.inv(prior.T_rel))
     # exp(xi_j) A exp(-xi_i) = exp(xi_j - Ad_A xi_i) A
     Ji, Jj = -_adjoint(A), np.broadcast_to(np.eye(6), (len(i), 6, 6))
-    cost = 0.5 * float(np.einsum("qa,qab,qb->", e, prior.info, e))
-    return e, Ji, Jj, cost
+    d2 = np.einsum("qa,qab,qb->q", e, prior.info, e)
+    if prior.huber is None:
+        return e, Ji, Jj, 0.5 * float(d2.sum()), np.ones(len(i))
+    d, k = np.sqrt(d2), float(prior.huber)
+    w = np.where(d <= k, 1.0, k / np.maximum(d, 1e-300))
+    cost = float(np.sum(np.where(d <= k, 0.5 * d2, k * (d - 0.5 * k))))
+    return e, Ji, Jj, cost, w
 
 
 def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intrinsics,
@@ -243,7 +254,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     col[is_fixed] = -1
     F = int((~is_fixed).sum())
     r, Xc = reprojection(T_cw, X, f_obs, p_obs, uv, intrinsics)
-    e_pr, Ji_pr, Jj_pr, cost_pr = _prior_terms(T_cw, prior)
+    e_pr, Ji_pr, Jj_pr, cost_pr, w_pr = _prior_terms(T_cw, prior)
     cost = _robust_cost(r, huber_px)
     rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
     lam, accepted, it, last_chol = None, 0, 0, None
@@ -290,7 +301,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
         Hcc_dense[idx[:, :, None], idx[:, None, :]] = Hcc
         gc_all = gc.reshape(-1).copy()
         if e_pr is not None:
-            _add_prior(Hcc_dense, gc_all, col, prior, e_pr, Ji_pr, Jj_pr)
+            _add_prior(Hcc_dense, gc_all, col, prior.info * w_pr[:, None, None], prior.pairs, e_pr, Ji_pr, Jj_pr)
         improved = False
         for _ in range(10):  # LM retries with larger damping
             Hpp_inv = np.linalg.inv(Hpp + lam * np.eye(3)[None])
@@ -318,7 +329,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
             if np.isfinite(cost_new + pr_new[3]) and cost_new + pr_new[3] < cost + cost_pr:
                 rel = (cost + cost_pr - cost_new - pr_new[3]) / max(cost + cost_pr, 1e-12)
                 T_cw, X, r, Xc, cost = T_new, X_new, r_new, Xc_new, cost_new
-                e_pr, Ji_pr, Jj_pr, cost_pr = pr_new
+                e_pr, Ji_pr, Jj_pr, cost_pr, w_pr = pr_new
                 last_chol = chol
                 lam *= LM_DOWN
                 accepted += 1
@@ -331,14 +342,15 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
                         iterations=it, accepted=accepted)
     if e_pr is not None and last_chol is not None:
         g = prior.groups()
-        parts = [0.5 * np.einsum("qa,qab,qb->q", e_pr[:, k], prior.info[:, k][:, :, k], e_pr[:, k])
+        parts = [0.5 * w_pr * np.einsum("qa,qab,qb->q", e_pr[:, k], prior.info[:, k][:, :, k], e_pr[:, k])
                  for k in (slice(0, 3), slice(3, 6))]
         out.prior_cost = np.stack([np.bincount(g, weights=c, minlength=int(g.max()) + 1) for c in parts], 1)
-        out.prior_redundancy = _prior_redundancy(last_chol, col, prior, Ji_pr, Jj_pr)
+        out.prior_redundancy = _prior_redundancy(last_chol, col, prior, Ji_pr, Jj_pr, w_pr)
     return out
 
 
-def _prior_redundancy(chol, col: np.ndarray, prior: RelativePosePrior, Ji: np.ndarray, Jj: np.ndarray) -> np.ndarray:
+def _prior_redundancy(chol, col: np.ndarray, prior: RelativePosePrior, Ji: np.ndarray, Jj: np.ndarray,
+                      w: np.ndarray) -> np.ndarray:
     """Redundancy ``(G, 2)`` per prior group of the rotation and translation parts, ``3 Q - tr(info J S^-1 J^T)``
     over each part's diagonal (``info`` block diagonal in rotation / translation) with ``S`` the reduced camera
     system (its inverse is the poses' covariance after eliminating the points): how many of the
@@ -358,7 +370,7 @@ def _prior_redundancy(chol, col: np.ndarray, prior: RelativePosePrior, Ji: np.nd
             ra = ca[ok][:, None, None] * 6 + np.arange(6)[None, :, None]
             rb = cb[ok][:, None, None] * 6 + np.arange(6)[None, None, :]
             cov_e[ok] += a_J[ok] @ Sinv[ra, rb] @ np.swapaxes(b_J[ok], 1, 2)
-    M = np.einsum("qab,qbc->qac", prior.info, cov_e)
+    M = np.einsum("qab,qbc->qac", prior.info * w[:, None, None], cov_e)
     g = prior.groups()
     G = int(g.max()) + 1
     out = np.zeros((G, 2))
@@ -420,7 +432,7 @@ def point_ba_vce(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
         info = prior.info.copy()
         info[:, :3, :3] *= fac[g, 0][:, None, None]
         info[:, 3:, 3:] *= fac[g, 1][:, None, None]
-        prior = RelativePosePrior(prior.pairs, prior.T_rel, info, prior.group)
+        prior = RelativePosePrior(prior.pairs, prior.T_rel, info, prior.group, prior.huber)
         if np.all(np.abs(fac - 1.0) < VCE_TOL):
             break
     return res, prior, log

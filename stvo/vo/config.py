@@ -124,6 +124,10 @@ class TrackRefineConfig:
     enabled: bool = False
     # Corners per frame (stvo.vo.klt.MAX_CORNERS, 800: one per 8 px cell spacing on 320x240).
     max_corners: int = 800
+    # Shi-Tomasi quality level relative to the frame's strongest corner (stvo.vo.klt.CORNER_QUALITY,
+    # OpenCV's usual 0.01). On TartanAir P000 one strong corner leaves 39-48 corners on some frames;
+    # 0.001 keeps at least 135, but measured the refined ATE got worse (0.114 -> 0.141 m), so 0.01.
+    corner_quality: float = 0.01
     # Anchored tracking (stvo.vo.klt): the largest move of a re-aligned point from its
     # frame-to-frame position, px. One pixel: beyond the KLT's sub-pixel precision, so a larger
     # correction means the template no longer matches (scale change, occlusion), not drift.

@@ -82,10 +82,13 @@ class KLTTracker:
     Args:
         max_corners: corners kept per frame (new ones are added up to this number).
         anchor_max_shift: ``None``: frame-to-frame tracking only; a number (px): anchored tracking.
+        quality: Shi-Tomasi quality level, relative to the frame's strongest corner.
     """
 
-    def __init__(self, max_corners: int = MAX_CORNERS, anchor_max_shift: float | None = None):
+    def __init__(self, max_corners: int = MAX_CORNERS, anchor_max_shift: float | None = None,
+                 quality: float = CORNER_QUALITY):
         self.max_corners = int(max_corners)
+        self.quality = float(quality)
         self.anchor_max_shift = anchor_max_shift
         self.tracks = Tracks()
         self._prev: np.ndarray | None = None
@@ -175,7 +178,7 @@ class KLTTracker:
         mask = np.full((H, W), 255, np.uint8)
         for x, y in np.round(self._pts).astype(int):  # keep new corners away from tracked ones (<= max_corners circles)
             cv2.circle(mask, (int(x), int(y)), self._spacing, 0, -1)
-        new = cv2.goodFeaturesToTrack(grey, self.max_corners - len(self._pts), CORNER_QUALITY, self._spacing, mask=mask)
+        new = cv2.goodFeaturesToTrack(grey, self.max_corners - len(self._pts), self.quality, self._spacing, mask=mask)
         if new is None:
             return
         new = new.reshape(-1, 2).astype(np.float32)

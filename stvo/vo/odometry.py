@@ -132,7 +132,7 @@ class VisualOdometry:
         self._promotable: set[int] = set()  # pending frames from before initialisation (image kept)
         # corner tracks of every frame for the track refinement (stvo.vo.track_refine)
         rc = self.cfg.refine
-        self.tracker = KLTTracker(rc.max_corners, rc.anchor_max_shift) if rc.enabled else None
+        self.tracker = KLTTracker(rc.max_corners, rc.anchor_max_shift, rc.corner_quality) if rc.enabled else None
 
     # -- input checks ----------------------------------------------------------------------------
     @staticmethod

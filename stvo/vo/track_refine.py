@@ -9,6 +9,8 @@ over tens of frames. The stage runs when the stream ends:
 1. observations: the tracks seen in at least ``min_observations`` frames;
 2. points: each track triangulated from the VO's poses (least-squares midpoint of its rays);
    points behind a camera or reprojecting worse than :data:`MAX_INIT_ERROR_PX` are dropped;
+   a frame the tracks do not see (:data:`MIN_FRAME_OBSERVATIONS`) keeps the VO's motion
+   relative to the nearest frame they do;
 3. bundle adjustment (:func:`stvo.geom.point_ba.point_ba`: Huber, Levenberg-Marquardt, Schur
    complement) of all frame poses and points, frame 0 fixed; streams longer than ``window``
    frames in overlapping windows (each keeps its first half fixed at the previous result).
@@ -52,6 +54,8 @@ from stvo.vo.klt import Tracks
 MAX_TRACK_OBSERVATIONS = 16
 # Initial triangulation gate (px): the VO poses are good to a pixel or two at the working
 # resolution; a point reprojecting worse than this from its own initial position is a bad track.
+# (Measured alternative: 50 px, only gross mismatches, so that points seen by frames where the VO
+# is off by degrees are kept: TartanAir P000 0.143 m vs 0.132 m ATE; not kept.)
 MAX_INIT_ERROR_PX = 3.0
 # Observations reprojecting worse than this after the first BA pass are outliers (px): about 3x
 # the spread of good KLT corners (0.3-0.6 px RMS measured after BA on the shared sequences).
@@ -59,6 +63,10 @@ OUTLIER_PX = 2.0
 # Fewest triangulated points for a refinement (a window needs ~6 constraints per free pose; with
 # fewer points the poses are not determined better than the VO's).
 MIN_POINTS = 30
+# A frame with fewer observations than this in a window's final BA is not determined by the tracks
+# (one with none does not move at all while its neighbours do); it keeps the VO's motion relative
+# to the nearest frame that has them.
+MIN_FRAME_OBSERVATIONS = 10
 # Fewest track points a keyframe needs for its own depth scale (else the nearest keyframe's).
 MIN_SCALE_POINTS = 10
 # Starting weights of the VO's relative-motion priors (variance component estimation re-estimates
@@ -68,6 +76,13 @@ MIN_SCALE_POINTS = 10
 PRIOR_INIT_STEP_FRACTION = 0.5
 PRIOR_INIT_ROT_RAD = np.deg2rad(1.0)
 PRIOR_INIT_PX = 0.5
+# Robust priors (Huber on the Mahalanobis distance of a prior's residual): beyond the 99 % point
+# of a 6-dof chi distribution, sqrt(16.81) = 4.1 standard deviations, in the weights' unit (the
+# variance component estimation equalises the priors' variance factor with the pixels', whose
+# standard deviation is ~PRIOR_INIT_PX). One gross VO error (measured: 11-14 degrees between
+# the first two keyframes of TartanAir P000) is then outvoted by the tracks instead of bending
+# its frames with its full quadratic weight.
+PRIOR_HUBER = 4.1 * PRIOR_INIT_PX
 # A step shorter than this fraction of the median step (the camera at rest) gets the median step's
 # translation uncertainty, not a near-zero one.
 PRIOR_MIN_STEP_FRACTION = 0.1
@@ -76,8 +91,9 @@ PRIOR_MIN_STEP_FRACTION = 0.1
 def observations(tracks: Tracks, min_obs: int, max_obs: int = MAX_TRACK_OBSERVATIONS
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flatten tracks into ``frame (M,)``, ``point (M,)`` (dense 0..P-1), ``uv (M, 2)`` float64,
-    keeping the tracks seen in at least ``min_obs`` frames; a track seen in more than ``max_obs``
-    frames keeps every ``ceil(L / max_obs)``-th observation and its last one."""
+    keeping the tracks seen in at least ``min_obs`` frames; a track seen in ``L > max_obs`` frames
+    keeps its first and last observation and every ``ceil(L / max_obs)``-th one in between,
+    starting at a phase that differs from track to track (every frame keeps observations)."""
     if len(tracks) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
     f = np.concatenate([np.full(len(i), k, np.int64) for k, i in enumerate(tracks.ids)])
@@ -91,7 +107,11 @@ def observations(tracks: Tracks, min_obs: int, max_obs: int = MAX_TRACK_OBSERVAT
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])
         pos = np.arange(len(ids)) - start[inv]
         step = -(-counts // max_obs)
-        keep &= (pos % step[inv] == 0) | (pos == counts[inv] - 1)
+        # each track's kept frames start at its own phase (its index modulo its step): tracks
+        # born in the same frame (all of the first frame's corners) would otherwise all keep the
+        # same frames and leave the frames between them with no observation at all
+        phase = np.arange(len(counts)) % step
+        keep &= ((pos + phase[inv]) % step[inv] == 0) | (pos == 0) | (pos == counts[inv] - 1)
     _, pid = np.unique(inv[keep], return_inverse=True)
     return f[keep], pid.astype(np.int64), uv[keep]
 
@@ -136,7 +156,7 @@ def motion_prior(T_cw: np.ndarray, frames: np.ndarray) -> RelativePosePrior:
     info = np.zeros((n, 6, 6))
     info[:, [0, 1, 2], [0, 1, 2]] = (PRIOR_INIT_PX / PRIOR_INIT_ROT_RAD) ** 2
     info[:, [3, 4, 5], [3, 4, 5]] = ((PRIOR_INIT_PX / sig_t) ** 2)[:, None]
-    return RelativePosePrior(np.stack([i, j], 1), T_rel, info)
+    return RelativePosePrior(np.stack([i, j], 1), T_rel, info, huber=PRIOR_HUBER)
 
 
 def _window_prior(prior: RelativePosePrior | None, start: int, end: int, scale: float = 1.0
@@ -153,7 +173,7 @@ def _window_prior(prior: RelativePosePrior | None, start: int, end: int, scale: 
     T_rel[:, :3, 3] *= scale
     info = prior.info[m].copy()
     info[:, 3:, 3:] /= scale ** 2
-    return RelativePosePrior(prior.pairs[m] - start, T_rel, info, None)
+    return RelativePosePrior(prior.pairs[m] - start, T_rel, info, None, prior.huber)
 
 
 def _overlap_scale(T_cw_now: np.ndarray, T_cw_vo: np.ndarray) -> float:
@@ -203,12 +223,12 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
         start_info = info0.copy()  # a later window starts from the weights the earlier ones estimated
         start_info[:, :3, :3] *= weight[0]
         start_info[:, 3:, 3:] *= weight[1]
-        prior = RelativePosePrior(prior.pairs, prior.T_rel, start_info, prior.group)
+        prior = RelativePosePrior(prior.pairs, prior.T_rel, start_info, prior.group, prior.huber)
         res, prior, log = point_ba_vce(Tw, Xw, fo, pl, uo, intrinsics, fixed, prior, rounds=cfg.vce_rounds,
                                        iterations=cfg.iterations)
         weight = np.array([prior.info[0, 0, 0] / info0[0, 0, 0], prior.info[0, 3, 3] / info0[0, 3, 3]])
         vce_log.append(log)
-        return res, RelativePosePrior(prior.pairs, prior.T_rel, info0, prior.group)
+        return res, RelativePosePrior(prior.pairs, prior.T_rel, info0, prior.group, prior.huber)
 
     for start, first_free, end in _windows(n, cfg.window):
         sel = (f_obs >= start) & (f_obs < end)
@@ -241,20 +261,37 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
         inl = (np.linalg.norm(r1, axis=1) < OUTLIER_PX) & (z1 > 0)
         cnt = np.bincount(pl[inl], minlength=len(res.X))
         inl &= cnt[pl] >= cfg.min_observations
+        fo_final = fo
         if inl.sum() < len(inl) and (cnt >= cfg.min_observations).sum() >= MIN_POINTS:
+            fo_final = fo[inl]
             used = np.nonzero(cnt >= cfg.min_observations)[0]
             remap2 = -np.ones(len(res.X), np.int64)
             remap2[used] = np.arange(len(used))
             rms_first = res.rms_px[0]
             res, _ = solve(res.T_cw, res.X[used], fo[inl], remap2[pl[inl]], uo[inl], fixed, prior)
             res.rms_px = (rms_first, res.rms_px[1])
-        T[start:end] = res.T_cw
+        T[start:end] = _follow_unobserved(res.T_cw, Tw, np.bincount(fo_final, minlength=end - start), first_free - start)
         rms0.append(res.rms_px[0])
         rms1.append(res.rms_px[1])
         n_pts += int(good_pts.sum())
     if not rms0:
         return None
     return T, float(np.mean(rms0)), float(np.mean(rms1)), n_pts, vce_log
+
+
+def _follow_unobserved(T_new: np.ndarray, T_old: np.ndarray, n_obs: np.ndarray, first_free: int) -> np.ndarray:
+    """``T_new (W, 4, 4)`` with each free frame that has fewer than :data:`MIN_FRAME_OBSERVATIONS`
+    observations (``n_obs (W,)``) replaced by the nearest well-observed frame's refined pose
+    composed with the VO's relative motion ``T_old`` between the two (world-to-camera poses)."""
+    seen = np.nonzero(n_obs >= MIN_FRAME_OBSERVATIONS)[0]
+    seen = np.union1d(seen, np.arange(first_free))  # fixed frames are determined too
+    out = T_new.copy()
+    if len(seen) == 0:
+        return out
+    for k in np.setdiff1d(np.arange(first_free, len(T_new)), seen):
+        ref = int(seen[np.argmin(np.abs(seen - k))])
+        out[k] = T_old[k] @ invert_poses(T_old[ref][None])[0] @ T_new[ref]
+    return out
 
 
 def _depth_scales(T_new_cw: np.ndarray, intrinsics, f_obs, p_obs, uv,

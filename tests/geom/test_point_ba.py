@@ -90,7 +90,7 @@ def test_relative_pose_prior_jacobians_match_finite_differences():
     T_cw, *_ = _scene(n_frames=6, n_points=10)
     pairs = np.array([[0, 1], [1, 2], [4, 2], [3, 5]])
     prior = RelativePosePrior(pairs, _prior_from(T_cw, pairs), np.repeat(np.eye(6)[None], 4, 0))
-    e, Ji, Jj, cost = _prior_terms(T_cw, prior)
+    e, Ji, Jj, cost, _ = _prior_terms(T_cw, prior)
     assert np.abs(e).max() < 1e-9 and cost < 1e-15
     h = 1e-7
     for q, (i, j) in enumerate(pairs):
@@ -166,3 +166,22 @@ def test_variance_components_tell_two_prior_groups_apart():
         got = np.array([est.info[q, 0, 0], est.info[q, 3, 3]])
         truth = np.array([(sig_px / sig_rot[q]) ** 2, (sig_px / sig_t[q]) ** 2])
         np.testing.assert_allclose(got / truth, 1.0, atol=0.4)
+
+
+def test_a_robust_prior_outvotes_one_gross_prior_error():
+    """Exact relative-motion priors but one 20-degree-wrong one: with Huber on the priors the
+    poses stay on the truth (within 0.2 degrees), without it the wrong prior bends them."""
+    T_cw, X, f, p, uv, rng = _scene(n_frames=20, n_points=100, seed=7)
+    pairs = np.c_[np.arange(19), np.arange(1, 20)]
+    T_rel = _prior_from(T_cw, pairs)
+    T_rel[9] = se3_exp(np.array([[0.0, np.deg2rad(20.0), 0.0, 0.0, 0.0, 0.0]]))[0] @ T_rel[9]
+    info = np.repeat(np.eye(6)[None] * 1e6, 19, 0)
+
+    def rot_err_deg(T):
+        R = np.einsum("nji,njk->nik", T[:, :3, :3], T_cw[:, :3, :3])
+        return np.degrees(np.arccos(np.clip((np.einsum("nii->n", R) - 1) / 2, -1, 1))).max()
+
+    plain = point_ba(T_cw, X, f, p, uv, K, [0], iterations=30, prior=RelativePosePrior(pairs, T_rel, info))
+    robust = point_ba(T_cw, X, f, p, uv, K, [0], iterations=30, prior=RelativePosePrior(pairs, T_rel, info, huber=2.0))
+    assert rot_err_deg(plain.T_cw) > 1.0
+    assert rot_err_deg(robust.T_cw) < 0.2

@@ -26,7 +26,7 @@ def _cost(window) -> float:
 
 def test_final_ba_lowers_the_cost_of_all_stored_edges():
     seq = synthetic("handheld")
-    cfg = preset("default")
+    cfg = preset("default", refine__enabled=False)  # the frontend on synthetic frames (conftest.run_vo)
     vo = VisualOdometry(cfg, DISMatcher(cfg.dis), "cpu", intrinsics=seq.intrinsics)
     # 40 frames, three times the motion per frame (as the rollback test): the map initialises
     for k, (t, im) in enumerate(zip(seq.timestamps[::3], seq.images[::3])):

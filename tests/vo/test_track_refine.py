@@ -129,3 +129,34 @@ def test_motion_prior_links_consecutive_keyframes():
     step = np.linalg.norm(pr.T_rel[:, :3, 3], axis=1)
     np.testing.assert_allclose(pr.info[:, 0, 0], (0.5 / np.deg2rad(1.0)) ** 2)
     np.testing.assert_allclose(pr.info[:, 3, 3], (0.5 / (0.5 * np.maximum(step, 0.1 * np.median(step)))) ** 2)
+
+
+def test_thinned_tracks_born_together_still_observe_every_frame():
+    from stvo.vo.track_refine import observations
+
+    tr = Tracks(image_size=(W, H))
+    for k in range(40):  # 50 tracks, all from frame 0 to 39: thinned to about 16 observations each
+        tr.ids.append(np.arange(50, dtype=np.int64))
+        tr.xy.append(np.zeros((50, 2), np.float32))
+    f, p, _ = observations(tr, 3, max_obs=16)
+    per_track = np.bincount(p)
+    assert per_track.max() <= 16 + 2 and per_track.min() >= 13
+    assert np.bincount(f, minlength=40).min() >= 10  # the kept frames differ from track to track
+
+
+def test_a_frame_without_tracks_keeps_the_vo_motion_from_its_nearest_tracked_frame():
+    T_gt, tracks, depth, rng = _scene()
+    tracks.ids[7] = tracks.ids[7][:0]  # frame 7 sees no track
+    tracks.xy[7] = tracks.xy[7][:0]
+    T_vo = _drifted(T_gt, rng)
+    kf = _keyframes(tracks, depth, np.ones(8))
+    T_ref, _, info = refine_trajectory(T_vo, tracks, K, kf, TrackRefineConfig())
+    assert info["applied"]
+    ref = 6 if abs(6 - 7) <= abs(8 - 7) else 8  # the nearest tracked frame (6: ties go to the earlier)
+    rel_ref, rel_vo = np.linalg.inv(T_ref[ref]) @ T_ref[7], np.linalg.inv(T_vo[ref]) @ T_vo[7]
+    np.testing.assert_allclose(rel_ref[:3, :3], rel_vo[:3, :3], atol=1e-9)
+    # the translation up to the run's one global scale (the refinement keeps the VO's units by a
+    # Sim(3) about frame 0 afterwards)
+    t_ref, t_vo = rel_ref[:3, 3], rel_vo[:3, 3]
+    np.testing.assert_allclose(t_ref / np.linalg.norm(t_ref), t_vo / np.linalg.norm(t_vo), atol=1e-9)
+    assert _ate(T_ref, T_gt) < 0.3 * _ate(T_vo, T_gt)

@@ -35,7 +35,7 @@ def test_too_few_frames_is_an_input_error():
 
 
 def test_bad_frames_and_intrinsics_are_input_errors():
-    cfg = preset("default")
+    cfg = preset("default", refine__enabled=False)  # the frontend on synthetic frames (conftest.run_vo)
     with pytest.raises(InputError, match="intrinsics"):
         VisualOdometry(cfg, DISMatcher(cfg.dis), "cpu", intrinsics=[100.0, -1.0, 50.0, 40.0])
     vo = VisualOdometry(cfg, DISMatcher(cfg.dis), "cpu", intrinsics=K)
@@ -71,7 +71,7 @@ class _PoisonedDIS(DISMatcher):
 
 def test_nan_update_is_rolled_back_and_every_frame_posed():
     seq = synthetic("handheld")
-    cfg = preset("default")
+    cfg = preset("default", refine__enabled=False)  # the frontend on synthetic frames (conftest.run_vo)
     images, ts = seq.images[::3], seq.timestamps[::3]  # 40 frames, three times the motion per frame
     m = _PoisonedDIS(cfg.dis, poison_update=3 * cfg.warmup_iters + 2)  # first keyframe update after init
     res = run_vo(images, ts, seq.intrinsics, matcher=m, config=cfg)
