@@ -1,8 +1,8 @@
 """The ``dis`` VO on real benchmark data (../shared/data): every frame posed, ATE within measured bounds.
 
-Reference (issue 6): COLMAP (pycolmap, sequential matching, fixed intrinsics, half width, stride 2)
-gives 0.44 m on KITTI 07 frames 0-159 (a 90 m path) and registers only 34 of the 100 TartanAir
-P000 frames. The bounds below are the ATEs measured with this implementation (see the issue's
+Reference: COLMAP (pycolmap, sequential matching, fixed intrinsics, 616x184) gives 0.026 m on
+KITTI 06 frames 0-50 and registers only 34-37 of the 100 TartanAir P000 frames
+(scripts/bench_vo.py --vs-colmap). The bounds below are the ATEs measured with this implementation (see the issue's
 closing note) plus a margin; a regression beyond them fails.
 """
 from __future__ import annotations
@@ -14,12 +14,14 @@ from stvo.data import open_input
 from stvo.eval.ate import ate
 from tests.vo.conftest import path_length, run_vo
 
-# Measured with the presets (2026-12-15, final joint BA and track refinement on): KITTI 07 0-159
-# at 608x184, preset kitti: 0.523 m over 90.6 m (42 keyframes; 0.508 m without the refinement,
-# 0.625 m without either); TartanAir P000 100 frames 320x240, preset default: 0.115 m over 6.65 m
-# (16 keyframes; 0.258 m without the refinement).
+# Measured with the presets (2026-12-15, final joint BA and track refinement on): KITTI 06 0-50
+# at 608x184, preset kitti: 0.300 m over 59.9 m (14 keyframes; 0.152 m at 616x184 in
+# scripts/bench_vo.py --vs-colmap: KITTI 06's ATE moves by 0.1 m with float rounding alone,
+# docs/vo_accuracy.md section 1); TartanAir P000 100 frames 320x240, preset default: 0.115 m over
+# 6.65 m (16 keyframes; 0.258 m without the refinement). KITTI 07 0-159 (0.523 m at 608x184) is
+# measured by the benchmark only: 180 s of the suite's 15-minute budget.
 # Bounds: measured x 1.5 (margin for platform differences).
-KITTI07_MAX_ATE_M = 0.78
+KITTI06_MAX_ATE_M = 0.45
 TARTANAIR_MAX_ATE_M = 0.17
 
 
@@ -35,14 +37,14 @@ def _run(src, preset_name):
 
 
 @pytest.mark.shared_data
-def test_kitti07_first_160_frames(shared_data):
-    src = open_input(shared_data / "kitti" / "sequences" / "07", end=160, resize=(613, 185))
+def test_kitti06_first_51_frames(shared_data):
+    src = open_input(shared_data / "kitti" / "sequences" / "06", end=51, resize=(613, 185))
     assert src.image_size == (608, 184)
     res, r, length, n = _run(src, "kitti")
-    print(f"KITTI 07 0-159: ATE {r.rmse:.3f} m over {length:.1f} m, {len(res.keyframes)} keyframes")
-    assert n == 160 and res.T_wc.shape[0] == 160 and np.isfinite(res.T_wc).all()
-    assert r.n_matched == 160
-    assert r.rmse < KITTI07_MAX_ATE_M
+    print(f"KITTI 06 0-50: ATE {r.rmse:.3f} m over {length:.1f} m, {len(res.keyframes)} keyframes")
+    assert n == 51 and res.T_wc.shape[0] == 51 and np.isfinite(res.T_wc).all()
+    assert r.n_matched == 51
+    assert r.rmse < KITTI06_MAX_ATE_M
 
 
 @pytest.mark.shared_data
