@@ -117,7 +117,7 @@ class TrackRefineConfig:
     Project option: off in the dataclass (DROID's behaviour plus the final BA) and in the
     ``droid``, ``fast`` and ``demo`` presets, **on in the presets for real video** (``default``,
     ``kitti``, ``tum``, ``euroc``, ``eth3d``). Measured with the ``dis`` VO (ATE in m): KITTI 06
-    0-50 0.208 -> 0.155, TartanAir P000 0.258 -> 0.115, KITTI 07 0-159 0.499 -> 0.490, at stride 2
+    0-50 0.208 -> 0.152, TartanAir P000 0.258 -> 0.115, KITTI 07 0-159 0.499 -> 0.488, at stride 2
     0.380 -> 0.384 (docs/vo_accuracy.md, section 5). Turn it off with ``--set refine.enabled=false``.
     """
 
