@@ -64,10 +64,10 @@ def guided_filter(guide_mean: torch.Tensor, guide_var: torch.Tensor, guide: torc
     if radius <= 0:
         return p
     mean_p = box_mean(p, radius)
-    mean_Ip = box_mean(p * guide, radius)
-    a = (mean_Ip - guide_mean * mean_p) / (guide_var + eps)
-    b = mean_p - a * guide_mean
-    return box_mean(a, radius) * guide + box_mean(b, radius)
+    # in place on the box means (fresh tensors): the slices are the sweep's largest arrays
+    a = box_mean(p * guide, radius).addcmul_(guide_mean, mean_p, value=-1.0).div_(guide_var + eps)
+    b = mean_p.addcmul_(a, guide_mean, value=-1.0)
+    return box_mean(a, radius).mul_(guide).add_(box_mean(b, radius))
 
 
 _OFFSETS = ((0, 1), (1, 0), (1, 1), (1, -1))  # the 4 directions through a pixel (x, y, two diagonals)

@@ -79,6 +79,58 @@ def _pixel_rays(H: int, W: int, intr: torch.Tensor) -> torch.Tensor:
     return torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)]).reshape(3, -1)
 
 
+
+def _zncc_cost(J: torch.Tensor, ref: torch.Tensor, mean_I: torch.Tensor, var_I: torch.Tensor, ok: torch.Tensor,
+               r: int) -> torch.Tensor:
+    """``1 - ZNCC`` of the warped source windows against the reference windows, ``inf`` where not ``ok``.
+
+    Args:
+        J: (V, C, H, W) warped source images; ref, mean_I, var_I: (H, W) reference and its window
+            mean / variance; ok: (V, C, H, W) bool (the window is inside the source image).
+
+    Returns:
+        (V, C, H, W) cost in [0, 2] (``inf`` where not ok). In-place arithmetic on the three box
+        means: these volumes are the largest temporaries of the sweep.
+    """
+    mean_J = box_mean(J, r)
+    var_J = box_mean(J * J, r).addcmul_(mean_J, mean_J, value=-1.0).clamp_min_(0.0)
+    cov = box_mean(J * ref, r).addcmul_(mean_J, mean_I, value=-1.0)
+    den = var_J.mul_(var_I).add_(NCC_EPS).sqrt_()
+    cost = cov.div_(den).clamp_(-1.0, 1.0).neg_().add_(1.0)
+    return cost.masked_fill_(~ok, float("inf"))
+
+
+def _mean_of_best_half(c: torch.Tensor, n_ok: torch.Tensor) -> torch.Tensor:
+    """Mean of the ``k = max(1, ceil(n / 2))`` smallest costs over the views (dim 0), ``n`` the
+    views that see the pixel (their costs are finite, the others ``inf``).
+
+    Args:
+        c: (V, ...) costs; n_ok: (...) number of finite costs.
+
+    Returns:
+        (...) the mean (0 where no view sees the pixel). Up to 4 views the two smallest costs are
+        found by a running minimum (3 elementwise operations per view), else by ``topk``.
+    """
+    V = c.shape[0]
+    kmax = (V + 1) // 2
+    k = torch.clamp((n_ok + 1) // 2, min=1)
+    if kmax == 1:
+        low = c.amin(0)
+        return torch.where(torch.isfinite(low), low, torch.zeros_like(low))
+    if kmax == 2:
+        m1, m2 = torch.minimum(c[0], c[1]), torch.maximum(c[0], c[1])
+        for v in range(2, V):
+            m2 = torch.minimum(m2, torch.maximum(m1, c[v]))
+            m1 = torch.minimum(m1, c[v])
+        m1 = torch.where(torch.isfinite(m1), m1, torch.zeros_like(m1))
+        m2 = torch.where(torch.isfinite(m2), m2, torch.zeros_like(m2))
+        return torch.where(k >= 2, (m1 + m2) / 2, m1)
+    c_low = torch.topk(c, kmax, dim=0, largest=False).values  # (kmax, ...) ascending
+    c_low = torch.where(torch.isfinite(c_low), c_low, torch.zeros_like(c_low))
+    csum = torch.cumsum(c_low, 0)
+    return torch.gather(csum, 0, (k - 1).clamp(max=kmax - 1)[None]).squeeze(0) / k
+
+
 def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Aggregated matching cost of per-pixel inverse-depth hypotheses.
 
@@ -102,30 +154,26 @@ def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tup
         inv = hyp[c0:c0 + cfg.plane_chunk]  # (C, P)
         C = inv.shape[0]
         d = (1.0 / inv.clamp_min(1e-12))[None]  # (1, C, P)
-        z = d * A[:, None, 2] + b[:, None, 2:3]  # (V, C, P)
-        zs = torch.where(z > 1e-9, z, torch.full_like(z, 1e-9))
-        u = (d * A[:, None, 0] + b[:, None, 0:1]) / zs
-        w = (d * A[:, None, 1] + b[:, None, 1:2]) / zs
+        z = torch.addcmul(b[:, None, 2:3], d, A[:, None, 2])  # (V, C, P)
+        front = z > 1e-9
+        zs = z.clamp_min_(1e-9)
+        # normalised grid coordinates ([-1, 1] over the pixel centres) written in place
+        grid = torch.empty((V, C, inv.shape[1], 2), dtype=z.dtype, device=dev)
+        for a, n in ((0, W), (1, H)):
+            g = grid[..., a]
+            torch.div(torch.addcmul(b[:, None, a:a + 1], d, A[:, None, a]), zs, out=g)
+            g.mul_(2.0 / max(n - 1, 1)).sub_(1.0)
         # the window around the projection inside the source image (its centre r pixels from the border)
-        inside = (z > 1e-9) & (u >= r) & (u <= W - 1 - r) & (w >= r) & (w <= H - 1 - r)
-        grid = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, w * (2.0 / max(H - 1, 1)) - 1.0], -1)  # (V, C, P, 2)
+        lim_u, lim_v = 1.0 - 2.0 * r / max(W - 1, 1), 1.0 - 2.0 * r / max(H - 1, 1)
+        inside = front & (grid[..., 0].abs() <= lim_u) & (grid[..., 1].abs() <= lim_v)
         grid = grid.reshape(V, C * H, W, 2)
         J = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (V, 1, C*H, W)
         J = J.reshape(V, C, H, W)
         ok = inside.reshape(V, C, H, W)
-        mean_J = box_mean(J, r)
-        var_J = (box_mean(J * J, r) - mean_J**2).clamp_min(0.0)
-        cov = box_mean(J * ref_grey, r) - mean_J * mean_I
-        ncc = cov / torch.sqrt(var_J * var_I + NCC_EPS)
-        c = torch.where(ok, 1.0 - ncc.clamp(-1.0, 1.0), torch.full_like(ncc, float("inf")))
+        c = _zncc_cost(J, ref_grey, mean_I, var_I, ok, r)
         # mean of the best half of the views that see the pixel (at least one)
         n_ok = ok.sum(0)  # (C, H, W)
-        k = torch.clamp((n_ok + 1) // 2, min=1)
-        kmax = (V + 1) // 2
-        c_low = torch.topk(c, kmax, dim=0, largest=False).values  # (kmax, C, H, W) ascending
-        c_low = torch.where(torch.isfinite(c_low), c_low, torch.zeros_like(c_low))
-        csum = torch.cumsum(c_low, 0)
-        best = torch.gather(csum, 0, (k - 1).clamp(max=kmax - 1)[None]).squeeze(0) / k
+        best = _mean_of_best_half(c, n_ok)
         cost[c0:c0 + C] = torch.where(n_ok > 0, best, torch.full_like(best, UNSEEN_COST))
         seen_any |= (n_ok > 0).any(0)
     return guided_filter(mean_I, var_I, ref_grey, cost, cfg.guided_radius, cfg.guided_eps), seen_any

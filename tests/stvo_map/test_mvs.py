@@ -10,7 +10,7 @@ from stvo_map.mvs import MVSConfig, refine_keyframe_depths
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import box_mean, edge_aware_smooth, flying_pixels
 from stvo_map.mvs.prior import fill_depth
-from stvo_map.mvs.sweep import half_resolution, plane_sweep, to_grey
+from stvo_map.mvs.sweep import NCC_EPS, _mean_of_best_half, _zncc_cost, half_resolution, plane_sweep, to_grey
 from stvo_map.mvs.views import select_views, view_score_matrix
 
 CPU = torch.device("cpu")
@@ -40,6 +40,43 @@ def test_box_mean_matches_direct_window_mean():
         for u in range(11):
             ref[:, y, u] = x[:, max(0, y - r):y + r + 1, max(0, u - r):u + r + 1].mean((-1, -2))
     assert torch.allclose(box_mean(x, r), ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("V", [1, 2, 3, 4, 5, 6])
+def test_mean_of_best_half_matches_sorting(V):
+    """The running-minimum / topk selection equals sorting the finite costs of each pixel."""
+    g = torch.Generator().manual_seed(V)
+    c = torch.rand(V, 5, 7, generator=g)
+    ok = torch.rand(V, 5, 7, generator=g) > 0.35
+    c = torch.where(ok, c, torch.full_like(c, float("inf")))
+    got = _mean_of_best_half(c, ok.sum(0))
+    for y in range(5):
+        for x in range(7):
+            vals = sorted(float(v) for v in c[:, y, x] if np.isfinite(float(v)))
+            want = np.mean(vals[:max(1, (len(vals) + 1) // 2)]) if vals else 0.0
+            assert float(got[y, x]) == pytest.approx(want, abs=1e-6)
+
+
+def test_zncc_cost_matches_direct_window_correlation():
+    """``1 - ZNCC`` per window, computed directly on the clipped windows (interior and border)."""
+    g = torch.Generator().manual_seed(0)
+    r, H, W = 2, 9, 11
+    ref = torch.rand(H, W, generator=g, dtype=torch.float64)
+    J = torch.rand(2, 1, H, W, generator=g, dtype=torch.float64)
+    J[1] = 0.5 * ref + 0.2  # an affine copy of the reference: ZNCC 1, cost 0
+    mean_I = box_mean(ref, r)
+    var_I = (box_mean(ref * ref, r) - mean_I**2).clamp_min(0.0)
+    ok = torch.ones(2, 1, H, W, dtype=torch.bool)
+    ok[0, 0, 4, 5] = False
+    cost = _zncc_cost(J, ref, mean_I, var_I, ok, r)
+    assert torch.isinf(cost[0, 0, 4, 5])
+    assert torch.allclose(cost[1], torch.zeros_like(cost[1]), atol=1e-4)  # up to NCC_EPS
+    for y, x in [(0, 0), (4, 3), (8, 10), (2, 9)]:
+        ys, xs = slice(max(0, y - r), y + r + 1), slice(max(0, x - r), x + r + 1)
+        a, b = ref[ys, xs].flatten(), J[0, 0, ys, xs].flatten()
+        a, b = a - a.mean(), b - b.mean()
+        zncc = float((a * b).mean() / torch.sqrt((a * a).mean() * (b * b).mean() + NCC_EPS))
+        assert float(cost[0, 0, y, x]) == pytest.approx(1.0 - zncc, abs=1e-6)
 
 
 def test_half_resolution_keeps_the_pixel_centre_convention():
