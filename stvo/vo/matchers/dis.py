@@ -65,6 +65,11 @@ def robust_weight(r: torch.Tensor, kind: str, scale: float) -> torch.Tensor:
     return torch.ones_like(r)
 
 
+def _window_pixels(H: int, W: int, dtype: torch.dtype) -> torch.Tensor:
+    """(1, 1, H/8, W/8) number of image pixels in each 9x9 pooling window of :func:`pool8`."""
+    return pool8(torch.ones(1, 1, H, W, dtype=dtype))
+
+
 class DISMatcher(Matcher):
     """OpenCV DIS flow + consistency weights + robust re-weighting (see the module docstring).
 
@@ -237,22 +242,28 @@ class DISMatcher(Matcher):
         E, H, W, _ = fwd.shape
         base = coords_grid(H, W, dtype=fwd.dtype)  # (H, W, 2) [x, y]
         pos = base[None] + fwd  # where each pixel of i lands in j
-        grid = torch.stack([2.0 * pos[..., 0] / (W - 1) - 1.0, 2.0 * pos[..., 1] / (H - 1) - 1.0], dim=-1)
-        inside = ((pos[..., 0] >= 0) & (pos[..., 0] <= W - 1) & (pos[..., 1] >= 0) & (pos[..., 1] <= H - 1)).float()
-        bw = F.grid_sample(bwd.permute(0, 3, 1, 2), grid, mode="bilinear", padding_mode="border",
-                           align_corners=True).permute(0, 2, 3, 1)  # b(x + f) (E, H, W, 2)
-        ij = F.grid_sample(gj[:, None], grid, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
+        inside = ((pos[..., 0] >= 0) & (pos[..., 0] <= W - 1) & (pos[..., 1] >= 0) & (pos[..., 1] <= H - 1))
+        # normalised grid in place of pos: [-1, 1] over the pixel centres
+        grid = pos
+        grid[..., 0].mul_(2.0).div_(W - 1).sub_(1.0)
+        grid[..., 1].mul_(2.0).div_(H - 1).sub_(1.0)
+        # b(x + f) and I_j(x + f) in one bilinear sampling (per channel, the same values as two)
+        src = torch.cat([bwd.permute(0, 3, 1, 2), gj[:, None]], dim=1)  # (E, 3, H, W)
+        sampled = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        bw = sampled[:, :2].permute(0, 2, 3, 1)  # (E, H, W, 2)
+        ij = sampled[:, 2]
         fb = ((fwd + bw) ** 2).sum(-1)
         mag = (fwd ** 2).sum(-1) + (bw ** 2).sum(-1)
         w_fb = torch.exp(-fb / (cfg.fb_alpha1 * mag + cfg.fb_alpha2))
-        w_ph = torch.exp(-(gi - ij).abs() / cfg.photo_sigma)
-        w = (w_fb * w_ph * inside)[:, None]  # (E, 1, H, W)
+        w_ph = torch.exp((gi - ij).abs_().div_(-cfg.photo_sigma))
+        w = w_fb.mul_(w_ph).mul_(inside)[:, None]  # (E, 1, H, W)
 
         f = FEATURE_DOWNSAMPLE
-        wsum = pool8(w)  # (E, 1, h, w)
-        flow8 = pool8(w * fwd.permute(0, 3, 1, 2)) / wsum.clamp(min=_EPS)  # (E, 2, h, w)
-        ones = pool8(torch.ones_like(w))
-        w8 = (wsum / ones).permute(0, 2, 3, 1)  # (E, h, w, 1) mean reliability
+        # the weight and the weighted flow pooled together: (E, 3, h, w)
+        pooled = pool8(torch.cat([w, w * fwd.permute(0, 3, 1, 2)], dim=1))
+        wsum = pooled[:, :1]  # (E, 1, h, w)
+        flow8 = pooled[:, 1:] / wsum.clamp(min=_EPS)  # (E, 2, h, w)
+        w8 = (wsum / _window_pixels(H, W, fwd.dtype)).permute(0, 2, 3, 1)  # (E, h, w, 1) mean reliability
         h, wd = H // f, W // f
         target = coords_grid(h, wd, dtype=fwd.dtype)[None] + flow8.permute(0, 2, 3, 1) / f
         g_tex = tex / (tex + cfg.texture_sigma ** 2)  # (E, h, w, 2)
