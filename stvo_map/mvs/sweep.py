@@ -79,7 +79,6 @@ def _pixel_rays(H: int, W: int, intr: torch.Tensor) -> torch.Tensor:
     return torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)]).reshape(3, -1)
 
 
-
 def _zncc_cost(J: torch.Tensor, ref: torch.Tensor, mean_I: torch.Tensor, var_I: torch.Tensor, ok: torch.Tensor,
                r: int) -> torch.Tensor:
     """``1 - ZNCC`` of the warped source windows against the reference windows, ``inf`` where not ``ok``.
