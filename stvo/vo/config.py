@@ -132,6 +132,11 @@ class TrackRefineConfig:
     # frame-to-frame position, px. One pixel: beyond the KLT's sub-pixel precision, so a larger
     # correction means the template no longer matches (scale change, occlusion), not drift.
     anchor_max_shift: float = 1.0
+    # Anchored tracking: a track's template is replaced by its current frame once it is this many
+    # frames old (stvo.vo.klt, re-anchoring; the id is kept). Bounds the templates kept to this
+    # many grey images (7.7 MB at 320x240) on slow video, where corners live for hundreds of frames;
+    # each re-anchoring adds one LK alignment error (~0.05-0.3 px), once per this many frames.
+    anchor_max_age: int = 100
     # A track takes part when it is seen in at least this many frames (two views triangulate but
     # cannot reveal a wrong match; three can).
     min_observations: int = 3
@@ -274,9 +279,9 @@ class VOConfig:
                 raise InputError(f"config: {name} must be an integer >= {lo}, got {v}")
         r = self.refine
         if int(r.max_corners) != r.max_corners or r.max_corners < 8 or r.min_observations < 2 or r.iterations < 1 \
-                or r.window < 4 or not r.anchor_max_shift > 0:
+                or r.window < 4 or not r.anchor_max_shift > 0 or r.anchor_max_age < 1:
             raise InputError("config: refine needs max_corners >= 8, min_observations >= 2, iterations >= 1, "
-                             "window >= 4 and anchor_max_shift > 0")
+                             "window >= 4, anchor_max_shift > 0 and anchor_max_age >= 1")
         if self.min_init_keyframes > self.warmup:
             raise InputError("config: min_init_keyframes must not exceed warmup")
         if not 0.0 <= self.beta <= 1.0:

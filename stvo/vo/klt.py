@@ -14,13 +14,25 @@ level: the start is already within a pixel or two). A point whose re-aligned pos
 than ``anchor_max_shift`` pixels from the frame-to-frame one, or that fails to converge, has
 changed appearance too much (scale, occlusion): its track ends there and a new track starts at
 its frame-to-frame position (with the current frame as its template). The first frames' grey
-images are kept only while a live track refers to them.
+images are kept only while a live track refers to them. With ``anchor_max_age``, a track whose
+template is that many frames old is re-anchored: it keeps its id, and its current (anchored)
+position in the current frame becomes its template. That bounds the templates kept to
+``anchor_max_age`` grey images (slow handheld video otherwise keeps one per frame for as long as
+its corners live: 182 templates after 300 frames, measured), at the cost of one LK alignment
+error per re-anchoring instead of none.
+
+**Bounded memory** (``store``): a long run's observations (about 780 per frame, 12.5 KB) would
+grow with the video; :class:`SpilledTracks` keeps only the latest :data:`TRACK_CHUNK_FRAMES`
+frames in RAM and writes older ones to a temporary folder, read back by :meth:`SpilledTracks.load`.
 
 Example:
     >>> tr = KLTTracker(anchor_max_shift=1.0)
     >>> for grey in greys:                  # (H, W) uint8
     ...     ids, xy = tr.push(grey)
     >>> tracks = tr.tracks                  # Tracks: ids / xy per frame
+    >>> log = SpilledTracks()               # the same, in bounded RAM:
+    >>> tr = KLTTracker(anchor_max_shift=1.0, anchor_max_age=100, store=log)
+    >>> ...; tracks = log.load(); log.close()
 """
 from __future__ import annotations
 
@@ -44,6 +56,9 @@ LK_EPS = 0.01
 MAX_FB_ERROR_PX = 0.5
 # Anchored re-alignment starts within a pixel or two of the answer: the base level and one more.
 ANCHOR_LK_LEVELS = 1
+# SpilledTracks: frames of observations per chunk written to disk (about 1.2 MB at 780 per frame):
+# large enough that the files stay few (20 for 2000 frames), small next to the VO's own memory.
+TRACK_CHUNK_FRAMES = 100
 
 
 @dataclass
@@ -63,10 +78,72 @@ class Tracks:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def append(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        """Add the next frame's ``ids (M,)`` and ``xy (M, 2)``."""
+        self.ids.append(ids)
+        self.xy.append(xy)
+
     def shared(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """Indices ``(ia (S,), ib (S,))`` into frames ``a`` and ``b`` of the tracks both see."""
         _, ia, ib = np.intersect1d(self.ids[a], self.ids[b], assume_unique=True, return_indices=True)
         return ia, ib
+
+
+class SpilledTracks:
+    """Frame-by-frame track observations in bounded RAM (module docstring, "Bounded memory").
+
+    Takes :meth:`append` like :class:`Tracks`; every :data:`TRACK_CHUNK_FRAMES` frames the chunk is
+    written, as one concatenated array per field, to a :class:`~stvo.vo.buffer.SpillStore` that
+    keeps nothing in RAM. :meth:`load` returns all frames as a :class:`Tracks`.
+
+    Args:
+        chunk_frames: frames per chunk kept in RAM before it is written.
+    """
+
+    def __init__(self, chunk_frames: int = TRACK_CHUNK_FRAMES):
+        from stvo.vo.buffer import SpillStore
+
+        self.chunk_frames = max(int(chunk_frames), 1)
+        self.image_size: tuple[int, int] = (0, 0)
+        self._chunk = Tracks()
+        self._store = SpillStore(keep_in_ram=0, prefix="stvo-tracks-")
+        self._n_chunks = 0
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        """Add the next frame's ``ids (M,)`` and ``xy (M, 2)``."""
+        self._chunk.append(ids, xy)
+        self._n += 1
+        if len(self._chunk) >= self.chunk_frames:
+            self._flush()
+
+    def _flush(self) -> None:
+        c = self._chunk
+        self._store.put(self._n_chunks, {"counts": np.array([len(i) for i in c.ids], np.int64),
+                                         "ids": np.concatenate(c.ids).astype(np.int64),
+                                         "xy": np.concatenate(c.xy).astype(np.float32).reshape(-1, 2)})
+        self._n_chunks += 1
+        self._chunk = Tracks()
+
+    def load(self) -> Tracks:
+        """All frames so far, in order, as a :class:`Tracks` (in RAM)."""
+        out = Tracks(image_size=self.image_size)
+        for c in range(self._n_chunks):
+            a = self._store.get(c)
+            split = np.cumsum(a["counts"])[:-1]
+            out.ids.extend(np.split(a["ids"], split))
+            out.xy.extend(np.split(a["xy"], split))
+        out.ids.extend(self._chunk.ids)
+        out.xy.extend(self._chunk.xy)
+        return out
+
+    def close(self) -> None:
+        """Delete the written chunks."""
+        self._store.close()
+        self._chunk = Tracks()
 
 
 def _lk_params(levels: int = LK_LEVELS) -> dict:
@@ -83,14 +160,22 @@ class KLTTracker:
         max_corners: corners kept per frame (new ones are added up to this number).
         anchor_max_shift: ``None``: frame-to-frame tracking only; a number (px): anchored tracking.
         quality: Shi-Tomasi quality level, relative to the frame's strongest corner.
+        anchor_max_age: ``None``: a template lives as long as its track; a number of frames:
+            tracks are re-anchored when their template is that old (module docstring).
+        store: where the observations go (``self.tracks``): a :class:`Tracks` (the default, in
+            RAM) or a :class:`SpilledTracks`.
     """
 
     def __init__(self, max_corners: int = MAX_CORNERS, anchor_max_shift: float | None = None,
-                 quality: float = CORNER_QUALITY):
+                 quality: float = CORNER_QUALITY, anchor_max_age: int | None = None,
+                 store: "Tracks | SpilledTracks | None" = None):
         self.max_corners = int(max_corners)
         self.quality = float(quality)
         self.anchor_max_shift = anchor_max_shift
-        self.tracks = Tracks()
+        if anchor_max_age is not None and int(anchor_max_age) < 1:
+            raise ValueError(f"anchor_max_age must be at least 1 frame, got {anchor_max_age}")
+        self.anchor_max_age = None if anchor_max_age is None else int(anchor_max_age)
+        self.tracks = Tracks() if store is None else store
         self._prev: np.ndarray | None = None
         self._ids = np.zeros(0, np.int64)
         self._pts = np.zeros((0, 2), np.float32)
@@ -123,6 +208,7 @@ class KLTTracker:
             self._pts = fwd[ok].astype(np.float32)
             if self.anchor_max_shift is not None:
                 self._realign(grey, W, H)
+                self._reanchor_old(k)
         self._add_corners(grey, k)
         if self.anchor_max_shift is not None:
             self._templates[k] = grey
@@ -131,9 +217,9 @@ class KLTTracker:
                 del self._templates[f]
         self._prev = grey
         self._k += 1
-        self.tracks.ids.append(self._ids.copy())
-        self.tracks.xy.append(self._pts.copy())
-        return self.tracks.ids[-1], self.tracks.xy[-1]
+        ids, xy = self._ids.copy(), self._pts.copy()
+        self.tracks.append(ids, xy)
+        return ids, xy
 
     def _keep(self, ok: np.ndarray) -> None:
         self._ids = self._ids[ok]
@@ -168,6 +254,14 @@ class KLTTracker:
             self._next_id += len(bad)
             self._anchor_frame[bad] = k
             self._anchor_xy[bad] = self._pts[bad]
+
+    def _reanchor_old(self, k: int) -> None:
+        """Tracks whose template is ``anchor_max_age`` frames old take frame ``k`` as their template."""
+        if self.anchor_max_age is None:
+            return
+        old = (k - self._anchor_frame) >= self.anchor_max_age
+        self._anchor_frame[old] = k
+        self._anchor_xy[old] = self._pts[old]
 
     def _add_corners(self, grey: np.ndarray, k: int) -> None:
         import cv2

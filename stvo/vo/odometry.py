@@ -38,7 +38,7 @@ from stvo.vo.config import VOConfig
 from stvo.vo.filler import Anchor, Bracket, TrajectoryFiller
 from stvo.vo.frontend import Frontend
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo.vo.klt import KLTTracker
+from stvo.vo.klt import KLTTracker, SpilledTracks
 from stvo.vo.matchers.base import Matcher
 from stvo.vo.motion_filter import MotionFilter
 from stvo.vo.track_refine import refine_trajectory
@@ -132,7 +132,9 @@ class VisualOdometry:
         self._promotable: set[int] = set()  # pending frames from before initialisation (image kept)
         # corner tracks of every frame for the track refinement (stvo.vo.track_refine)
         rc = self.cfg.refine
-        self.tracker = KLTTracker(rc.max_corners, rc.anchor_max_shift, rc.corner_quality) if rc.enabled else None
+        # (observations spilled to disk: bounded RAM on long videos)
+        self.tracker = KLTTracker(rc.max_corners, rc.anchor_max_shift, rc.corner_quality, rc.anchor_max_age,
+                                  store=SpilledTracks()) if rc.enabled else None
 
     # -- input checks ----------------------------------------------------------------------------
     @staticmethod
@@ -431,10 +433,13 @@ class VisualOdometry:
         if self.tracker is not None and partial:  # cut short (Ctrl-C): save what there is, at once
             self._warn("track refinement skipped: the stream was cut short")
             result.warnings = list(self.messages)
+            self.tracker.tracks.close()
             self.tracker = None
         if self.tracker is not None:
             t = time.perf_counter()
-            T_wc, kf, info = refine_trajectory(result.T_wc, self.tracker.tracks, self.K, result.keyframes, cfg.refine)
+            tracks = self.tracker.tracks.load()
+            self.tracker.tracks.close()
+            T_wc, kf, info = refine_trajectory(result.T_wc, tracks, self.K, result.keyframes, cfg.refine)
             self.seconds["refine"] += time.perf_counter() - t
             result.T_wc, result.keyframes = T_wc, kf
             result.stats["refine"] = info

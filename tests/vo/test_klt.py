@@ -1,10 +1,12 @@
 """Online KLT tracking (stvo.vo.klt): frame-to-frame tracks drift, anchored ones do not."""
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 
-from stvo.vo.klt import KLTTracker, track_frames
+from stvo.vo.klt import KLTTracker, SpilledTracks, track_frames
 
 W, H = 160, 120
 MARGIN = 40
@@ -74,3 +76,56 @@ def test_a_track_whose_template_no_longer_matches_restarts_with_a_new_id():
     left_old = [i for i, x in zip(ids, xy[:, 0]) if x < W // 2 - 15 and i in ids0]
     assert kept_right > 0.8  # unchanged content keeps its tracks
     assert len(left_old) <= 0.05 * max(1, (xy[:, 0] < W // 2 - 15).sum())
+
+
+def _blurred_pan(n: int, seed: int = 0):
+    base = _texture(seed)
+    offsets = np.cumsum(np.tile([[0.37, 0.21]], (n, 1)), axis=0) - [0.37, 0.21]
+    frames = [np.clip(cv2.GaussianBlur(_frame(base, dx, dy).astype(np.float32), (0, 0), 0.5 + 0.6 * (k % 3)), 0, 255)
+              .astype(np.uint8) for k, (dx, dy) in enumerate(offsets)]
+    return frames, offsets
+
+
+def test_re_anchoring_bounds_the_templates_and_keeps_ids_and_accuracy():
+    frames, offsets = _blurred_pan(40)
+    free = KLTTracker(anchor_max_shift=1.0)
+    aged = KLTTracker(anchor_max_shift=1.0, anchor_max_age=8)
+    n_free, n_aged = [], []
+    for f in frames:
+        free.push(f)
+        aged.push(f)
+        n_free.append(len(free._templates))
+        n_aged.append(len(aged._templates))
+    assert max(n_aged) <= 8 + 1  # templates of the last anchor_max_age frames at most
+    assert max(n_free) > 12  # without the cap they pile up (a new template for each frame's new corners)
+    # the frame-0 corners keep their ids through the re-anchorings, and stay accurate:
+    ia, _ = aged.tracks.shared(0, len(frames) - 1)
+    ja, _ = free.tracks.shared(0, len(frames) - 1)
+    assert len(ia) >= 0.9 * len(ja)
+    chained = _positions_error(track_frames(frames), offsets)
+    err = _positions_error(aged.tracks, offsets)
+    # measured: 4 re-anchorings over 40 frames: 0.082 px (no re-anchoring 0.049, chained 0.26);
+    # bounds: measured x1.5
+    assert err < 0.125
+    assert err < 0.47 * chained
+
+
+def test_spilled_tracks_give_back_what_was_appended():
+    frames, _ = _blurred_pan(11, seed=5)
+    log = SpilledTracks(chunk_frames=3)
+    tr = KLTTracker(anchor_max_shift=1.0, store=log)
+    ref = KLTTracker(anchor_max_shift=1.0)
+    for f in frames:
+        tr.push(f)
+        ref.push(f)
+    assert len(log) == 11
+    assert log._store.spilled == 3 and len(log._chunk) == 2  # 3 chunks on disk, 2 frames in RAM
+    got = log.load()
+    assert got.image_size == ref.tracks.image_size == (W, H)
+    assert len(got) == 11
+    for a, b, c, d in zip(got.ids, ref.tracks.ids, got.xy, ref.tracks.xy):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(c, d)
+    folder = log._store._dir
+    log.close()
+    assert not os.path.exists(folder)
