@@ -65,6 +65,43 @@ def remove_stale_outputs(out: Path, previous: list[str], written: list[str]) -> 
     return removed
 
 
+# ``fuse --depth auto`` (the default): multi-view stereo for the keyframes of ``stvo-map run``,
+# whose depth is the VO's 1/8-resolution BA estimate; the keyframe depth as given otherwise.
+DEPTH_AUTO = "auto"
+# ``run.json["command"]`` of the runs whose keyframe depth is the VO's own estimate.
+VO_RUN_COMMAND = "stvo-map run"
+
+
+def resolve_depth(run_dir: str | os.PathLike, depth: str) -> tuple[str, str]:
+    """The keyframe depth that ``fuse`` uses for ``depth``, with ``"auto"`` resolved, and why.
+
+    ``auto`` picks ``mvs`` when ``RUN_DIR/run.json`` says the keyframes were written by
+    ``stvo-map run``: their depth is the VO's 1/8-resolution BA depth, which the multi-view stereo
+    depth beats on every VO run measured (map F-score of the point cloud: synthetic handheld room
+    0.540 -> 0.823, TartanAir P000 0.043 -> 0.300 with the VO's poses and 0.201 -> 0.963 with
+    ground-truth poses; docs/mvs.md). Otherwise (``keyframes.npz`` written by another tool, no
+    ``run.json``) it keeps ``ba``, the depth as stored: such keyframes may carry measured depth (a
+    depth sensor, a dataset's ground truth), which stereo depth would only make worse
+    (docs/mvs.md, "Known limits").
+
+    Returns:
+        ``(method, why)``: ``method`` in :data:`stvo_map.mvs.DEPTH_METHODS`.
+
+    Raises:
+        InputError: unknown ``depth``, unreadable ``run.json``.
+    """
+    from stvo_map.mvs import DEPTH_METHODS
+
+    if depth in DEPTH_METHODS:
+        return depth, "requested"
+    if depth != DEPTH_AUTO:
+        raise InputError(f"unknown depth {depth!r}; choose from {', '.join((DEPTH_AUTO,) + tuple(DEPTH_METHODS))}")
+    info = RunDir(run_dir).read_info()
+    if info is not None and info.get("command") == VO_RUN_COMMAND:
+        return "mvs", f"auto: the keyframes' depth is the VO's BA depth ({VO_RUN_COMMAND})"
+    return "ba", "auto: keyframes not written by stvo-map run, their depth is fused as stored"
+
+
 def fuse_run(
     run_dir: str | os.PathLike,
     out_dir: str | os.PathLike | None = None,
@@ -77,7 +114,7 @@ def fuse_run(
     reference: str | os.PathLike | None = None,
     reference_threshold: float | None = None,
     reference_frames: int | None = None,
-    depth: str = "ba",
+    depth: str = DEPTH_AUTO,
     mvs_config=None,
     depth_prior=None,
 ) -> dict:
@@ -101,10 +138,10 @@ def fuse_run(
             (:func:`stvo_map.map_reference.evaluate_against_source`) go to ``map.json["metrics"]``.
         reference_threshold: precision / recall distance in metres (None: 1 % of the extent).
         reference_frames: most ground-truth frames in the reference cloud (None: the default).
-        depth: keyframe depth to fuse: ``"ba"`` (the VO's, as in ``keyframes.npz``) or ``"mvs"``
+        depth: keyframe depth to fuse: ``"ba"`` (the VO's, as in ``keyframes.npz``), ``"mvs"``
             (:func:`stvo_map.mvs.refine_keyframe_depths`; written to ``out/depths.npz``, the
             consistency filter and TSDF then use its depth and confidence; ``keyframes.npz`` is
-            not changed).
+            not changed) or ``"auto"`` (:func:`resolve_depth`).
         mvs_config: :class:`stvo_map.mvs.MVSConfig` for ``depth="mvs"``.
         depth_prior: a monocular depth model with ``infer(images_bgr) -> (K, H, W)`` relative
             inverse depth (:class:`stvo.net.depth_anything.DepthAnything`), run once on the
@@ -141,10 +178,10 @@ def fuse_run(
         from stvo_map.map_reference import open_reference
 
         src = open_reference(reference)  # bad reference: fail before fusing
-    from stvo_map.mvs import DEPTH_METHODS, apply_depths, refine_keyframe_depths
+    from stvo_map.mvs import apply_depths, refine_keyframe_depths
 
-    if depth not in DEPTH_METHODS:
-        raise InputError(f"unknown depth {depth!r}; choose from {', '.join(DEPTH_METHODS)}")
+    requested = depth
+    depth, why = resolve_depth(run_dir, depth)
     kd = None
     kfs_fuse = kfs
     if depth == "mvs":
@@ -182,7 +219,7 @@ def fuse_run(
         "scale": scale,
         "filter": cfg.filter,
         "stats": result.stats,
-        "depth": {"method": depth},
+        "depth": {"method": depth, "requested": requested, "why": why},
     }
     if kd is not None:
         summary["depth"].update({

@@ -18,7 +18,11 @@ consistency, an edge-aware filter against flying pixels; pixels without image ev
 interpolated or take the BA depth). With ``mvs`` the refined depths and per-pixel confidences go to
 ``OUT/depths.npz`` (keys ``depth``, ``confidence``, ``method``, ``views``, ``source_index``) and
 the consistency filter and TSDF fusion use them; ``keyframes.npz`` is left unchanged. Keyframes
-with no overlapping keyframe (or a one-keyframe run) keep their BA depth, with a warning.
+with no overlapping keyframe (or a one-keyframe run) keep their BA depth, with a warning. The
+default, ``auto``, is ``mvs`` for the keyframes of ``stvo-map run`` (``run.json`` says so; stereo
+depth beat the BA depth on every VO run measured, docs/mvs.md) and ``ba`` for a ``keyframes.npz``
+written by another tool, whose depth may be measured (a depth sensor, ground truth) and is fused as
+stored.
 
 With ``--reference INPUT`` (a TartanAir, TUM RGB-D or ETH3D sequence, or a synthetic one from
 ``stvo-map synth``: ground-truth depth and poses), the map is moved into the ground-truth frame by
@@ -38,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from stvo.errors import InputError
 from stvo_map.commands.args import add_export_args, add_rerun_arg, choice_list
@@ -47,10 +52,12 @@ from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
 from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
+from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
 from stvo_map.mvs.pipeline import DEPTH_METHODS
 
-# Depth fused by default (scripts/bench_depth.py decides: see the README).
-DEFAULT_DEPTH = "ba"
+# Depth fused by default: auto = mvs for the keyframes of `stvo-map run`, ba (as stored) for
+# keyframes written by other tools (stvo_map.fuse_run.resolve_depth says why).
+DEFAULT_DEPTH = DEPTH_AUTO
 
 
 def _positive(text: str) -> float:
@@ -87,8 +94,10 @@ def add_parser(sub) -> None:
         help="metric scale from a ground-truth trajectory (TUM / KITTI / EuRoC) or a COLMAP model folder",
     )
     p.add_argument("--formats", type=_formats, default=list(MESH_FORMATS), help="mesh formats, comma separated (default ply,glb,obj)")
-    p.add_argument("--depth", choices=list(DEPTH_METHODS), default=DEFAULT_DEPTH,
-                   help=f"keyframe depth to fuse: ba (the VO's) or mvs (multi-view stereo refined; default {DEFAULT_DEPTH})")
+    p.add_argument("--depth", choices=[DEPTH_AUTO, *DEPTH_METHODS], default=DEFAULT_DEPTH,
+                   help="keyframe depth to fuse: ba (as stored: the VO's 1/8-resolution BA depth), mvs (multi-view "
+                        "stereo on the full-resolution keyframes) or auto (default: mvs for a run of stvo-map run, "
+                        "ba for keyframes written by other tools, which may carry measured depth)")
     p.add_argument("--mvs-views", type=int, default=None, metavar="N",
                    help=f"source keyframes per keyframe for --depth mvs (default {NUM_VIEWS})")
     p.add_argument("--mvs-planes", type=int, default=None, metavar="N",
@@ -116,6 +125,12 @@ def run(args: argparse.Namespace) -> int:
     from stvo_map.fuse_run import fuse_run
     from stvo_map.fusion import FusionConfig
 
+    method = args.depth
+    if (Path(args.run_dir) / KEYFRAMES_FILE).is_file():  # else fuse_run says what is missing
+        method, why = resolve_depth(args.run_dir, args.depth)
+        if why != "requested":
+            print(f"keyframe depth: {method} ({why})")
+
     cfg = FusionConfig(
         voxel_size=args.voxel,
         depth_max=args.depth_max,
@@ -128,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         if args.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {args.min_views}")
         cfg.min_consistent = args.min_views
-    elif args.depth == "mvs":
+    elif method == "mvs":
         cfg.min_consistent = FUSION_MIN_CONSISTENT  # MVS depth is cross-checked already
     if args.reference is None and (args.reference_threshold is not None or args.reference_frames is not None):
         raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
@@ -173,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     for w in summary.get("depth", {}).get("warnings", []):
         print(f"stvo-map fuse: warning: {w}", file=sys.stderr)
     s = summary["stats"]
-    if args.depth == "mvs":
+    if summary["depth"]["method"] == "mvs":
         dd = summary["depth"]
         print(f"MVS depth: {dd['keyframes_mvs']} of {s['keyframes']} keyframes, {100 * dd['confident_fraction']:.1f} % "
               f"of pixels confident, {dd['seconds_per_keyframe']:.2f} s per keyframe")

@@ -25,7 +25,9 @@ def test_fuse_end_to_end(tmp_path, synth_scene, capsys):
     out = run / "map"
     for name in ["mesh.ply", "mesh.glb", "mesh.obj", "points.ply", "cameras.glb", "map.json", "nerfstudio/transforms.json"]:
         assert (out / name).is_file(), name
-    assert "wrote" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "wrote" in printed and "keyframe depth: ba (auto:" in printed  # no run.json: depth fused as stored
+    assert json.loads((run / "map" / "map.json").read_text())["depth"]["method"] == "ba"
     # the mesh file is the scene: compare with the generator's mesh
     om = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
     mesh = Mesh(np.asarray(om.vertices), np.asarray(om.triangles))

@@ -261,9 +261,28 @@ def test_one_keyframe_and_no_overlap_fall_back_to_ba(synth_scene):
     assert len(kd.warnings) == 3 and all("BA depth" in w for w in kd.warnings)
 
 
+def test_resolve_depth_auto_is_mvs_only_for_the_vos_keyframes(tmp_path):
+    import json
+
+    from stvo.errors import InputError
+    from stvo_map.fuse_run import resolve_depth
+
+    run = tmp_path / "run"
+    run.mkdir()
+    assert resolve_depth(run, "auto")[0] == "ba"  # no run.json: keyframes from another tool
+    (run / "run.json").write_text(json.dumps({"command": "stvo-map colmap-check"}))
+    assert resolve_depth(run, "auto")[0] == "ba"
+    (run / "run.json").write_text(json.dumps({"command": "stvo-map run"}))
+    assert resolve_depth(run, "auto")[0] == "mvs"
+    assert resolve_depth(run, "ba") == ("ba", "requested") and resolve_depth(run, "mvs") == ("mvs", "requested")
+    with pytest.raises(InputError, match="unknown depth"):
+        resolve_depth(run, "stereo")
+
+
 def test_fuse_cli_depth_mvs(tmp_path, synth_scene, kf_from_depth, capsys):
-    """`stvo-map fuse --depth mvs`: refined depths + confidences saved with the map, keyframes.npz
-    unchanged, the fused mesh on the scene; a one-keyframe run falls back with a warning."""
+    """`stvo-map fuse` on the VO's keyframes (auto = mvs): refined depths + confidences saved with
+    the map, keyframes.npz unchanged, the fused mesh on the scene; a one-keyframe run falls back
+    with a warning."""
     import hashlib
     import json
 
@@ -282,13 +301,16 @@ def test_fuse_cli_depth_mvs(tmp_path, synth_scene, kf_from_depth, capsys):
     kfs = kf_from_depth(k.images, coarse, k.T_wc, k.intrinsics[0], k.timestamps, k.frame_index)
     run = tmp_path / "run"
     kfs.save(run / "keyframes.npz")
+    (run / "run.json").write_text(json.dumps({"command": "stvo-map run"}))  # the VO's keyframes: auto = mvs
     digest = hashlib.sha256((run / "keyframes.npz").read_bytes()).hexdigest()
-    assert main(["fuse", str(run), "--depth", "mvs", "--formats", "ply", "--no-progress", "--device", "cpu"]) == 0
-    assert "MVS depth: 5 of 5 keyframes" in capsys.readouterr().out
+    assert main(["fuse", str(run), "--formats", "ply", "--no-progress", "--device", "cpu"]) == 0
+    printed = capsys.readouterr().out
+    assert "keyframe depth: mvs (auto:" in printed and "MVS depth: 5 of 5 keyframes" in printed
     assert hashlib.sha256((run / "keyframes.npz").read_bytes()).hexdigest() == digest
     out = run / "map"
     summary = json.loads((out / "map.json").read_text())
-    assert summary["depth"]["method"] == "mvs" and "depths.npz" in summary["outputs"]
+    assert summary["depth"]["method"] == "mvs" and summary["depth"]["requested"] == "auto"
+    assert "depths.npz" in summary["outputs"]
     with np.load(out / "depths.npz") as z:
         assert z["depth"].shape == (5, H, W) and z["confidence"].shape == (5, H, W)
         assert list(z["method"]) == ["mvs"] * 5 and (z["source_index"] == k.source_index).all()
