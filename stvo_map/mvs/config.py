@@ -12,6 +12,10 @@ from dataclasses import dataclass
 VIEW_THETA0_DEG = 5.0
 VIEW_SIGMA1_DEG = 1.0
 VIEW_SIGMA2_DEG = 10.0
+# Scale term of the view score (Goesele et al., "Multi-View Stereo for Community Photo
+# Collections", ICCV 2007): r = footprint of a pixel at the point in the reference / in the source
+# view; weight r below 1 (the source sees it at a lower resolution), 1 up to 2, 2 / r beyond.
+VIEW_SCALE_MAX = 2.0
 # Source views per keyframe (MVSNet evaluates with N = 5: the reference plus 4 sources).
 NUM_VIEWS = 4
 # Points of the reference keyframe used for the score (a sub-sampled grid of its BA depth).

@@ -130,6 +130,28 @@ def test_view_selection_prefers_parallax_neighbours(synth_scene):
     assert score[REF, views[REF]].min() >= score[REF, others].max()
 
 
+def test_scale_weight_is_goeseles_piecewise_term():
+    from stvo_map.mvs.views import scale_weight
+
+    r = np.array([0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 4.0, 8.0])
+    np.testing.assert_allclose(scale_weight(r), [0.0, 0.25, 0.5, 1.0, 1.0, 1.0, 0.5, 0.25])
+
+
+def test_view_selection_prefers_a_source_at_the_references_resolution():
+    """Forward motion: a keyframe far behind the reference gives the same triangulation angle as
+    a lateral neighbour, but sees every point at half the resolution; the lateral one must win."""
+    H, W, z = 48, 64, 4.0
+    K = np.array([[50.0, 50.0, 31.5, 23.5]] * 3)
+    depths = np.full((3, H, W), z)
+    T = np.tile(np.eye(4), (3, 1, 1))
+    T[1, :3, 3] = [0.35, 0.0, 0.0]  # lateral: 5.0 degrees at the centre point
+    T[2, :3, 3] = [0.70, 0.0, -z]  # behind by z, twice the offset: 5.0 degrees there too, footprint ratio 0.5
+    score, overlap = view_score_matrix(depths, depths > 0, T, K)
+    assert overlap[0, 2] == 1.0 and overlap[0, 1] > 0.8
+    assert score[0, 1] > 1.6 * score[0, 2]
+    assert list(select_views(score, overlap, 1)[0]) == [1]
+
+
 @pytest.mark.parametrize("coarse_to_fine", [True, False])
 def test_plane_sweep_recovers_depth_on_textured_surfaces(synth_scene, coarse_to_fine):
     kfs, depths = synth_scene.kfs, synth_scene.depths
