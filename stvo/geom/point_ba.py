@@ -373,10 +373,19 @@ def _prior_redundancy(chol, col: np.ndarray, prior: RelativePosePrior, Ji: np.nd
     M = np.einsum("qab,qbc->qac", prior.info * w[:, None, None], cov_e)
     g = prior.groups()
     G = int(g.max()) + 1
+    rank = prior_ranks(prior)
     out = np.zeros((G, 2))
-    out[:, 0] = np.bincount(g, weights=3.0 - np.einsum("qaa->q", M[:, :3, :3]), minlength=G)
-    out[:, 1] = np.bincount(g, weights=3.0 - np.einsum("qaa->q", M[:, 3:, 3:]), minlength=G)
+    out[:, 0] = np.bincount(g, weights=rank[:, 0] - np.einsum("qaa->q", M[:, :3, :3]), minlength=G)
+    out[:, 1] = np.bincount(g, weights=rank[:, 1] - np.einsum("qaa->q", M[:, 3:, 3:]), minlength=G)
     return out
+
+
+def prior_ranks(prior: RelativePosePrior) -> np.ndarray:
+    """``(Q, 2)`` number of equations of each prior's rotation and translation part: the ranks of
+    its information blocks (3 for a full prior; 1 for a prior on the step length alone, 0 for a
+    part left free)."""
+    return np.stack([np.linalg.matrix_rank(prior.info[:, :3, :3]), np.linalg.matrix_rank(prior.info[:, 3:, 3:])],
+                    1).astype(np.float64)
 
 
 # Variance component estimation: stop when every component's correction is within this factor of 1,
@@ -421,7 +430,7 @@ def point_ba_vce(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
         if res.prior_redundancy is None:  # no accepted step: nothing to estimate from
             break
         red_prior = np.maximum(res.prior_redundancy, 1e-9)
-        red_reproj = 2 * M + 6 * len(prior.pairs) - 3 * P - 6 * F - float(res.prior_redundancy.sum())
+        red_reproj = 2 * M + float(prior_ranks(prior).sum()) - 3 * P - 6 * F - float(res.prior_redundancy.sum())
         if red_reproj <= 0:
             break
         s_reproj = (res.rms_px[1] ** 2) * M / red_reproj  # 2 * cost / redundancy

@@ -151,6 +151,14 @@ class TrackRefineConfig:
     # trajectory almost unobserved (scale along the track; from the ground truth the tracks alone
     # drift 0.4-0.7 m on TartanAir P000 and KITTI 07 at stride 2), and there the VO decides.
     motion_prior: bool = True
+    # What the priors constrain: "pose" (the whole relative pose between consecutive keyframes),
+    # "scale" (the step length alone; rotation and direction are left to the tracks) or "split"
+    # (the whole pose, with the translation along and across the step as two variance
+    # components). Measured (dis VO, ATE m, pose / scale / split): KITTI 06 0.152 / 0.117 / 0.119,
+    # TartanAir P000 0.115 / 0.154 / 0.171, KITTI 07 stride 2 0.384 / 0.394 / 0.395, KITTI 07
+    # 0.488 / 0.461 / 0.463 (docs/vo_accuracy.md, section 5.4): the KITTI gains are inside the
+    # +-0.05 m that float rounding alone moves KITTI's ATE, P000 loses 0.04-0.06 m, so "pose".
+    prior_kind: str = "pose"
     # Rounds of variance component estimation (each a full BA from the last solution; it settles
     # in 3-5 on the shared sequences).
     vce_rounds: int = 5
@@ -282,6 +290,8 @@ class VOConfig:
                 or r.window < 4 or not r.anchor_max_shift > 0 or r.anchor_max_age < 1:
             raise InputError("config: refine needs max_corners >= 8, min_observations >= 2, iterations >= 1, "
                              "window >= 4, anchor_max_shift > 0 and anchor_max_age >= 1")
+        if r.prior_kind not in ("pose", "scale", "split"):
+            raise InputError(f"config: refine.prior_kind must be pose, scale or split, got {r.prior_kind!r}")
         if self.min_init_keyframes > self.warmup:
             raise InputError("config: min_init_keyframes must not exceed warmup")
         if not 0.0 <= self.beta <= 1.0:

@@ -135,7 +135,7 @@ def triangulate(T_cw: np.ndarray, intrinsics, f_obs: np.ndarray, p_obs: np.ndarr
     return np.linalg.solve(A + 1e-12 * np.eye(3)[None], b[..., None])[..., 0]
 
 
-def motion_prior(T_cw: np.ndarray, frames: np.ndarray) -> RelativePosePrior:
+def motion_prior(T_cw: np.ndarray, frames: np.ndarray, kind: str = "pose") -> RelativePosePrior:
     """Priors on the VO's motion between consecutive keyframes of ``T_cw (N, 4, 4)``, with the
     starting weights above (module docstring, step 3).
 
@@ -145,6 +145,9 @@ def motion_prior(T_cw: np.ndarray, frames: np.ndarray) -> RelativePosePrior:
 
     Args:
         frames: (K,) sorted frame indices of the keyframes.
+        kind: ``"pose"``: the whole relative pose (rotation and translation); ``"scale"``: the
+            step length alone (rank-1 information along the VO's step; rotation and direction
+            are left to the tracks).
     """
     frames = np.asarray(frames, np.int64)
     i, j = frames[:-1], frames[1:]
@@ -154,9 +157,22 @@ def motion_prior(T_cw: np.ndarray, frames: np.ndarray) -> RelativePosePrior:
     med = float(np.median(step)) if len(step) else 1.0
     sig_t = PRIOR_INIT_STEP_FRACTION * np.maximum(step, PRIOR_MIN_STEP_FRACTION * max(med, 1e-12))
     info = np.zeros((n, 6, 6))
+    pairs = np.stack([i, j], 1)
+    w_t = ((PRIOR_INIT_PX / sig_t) ** 2)[:, None, None]
+    u = T_rel[:, :3, 3] / np.maximum(step, 1e-12)[:, None]
+    along = u[:, :, None] * u[:, None, :]  # (n, 3, 3) projector on the step direction
+    if kind == "scale":  # the step length alone: its error is the translation error along the step
+        info[:, 3:, 3:] = w_t * along
+        return RelativePosePrior(pairs, T_rel, info, huber=PRIOR_HUBER)
     info[:, [0, 1, 2], [0, 1, 2]] = (PRIOR_INIT_PX / PRIOR_INIT_ROT_RAD) ** 2
-    info[:, [3, 4, 5], [3, 4, 5]] = ((PRIOR_INIT_PX / sig_t) ** 2)[:, None]
-    return RelativePosePrior(np.stack([i, j], 1), T_rel, info, huber=PRIOR_HUBER)
+    if kind == "split":  # two variance components for the translation: along the step and across it
+        info[:, 3:, 3:] = w_t * along
+        across = np.zeros((n, 6, 6))
+        across[:, 3:, 3:] = w_t * (np.eye(3)[None] - along)
+        return RelativePosePrior(np.r_[pairs, pairs], np.r_[T_rel, T_rel], np.r_[info, across],
+                                 np.r_[np.zeros(n, np.int64), np.ones(n, np.int64)], huber=PRIOR_HUBER)
+    info[:, [3, 4, 5], [3, 4, 5]] = w_t[:, :, 0]
+    return RelativePosePrior(pairs, T_rel, info, huber=PRIOR_HUBER)
 
 
 def _window_prior(prior: RelativePosePrior | None, start: int, end: int, scale: float = 1.0
@@ -173,7 +189,8 @@ def _window_prior(prior: RelativePosePrior | None, start: int, end: int, scale: 
     T_rel[:, :3, 3] *= scale
     info = prior.info[m].copy()
     info[:, 3:, 3:] /= scale ** 2
-    return RelativePosePrior(prior.pairs[m] - start, T_rel, info, None, prior.huber)
+    group = None if prior.group is None else prior.group[m]
+    return RelativePosePrior(prior.pairs[m] - start, T_rel, info, group, prior.huber)
 
 
 def _overlap_scale(T_cw_now: np.ndarray, T_cw_vo: np.ndarray) -> float:
@@ -202,6 +219,12 @@ def _windows(n: int, size: int) -> list[tuple[int, int, int]]:
     return out
 
 
+def _block_ratio(now: np.ndarray, start: np.ndarray) -> float:
+    """The factor VCE applied to an information block (1 for a block left at zero)."""
+    t0 = float(np.trace(start))
+    return float(np.trace(now)) / t0 if t0 > 0 else 1.0
+
+
 def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRefineConfig, kf_frames=None):
     """Windowed BA (module docstring, step 3); ``kf_frames`` (K,): the keyframes' frame indices,
     for the motion priors. Returns ``(T_cw (N, 4, 4), rms before, rms after,
@@ -209,24 +232,28 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
     n = len(T_cw)
     T = T_cw.copy()
     rms0, rms1, n_pts = [], [], 0
-    prior_all = motion_prior(T_cw, kf_frames) if cfg.motion_prior and kf_frames is not None and len(kf_frames) > 1 \
+    prior_all = motion_prior(T_cw, kf_frames, cfg.prior_kind) if cfg.motion_prior and kf_frames is not None and len(kf_frames) > 1 \
         else None
     vce_log = []
 
-    weight = np.ones(2)  # the priors' rotation / translation weights as estimated so far
+    weight = np.ones((2, 2))  # per prior group, the rotation / translation weights as estimated so far
 
     def solve(Tw, Xw, fo, pl, uo, fixed, prior):
         nonlocal weight
         if prior is None:
             return point_ba(Tw, Xw, fo, pl, uo, intrinsics, fixed=fixed, iterations=cfg.iterations), None
         info0 = prior.info
+        g = prior.groups()
         start_info = info0.copy()  # a later window starts from the weights the earlier ones estimated
-        start_info[:, :3, :3] *= weight[0]
-        start_info[:, 3:, 3:] *= weight[1]
+        start_info[:, :3, :3] *= weight[g, 0][:, None, None]
+        start_info[:, 3:, 3:] *= weight[g, 1][:, None, None]
         prior = RelativePosePrior(prior.pairs, prior.T_rel, start_info, prior.group, prior.huber)
         res, prior, log = point_ba_vce(Tw, Xw, fo, pl, uo, intrinsics, fixed, prior, rounds=cfg.vce_rounds,
                                        iterations=cfg.iterations)
-        weight = np.array([prior.info[0, 0, 0] / info0[0, 0, 0], prior.info[0, 3, 3] / info0[0, 3, 3]])
+        for k in np.unique(g):
+            q = int(np.nonzero(g == k)[0][0])
+            weight[k] = [_block_ratio(prior.info[q, :3, :3], info0[q, :3, :3]),
+                         _block_ratio(prior.info[q, 3:, 3:], info0[q, 3:, 3:])]
         vce_log.append(log)
         return res, RelativePosePrior(prior.pairs, prior.T_rel, info0, prior.group, prior.huber)
 

@@ -185,3 +185,32 @@ def test_a_robust_prior_outvotes_one_gross_prior_error():
     robust = point_ba(T_cw, X, f, p, uv, K, [0], iterations=30, prior=RelativePosePrior(pairs, T_rel, info, huber=2.0))
     assert rot_err_deg(plain.T_cw) > 1.0
     assert rot_err_deg(robust.T_cw) < 0.2
+
+
+def test_variance_components_of_a_step_length_prior_count_one_equation_per_prior():
+    """Priors on the step length alone (rank-1 translation information along each step, no
+    rotation part), noisy along the step: VCE recovers their weight, (0.5 px / sigma)^2 of the
+    noise actually drawn, within 10 % (measured 2-6 %) from starts 10x too strong and 100x too weak
+    (100x too strong leaves fewer than VCE_MIN_REDUNDANCY redundant equations: kept as it is).
+    Counting three equations per part instead of its rank (one) would put it off by about 3x."""
+    from stvo.geom.point_ba import prior_ranks
+
+    T_cw, X, f, p, uv, rng = _scene(n_frames=40, n_points=150, seed=7)
+    sig_px, sig_t = 0.5, 0.01
+    noisy = uv + rng.normal(0, sig_px, uv.shape)
+    pairs = np.c_[np.arange(39), np.arange(1, 40)]
+    T_rel = _prior_from(T_cw, pairs)
+    u = T_rel[:, :3, 3] / np.linalg.norm(T_rel[:, :3, 3], axis=1, keepdims=True)
+    noise = rng.normal(0, sig_t, 39)
+    T_rel[:, :3, 3] += noise[:, None] * u  # along the step only
+    truth = (sig_px / sig_t) ** 2
+    drawn = sig_px ** 2 / np.mean(noise ** 2)
+    for start in (10.0, 0.01):
+        info = np.zeros((39, 6, 6))
+        info[:, 3:, 3:] = truth * start * u[:, :, None] * u[:, None, :]
+        prior = RelativePosePrior(pairs, T_rel, info)
+        np.testing.assert_array_equal(prior_ranks(prior), np.tile([0.0, 1.0], (39, 1)))
+        res, est, log = point_ba_vce(T_cw, X, f, p, noisy, K, [0], prior, rounds=10, iterations=30)
+        got = float(u[0] @ est.info[0, 3:, 3:] @ u[0])
+        assert len(log) >= 2 and np.abs(est.info[:, :3, :3]).max() == 0.0  # the free part stays free
+        assert abs(got / drawn - 1.0) < 0.1, got / drawn
