@@ -157,7 +157,7 @@ class TrackRefineConfig:
     # components). Measured (dis VO, ATE m, pose / scale / split): KITTI 06 0.152 / 0.117 / 0.119,
     # TartanAir P000 0.115 / 0.154 / 0.171, KITTI 07 stride 2 0.384 / 0.394 / 0.395, KITTI 07
     # 0.488 / 0.461 / 0.463 (docs/vo_accuracy.md, section 5.4): the KITTI gains are inside the
-    # +-0.05 m that float rounding alone moves KITTI's ATE, P000 loses 0.04-0.06 m, so "pose".
+    # +-0.07 m that float rounding alone moves KITTI's ATE, P000 loses 0.04-0.06 m, so "pose".
     prior_kind: str = "pose"
     # Rounds of variance component estimation (each a full BA from the last solution; it settles
     # in 3-5 on the shared sequences).
