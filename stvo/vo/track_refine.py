@@ -232,11 +232,12 @@ def _bundle_adjust(T_cw: np.ndarray, intrinsics, f_obs, p_obs, uv, cfg: TrackRef
     n = len(T_cw)
     T = T_cw.copy()
     rms0, rms1, n_pts = [], [], 0
-    prior_all = motion_prior(T_cw, kf_frames, cfg.prior_kind) if cfg.motion_prior and kf_frames is not None and len(kf_frames) > 1 \
-        else None
+    use_prior = cfg.motion_prior and kf_frames is not None and len(kf_frames) > 1
+    prior_all = motion_prior(T_cw, kf_frames, cfg.prior_kind) if use_prior else None
     vce_log = []
 
-    weight = np.ones((2, 2))  # per prior group, the rotation / translation weights as estimated so far
+    # per prior group, the rotation / translation weights as estimated so far
+    weight = np.ones((int(prior_all.groups().max()) + 1 if prior_all is not None else 1, 2))
 
     def solve(Tw, Xw, fo, pl, uo, fixed, prior):
         nonlocal weight

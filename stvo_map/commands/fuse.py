@@ -50,9 +50,9 @@ from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
 from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
+from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
 from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
-from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
 from stvo_map.mvs.pipeline import DEPTH_METHODS
 
 # Depth fused by default: auto = mvs for the keyframes of `stvo-map run`, ba (as stored) for

@@ -10,8 +10,8 @@ Collections", ICCV 2007; :func:`scale_weight`): under forward motion the triangu
 prefers keyframes far behind the reference (a baseline of the order of the scene depth gives the
 5 degrees), where the near windows are seen at half the size or less and ZNCC fails (KITTI 07,
 keyframe 20 of the straight stretch: sources 0.7-1.0 median scene depths behind it; with the scale
-term 0.4-0.7, and the confident pixels of the whole run went from 61 % to 77 %). Views seeing less than
-``MIN_VIEW_OVERLAP`` of the points are never chosen.
+term 0.4-0.7, and the confident pixels of the whole run went from 61 % to 77 %). Views seeing
+less than ``MIN_VIEW_OVERLAP`` of the points are never chosen.
 """
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ def scale_weight(r: np.ndarray) -> np.ndarray:
     ``VIEW_SCALE_MAX / r`` (a much closer source matches windows of very different scale).
     """
     r = np.asarray(r, np.float64)
-    return np.where(r >= VIEW_SCALE_MAX, VIEW_SCALE_MAX / np.maximum(r, 1e-12), np.where(r >= 1.0, 1.0, np.maximum(r, 0.0)))
+    below = np.where(r >= 1.0, 1.0, np.maximum(r, 0.0))
+    return np.where(r >= VIEW_SCALE_MAX, VIEW_SCALE_MAX / np.maximum(r, 1e-12), below)
 
 
 def view_score_matrix(depths: np.ndarray, valid: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray,
