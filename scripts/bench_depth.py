@@ -82,6 +82,11 @@ def main() -> int:
     p.add_argument("--no-map", action="store_true", help="depth metrics only (no fusion / F-score)")
     p.add_argument("--views", type=int, default=None, help="MVS source views (default: MVSConfig's)")
     p.add_argument("--planes", type=int, default=None, help="MVS depth planes (default: MVSConfig's)")
+    p.add_argument("--sigma-tol", type=float, default=None,
+                   help="fusion's agreement tolerance in standard deviations of MVS depth (0: the relative "
+                        "tolerance only; default: FusionConfig's)")
+    p.add_argument("--no-slanted", action="store_true",
+                   help="MVS: fronto-parallel planes only (no sweep along the dominant slanted plane)")
     p.add_argument("--device", default=None, help="torch device for the MVS (default: CUDA when present)")
     p.add_argument("--json", default=str(REPO / "outputs" / "bench_depth.json"))
     args = p.parse_args()
@@ -125,12 +130,14 @@ def main() -> int:
                     mcfg.num_views = args.views
                 if args.planes is not None:
                     mcfg.num_planes = args.planes
+                mcfg.slanted_sweep = not args.no_slanted
                 row["mvs_views"], row["mvs_planes"] = mcfg.num_views, mcfg.num_planes
                 kd = refine_keyframe_depths(kfs, mcfg)
                 row["seconds_per_keyframe"] = kd.seconds_per_keyframe
                 row["cpu_seconds_per_keyframe"] = (time.process_time() - c0) / len(kfs)
                 row["seconds_total"] = kd.seconds
                 row["warnings"] = kd.warnings
+                row["slanted_keyframes"] = kd.slanted_keyframes
             else:
                 kd = ba_keyframe_depths(kfs)
             row.update(_depth_rows(kd, gt_depths))
@@ -138,7 +145,9 @@ def main() -> int:
                 fcfg = FusionConfig(progress=False)
                 if dn == "mvs":  # as `fuse --depth mvs`: the MVS depth is cross-checked already
                     fcfg.min_consistent = FUSION_MIN_CONSISTENT
-                result = fuse_keyframes(apply_depths(kfs, kd), fcfg)
+                if args.sigma_tol is not None:
+                    fcfg.sigma_tol = args.sigma_tol
+                result = fuse_keyframes(apply_depths(kfs, kd), fcfg, inv_sigma=kd.inv_sigma)
                 m = evaluate_against_source(result, kfs, src)
                 row["map_fscore_mesh"] = m["mesh"]["fscore"]
                 row["map_fscore_points"] = m["points"]["fscore"]

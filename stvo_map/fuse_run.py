@@ -190,7 +190,8 @@ def fuse_run(
     prior = None
     if depth_prior is not None:
         prior = depth_prior.infer(kfs.images, progress=cfg.progress)  # once per keyframe
-    result = fuse_keyframes(kfs_fuse, cfg, prior_inv_depth=prior)  # raises before anything is written
+    inv_sigma = None if kd is None else kd.inv_sigma  # the stereo's uncertainty: the filter's tolerance
+    result = fuse_keyframes(kfs_fuse, cfg, prior_inv_depth=prior, inv_sigma=inv_sigma)  # raises before writing
     metrics = None
     if src is not None:
         from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
@@ -228,6 +229,7 @@ def fuse_run(
             "confident_fraction": float(np.mean(kd.confidence > 0)),
             "seconds": kd.seconds,
             "seconds_per_keyframe": kd.seconds_per_keyframe,
+            "slanted_keyframes": kd.slanted_keyframes,
             "warnings": kd.warnings,
         })
     if depth_prior is not None:

@@ -70,6 +70,12 @@ MIN_CONSISTENT = 2
 # Relative depth tolerance of the agreement test (DROID: |1/d_proj - 1/d_j| < 0.005, an absolute
 # depth difference in its own units; 2 % of the depth is scale-free and admits a few % of noise).
 REL_DEPTH_TOL = 0.02
+# With a per-pixel inverse-depth uncertainty (MVS depth, :mod:`stvo_map.mvs.uncertainty`) two
+# depths agree within this many standard deviations of their difference (2: 95 % of a Gaussian) ...
+SIGMA_TOL = 2.0
+# ... but never beyond this fraction of the depth: a depth more than 25 % off counts as wrong in
+# the delta < 1.25 accuracy of depth evaluation (Eigen et al. 2014), however uncertain it is.
+MAX_REL_DEPTH_TOL = 0.25
 # Marching cubes keeps voxels with weight > threshold (strictly; measured): min_weight - 0.5 keeps
 # every voxel integrated at least min_weight times.
 MIN_WEIGHT = 1
@@ -90,6 +96,8 @@ class FusionConfig:
         neighbor_radius: keyframes ``j`` with ``0 < |i - j| <= neighbor_radius`` are checked.
         min_consistent: agreeing neighbours needed (capped at the neighbours a keyframe has).
         rel_depth_tol: relative depth tolerance of the agreement test.
+        sigma_tol, max_rel_depth_tol: with per-pixel uncertainties (``fuse_keyframes(inv_sigma=)``)
+            the tolerance is ``min(max(rel_depth_tol z, sigma_tol sigma_diff), max_rel_depth_tol z)``.
         min_weight: mesh voxels must be integrated at least this many times.
         min_component_fraction: remove mesh components smaller than this fraction of all triangles.
         point_voxel: voxel size for down-sampling the point cloud; None: ``voxel_size / 2``; 0: keep all.
@@ -105,6 +113,8 @@ class FusionConfig:
     neighbor_radius: int = NEIGHBOR_RADIUS
     min_consistent: int = MIN_CONSISTENT
     rel_depth_tol: float = REL_DEPTH_TOL
+    sigma_tol: float = SIGMA_TOL
+    max_rel_depth_tol: float = MAX_REL_DEPTH_TOL
     min_weight: int = MIN_WEIGHT
     min_component_fraction: float = MIN_COMPONENT_FRACTION
     point_voxel: float | None = None
@@ -200,6 +210,9 @@ def consistency_counts(
     neighbor_radius: int = NEIGHBOR_RADIUS,
     rel_depth_tol: float = REL_DEPTH_TOL,
     progress: bool = False,
+    inv_sigma: np.ndarray | None = None,
+    sigma_tol: float = SIGMA_TOL,
+    max_rel_depth_tol: float = MAX_REL_DEPTH_TOL,
 ) -> tuple[np.ndarray, np.ndarray]:
     """For every pixel, how many neighbouring keyframes agree with its depth.
 
@@ -213,6 +226,12 @@ def consistency_counts(
             pixels of ``j`` around the projection, or for their bilinearly interpolated inverse
             depth (``z_ij``: depth of the point in camera ``j``).
         progress: tqdm bar over keyframes.
+        inv_sigma: optional (K, H, W) standard deviation of each pixel's inverse depth (0: not
+            known, inf: unconstrained). Then the tolerance is ``min(max(rel_depth_tol z_ij,
+            sigma_tol s), max_rel_depth_tol z_ij)`` with ``s = sqrt(sz_i^2 + sz_j^2)`` the
+            standard deviation of the depth difference, ``sz = depth^2 inv_sigma`` (first order;
+            ``i``'s along its ray, taken as the same in ``j``), ``sz_j`` the largest of the 4 pixels'.
+        sigma_tol, max_rel_depth_tol: see ``inv_sigma``.
 
     Returns:
         counts (K, H, W) int32 of agreeing neighbours, and neighbours (K,) int32, the number of
@@ -222,6 +241,10 @@ def consistency_counts(
     T_cw = invert_poses(T_wc)
     counts = np.zeros((K, H, W), dtype=np.int32)
     n_neighbors = np.zeros(K, dtype=np.int32)
+    sz = None
+    if inv_sigma is not None:
+        with np.errstate(invalid="ignore", over="ignore"):
+            sz = np.where(valid, depths**2 * inv_sigma, 0.0)  # (K, H, W) depth std, inf allowed
     for i in tqdm(range(K), desc="consistency filter", unit="kf", disable=not progress, leave=False):
         Xw = transform_points(T_wc[i], backproject(depths[i], intrinsics[i]))  # (H, W, 3)
         for j in range(max(0, i - neighbor_radius), min(K, i + neighbor_radius + 1)):
@@ -234,6 +257,13 @@ def consistency_counts(
             inside = valid[i] & (z > 0) & (u0 >= 0) & (v0 >= 0) & (u0 < W - 1) & (v0 < H - 1)
             ui = np.where(inside, u0, 0).astype(np.int64)
             vi = np.where(inside, v0, 0).astype(np.int64)
+            if sz is None or sigma_tol <= 0:
+                tol = rel_depth_tol * z
+            else:
+                s_j = np.max([sz[j, vi + dv, ui + du] for dv in (0, 1) for du in (0, 1)], axis=0)
+                with np.errstate(invalid="ignore", over="ignore"):
+                    s = np.sqrt(sz[i] ** 2 + s_j**2)
+                tol = np.minimum(np.maximum(rel_depth_tol * z, sigma_tol * s), max_rel_depth_tol * z)
             agree = np.zeros((H, W), dtype=bool)
             all_valid = np.ones((H, W), dtype=bool)
             inv_interp = np.zeros((H, W))
@@ -243,7 +273,7 @@ def consistency_counts(
                 for du in (0, 1):
                     dj = depths[j, vi + dv, ui + du]
                     vj = valid[j, vi + dv, ui + du]
-                    agree |= vj & (np.abs(z - dj) < rel_depth_tol * z)  # DROID: any of the 4 pixels
+                    agree |= vj & (np.abs(z - dj) < tol)  # DROID: any of the 4 pixels
                     all_valid &= vj
                     w = (wx if du else 1 - wx) * (wy if dv else 1 - wy)
                     inv_interp += w * np.where(vj, 1.0 / np.where(vj, dj, 1.0), 0.0)
@@ -251,7 +281,7 @@ def consistency_counts(
             # angles where the 4 pixels' depths all differ by more than the tolerance)
             with np.errstate(divide="ignore", invalid="ignore"):
                 d_interp = 1.0 / inv_interp
-                agree |= all_valid & (np.abs(z - d_interp) < rel_depth_tol * z)
+                agree |= all_valid & (np.abs(z - d_interp) < tol)
             counts[i] += (agree & inside).astype(np.int32)
     return counts, n_neighbors
 
@@ -265,16 +295,21 @@ def consistency_filter(
     min_consistent: int = MIN_CONSISTENT,
     rel_depth_tol: float = REL_DEPTH_TOL,
     progress: bool = False,
+    inv_sigma: np.ndarray | None = None,
+    sigma_tol: float = SIGMA_TOL,
+    max_rel_depth_tol: float = MAX_REL_DEPTH_TOL,
 ) -> np.ndarray:
     """Pixels whose depth is confirmed by enough neighbouring keyframes.
 
-    See :func:`consistency_counts` for the test; a pixel survives when it is valid and at least
+    See :func:`consistency_counts` for the test (and ``inv_sigma``, ``sigma_tol``,
+    ``max_rel_depth_tol``); a pixel survives when it is valid and at least
     ``min(min_consistent, neighbours of its keyframe)`` neighbours agree (a 2-keyframe set needs 1).
 
     Returns:
         (K, H, W) bool mask.
     """
-    counts, n_nb = consistency_counts(depths, valid, T_wc, intrinsics, neighbor_radius, rel_depth_tol, progress)
+    counts, n_nb = consistency_counts(depths, valid, T_wc, intrinsics, neighbor_radius, rel_depth_tol, progress,
+                                      inv_sigma, sigma_tol, max_rel_depth_tol)
     need = np.maximum(np.minimum(min_consistent, n_nb), 1)
     return valid & (counts >= need[:, None, None])
 
@@ -477,7 +512,7 @@ def _check_keyframes(kfs: KeyframeSet) -> None:
 
 
 def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_inv_depth: np.ndarray | None = None,
-                   prior_config=None) -> FusionResult:
+                   prior_config=None, inv_sigma: np.ndarray | None = None) -> FusionResult:
     """Filter, back-project and TSDF-fuse a keyframe set.
 
     Args:
@@ -491,6 +526,9 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
             are the pixels that pass the consistency filter (without the filter: keyframe
             confidence >= ``prior_config.min_confidence``); the filled depth is filtered again.
             Voxel size and depth cut still come from the keyframes' own depth.
+        inv_sigma: optional (K, H, W) standard deviation of each pixel's inverse depth (MVS depth:
+            :attr:`stvo_map.mvs.KeyframeDepths.inv_sigma`; 0 = not known): the consistency
+            filter's tolerance then follows it (:func:`consistency_counts`).
 
     Returns:
         :class:`FusionResult`.
@@ -514,7 +552,8 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
         if not filtered:
             return valid.copy()
         return consistency_filter(
-            depths, valid, kfs.T_wc, kfs.intrinsics, cfg.neighbor_radius, cfg.min_consistent, cfg.rel_depth_tol, cfg.progress
+            depths, valid, kfs.T_wc, kfs.intrinsics, cfg.neighbor_radius, cfg.min_consistent, cfg.rel_depth_tol,
+            cfg.progress, inv_sigma, cfg.sigma_tol, cfg.max_rel_depth_tol,
         )
 
     masks = _filter(depths, valid)

@@ -49,7 +49,7 @@ from stvo_map.commands.args import add_export_args, add_rerun_arg, choice_list
 from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
 from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
-from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MIN_CONSISTENT, REL_DEPTH_TOL
+from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MAX_REL_DEPTH_TOL, MIN_CONSISTENT, REL_DEPTH_TOL, SIGMA_TOL
 from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
 from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
@@ -105,6 +105,10 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="auto", help="torch device of --depth mvs and --depth-prior: cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
     p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
+    p.add_argument("--filter-sigmas", type=float, default=None, metavar="N",
+                   help=f"with --depth mvs the filter also admits depths that differ by up to N standard "
+                        f"deviations of the stereo's depth uncertainty, at most {MAX_REL_DEPTH_TOL:g} of the depth "
+                        f"(default {SIGMA_TOL:g}; 0: the relative tolerance only)")
     p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT}; "
                    f"{FUSION_MIN_CONSISTENT} with --depth mvs, whose depth is cross-checked already)")
     add_export_args(p)
@@ -139,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.filter_tol is not None:
         cfg.rel_depth_tol = args.filter_tol
+    if args.filter_sigmas is not None:
+        if args.filter_sigmas < 0:
+            raise InputError(f"--filter-sigmas must be >= 0, got {args.filter_sigmas}")
+        cfg.sigma_tol = args.filter_sigmas
     if args.min_views is not None:
         if args.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {args.min_views}")

@@ -60,6 +60,11 @@ FINE_STEP = 0.5
 # Images smaller than 2 x this a side are swept at full resolution only (the half-resolution
 # image must still hold a few ZNCC windows).
 MIN_COARSE_SIZE = 32
+# Sweep planes along the ground as well (Gallup et al., CVPR 2007, multiple sweeping directions;
+# the ground from the gravity of an upright capture, else the BA depth's dominant slanted plane:
+# stvo_map.mvs.planes): a road or floor seen at a grazing angle is sheared between views and
+# fronto-parallel windows do not match on it.
+SLANTED_SWEEP = True
 # Planes swept per chunk (bounds the memory of the warped images: V x chunk x H x W floats).
 PLANE_CHUNK = 16
 
@@ -107,6 +112,7 @@ class MVSConfig:
         guided_radius, guided_eps: guided-filter aggregation (radius 0: none).
         plane_chunk: planes per chunk (memory bound).
         coarse_to_fine: sweep at half resolution, then a narrow band at full resolution.
+        slanted_sweep: also sweep planes along the ground (or the dominant slanted plane).
         min_ncc: minimum best ZNCC.
         geo_max_reproj_px, geo_max_rel_depth, geo_min_views: geometric consistency test.
         edge_rel_tol, flying_rel_tol: edge-aware filter.
@@ -125,6 +131,7 @@ class MVSConfig:
     guided_eps: float = GUIDED_EPS
     plane_chunk: int = PLANE_CHUNK
     coarse_to_fine: bool = COARSE_TO_FINE
+    slanted_sweep: bool = SLANTED_SWEEP
     min_ncc: float = MIN_NCC
     geo_max_reproj_px: float = GEO_MAX_REPROJ_PX
     geo_max_rel_depth: float = GEO_MAX_REL_DEPTH

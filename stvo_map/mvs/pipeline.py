@@ -5,7 +5,10 @@ For every keyframe (:func:`refine_keyframe_depths`):
 1. source views: the best ``num_views`` keyframes by baseline and overlap (:mod:`.views`);
 2. plane sweep with ZNCC, best-half view selection, guided-filter aggregation, sub-plane
    refinement and a photometric confidence (:mod:`.sweep`), over the BA depth's range, coarse to
-   fine (planes at half resolution, a narrow band at full resolution);
+   fine (planes at half resolution, a narrow band at full resolution); fronto-parallel planes,
+   and planes along the ground (perpendicular to the gravity of an upright capture, else parallel
+   to the BA depth's dominant slanted plane: :mod:`.planes`), each pixel keeping the direction
+   that matches best;
 
 then, once every keyframe has its sweep depth:
 
@@ -44,8 +47,10 @@ from stvo.geom.pinhole import invert_poses
 from stvo_map.mvs.config import DEPTH_PERCENTILE_LO, MVSConfig
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import edge_aware_smooth, flying_pixels
+from stvo_map.mvs.planes import gravity_from_cameras, ground_family, plane_family
 from stvo_map.mvs.prior import fill_depth
 from stvo_map.mvs.sweep import depth_range, plane_sweep, to_grey
+from stvo_map.mvs.uncertainty import inverse_depth_sigma
 from stvo_map.mvs.views import select_views, view_score_matrix
 
 DEPTH_METHODS = ("mvs", "ba")
@@ -60,33 +65,39 @@ class KeyframeDepths:
     Attributes:
         depth: (K, H, W) float32 z-depth, 0 = none (the VO's units).
         confidence: (K, H, W) float32 in [0, 1], 0 = no image evidence (prior-filled or rejected).
+        inv_sigma: (K, H, W) float32 standard deviation of the inverse depth that the source views
+            give each pixel (:mod:`.uncertainty`; inf: no parallax), 0 = not known (BA depth).
         method: (K,) str per keyframe, ``"mvs"`` or ``"ba"`` (fallback).
         views: per keyframe, the source keyframes used (indices into the set).
         source_index: (K,) raw input frame numbers of the keyframes.
         seconds: wall time of the whole stage; seconds_per_keyframe: of the sweeps.
         warnings: messages about keyframes that fell back to BA depth.
+        slanted_keyframes: keyframes swept along a dominant slanted plane as well (:mod:`.planes`).
     """
 
     depth: np.ndarray
     confidence: np.ndarray
     method: np.ndarray
+    inv_sigma: np.ndarray | None = None
     views: list = field(default_factory=list)
     source_index: np.ndarray | None = None
     seconds: float = 0.0
     seconds_per_keyframe: float = 0.0
     warnings: list = field(default_factory=list)
+    slanted_keyframes: int = 0
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write ``depths.npz`` atomically: depth, confidence, method, source_index, views
-        ((K, V) int64 padded with -1)."""
+        """Write ``depths.npz`` atomically: depth, confidence, inv_sigma (when known), method,
+        source_index, views ((K, V) int64 padded with -1)."""
         V = max((len(v) for v in self.views), default=0)
         views = -np.ones((len(self.depth), V), np.int64)
         for i, v in enumerate(self.views):
             views[i, :len(v)] = v
+        extra = {} if self.inv_sigma is None else {"inv_sigma": self.inv_sigma.astype(np.float32)}
         with atomic_path(path, suffix=".npz") as tmp:
             np.savez_compressed(tmp, depth=self.depth.astype(np.float32), confidence=self.confidence.astype(np.float32),
                                 method=np.asarray(self.method).astype("U3"), views=views,
-                                source_index=np.asarray(self.source_index, np.int64))
+                                source_index=np.asarray(self.source_index, np.int64), **extra)
 
 
 def ba_depths(kfs: KeyframeSet) -> tuple[np.ndarray, np.ndarray]:
@@ -100,8 +111,8 @@ def ba_depths(kfs: KeyframeSet) -> tuple[np.ndarray, np.ndarray]:
 def ba_keyframe_depths(kfs: KeyframeSet) -> KeyframeDepths:
     """The BA depth as a :class:`KeyframeDepths` (``fuse --depth ba``)."""
     depth, conf = ba_depths(kfs)
-    return KeyframeDepths(depth, conf, np.array(["ba"] * len(kfs), dtype="U3"), [np.zeros(0, np.int64)] * len(kfs),
-                          kfs.source_index.copy())
+    return KeyframeDepths(depth, conf, np.array(["ba"] * len(kfs), dtype="U3"),
+                          views=[np.zeros(0, np.int64)] * len(kfs), source_index=kfs.source_index.copy())
 
 
 def apply_depths(kfs: KeyframeSet, kd: KeyframeDepths) -> KeyframeSet:
@@ -150,6 +161,8 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
     sweep_depth = torch.zeros((K, H, W), device=dev)
     sweep_conf = torch.zeros((K, H, W), device=dev)
     done = np.zeros(K, bool)
+    n_slanted = 0
+    down_w = gravity_from_cameras(kfs.T_wc) if cfg.slanted_sweep else None  # world "down", upright capture
     t_sweep = time.perf_counter()
     for i in tqdm(range(K), desc="MVS depth", unit="kf", disable=not cfg.progress, leave=False):
         if len(views[i]) == 0:
@@ -162,8 +175,17 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
             continue
         d_min, d_max = depth_range(ba_depth[i], ba_valid[i], DEPTH_PERCENTILE_LO, cfg.near_margin, cfg.depth_margin)
         T_src_ref = T_cw[views[i]] @ kfs.T_wc[i]
+        family = None
+        if cfg.slanted_sweep:  # planes along the ground, else along the BA depth's dominant slanted plane
+            inv_step = (1.0 / d_min - 1.0 / d_max) / (cfg.num_planes - 1)
+            if down_w is not None:
+                family = ground_family(kfs.T_wc[i, :3, :3].T @ down_w, ba_depth[i], ba_valid[i], kfs.intrinsics[i],
+                                       inv_step, cfg.num_planes)
+            else:
+                family = plane_family(ba_depth[i], ba_valid[i], kfs.intrinsics[i], inv_step, cfg.num_planes)
         res = plane_sweep(grey[i], grey[views[i]], kfs.intrinsics[i], kfs.intrinsics[views[i]], T_src_ref,
-                          d_min, d_max, cfg)
+                          d_min, d_max, cfg, family)
+        n_slanted += res.family is not None
         sweep_depth[i] = res.depth
         sweep_conf[i] = res.confidence
         done[i] = True
@@ -172,6 +194,7 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
 
     depth_np = out.depth.copy()
     conf_np = out.confidence.copy()
+    sigma_np = np.zeros_like(depth_np)
     method = out.method.copy()
     valid = sweep_conf > 0
     for i in np.flatnonzero(done):
@@ -198,11 +221,13 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
             conf = torch.where(fly, torch.zeros_like(conf), conf)
         depth_np[i] = d.cpu().numpy()
         conf_np[i] = conf.cpu().numpy()
+        sigma_np[i] = inverse_depth_sigma(d, kfs.intrinsics[i], kfs.intrinsics[v], T_cw[v] @ kfs.T_wc[i]).cpu().numpy()
         method[i] = "mvs"
     if n_done == 0:
         warnings.append("no keyframe could be matched with another (no overlap): using the BA depth everywhere")
-    return KeyframeDepths(depth_np, conf_np, method, views, kfs.source_index.copy(),
-                          seconds=time.perf_counter() - t_start, seconds_per_keyframe=sec_per_kf, warnings=warnings)
+    return KeyframeDepths(depth_np, conf_np, method, sigma_np, views, kfs.source_index.copy(),
+                          seconds=time.perf_counter() - t_start, seconds_per_keyframe=sec_per_kf, warnings=warnings,
+                          slanted_keyframes=n_slanted)
 
 
 def keyframe_depths_for(kfs: KeyframeSet, method: str, config: MVSConfig | None = None) -> KeyframeDepths:

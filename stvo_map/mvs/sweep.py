@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 from stvo_map.mvs.config import FINE_BAND, FINE_STEP, MIN_COARSE_SIZE, PEAK_EXCLUDE, UNSEEN_COST, MVSConfig
 from stvo_map.mvs.filters import box_mean, guided_filter
+from stvo_map.mvs.planes import PlaneFamily
 
 # ZNCC denominator guard (variance units of [0, 1] grey): far below MIN_TEXTURE_STD^2 = 6e-5.
 NCC_EPS = 1e-8
@@ -48,12 +49,14 @@ class SweepResult:
         confidence: (H, W) in [0, 1] (photometric; 0 = no evidence).
         ncc: (H, W) best aggregated ZNCC.
         inv_planes: (D,) the inverse depths swept.
+        family: the slanted planes swept as well, or None.
     """
 
     depth: torch.Tensor
     confidence: torch.Tensor
     ncc: torch.Tensor
     inv_planes: torch.Tensor
+    family: PlaneFamily | None = None
 
 
 def to_grey(images_bgr: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -130,13 +133,16 @@ def _mean_of_best_half(c: torch.Tensor, n_ok: torch.Tensor) -> torch.Tensor:
     return torch.gather(csum, 0, (k - 1).clamp(max=kmax - 1)[None]).squeeze(0) / k
 
 
-def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig,
+                 hyp_ok: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Aggregated matching cost of per-pixel inverse-depth hypotheses.
 
     Args:
         ref_grey, mean_I, var_I: (H, W) reference image and its window mean / variance.
         src: (V, 1, H, W) source images; A: (V, 3, P), b: (V, 3) the warp ``p_j ~ d A + b``.
         hyp: (D, P) inverse depth hypotheses per pixel (planes: the same in every column).
+        hyp_ok: optional (P,) bool, pixels the hypotheses apply to (a slanted plane family misses
+            the pixels whose rays do not meet it): elsewhere the cost is ``UNSEEN_COST``.
 
     Returns:
         cost (D, H, W) after best-half view selection and guided filtering, and seen (H, W) bool:
@@ -144,6 +150,7 @@ def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tup
     """
     H, W = ref_grey.shape
     V = src.shape[0]
+    Hs, Ws = src.shape[-2:]  # the source images (the reference may be a band of rows of its image)
     D = hyp.shape[0]
     r = cfg.ncc_radius
     dev = ref_grey.device
@@ -158,12 +165,12 @@ def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tup
         zs = z.clamp_min_(1e-9)
         # normalised grid coordinates ([-1, 1] over the pixel centres) written in place
         grid = torch.empty((V, C, inv.shape[1], 2), dtype=z.dtype, device=dev)
-        for a, n in ((0, W), (1, H)):
+        for a, n in ((0, Ws), (1, Hs)):
             g = grid[..., a]
             torch.div(torch.addcmul(b[:, None, a:a + 1], d, A[:, None, a]), zs, out=g)
             g.mul_(2.0 / max(n - 1, 1)).sub_(1.0)
         # the window around the projection inside the source image (its centre r pixels from the border)
-        lim_u, lim_v = 1.0 - 2.0 * r / max(W - 1, 1), 1.0 - 2.0 * r / max(H - 1, 1)
+        lim_u, lim_v = 1.0 - 2.0 * r / max(Ws - 1, 1), 1.0 - 2.0 * r / max(Hs - 1, 1)
         inside = front & (grid[..., 0].abs() <= lim_u) & (grid[..., 1].abs() <= lim_v)
         grid = grid.reshape(V, C * H, W, 2)
         J = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (V, 1, C*H, W)
@@ -175,6 +182,9 @@ def _cost_volume(ref_grey, mean_I, var_I, src, A, b, hyp, cfg: MVSConfig) -> tup
         best = _mean_of_best_half(c, n_ok)
         cost[c0:c0 + C] = torch.where(n_ok > 0, best, torch.full_like(best, UNSEEN_COST))
         seen_any |= (n_ok > 0).any(0)
+    if hyp_ok is not None:
+        cost.masked_fill_(~hyp_ok.reshape(1, H, W), UNSEEN_COST)
+        seen_any &= hyp_ok.reshape(H, W)
     return guided_filter(mean_I, var_I, ref_grey, cost, cfg.guided_radius, cfg.guided_eps), seen_any
 
 
@@ -220,6 +230,7 @@ class _Level:
     """Winner-take-all result of one sweep level, (H, W) each."""
 
     inv: torch.Tensor  # refined inverse depth
+    cost: torch.Tensor  # the refined (parabola) minimum of the aggregated cost
     photo: torch.Tensor  # best ZNCC above min_ncc, rescaled to [0, 1]
     pkr: torch.Tensor  # peak ratio against the second basin (1 when not computed)
     ok: torch.Tensor  # textured, seen, minimum inside the hypotheses
@@ -227,16 +238,17 @@ class _Level:
 
 def _sweep_level(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
                  T_src_ref: np.ndarray, hyp: torch.Tensor, step: torch.Tensor, cfg: MVSConfig,
-                 peak_ratio: bool) -> _Level:
+                 peak_ratio: bool, hyp_ok: torch.Tensor | None = None) -> _Level:
     """Cost volume, winner-take-all and parabola refinement over hypotheses ``hyp`` (D, H*W)
-    spaced ``step`` apart in inverse depth ((H*W,) or scalar)."""
+    spaced ``step`` apart in inverse depth ((H*W,) or scalar), applying where ``hyp_ok`` ((H*W,)
+    bool, None: everywhere)."""
     H, W = ref_grey.shape
     r = cfg.ncc_radius
     mean_I = box_mean(ref_grey, r)
     var_I = (box_mean(ref_grey * ref_grey, r) - mean_I**2).clamp_min(0.0)
     textured = var_I >= cfg.min_texture_std**2
     A, b = _warp_params(H, W, intr_ref, intr_src, T_src_ref, ref_grey.device)
-    cost, seen_any = _cost_volume(ref_grey, mean_I, var_I, src_grey[:, None], A, b, hyp, cfg)
+    cost, seen_any = _cost_volume(ref_grey, mean_I, var_I, src_grey[:, None], A, b, hyp, cfg, hyp_ok)
     D = cost.shape[0]
     c_best, idx = cost.min(0)  # (H, W)
     offset, c_ref, interior = _parabola(cost, c_best, idx)
@@ -252,7 +264,7 @@ def _sweep_level(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nd
     else:
         pkr = torch.ones_like(photo)
     # a minimum at the end of the hypotheses is a clipped one, not a located one
-    return _Level(inv=inv, photo=photo, pkr=pkr, ok=textured & seen_any & interior)
+    return _Level(inv=inv, cost=c_ref, photo=photo, pkr=pkr, ok=textured & seen_any & interior)
 
 
 def half_resolution(grey: torch.Tensor, intr: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
@@ -266,8 +278,65 @@ def half_resolution(grey: torch.Tensor, intr: np.ndarray) -> tuple[torch.Tensor,
     return small, intr
 
 
+def _family_hypotheses(fam: PlaneFamily, intr: np.ndarray, H: int, W: int, D: int, dev: torch.device,
+                       with_hyp: bool = True):
+    """Per-pixel inverse depths of ``D`` planes of a family: ``w = (n . r) / rho`` for the ray ``r``
+    (``r_z = 1``) of each pixel.
+
+    Returns:
+        hyp (D, H*W) (None unless ``with_hyp``), step (H*W,) the spacing of consecutive planes in
+        inverse depth, ok (H*W,) bool (the ray meets the planes in front of the camera), and
+        ``n . r`` (H*W,).
+    """
+    rays = _pixel_rays(H, W, torch.as_tensor(np.asarray(intr, np.float64), device=dev))
+    nr = (torch.as_tensor(np.asarray(fam.normal, np.float64), device=dev) @ rays).float()  # (P,)
+    ok = nr > 0
+    u = torch.linspace(1.0 / fam.rho_min, 1.0 / fam.rho_max, D, device=dev, dtype=torch.float32)  # near -> far
+    nr_ok = torch.where(ok, nr, torch.ones_like(nr))  # placeholder planes where the rays miss them
+    return (nr_ok[None] * u[:, None] if with_hyp else None), nr_ok * (u[1] - u[0]), ok, nr
+
+
+def _sweep_family(ref: torch.Tensor, src: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
+                  T_src_ref: np.ndarray, fam: PlaneFamily, D: int, cfg: MVSConfig) -> _Level:
+    """:func:`_sweep_level` over ``D`` planes of a family, on the band of rows whose rays meet them
+    (a road plane: below the horizon), widened by the reach of the ZNCC window and the guided
+    filter so that the band's pixels get what the whole image would give them."""
+    dev = ref.device
+    h, w = ref.shape
+    _, _, fok, _ = _family_hypotheses(fam, intr_ref, h, w, D, dev, with_hyp=False)
+    rows = torch.nonzero(fok.reshape(h, w).any(1)).reshape(-1)
+    out = _Level(inv=torch.ones((h, w), device=dev), cost=torch.full((h, w), float("inf"), device=dev),
+                 photo=torch.zeros((h, w), device=dev), pkr=torch.zeros((h, w), device=dev),
+                 ok=torch.zeros((h, w), dtype=torch.bool, device=dev))
+    if len(rows) == 0:
+        return out
+    reach = cfg.ncc_radius + 2 * cfg.guided_radius  # ZNCC box, then the guided filter's two boxes
+    r0, r1 = max(0, int(rows[0]) - reach), min(h, int(rows[-1]) + 1 + reach)
+    intr_band = np.asarray(intr_ref, np.float64).copy()
+    intr_band[3] -= r0  # the band's rows start at r0
+    hyp, fstep, ok_band, _ = _family_hypotheses(fam, intr_band, r1 - r0, w, D, dev)
+    lv = _sweep_level(ref[r0:r1], src, intr_band, intr_src, T_src_ref, hyp, fstep, cfg, peak_ratio=True,
+                      hyp_ok=ok_band)
+    for name in ("inv", "cost", "photo", "pkr", "ok"):
+        getattr(out, name)[r0:r1] = getattr(lv, name)
+    return out
+
+
+def _pick(a: _Level, b: _Level) -> tuple[_Level, torch.Tensor]:
+    """Per pixel the level with the lower refined cost among those that located a minimum
+    (Gallup et al. 2007: the best sweep direction per pixel); also returns where ``b`` won."""
+    use_b = b.ok & (~a.ok | (b.cost < a.cost))
+
+    def w(x, y):
+        return torch.where(use_b, y, x)
+
+    return _Level(inv=w(a.inv, b.inv), cost=w(a.cost, b.cost), photo=w(a.photo, b.photo), pkr=w(a.pkr, b.pkr),
+                  ok=a.ok | b.ok), use_b
+
+
 def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
-                T_src_ref: np.ndarray, d_min: float, d_max: float, cfg: MVSConfig) -> SweepResult:
+                T_src_ref: np.ndarray, d_min: float, d_max: float, cfg: MVSConfig,
+                family: PlaneFamily | None = None) -> SweepResult:
     """Depth and confidence of the reference keyframe.
 
     With ``cfg.coarse_to_fine`` (and images of at least ``2 * MIN_COARSE_SIZE`` pixels a side) the
@@ -276,6 +345,11 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     coarse inverse depth; the peak ratio comes from the coarse sweep (the band is too narrow for a
     second basin), the ZNCC and the sub-plane refinement from the full-resolution one.
 
+    With a ``family`` of slanted planes (e.g. parallel to the road: :mod:`stvo_map.mvs.planes`) its
+    planes are swept too, as many as the fronto-parallel ones, and each pixel keeps the direction
+    with the lower cost (at the coarse level); the fine band of a pixel that chose the family is
+    spaced along it.
+
     Args:
         ref_grey: (H, W) float32 reference image in [0, 1].
         src_grey: (V, H, W) float32 source images.
@@ -283,6 +357,7 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
         T_src_ref: (V, 4, 4) reference-camera -> source-camera transforms (``T_cw[j] @ T_wc[i]``).
         d_min, d_max: sweep range (z-depth, > 0).
         cfg: :class:`MVSConfig`.
+        family: a second sweep direction, or None.
 
     Returns:
         :class:`SweepResult`.
@@ -292,17 +367,24 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     D = cfg.num_planes
     inv_planes = torch.linspace(1.0 / d_min, 1.0 / d_max, D, device=dev, dtype=torch.float32)  # near -> far
     step = inv_planes[1] - inv_planes[0]  # negative: near -> far
+
+    def sweep_both(ref, src, i_ref, i_src, h, w):
+        lv = _sweep_level(ref, src, i_ref, i_src, T_src_ref, inv_planes[:, None].expand(D, h * w), step, cfg,
+                          peak_ratio=True)
+        if family is None:
+            return lv, None
+        return _pick(lv, _sweep_family(ref, src, i_ref, i_src, T_src_ref, family, D, cfg))
+
     if not (cfg.coarse_to_fine and min(H, W) >= 2 * MIN_COARSE_SIZE):
-        lv = _sweep_level(ref_grey, src_grey, intr_ref, intr_src, T_src_ref, inv_planes[:, None].expand(D, H * W),
-                          step, cfg, peak_ratio=True)
+        lv, _ = sweep_both(ref_grey, src_grey, intr_ref, intr_src, H, W)
         conf = lv.photo * lv.pkr * lv.ok
-        return SweepResult(depth=1.0 / lv.inv.clamp_min(1e-12), confidence=conf, ncc=lv.photo, inv_planes=inv_planes)
+        return SweepResult(depth=1.0 / lv.inv.clamp_min(1e-12), confidence=conf, ncc=lv.photo, inv_planes=inv_planes,
+                           family=family)
 
     ref_c, intr_ref_c = half_resolution(ref_grey, intr_ref)
     src_c, intr_src_c = half_resolution(src_grey, intr_src)
     Hc, Wc = ref_c.shape
-    co = _sweep_level(ref_c, src_c, intr_ref_c, intr_src_c, T_src_ref, inv_planes[:, None].expand(D, Hc * Wc), step,
-                      cfg, peak_ratio=True)
+    co, use_f = sweep_both(ref_c, src_c, intr_ref_c, intr_src_c, Hc, Wc)
 
     def up(x):  # (Hc, Wc) -> (H, W), pixel centres aligned (align_corners=False is the 2 x 2 pooling's)
         return F.interpolate(x[None, None].float(), size=(H, W), mode="bilinear", align_corners=False)[0, 0]
@@ -310,8 +392,13 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     inv_c = up(co.inv)
     pkr_c = up(co.pkr * co.ok)
     fine_step = step * FINE_STEP
+    if use_f is not None:  # the band of pixels that chose the family runs along its planes
+        _, fstep, fok, _ = _family_hypotheses(family, intr_ref, H, W, D, dev, with_hyp=False)
+        on_f = F.interpolate(use_f[None, None].float(), size=(H, W), mode="nearest")[0, 0].reshape(-1) > 0.5
+        fine_step = torch.where(on_f & fok, fstep * FINE_STEP, fine_step.expand(H * W))
     k = torch.arange(-FINE_BAND, FINE_BAND + 1, device=dev, dtype=torch.float32)
     hyp = (inv_c.reshape(1, -1) + k[:, None] * fine_step).clamp_min(float(1.0 / d_max) * 0.5)
     fi = _sweep_level(ref_grey, src_grey, intr_ref, intr_src, T_src_ref, hyp, fine_step, cfg, peak_ratio=False)
     conf = fi.photo * pkr_c * fi.ok
-    return SweepResult(depth=1.0 / fi.inv.clamp_min(1e-12), confidence=conf, ncc=fi.photo, inv_planes=inv_planes)
+    return SweepResult(depth=1.0 / fi.inv.clamp_min(1e-12), confidence=conf, ncc=fi.photo, inv_planes=inv_planes,
+                       family=family)
