@@ -73,9 +73,12 @@ REL_DEPTH_TOL = 0.02
 # With a per-pixel inverse-depth uncertainty (MVS depth, :mod:`stvo_map.mvs.uncertainty`) two
 # depths agree within this many standard deviations of their difference (2: 95 % of a Gaussian) ...
 SIGMA_TOL = 2.0
-# ... but never beyond this fraction of the depth: a depth more than 25 % off counts as wrong in
-# the delta < 1.25 accuracy of depth evaluation (Eigen et al. 2014), however uncertain it is.
-MAX_REL_DEPTH_TOL = 0.25
+# ... but never beyond the TSDF truncation band at the median depth (TRUNC_VOXELS voxels of
+# VOXEL_PER_MEDIAN_DEPTH: 6.25 % of the depth): two depths further apart cannot be averaged into one
+# surface. (Measured on the synthetic room, `stvo-map synth` + the dis VO: a 25 % cap, the
+# delta < 1.25 limit of depth evaluation, admitted so many wrong depths that the map F-score fell
+# from 0.818 / 0.781 (points / mesh, 2 % rule) to 0.792 / 0.723; 5 %: 0.810 / 0.779.)
+MAX_REL_DEPTH_TOL = TRUNC_VOXELS * VOXEL_PER_MEDIAN_DEPTH
 # Marching cubes keeps voxels with weight > threshold (strictly; measured): min_weight - 0.5 keeps
 # every voxel integrated at least min_weight times.
 MIN_WEIGHT = 1

@@ -13,11 +13,14 @@ the new options do not produce (e.g. ``mesh.obj`` after ``--formats ply``, ``col
 ``--depth`` chooses the keyframe depth that is fused: ``ba``, the VO's bundle-adjusted depth as
 stored in ``keyframes.npz`` (1/8 resolution, upsampled), or ``mvs``, dense multi-view stereo on the
 keyframes' full-resolution images with the VO's poses (a plane sweep with ZNCC over the best
-neighbouring keyframes, guided-filter aggregation, sub-plane refinement, multi-view geometric
-consistency, an edge-aware filter against flying pixels; pixels without image evidence are
-interpolated or take the BA depth). With ``mvs`` the refined depths and per-pixel confidences go to
-``OUT/depths.npz`` (keys ``depth``, ``confidence``, ``method``, ``views``, ``source_index``) and
-the consistency filter and TSDF fusion use them; ``keyframes.npz`` is left unchanged. Keyframes
+neighbouring keyframes, fronto-parallel planes plus planes along the ground, guided-filter
+aggregation, sub-plane refinement, multi-view geometric consistency, an edge-aware filter against
+flying pixels; pixels without image evidence are interpolated or take the BA depth). With ``mvs``
+the refined depths, per-pixel confidences and inverse-depth uncertainties go to ``OUT/depths.npz``
+(keys ``depth``, ``confidence``, ``inv_sigma``, ``method``, ``views``, ``source_index``) and the
+consistency filter and TSDF fusion use them (the filter admits differences up to
+``--filter-sigmas`` standard deviations of that uncertainty: far depths seen with little parallax
+are less precise); ``keyframes.npz`` is left unchanged. Keyframes
 with no overlapping keyframe (or a one-keyframe run) keep their BA depth, with a warning. The
 default, ``auto``, is ``mvs`` for the keyframes of ``stvo-map run`` (``run.json`` says so; stereo
 depth beat the BA depth on every VO run measured, docs/mvs.md) and ``ba`` for a ``keyframes.npz``

@@ -96,6 +96,9 @@ def test_fuse_bad_input_gives_one_line_error(tmp_path, synth_scene, capsys):
     assert main(["fuse", str(tmp_path / "empty")]) == EXIT_USAGE
     assert "keyframe file not found" in capsys.readouterr().err
 
+    assert main(["fuse", str(tmp_path / "empty"), "--filter-sigmas", "-1"]) == EXIT_USAGE
+    assert "--filter-sigmas must be >= 0" in capsys.readouterr().err
+
     # a degenerate keyframe set (no valid depth): a clear error and no output files
     run = tmp_path / "degenerate"
     kfs = synth_scene.kfs

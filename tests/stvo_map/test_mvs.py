@@ -338,6 +338,8 @@ def test_fuse_cli_depth_mvs(tmp_path, synth_scene, kf_from_depth, capsys):
         assert list(z["method"]) == ["mvs"] * 5 and (z["source_index"] == k.source_index).all()
         rel = np.abs(z["depth"] - depths) / np.maximum(depths, 1e-6)
         assert np.median(rel[z["confidence"] > 0]) < 0.03 < np.median(np.abs(coarse - depths) / depths)
+        sig = z["inv_sigma"]  # the stereo's inverse-depth uncertainty: positive where there is depth
+        assert sig.shape == (5, H, W) and (sig[z["depth"] > 0] > 0).all()
     om = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
     gt = Mesh(synth_scene.seq.mesh_vertices, synth_scene.seq.mesh_faces)
     m = evaluate_map(Mesh(np.asarray(om.vertices), np.asarray(om.triangles)), reference_mesh=gt, threshold=0.05,

@@ -146,7 +146,8 @@ def test_slanted_sweep_recovers_the_road_under_forward_motion(road):
 def test_fusion_tolerance_follows_the_depth_uncertainty():
     """Two keyframes see a wall 4 m away; the second's depth is 5 % too far. With a 2 % relative
     tolerance they disagree; with inverse-depth uncertainties that make 5 % a 1.2-sigma
-    difference they agree; the 25 % cap still rejects a 30 % error however uncertain."""
+    difference they agree; the cap (the TSDF band, 6.25 % of the depth) still rejects a 10 % error
+    however uncertain."""
     depth = np.full((2, H, W), 4.0)
     poses = np.stack([_pose([0, 0, 0]), _pose([0.2, 0, 0])])
     intr = np.stack([INTR, INTR])
@@ -164,7 +165,7 @@ def test_fusion_tolerance_follows_the_depth_uncertainty():
     c1, _ = consistency_counts(far, valid, poses, intr, 1, 0.02, inv_sigma=inv_sigma, sigma_tol=2.0)
     assert c1[0][inside].min() == 1
     wrong = depth.copy()
-    wrong[1] *= 1.3
+    wrong[1] *= 1.1
     c2, _ = consistency_counts(wrong, valid, poses, intr, 1, 0.02, inv_sigma=np.full_like(depth, np.inf))
     assert c2[0][inside].max() == 0
 
