@@ -16,6 +16,11 @@ VIEW_SIGMA2_DEG = 10.0
 # Collections", ICCV 2007): r = footprint of a pixel at the point in the reference / in the source
 # view; weight r below 1 (the source sees it at a lower resolution), 1 up to 2, 2 / r beyond.
 VIEW_SCALE_MAX = 2.0
+# Views are chosen greedily for coverage (stvo_map.mvs.views.select_views_coverage): each point of
+# the reference should be seen well by this many chosen views, the best half of NUM_VIEWS that the
+# sweep's cost keeps per pixel (Kang et al. 2001, sweep.py).
+VIEW_COVERAGE_PER_POINT = 2
+VIEW_COVERAGE = True
 # Source views per keyframe (MVSNet evaluates with N = 5: the reference plus 4 sources).
 NUM_VIEWS = 4
 # Points of the reference keyframe used for the score (a sub-sampled grid of its BA depth).
@@ -105,6 +110,7 @@ class MVSConfig:
 
     Attributes:
         num_views: source keyframes per keyframe.
+        view_coverage: choose them greedily for coverage (False: the best by total score).
         num_planes: depth hypotheses (uniform in inverse depth).
         depth_margin, near_margin: the BA depth range is widened by these factors (far, near).
         ncc_radius: ZNCC window radius (pixels).
@@ -122,6 +128,7 @@ class MVSConfig:
     """
 
     num_views: int = NUM_VIEWS
+    view_coverage: bool = VIEW_COVERAGE
     num_planes: int = NUM_PLANES
     depth_margin: float = DEPTH_RANGE_MARGIN
     near_margin: float = DEPTH_NEAR_MARGIN

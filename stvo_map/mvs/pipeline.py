@@ -2,7 +2,8 @@
 
 For every keyframe (:func:`refine_keyframe_depths`):
 
-1. source views: the best ``num_views`` keyframes by baseline and overlap (:mod:`.views`);
+1. source views: ``num_views`` keyframes by baseline, scale and overlap, chosen greedily so that
+   every point is seen well by two of them (:mod:`.views`);
 2. plane sweep with ZNCC, best-half view selection, guided-filter aggregation, sub-plane
    refinement and a photometric confidence (:mod:`.sweep`), over the BA depth's range, coarse to
    fine (planes at half resolution, a narrow band at full resolution); fronto-parallel planes,
@@ -51,7 +52,7 @@ from stvo_map.mvs.planes import gravity_from_cameras, ground_family, plane_famil
 from stvo_map.mvs.prior import fill_depth
 from stvo_map.mvs.sweep import depth_range, plane_sweep, to_grey
 from stvo_map.mvs.uncertainty import inverse_depth_sigma
-from stvo_map.mvs.views import select_views, view_score_matrix
+from stvo_map.mvs.views import select_views, select_views_coverage, view_score_matrix
 
 DEPTH_METHODS = ("mvs", "ba")
 # Fewest valid BA depths a keyframe needs for a sweep range (a handful of 1/8-resolution cells).
@@ -153,8 +154,11 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
         out.seconds = time.perf_counter() - t_start
         return out
 
-    score, overlap = view_score_matrix(ba_depth, ba_valid, kfs.T_wc, kfs.intrinsics)
-    views = select_views(score, overlap, cfg.num_views)
+    if cfg.view_coverage:
+        views = select_views_coverage(ba_depth, ba_valid, kfs.T_wc, kfs.intrinsics, cfg.num_views)
+    else:
+        score, overlap = view_score_matrix(ba_depth, ba_valid, kfs.T_wc, kfs.intrinsics)
+        views = select_views(score, overlap, cfg.num_views)
     T_cw = invert_poses(kfs.T_wc)
     grey = to_grey(kfs.images, dev)  # (K, H, W)
 

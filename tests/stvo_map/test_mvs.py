@@ -130,6 +130,21 @@ def test_view_selection_prefers_parallax_neighbours(synth_scene):
     assert score[REF, views[REF]].min() >= score[REF, others].max()
 
 
+def test_greedy_coverage_adds_the_view_that_sees_what_the_others_miss():
+    from stvo_map.mvs.views import greedy_coverage
+
+    S = np.zeros((5, 10))
+    S[0, :7] = S[1, :7] = 1.0  # two views that see points 0-6 well
+    S[2, :7] = 0.9  # a third for the same points: the next by total score (6.3)
+    S[3, 7:] = 1.0  # the only view that sees points 7-9 (total 3)
+    S[4] = 5.0  # the best of all, but not eligible (too little overlap, or the reference)
+    eligible = np.array([True, True, True, True, False])
+    assert list(greedy_coverage(S, eligible, 3)) == [0, 1, 3]
+    assert list(greedy_coverage(S, eligible, 4)) == [0, 1, 3, 2]
+    assert list(greedy_coverage(S, eligible, 9)) == [0, 1, 3, 2]  # never an ineligible view
+    assert list(greedy_coverage(S, np.zeros(5, bool), 3)) == []
+
+
 def test_scale_weight_is_goeseles_piecewise_term():
     from stvo_map.mvs.views import scale_weight
 
