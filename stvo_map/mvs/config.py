@@ -21,6 +21,9 @@ VIEW_SCALE_MAX = 2.0
 # sweep's cost keeps per pixel (Kang et al. 2001, sweep.py).
 VIEW_COVERAGE_PER_POINT = 2
 VIEW_COVERAGE = True
+# The points scored for the views include the ground plane (stvo_map.mvs.planes) where it is nearer
+# than the BA depth or the BA depth has none (the near road of driving sequences).
+VIEW_GROUND = True
 # Source views per keyframe (MVSNet evaluates with N = 5: the reference plus 4 sources).
 NUM_VIEWS = 4
 # Points of the reference keyframe used for the score (a sub-sampled grid of its BA depth).
@@ -111,6 +114,7 @@ class MVSConfig:
     Attributes:
         num_views: source keyframes per keyframe.
         view_coverage: choose them greedily for coverage (False: the best by total score).
+        view_ground: score the ground plane's points too (with ``view_coverage``).
         num_planes: depth hypotheses (uniform in inverse depth).
         depth_margin, near_margin: the BA depth range is widened by these factors (far, near).
         ncc_radius: ZNCC window radius (pixels).
@@ -129,6 +133,7 @@ class MVSConfig:
 
     num_views: int = NUM_VIEWS
     view_coverage: bool = VIEW_COVERAGE
+    view_ground: bool = VIEW_GROUND
     num_planes: int = NUM_PLANES
     depth_margin: float = DEPTH_RANGE_MARGIN
     near_margin: float = DEPTH_NEAR_MARGIN

@@ -124,6 +124,22 @@ def apply_depths(kfs: KeyframeSet, kd: KeyframeDepths) -> KeyframeSet:
     return replace(kfs, disps_up=disps, confidence=np.where(ok, kd.confidence, 0.0).astype(np.float32))
 
 
+def _with_planes(depth: np.ndarray, valid: np.ndarray, families: list, intrinsics: np.ndarray) -> np.ndarray:
+    """The depth the view selection scores: the BA depth, but on the rays that meet a keyframe's
+    ground (its family's centre plane) nearer than the BA depth or where it has none, the ground's
+    depth (the ground occludes what lies beyond it; the BA depth misses or overshoots the near road
+    of driving sequences). (K, H, W), 0 = none."""
+    out = np.where(valid, depth, 0.0)
+    H, W = depth.shape[1:]
+    for i, fam in enumerate(families):
+        if fam is None:
+            continue
+        g = fam.depth(intrinsics[i], H, W)
+        use = (g > 0) & (~valid[i] | (g < depth[i]))
+        out[i] = np.where(use, g, out[i])
+    return out
+
+
 def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) -> KeyframeDepths:
     """Multi-view stereo depth and confidence for every keyframe (see the module docstring).
 
@@ -154,8 +170,26 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
         out.seconds = time.perf_counter() - t_start
         return out
 
+    # depth range and second sweep direction of every keyframe (None: too little BA depth)
+    ranges: list = [None] * K
+    families: list = [None] * K
+    down_w = gravity_from_cameras(kfs.T_wc) if cfg.slanted_sweep else None  # world "down", upright capture
+    for i in range(K):
+        if ba_valid[i].sum() < MIN_PRIOR_PIXELS:
+            continue
+        d_min, d_max = ranges[i] = depth_range(ba_depth[i], ba_valid[i], DEPTH_PERCENTILE_LO, cfg.near_margin,
+                                               cfg.depth_margin)
+        if cfg.slanted_sweep:  # planes along the ground, else along the BA depth's dominant slanted plane
+            inv_step = (1.0 / d_min - 1.0 / d_max) / (cfg.num_planes - 1)
+            if down_w is not None:
+                families[i] = ground_family(kfs.T_wc[i, :3, :3].T @ down_w, ba_depth[i], ba_valid[i],
+                                            kfs.intrinsics[i], inv_step, cfg.num_planes)
+            else:
+                families[i] = plane_family(ba_depth[i], ba_valid[i], kfs.intrinsics[i], inv_step, cfg.num_planes)
+
     if cfg.view_coverage:
-        views = select_views_coverage(ba_depth, ba_valid, kfs.T_wc, kfs.intrinsics, cfg.num_views)
+        score_depth = _with_planes(ba_depth, ba_valid, families, kfs.intrinsics) if cfg.view_ground else ba_depth
+        views = select_views_coverage(score_depth, score_depth > 0, kfs.T_wc, kfs.intrinsics, cfg.num_views)
     else:
         score, overlap = view_score_matrix(ba_depth, ba_valid, kfs.T_wc, kfs.intrinsics)
         views = select_views(score, overlap, cfg.num_views)
@@ -166,27 +200,19 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
     sweep_conf = torch.zeros((K, H, W), device=dev)
     done = np.zeros(K, bool)
     n_slanted = 0
-    down_w = gravity_from_cameras(kfs.T_wc) if cfg.slanted_sweep else None  # world "down", upright capture
     t_sweep = time.perf_counter()
     for i in tqdm(range(K), desc="MVS depth", unit="kf", disable=not cfg.progress, leave=False):
         if len(views[i]) == 0:
             warnings.append(f"keyframe {i} (frame {int(kfs.source_index[i])}): no other keyframe overlaps it, "
                             "keeping its BA depth")
             continue
-        if ba_valid[i].sum() < MIN_PRIOR_PIXELS:
+        if ranges[i] is None:
             warnings.append(f"keyframe {i} (frame {int(kfs.source_index[i])}): no BA depth to take a depth range "
                             "from, keeping its BA depth")
             continue
-        d_min, d_max = depth_range(ba_depth[i], ba_valid[i], DEPTH_PERCENTILE_LO, cfg.near_margin, cfg.depth_margin)
+        d_min, d_max = ranges[i]
+        family = families[i]
         T_src_ref = T_cw[views[i]] @ kfs.T_wc[i]
-        family = None
-        if cfg.slanted_sweep:  # planes along the ground, else along the BA depth's dominant slanted plane
-            inv_step = (1.0 / d_min - 1.0 / d_max) / (cfg.num_planes - 1)
-            if down_w is not None:
-                family = ground_family(kfs.T_wc[i, :3, :3].T @ down_w, ba_depth[i], ba_valid[i], kfs.intrinsics[i],
-                                       inv_step, cfg.num_planes)
-            else:
-                family = plane_family(ba_depth[i], ba_valid[i], kfs.intrinsics[i], inv_step, cfg.num_planes)
         res = plane_sweep(grey[i], grey[views[i]], kfs.intrinsics[i], kfs.intrinsics[views[i]], T_src_ref,
                           d_min, d_max, cfg, family)
         n_slanted += res.family is not None

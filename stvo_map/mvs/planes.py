@@ -60,6 +60,14 @@ class PlaneFamily:
     normal: np.ndarray  # (3,) unit normal, camera frame, rho > 0 on the planes
     rho_min: float
     rho_max: float
+    rho: float  # the plane the family is centred on (fitted, or the median height below the camera)
+
+    def depth(self, intr: np.ndarray, H: int, W: int) -> np.ndarray:
+        """(H, W) z-depth of the centre plane along every pixel's ray, 0 where the ray misses it."""
+        fx, fy, cx, cy = (float(x) for x in intr)
+        v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+        nr = (u - cx) / fx * self.normal[0] + (v - cy) / fy * self.normal[1] + self.normal[2]
+        return np.where(nr > 0, self.rho / np.where(nr > 0, nr, 1.0), 0.0)
 
 
 def _grid_rays(depth: np.ndarray, valid: np.ndarray, intr: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -135,7 +143,7 @@ def _family(n: np.ndarray, rho: float, nr: float, inv_step: float, num_planes: i
     u0 = 1.0 / rho
     u_lo = max(u0 - half, u0 * FAMILY_MIN_U_FRACTION)  # planes behind the centre one, not beyond infinity
     u_hi = u_lo + 2.0 * half
-    return PlaneFamily(normal=np.asarray(n, np.float64), rho_min=1.0 / u_hi, rho_max=1.0 / u_lo)
+    return PlaneFamily(normal=np.asarray(n, np.float64), rho_min=1.0 / u_hi, rho_max=1.0 / u_lo, rho=float(rho))
 
 
 def plane_family(depth: np.ndarray, valid: np.ndarray, intr: np.ndarray, inv_step: float, num_planes: int):

@@ -238,3 +238,23 @@ def test_ground_family_holds_the_road_and_the_sweep_recovers_it(road):
     near = on_road & (depth < 12.0)
     near[-4:] = False
     assert np.median(rel[near]) < 0.02  # measured 0.006 (fronto-parallel planes only: 0.029)
+
+
+def test_view_scoring_depth_takes_the_ground_where_the_ba_depth_misses_or_overshoots_it(road):
+    from stvo_map.mvs.pipeline import _with_planes
+    from stvo_map.mvs.planes import PlaneFamily
+
+    _, _, depth, on_road = road
+    fam = PlaneFamily(normal=np.array([0.0, 1.0, 0.0]), rho_min=0.5, rho_max=5.0, rho=CAM_HEIGHT)
+    g = fam.depth(INTR, H, W)
+    truth = np.where(on_road, depth, 0.0)
+    np.testing.assert_allclose(g[on_road], truth[on_road], rtol=1e-9)  # rho / (n . r): the road itself
+    assert (g[: int(INTR[3]) + 1] == 0).all()  # rays at or above the horizon miss it
+    ba = np.where(np.isfinite(depth), depth, 0.0)
+    ba[70:] = 0.0  # the BA depth misses the near road ...
+    ba[60:70] *= 2.0  # ... or is twice too far there
+    valid = ba > 0
+    out = _with_planes(ba[None], valid[None], [fam], INTR[None])[0]
+    np.testing.assert_allclose(out[60:][on_road[60:]], depth[60:][on_road[60:]], rtol=1e-9)
+    assert (out[~on_road & valid] == ba[~on_road & valid]).all()  # the wall above the horizon is kept
+    assert (_with_planes(ba[None], valid[None], [None], INTR[None])[0] == ba).all()
