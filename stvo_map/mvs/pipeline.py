@@ -73,7 +73,8 @@ class KeyframeDepths:
         source_index: (K,) raw input frame numbers of the keyframes.
         seconds: wall time of the whole stage; seconds_per_keyframe: of the sweeps.
         warnings: messages about keyframes that fell back to BA depth.
-        slanted_keyframes: keyframes swept along a dominant slanted plane as well (:mod:`.planes`).
+        slanted_keyframes: keyframes swept along a second plane family as well (the ground, or the
+            BA depth's dominant slanted plane: :mod:`.planes`).
     """
 
     depth: np.ndarray

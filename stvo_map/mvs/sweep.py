@@ -285,15 +285,14 @@ def _family_hypotheses(fam: PlaneFamily, intr: np.ndarray, H: int, W: int, D: in
 
     Returns:
         hyp (D, H*W) (None unless ``with_hyp``), step (H*W,) the spacing of consecutive planes in
-        inverse depth, ok (H*W,) bool (the ray meets the planes in front of the camera), and
-        ``n . r`` (H*W,).
+        inverse depth, and ok (H*W,) bool (the ray meets the planes in front of the camera).
     """
     rays = _pixel_rays(H, W, torch.as_tensor(np.asarray(intr, np.float64), device=dev))
     nr = (torch.as_tensor(np.asarray(fam.normal, np.float64), device=dev) @ rays).float()  # (P,)
     ok = nr > 0
     u = torch.linspace(1.0 / fam.rho_min, 1.0 / fam.rho_max, D, device=dev, dtype=torch.float32)  # near -> far
     nr_ok = torch.where(ok, nr, torch.ones_like(nr))  # placeholder planes where the rays miss them
-    return (nr_ok[None] * u[:, None] if with_hyp else None), nr_ok * (u[1] - u[0]), ok, nr
+    return (nr_ok[None] * u[:, None] if with_hyp else None), nr_ok * (u[1] - u[0]), ok
 
 
 def _sweep_family(ref: torch.Tensor, src: torch.Tensor, intr_ref: np.ndarray, intr_src: np.ndarray,
@@ -303,7 +302,7 @@ def _sweep_family(ref: torch.Tensor, src: torch.Tensor, intr_ref: np.ndarray, in
     filter so that the band's pixels get what the whole image would give them."""
     dev = ref.device
     h, w = ref.shape
-    _, _, fok, _ = _family_hypotheses(fam, intr_ref, h, w, D, dev, with_hyp=False)
+    _, _, fok = _family_hypotheses(fam, intr_ref, h, w, D, dev, with_hyp=False)
     rows = torch.nonzero(fok.reshape(h, w).any(1)).reshape(-1)
     out = _Level(inv=torch.ones((h, w), device=dev), cost=torch.full((h, w), float("inf"), device=dev),
                  photo=torch.zeros((h, w), device=dev), pkr=torch.zeros((h, w), device=dev),
@@ -314,7 +313,7 @@ def _sweep_family(ref: torch.Tensor, src: torch.Tensor, intr_ref: np.ndarray, in
     r0, r1 = max(0, int(rows[0]) - reach), min(h, int(rows[-1]) + 1 + reach)
     intr_band = np.asarray(intr_ref, np.float64).copy()
     intr_band[3] -= r0  # the band's rows start at r0
-    hyp, fstep, ok_band, _ = _family_hypotheses(fam, intr_band, r1 - r0, w, D, dev)
+    hyp, fstep, ok_band = _family_hypotheses(fam, intr_band, r1 - r0, w, D, dev)
     lv = _sweep_level(ref[r0:r1], src, intr_band, intr_src, T_src_ref, hyp, fstep, cfg, peak_ratio=True,
                       hyp_ok=ok_band)
     for name in ("inv", "cost", "photo", "pkr", "ok"):
@@ -393,7 +392,7 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     pkr_c = up(co.pkr * co.ok)
     fine_step = step * FINE_STEP
     if use_f is not None:  # the band of pixels that chose the family runs along its planes
-        _, fstep, fok, _ = _family_hypotheses(family, intr_ref, H, W, D, dev, with_hyp=False)
+        _, fstep, fok = _family_hypotheses(family, intr_ref, H, W, D, dev, with_hyp=False)
         on_f = F.interpolate(use_f[None, None].float(), size=(H, W), mode="nearest")[0, 0].reshape(-1) > 0.5
         fine_step = torch.where(on_f & fok, fstep * FINE_STEP, fine_step.expand(H * W))
     k = torch.arange(-FINE_BAND, FINE_BAND + 1, device=dev, dtype=torch.float32)

@@ -181,7 +181,7 @@ def test_family_sweep_on_its_band_of_rows_equals_the_whole_image(road):
     fam = plane_family(depth, np.isfinite(depth), INTR, 0.06, cfg.num_planes)
     intr_src = np.stack([INTR] * 3)
     band = _sweep_family(imgs[0], imgs[1:], INTR, intr_src, T_src_ref, fam, cfg.num_planes, cfg)
-    hyp, step, ok, _ = _family_hypotheses(fam, INTR, H, W, cfg.num_planes, CPU)
+    hyp, step, ok = _family_hypotheses(fam, INTR, H, W, cfg.num_planes, CPU)
     full = _sweep_level(imgs[0], imgs[1:], INTR, intr_src, T_src_ref, hyp, step, cfg, peak_ratio=True, hyp_ok=ok)
     rows = ok.reshape(H, W).any(1).numpy()
     assert 0.3 < rows.mean() < 0.7  # the road: the rows below the horizon
