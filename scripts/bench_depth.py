@@ -85,6 +85,8 @@ def main() -> int:
     p.add_argument("--sigma-tol", type=float, default=None,
                    help="fusion's agreement tolerance in standard deviations of MVS depth (0: the relative "
                         "tolerance only; default: FusionConfig's)")
+    p.add_argument("--trunc-voxels", type=float, default=None,
+                   help="TSDF truncation in voxels (default: FusionConfig's)")
     p.add_argument("--no-slanted", action="store_true",
                    help="MVS: fronto-parallel planes only (no sweep along the dominant slanted plane)")
     p.add_argument("--device", default=None, help="torch device for the MVS (default: CUDA when present)")
@@ -147,6 +149,8 @@ def main() -> int:
                     fcfg.min_consistent = FUSION_MIN_CONSISTENT
                 if args.sigma_tol is not None:
                     fcfg.sigma_tol = args.sigma_tol
+                if args.trunc_voxels is not None:
+                    fcfg.trunc_voxels = args.trunc_voxels
                 result = fuse_keyframes(apply_depths(kfs, kd), fcfg, inv_sigma=kd.inv_sigma)
                 m = evaluate_against_source(result, kfs, src)
                 row["map_fscore_mesh"] = m["mesh"]["fscore"]

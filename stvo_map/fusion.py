@@ -19,7 +19,8 @@ Steps (:func:`fuse_keyframes`):
 
 The voxel size and truncation follow the scene's depth statistics unless given (monocular depth
 has an arbitrary scale): ``voxel = median depth * VOXEL_PER_MEDIAN_DEPTH``,
-``truncation = trunc_voxels * voxel``.
+``truncation = trunc_voxels * voxel``, widened per keyframe where its surfaces are seen at grazing
+angles (:func:`grazing_truncation`: the road ahead of a car).
 
 Conventions (see ``docs/library_notes.md``): Open3D's integrate takes the
 world-to-camera extrinsic ``T_cw``, and VoxelBlockGrid projects with a half-pixel truncation, so it
@@ -79,6 +80,20 @@ SIGMA_TOL = 2.0
 # delta < 1.25 limit of depth evaluation, admitted so many wrong depths that the map F-score fell
 # from 0.818 / 0.781 (points / mesh, 2 % rule) to 0.792 / 0.723; 5 %: 0.810 / 0.779.)
 MAX_REL_DEPTH_TOL = TRUNC_VOXELS * VOXEL_PER_MEDIAN_DEPTH
+# Per keyframe the truncation widens for surfaces seen at grazing angles (grazing_truncation): the
+# depth difference a voxel one voxel off a surface sees along the ray is voxel / tan(theta) for a
+# ray at angle theta to the surface, so a band of trunc_voxels holds a voxel on both sides of the
+# surface (a sign change for marching cubes) only where 1 / tan(theta) <= trunc_voxels. The band
+# is sized for this percentile of the keyframe's fused pixels' angles (the road ahead of a car, seen
+# at 5-10 degrees, is 10-25 % of a KITTI keyframe) ...
+GRAZING_PERCENTILE = 10.0
+# ... and at most one TSDF block (BLOCK_RESOLUTION voxels): a wider band allocates blocks far from
+# every surface.
+MAX_TRUNC_VOXELS = 16.0
+# A pixel lies on a surface (its normal is taken) where the second difference of inverse depth
+# across it, 0 on any plane at any angle, is below this fraction of its inverse depth in both image
+# directions; larger ones are depth edges (the MVS stage's flying-pixel test, FLYING_REL_TOL).
+NORMAL_PLANAR_REL_TOL = 0.1
 # Marching cubes keeps voxels with weight > threshold (strictly; measured): min_weight - 0.5 keeps
 # every voxel integrated at least min_weight times.
 MIN_WEIGHT = 1
@@ -92,7 +107,9 @@ class FusionConfig:
 
     Attributes:
         voxel_size: TSDF voxel edge in scene units; None: ``median depth * VOXEL_PER_MEDIAN_DEPTH``.
-        trunc_voxels: TSDF truncation distance in voxels.
+        trunc_voxels: TSDF truncation distance in voxels (the least, with ``grazing_trunc``).
+        grazing_trunc: widen it per keyframe for surfaces seen at grazing angles
+            (:func:`grazing_truncation`).
         depth_max: ignore pixels farther than this; None: the ``DEPTH_MAX_PERCENTILE`` of depths.
         min_confidence: pixels with ``confidence <= min_confidence`` are ignored (0 = unreliable).
         filter: run the multi-view consistency filter.
@@ -110,6 +127,7 @@ class FusionConfig:
 
     voxel_size: float | None = None
     trunc_voxels: float = TRUNC_VOXELS
+    grazing_trunc: bool = True
     depth_max: float | None = None
     min_confidence: float = 0.0
     filter: bool = True
@@ -133,7 +151,8 @@ class FusionResult:
         mesh: TSDF mesh (world frame, vertex colours).
         points: filtered coloured point cloud (world frame; down-sampled by ``point_voxel``).
         masks: (K, H, W) bool, the pixels that were fused.
-        voxel_size, truncation, depth_max: the values used.
+        voxel_size, truncation, depth_max: the values used (``truncation``: the least of the
+            keyframes', ``stats["truncation_voxels"]`` has them all).
         stats: counts (pixels valid / kept, vertices, faces, removed components ...).
     """
 
@@ -390,7 +409,7 @@ def integrate_tsdf(
     intrinsics: np.ndarray,
     images_bgr: np.ndarray | None,
     voxel_size: float,
-    truncation: float,
+    truncation: float | np.ndarray,
     depth_max: float,
     device: str | None = None,
     progress: bool = False,
@@ -401,7 +420,8 @@ def integrate_tsdf(
         depths: (K, H, W) z-depths; masks: (K, H, W) bool (False pixels are not fused);
         T_wc: (K, 4, 4) camera-to-world; intrinsics: (K, 4) OpenCV fx fy cx cy;
         images_bgr: (K, H, W, 3) uint8 or None (grey mesh);
-        voxel_size, truncation, depth_max: in scene units.
+        voxel_size, truncation, depth_max: in scene units (``truncation``: one for all keyframes,
+            or (K,) one per keyframe).
 
     Returns:
         ``o3d.t.geometry.VoxelBlockGrid`` with attributes tsdf, weight, color.
@@ -419,9 +439,9 @@ def integrate_tsdf(
         block_count=_estimate_block_count(depths, masks, T_wc, intrinsics, voxel_size * BLOCK_RESOLUTION),
         device=dev,
     )
-    trunc_mult = float(truncation / voxel_size)
-    T_cw = invert_poses(T_wc)
     K_ = depths.shape[0]
+    trunc_mult = np.broadcast_to(np.asarray(truncation, np.float64) / voxel_size, (K_,))
+    T_cw = invert_poses(T_wc)
     for i in tqdm(range(K_), desc="TSDF fusion", unit="kf", disable=not progress, leave=False):
         if not masks[i].any():
             continue
@@ -438,11 +458,68 @@ def integrate_tsdf(
             rgb = np.full(d.shape + (3,), 0.7, np.float32)
         color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))).to(dev)
         try:
-            blocks = vbg.compute_unique_block_coordinates(depth_img, K_t, E_t, 1.0, float(depth_max), trunc_mult)
+            blocks = vbg.compute_unique_block_coordinates(depth_img, K_t, E_t, 1.0, float(depth_max),
+                                                          float(trunc_mult[i]))
         except RuntimeError:  # Open3D aborts when no block is touched (no usable depth): skip the frame
             continue
-        vbg.integrate(blocks, depth_img, color_img, K_t, K_t, E_t, 1.0, float(depth_max), trunc_mult)
+        vbg.integrate(blocks, depth_img, color_img, K_t, K_t, E_t, 1.0, float(depth_max), float(trunc_mult[i]))
     return vbg
+
+
+def grazing_sines(depth: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """``sin`` of the angle between each masked pixel's ray and its surface.
+
+    The surface normal is the cross product of the central differences of the back-projected depth
+    along the image axes; pixels whose four neighbours are not all masked, or that are not on a
+    surface (second difference of inverse depth above ``NORMAL_PLANAR_REL_TOL`` of it: a depth
+    edge), are left out.
+
+    Args:
+        depth: (H, W) z-depth; mask: (H, W) bool; intrinsics: (4,) fx fy cx cy.
+
+    Returns:
+        (M,) values in [0, 1] (1: the surface faces the camera, 0: seen edge-on).
+    """
+    X = backproject(depth, intrinsics)  # (H, W, 3)
+    du = X[1:-1, 2:] - X[1:-1, :-2]
+    dv = X[2:, 1:-1] - X[:-2, 1:-1]
+    c = X[1:-1, 1:-1]
+    ok = mask[1:-1, 1:-1] & mask[1:-1, 2:] & mask[1:-1, :-2] & mask[2:, 1:-1] & mask[:-2, 1:-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(mask, 1.0 / np.where(mask, depth, 1.0), 0.0)
+    wc = w[1:-1, 1:-1]
+    curv = np.maximum(np.abs(w[1:-1, 2:] - 2 * wc + w[1:-1, :-2]), np.abs(w[2:, 1:-1] - 2 * wc + w[:-2, 1:-1]))
+    ok &= curv < NORMAL_PLANAR_REL_TOL * wc
+    n = np.cross(du[ok], dv[ok])
+    ray = c[ok]
+    den = np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1)
+    good = den > 0
+    return np.abs(np.sum(n[good] * ray[good], axis=1)) / den[good]
+
+
+def grazing_truncation(depths: np.ndarray, masks: np.ndarray, intrinsics: np.ndarray, voxel_size: float,
+                       trunc_voxels: float = TRUNC_VOXELS) -> np.ndarray:
+    """Per-keyframe TSDF truncation that holds a voxel on both sides of grazing surfaces.
+
+    For the ``GRAZING_PERCENTILE`` angle ``theta`` of a keyframe's fused pixels
+    (:func:`grazing_sines`) the band is ``voxel / tan(theta)``, at least ``trunc_voxels`` voxels and
+    at most ``MAX_TRUNC_VOXELS``.
+
+    Args:
+        depths, masks: (K, H, W); intrinsics: (K, 4); voxel_size: scene units.
+
+    Returns:
+        (K,) truncation distances in scene units.
+    """
+    out = np.full(len(depths), trunc_voxels * voxel_size)
+    for i in range(len(depths)):
+        s = grazing_sines(depths[i], masks[i], intrinsics[i])
+        if len(s) == 0:
+            continue
+        sin = max(float(np.percentile(s, GRAZING_PERCENTILE)), 1e-6)
+        need = np.sqrt(max(1.0 - sin * sin, 0.0)) / sin  # 1 / tan(theta), in voxels
+        out[i] = float(np.clip(need, trunc_voxels, max(trunc_voxels, MAX_TRUNC_VOXELS))) * voxel_size
+    return out
 
 
 def remove_small_components(mesh: Mesh, min_fraction: float) -> tuple[Mesh, int]:
@@ -581,6 +658,8 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
     point_voxel = voxel / 2.0 if cfg.point_voxel is None else float(cfg.point_voxel)
     points = downsample_points(points, point_voxel)
 
+    if cfg.grazing_trunc:
+        truncation = grazing_truncation(depths, masks, kfs.intrinsics, voxel, cfg.trunc_voxels)
     vbg = integrate_tsdf(
         depths, masks, kfs.T_wc, kfs.intrinsics, kfs.images, voxel, truncation, depth_max, cfg.device, cfg.progress
     )
@@ -597,8 +676,9 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
         "faces": int(len(mesh.faces)),
         "components_removed": removed,
         "tsdf_blocks": int(vbg.hashmap().size()),
+        "truncation_voxels": [round(float(t) / voxel, 2) for t in np.broadcast_to(truncation, (len(kfs),))],
     }
     if prior_stats is not None:
         prior_stats["pixels_fused_from_prior"] = int((masks & prior_stats.pop("_from_prior")).sum())
         stats["depth_prior"] = prior_stats
-    return FusionResult(mesh, points, masks, voxel, truncation, depth_max, stats)
+    return FusionResult(mesh, points, masks, voxel, float(np.min(truncation)), depth_max, stats)

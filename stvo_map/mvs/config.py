@@ -73,6 +73,11 @@ MIN_COARSE_SIZE = 32
 # stvo_map.mvs.planes): a road or floor seen at a grazing angle is sheared between views and
 # fronto-parallel windows do not match on it.
 SLANTED_SWEEP = True
+# Planes of that second family, as a fraction of NUM_PLANES, spaced as the fronto-parallel ones
+# (at the family's median ray) and centred on the ground's height: half of them reach +-16 plane
+# steps around it, half as many hypotheses as the full sweep (the ground planes were 0.22 of 0.93
+# CPU s per 320x240 keyframe with as many planes as the fronto-parallel sweep).
+FAMILY_PLANE_FRACTION = 0.5
 # Planes swept per chunk (bounds the memory of the warped images: V x chunk x H x W floats).
 PLANE_CHUNK = 16
 

@@ -45,7 +45,7 @@ from stvo.utils.atomic import atomic_path
 from stvo.utils.device import pick_device
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.geom.pinhole import invert_poses
-from stvo_map.mvs.config import DEPTH_PERCENTILE_LO, MVSConfig
+from stvo_map.mvs.config import DEPTH_PERCENTILE_LO, FAMILY_PLANE_FRACTION, MVSConfig
 from stvo_map.mvs.consistency import consistent_views
 from stvo_map.mvs.filters import edge_aware_smooth, flying_pixels
 from stvo_map.mvs.planes import gravity_from_cameras, ground_family, plane_family
@@ -182,11 +182,12 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
                                                cfg.depth_margin)
         if cfg.slanted_sweep:  # planes along the ground, else along the BA depth's dominant slanted plane
             inv_step = (1.0 / d_min - 1.0 / d_max) / (cfg.num_planes - 1)
+            n_fam = max(3, int(round(cfg.num_planes * FAMILY_PLANE_FRACTION)))
             if down_w is not None:
                 families[i] = ground_family(kfs.T_wc[i, :3, :3].T @ down_w, ba_depth[i], ba_valid[i],
-                                            kfs.intrinsics[i], inv_step, cfg.num_planes)
+                                            kfs.intrinsics[i], inv_step, n_fam)
             else:
-                families[i] = plane_family(ba_depth[i], ba_valid[i], kfs.intrinsics[i], inv_step, cfg.num_planes)
+                families[i] = plane_family(ba_depth[i], ba_valid[i], kfs.intrinsics[i], inv_step, n_fam)
 
     if cfg.view_coverage:
         score_depth = _with_planes(ba_depth, ba_valid, families, kfs.intrinsics) if cfg.view_ground else ba_depth

@@ -61,6 +61,7 @@ class PlaneFamily:
     rho_min: float
     rho_max: float
     rho: float  # the plane the family is centred on (fitted, or the median height below the camera)
+    num_planes: int  # planes swept
 
     def depth(self, intr: np.ndarray, H: int, W: int) -> np.ndarray:
         """(H, W) z-depth of the centre plane along every pixel's ray, 0 where the ray misses it."""
@@ -143,7 +144,8 @@ def _family(n: np.ndarray, rho: float, nr: float, inv_step: float, num_planes: i
     u0 = 1.0 / rho
     u_lo = max(u0 - half, u0 * FAMILY_MIN_U_FRACTION)  # planes behind the centre one, not beyond infinity
     u_hi = u_lo + 2.0 * half
-    return PlaneFamily(normal=np.asarray(n, np.float64), rho_min=1.0 / u_hi, rho_max=1.0 / u_lo, rho=float(rho))
+    return PlaneFamily(normal=np.asarray(n, np.float64), rho_min=1.0 / u_hi, rho_max=1.0 / u_lo, rho=float(rho),
+                       num_planes=int(num_planes))
 
 
 def plane_family(depth: np.ndarray, valid: np.ndarray, intr: np.ndarray, inv_step: float, num_planes: int):

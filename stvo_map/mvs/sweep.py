@@ -345,7 +345,7 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     second basin), the ZNCC and the sub-plane refinement from the full-resolution one.
 
     With a ``family`` of slanted planes (e.g. parallel to the road: :mod:`stvo_map.mvs.planes`) its
-    planes are swept too, as many as the fronto-parallel ones, and each pixel keeps the direction
+    ``family.num_planes`` planes are swept too, and each pixel keeps the direction
     with the lower cost (at the coarse level); the fine band of a pixel that chose the family is
     spaced along it.
 
@@ -372,7 +372,7 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
                           peak_ratio=True)
         if family is None:
             return lv, None
-        return _pick(lv, _sweep_family(ref, src, i_ref, i_src, T_src_ref, family, D, cfg))
+        return _pick(lv, _sweep_family(ref, src, i_ref, i_src, T_src_ref, family, family.num_planes, cfg))
 
     if not (cfg.coarse_to_fine and min(H, W) >= 2 * MIN_COARSE_SIZE):
         lv, _ = sweep_both(ref_grey, src_grey, intr_ref, intr_src, H, W)
@@ -392,7 +392,7 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     pkr_c = up(co.pkr * co.ok)
     fine_step = step * FINE_STEP
     if use_f is not None:  # the band of pixels that chose the family runs along its planes
-        _, fstep, fok = _family_hypotheses(family, intr_ref, H, W, D, dev, with_hyp=False)
+        _, fstep, fok = _family_hypotheses(family, intr_ref, H, W, family.num_planes, dev, with_hyp=False)
         on_f = F.interpolate(use_f[None, None].float(), size=(H, W), mode="nearest")[0, 0].reshape(-1) > 0.5
         fine_step = torch.where(on_f & fok, fstep * FINE_STEP, fine_step.expand(H * W))
     k = torch.arange(-FINE_BAND, FINE_BAND + 1, device=dev, dtype=torch.float32)

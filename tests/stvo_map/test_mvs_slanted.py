@@ -245,7 +245,7 @@ def test_view_scoring_depth_takes_the_ground_where_the_ba_depth_misses_or_oversh
     from stvo_map.mvs.planes import PlaneFamily
 
     _, _, depth, on_road = road
-    fam = PlaneFamily(normal=np.array([0.0, 1.0, 0.0]), rho_min=0.5, rho_max=5.0, rho=CAM_HEIGHT)
+    fam = PlaneFamily(normal=np.array([0.0, 1.0, 0.0]), rho_min=0.5, rho_max=5.0, rho=CAM_HEIGHT, num_planes=8)
     g = fam.depth(INTR, H, W)
     truth = np.where(on_road, depth, 0.0)
     np.testing.assert_allclose(g[on_road], truth[on_road], rtol=1e-9)  # rho / (n . r): the road itself
@@ -258,3 +258,29 @@ def test_view_scoring_depth_takes_the_ground_where_the_ba_depth_misses_or_oversh
     np.testing.assert_allclose(out[60:][on_road[60:]], depth[60:][on_road[60:]], rtol=1e-9)
     assert (out[~on_road & valid] == ba[~on_road & valid]).all()  # the wall above the horizon is kept
     assert (_with_planes(ba[None], valid[None], [None], INTR[None])[0] == ba).all()
+
+
+def test_grazing_truncation_widens_for_the_road_and_not_for_a_wall(road):
+    """A ray at angle theta to a surface sees a voxel one voxel off it at voxel / tan(theta) along
+    the ray: the band must be that wide for marching cubes to find a sign change there."""
+    from stvo_map.fusion import MAX_TRUNC_VOXELS, TRUNC_VOXELS, grazing_sines, grazing_truncation
+
+    _, _, depth, on_road = road
+    d = np.where(np.isfinite(depth), depth, 0.0)
+    s = grazing_sines(d, on_road, INTR)
+    # on the road plane y = h the angle of the ray r to it has sin = r_y / |r| exactly
+    v = np.arange(H, dtype=float)[:, None].repeat(W, 1)
+    u = np.arange(W, dtype=float)[None].repeat(H, 0)
+    r = np.stack([(u - INTR[2]) / INTR[0], (v - INTR[3]) / INTR[1], np.ones_like(u)], -1)
+    truth = (r[..., 1] / np.linalg.norm(r, axis=-1))[1:-1, 1:-1][on_road[1:-1, 1:-1] & on_road[1:-1, 2:]
+                                                                 & on_road[1:-1, :-2] & on_road[2:, 1:-1]
+                                                                 & on_road[:-2, 1:-1]]
+    np.testing.assert_allclose(np.sort(s), np.sort(truth), atol=1e-6)
+    voxel = 0.05
+    wall = np.full((H, W), 3.0)
+    t = grazing_truncation(np.stack([d, wall]), np.stack([on_road, np.ones_like(on_road)]), np.stack([INTR] * 2),
+                           voxel)
+    sin10 = np.percentile(truth, 10)
+    expect = np.clip(np.sqrt(1 - sin10**2) / sin10, TRUNC_VOXELS, MAX_TRUNC_VOXELS) * voxel
+    assert t[0] == pytest.approx(expect, rel=1e-6) and t[0] > 2 * TRUNC_VOXELS * voxel
+    assert t[1] == pytest.approx(TRUNC_VOXELS * voxel)  # a wall facing the camera: the usual band
