@@ -43,6 +43,7 @@ EPILOG = """examples:
   stvo-map render runs/kitchen
   stvo-map render runs/kitchen --what map --elevation 90 --size 1280x960
   stvo-map render runs/kitchen --what mesh --view keyframe:5 --out /tmp/kf5
+  stvo-map render runs/kitti07 --what mesh --elevation 90 --no-cameras --out /tmp/top
   stvo-map render runs/kitchen --video --video-size 640x480
   stvo-map render runs/kitti07_stvo --compare runs/kitti07_dis --figure-formats png,pdf,svg
   stvo-map render --compare runs/a runs/b --out figures/
@@ -93,6 +94,8 @@ def add_parser(sub) -> None:
     p.add_argument("--shading", type=float, default=None, metavar="S",
                    help="share of the colour modulated by the viewing angle, 0..1 (default 0.35 overview, 0 keyframe view)")
     p.add_argument("--no-cull", action="store_true", help="draw back faces too (meshes not oriented towards the cameras)")
+    p.add_argument("--no-cameras", action="store_true",
+                   help="overviews without the trajectory and the keyframe frustums (the map alone)")
     p.add_argument("--depth-keyframes", type=int, default=DEPTH_KEYFRAMES, metavar="N",
                    help=f"number of keyframes with a depth image (default {DEPTH_KEYFRAMES}; 0: all)")
     p.add_argument("--figure-formats", type=_figure_formats, default=DEFAULT_FIGURE_FORMATS, metavar="FMT,...",
@@ -240,7 +243,7 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
     # `stvo-map fuse --scale` scales the map: draw the cameras in the map's units
     scale = md.scale()
     trajectory = frustums = None
-    if cam is None:  # the trajectory and frustums are drawn on overviews only
+    if cam is None and not args.no_cameras:  # the trajectory and frustums are drawn on overviews only
         if rd.trajectory.is_file():
             trajectory = scale_poses(rd.read_trajectory()[1], scale)
         elif kfs is not None:

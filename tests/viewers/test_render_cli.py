@@ -95,6 +95,16 @@ def test_render_writes_map_trajectory_and_depth_images(run_dir, capsys):
     assert est_px > 300 and gt_px < 0.2 * est_px
 
 
+def test_render_no_cameras_draws_the_map_alone(run_dir, tmp_path):
+    out = tmp_path / "bare"
+    assert main(["render", str(run_dir), "--what", "map", "--size", "320x240", "--no-cameras", "--no-report",
+                 "--out", str(out)]) == 0
+    m = cv2.imread(str(out / "map.png"))[..., ::-1]
+    assert 0.05 < (m != 255).any(-1).mean() < 0.95  # the room is there (measured 0.098) ...
+    # ... without the trajectory's start (blue) and end (red) colours
+    assert _colour_pixels(m, (26, 76, 255), tol=30).sum() == 0 and _colour_pixels(m, (255, 51, 26), tol=30).sum() == 0
+
+
 def test_keyframe_view_reproduces_the_keyframe_image(run_dir, tmp_path):
     out = tmp_path / "kf"
     assert main(["render", str(run_dir), "--what", "mesh", "--view", "keyframe:3", "--out", str(out)]) == 0
