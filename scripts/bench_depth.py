@@ -88,7 +88,7 @@ def main() -> int:
     p.add_argument("--trunc-voxels", type=float, default=None,
                    help="TSDF truncation in voxels (default: FusionConfig's)")
     p.add_argument("--no-slanted", action="store_true",
-                   help="MVS: fronto-parallel planes only (no sweep along the dominant slanted plane)")
+                   help="MVS: fronto-parallel planes only (no ground / slanted plane family)")
     p.add_argument("--device", default=None, help="torch device for the MVS (default: CUDA when present)")
     p.add_argument("--json", default=str(REPO / "outputs" / "bench_depth.json"))
     args = p.parse_args()

@@ -269,6 +269,7 @@ def consistency_counts(
             sz = np.where(valid, depths**2 * inv_sigma, 0.0)  # (K, H, W) depth std, inf allowed
     for i in tqdm(range(K), desc="consistency filter", unit="kf", disable=not progress, leave=False):
         Xw = transform_points(T_wc[i], backproject(depths[i], intrinsics[i]))  # (H, W, 3)
+        sz_i2 = None if sz is None else sz[i] ** 2  # i's depth variance, the same for every neighbour
         for j in range(max(0, i - neighbor_radius), min(K, i + neighbor_radius + 1)):
             if j == i:
                 continue
@@ -284,7 +285,7 @@ def consistency_counts(
             else:
                 s_j = np.max([sz[j, vi + dv, ui + du] for dv in (0, 1) for du in (0, 1)], axis=0)
                 with np.errstate(invalid="ignore", over="ignore"):
-                    s = np.sqrt(sz[i] ** 2 + s_j**2)
+                    s = np.sqrt(sz_i2 + s_j**2)
                 tol = np.minimum(np.maximum(rel_depth_tol * z, sigma_tol * s), max_rel_depth_tol * z)
             agree = np.zeros((H, W), dtype=bool)
             all_valid = np.ones((H, W), dtype=bool)

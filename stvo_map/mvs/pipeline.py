@@ -217,7 +217,7 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
         T_src_ref = T_cw[views[i]] @ kfs.T_wc[i]
         res = plane_sweep(grey[i], grey[views[i]], kfs.intrinsics[i], kfs.intrinsics[views[i]], T_src_ref,
                           d_min, d_max, cfg, family)
-        n_slanted += res.family is not None
+        n_slanted += family is not None
         sweep_depth[i] = res.depth
         sweep_conf[i] = res.confidence
         done[i] = True

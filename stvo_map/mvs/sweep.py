@@ -49,14 +49,12 @@ class SweepResult:
         confidence: (H, W) in [0, 1] (photometric; 0 = no evidence).
         ncc: (H, W) best aggregated ZNCC.
         inv_planes: (D,) the inverse depths swept.
-        family: the slanted planes swept as well, or None.
     """
 
     depth: torch.Tensor
     confidence: torch.Tensor
     ncc: torch.Tensor
     inv_planes: torch.Tensor
-    family: PlaneFamily | None = None
 
 
 def to_grey(images_bgr: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -377,8 +375,7 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     if not (cfg.coarse_to_fine and min(H, W) >= 2 * MIN_COARSE_SIZE):
         lv, _ = sweep_both(ref_grey, src_grey, intr_ref, intr_src, H, W)
         conf = lv.photo * lv.pkr * lv.ok
-        return SweepResult(depth=1.0 / lv.inv.clamp_min(1e-12), confidence=conf, ncc=lv.photo, inv_planes=inv_planes,
-                           family=family)
+        return SweepResult(depth=1.0 / lv.inv.clamp_min(1e-12), confidence=conf, ncc=lv.photo, inv_planes=inv_planes)
 
     ref_c, intr_ref_c = half_resolution(ref_grey, intr_ref)
     src_c, intr_src_c = half_resolution(src_grey, intr_src)
@@ -399,5 +396,4 @@ def plane_sweep(ref_grey: torch.Tensor, src_grey: torch.Tensor, intr_ref: np.nda
     hyp = (inv_c.reshape(1, -1) + k[:, None] * fine_step).clamp_min(float(1.0 / d_max) * 0.5)
     fi = _sweep_level(ref_grey, src_grey, intr_ref, intr_src, T_src_ref, hyp, fine_step, cfg, peak_ratio=False)
     conf = fi.photo * pkr_c * fi.ok
-    return SweepResult(depth=1.0 / fi.inv.clamp_min(1e-12), confidence=conf, ncc=fi.photo, inv_planes=inv_planes,
-                       family=family)
+    return SweepResult(depth=1.0 / fi.inv.clamp_min(1e-12), confidence=conf, ncc=fi.photo, inv_planes=inv_planes)
