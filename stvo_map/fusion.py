@@ -554,8 +554,30 @@ def remove_small_components(mesh: Mesh, min_fraction: float) -> tuple[Mesh, int]
     return Mesh(mesh.vertices[used], remap[faces], colors), removed
 
 
+def canonical_order(mesh: Mesh) -> Mesh:
+    """The same mesh with its vertices and faces in an order that depends on the geometry alone.
+
+    Open3D's marching cubes runs in parallel threads, so the order of the vertices and triangles
+    it returns changes from run to run (same surface, different ``mesh.ply`` bytes, and a
+    seeded area sampling then draws different points). Vertices are sorted by position (then
+    colour), exact duplicates merged; each face is rotated to start at its smallest index
+    (winding kept), faces are sorted and exact duplicates dropped.
+    """
+    if mesh.is_empty:
+        return mesh
+    key = mesh.vertices if mesh.vertex_colors is None else np.c_[mesh.vertices, mesh.vertex_colors]
+    uniq, inverse = np.unique(key, axis=0, return_inverse=True)
+    faces = inverse.reshape(-1)[mesh.faces]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    first = np.argmin(faces, axis=1)
+    rot = (np.arange(3)[None, :] + first[:, None]) % 3  # cyclic rotation: the winding is kept
+    faces = np.unique(np.take_along_axis(faces, rot, axis=1), axis=0)
+    colors = None if mesh.vertex_colors is None else uniq[:, 3:]
+    return Mesh(uniq[:, :3], faces, colors)
+
+
 def extract_mesh(vbg, min_weight: int = MIN_WEIGHT, min_component_fraction: float = MIN_COMPONENT_FRACTION) -> tuple[Mesh, int]:
-    """Marching-cubes mesh of a VoxelBlockGrid, small components removed.
+    """Marching-cubes mesh of a VoxelBlockGrid in :func:`canonical_order`, small components removed.
 
     Returns:
         (:class:`Mesh`, number of removed components). Raises :class:`InputError` when the grid
@@ -574,7 +596,7 @@ def extract_mesh(vbg, min_weight: int = MIN_WEIGHT, min_component_fraction: floa
     colors = None
     if tm.has_vertex_colors():
         colors = np.clip(np.round(np.asarray(tm.vertex_colors) * 255.0), 0, 255).astype(np.uint8)
-    return remove_small_components(Mesh(vertices, faces, colors), min_component_fraction)
+    return remove_small_components(canonical_order(Mesh(vertices, faces, colors)), min_component_fraction)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -162,3 +162,42 @@ def test_degenerate_keyframes_raise_clear_errors(synth_scene):
         fuse_keyframes(replace(kfs, T_wc=T), _quiet())
     with pytest.raises(InputError, match="empty"):
         replace(kfs, timestamps=kfs.timestamps[:0])  # KeyframeSet validates itself
+
+
+def test_canonical_order_ignores_vertex_and_face_order():
+    """The same surface listed in any vertex / face order (and any face rotation) comes out
+    identical, with each face's winding (its normal) kept."""
+    from stvo_map.fusion import canonical_order
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(40, 3))
+    c = rng.integers(0, 255, size=(40, 3)).astype(np.uint8)
+    f = np.array([rng.choice(40, 3, replace=False) for _ in range(60)])
+    ref = canonical_order(Mesh(v, f, c))
+    perm = rng.permutation(40)
+    inv = np.argsort(perm)
+    f2 = inv[f][rng.permutation(60)]
+    f2 = np.roll(f2, 1, axis=1)  # cyclic rotation of every face: same winding
+    out = canonical_order(Mesh(v[perm], f2, c[perm]))
+    assert np.array_equal(out.vertices, ref.vertices)
+    assert np.array_equal(out.faces, ref.faces)
+    assert np.array_equal(out.vertex_colors, ref.vertex_colors)
+
+    def normals(m):
+        a, b, d = (m.vertices[m.faces[:, k]] for k in range(3))
+        n = np.cross(b - a, d - a)
+        return n[np.lexsort(np.round(n, 9).T)]
+
+    assert np.allclose(normals(ref), normals(Mesh(v, f)))  # no face was flipped
+    assert len(ref.faces) == 60 and len(ref.vertices) == 40
+
+
+def test_fused_mesh_is_identical_between_runs(synth_scene):
+    """Open3D's parallel marching cubes orders its output differently between runs; the fused
+    mesh must not (byte-identical mesh files, reproducible sampled metrics)."""
+    kfs = synth_scene.kfs
+    a = fuse_keyframes(kfs, _quiet()).mesh
+    b = fuse_keyframes(kfs, _quiet()).mesh
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+    order = np.lexsort(a.vertices.T[::-1])
+    assert np.array_equal(order, np.arange(len(order)))  # vertices sorted by position
