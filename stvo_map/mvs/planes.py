@@ -71,11 +71,16 @@ class PlaneFamily:
         return np.where(nr > 0, self.rho / np.where(nr > 0, nr, 1.0), 0.0)
 
 
+def grid_step(H: int, W: int, n_points: int) -> int:
+    """Pixel step of a regular grid with about ``n_points`` points on an ``H x W`` image (at least 1)."""
+    return max(1, int(np.sqrt(H * W / max(n_points, 1))))
+
+
 def _grid_rays(depth: np.ndarray, valid: np.ndarray, intr: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Rays ``(x, y)`` (``r = (x, y, 1)``) and inverse depths ``w`` of about ``n`` valid pixels on a
     regular grid: (M, 2) and (M,) float64."""
     H, W = depth.shape
-    step = max(1, int(np.sqrt(H * W / max(n, 1))))
+    step = grid_step(H, W, n)
     v, u = np.mgrid[step // 2:H:step, step // 2:W:step]
     ok = valid[v, u] & (depth[v, u] > 0) & np.isfinite(depth[v, u])
     u, v = u[ok], v[ok]

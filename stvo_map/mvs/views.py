@@ -27,6 +27,7 @@ from stvo_map.mvs.config import (
     VIEW_SIGMA2_DEG,
     VIEW_THETA0_DEG,
 )
+from stvo_map.mvs.planes import grid_step
 
 
 def scale_weight(r: np.ndarray) -> np.ndarray:
@@ -81,10 +82,6 @@ def _point_scores(depth: np.ndarray, valid: np.ndarray, i: int, T_wc: np.ndarray
     return scores, overlap
 
 
-def _grid_step(H: int, W: int, n_points: int) -> int:
-    return max(1, int(np.sqrt(H * W / max(n_points, 1))))
-
-
 def view_score_matrix(depths: np.ndarray, valid: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray,
                       n_points: int = VIEW_SCORE_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """Pairwise MVSNet scores and overlaps.
@@ -99,7 +96,7 @@ def view_score_matrix(depths: np.ndarray, valid: np.ndarray, T_wc: np.ndarray, i
         the fraction of i's points that j sees.
     """
     K, H, W = depths.shape
-    step = _grid_step(H, W, n_points)
+    step = grid_step(H, W, n_points)
     T_cw = invert_poses(T_wc)
     score = np.zeros((K, K))
     overlap = np.zeros((K, K))
@@ -170,7 +167,7 @@ def select_views_coverage(depths: np.ndarray, valid: np.ndarray, T_wc: np.ndarra
         one int64 array per keyframe (possibly empty: no keyframe overlaps it).
     """
     K, H, W = depths.shape
-    step = _grid_step(H, W, n_points)
+    step = grid_step(H, W, n_points)
     T_cw = invert_poses(T_wc)
     out = []
     for i in range(K):
