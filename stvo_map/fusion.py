@@ -566,14 +566,27 @@ def canonical_order(mesh: Mesh) -> Mesh:
     if mesh.is_empty:
         return mesh
     key = mesh.vertices if mesh.vertex_colors is None else np.c_[mesh.vertices, mesh.vertex_colors]
-    uniq, inverse = np.unique(key, axis=0, return_inverse=True)
-    faces = inverse.reshape(-1)[mesh.faces]
+    uniq, inverse = _unique_rows(key)
+    faces = inverse[mesh.faces]
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     first = np.argmin(faces, axis=1)
     rot = (np.arange(3)[None, :] + first[:, None]) % 3  # cyclic rotation: the winding is kept
-    faces = np.unique(np.take_along_axis(faces, rot, axis=1), axis=0)
+    faces, _ = _unique_rows(np.take_along_axis(faces, rot, axis=1))
     colors = None if mesh.vertex_colors is None else uniq[:, 3:]
     return Mesh(uniq[:, :3], faces, colors)
+
+
+def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of ``a (n, c)`` in lexicographic order (first column first) and, per input
+    row, its index among them (``np.unique(axis=0)``, by a lexsort: several times faster)."""
+    order = np.lexsort(a.T[::-1])
+    s = a[order]
+    new = np.ones(len(s), bool)
+    new[1:] = np.any(s[1:] != s[:-1], axis=1)
+    rank = np.cumsum(new) - 1
+    inverse = np.empty(len(a), np.int64)
+    inverse[order] = rank
+    return s[new], inverse
 
 
 def extract_mesh(vbg, min_weight: int = MIN_WEIGHT, min_component_fraction: float = MIN_COMPONENT_FRACTION) -> tuple[Mesh, int]:

@@ -201,3 +201,14 @@ def test_fused_mesh_is_identical_between_runs(synth_scene):
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
     order = np.lexsort(a.vertices.T[::-1])
     assert np.array_equal(order, np.arange(len(order)))  # vertices sorted by position
+
+
+def test_unique_rows_matches_numpy_unique():
+    from stvo_map.fusion import _unique_rows
+
+    rng = np.random.default_rng(5)
+    a = rng.integers(0, 4, size=(500, 3)).astype(np.float64)  # many exact duplicates
+    u, inv = _unique_rows(a)
+    u_np, inv_np = np.unique(a, axis=0, return_inverse=True)
+    assert np.array_equal(u, u_np) and np.array_equal(inv, inv_np.ravel())
+    assert np.array_equal(u[inv], a)
