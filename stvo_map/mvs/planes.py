@@ -46,8 +46,9 @@ FAMILY_MIN_U_FRACTION = 0.1
 GRAVITY_MAX_AXIS_DISTANCE = 0.05
 # ... and a majority of the keyframes must agree for the capture to count as upright.
 GRAVITY_MIN_INLIER_FRACTION = 0.5
-# Fewest sampled pixels with valid depth looking below the horizon for a ground family.
-MIN_DOWN_POINTS = 30
+# Fewest sampled pixels with valid depth a plane is fitted to (dominant_plane) or centred on (the
+# pixels looking below the horizon, ground_family).
+MIN_PLANE_POINTS = 30
 # Fixed seed: reruns give the same plane (byte-identical outputs).
 RANSAC_SEED = 0
 
@@ -110,7 +111,7 @@ def dominant_plane(depth: np.ndarray, valid: np.ndarray, intr: np.ndarray) -> tu
     """
     xy, w = _grid_rays(depth, valid, intr, PLANE_POINTS)
     M = len(w)
-    if M < 30:
+    if M < MIN_PLANE_POINTS:
         return None
     A = np.concatenate([xy, np.ones((M, 1))], axis=1)  # (M, 3) rows (x, y, 1)
     rng = np.random.default_rng(RANSAC_SEED)
@@ -216,14 +217,14 @@ def ground_family(down: np.ndarray, depth: np.ndarray, valid: np.ndarray, intr: 
         inv_step, num_planes: as for :func:`plane_family`.
 
     Returns:
-        :class:`PlaneFamily`, or None when fewer than ``MIN_DOWN_POINTS`` valid pixels look down.
+        :class:`PlaneFamily`, or None when fewer than ``MIN_PLANE_POINTS`` valid pixels look down.
     """
     n = np.asarray(down, np.float64)
     n = n / np.linalg.norm(n)
     xy, w = _grid_rays(depth, valid, intr, PLANE_POINTS)
     nr = xy @ n[:2] + n[2]
     down_px = nr > 0
-    if down_px.sum() < MIN_DOWN_POINTS:
+    if down_px.sum() < MIN_PLANE_POINTS:
         return None
     rho = float(np.median(nr[down_px] / w[down_px]))
     return _family(n, rho, float(np.median(nr[down_px])), inv_step, num_planes)
