@@ -165,6 +165,50 @@ class TrackRefineConfig:
 
 
 @dataclass
+class SparseConfig:
+    """The ``sparse`` frontend (:mod:`stvo.vo.sparse_odometry`, ``frontend: sparse``): Shi-Tomasi
+    corners tracked by pyramidal Lucas-Kanade at the working resolution, every frame posed by PnP
+    against the triangulated map, a windowed point bundle adjustment per keyframe, a final BA over
+    the recent keyframes (the classical keyframe VO of PTAM / ORB-SLAM's tracking and local
+    mapping, without relocalisation or loop closure). Why and what it measured: docs/vo_sparse.md.
+    """
+
+    # Corners kept per frame (new ones detected up to this number) and the Shi-Tomasi quality level:
+    # 0.001 of the strongest response (OpenCV's 0.01 leaves ~200 corners on KITTI's 616x184 road
+    # scenes, too few to survive the forward motion; measured in docs/vo_sparse.md).
+    max_corners: int = 1000
+    corner_quality: float = 0.001
+    # Minimum corner spacing as a fraction of max(W, H): 1/80 = 8 px at 640, 4 px at 320.
+    corner_spacing: float = 1.0 / 80.0
+    # New keyframe when the median track displacement since the last keyframe exceeds this fraction
+    # of max(W, H) (3 %: 19 px at 640, the parallax ORB-SLAM-style systems wait for), or when
+    # fewer than keyframe_track_ratio of the map points tracked in the last keyframe remain.
+    keyframe_parallax: float = 0.03
+    keyframe_track_ratio: float = 0.5
+    # Initialisation (two-view, essential matrix): wait until the median displacement from the
+    # first frame reaches this fraction of max(W, H) (1.5 %: 10 px at 640).
+    init_parallax: float = 0.015
+    # Triangulate a point only when two of its rays meet at this angle or more (degrees; COLMAP's
+    # mapper uses 1.5 for initial pairs and 1.0 as the general minimum, Schoenberger & Frahm 2016).
+    min_triangulation_angle: float = 1.0
+    # Windowed BA: this many newest keyframes free, the n_fixed before them held (gauge and scale).
+    window: int = 10
+    n_fixed: int = 2
+    ba_iterations: int = 8
+    # Final BA when the stream ends over at most this many newest keyframes (older ones held; it also
+    # bounds the observations kept in memory), and its iterations; 0 keyframes turns it off.
+    final_keyframes: int = 200
+    final_iterations: int = 30
+    # PnP RANSAC inlier threshold and the outlier gate of triangulation and BA (pixels): KLT corners
+    # are accurate to a few tenths of a pixel (forward-backward checked at 0.5 px).
+    pnp_px: float = 2.0
+    outlier_px: float = 3.0
+    # Fewest PnP inliers for a trusted pose; below it the frame is posed from the essential matrix
+    # against the last keyframe (rotation, direction; the step length of the last motion).
+    min_pnp_inliers: int = 15
+
+
+@dataclass
 class VOConfig:
     """All parameters of the visual odometry (DROID-VO frontend + filler + matchers)."""
 
@@ -252,6 +296,11 @@ class VOConfig:
     spill_after: int = 32
     # --- track refinement (project stage after the VO) ----------------------------------------
     refine: TrackRefineConfig = field(default_factory=TrackRefineConfig)
+    # --- frontend kind ----------------------------------------------------------------------------
+    # "dense": DROID-VO's frontend (1/8-resolution flow of a matcher, dense BA); "sparse": KLT corner
+    # tracks and point BA at the working resolution (SparseConfig; the matcher is not used).
+    frontend: str = "dense"
+    sparse: SparseConfig = field(default_factory=SparseConfig)
     # --- matchers ------------------------------------------------------------------------------
     dis: DISConfig = field(default_factory=DISConfig)
     stvo: STVOMatcherConfig = field(default_factory=STVOMatcherConfig)
@@ -292,6 +341,20 @@ class VOConfig:
                              "window >= 4, anchor_max_shift > 0 and anchor_max_age >= 1")
         if r.prior_kind not in ("pose", "scale", "split"):
             raise InputError(f"config: refine.prior_kind must be pose, scale or split, got {r.prior_kind!r}")
+        if self.frontend not in ("dense", "sparse"):
+            raise InputError(f"config: frontend must be dense or sparse, got {self.frontend!r}")
+        sp = self.sparse
+        if int(sp.max_corners) != sp.max_corners or sp.max_corners < 32 or sp.window < 2 or sp.n_fixed < 1 \
+                or sp.ba_iterations < 1 or sp.final_keyframes < 0 or sp.final_iterations < 1 \
+                or sp.min_pnp_inliers < 6 or not (sp.pnp_px > 0 and sp.outlier_px > 0 and sp.keyframe_parallax > 0
+                                                    and sp.init_parallax > 0 and sp.corner_spacing > 0
+                                                    and 0 < sp.corner_quality < 1
+                                                    and 0 <= sp.keyframe_track_ratio < 1
+                                                    and 0 <= sp.min_triangulation_angle < 90):
+            raise InputError("config: sparse needs max_corners >= 32, window >= 2, n_fixed >= 1, ba_iterations >= 1, "
+                             "final_keyframes >= 0, final_iterations >= 1, min_pnp_inliers >= 6, positive pixel "
+                             "thresholds and parallaxes, corner_quality in (0, 1), keyframe_track_ratio in [0, 1), "
+                             "min_triangulation_angle in [0, 90)")
         if self.min_init_keyframes > self.warmup:
             raise InputError("config: min_init_keyframes must not exceed warmup")
         if not 0.0 <= self.beta <= 1.0:

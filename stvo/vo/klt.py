@@ -146,6 +146,19 @@ class SpilledTracks:
         self._chunk = Tracks()
 
 
+class NoTracks:
+    """A track store that keeps nothing: for callers that hold the observations they need
+    themselves (the sparse frontend keeps its keyframes' and recent frames' observations)."""
+
+    image_size: tuple[int, int] | None = None
+
+    def __len__(self) -> int:
+        return 0
+
+    def append(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        """Drop one frame's observations."""
+
+
 def _lk_params(levels: int = LK_LEVELS) -> dict:
     import cv2
 
@@ -164,12 +177,14 @@ class KLTTracker:
             tracks are re-anchored when their template is that old (module docstring).
         store: where the observations go (``self.tracks``): a :class:`Tracks` (the default, in
             RAM) or a :class:`SpilledTracks`.
+        spacing: minimum distance between corners as a fraction of ``max(W, H)``.
     """
 
     def __init__(self, max_corners: int = MAX_CORNERS, anchor_max_shift: float | None = None,
                  quality: float = CORNER_QUALITY, anchor_max_age: int | None = None,
-                 store: "Tracks | SpilledTracks | None" = None):
+                 store: "Tracks | SpilledTracks | NoTracks | None" = None, spacing: float = CORNER_SPACING):
         self.max_corners = int(max_corners)
+        self.spacing = float(spacing)
         self.quality = float(quality)
         self.anchor_max_shift = anchor_max_shift
         if anchor_max_age is not None and int(anchor_max_age) < 1:
@@ -195,7 +210,7 @@ class KLTTracker:
         k = self._k
         if k == 0:
             self.tracks.image_size = (W, H)
-            self._spacing = max(2, int(round(CORNER_SPACING * max(W, H))))
+            self._spacing = max(2, int(round(self.spacing * max(W, H))))
         elif len(self._pts):
             lk = _lk_params()
             p0 = self._pts.reshape(-1, 1, 2)

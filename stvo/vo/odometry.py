@@ -75,6 +75,44 @@ class VOResult:
     stats: dict = field(default_factory=dict)
 
 
+def check_intrinsics(K) -> np.ndarray:
+    """``K`` as a (4,) float64 ``fx fy cx cy``; raises :class:`InputError` unless finite with fx, fy > 0."""
+    K = np.asarray(K, dtype=np.float64).reshape(-1)
+    if K.shape != (4,) or not np.isfinite(K).all() or K[0] <= 0 or K[1] <= 0:
+        raise InputError(f"intrinsics must be 4 finite numbers fx fy cx cy with fx, fy > 0, got {K.tolist()}")
+    return K
+
+
+def check_frame(image: np.ndarray, size: tuple[int, int] | None, index: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """Check frame ``index``: (H, W, 3) uint8, H and W multiples of 8 and >= 32, the size of the
+    earlier frames (``size`` = ``(H, W)`` or None for the first). Returns the contiguous image and
+    ``(H, W)``; raises :class:`InputError`."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InputError(f"frames must be (H, W, 3) uint8 BGR images, got {image.shape} {image.dtype}")
+    H, W = image.shape[:2]
+    f = FEATURE_DOWNSAMPLE
+    if H % f or W % f or H < 4 * f or W < 4 * f:
+        raise InputError(f"frame size {W}x{H}: width and height must be multiples of {f} and >= {4 * f} "
+                         "(crop or resize the input)")
+    if size is not None and size != (H, W):
+        raise InputError(f"frame {index} is {W}x{H}, earlier frames were {size[1]}x{size[0]}")
+    return np.ascontiguousarray(image), (H, W)
+
+
+def make_odometry(config: VOConfig, matcher: Matcher | None, device: torch.device | str = "cpu", intrinsics=None):
+    """The odometry of ``config.frontend``: :class:`VisualOdometry` (``dense``, with ``matcher``) or
+    :class:`~stvo.vo.sparse_odometry.SparseOdometry` (``sparse``: its own KLT tracks; ``matcher``
+    is not used). Both have ``track(frame)``, ``terminate(partial)`` and ``n_keyframes``."""
+    if config.frontend == "sparse":
+        from stvo.vo.sparse_odometry import SparseOdometry
+
+        return SparseOdometry(config, intrinsics=intrinsics)
+    if matcher is None:
+        raise ValueError("the dense frontend needs a matcher")
+    return VisualOdometry(config, matcher, device, intrinsics=intrinsics)
+
+
 def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
     """(N, 7) world-to-camera storage -> (N, 4, 4) float64 camera-to-world matrices."""
     return lie.to_matrix(lie.inv(poses_cw.double())).cpu().numpy()
@@ -139,25 +177,11 @@ class VisualOdometry:
     # -- input checks ----------------------------------------------------------------------------
     @staticmethod
     def _check_K(K) -> np.ndarray:
-        K = np.asarray(K, dtype=np.float64).reshape(-1)
-        if K.shape != (4,) or not np.isfinite(K).all() or K[0] <= 0 or K[1] <= 0:
-            raise InputError(f"intrinsics must be 4 finite numbers fx fy cx cy with fx, fy > 0, got {K.tolist()}")
-        return K
+        return check_intrinsics(K)
 
     def _check_image(self, image: np.ndarray) -> np.ndarray:
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise InputError(f"frames must be (H, W, 3) uint8 BGR images, got {image.shape} {image.dtype}")
-        H, W = image.shape[:2]
-        f = FEATURE_DOWNSAMPLE
-        if H % f or W % f or H < 4 * f or W < 4 * f:
-            raise InputError(f"frame size {W}x{H}: width and height must be multiples of {f} and >= {4 * f} "
-                             "(crop or resize the input)")
-        if self.size is None:
-            self.size = (H, W)
-        elif self.size != (H, W):
-            raise InputError(f"frame {self.n_frames} is {W}x{H}, earlier frames were {self.size[1]}x{self.size[0]}")
-        return np.ascontiguousarray(image)
+        image, self.size = check_frame(image, self.size, self.n_frames)
+        return image
 
     def _setup(self) -> None:
         H, W = self.size

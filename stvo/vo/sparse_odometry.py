@@ -1,0 +1,424 @@
+"""The sparse frontend (``frontend: sparse``): corner tracks, PnP and a windowed point BA.
+
+The classical keyframe VO (PTAM, Klein & Murray 2007; ORB-SLAM's tracking and local mapping,
+Mur-Artal et al. 2015), with KLT tracks instead of descriptors:
+
+1. **Tracks.** Each frame's grey image, normalised in gain and offset (KLT assumes constant
+   brightness; an auto-exposure step otherwise loses every track at once), goes through the
+   :class:`~stvo.vo.klt.KLTTracker`: Shi-Tomasi corners at the working resolution followed by
+   forward-backward-checked pyramidal Lucas-Kanade.
+2. **Initialisation.** The first frame is the reference; once the median displacement of the
+   tracks it shares with a later frame reaches ``init_parallax``, the essential matrix (RANSAC)
+   gives the relative pose, its translation scaled to 1 (the monocular map's unit), and the
+   tracks are triangulated. Too few shared tracks restart the attempt at the current frame.
+3. **Tracking.** Every later frame is posed by PnP (RANSAC, then Levenberg-Marquardt on the
+   inliers) against the mapped tracks it sees, starting from a constant-velocity guess. With
+   fewer than ``min_pnp_inliers`` inliers the frame is posed from the essential matrix against
+   the last keyframe (rotation and direction; the length of the last step) and becomes a keyframe,
+   with a warning.
+4. **Keyframes** when the median displacement since the last keyframe exceeds
+   ``keyframe_parallax`` or the tracked map points fall below ``keyframe_track_ratio`` of the last
+   keyframe's: the new keyframe's unmapped tracks are triangulated against the window, and a
+   point BA (:func:`~stvo.geom.point_ba.point_ba`, Huber, Schur complement) refines the newest
+   ``window`` keyframes with the ``n_fixed`` before them held.
+5. **When the stream ends**, a BA over the newest ``final_keyframes`` keyframes; every ordinary
+   frame keeps its pose relative to the keyframe before it and, where its observations are still
+   held (frames within that span), is re-posed by PnP against the final map.
+
+Memory is bounded: keyframes older than the final-BA span are archived (pose final, images and
+depth maps spilled to disk), the map keeps only points seen by live keyframes, and ordinary
+frames keep their observations only within the span.
+
+Example:
+    >>> vo = SparseOdometry(preset("kitti"), intrinsics=K)
+    >>> for frame in open_input("frames/"):
+    ...     vo.track(frame)
+    >>> res = vo.terminate()          # VOResult, as VisualOdometry's
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from stvo.errors import InputError, TrackingError
+from stvo.vo.buffer import SpillStore
+from stvo.vo.config import VOConfig
+from stvo.vo.keyframe_set import KeyframeSet
+from stvo.vo.klt import KLTTracker, NoTracks
+from stvo.vo.odometry import VOResult, check_frame, check_intrinsics
+from stvo.vo.sparse_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, sorted_observations,
+                                triangulate_newest)
+
+if TYPE_CHECKING:
+    from stvo.data.frame import Frame
+
+# Grey normalisation before tracking: every frame is mapped to mean 128 and this standard deviation
+# (grey levels; a typical natural image's contrast), which removes global gain / offset changes
+# (TartanAir P000 frame 11: mean grey 196 -> 210 for one frame, which KLT alone does not survive).
+NORM_MEAN = 128.0
+NORM_STD = 48.0
+# Initialisation: an attempt restarts when fewer tracks than this survive from its reference frame,
+# or after this many frames (a static camera must not hold observations without bound); the
+# two-view map needs at least MIN_INIT_POINTS triangulated points.
+MIN_INIT_TRACKS = 30
+MAX_INIT_FRAMES = 100
+MIN_INIT_POINTS = 30
+# Essential-matrix RANSAC: inlier threshold (px) and confidence (OpenCV's defaults).
+ESSENTIAL_PX = 1.0
+RANSAC_CONFIDENCE = 0.999
+PNP_RANSAC_ITERATIONS = 100
+# Keyframe images / depth maps held in RAM before they go to the spill folder (the newest few, which
+# are read back soon; older ones are only read when the keyframe set is built).
+KEYFRAMES_IN_RAM = 4
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _camera_matrix(K: np.ndarray) -> np.ndarray:
+    return np.array([[K[0], 0.0, K[2]], [0.0, K[1], K[3]], [0.0, 0.0, 1.0]])
+
+
+def normalise_grey(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR -> (H, W) uint8 grey with mean :data:`NORM_MEAN` and std :data:`NORM_STD`."""
+    g = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    g = (g - float(g.mean())) * (NORM_STD / max(float(g.std()), 1.0)) + NORM_MEAN
+    return np.clip(g, 0, 255).astype(np.uint8)
+
+
+def _shared(ids_a, xy_a, ids_b, xy_b):
+    """Observations of the tracks two frames share (both ``ids`` sorted): ``(ids, xy_a, xy_b)``."""
+    common, ia, ib = np.intersect1d(ids_a, ids_b, assume_unique=True, return_indices=True)
+    return common, xy_a[ia], xy_b[ib]
+
+
+class SparseOdometry:
+    """Sparse keyframe VO (module docstring), with :class:`~stvo.vo.odometry.VisualOdometry`'s interface.
+
+    Args:
+        config: :class:`~stvo.vo.config.VOConfig` (its ``sparse`` section; ``frontend`` is not read).
+        intrinsics: (4,) ``fx fy cx cy`` at the resolution of the frames (or with the first frame).
+    """
+
+    def __init__(self, config: VOConfig, intrinsics=None):
+        self.cfg = config.validate()
+        self.sp = self.cfg.sparse
+        cv2.setRNGSeed(int(self.cfg.seed))  # RANSAC draws: reruns give the same trajectory
+        self.K = None if intrinsics is None else check_intrinsics(intrinsics)
+        self.size: tuple[int, int] | None = None
+        self.timestamps: list[float] = []
+        self.source_index: list[int] = []
+        self.n_frames = 0
+        self.messages: list[str] = []
+        self.seconds = {"tracks": 0.0, "pose": 0.0, "mapping": 0.0, "finalize": 0.0}
+        self.tracker: KLTTracker | None = None
+        self.pmap = PointMap()
+        self.keyframes: list[SparseKeyframe] = []  # live keyframes (the final BA's span)
+        self.archived: list[tuple[int, np.ndarray]] = []  # (frame index, final T_cw) of older keyframes
+        self.kf_store = SpillStore(keep_in_ram=KEYFRAMES_IN_RAM, prefix="stvo-sparse-kf-")
+        self.anchor: dict[int, tuple[int, np.ndarray]] = {}  # frame -> (keyframe frame, T_cw_f T_cw_kf^-1)
+        self.recent: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # frame -> (ids, xy)
+        self.initialized = False
+        self._ref: tuple[int, np.ndarray, np.ndarray] | None = None  # init reference (frame, ids, xy)
+        self._pre: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # frames of the init attempt
+        self._last: list[np.ndarray] = []  # T_cw of the last two frames (constant-velocity guess)
+        self._kf_tracked = 0
+        self.n_fallbacks = 0
+        self.n_ba = 0
+        self._result: VOResult | None = None
+
+    # -- bookkeeping -------------------------------------------------------------------------------
+    @property
+    def n_keyframes(self) -> int:
+        return len(self.archived) + len(self.keyframes)
+
+    @property
+    def _span(self) -> int:
+        """Live keyframes kept: the final BA's span, and at least the window BA's."""
+        return max(int(self.sp.final_keyframes), int(self.sp.window) + int(self.sp.n_fixed))
+
+    def _warn(self, msg: str) -> None:
+        self.messages.append(msg)
+
+    def _scale_px(self) -> float:
+        return float(max(self.size))
+
+    # -- streaming API -----------------------------------------------------------------------------
+    def track(self, frame: Frame) -> bool:
+        """Process one frame (see :meth:`VisualOdometry.track`); True when it became a keyframe."""
+        if self._result is not None:
+            raise RuntimeError("track() called after terminate()")
+        if frame.intrinsics is not None and self.K is None:
+            self.K = check_intrinsics(frame.intrinsics)
+        if self.K is None:
+            raise InputError("camera intrinsics are unknown: pass intrinsics= (fx, fy, cx, cy)")
+        image, self.size = check_frame(frame.image, self.size, self.n_frames)
+        timestamp = float(frame.timestamp)
+        if not math.isfinite(timestamp):
+            raise InputError(f"frame {self.n_frames}: timestamp is not finite")
+        if self.timestamps and timestamp < self.timestamps[-1]:
+            raise InputError(f"frame {self.n_frames}: timestamp {timestamp} is earlier than the previous one")
+        if self.tracker is None:
+            self.tracker = KLTTracker(max_corners=self.sp.max_corners, quality=self.sp.corner_quality,
+                                      spacing=self.sp.corner_spacing, store=NoTracks())
+        k = self.n_frames
+        self.n_frames += 1
+        self.timestamps.append(timestamp)
+        self.source_index.append(int(frame.source_index))
+        t = time.perf_counter()
+        ids, xy = sorted_observations(*self.tracker.push(normalise_grey(image)))
+        self.seconds["tracks"] += time.perf_counter() - t
+        if not self.initialized:
+            t = time.perf_counter()
+            made = self._initialise(k, ids, xy, image)
+            self.seconds["mapping"] += time.perf_counter() - t
+            return made
+        t = time.perf_counter()
+        T, n_inliers = self._pnp(ids, xy, self._guess())
+        fallback = n_inliers < self.sp.min_pnp_inliers
+        if fallback:
+            T = self._essential_fallback(k, ids, xy, n_inliers)
+        self._push_last(T)
+        last = self.keyframes[-1]
+        _, a, b = _shared(last.ids, last.xy, ids, xy)
+        parallax = float(np.median(np.linalg.norm(a - b, axis=1))) if len(a) else math.inf
+        self.seconds["pose"] += time.perf_counter() - t
+        if not (fallback or parallax > self.sp.keyframe_parallax * self._scale_px()
+                or n_inliers < self.sp.keyframe_track_ratio * self._kf_tracked):
+            self.anchor[k] = (last.frame_index, T @ _inv(last.T_cw))
+            self.recent[k] = (ids, xy)
+            return False
+        t = time.perf_counter()
+        self._add_keyframe(SparseKeyframe(k, T, ids, xy), image)
+        self.seconds["mapping"] += time.perf_counter() - t
+        return True
+
+    # -- initialisation ----------------------------------------------------------------------------
+    def _initialise(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray) -> bool:
+        if self._ref is None or k - self._ref[0] > MAX_INIT_FRAMES:
+            self._restart_init(k, ids, xy, image)
+            return False
+        k0, ids0, xy0 = self._ref
+        common, a, b = _shared(ids0, xy0, ids, xy)
+        if len(common) < MIN_INIT_TRACKS:
+            self._restart_init(k, ids, xy, image)
+            return False
+        self._pre[k] = (ids, xy)
+        self.kf_store.put(("pending", k), {"image": image})  # a keyframe if the attempt succeeds here
+        if np.median(np.linalg.norm(a - b, axis=1)) < self.sp.init_parallax * self._scale_px():
+            return False
+        Km = _camera_matrix(self.K)
+        E, mask = cv2.findEssentialMat(a, b, Km, cv2.RANSAC, RANSAC_CONFIDENCE, ESSENTIAL_PX)
+        if E is None or E.shape != (3, 3):
+            return False
+        n_good, R, t, _ = cv2.recoverPose(E, a, b, Km, mask=mask.copy())
+        if n_good < MIN_INIT_POINTS:
+            return False
+        T1 = np.eye(4)
+        T1[:3, :3], T1[:3, 3] = R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
+        kfs = [SparseKeyframe(k0, np.eye(4), ids0, xy0), SparseKeyframe(k, T1, ids, xy)]
+        pmap = PointMap()
+        if triangulate_newest(kfs, pmap, self.K, self.sp.min_triangulation_angle, self.sp.outlier_px) < MIN_INIT_POINTS:
+            return False
+        bundle_adjust(kfs, pmap, self.K, 1, self.sp.final_iterations, self.sp.outlier_px)
+        if len(pmap) < MIN_INIT_POINTS:
+            return False
+        self.pmap, self.keyframes, self.initialized = pmap, kfs, True
+        for kf in kfs:  # their images were held under the pending key
+            self.kf_store.put(kf.frame_index, self.kf_store.pop(("pending", kf.frame_index)))
+        for j, (ids_j, xy_j) in self._pre.items():  # the frames in between, by PnP against the new map
+            if j == k:
+                continue
+            self.kf_store.pop(("pending", j), None)
+            T, _ = self._pnp(ids_j, xy_j, kfs[0].T_cw if j == k0 + 1 else self._last[-1])
+            self._push_last(T)
+            self.anchor[j] = (k0, T @ _inv(kfs[0].T_cw))
+            self.recent[j] = (ids_j, xy_j)
+        self._pre.clear()
+        self._last = [self._last[-1], kfs[1].T_cw] if self._last else [kfs[1].T_cw]
+        self._kf_tracked = int(self.pmap.find(ids)[0].sum())
+        if k0 > 0:
+            self._warn(f"tracking started at frame {k0}: frames 0-{k0 - 1} take its pose (too few corners were "
+                       "tracked far enough before it)")
+        return True
+
+    def _restart_init(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray) -> None:
+        for j in self._pre:
+            self.kf_store.pop(("pending", j), None)
+        if self._ref is not None:
+            self.kf_store.pop(("pending", self._ref[0]), None)
+        self._pre.clear()
+        self._ref = (k, ids, xy)
+        self.kf_store.put(("pending", k), {"image": image})
+
+    # -- tracking ----------------------------------------------------------------------------------
+    def _push_last(self, T: np.ndarray) -> None:
+        self._last = (self._last + [T])[-2:]
+
+    def _guess(self) -> np.ndarray:
+        """Constant-velocity prediction of the next T_cw from the last two frames."""
+        if len(self._last) < 2:
+            return self._last[-1].copy()
+        a, b = self._last[-1], self._last[-2]
+        return (a @ _inv(b)) @ a
+
+    def _pnp(self, ids: np.ndarray, xy: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, int]:
+        """PnP RANSAC + LM refinement against the mapped tracks: ``(T_cw, inliers)``; the guess and 0 on failure."""
+        has, idx = self.pmap.find(ids)
+        if has.sum() < 6:
+            return guess, 0
+        X, uv = self.pmap.X[idx[has]], xy[has]
+        Km = _camera_matrix(self.K)
+        rvec = cv2.Rodrigues(guess[:3, :3])[0]
+        tvec = guess[:3, 3].reshape(3, 1).copy()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, Km, None, rvec, tvec, useExtrinsicGuess=True,
+                                                 iterationsCount=PNP_RANSAC_ITERATIONS,
+                                                 reprojectionError=float(self.sp.pnp_px),
+                                                 confidence=RANSAC_CONFIDENCE, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < 6:
+            return guess, 0
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], Km, None, rvec, tvec)
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.ravel()
+        if not np.isfinite(T).all():
+            return guess, 0
+        return T, int(len(inl))
+
+    def _essential_fallback(self, k: int, ids: np.ndarray, xy: np.ndarray, n_inliers: int) -> np.ndarray:
+        """Pose from the essential matrix against the last keyframe (step length of the last motion);
+        the constant-velocity guess when that fails too."""
+        self.n_fallbacks += 1
+        last = self.keyframes[-1]
+        guess = self._guess()
+        _, a, b = _shared(last.ids, last.xy, ids, xy)
+        how = "constant velocity"
+        if len(a) >= MIN_INIT_TRACKS:
+            Km = _camera_matrix(self.K)
+            E, mask = cv2.findEssentialMat(a, b, Km, cv2.RANSAC, RANSAC_CONFIDENCE, ESSENTIAL_PX)
+            if E is not None and E.shape == (3, 3):
+                n_good, R, t, _ = cv2.recoverPose(E, a, b, Km, mask=mask.copy())
+                if n_good >= MIN_INIT_TRACKS:
+                    rel_guess = guess @ _inv(last.T_cw)
+                    step = float(np.linalg.norm(rel_guess[:3, 3]))
+                    rel = np.eye(4)
+                    rel[:3, :3], rel[:3, 3] = R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12) * step
+                    guess = rel @ last.T_cw
+                    how = "the essential matrix against the last keyframe"
+        self._warn(f"frame {k}: only {n_inliers} PnP inliers (< {self.sp.min_pnp_inliers}); posed from {how}")
+        return guess
+
+    # -- mapping -----------------------------------------------------------------------------------
+    def _add_keyframe(self, kf: SparseKeyframe, image: np.ndarray) -> None:
+        self.keyframes.append(kf)
+        self.kf_store.put(kf.frame_index, {"image": image})
+        sp = self.sp
+        win = self.keyframes[-(sp.window + sp.n_fixed):]
+        triangulate_newest(win, self.pmap, self.K, sp.min_triangulation_angle, sp.outlier_px)
+        n_fixed = sp.n_fixed if (self.archived or len(self.keyframes) > len(win)) else 1
+        bundle_adjust(win, self.pmap, self.K, n_fixed, sp.ba_iterations, sp.outlier_px)
+        self.n_ba += 1
+        self._last[-1] = kf.T_cw
+        self._kf_tracked = int(self.pmap.find(kf.ids)[0].sum())
+        if len(self.keyframes) > self._span:
+            self._archive_oldest()
+
+    def _archive_oldest(self) -> None:
+        """The oldest live keyframe's pose becomes final: depth map to the store, its ordinary frames'
+        observations and the map points no live keyframe sees are dropped."""
+        kf = self.keyframes.pop(0)
+        self._store_depth(kf)
+        self.archived.append((kf.frame_index, kf.T_cw))
+        nxt = self.keyframes[0].frame_index
+        for j in [j for j in self.recent if j < nxt]:
+            del self.recent[j]
+        self.pmap.keep_only(np.concatenate([k.ids for k in self.keyframes]))
+
+    def _store_depth(self, kf: SparseKeyframe) -> None:
+        arrays = dict(self.kf_store.get(kf.frame_index))
+        arrays.update(keyframe_depth(kf, self.pmap, self.size))
+        self.kf_store.put(kf.frame_index, arrays)
+
+    # -- end of stream -----------------------------------------------------------------------------
+    def result(self, partial: bool = False) -> VOResult:
+        """Same as :meth:`terminate` (idempotent)."""
+        return self.terminate(partial=partial)
+
+    def terminate(self, partial: bool = False) -> VOResult:
+        """Finish: final BA (skipped when ``partial``: a Ctrl-C saves at once), every frame's pose,
+        the keyframe set. Raises :class:`InputError` (no or too few frames) or
+        :class:`TrackingError` (the map never initialised)."""
+        if self._result is not None:
+            return self._result
+        if self.n_frames == 0:
+            raise InputError("no frames were given")
+        if not self.initialized:
+            self.kf_store.close()
+            if self.n_frames < self.cfg.warmup and not partial:
+                raise InputError(f"only {self.n_frames} frames: the VO needs at least {self.cfg.warmup} frames "
+                                 f"(preset warmup) to initialise")
+            need = self.sp.init_parallax * self._scale_px()
+            raise TrackingError(
+                f"tracking could not start: in {self.n_frames} frames no two shared {MIN_INIT_TRACKS} corner tracks "
+                f"that moved {need:.1f} px (median) and gave {MIN_INIT_POINTS} triangulated points; the camera looks "
+                "static, rotates only, or the images are blank/featureless")
+        t = time.perf_counter()
+        sp = self.sp
+        if not partial and sp.final_keyframes > 0 and len(self.keyframes) >= 2:
+            bundle_adjust(self.keyframes, self.pmap, self.K, sp.n_fixed if self.archived else 1,
+                          sp.final_iterations, sp.outlier_px)
+        T_cw_kf = dict(self.archived)
+        T_cw_kf.update({kf.frame_index: kf.T_cw for kf in self.keyframes})
+        first = min(T_cw_kf)
+        poses = []
+        for k in range(self.n_frames):
+            if k in T_cw_kf:
+                poses.append(T_cw_kf[k])
+            elif k in self.anchor:
+                ref, rel = self.anchor[k]
+                T = rel @ T_cw_kf[ref]
+                if not partial and k in self.recent:
+                    T, n = self._pnp(*self.recent[k], T)
+                    if n < sp.min_pnp_inliers:
+                        T = rel @ T_cw_kf[ref]
+                poses.append(T)
+            else:  # before tracking started (see the warning of _initialise) or after the last keyframe
+                poses.append(T_cw_kf[first] if k < first else poses[-1])
+        for kf in self.keyframes:
+            self._store_depth(kf)
+        kf_frames = sorted(T_cw_kf)
+        arrays = [self.kf_store.get(j) for j in kf_frames]
+        K = np.repeat(self.K[None], len(kf_frames), axis=0)
+        keyframes = KeyframeSet(
+            timestamps=np.asarray(self.timestamps, np.float64)[kf_frames],
+            frame_index=np.asarray(kf_frames, np.int64),
+            T_wc=np.stack([_inv(T_cw_kf[j]) for j in kf_frames]),
+            intrinsics=K,
+            disps=np.stack([a["disps"] for a in arrays]),
+            disps_up=np.stack([a["disps_up"] for a in arrays]),
+            confidence=np.stack([a["confidence"] for a in arrays]),
+            images=np.stack([a["image"] for a in arrays]),
+            source_index=np.asarray(self.source_index, np.int64)[kf_frames],
+        )
+        is_kf = np.zeros(self.n_frames, bool)
+        is_kf[kf_frames] = True
+        self.seconds["finalize"] += time.perf_counter() - t
+        stats = dict(frontend="sparse", frames=self.n_frames, keyframes=len(kf_frames), points=len(self.pmap),
+                     pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba, seconds=dict(self.seconds))
+        self._result = VOResult(timestamps=np.asarray(self.timestamps, np.float64),
+                                T_wc=np.stack([_inv(T) for T in poses]), is_keyframe=is_kf, keyframes=keyframes,
+                                partial=partial, warnings=list(self.messages), stats=stats)
+        self.kf_store.close()
+        self.recent.clear()
+        return self._result
