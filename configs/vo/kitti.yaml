@@ -5,3 +5,8 @@
 # measured: stvo.vo.config.TrackRefineConfig, docs/vo_accuracy.md section 5).
 refine:
   enabled: true
+# Driving footage is textured and moves far between frames: the sparse frontend (KLT corners, PnP,
+# point BA at the working resolution) measured more accurate than the dense one on KITTI and 6-9x
+# faster (docs/vo_sparse.md). `--frontend dense` (or --set frontend=dense) runs DROID's frontend
+# with the values above; the track refinement applies to the dense frontend only.
+frontend: sparse

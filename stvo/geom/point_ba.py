@@ -223,7 +223,7 @@ def _prior_terms(T_cw: np.ndarray, prior: RelativePosePrior | None):
 
 def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intrinsics,
              fixed, iterations: int = 20, huber_px: float = HUBER_PX,
-             prior: RelativePosePrior | None = None) -> PointBAResult:
+             prior: RelativePosePrior | None = None, rel_tol: float = REL_TOL) -> PointBAResult:
     """Refine poses and points by robust Levenberg-Marquardt with the points eliminated (Schur).
 
     Args:
@@ -237,6 +237,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
         iterations: LM iterations at most.
         huber_px: Huber threshold (pixels).
         prior: optional :class:`RelativePosePrior` terms added to the cost.
+        rel_tol: stop when an accepted step lowers the cost by less than this fraction.
     Returns:
         :class:`PointBAResult`.
     """
@@ -336,7 +337,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
                 improved = True
                 break
             lam *= LM_UP
-        if not improved or rel < REL_TOL:
+        if not improved or rel < rel_tol:
             break
     out = PointBAResult(T_cw=T_cw, X=X, rms_px=(rms0, float(np.sqrt(2.0 * cost / max(M, 1)))),
                         iterations=it, accepted=accepted)

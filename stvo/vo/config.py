@@ -195,6 +195,9 @@ class SparseConfig:
     window: int = 10
     n_fixed: int = 2
     ba_iterations: int = 8
+    # The window BA stops early when an LM step lowers the cost by less than this fraction (the point
+    # BA's own default, 1e-6, is for the final BA): it runs again at the next keyframe, measured in docs/vo_sparse.md.
+    ba_rel_tol: float = 1e-2
     # Final BA when the stream ends over at most this many newest keyframes (older ones held; it also
     # bounds the observations kept in memory), and its iterations; 0 keyframes turns it off.
     final_keyframes: int = 200

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from stvo.geom.point_ba import point_ba, reprojection
+from stvo.geom.point_ba import REL_TOL, point_ba, reprojection
 from stvo.geom.projective import FEATURE_DOWNSAMPLE
 from stvo.vo.track_refine import triangulate
 
@@ -168,7 +168,7 @@ def triangulate_newest(kfs: list[SparseKeyframe], pmap: PointMap, K: np.ndarray,
 
 
 def bundle_adjust(kfs: list[SparseKeyframe], pmap: PointMap, K: np.ndarray, n_fixed: int, iterations: int,
-                  outlier_px: float) -> dict:
+                  outlier_px: float, rel_tol: float = REL_TOL) -> dict:
     """Point BA over ``kfs`` (the first ``n_fixed`` held) and the points they see; updates the
     keyframes' poses and the map in place, then removes points that reproject worse than
     ``outlier_px`` in any keyframe or fall behind one. Returns ``{points, observations, rms_px, removed}``."""
@@ -177,7 +177,7 @@ def bundle_adjust(kfs: list[SparseKeyframe], pmap: PointMap, K: np.ndarray, n_fi
         return {"points": int(len(uid)), "observations": int(len(f)), "rms_px": None, "removed": 0}
     T = np.stack([kf.T_cw for kf in kfs])
     n_fixed = max(1, min(int(n_fixed), len(kfs) - 1))
-    res = point_ba(T, pmap.X[idx], f, p, uv, K, fixed=range(n_fixed), iterations=iterations)
+    res = point_ba(T, pmap.X[idx], f, p, uv, K, fixed=range(n_fixed), iterations=iterations, rel_tol=rel_tol)
     for kf, T_new in zip(kfs, res.T_cw):
         kf.T_cw = T_new
     r, Xc = reprojection(res.T_cw, res.X, f, p, uv, K)

@@ -327,7 +327,7 @@ class SparseOdometry:
         win = self.keyframes[-(sp.window + sp.n_fixed):]
         triangulate_newest(win, self.pmap, self.K, sp.min_triangulation_angle, sp.outlier_px)
         n_fixed = sp.n_fixed if (self.archived or len(self.keyframes) > len(win)) else 1
-        bundle_adjust(win, self.pmap, self.K, n_fixed, sp.ba_iterations, sp.outlier_px)
+        bundle_adjust(win, self.pmap, self.K, n_fixed, sp.ba_iterations, sp.outlier_px, sp.ba_rel_tol)
         self.n_ba += 1
         self._last[-1] = kf.T_cw
         self._kf_tracked = int(self.pmap.find(kf.ids)[0].sum())

@@ -78,6 +78,11 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
                        help="correspondence source (default auto: stvo with --weights, or when the project "
                             "checkpoint beat dis in its recorded evaluation; else dis)"),
         p.add_argument("--weights", metavar="PATH", help="STVO / DROID checkpoint for --matcher stvo"),
+        p.add_argument("--frontend", choices=["preset", "dense", "sparse"], default="preset",
+                       help="dense: DROID-VO's BA over the matcher's 1/8-resolution flow; sparse: KLT corner "
+                            "tracks, PnP and point BA at full resolution (several times faster; no matcher; "
+                            "docs/vo_sparse.md); default preset: the preset's choice (sparse in kitti and "
+                            "sparse, dense in the others)"),
         p.add_argument("--preset", default="default", metavar="NAME|FILE",
                        help=f"VO parameters: a preset name ({', '.join(PRESET_NAMES)}: DROID-SLAM's published "
                             f"values, files in {PRESET_DIR}) or the path of your own YAML file; default: DROID demo"),

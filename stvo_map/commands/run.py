@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     from stvo.utils.memory import peak_memory_mb
     from stvo.vo.config import load_preset
     from stvo.vo.matchers import build_matcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.odometry import make_odometry
 
     t_start = time.perf_counter()
     if not os.path.exists(args.input):
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--out {out} exists and is not a folder")
     if args.gt is not None and not os.path.isfile(args.gt):
         raise InputError(f"ground-truth file not found: {args.gt}")
-    cfg = load_preset(args.preset, args.set)
+    cfg = load_preset(args.preset, args.set + ([] if args.frontend == "preset" else [f"frontend={args.frontend}"]))
     device = pick_device(None if args.device == "auto" else args.device)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -178,13 +178,20 @@ def run(args: argparse.Namespace) -> int:
     from viewers.rerun_log import rerun_for
 
     rlog, rlog_owned = rerun_for(args)  # before the long part: a missing rerun-sdk fails at once
-    matcher_name, matcher_why = _choose_matcher(args.matcher, cfg, args.weights)
+    if cfg.frontend == "sparse":
+        if args.matcher != "auto":
+            raise InputError(f"--matcher {args.matcher} is a matcher of the dense frontend; the sparse frontend "
+                             "tracks its own corners: pass --frontend dense to use it")
+        matcher_name, matcher_why = "klt", "the sparse frontend tracks KLT corners itself"
+    else:
+        matcher_name, matcher_why = _choose_matcher(args.matcher, cfg, args.weights)
     if args.depth_prior != "none" and matcher_name != "stvo":
         raise InputError(f"--depth-prior is the SAM's depth of the stvo matcher; the matcher is {matcher_name} "
-                         f"({matcher_why}): pass --matcher stvo --weights PATH")
+                         f"({matcher_why}): pass --frontend dense --matcher stvo --weights PATH")
     depth_prior = load_depth_prior(args, device)
-    matcher = build_matcher(matcher_name, cfg, device=device, weights=args.weights, depth_prior=depth_prior)
-    vo = VisualOdometry(cfg, matcher, device, intrinsics=src.intrinsics)
+    matcher = None if cfg.frontend == "sparse" else build_matcher(matcher_name, cfg, device=device,
+                                                                  weights=args.weights, depth_prior=depth_prior)
+    vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
 
     W, H = src.image_size
     info = {
