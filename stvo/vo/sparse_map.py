@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from stvo.geom.point_ba import REL_TOL, point_ba, reprojection
+from stvo.geom.point_ba import REL_TOL, RelativePosePrior, point_ba, reprojection
 from stvo.geom.projective import FEATURE_DOWNSAMPLE
 from stvo.vo.track_refine import triangulate
 
@@ -27,6 +27,14 @@ from stvo.vo.track_refine import triangulate
 MIN_POINT_KEYFRAMES = 2
 # A BA runs only with at least this many points (fewer cannot hold six degrees of freedom per pose).
 MIN_BA_POINTS = 10
+# A BA whose result would remove more than this fraction of its points as outliers is rejected (poses
+# and points kept as they were): with one keyframe held the scale is free, and a solution with the
+# scale through zero reprojects as well with every point behind its cameras (measured on a synthetic
+# pause: 871 of 874 points). A healthy BA removes a few percent.
+MAX_REMOVED_FRACTION = 0.5
+# The scale gauge's standard deviation, as a fraction of the held step length: effectively a hard
+# constraint (1e-4 of the step at one pixel of cost), soft only so that it fits the prior machinery.
+SCALE_GAUGE_SIGMA = 1e-4
 
 
 @dataclass
@@ -167,26 +175,47 @@ def triangulate_newest(kfs: list[SparseKeyframe], pmap: PointMap, K: np.ndarray,
     return int(good.sum())
 
 
+def scale_gauge(T_cw: np.ndarray) -> RelativePosePrior:
+    """A prior that holds the step length between ``T_cw[0]`` and ``T_cw[1]`` (rank 1: information
+    only along the step, :data:`SCALE_GAUGE_SIGMA` of it); rotation and direction stay free."""
+    T_rel = (T_cw[1] @ np.linalg.inv(T_cw[0]))[None]
+    step = float(np.linalg.norm(T_rel[0, :3, 3]))
+    u = T_rel[0, :3, 3] / max(step, 1e-12)
+    info = np.zeros((1, 6, 6))
+    info[0, 3:, 3:] = np.outer(u, u) / (SCALE_GAUGE_SIGMA * max(step, 1e-12)) ** 2
+    return RelativePosePrior(np.array([[0, 1]]), T_rel, info)
+
+
 def bundle_adjust(kfs: list[SparseKeyframe], pmap: PointMap, K: np.ndarray, n_fixed: int, iterations: int,
-                  outlier_px: float, rel_tol: float = REL_TOL) -> dict:
-    """Point BA over ``kfs`` (the first ``n_fixed`` held) and the points they see; updates the
+                  outlier_px: float, rel_tol: float = REL_TOL, hold_scale: bool = False) -> dict:
+    """Point BA over ``kfs`` (the first ``n_fixed`` held; with ``hold_scale`` the first one and the
+    step length to the second, :func:`scale_gauge`) and the points they see; updates the
     keyframes' poses and the map in place, then removes points that reproject worse than
-    ``outlier_px`` in any keyframe or fall behind one. Returns ``{points, observations, rms_px, removed}``."""
+    ``outlier_px`` in any keyframe or fall behind one; a result that would remove more than
+    :data:`MAX_REMOVED_FRACTION` of them is not applied. Returns ``{points, observations, rms_px,
+    removed, rejected}``."""
     f, p, uv, uid, idx = window_observations(kfs, pmap)
     if len(uid) < MIN_BA_POINTS:
         return {"points": int(len(uid)), "observations": int(len(f)), "rms_px": None, "removed": 0}
     T = np.stack([kf.T_cw for kf in kfs])
     n_fixed = max(1, min(int(n_fixed), len(kfs) - 1))
-    res = point_ba(T, pmap.X[idx], f, p, uv, K, fixed=range(n_fixed), iterations=iterations, rel_tol=rel_tol)
-    for kf, T_new in zip(kfs, res.T_cw):
-        kf.T_cw = T_new
+    prior = None
+    if hold_scale:  # gauge: the first keyframe and the step length to the second (7 dof, a similarity)
+        n_fixed, prior = 1, scale_gauge(T)
+    res = point_ba(T, pmap.X[idx], f, p, uv, K, fixed=range(n_fixed), iterations=iterations, rel_tol=rel_tol,
+                   prior=prior)
     r, Xc = reprojection(res.T_cw, res.X, f, p, uv, K)
     bad = np.zeros(len(uid), bool)
-    np.logical_or.at(bad, p, (Xc[:, 2] <= 0) | (np.linalg.norm(r, axis=1) > outlier_px))
+    np.logical_or.at(bad, p, (Xc[:, 2] <= 0) | (np.linalg.norm(r, axis=1) > outlier_px) | ~np.isfinite(r).all(1))
+    info = {"points": int(len(uid)), "observations": int(len(f)), "rms_px": float(res.rms_px[1]),
+            "removed": int(bad.sum()), "rejected": bool(bad.mean() > MAX_REMOVED_FRACTION)}
+    if info["rejected"]:  # a degenerate solution (e.g. the scale through zero: every point behind its cameras)
+        return info
+    for kf, T_new in zip(kfs, res.T_cw):
+        kf.T_cw = T_new
     pmap.X[idx] = res.X
     pmap.remove(uid[bad])
-    return {"points": int(len(uid)), "observations": int(len(f)), "rms_px": float(res.rms_px[1]),
-            "removed": int(bad.sum())}
+    return info
 
 
 def keyframe_depth(kf: SparseKeyframe, pmap: PointMap, size: tuple[int, int]) -> dict[str, np.ndarray]:

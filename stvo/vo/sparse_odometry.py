@@ -68,6 +68,10 @@ NORM_STD = 48.0
 MIN_INIT_TRACKS = 30
 MAX_INIT_FRAMES = 100
 MIN_INIT_POINTS = 30
+# ... and at least this parallax in pixels, whatever the resolution: the essential matrix's direction
+# error grows as (track noise, ~0.3 px) / parallax; at 2.4 px (1.5 % of a 160-pixel-wide frame)
+# a synthetic handheld run drifted 9 degrees in 40 frames from its start (docs/vo_sparse.md).
+MIN_INIT_PARALLAX_PX = 8.0
 # Essential-matrix RANSAC: inlier threshold (px) and confidence (OpenCV's defaults).
 ESSENTIAL_PX = 1.0
 RANSAC_CONFIDENCE = 0.999
@@ -135,6 +139,7 @@ class SparseOdometry:
         self._kf_tracked = 0
         self.n_fallbacks = 0
         self.n_ba = 0
+        self.n_rejected_ba = 0
         self._result: VOResult | None = None
 
     # -- bookkeeping -------------------------------------------------------------------------------
@@ -152,6 +157,10 @@ class SparseOdometry:
 
     def _scale_px(self) -> float:
         return float(max(self.size))
+
+    def _init_parallax_px(self) -> float:
+        """Median track displacement the two-view initialisation waits for (pixels)."""
+        return max(self.sp.init_parallax * self._scale_px(), MIN_INIT_PARALLAX_PX)
 
     # -- streaming API -----------------------------------------------------------------------------
     def track(self, frame: Frame) -> bool:
@@ -215,7 +224,7 @@ class SparseOdometry:
             return False
         self._pre[k] = (ids, xy)
         self.kf_store.put(("pending", k), {"image": image})  # a keyframe if the attempt succeeds here
-        if np.median(np.linalg.norm(a - b, axis=1)) < self.sp.init_parallax * self._scale_px():
+        if np.median(np.linalg.norm(a - b, axis=1)) < self._init_parallax_px():
             return False
         Km = _camera_matrix(self.K)
         E, mask = cv2.findEssentialMat(a, b, Km, cv2.RANSAC, RANSAC_CONFIDENCE, ESSENTIAL_PX)
@@ -230,7 +239,7 @@ class SparseOdometry:
         pmap = PointMap()
         if triangulate_newest(kfs, pmap, self.K, self.sp.min_triangulation_angle, self.sp.outlier_px) < MIN_INIT_POINTS:
             return False
-        bundle_adjust(kfs, pmap, self.K, 1, self.sp.final_iterations, self.sp.outlier_px)
+        bundle_adjust(kfs, pmap, self.K, 1, self.sp.final_iterations, self.sp.outlier_px, hold_scale=True)
         if len(pmap) < MIN_INIT_POINTS:
             return False
         self.pmap, self.keyframes, self.initialized = pmap, kfs, True
@@ -326,13 +335,22 @@ class SparseOdometry:
         sp = self.sp
         win = self.keyframes[-(sp.window + sp.n_fixed):]
         triangulate_newest(win, self.pmap, self.K, sp.min_triangulation_angle, sp.outlier_px)
-        n_fixed = sp.n_fixed if (self.archived or len(self.keyframes) > len(win)) else 1
-        bundle_adjust(win, self.pmap, self.K, n_fixed, sp.ba_iterations, sp.outlier_px, sp.ba_rel_tol)
-        self.n_ba += 1
+        early = not self.archived and len(self.keyframes) == len(win)  # the window still starts at keyframe 0
+        info = bundle_adjust(win, self.pmap, self.K, sp.n_fixed, sp.ba_iterations, sp.outlier_px, sp.ba_rel_tol,
+                             hold_scale=early)
+        self._count_ba(info, kf.frame_index)
         self._last[-1] = kf.T_cw
         self._kf_tracked = int(self.pmap.find(kf.ids)[0].sum())
         if len(self.keyframes) > self._span:
             self._archive_oldest()
+
+    def _count_ba(self, info: dict, frame: int | None) -> None:
+        self.n_ba += 1
+        if info.get("rejected"):
+            self.n_rejected_ba += 1
+            where = "final BA" if frame is None else f"BA at keyframe {frame}"
+            self._warn(f"{where}: rejected (it would have removed {info['removed']} of {info['points']} points); "
+                       "poses and points kept")
 
     def _archive_oldest(self) -> None:
         """The oldest live keyframe's pose becomes final: depth map to the store, its ordinary frames'
@@ -368,16 +386,17 @@ class SparseOdometry:
             if self.n_frames < self.cfg.warmup and not partial:
                 raise InputError(f"only {self.n_frames} frames: the VO needs at least {self.cfg.warmup} frames "
                                  f"(preset warmup) to initialise")
-            need = self.sp.init_parallax * self._scale_px()
+            need = self._init_parallax_px()
             raise TrackingError(
                 f"tracking could not start: in {self.n_frames} frames no two shared {MIN_INIT_TRACKS} corner tracks "
                 f"that moved {need:.1f} px (median) and gave {MIN_INIT_POINTS} triangulated points; the camera looks "
                 "static, rotates only, or the images are blank/featureless")
         t = time.perf_counter()
         sp = self.sp
-        if not partial and sp.final_keyframes > 0 and len(self.keyframes) >= 2:
-            bundle_adjust(self.keyframes, self.pmap, self.K, sp.n_fixed if self.archived else 1,
-                          sp.final_iterations, sp.outlier_px)
+        if not partial and sp.final_keyframes > 0 and len(self.keyframes) > sp.n_fixed:
+            info = bundle_adjust(self.keyframes, self.pmap, self.K, sp.n_fixed, sp.final_iterations, sp.outlier_px,
+                                 hold_scale=not self.archived)
+            self._count_ba(info, None)
         T_cw_kf = dict(self.archived)
         T_cw_kf.update({kf.frame_index: kf.T_cw for kf in self.keyframes})
         first = min(T_cw_kf)
@@ -415,7 +434,8 @@ class SparseOdometry:
         is_kf[kf_frames] = True
         self.seconds["finalize"] += time.perf_counter() - t
         stats = dict(frontend="sparse", frames=self.n_frames, keyframes=len(kf_frames), points=len(self.pmap),
-                     pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba, seconds=dict(self.seconds))
+                     pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba,
+                     rejected_ba=self.n_rejected_ba, seconds=dict(self.seconds))
         self._result = VOResult(timestamps=np.asarray(self.timestamps, np.float64),
                                 T_wc=np.stack([_inv(T) for T in poses]), is_keyframe=is_kf, keyframes=keyframes,
                                 partial=partial, warnings=list(self.messages), stats=stats)

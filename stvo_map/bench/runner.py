@@ -22,7 +22,7 @@ from stvo_map.bench.scoring import score_trajectory
 
 COLMAP_METHOD = "colmap"
 # Row labels of the methods (the paper's "STVO(Ours)"; DIS is this project's classical matcher).
-METHOD_LABELS = {"stvo": "STVO", "dis": "DIS-VO", COLMAP_METHOD: "COLMAP"}
+METHOD_LABELS = {"stvo": "STVO", "dis": "DIS-VO", "klt": "KLT-VO (sparse)", COLMAP_METHOD: "COLMAP"}
 
 
 @dataclass

@@ -19,6 +19,13 @@ STVO network; --weights PATH, default the project checkpoint). ``auto`` picks ``
 it) shows it more accurate than ``dis`` on its real evaluation sequence; otherwise ``dis``.
 run.json "matcher" says which was used and why.
 
+Frontends (``--frontend``): ``dense`` is DROID-VO's (BA over the matcher's 1/8-resolution flow);
+``sparse`` tracks KLT corners at the working resolution, poses every frame by PnP and runs a
+point BA per keyframe, with no matcher (run.json "matcher": ``klt``; several times faster on
+CPU, for textured footage; docs/vo_sparse.md). The default takes the preset's: ``kitti`` and
+``sparse`` are sparse, the others dense; ``--matcher dis|stvo`` or ``--weights`` with such a preset
+runs the dense frontend with the preset's values.
+
 SAM depth: the STVO network's Spatial Activation Module attends with the BA inverse depth, or with
 ``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` with Depth Anything V2 (the
 paper's default), run once per keyframe (``--matcher stvo`` only).
@@ -98,6 +105,23 @@ def _choose_matcher(name: str, cfg, weights: str | None) -> tuple[str, str]:
     return ("stvo" if pick else "dis"), why
 
 
+def resolve_frontend(cfg, frontend: str, matcher: str, weights: str | None):
+    """``(config, matcher, why)`` for ``--frontend`` / ``--matcher`` / ``--weights`` (module docstring):
+    a matcher or weights asked for with a sparse preset run the dense frontend; with an explicit
+    ``--frontend sparse`` they are an :class:`InputError`."""
+    if frontend != "preset":
+        cfg = cfg.override(frontend=frontend)
+    if cfg.frontend == "sparse" and (matcher != "auto" or weights):
+        asked = f"--matcher {matcher}" if matcher != "auto" else "--weights"
+        if frontend == "sparse":
+            raise InputError(f"{asked} is for a matcher of the dense frontend; the sparse frontend tracks its own "
+                             "corners: leave it out, or pass --frontend dense")
+        cfg = cfg.override(frontend="dense")  # a matcher asked for: the preset's values, the dense frontend
+    if cfg.frontend == "sparse":
+        return cfg, "klt", "the sparse frontend tracks KLT corners itself"
+    return (cfg, *_choose_matcher(matcher, cfg, weights))
+
+
 class _StopFlag:
     """SIGINT handler: the first Ctrl-C sets a flag checked between frames; a second one aborts."""
 
@@ -149,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--out {out} exists and is not a folder")
     if args.gt is not None and not os.path.isfile(args.gt):
         raise InputError(f"ground-truth file not found: {args.gt}")
-    cfg = load_preset(args.preset, args.set + ([] if args.frontend == "preset" else [f"frontend={args.frontend}"]))
+    cfg = load_preset(args.preset, args.set)
     device = pick_device(None if args.device == "auto" else args.device)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -178,13 +202,7 @@ def run(args: argparse.Namespace) -> int:
     from viewers.rerun_log import rerun_for
 
     rlog, rlog_owned = rerun_for(args)  # before the long part: a missing rerun-sdk fails at once
-    if cfg.frontend == "sparse":
-        if args.matcher != "auto":
-            raise InputError(f"--matcher {args.matcher} is a matcher of the dense frontend; the sparse frontend "
-                             "tracks its own corners: pass --frontend dense to use it")
-        matcher_name, matcher_why = "klt", "the sparse frontend tracks KLT corners itself"
-    else:
-        matcher_name, matcher_why = _choose_matcher(args.matcher, cfg, args.weights)
+    cfg, matcher_name, matcher_why = resolve_frontend(cfg, args.frontend, args.matcher, args.weights)
     if args.depth_prior != "none" and matcher_name != "stvo":
         raise InputError(f"--depth-prior is the SAM's depth of the stvo matcher; the matcher is {matcher_name} "
                          f"({matcher_why}): pass --frontend dense --matcher stvo --weights PATH")

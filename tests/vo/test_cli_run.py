@@ -129,7 +129,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, video):
 def test_help_lists_options():
     res = _cli("run", "--help")
     assert res.returncode == 0
-    for opt in ("--calib", "--intrinsics", "--matcher", "--weights", "--preset", "--stride", "--resize",
+    for opt in ("--calib", "--intrinsics", "--matcher", "--weights", "--frontend", "--preset", "--stride", "--resize",
                 "--device", "--max-frames", "--gt", "trajectory_tum.txt", "keyframes.npz"):
         assert opt in res.stdout
 
@@ -148,3 +148,34 @@ def test_preset_file_and_bad_overrides_exit_2_with_one_line(tmp_path, video):
     assert "unknown preset" in msg
     msg = _one_line_error(_cli("run", video, "--out", tmp_path / "p5", "--preset", tmp_path / "no.yaml", "--quiet"))
     assert "no.yaml" in msg
+
+
+def test_sparse_frontend_run_and_its_matcher_rules(tmp_path, video):
+    res = _cli("run", video, "--out", tmp_path / "sp", "--frontend", "sparse", "--quiet", "--stride", STRIDE)
+    assert res.returncode == 0, res.stderr
+    info = json.loads((tmp_path / "sp" / "run.json").read_text())
+    assert info["matcher"]["name"] == "klt" and info["config"]["frontend"] == "sparse"
+    ts, T = read_tum(tmp_path / "sp" / "trajectory_tum.txt")
+    assert len(ts) == FRAMES and np.isfinite(T).all()
+    ate = json.loads((tmp_path / "sp" / "ate.json").read_text())
+    assert ate["n_matched"] == FRAMES and ate["rmse"] < 0.05 * ate["gt_path_length"]
+    assert len(KeyframeSet.load(tmp_path / "sp" / "keyframes.npz")) >= 3
+    msg = _one_line_error(_cli("run", video, "--out", tmp_path / "x", "--frontend", "sparse", "--matcher", "dis",
+                               "--quiet"))
+    assert "--frontend dense" in msg
+
+
+def test_frontend_resolution():
+    from stvo.vo.config import preset
+    from stvo_map.commands.run import resolve_frontend
+
+    cfg, m, _ = resolve_frontend(preset("kitti"), "preset", "auto", None)
+    assert cfg.frontend == "sparse" and m == "klt"
+    cfg, m, why = resolve_frontend(preset("kitti"), "preset", "dis", None)  # a matcher asked for: dense
+    assert cfg.frontend == "dense" and m == "dis" and cfg.filter_thresh == preset("kitti").filter_thresh
+    cfg, m, _ = resolve_frontend(preset("default"), "sparse", "auto", None)
+    assert cfg.frontend == "sparse" and m == "klt"
+    cfg, m, why = resolve_frontend(preset("sparse"), "dense", "auto", "/no/such/weights.pth")
+    assert cfg.frontend == "dense" and m == "dis" and "no STVO weights" in why  # auto's rule, unchanged
+    with pytest.raises(Exception, match="--weights is for a matcher"):
+        resolve_frontend(preset("default"), "sparse", "auto", "w.pth")

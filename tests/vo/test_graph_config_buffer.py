@@ -23,7 +23,7 @@ def test_presets_carry_droid_values():
     assert (e.filter_thresh, e.warmup, e.keyframe_thresh, e.frontend_thresh, e.frontend_window, e.beta) == (2.4, 15, 3.5, 17.5, 20, 0.3)
     h = preset("eth3d")
     assert (h.filter_thresh, h.warmup, h.keyframe_thresh, h.frontend_thresh, h.frontend_window, h.beta) == (2.0, 8, 3.5, 16.0, 16, 0.5)
-    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid", "fast"}
+    assert set(PRESET_NAMES) == {"default", "tum", "euroc", "eth3d", "kitti", "demo", "droid", "fast", "sparse"}
     fa = preset("fast")
     assert fa.unique_inactive and fa.dis.reuse_tracked_flow and fa.final_ba_updates == d.final_ba_updates == 8
     dr = preset("droid")  # DROID's frontend behaviour spelled out (no final joint BA)
@@ -49,10 +49,17 @@ def test_every_value_overridable_and_checked():
 
 def test_preset_files_are_yaml_over_the_defaults(tmp_path):
     # every shipped preset is a YAML file (stvo/vo/presets/ = configs/vo/); default/demo/kitti are DROID's demo
-    # values; the presets for real video add the track refinement, demo and droid leave it off
+    # values; the presets for real video add the track refinement, demo and droid leave it off; kitti and
+    # sparse choose the sparse frontend, the others the dense one
     assert all((PRESET_DIR / f"{n}.yaml").is_file() for n in PRESET_NAMES)
     assert preset("demo") == VOConfig() and not VOConfig().refine.enabled
-    assert preset("default") == preset("kitti") == VOConfig().override(refine__enabled=True)
+    assert preset("default") == preset("kitti", frontend="dense") == VOConfig().override(refine__enabled=True)
+    assert preset("kitti").frontend == preset("sparse").frontend == "sparse" and VOConfig().frontend == "dense"
+    assert [n for n in PRESET_NAMES if preset(n).frontend == "sparse"] == ["kitti", "sparse"]
+    with pytest.raises(InputError, match="frontend must be dense or sparse"):
+        preset("default", frontend="fast")
+    with pytest.raises(InputError, match="sparse needs"):
+        preset("sparse", sparse__window=1)
     assert all(preset(n).refine.enabled for n in ("default", "kitti", "tum", "euroc", "eth3d"))
     assert not preset("droid").refine.enabled and not preset("fast").refine.enabled
     # a copied and edited file works as --preset PATH, with dotlist overrides on top
