@@ -1,31 +1,34 @@
 """Benchmark of the visual odometry: frames/s and memory of both matchers, and bounded memory on a long run.
 
-1. Speed: the synthetic handheld room sequence at 240x320 through ``VisualOdometry`` with the
-   ``dis`` matcher and the ``stvo`` matcher (untrained weights: the DROID reference state dict when
-   ../shared/reference is present, else a random network; every frame is made a keyframe because an
+1. Speed: the synthetic handheld room sequence at 240x320 through the sparse frontend (row ``klt``,
+   preset ``sparse``), the dense frontend with the ``dis`` matcher and with the ``stvo`` matcher
+   (untrained weights: the DROID reference state dict when ../shared/reference is present, else a random network; every frame is made a keyframe because an
    untrained network never passes the motion filter, so this is the matcher's worst case). The
    ``stvo`` matcher runs twice: with each edge's correlation pyramid cached (DROID's frontend,
    the default) and, as the baseline in the same process, with the memory-light on-demand lookup
    (row ``stvo-od``).
-2. Memory: a long synthetic video (2000 frames; --quick: 600) streamed from disk through the ``dis``
-   VO; resident memory in use (VmRSS after ``malloc_trim``, see :func:`in_use_rss_mb`; raw VmRSS is
+2. Memory: a long synthetic video (2000 frames; --quick: 600) streamed from disk through the VO of
+   ``--long-preset`` (default ``default``: dense, ``dis``; ``sparse``: the sparse frontend), with its
+   frames/s overall and at steady state (after frame 500); resident memory in use (VmRSS after ``malloc_trim``, see :func:`in_use_rss_mb`; raw VmRSS is
    recorded too) at frame 500 (--quick: 150) and at the last frame, and a curve every 100 frames.
    The VO's buffers are bounded (window + spill to disk), so the two must agree within 10 %. This
    runs first, before the speed runs, whose freed memory would otherwise hide growth.
 
-3. ``--vs-colmap``: the VO (``dis``) and COLMAP (pycolmap SfM, SIFT, sequential matching, fixed
+3. ``--vs-colmap``: the VO and COLMAP (pycolmap SfM, SIFT, sequential matching, fixed
    pinhole camera, largest model, 2 threads) on the same frames of every shared real sequence
    (KITTI 06 frames 0-50, KITTI 07 frames 0-159 at stride 1 and 2, all at 616x184; TartanAir
    P000, 100 frames), in this one process: Sim(3) ATE against ground truth, frames posed, wall
    and CPU seconds, and the ratio of throughputs. ``--vo-preset`` / ``--vo-set`` choose the VO
-   configuration; ``--baseline-preset P`` also runs preset P (e.g. ``droid``) for a same-process
+   configuration (the ``kitti`` preset runs the sparse frontend, ``default`` the dense one);
+   ``--baseline-preset P`` also runs preset P (e.g. ``droid``) and ``--baseline-set KEY=VALUE``
+   the sequence's preset with an override (e.g. ``frontend=dense``) for a same-process
    comparison; ``--no-colmap`` skips COLMAP.
 
 Prints a table and writes JSON (``--json``, default ``outputs/bench_vo.json``, with
 ``--vs-colmap`` ``outputs/bench_vo_vs_colmap.json``).
 
-Usage: ``.venv/bin/python scripts/bench_vo.py [--quick] [--device cpu|cuda] [--json PATH]``
-       ``.venv/bin/python scripts/bench_vo.py --vs-colmap [--only kitti07] [--baseline-preset droid]``
+Usage: ``.venv/bin/python scripts/bench_vo.py [--quick] [--device cpu|cuda] [--json PATH] [--long-preset sparse]``
+       ``.venv/bin/python scripts/bench_vo.py --vs-colmap [--only kitti07] [--baseline-set frontend=dense]``
 """
 from __future__ import annotations
 
@@ -84,11 +87,15 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
     from stvo.data.synthetic import SynthConfig, render_sequence
     from stvo.vo.config import STVOMatcherConfig, preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.odometry import make_odometry
 
     seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=frames, height=240, width=320))
     H, W = seq.images[0].shape[:2]
-    if matcher_name == "dis":
+    if matcher_name == "klt":
+        cfg = preset("sparse")
+        matcher = None
+        note = "sparse frontend (preset sparse): KLT corners, PnP, point BA"
+    elif matcher_name == "dis":
         cfg = preset("default")
         matcher = DISMatcher(cfg.dis, device=device)
         note = "DROID default preset"
@@ -105,7 +112,7 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
         cached = matcher.caches_volumes(H // 8, W // 8)
         note += ", cached edge volumes" if cached else ", on-demand correlation"
         matcher_name = "stvo" if cached else "stvo-od"
-    vo = VisualOdometry(cfg, matcher, device, intrinsics=seq.intrinsics)
+    vo = make_odometry(cfg, matcher, device, intrinsics=seq.intrinsics)
     base = rss_mb()
     peak = base
     if device.startswith("cuda"):
@@ -123,11 +130,11 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
     return out
 
 
-def long_memory(frames: int, probe: int, device: str) -> dict:
+def long_memory(frames: int, probe: int, device: str, preset_name: str = "default") -> dict:
     from stvo.data import open_input
     from stvo.vo.config import preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.odometry import make_odometry
 
     with tempfile.TemporaryDirectory(prefix="bench_vo_") as tmp:
         # rendered in a subprocess so that the sequence never sits in this process's memory
@@ -138,8 +145,9 @@ def long_memory(frames: int, probe: int, device: str) -> dict:
         if proc.returncode != 0:
             raise RuntimeError(f"stvo-map synth failed ({proc.returncode}): {proc.stderr[-2000:]}")
         src = open_input(tmp)
-        cfg = preset("default")
-        vo = VisualOdometry(cfg, DISMatcher(cfg.dis, device=device), device, intrinsics=src.intrinsics)
+        cfg = preset(preset_name)
+        matcher = DISMatcher(cfg.dis, device=device) if cfg.frontend == "dense" else None
+        vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
         at_probe = None
         curve = []  # (frame, raw RSS, in-use RSS, seconds so far) every SAMPLE_EVERY frames
         t = time.perf_counter()
@@ -160,9 +168,13 @@ def long_memory(frames: int, probe: int, device: str) -> dict:
             "raw_rss_at_probe_mb": at_probe[1], "raw_rss_at_end_mb": at_end[1],
             "rss_after_terminate_mb": after_terminate, "ratio": ratio,
             "within_tolerance": abs(ratio - 1) <= MEMORY_TOLERANCE, "curve": curve,
-            "window_slots": vo.window.n, "archived_keyframes": len(vo.archive),
+            "preset": preset_name, "frontend": cfg.frontend,
+            "window_slots": vo.window.n if cfg.frontend == "dense" else len(vo.keyframes),
+            "archived_keyframes": len(vo.archive) if cfg.frontend == "dense" else len(vo.archived),
             "seconds_per_stage": {k: round(v, 2) for k, v in vo.seconds.items()},
-            "keyframes": len(res.keyframes), "fps": frames / dt, "spilled_to_disk": True}
+            "keyframes": len(res.keyframes), "fps": frames / dt,
+            # steady state: the frames after the probe, over the time they took (no start-up, no terminate)
+            "steady_fps": (frames - probe) / max(dt - at_probe[3], 1e-9), "spilled_to_disk": True}
 
 
 # --vs-colmap sequences: name -> (folder under the shared data, open_input keywords, VO preset)
@@ -186,24 +198,26 @@ def _ate(t, T, gt) -> float | None:
 
 
 def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
-    """The dis VO over a frame source: ATE, frames posed, wall and CPU seconds."""
+    """The VO over a frame source (the preset's frontend; dis matcher when dense): ATE, frames posed,
+    wall and CPU seconds."""
     import torch
 
     from stvo.vo.config import load_preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.odometry import make_odometry
 
     cfg = load_preset(preset_name, overrides)
     torch.manual_seed(cfg.seed)
     frames = list(src)
     t, c = time.perf_counter(), time.process_time()
-    vo = VisualOdometry(cfg, DISMatcher(cfg.dis, device=device), device, intrinsics=src.intrinsics)
+    matcher = DISMatcher(cfg.dis, device=device) if cfg.frontend == "dense" else None
+    vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
     for fr in frames:
         vo.track(fr)
     res = vo.terminate()
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     gt = src.ground_truth()
-    return {"preset": preset_name, "set": overrides, "frames": len(frames), "posed": int(len(res.timestamps)),
+    return {"preset": preset_name, "set": overrides, "frontend": cfg.frontend, "frames": len(frames), "posed": int(len(res.timestamps)),
             "keyframes": len(res.keyframes), "ate": _ate(res.timestamps, res.T_wc, gt) if gt else None,
             "seconds": wall, "cpu_seconds": cpu, "fps": len(frames) / wall,
             "mean_ba_edges": res.stats.get("mean_ba_edges"), "stages": {k: round(v, 2) for k, v in vo.seconds.items()}}
@@ -237,8 +251,9 @@ def vs_colmap(args) -> int:
             continue
         row = {"sequence": name, "selection": {k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()}}
         row["vo"] = vo_real(open_input(str(path), **kw), args.vo_preset or preset_name, args.vo_set, args.device)
-        if args.baseline_preset:
-            row["vo_baseline"] = vo_real(open_input(str(path), **kw), args.baseline_preset, [], args.device)
+        if args.baseline_preset or args.baseline_set:
+            row["vo_baseline"] = vo_real(open_input(str(path), **kw), args.baseline_preset or preset_name,
+                                         args.baseline_set, args.device)
         if not args.no_colmap:
             row["colmap"] = colmap_real(open_input(str(path), **kw))
         rows.append(row)
@@ -261,11 +276,13 @@ def _print_row(row: dict) -> None:
         n = r["frames"]
         return (f"{row['sequence']:15s} {label:18s} ATE {_fmt(r['ate'])} m  posed {r['posed']:3d}/{n:3d}  "
                 f"{r['seconds']:7.1f} s wall  {r['cpu_seconds']:7.1f} s CPU  {n / r['seconds']:6.2f} frames/s")
-    print(line("vo " + row["vo"]["preset"], row["vo"]))
+    def label(r):
+        return f"vo {r['preset']} {r.get('frontend', '')}"
+
+    print(line(label(row["vo"]), row["vo"]))
     if "vo_baseline" in row:
         b = row["vo_baseline"]
-        print(line("vo " + b["preset"], b) + f"   CPU speed-up vs {b['preset']}: "
-              f"{b['cpu_seconds'] / row['vo']['cpu_seconds']:.2f}x")
+        print(line(label(b), b) + f"   CPU speed-up vs {label(b)}: {b['cpu_seconds'] / row['vo']['cpu_seconds']:.2f}x")
     if "colmap" in row:
         c = row["colmap"]
         print(line("colmap", c) + f"   throughput VO / COLMAP: wall {c['seconds'] / row['vo']['seconds']:.2f}x, "
@@ -279,12 +296,17 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=str(REPO / "outputs" / "bench_vo.json"))
     p.add_argument("--skip-stvo", action="store_true", help="only the dis matcher")
     p.add_argument("--skip-speed", action="store_true", help="only the long memory run")
+    p.add_argument("--long-preset", default="default", help="VO preset of the long memory run (e.g. sparse)")
+    p.add_argument("--skip-sparse", action="store_true", help="no speed row of the sparse frontend")
     p.add_argument("--vs-colmap", action="store_true", help="VO vs COLMAP on the shared real sequences")
     p.add_argument("--data", default=os.environ.get("STVO_SHARED_DATA", str(REPO.parent / "shared" / "data")))
     p.add_argument("--only", nargs="*", choices=list(REAL_SEQUENCES), help="--vs-colmap: these sequences")
     p.add_argument("--vo-preset", help="--vs-colmap: VO preset (default: kitti for KITTI, default otherwise)")
     p.add_argument("--vo-set", action="append", default=[], metavar="KEY=VALUE", help="--vs-colmap: VO override")
     p.add_argument("--baseline-preset", help="--vs-colmap: also run the VO with this preset (e.g. droid)")
+    p.add_argument("--baseline-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="--vs-colmap: also run the VO with the sequence's preset (or --baseline-preset) and this "
+                        "override, e.g. frontend=dense")
     p.add_argument("--no-colmap", action="store_true", help="--vs-colmap: VO only")
     args = p.parse_args(argv)
     import torch
@@ -301,10 +323,12 @@ def main(argv=None) -> int:
     long_n, probe = (600, 150) if args.quick else (2000, 500)
     # the long run goes first: memory freed by earlier runs stays in the heap (RSS does not shrink)
     # and would hide growth
-    mem = long_memory(long_n, probe, args.device)
+    mem = long_memory(long_n, probe, args.device, args.long_preset)
     rows = []
     if not args.skip_speed:
         rows.append(speed("dis", n_speed, args.device))
+        if not args.skip_sparse:
+            rows.append(speed("klt", n_speed, args.device))
         if not args.skip_stvo:
             rows.append(speed("stvo", n_stvo, args.device))
             # baseline in the same process: the memory-light on-demand lookup (no cached volumes)
@@ -312,12 +336,16 @@ def main(argv=None) -> int:
     print(f"{'matcher':8s} {'frames':>6s} {'fps':>8s} {'keyframes':>9s} {'RSS growth MB':>14s}  note")
     for r in rows:
         print(f"{r['matcher']:8s} {r['frames']:6d} {r['fps']:8.2f} {r['keyframes']:9d} {r['rss_growth_mb']:14.1f}  {r['note']}")
-    if len(rows) == 3:
-        print(f"speed ratios: dis / stvo {rows[0]['fps'] / rows[1]['fps']:.1f}x; "
-              f"stvo cached volumes / on-demand {rows[1]['fps'] / rows[2]['fps']:.2f}x")
-    print(f"long run ({mem['frames']} frames, dis): RSS in use {mem['rss_at_probe_mb']:.0f} MB at frame {mem['probe_frame']}, "
+    by = {r["matcher"]: r for r in rows}
+    if "stvo" in by and "stvo-od" in by:
+        print(f"speed ratios: dis / stvo {by['dis']['fps'] / by['stvo']['fps']:.1f}x; "
+              f"stvo cached volumes / on-demand {by['stvo']['fps'] / by['stvo-od']['fps']:.2f}x")
+    if "klt" in by:
+        print(f"speed ratio: sparse frontend / dense dis {by['klt']['fps'] / by['dis']['fps']:.1f}x")
+    print(f"long run ({mem['frames']} frames, preset {mem['preset']}, {mem['frontend']} frontend): RSS in use {mem['rss_at_probe_mb']:.0f} MB at frame {mem['probe_frame']}, "
           f"{mem['rss_at_end_mb']:.0f} MB at the end (raw {mem['raw_rss_at_probe_mb']:.0f} / {mem['raw_rss_at_end_mb']:.0f} MB) (ratio {mem['ratio']:.3f}, "
-          f"{'OK' if mem['within_tolerance'] else 'OVER'} the 10 % bound), {mem['fps']:.1f} frames/s, "
+          f"{'OK' if mem['within_tolerance'] else 'OVER'} the 10 % bound), {mem['fps']:.1f} frames/s "
+          f"({mem['steady_fps']:.1f} after frame {mem['probe_frame']}), "
           f"{mem['keyframes']} keyframes; {mem['rss_after_terminate_mb']:.0f} MB after terminate (full output)")
     out = {"device": args.device, "quick": args.quick, "speed": rows, "long_memory": mem}
     from stvo.utils.atomic import write_text_atomic
