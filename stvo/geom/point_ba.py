@@ -105,14 +105,18 @@ def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
     return r, Xc
 
 
-def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """``out[i] = sum of values[m] with index[m] == i``: ``(M, ...)`` -> ``(n, ...)`` (bincount per
-    component; much faster than ``np.add.at``)."""
-    flat = values.reshape(len(index), int(np.prod(values.shape[1:])))
-    out = np.empty((n, flat.shape[1]))
-    for c in range(flat.shape[1]):
-        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
-    return out.reshape((n,) + values.shape[1:])
+def _segment_matrix(index: np.ndarray, n: int) -> sparse.csr_matrix:
+    """The ``(n, M)`` 0/1 matrix with a one at ``(index[m], m)``: ``S @ values`` sums ``values``
+    per segment (built once per BA; one sparse product per sum instead of a bincount per component)."""
+    M = len(index)
+    return sparse.csr_matrix((np.ones(M), (np.asarray(index, np.int64), np.arange(M))), shape=(n, M))
+
+
+def _segment_sum(seg: sparse.csr_matrix, values: np.ndarray) -> np.ndarray:
+    """``out[i] = sum of values[m] with index[m] == i`` for the segments of :func:`_segment_matrix`:
+    ``(M, ...)`` -> ``(n, ...)``."""
+    flat = values.reshape(values.shape[0], -1)
+    return np.asarray(seg @ flat).reshape((seg.shape[0],) + values.shape[1:])
 
 
 def _add_prior(H: np.ndarray, g: np.ndarray, col: np.ndarray, info: np.ndarray, pairs: np.ndarray, e, Ji, Jj) -> None:
@@ -259,6 +263,10 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     cost = _robust_cost(r, huber_px)
     rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
     lam, accepted, it, last_chol = None, 0, 0, None
+    seg_p = _segment_matrix(p_obs, P)  # observation -> point
+    fc0 = col[f_obs]
+    keep = fc0 >= 0  # observation -> free frame (observations in fixed frames sum to nothing)
+    seg_c = sparse.csr_matrix((np.ones(int(keep.sum())), (fc0[keep], np.nonzero(keep)[0])), shape=(F, M))
     for it in range(1, iterations + 1):
         z = Xc[:, 2]  # camera-frame points of the current estimate (from its reprojection)
         good = z > MIN_DEPTH
@@ -282,12 +290,12 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
         Hcp_m = Jc_wT @ Jp  # (M, 6, 3)
         gc_m = (Jc_wT @ r[:, :, None])[..., 0]  # (M, 6)
         gp_m = (Jp_wT @ r[:, :, None])[..., 0]  # (M, 3)
-        Hpp = _segment_sum(p_obs, Hpp_m, P)
-        gp = _segment_sum(p_obs, gp_m, P)
+        Hpp = _segment_sum(seg_p, Hpp_m)
+        gp = _segment_sum(seg_p, gp_m)
         fc = col[f_obs]
         free_m = fc >= 0
-        Hcc = _segment_sum(fc[free_m], Hcc_m[free_m], F)
-        gc = _segment_sum(fc[free_m], gc_m[free_m], F)
+        Hcc = _segment_sum(seg_c, Hcc_m)
+        gc = _segment_sum(seg_c, gc_m)
         if lam is None:
             diag_mean = np.mean(np.concatenate([np.einsum("fii->fi", Hcc).ravel(), np.einsum("pii->pi", Hpp).ravel()]))
             lam = LM_INIT * max(diag_mean, 1e-12)
