@@ -199,8 +199,10 @@ class SparseConfig:
     # BA's own default, 1e-6, is for the final BA): it runs again at the next keyframe, measured in docs/vo_sparse.md.
     ba_rel_tol: float = 1e-2
     # Final BA when the stream ends over at most this many newest keyframes (older ones held; it also
-    # bounds the observations kept in memory), and its iterations; 0 keyframes turns it off.
-    final_keyframes: int = 200
+    # bounds the observations kept in memory), and its iterations; 0 keyframes turns it off. 100: the
+    # benchmark clips (<= 80 keyframes) are adjusted whole; on a 2000-frame video a 200-keyframe span
+    # made the final BA 50 s (docs/vo_sparse.md).
+    final_keyframes: int = 100
     final_iterations: int = 30
     # PnP RANSAC inlier threshold and the outlier gate of triangulation and BA (pixels): KLT corners
     # are accurate to a few tenths of a pixel (forward-backward checked at 0.5 px).

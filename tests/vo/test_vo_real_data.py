@@ -23,6 +23,9 @@ from tests.vo.conftest import path_length, run_vo
 # Bounds: measured x 1.5 (margin for platform differences).
 KITTI06_MAX_ATE_M = 0.45
 TARTANAIR_MAX_ATE_M = 0.17
+# The sparse frontend (preset kitti as shipped, 2026-12-19): KITTI 06 0-50 at 608x184 0.070 m (21 keyframes;
+# 0.053 m at 616x184 in the benchmark, COLMAP 0.026 m). Bound: measured x 1.5.
+KITTI06_SPARSE_MAX_ATE_M = 0.105
 
 
 def _run(src, preset_name):
@@ -56,3 +59,21 @@ def test_tartanair_p000_100_frames(shared_data):
     assert res.T_wc.shape[0] == 100 and np.isfinite(res.T_wc).all()  # COLMAP: 34 of 100
     assert r.n_matched == 100
     assert r.rmse < TARTANAIR_MAX_ATE_M
+
+
+@pytest.mark.shared_data
+def test_kitti06_sparse_frontend(shared_data):
+    from stvo.vo.config import preset
+    from stvo.vo.odometry import make_odometry
+
+    src = open_input(shared_data / "kitti" / "sequences" / "06", end=51, resize=(613, 185))
+    vo = make_odometry(preset("kitti"), None, intrinsics=src.intrinsics)
+    assert preset("kitti").frontend == "sparse"
+    for fr in src:
+        vo.track(fr)
+    res = vo.terminate()
+    gt_t, gt_T = src.ground_truth()
+    r = ate(res.timestamps, res.T_wc, gt_t, gt_T, align="sim3")
+    print(f"KITTI 06 0-50, sparse: ATE {r.rmse:.3f} m, {len(res.keyframes)} keyframes")
+    assert r.n_matched == 51 and np.isfinite(res.T_wc).all() and res.stats["pnp_fallbacks"] == 0
+    assert r.rmse < KITTI06_SPARSE_MAX_ATE_M
