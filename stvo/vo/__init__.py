@@ -7,6 +7,8 @@
 * ``motion_filter.py``, ``graph.py`` (keyframe graph), ``frontend.py`` (init + sliding-window BA),
   ``filler.py`` (non-keyframe poses), ``buffer.py`` (bounded window, archive and disk spill).
 * ``matchers/``: :class:`~stvo.vo.matchers.base.Matcher`, ``dis.py``, ``stvo.py``.
+* ``sparse_odometry.py`` / ``sparse_map.py``: the sparse frontend (``frontend: sparse``: KLT corners,
+  PnP, point BA), with the same interface; :func:`~stvo.vo.odometry.make_odometry` picks by config.
 """
 from stvo.vo.config import PRESET_NAMES, VOConfig, preset
 from stvo.vo.keyframe_set import KeyframeSet

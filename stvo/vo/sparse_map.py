@@ -104,6 +104,23 @@ class PointMap:
         self.ids, self.X = self.ids[keep], self.X[keep]
 
 
+def _observations(kfs: list[SparseKeyframe], select, min_keyframes: int):
+    """The observations in ``kfs`` of the tracks ``select(kf) -> (M,) bool`` picks in each keyframe,
+    of tracks seen by at least ``min_keyframes`` of them: ``(f (M,), p (M,), uv (M, 2), ids (P,))``
+    with ``f`` the keyframe's position in ``kfs`` and ``p`` the track's position in ``ids``."""
+    f, i, x = [], [], []
+    for j, kf in enumerate(kfs):
+        m = select(kf)
+        f.append(np.full(int(m.sum()), j, np.int64))
+        i.append(kf.ids[m])
+        x.append(kf.xy[m])
+    f, i, x = np.concatenate(f), np.concatenate(i), np.concatenate(x)
+    _, p, cnt = np.unique(i, return_inverse=True, return_counts=True)
+    m = cnt[p] >= min_keyframes
+    uid, p = np.unique(i[m], return_inverse=True)
+    return f[m], p, x[m], uid
+
+
 def window_observations(kfs: list[SparseKeyframe], pmap: PointMap, min_keyframes: int = MIN_POINT_KEYFRAMES):
     """The observations of mapped points in ``kfs``.
 
@@ -112,18 +129,8 @@ def window_observations(kfs: list[SparseKeyframe], pmap: PointMap, min_keyframes
         ``kfs`` and point position in ``point_ids`` of each observation; only points seen by at least
         ``min_keyframes`` of the keyframes.
     """
-    f, i, x = [], [], []
-    for j, kf in enumerate(kfs):
-        has, _ = pmap.find(kf.ids)
-        f.append(np.full(int(has.sum()), j, np.int64))
-        i.append(kf.ids[has])
-        x.append(kf.xy[has])
-    f, i, x = np.concatenate(f), np.concatenate(i), np.concatenate(x)
-    uid, p, cnt = np.unique(i, return_inverse=True, return_counts=True)
-    m = cnt[p] >= min_keyframes
-    uid, p = np.unique(i[m], return_inverse=True)
-    _, idx = pmap.find(uid)
-    return f[m], p, x[m], uid, idx
+    f, p, uv, uid = _observations(kfs, lambda kf: pmap.find(kf.ids)[0], min_keyframes)
+    return f, p, uv, uid, pmap.find(uid)[1]
 
 
 def _max_ray_angle_cos(T_cw: np.ndarray, X: np.ndarray, f: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -152,19 +159,9 @@ def triangulate_newest(kfs: list[SparseKeyframe], pmap: PointMap, K: np.ndarray,
     cand = newest.ids[~has]
     if len(cand) == 0:
         return 0
-    f, i, x = [], [], []
-    for j, kf in enumerate(kfs):
-        m = np.isin(kf.ids, cand, assume_unique=True)
-        f.append(np.full(int(m.sum()), j, np.int64))
-        i.append(kf.ids[m])
-        x.append(kf.xy[m])
-    f, i, x = np.concatenate(f), np.concatenate(i), np.concatenate(x)
-    uid, p, cnt = np.unique(i, return_inverse=True, return_counts=True)
-    m = cnt[p] >= MIN_POINT_KEYFRAMES
-    if not m.any():
+    f, p, x, uid = _observations(kfs, lambda kf: np.isin(kf.ids, cand, assume_unique=True), MIN_POINT_KEYFRAMES)
+    if len(uid) == 0:
         return 0
-    f, x = f[m], x[m]
-    uid, p = np.unique(i[m], return_inverse=True)
     T = np.stack([kf.T_cw for kf in kfs])
     X = triangulate(T, K, f, p, x)
     r, Xc = reprojection(T, X, f, p, x, K)
