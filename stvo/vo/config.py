@@ -186,7 +186,8 @@ class SparseConfig:
     keyframe_parallax: float = 0.03
     keyframe_track_ratio: float = 0.5
     # Initialisation (two-view, essential matrix): wait until the median displacement from the
-    # first frame reaches this fraction of max(W, H) (1.5 %: 10 px at 640).
+    # first frame reaches this fraction of max(W, H) (1.5 %: 10 px at 640), and at least 8 px
+    # (stvo.vo.sparse_odometry.MIN_INIT_PARALLAX_PX).
     init_parallax: float = 0.015
     # Triangulate a point only when two of its rays meet at this angle or more (degrees; COLMAP's
     # mapper uses 1.5 for initial pairs and 1.0 as the general minimum, Schoenberger & Frahm 2016).
