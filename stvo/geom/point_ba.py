@@ -105,6 +105,107 @@ def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
     return r, Xc
 
 
+def _jacobians(T_cw: np.ndarray, Xc: np.ndarray, f_obs: np.ndarray, fx: float, fy: float):
+    """The reprojection Jacobian per observation, written out (no per-observation matrix products):
+    ``Jc (M, 2, 6)`` of ``(u, v)`` with respect to the left twist ``(omega, v)`` of the observing
+    pose (``d Xc / d xi = [-[Xc]x | I]``) and ``Jp (M, 2, 3)`` with respect to the world point
+    (``d Xc / d X = R``); zero where the point is not in front of the camera."""
+    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    good = z > MIN_DEPTH
+    iz = np.where(good, 1.0 / np.where(good, z, 1.0), 0.0)
+    xz, yz = x * iz, y * iz
+    a, b = fx * iz, fy * iz
+    Jc = np.zeros((len(x), 2, 6))
+    Jc[:, 0, 0] = -fx * xz * yz
+    Jc[:, 0, 1] = fx * (1.0 + xz * xz) * good
+    Jc[:, 0, 2] = -fx * yz
+    Jc[:, 0, 3] = a
+    Jc[:, 0, 5] = -a * xz
+    Jc[:, 1, 0] = -fy * (1.0 + yz * yz) * good
+    Jc[:, 1, 1] = fy * xz * yz
+    Jc[:, 1, 2] = fy * xz
+    Jc[:, 1, 4] = b
+    Jc[:, 1, 5] = -b * yz
+    # d (u, v) / d X = (d (u, v) / d Xc) R, and d (u, v) / d Xc is the translation part of Jc
+    Jp = Jc[:, :, 3:] @ T_cw[:, :3, :3][f_obs]
+    return Jc, Jp
+
+
+def _inv_sym3(A: np.ndarray, lam: float) -> np.ndarray:
+    """``(A + lam I)^-1`` for ``(P, 3, 3)`` symmetric positive semi-definite ``A`` and ``lam > 0``
+    (adjugate over determinant, vectorised: LAPACK's per-matrix call costs more at this size)."""
+    a, b, c = A[:, 0, 0] + lam, A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 1] + lam, A[:, 1, 2], A[:, 2, 2] + lam
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    idet = 1.0 / (a * c00 + b * c01 + c * c02)
+    return np.stack([np.stack([c00, c01, c02], -1), np.stack([c01, c11, c12], -1),
+                     np.stack([c02, c12, c22], -1)], -2) * idet[:, None, None]
+
+
+# The Schur product Hcp Hpp^-1 Hpc as one dense matrix product (BLAS) when that costs less than the
+# sparse block product: dense work 216 F^2 P multiply-adds against 108 per pair of observations of a
+# point (the sparse product's), with BLAS this many times faster per multiply-add than scipy's block
+# loops (measured on the sparse frontend's window BAs: 10 free keyframes, ~900 points, ~20,000 pairs).
+DENSE_SCHUR_SPEEDUP = 20.0
+
+
+class _Coupling:
+    """The pose-point coupling ``Hcp`` (6F x 3P: a 6 x 3 block per observation in a free frame) of
+    the normal equations, and the products the Schur complement needs. Its sparsity is the same
+    in every iteration; it is held as a dense matrix when small (:data:`DENSE_SCHUR_SPEEDUP`), else
+    as block-sparse (BSR) matrices.
+
+    Args:
+        fc: (M,) free-frame column of each observation (-1 in a fixed frame).
+        p_obs: (M,) point of each observation.
+        F, P: free frames, points.
+    """
+
+    def __init__(self, fc: np.ndarray, p_obs: np.ndarray, F: int, P: int):
+        self.F, self.P = F, P
+        om = np.nonzero(fc >= 0)[0]
+        self.om = om[np.lexsort((p_obs[om], fc[om]))]  # block-row order (by frame), as BSR wants
+        self.fc, self.p = fc[self.om], p_obs[self.om]
+        per_point = np.bincount(self.p, minlength=P)
+        self.dense = 216.0 * F * F * P <= DENSE_SCHUR_SPEEDUP * 108.0 * float(np.sum(per_point ** 2))
+        if not self.dense:
+            self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.fc, minlength=F))])
+            order = np.lexsort((self.fc, self.p))  # by point: Hpc's block rows
+            self.orderT = order
+            self.indptrT = np.concatenate([[0], np.cumsum(per_point)])
+
+    def set_blocks(self, Hcp_m: np.ndarray) -> None:
+        """This iteration's blocks: ``Hcp_m (M, 6, 3)``, one per observation."""
+        self.blocks = Hcp_m[self.om]
+        F, P = self.F, self.P
+        if self.dense:
+            self.Hcp = self._scatter(self.blocks)
+        else:
+            self.HpcT = sparse.bsr_matrix((np.swapaxes(self.blocks[self.orderT], 1, 2), self.fc[self.orderT],
+                                           self.indptrT), shape=(3 * P, 6 * F))
+
+    def _scatter(self, blocks: np.ndarray) -> np.ndarray:
+        D = np.zeros((self.F, 6, self.P, 3))
+        D[self.fc, :, self.p, :] = blocks  # a point is seen at most once per frame: no two blocks collide
+        return D.reshape(6 * self.F, 3 * self.P)
+
+    def schur(self, Hpp_inv: np.ndarray, gp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(Hcp Hpp^-1 Hpc (6F, 6F), Hcp Hpp^-1 gp (6F,))`` for the points' inverse blocks
+        ``Hpp_inv (P, 3, 3)`` and their gradient ``gp (3P,)``."""
+        if self.dense:  # Hcp Hpp^-1 column block by column block (zeros included: cheaper than a scatter)
+            Yd = np.einsum("apk,pkl->apl", self.Hcp.reshape(-1, self.P, 3), Hpp_inv, optimize=True)
+            Yd = Yd.reshape(6 * self.F, 3 * self.P)
+            return Yd @ self.Hcp.T, Yd @ gp
+        Y = self.blocks @ Hpp_inv[self.p]  # the blocks of Hcp Hpp^-1 (same sparsity)
+        Ys = sparse.bsr_matrix((Y, self.p, self.indptr), shape=(6 * self.F, 3 * self.P))
+        return (Ys @ self.HpcT).toarray(), Ys @ gp
+
+    def hpc_times(self, dc: np.ndarray) -> np.ndarray:
+        """``Hpc dc (3P,)`` for a pose step ``dc (6F,)``."""
+        return self.Hcp.T @ dc if self.dense else self.HpcT @ dc
+
+
 def _segment_matrix(index: np.ndarray, n: int) -> sparse.csr_matrix:
     """The ``(n, M)`` 0/1 matrix with a one at ``(index[m], m)``: ``S @ values`` sums ``values``
     per segment (built once per BA; one sparse product per sum instead of a bincount per component)."""
@@ -264,27 +365,16 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
     lam, accepted, it, last_chol = None, 0, 0, None
     seg_p = _segment_matrix(p_obs, P)  # observation -> point
-    fc0 = col[f_obs]
-    keep = fc0 >= 0  # observation -> free frame (observations in fixed frames sum to nothing)
-    seg_c = sparse.csr_matrix((np.ones(int(keep.sum())), (fc0[keep], np.nonzero(keep)[0])), shape=(F, M))
+    fc = col[f_obs]  # observation -> free frame (-1: a fixed frame, whose observations sum to nothing)
+    keep = fc >= 0
+    seg_c = sparse.csr_matrix((np.ones(int(keep.sum())), (fc[keep], np.nonzero(keep)[0])), shape=(F, M))
+    coupling = _Coupling(fc, p_obs, F, P)
+    diag6 = np.arange(F)[:, None] * 6 + np.arange(6)[None, :]
     for it in range(1, iterations + 1):
-        z = Xc[:, 2]  # camera-frame points of the current estimate (from its reprojection)
-        good = z > MIN_DEPTH
-        iz = np.where(good, 1.0 / np.where(good, z, 1.0), 0.0)
-        # d(u, v) / d Xc: (M, 2, 3)
-        Jproj = np.zeros((M, 2, 3))
-        Jproj[:, 0, 0] = fx * iz
-        Jproj[:, 0, 2] = -fx * Xc[:, 0] * iz ** 2
-        Jproj[:, 1, 1] = fy * iz
-        Jproj[:, 1, 2] = -fy * Xc[:, 1] * iz ** 2
-        # d Xc / d xi = [-[Xc]x | I] (left perturbation), d Xc / d X = R
-        dXc = np.concatenate([-_skew(Xc), np.broadcast_to(np.eye(3), (M, 3, 3))], axis=2)
-        Jc = Jproj @ dXc  # (M, 2, 6)
-        Jp = Jproj @ T_cw[f_obs, :3, :3]  # (M, 2, 3)
-        w = _huber_weights(r, huber_px) * good
-        Jc_w = Jc * w[:, None, None]
-        Jp_w = Jp * w[:, None, None]
-        Jc_wT, Jp_wT = np.swapaxes(Jc_w, 1, 2), np.swapaxes(Jp_w, 1, 2)
+        Jc, Jp = _jacobians(T_cw, Xc, f_obs, fx, fy)
+        w = _huber_weights(r, huber_px) * (Xc[:, 2] > MIN_DEPTH)
+        Jc_wT = np.swapaxes(Jc * w[:, None, None], 1, 2)  # (M, 6, 2)
+        Jp_wT = np.swapaxes(Jp * w[:, None, None], 1, 2)  # (M, 3, 2)
         Hcc_m = Jc_wT @ Jc  # (M, 6, 6)
         Hpp_m = Jp_wT @ Jp  # (M, 3, 3)
         Hcp_m = Jc_wT @ Jp  # (M, 6, 3)
@@ -292,34 +382,25 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
         gp_m = (Jp_wT @ r[:, :, None])[..., 0]  # (M, 3)
         Hpp = _segment_sum(seg_p, Hpp_m)
         gp = _segment_sum(seg_p, gp_m)
-        fc = col[f_obs]
-        free_m = fc >= 0
         Hcc = _segment_sum(seg_c, Hcc_m)
         gc = _segment_sum(seg_c, gc_m)
         if lam is None:
             diag_mean = np.mean(np.concatenate([np.einsum("fii->fi", Hcc).ravel(), np.einsum("pii->pi", Hpp).ravel()]))
             lam = LM_INIT * max(diag_mean, 1e-12)
-        # Hcp as a sparse (6F, 3P) matrix: the Schur complement is one sparse product per damping
-        om = np.nonzero(free_m)[0]  # observations in free frames: the Schur coupling
-        om = om[np.lexsort((p_obs[om], fc[om]))]  # block-row order, as BSR wants
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(fc[om], minlength=F))])
-        Hcp = sparse.bsr_matrix((Hcp_m[om], p_obs[om], indptr), shape=(6 * F, 3 * P))
-        HpcT = Hcp.T.tobsr(blocksize=(3, 6))
+        coupling.set_blocks(Hcp_m)
         Hcc_dense = np.zeros((6 * F, 6 * F))  # block diagonal
-        idx = np.arange(F)[:, None] * 6 + np.arange(6)[None, :]
-        Hcc_dense[idx[:, :, None], idx[:, None, :]] = Hcc
+        Hcc_dense[diag6[:, :, None], diag6[:, None, :]] = Hcc
         gc_all = gc.reshape(-1).copy()
         if e_pr is not None:
             _add_prior(Hcc_dense, gc_all, col, prior.info * w_pr[:, None, None], prior.pairs, e_pr, Ji_pr, Jj_pr)
         improved = False
         for _ in range(10):  # LM retries with larger damping
-            Hpp_inv = np.linalg.inv(Hpp + lam * np.eye(3)[None])
-            Hinv = sparse.bsr_matrix((Hpp_inv, np.arange(P), np.arange(P + 1)), shape=(3 * P, 3 * P))
-            HcpHinv = Hcp @ Hinv
-            # reduced camera system S = Hcc - Hcp Hpp^-1 Hpc (cost: sum over points of (6 L)^2, L its observations)
-            Sm = Hcc_dense - (HcpHinv @ HpcT).toarray()
+            Hpp_inv = _inv_sym3(Hpp, lam)
+            # reduced camera system S = Hcc - Hcp Hpp^-1 Hpc, and its right-hand side gc - Hcp Hpp^-1 gp
+            reduction, rhs_reduction = coupling.schur(Hpp_inv, gp.reshape(-1))
+            Sm = Hcc_dense - reduction
             Sm[np.diag_indices(6 * F)] += lam
-            rhs = gc_all - HcpHinv @ gp.reshape(-1)
+            rhs = gc_all - rhs_reduction
             try:  # the damped reduced system is symmetric positive definite
                 chol = cho_factor(Sm, check_finite=False)
                 dc = -cho_solve(chol, rhs, check_finite=False).reshape(F, 6)
@@ -327,7 +408,7 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
                 lam *= LM_UP
                 continue
             # back-substitution: dX = -Hpp^-1 (gp + Hpc dc)
-            t = gp.reshape(-1) + HpcT @ dc.reshape(-1)
+            t = gp.reshape(-1) + coupling.hpc_times(dc.reshape(-1))
             dX = -(Hpp_inv @ t.reshape(P, 3)[:, :, None])[..., 0]
             T_new = T_cw.copy()
             T_new[~is_fixed] = se3_exp(dc) @ T_cw[~is_fixed]

@@ -180,6 +180,9 @@ class SparseConfig:
     corner_quality: float = 0.001
     # Minimum corner spacing as a fraction of max(W, H): 1/80 = 8 px at 640, 4 px at 320.
     corner_spacing: float = 1.0 / 80.0
+    # Track each frame in a second thread while the frame before it is posed and mapped (the tracker
+    # needs nothing from the poses, so the results are the same either way; the two cores overlap).
+    pipeline: bool = True
     # New keyframe when the median track displacement since the last keyframe exceeds this fraction
     # of max(W, H) (3 %: 19 px at 640, the parallax ORB-SLAM-style systems wait for), or when
     # fewer than keyframe_track_ratio of the map points tracked in the last keyframe remain.

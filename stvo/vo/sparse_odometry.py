@@ -40,12 +40,14 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from stvo.errors import InputError, TrackingError
+from stvo.utils.blas import single_blas_thread
 from stvo.vo.buffer import SpillStore
 from stvo.vo.config import VOConfig
 from stvo.vo.keyframe_set import KeyframeSet
@@ -141,6 +143,8 @@ class SparseOdometry:
         self.n_ba = 0
         self.n_rejected_ba = 0
         self._result: VOResult | None = None
+        self._pool: ThreadPoolExecutor | None = None  # the tracker's thread (pipeline)
+        self._pending: tuple | None = None  # (frame index, image, future of its tracks) being tracked
 
     # -- bookkeeping -------------------------------------------------------------------------------
     @property
@@ -164,7 +168,10 @@ class SparseOdometry:
 
     # -- streaming API -----------------------------------------------------------------------------
     def track(self, frame: Frame) -> bool:
-        """Process one frame (see :meth:`VisualOdometry.track`); True when it became a keyframe."""
+        """Take one frame (see :meth:`VisualOdometry.track`). With ``pipeline`` (the default) the
+        frame is tracked in the tracker's thread while the frame before it is posed and mapped
+        here, so the return value is whether that *previous* frame became a keyframe; without, whether this
+        one did. Every frame is processed by :meth:`terminate` at the latest."""
         if self._result is not None:
             raise RuntimeError("track() called after terminate()")
         if frame.intrinsics is not None and self.K is None:
@@ -184,9 +191,41 @@ class SparseOdometry:
         self.n_frames += 1
         self.timestamps.append(timestamp)
         self.source_index.append(int(frame.source_index))
+        with single_blas_thread():
+            return self._take(k, image)
+
+    def _take(self, k: int, image: np.ndarray) -> bool:
+        """:meth:`track` after the checks: track frame ``k`` and process it (or, with ``pipeline``, the frame before)."""
+        if not self.sp.pipeline:
+            return self._process(k, image, self._track_image(image))
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stvo-klt")
+        previous = self._pending
+        # the tracker's one thread takes the frames in order; this frame's tracks are not needed until
+        # the next call, so posing and mapping the previous frame below overlaps with its tracking
+        self._pending = (k, image, self._pool.submit(self._track_image, image))
+        return False if previous is None else self._process(previous[0], previous[1], previous[2].result())
+
+    def _track_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """KLT into the next frame (the tracker's thread with ``pipeline``): its sorted ``(ids, xy)``."""
         t = time.perf_counter()
-        ids, xy = sorted_observations(*self.tracker.push(normalise_grey(image)))
+        out = sorted_observations(*self.tracker.push(normalise_grey(image)))
         self.seconds["tracks"] += time.perf_counter() - t
+        return out
+
+    def _flush_pending(self) -> None:
+        """Process the frame still in the tracker's thread (pipeline) and stop the thread."""
+        if self._pending is not None:
+            k, image, future = self._pending
+            self._pending = None
+            self._process(k, image, future.result())
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def _process(self, k: int, image: np.ndarray, tracks: tuple[np.ndarray, np.ndarray]) -> bool:
+        """Pose frame ``k`` from its tracks and make it a keyframe when it qualifies; True if it did."""
+        ids, xy = tracks
         if not self.initialized:
             t = time.perf_counter()
             made = self._initialise(k, ids, xy, image)
@@ -381,6 +420,12 @@ class SparseOdometry:
             return self._result
         if self.n_frames == 0:
             raise InputError("no frames were given")
+        with single_blas_thread():
+            return self._finish(partial)
+
+    def _finish(self, partial: bool) -> VOResult:
+        """:meth:`terminate` (one BLAS thread)."""
+        self._flush_pending()
         if not self.initialized:
             self.kf_store.close()
             if self.n_frames < self.cfg.warmup and not partial:
@@ -414,10 +459,12 @@ class SparseOdometry:
                 poses.append(T)
             else:  # before tracking started (see the warning of _initialise) or after the last keyframe
                 poses.append(T_cw_kf[first] if k < first else poses[-1])
-        for kf in self.keyframes:
-            self._store_depth(kf)
         kf_frames = sorted(T_cw_kf)
-        arrays = [self.kf_store.get(j) for j in kf_frames]
+        live = {kf.frame_index: kf for kf in self.keyframes}
+        # archived keyframes' maps were stored when they left the span; live ones are computed here
+        # straight into the output (not written back to the spill folder and read again)
+        arrays = [dict(self.kf_store.get(j), **keyframe_depth(live[j], self.pmap, self.size)) if j in live
+                  else self.kf_store.get(j) for j in kf_frames]
         K = np.repeat(self.K[None], len(kf_frames), axis=0)
         keyframes = KeyframeSet(
             timestamps=np.asarray(self.timestamps, np.float64)[kf_frames],

@@ -48,6 +48,34 @@ def test_noise_free_observations_recover_the_true_poses_from_a_perturbed_start()
     np.testing.assert_array_equal(res.T_cw[:2], T0[:2])
 
 
+@pytest.mark.parametrize("dense_schur", [True, False])
+def test_the_dense_and_the_sparse_schur_products_solve_the_same_problem(monkeypatch, dense_schur):
+    """point_ba holds the pose-point coupling dense (BLAS) or block-sparse by size: both must recover
+    the true poses, and take the same steps (the sparse-frontend's window BAs use one, its final BA
+    the other)."""
+    import stvo.geom.point_ba as pba
+
+    T_cw, X, f, p, uv, rng = _scene(seed=4)
+    noisy = uv + rng.normal(0, 0.3, uv.shape)
+    T0 = se3_exp(rng.normal(0, 0.01, (len(T_cw), 6))) @ T_cw
+    T0[:2] = T_cw[:2]
+    X0 = X + rng.normal(0, 0.05, X.shape)
+    monkeypatch.setattr(pba, "DENSE_SCHUR_SPEEDUP", 1e12 if dense_schur else 0.0)
+    assert pba._Coupling(np.where(f >= 2, f - 2, -1), p, len(T_cw) - 2, len(X)).dense == dense_schur
+    res = point_ba(T0, X0, f, p, noisy, K, fixed=[0, 1], iterations=30)
+    monkeypatch.setattr(pba, "DENSE_SCHUR_SPEEDUP", 0.0 if dense_schur else 1e12)
+    other = point_ba(T0, X0, f, p, noisy, K, fixed=[0, 1], iterations=30)
+    assert res.iterations == other.iterations
+    np.testing.assert_allclose(res.T_cw, other.T_cw, atol=1e-9)
+    def pos_err(T):
+        return np.abs(np.linalg.inv(T)[:, :3, 3] - np.linalg.inv(T_cw)[:, :3, 3]).max()
+
+    assert pos_err(res.T_cw) < 0.05  # path length ~3 units, 0.3 px noise (measured 0.024)
+    # the optimum reprojects at least as well as the truth does (the noise's own RMS)
+    r_true = reprojection(T_cw, X, f, p, noisy, K)[0]
+    assert res.rms_px[1] <= np.sqrt(np.mean(np.sum(r_true ** 2, axis=1)))
+
+
 def test_huber_keeps_gross_outliers_from_bending_the_poses():
     T_cw, X, f, p, uv, rng = _scene(seed=1)
     noisy = uv + rng.normal(0, 0.3, uv.shape)

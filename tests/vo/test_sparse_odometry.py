@@ -74,6 +74,11 @@ def test_reruns_are_identical_and_make_odometry_picks_it(forward_run):
         vo.track(Frame(float(seq.timestamps[k]), im, seq.intrinsics, index=k, source_index=k))
     again = vo.terminate()
     assert np.array_equal(again.T_wc, res.T_wc) and np.array_equal(again.keyframes.disps_up, res.keyframes.disps_up)
+    # tracking in a second thread (pipeline, the default) changes nothing but the wall time
+    cfg = preset("sparse")
+    cfg.sparse.pipeline = False
+    serial = _run(seq, config=cfg)
+    assert np.array_equal(serial.T_wc, res.T_wc) and np.array_equal(serial.is_keyframe, res.is_keyframe)
     with pytest.raises(ValueError, match="needs a matcher"):
         make_odometry(preset("default"), None)
 

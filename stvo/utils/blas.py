@@ -1,0 +1,32 @@
+"""One BLAS thread for small dense algebra (the sparse frontend's point BA, PnP, triangulation).
+
+numpy and scipy each bundle an OpenBLAS that starts one thread per core. On the sparse frontend's
+matrices (a few hundred rows) a second BLAS thread gains nothing and its spinning takes the core
+the KLT tracker (OpenCV's own threads) needs: on the 2-core benchmark machine, KITTI 07 frames
+0-159 at stride 2 took 11.2 s of CPU with the default two BLAS threads and 5.5 s with one, at the
+same wall time or less (docs/vo_sparse.md). One thread also makes the floating-point results
+independent of the machine's core count (BLAS splits sums differently per thread count).
+
+Example:
+    >>> with single_blas_thread():
+    ...     result = point_ba(...)
+"""
+from __future__ import annotations
+
+import contextlib
+
+_CONTROLLER = None
+
+
+def single_blas_thread() -> contextlib.AbstractContextManager:
+    """Context manager limiting every loaded BLAS library to one thread (restored on exit); a no-op
+    context when threadpoolctl cannot inspect the libraries."""
+    global _CONTROLLER
+    try:
+        if _CONTROLLER is None:
+            from threadpoolctl import ThreadpoolController
+
+            _CONTROLLER = ThreadpoolController()
+        return _CONTROLLER.limit(limits=1, user_api="blas")
+    except Exception:  # pragma: no cover - an exotic BLAS threadpoolctl does not know
+        return contextlib.nullcontext()
