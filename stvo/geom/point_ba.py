@@ -106,16 +106,17 @@ def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
 
 
 def _jacobians(T_cw: np.ndarray, Xc: np.ndarray, f_obs: np.ndarray, fx: float, fy: float):
-    """The reprojection Jacobian per observation, written out (no per-observation matrix products):
-    ``Jc (M, 2, 6)`` of ``(u, v)`` with respect to the left twist ``(omega, v)`` of the observing
-    pose (``d Xc / d xi = [-[Xc]x | I]``) and ``Jp (M, 2, 3)`` with respect to the world point
-    (``d Xc / d X = R``); zero where the point is not in front of the camera."""
+    """The reprojection Jacobian per observation, written out: ``J (M, 2, 9)``, of ``(u, v)`` with
+    respect to the left twist ``(omega, v)`` of the observing pose (columns 0-5, ``d Xc / d xi =
+    [-[Xc]x | I]``) and to the world point (columns 6-8, ``d Xc / d X = R``); zero where the point
+    is not in front of the camera."""
     x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
     good = z > MIN_DEPTH
     iz = np.where(good, 1.0 / np.where(good, z, 1.0), 0.0)
     xz, yz = x * iz, y * iz
     a, b = fx * iz, fy * iz
-    Jc = np.zeros((len(x), 2, 6))
+    J = np.zeros((len(x), 2, 9))
+    Jc = J[:, :, :6]
     Jc[:, 0, 0] = -fx * xz * yz
     Jc[:, 0, 1] = fx * (1.0 + xz * xz) * good
     Jc[:, 0, 2] = -fx * yz
@@ -127,8 +128,8 @@ def _jacobians(T_cw: np.ndarray, Xc: np.ndarray, f_obs: np.ndarray, fx: float, f
     Jc[:, 1, 4] = b
     Jc[:, 1, 5] = -b * yz
     # d (u, v) / d X = (d (u, v) / d Xc) R, and d (u, v) / d Xc is the translation part of Jc
-    Jp = Jc[:, :, 3:] @ T_cw[:, :3, :3][f_obs]
-    return Jc, Jp
+    J[:, :, 6:] = Jc[:, :, 3:] @ T_cw[:, :3, :3][f_obs]
+    return J
 
 
 def _inv_sym3(A: np.ndarray, lam: float) -> np.ndarray:
@@ -371,15 +372,13 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     coupling = _Coupling(fc, p_obs, F, P)
     diag6 = np.arange(F)[:, None] * 6 + np.arange(6)[None, :]
     for it in range(1, iterations + 1):
-        Jc, Jp = _jacobians(T_cw, Xc, f_obs, fx, fy)
+        J = _jacobians(T_cw, Xc, f_obs, fx, fy)  # (M, 2, 9): pose, then point
         w = _huber_weights(r, huber_px) * (Xc[:, 2] > MIN_DEPTH)
-        Jc_wT = np.swapaxes(Jc * w[:, None, None], 1, 2)  # (M, 6, 2)
-        Jp_wT = np.swapaxes(Jp * w[:, None, None], 1, 2)  # (M, 3, 2)
-        Hcc_m = Jc_wT @ Jc  # (M, 6, 6)
-        Hpp_m = Jp_wT @ Jp  # (M, 3, 3)
-        Hcp_m = Jc_wT @ Jp  # (M, 6, 3)
-        gc_m = (Jc_wT @ r[:, :, None])[..., 0]  # (M, 6)
-        gp_m = (Jp_wT @ r[:, :, None])[..., 0]  # (M, 3)
+        J_wT = np.swapaxes(J * w[:, None, None], 1, 2)  # (M, 9, 2)
+        H_m = J_wT @ J  # (M, 9, 9): one product for the pose, point and coupling blocks
+        g_m = (J_wT @ r[:, :, None])[..., 0]  # (M, 9)
+        Hcc_m, Hpp_m, Hcp_m = H_m[:, :6, :6], H_m[:, 6:, 6:], H_m[:, :6, 6:]
+        gc_m, gp_m = g_m[:, :6], g_m[:, 6:]
         Hpp = _segment_sum(seg_p, Hpp_m)
         gp = _segment_sum(seg_p, gp_m)
         Hcc = _segment_sum(seg_c, Hcc_m)
