@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
@@ -144,7 +144,7 @@ class SparseOdometry:
         self.n_rejected_ba = 0
         self._result: VOResult | None = None
         self._pool: ThreadPoolExecutor | None = None  # the tracker's thread (pipeline)
-        self._pending: tuple | None = None  # (frame index, image, future of its tracks) being tracked
+        self._pending: deque = deque()  # (frame index, image, future of its tracks), oldest first (pipeline)
 
     # -- bookkeeping -------------------------------------------------------------------------------
     @property
@@ -200,11 +200,15 @@ class SparseOdometry:
             return self._process(k, image, self._track_image(image))
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stvo-klt")
-        previous = self._pending
         # the tracker's one thread takes the frames in order; this frame's tracks are not needed until
         # the next call, so posing and mapping the previous frame below overlaps with its tracking
-        self._pending = (k, image, self._pool.submit(self._track_image, image))
-        return False if previous is None else self._process(previous[0], previous[1], previous[2].result())
+        self._pending.append((k, image, self._pool.submit(self._track_image, image)))
+        if len(self._pending) < 2:
+            return False
+        k0, image0, future = self._pending[0]
+        tracks = future.result()  # a Ctrl-C while waiting leaves the frame queued for terminate()
+        self._pending.popleft()
+        return self._process(k0, image0, tracks)
 
     def _track_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """KLT into the next frame (the tracker's thread with ``pipeline``): its sorted ``(ids, xy)``."""
@@ -215,10 +219,11 @@ class SparseOdometry:
 
     def _flush_pending(self) -> None:
         """Process the frame still in the tracker's thread (pipeline) and stop the thread."""
-        if self._pending is not None:
-            k, image, future = self._pending
-            self._pending = None
-            self._process(k, image, future.result())
+        while self._pending:
+            k, image, future = self._pending[0]
+            tracks = future.result()
+            self._pending.popleft()
+            self._process(k, image, tracks)
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None

@@ -91,6 +91,35 @@ def test_partial_stop_poses_every_frame_so_far(forward_run):
     assert r.rmse < 2 * FORWARD_MAX_ATE_M  # no final BA when stopped: a little worse, still tracking
 
 
+class _InterruptedOnce:
+    """A future whose first ``result()`` raises KeyboardInterrupt (Ctrl-C while the VO waits for tracks)."""
+
+    def __init__(self, future):
+        self.future, self.fired = future, False
+
+    def result(self):
+        if not self.fired:
+            self.fired = True
+            raise KeyboardInterrupt
+        return self.future.result()
+
+
+def test_ctrl_c_while_waiting_for_tracks_loses_no_frame(forward_run):
+    seq, _ = forward_run
+    vo, ref = (SparseOdometry(preset("sparse"), intrinsics=seq.intrinsics) for _ in range(2))
+    frames = [Frame(float(seq.timestamps[k]), seq.images[k], seq.intrinsics, index=k, source_index=k) for k in range(16)]
+    for fr in frames[:15]:
+        vo.track(fr)
+        ref.track(fr)
+    k, image, future = vo._pending[0]  # frame 14, still with the tracker
+    vo._pending[0] = (k, image, _InterruptedOnce(future))
+    with pytest.raises(KeyboardInterrupt):
+        vo.track(frames[15])
+    ref.track(frames[15])
+    a, b = vo.terminate(partial=True), ref.terminate(partial=True)
+    assert a.T_wc.shape == (16, 4, 4) and np.array_equal(a.T_wc, b.T_wc)
+
+
 def test_exposure_change_is_normalised_away():
     seq = synthetic("forward", frames=40)
     im = seq.images[5]
