@@ -173,18 +173,17 @@ class _Coupling:
         if not self.dense:
             self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.fc, minlength=F))])
             order = np.lexsort((self.fc, self.p))  # by point: Hpc's block rows
-            self.orderT = order
+            self.omT, self.fcT = self.om[order], self.fc[order]
             self.indptrT = np.concatenate([[0], np.cumsum(per_point)])
 
     def set_blocks(self, Hcp_m: np.ndarray) -> None:
         """This iteration's blocks: ``Hcp_m (M, 6, 3)``, one per observation."""
         self.blocks = Hcp_m[self.om]
-        F, P = self.F, self.P
         if self.dense:
             self.Hcp = self._scatter(self.blocks)
         else:
-            self.HpcT = sparse.bsr_matrix((np.swapaxes(self.blocks[self.orderT], 1, 2), self.fc[self.orderT],
-                                           self.indptrT), shape=(3 * P, 6 * F))
+            self.HpcT = sparse.bsr_matrix((np.swapaxes(Hcp_m[self.omT], 1, 2), self.fcT, self.indptrT),
+                                          shape=(3 * self.P, 6 * self.F))
 
     def _scatter(self, blocks: np.ndarray) -> np.ndarray:
         D = np.zeros((self.F, 6, self.P, 3))

@@ -203,12 +203,15 @@ class SparseOdometry:
         # the tracker's one thread takes the frames in order; this frame's tracks are not needed until
         # the next call, so posing and mapping the previous frame below overlaps with its tracking
         self._pending.append((k, image, self._pool.submit(self._track_image, image)))
-        if len(self._pending) < 2:
-            return False
-        k0, image0, future = self._pending[0]
-        tracks = future.result()  # a Ctrl-C while waiting leaves the frame queued for terminate()
+        return self._process_oldest() if len(self._pending) >= 2 else False
+
+    def _process_oldest(self) -> bool:
+        """Process the oldest frame of the pipeline once its tracks are there (a Ctrl-C while
+        waiting leaves it queued for :meth:`terminate`)."""
+        k, image, future = self._pending[0]
+        tracks = future.result()
         self._pending.popleft()
-        return self._process(k0, image0, tracks)
+        return self._process(k, image, tracks)
 
     def _track_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """KLT into the next frame (the tracker's thread with ``pipeline``): its sorted ``(ids, xy)``."""
@@ -220,10 +223,7 @@ class SparseOdometry:
     def _flush_pending(self) -> None:
         """Process the frame still in the tracker's thread (pipeline) and stop the thread."""
         while self._pending:
-            k, image, future = self._pending[0]
-            tracks = future.result()
-            self._pending.popleft()
-            self._process(k, image, tracks)
+            self._process_oldest()
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
@@ -407,10 +407,12 @@ class SparseOdometry:
             del self.recent[j]
         self.pmap.keep_only(np.concatenate([k.ids for k in self.keyframes]))
 
+    def _with_depth(self, kf: SparseKeyframe) -> dict[str, np.ndarray]:
+        """The keyframe's stored arrays (its image) with its depth maps from the current map."""
+        return dict(self.kf_store.get(kf.frame_index), **keyframe_depth(kf, self.pmap, self.size))
+
     def _store_depth(self, kf: SparseKeyframe) -> None:
-        arrays = dict(self.kf_store.get(kf.frame_index))
-        arrays.update(keyframe_depth(kf, self.pmap, self.size))
-        self.kf_store.put(kf.frame_index, arrays)
+        self.kf_store.put(kf.frame_index, self._with_depth(kf))
 
     # -- end of stream -----------------------------------------------------------------------------
     def result(self, partial: bool = False) -> VOResult:
@@ -468,8 +470,7 @@ class SparseOdometry:
         live = {kf.frame_index: kf for kf in self.keyframes}
         # archived keyframes' maps were stored when they left the span; live ones are computed here
         # straight into the output (not written back to the spill folder and read again)
-        arrays = [dict(self.kf_store.get(j), **keyframe_depth(live[j], self.pmap, self.size)) if j in live
-                  else self.kf_store.get(j) for j in kf_frames]
+        arrays = [self._with_depth(live[j]) if j in live else self.kf_store.get(j) for j in kf_frames]
         K = np.repeat(self.K[None], len(kf_frames), axis=0)
         keyframes = KeyframeSet(
             timestamps=np.asarray(self.timestamps, np.float64)[kf_frames],

@@ -67,6 +67,7 @@ def test_the_dense_and_the_sparse_schur_products_solve_the_same_problem(monkeypa
     other = point_ba(T0, X0, f, p, noisy, K, fixed=[0, 1], iterations=30)
     assert res.iterations == other.iterations
     np.testing.assert_allclose(res.T_cw, other.T_cw, atol=1e-9)
+
     def pos_err(T):
         return np.abs(np.linalg.inv(T)[:, :3, 3] - np.linalg.inv(T_cw)[:, :3, 3]).max()
 
