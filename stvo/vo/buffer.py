@@ -29,18 +29,27 @@ from stvo.geom import lie
 from stvo.vo.graph import FactorGraph
 
 
+def _nbytes(arrays: dict[str, np.ndarray]) -> int:
+    return int(sum(a.nbytes for a in arrays.values()))
+
+
 class SpillStore:
     """Key-value store of numpy array dicts with bounded RAM (older entries go to disk).
 
     Args:
         keep_in_ram: number of most recently written entries kept in memory.
         prefix: name prefix of the temporary folder.
+        ram_bytes: optional byte budget of the entries in memory: the oldest ones are written out
+            while the rest exceed it, whatever their number (with a large ``keep_in_ram``, the store
+            holds what fits in the budget: a short run never touches the disk).
     """
 
-    def __init__(self, keep_in_ram: int = 32, prefix: str = "stvo-spill-"):
+    def __init__(self, keep_in_ram: int = 32, prefix: str = "stvo-spill-", ram_bytes: int | None = None):
         self.keep_in_ram = max(int(keep_in_ram), 0)
+        self.ram_bytes = None if ram_bytes is None else max(int(ram_bytes), 0)
         self._prefix = prefix
         self._ram: "OrderedDict[Any, dict[str, np.ndarray]]" = OrderedDict()
+        self._ram_nbytes = 0
         self._disk: dict[Any, str] = {}
         self._dir: str | None = None
         self._count = 0
@@ -63,8 +72,11 @@ class SpillStore:
         """Store ``arrays`` under ``key`` (replacing an older entry)."""
         self.pop(key, None)
         self._ram[key] = {k: np.asarray(v) for k, v in arrays.items()}
-        while len(self._ram) > self.keep_in_ram:
+        self._ram_nbytes += _nbytes(self._ram[key])
+        while self._ram and (len(self._ram) > self.keep_in_ram
+                             or (self.ram_bytes is not None and self._ram_nbytes > self.ram_bytes)):
             old_key, old = self._ram.popitem(last=False)
+            self._ram_nbytes -= _nbytes(old)
             self._spill(old_key, old)
 
     def _spill(self, key: Any, arrays: dict[str, np.ndarray]) -> None:
@@ -86,7 +98,9 @@ class SpillStore:
     def pop(self, key: Any, default: Any = KeyError) -> Any:
         """Remove and return the entry (``default`` when absent, KeyError if no default)."""
         if key in self._ram:
-            return self._ram.pop(key)
+            out = self._ram.pop(key)
+            self._ram_nbytes -= _nbytes(out)
+            return out
         if key in self._disk:
             out = self.get(key)
             os.remove(self._disk.pop(key))
@@ -98,6 +112,7 @@ class SpillStore:
     def close(self) -> None:
         """Delete everything, including the temporary folder."""
         self._ram.clear()
+        self._ram_nbytes = 0
         self._disk.clear()
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)

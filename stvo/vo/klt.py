@@ -200,6 +200,7 @@ class KLTTracker:
         self._next_id = 0
         self._k = 0
         self._spacing = 2
+        self._disk: np.ndarray | None = None  # the exclusion circle of _free_mask, (2 r + 1, 2 r + 1)
 
     def push(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Track into the next frame ``grey`` ((H, W) uint8); returns its ``(ids (M,), xy (M, 2))``."""
@@ -278,15 +279,28 @@ class KLTTracker:
         self._anchor_frame[old] = k
         self._anchor_xy[old] = self._pts[old]
 
+    def _free_mask(self, H: int, W: int) -> np.ndarray:
+        """``(H, W)`` uint8: 255 where a new corner may go, 0 within ``self._spacing`` px of a tracked
+        point (the filled circles ``cv2.circle`` draws there, as one dilation of the points' pixels
+        by that circle: the same mask, without a call per point)."""
+        import cv2
+
+        r = self._spacing
+        if self._disk is None or self._disk.shape[0] != 2 * r + 1:
+            self._disk = np.zeros((2 * r + 1, 2 * r + 1), np.uint8)
+            cv2.circle(self._disk, (r, r), r, 1, -1)
+        at = np.zeros((H, W), np.uint8)
+        q = np.round(self._pts).astype(np.int64)
+        at[np.clip(q[:, 1], 0, H - 1), np.clip(q[:, 0], 0, W - 1)] = 1
+        return np.where(cv2.dilate(at, self._disk) > 0, 0, 255).astype(np.uint8)
+
     def _add_corners(self, grey: np.ndarray, k: int) -> None:
         import cv2
 
         if len(self._pts) >= self.max_corners:
             return
         H, W = grey.shape[:2]
-        mask = np.full((H, W), 255, np.uint8)
-        for x, y in np.round(self._pts).astype(int):  # keep new corners away from tracked ones (<= max_corners circles)
-            cv2.circle(mask, (int(x), int(y)), self._spacing, 0, -1)
+        mask = self._free_mask(H, W)
         new = cv2.goodFeaturesToTrack(grey, self.max_corners - len(self._pts), self.quality, self._spacing, mask=mask)
         if new is None:
             return

@@ -78,9 +78,12 @@ MIN_INIT_PARALLAX_PX = 8.0
 ESSENTIAL_PX = 1.0
 RANSAC_CONFIDENCE = 0.999
 PNP_RANSAC_ITERATIONS = 100
-# Keyframe images / depth maps held in RAM before they go to the spill folder (the newest few, which
-# are read back soon; older ones are only read when the keyframe set is built).
-KEYFRAMES_IN_RAM = 4
+# Keyframe images / depth maps held in RAM before they go to the spill folder: the newest ones, up
+# to this many bytes (64 MiB: the ~190 keyframe images of a 616x184 clip, or ~75 archived
+# keyframes with their depth maps at 240x320). A short clip never writes to the disk (writing and
+# reading back its keyframes cost 0.25 s of KITTI 07 stride 2's 6 s, measured); a long video keeps
+# this much, and the rest goes to disk, so memory stays bounded.
+KEYFRAME_RAM_BYTES = 64 * 2 ** 20
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -131,7 +134,7 @@ class SparseOdometry:
         self.pmap = PointMap()
         self.keyframes: list[SparseKeyframe] = []  # live keyframes (the final BA's span)
         self.archived: list[tuple[int, np.ndarray]] = []  # (frame index, final T_cw) of older keyframes
-        self.kf_store = SpillStore(keep_in_ram=KEYFRAMES_IN_RAM, prefix="stvo-sparse-kf-")
+        self.kf_store = SpillStore(keep_in_ram=2 ** 62, prefix="stvo-sparse-kf-", ram_bytes=KEYFRAME_RAM_BYTES)
         self.anchor: dict[int, tuple[int, np.ndarray]] = {}  # frame -> (keyframe frame, T_cw_f T_cw_kf^-1)
         self.recent: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # frame -> (ids, xy)
         self.initialized = False

@@ -184,6 +184,24 @@ def test_spill_store_bounded_ram_roundtrip(tmp_path):
     assert len(s) == 0 and not __import__("os").path.exists(folder)
 
 
+def test_spill_store_byte_budget_keeps_what_fits_and_spills_the_oldest():
+    entry = 4 * 5 * 4 + 8  # bytes of one entry below: a (4, 5) float32 and one int64
+    s = SpillStore(keep_in_ram=100, ram_bytes=3 * entry)
+    arrays = {k: {"a": np.full((4, 5), k, np.float32), "b": np.array([k], np.int64)} for k in range(8)}
+    for k in range(3):
+        s.put(k, arrays[k])
+    assert s.spilled == 0 and len(s._ram) == 3  # exactly the budget: all in RAM
+    for k in range(3, 8):
+        s.put(k, arrays[k])
+    assert s.spilled == 5 and list(s._ram) == [5, 6, 7] and s._ram_nbytes == 3 * entry
+    s.pop(6)  # a popped entry frees its bytes: the next one fits without spilling
+    s.put(8, {"a": np.zeros((4, 5), np.float32), "b": np.array([8], np.int64)})
+    assert s.spilled == 5 and list(s._ram) == [5, 7, 8]
+    for k in (0, 4, 5, 7):
+        assert np.array_equal(s.get(k)["a"], arrays[k]["a"]) and s.get(k)["b"][0] == k
+    s.close()
+
+
 def _age_out(g, ii, jj, target, weight):
     """Add edges (ii, jj) with the given target / weight values, then make them inactive."""
     ii, jj = g.filter_new(ii, jj)

@@ -129,3 +129,17 @@ def test_spilled_tracks_give_back_what_was_appended():
     folder = log._store._dir
     log.close()
     assert not os.path.exists(folder)
+
+
+def test_free_mask_equals_one_circle_per_tracked_point():
+    """The new-corner mask (one dilation) is exactly the filled circles OpenCV draws per point."""
+    rng = np.random.default_rng(3)
+    tr = KLTTracker()
+    for r, n in ((2, 0), (2, 5), (4, 300), (8, 900)):
+        tr._spacing = r
+        tr._pts = rng.uniform([0, 0], [W - 1, H - 1], (n, 2)).astype(np.float32)
+        tr._pts[:4] = np.array([[0, 0], [W - 1, H - 1], [0, H - 1], [W - 1, 0]])[:n]  # image corners: circles clipped
+        expect = np.full((H, W), 255, np.uint8)
+        for x, y in np.round(tr._pts).astype(int):
+            cv2.circle(expect, (int(x), int(y)), r, 0, -1)
+        assert np.array_equal(tr._free_mask(H, W), expect)
