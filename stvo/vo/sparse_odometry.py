@@ -53,6 +53,7 @@ from stvo.vo.config import VOConfig
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, NoTracks
 from stvo.vo.odometry import VOResult, check_frame, check_intrinsics
+from stvo.vo.reobserve import extend_backward, reobserve_forward
 from stvo.vo.sparse_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, sorted_observations,
                                 triangulate_newest)
 
@@ -143,6 +144,9 @@ class SparseOdometry:
         self._last: list[np.ndarray] = []  # T_cw of the last two frames (constant-velocity guess)
         self._kf_tracked = 0
         self.n_fallbacks = 0
+        self._greys: dict[int, np.ndarray] = {}  # frame -> grey image of the window's keyframes (reobserve)
+        self.n_reobserved = 0  # observations added by search by projection: forward / backward
+        self.n_extended = 0
         self.n_ba = 0
         self.n_rejected_ba = 0
         self._result: VOResult | None = None
@@ -290,6 +294,8 @@ class SparseOdometry:
         if len(pmap) < MIN_INIT_POINTS:
             return False
         self.pmap, self.keyframes, self.initialized = pmap, kfs, True
+        if self.sp.reobserve:
+            self._greys = {k0: normalise_grey(self.kf_store.get(("pending", k0))["image"]), k: normalise_grey(image)}
         for kf in kfs:  # their images were held under the pending key
             self.kf_store.put(kf.frame_index, self.kf_store.pop(("pending", kf.frame_index)))
         for j, (ids_j, xy_j) in self._pre.items():  # the frames in between, by PnP against the new map
@@ -377,11 +383,22 @@ class SparseOdometry:
 
     # -- mapping -----------------------------------------------------------------------------------
     def _add_keyframe(self, kf: SparseKeyframe, image: np.ndarray) -> None:
+        sp = self.sp
+        n_win = sp.window + sp.n_fixed
+        if sp.reobserve:  # the map points its tracks lost, searched by projection (stvo.vo.reobserve)
+            self._greys[kf.frame_index] = normalise_grey(image)
+            self.n_reobserved += reobserve_forward(kf, self.keyframes[-(n_win - 1):], self.pmap, self._greys,
+                                                   self.K, self.size, sp.outlier_px)
         self.keyframes.append(kf)
         self.kf_store.put(kf.frame_index, {"image": image})
-        sp = self.sp
-        win = self.keyframes[-(sp.window + sp.n_fixed):]
+        win = self.keyframes[-n_win:]
+        before = self.pmap.ids
         triangulate_newest(win, self.pmap, self.K, sp.min_triangulation_angle, sp.outlier_px)
+        if sp.reobserve:  # the new points, searched in the window's earlier keyframes
+            new = np.setdiff1d(self.pmap.ids, before, assume_unique=True)
+            self.n_extended += extend_backward(win, self.pmap, new, self._greys, self.K, self.size, sp.outlier_px)
+            for f in [f for f in self._greys if f < win[0].frame_index]:
+                del self._greys[f]
         early = not self.archived and len(self.keyframes) == len(win)  # the window still starts at keyframe 0
         info = bundle_adjust(win, self.pmap, self.K, sp.n_fixed, sp.ba_iterations, sp.outlier_px, sp.ba_rel_tol,
                              hold_scale=early)
@@ -491,7 +508,8 @@ class SparseOdometry:
         self.seconds["finalize"] += time.perf_counter() - t
         stats = dict(frontend="sparse", frames=self.n_frames, keyframes=len(kf_frames), points=len(self.pmap),
                      pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba,
-                     rejected_ba=self.n_rejected_ba, seconds=dict(self.seconds))
+                     rejected_ba=self.n_rejected_ba, reobserved=self.n_reobserved, extended=self.n_extended,
+                     seconds=dict(self.seconds))
         self._result = VOResult(timestamps=np.asarray(self.timestamps, np.float64),
                                 T_wc=np.stack([_inv(T) for T in poses]), is_keyframe=is_kf, keyframes=keyframes,
                                 partial=partial, warnings=list(self.messages), stats=stats)

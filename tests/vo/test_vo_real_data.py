@@ -23,9 +23,10 @@ from tests.vo.conftest import path_length, run_vo
 # Bounds: measured x 1.5 (margin for platform differences).
 KITTI06_MAX_ATE_M = 0.45
 TARTANAIR_MAX_ATE_M = 0.17
-# The sparse frontend (preset kitti as shipped, 2026-12-19): KITTI 06 0-50 at 608x184 0.070 m (21 keyframes;
-# 0.053 m at 616x184 in the benchmark, COLMAP 0.026 m). Bound: measured x 1.5.
-KITTI06_SPARSE_MAX_ATE_M = 0.105
+# The sparse frontend (preset kitti as shipped, 2026-12-24, with search by projection): KITTI 06 0-50
+# at 608x184 0.053 m (23 keyframes; 0.092 m without the search; 0.031 m at 616x184 in the benchmark,
+# COLMAP 0.027 m). Bound: measured x 1.5.
+KITTI06_SPARSE_MAX_ATE_M = 0.080
 
 
 def _run(src, preset_name):
@@ -77,3 +78,5 @@ def test_kitti06_sparse_frontend(shared_data):
     print(f"KITTI 06 0-50, sparse: ATE {r.rmse:.3f} m, {len(res.keyframes)} keyframes")
     assert r.n_matched == 51 and np.isfinite(res.T_wc).all() and res.stats["pnp_fallbacks"] == 0
     assert r.rmse < KITTI06_SPARSE_MAX_ATE_M
+    # search by projection found lost points again, forward and backward (275 and 305 measured)
+    assert res.stats["reobserved"] > 100 and res.stats["extended"] > 100
