@@ -96,15 +96,15 @@ def _observed_at(kfs: list[SparseKeyframe], ids: np.ndarray, newest: bool) -> tu
 
 
 def reobserve_forward(kf: SparseKeyframe, window: list[SparseKeyframe], pmap: PointMap, greys: dict,
-                      K: np.ndarray, size: tuple[int, int], gate_px: float) -> int:
+                      K: np.ndarray, size: tuple[int, int], gate_px: float) -> tuple[np.ndarray, np.ndarray]:
     """Add to the new keyframe ``kf`` (posed) the map points ``window`` (the keyframes before it)
     sees and its tracks lost (module docstring). ``greys``: frame index -> (H, W) uint8 grey image
-    of ``kf`` and of the window's keyframes. Returns the number of observations added."""
+    of ``kf`` and of the window's keyframes. Returns the observations added: ``(ids (n,), xy (n, 2))``."""
     seen = np.unique(np.concatenate([k.ids for k in window])) if window else np.zeros(0, np.int64)
     has, idx = pmap.find(seen)
     cand = np.setdiff1d(seen[has], kf.ids, assume_unique=True)
     if len(cand) == 0:
-        return 0
+        return np.zeros(0, np.int64), np.zeros((0, 2))
     uv, z = project(pmap.X[pmap.find(cand)[1]], kf.T_cw, K)
     vis = in_view(uv, z, size)
     cand, uv = cand[vis], uv[vis]
@@ -116,10 +116,10 @@ def reobserve_forward(kf: SparseKeyframe, window: list[SparseKeyframe], pmap: Po
         found_ids.append(cand[m[ok]])
         found_xy.append(xy[ok])
     if not found_ids:
-        return 0
+        return np.zeros(0, np.int64), np.zeros((0, 2))
     ids, xy = np.concatenate(found_ids), np.concatenate(found_xy)
     _add(kf, ids, xy)
-    return int(len(ids))
+    return ids, xy
 
 
 def extend_backward(window: list[SparseKeyframe], pmap: PointMap, new_ids: np.ndarray, greys: dict,

@@ -387,8 +387,9 @@ class SparseOdometry:
         n_win = sp.window + sp.n_fixed
         if sp.reobserve:  # the map points its tracks lost, searched by projection (stvo.vo.reobserve)
             self._greys[kf.frame_index] = normalise_grey(image)
-            self.n_reobserved += reobserve_forward(kf, self.keyframes[-(n_win - 1):], self.pmap, self._greys,
-                                                   self.K, self.size, sp.outlier_px)
+            found, _ = reobserve_forward(kf, self.keyframes[-(n_win - 1):], self.pmap, self._greys, self.K, self.size,
+                                         sp.outlier_px)
+            self.n_reobserved += len(found)
         self.keyframes.append(kf)
         self.kf_store.put(kf.frame_index, {"image": image})
         win = self.keyframes[-n_win:]

@@ -75,7 +75,9 @@ def test_forward_search_adds_the_lost_points_at_their_true_positions():
     truth_b = uv - [K[0] * x_b / DEPTH, 0.0]
     kf_b = SparseKeyframe(1, _T_cw(x_b + 0.02), ids[kept].copy(), truth_b[kept].copy())
     greys = {0: _view(base, 0.0), 1: _view(base, x_b)}
-    n = reobserve_forward(kf_b, [kf_a], pmap, greys, K, (W, H), gate_px=3.0)
+    found, found_xy = reobserve_forward(kf_b, [kf_a], pmap, greys, K, (W, H), gate_px=3.0)
+    n = len(found)
+    assert np.array_equal(kf_b.xy[np.searchsorted(kf_b.ids, found)], found_xy)
     lost = ~kept & (truth_b[:, 0] > 12)  # the lost points still in view
     assert n == int(np.isin(kf_b.ids, ids[lost]).sum()) and n > 0.9 * lost.sum()
     assert np.all(np.diff(kf_b.ids) > 0) and len(kf_b.ids) == len(kf_b.xy)
