@@ -18,16 +18,19 @@ Mur-Artal et al. 2015), with KLT tracks instead of descriptors:
    with a warning.
 4. **Keyframes** when the median displacement since the last keyframe exceeds
    ``keyframe_parallax`` or the tracked map points fall below ``keyframe_track_ratio`` of the last
-   keyframe's: the new keyframe's unmapped tracks are triangulated against the window, and a
-   point BA (:func:`~stvo.geom.point_ba.point_ba`, Huber, Schur complement) refines the newest
-   ``window`` keyframes with the ``n_fixed`` before them held.
+   keyframe's: with ``reobserve``, the window's map points its tracks lost are searched where its
+   pose projects them (:mod:`stvo.vo.reobserve`, search by projection); its unmapped tracks are
+   triangulated against the window (and, with ``reobserve``, searched back through the window's
+   earlier keyframes), and a point BA (:func:`~stvo.geom.point_ba.point_ba`, Huber, Schur
+   complement) refines the newest ``window`` keyframes with the ``n_fixed`` before them held.
 5. **When the stream ends**, a BA over the newest ``final_keyframes`` keyframes; every ordinary
    frame keeps its pose relative to the keyframe before it and, where its observations are still
    held (frames within that span), is re-posed by PnP against the final map.
 
-Memory is bounded: keyframes older than the final-BA span are archived (pose final, images and
-depth maps spilled to disk), the map keeps only points seen by live keyframes, and ordinary
-frames keep their observations only within the span.
+Memory is bounded: keyframes older than the final-BA span are archived (pose final), images and
+depth maps beyond :data:`KEYFRAME_RAM_BYTES` go to disk, the map keeps only points seen by live
+keyframes, ordinary frames keep their observations only within the span, and the search by
+projection holds the grey images of the window's keyframes only.
 
 Example:
     >>> vo = SparseOdometry(preset("kitti"), intrinsics=K)
@@ -80,11 +83,12 @@ ESSENTIAL_PX = 1.0
 RANSAC_CONFIDENCE = 0.999
 PNP_RANSAC_ITERATIONS = 100
 # Keyframe images / depth maps held in RAM before they go to the spill folder: the newest ones, up
-# to this many bytes (64 MiB: the ~190 keyframe images of a 616x184 clip, or ~75 archived
-# keyframes with their depth maps at 240x320). A short clip never writes to the disk (writing and
-# reading back its keyframes cost 0.25 s of KITTI 07 stride 2's 6 s, measured); a long video keeps
-# this much, and the rest goes to disk, so memory stays bounded.
-KEYFRAME_RAM_BYTES = 64 * 2 ** 20
+# to this many bytes (16 MiB: ~48 keyframe images at 616x184, ~20 archived keyframes with their
+# depth maps at 240x320; 5 % of the frontend's ~300 MB). A short clip hardly writes to the disk
+# (writing and reading back its keyframes cost 0.25 s of KITTI 07 stride 2's 6 s, measured), and a
+# long video fills the budget within its first keyframes, so memory stays flat (with 64 MiB the
+# 2000-frame synthetic run grew 17 % between frames 500 and 2000, measured).
+KEYFRAME_RAM_BYTES = 16 * 2 ** 20
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
