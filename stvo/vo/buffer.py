@@ -37,15 +37,16 @@ class SpillStore:
     """Key-value store of numpy array dicts with bounded RAM (older entries go to disk).
 
     Args:
-        keep_in_ram: number of most recently written entries kept in memory.
+        keep_in_ram: number of most recently written entries kept in memory (``None``: no limit
+            by number).
         prefix: name prefix of the temporary folder.
         ram_bytes: optional byte budget of the entries in memory: the oldest ones are written out
-            while the rest exceed it, whatever their number (with a large ``keep_in_ram``, the store
+            while the rest exceed it, whatever their number (with ``keep_in_ram=None`` the store
             holds what fits in the budget: a short run never touches the disk).
     """
 
-    def __init__(self, keep_in_ram: int = 32, prefix: str = "stvo-spill-", ram_bytes: int | None = None):
-        self.keep_in_ram = max(int(keep_in_ram), 0)
+    def __init__(self, keep_in_ram: int | None = 32, prefix: str = "stvo-spill-", ram_bytes: int | None = None):
+        self.keep_in_ram = None if keep_in_ram is None else max(int(keep_in_ram), 0)
         self.ram_bytes = None if ram_bytes is None else max(int(ram_bytes), 0)
         self._prefix = prefix
         self._ram: "OrderedDict[Any, dict[str, np.ndarray]]" = OrderedDict()
@@ -73,7 +74,7 @@ class SpillStore:
         self.pop(key, None)
         self._ram[key] = {k: np.asarray(v) for k, v in arrays.items()}
         self._ram_nbytes += _nbytes(self._ram[key])
-        while self._ram and (len(self._ram) > self.keep_in_ram
+        while self._ram and ((self.keep_in_ram is not None and len(self._ram) > self.keep_in_ram)
                              or (self.ram_bytes is not None and self._ram_nbytes > self.ram_bytes)):
             old_key, old = self._ram.popitem(last=False)
             self._ram_nbytes -= _nbytes(old)

@@ -186,7 +186,7 @@ class SparseConfig:
     # Search by projection at each keyframe (stvo.vo.reobserve): the window's map points its tracks
     # lost, aligned where its pose projects them, and the new points searched in the window's
     # earlier keyframes (ORB-SLAM's search by projection, with LK). KITTI 06, five 51-frame clips:
-    # median ATE 0.080 -> 0.047 m (docs/vo_sparse.md).
+    # median ATE 0.080 -> 0.046 m (docs/vo_sparse.md).
     reobserve: bool = True
     # New keyframe when the median track displacement since the last keyframe exceeds this fraction
     # of max(W, H) (3 %: 19 px at 640, the parallax ORB-SLAM-style systems wait for), or when

@@ -32,6 +32,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from stvo.geom.pinhole import project, transform_points
 from stvo.vo.klt import LK_EPS, LK_ITERATIONS, LK_WINDOW, MAX_FB_ERROR_PX
 from stvo.vo.sparse_map import PointMap, SparseKeyframe, sorted_observations
 
@@ -39,20 +40,19 @@ from stvo.vo.sparse_map import PointMap, SparseKeyframe, sorted_observations
 EDGE_PX = LK_WINDOW // 2
 
 
-def project(X: np.ndarray, T_cw: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points ``X (n, 3)`` in the camera ``T_cw (4, 4)`` with ``K = fx fy cx cy``: pixel
-    positions ``(n, 2)`` and depths ``(n,)`` (positions are meaningless where the depth is <= 0)."""
-    Xc = X @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = Xc[:, 2]
-    iz = 1.0 / np.where(z > 0, z, 1.0)
-    return np.stack([K[0] * Xc[:, 0] * iz + K[2], K[1] * Xc[:, 1] * iz + K[3]], 1), z
+def predict(X: np.ndarray, T_cw: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points ``X (n, 3)`` seen from ``T_cw (4, 4)`` with ``K = fx fy cx cy``: pixel positions
+    ``(n, 2)`` (NaN behind the camera) and depths ``(n,)``."""
+    u, v, z = project(transform_points(T_cw, X), K)
+    return np.stack([u, v], 1), z
 
 
 def in_view(uv: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(n,) bool: in front of the camera and at least :data:`EDGE_PX` inside the ``(W, H)`` image."""
     W, H = size
-    return ((z > 0) & (uv[:, 0] >= EDGE_PX) & (uv[:, 0] <= W - 1 - EDGE_PX)
-            & (uv[:, 1] >= EDGE_PX) & (uv[:, 1] <= H - 1 - EDGE_PX))
+    with np.errstate(invalid="ignore"):  # NaN positions (behind the camera) compare False
+        return ((z > 0) & (uv[:, 0] >= EDGE_PX) & (uv[:, 0] <= W - 1 - EDGE_PX)
+                & (uv[:, 1] >= EDGE_PX) & (uv[:, 1] <= H - 1 - EDGE_PX))
 
 
 def align_at_prediction(src: np.ndarray, src_xy: np.ndarray, dst: np.ndarray, pred_xy: np.ndarray,
@@ -87,11 +87,9 @@ def _observed_at(kfs: list[SparseKeyframe], ids: np.ndarray, newest: bool) -> tu
     xy = np.zeros((len(ids), 2))
     order = range(len(kfs)) if newest else range(len(kfs) - 1, -1, -1)
     for j in order:  # later assignments win
-        kf = kfs[j]
-        pos = np.minimum(np.searchsorted(kf.ids, ids), max(len(kf.ids) - 1, 0))
-        hit = (kf.ids[pos] == ids) if len(kf.ids) else np.zeros(len(ids), bool)
+        _, hit, pos = np.intersect1d(ids, kfs[j].ids, assume_unique=True, return_indices=True)
         where[hit] = j
-        xy[hit] = kf.xy[pos[hit]]
+        xy[hit] = kfs[j].xy[pos]
     return where, xy
 
 
@@ -102,10 +100,11 @@ def reobserve_forward(kf: SparseKeyframe, window: list[SparseKeyframe], pmap: Po
     of ``kf`` and of the window's keyframes. Returns the observations added: ``(ids (n,), xy (n, 2))``."""
     seen = np.unique(np.concatenate([k.ids for k in window])) if window else np.zeros(0, np.int64)
     has, idx = pmap.find(seen)
-    cand = np.setdiff1d(seen[has], kf.ids, assume_unique=True)
+    lost = has & ~np.isin(seen, kf.ids, assume_unique=True)  # mapped, not tracked into kf
+    cand = seen[lost]
     if len(cand) == 0:
         return np.zeros(0, np.int64), np.zeros((0, 2))
-    uv, z = project(pmap.X[pmap.find(cand)[1]], kf.T_cw, K)
+    uv, z = predict(pmap.X[idx[lost]], kf.T_cw, K)
     vis = in_view(uv, z, size)
     cand, uv = cand[vis], uv[vis]
     src, src_xy = _observed_at(window, cand, newest=True)
@@ -138,7 +137,7 @@ def extend_backward(window: list[SparseKeyframe], pmap: PointMap, new_ids: np.nd
         for j in np.unique(at[active]):  # from keyframe j one step back to j - 1
             m = np.nonzero(active & (at == j))[0]
             tgt = window[j - 1]
-            uv, z = project(X[m], tgt.T_cw, K)
+            uv, z = predict(X[m], tgt.T_cw, K)
             vis = in_view(uv, z, size)
             ok = np.zeros(len(m), bool)
             found = uv.copy()

@@ -139,11 +139,11 @@ class SparseOdometry:
         self.pmap = PointMap()
         self.keyframes: list[SparseKeyframe] = []  # live keyframes (the final BA's span)
         self.archived: list[tuple[int, np.ndarray]] = []  # (frame index, final T_cw) of older keyframes
-        self.kf_store = SpillStore(keep_in_ram=2 ** 62, prefix="stvo-sparse-kf-", ram_bytes=KEYFRAME_RAM_BYTES)
+        self.kf_store = SpillStore(keep_in_ram=None, prefix="stvo-sparse-kf-", ram_bytes=KEYFRAME_RAM_BYTES)
         self.anchor: dict[int, tuple[int, np.ndarray]] = {}  # frame -> (keyframe frame, T_cw_f T_cw_kf^-1)
         self.recent: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # frame -> (ids, xy)
         self.initialized = False
-        self._ref: tuple[int, np.ndarray, np.ndarray] | None = None  # init reference (frame, ids, xy)
+        self._ref: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # init reference (frame, ids, xy, grey)
         self._pre: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # frames of the init attempt
         self._last: list[np.ndarray] = []  # T_cw of the last two frames (constant-velocity guess)
         self._kf_tracked = 0
@@ -224,12 +224,14 @@ class SparseOdometry:
         self._pending.popleft()
         return self._process(k, image, tracks)
 
-    def _track_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """KLT into the next frame (the tracker's thread with ``pipeline``): its sorted ``(ids, xy)``."""
+    def _track_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """KLT into the next frame (the tracker's thread with ``pipeline``): its sorted ``(ids, xy)``
+        and the grey image they were tracked in (the search by projection aligns in it)."""
         t = time.perf_counter()
-        out = sorted_observations(*self.tracker.push(normalise_grey(image)))
+        grey = normalise_grey(image)
+        ids, xy = sorted_observations(*self.tracker.push(grey))
         self.seconds["tracks"] += time.perf_counter() - t
-        return out
+        return ids, xy, grey
 
     def _flush_pending(self) -> None:
         """Process the frame still in the tracker's thread (pipeline) and stop the thread."""
@@ -239,12 +241,13 @@ class SparseOdometry:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def _process(self, k: int, image: np.ndarray, tracks: tuple[np.ndarray, np.ndarray]) -> bool:
-        """Pose frame ``k`` from its tracks and make it a keyframe when it qualifies; True if it did."""
-        ids, xy = tracks
+    def _process(self, k: int, image: np.ndarray, tracks: tuple[np.ndarray, np.ndarray, np.ndarray]) -> bool:
+        """Pose frame ``k`` from its tracks ``(ids, xy, grey)`` and make it a keyframe when it
+        qualifies; True if it did."""
+        ids, xy, grey = tracks
         if not self.initialized:
             t = time.perf_counter()
-            made = self._initialise(k, ids, xy, image)
+            made = self._initialise(k, ids, xy, image, grey)
             self.seconds["mapping"] += time.perf_counter() - t
             return made
         t = time.perf_counter()
@@ -263,19 +266,19 @@ class SparseOdometry:
             self.recent[k] = (ids, xy)
             return False
         t = time.perf_counter()
-        self._add_keyframe(SparseKeyframe(k, T, ids, xy), image)
+        self._add_keyframe(SparseKeyframe(k, T, ids, xy), image, grey)
         self.seconds["mapping"] += time.perf_counter() - t
         return True
 
     # -- initialisation ----------------------------------------------------------------------------
-    def _initialise(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray) -> bool:
+    def _initialise(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray, grey: np.ndarray) -> bool:
         if self._ref is None or k - self._ref[0] > MAX_INIT_FRAMES:
-            self._restart_init(k, ids, xy, image)
+            self._restart_init(k, ids, xy, image, grey)
             return False
-        k0, ids0, xy0 = self._ref
+        k0, ids0, xy0, grey0 = self._ref
         common, a, b = _shared(ids0, xy0, ids, xy)
         if len(common) < MIN_INIT_TRACKS:
-            self._restart_init(k, ids, xy, image)
+            self._restart_init(k, ids, xy, image, grey)
             return False
         self._pre[k] = (ids, xy)
         self.kf_store.put(("pending", k), {"image": image})  # a keyframe if the attempt succeeds here
@@ -299,7 +302,7 @@ class SparseOdometry:
             return False
         self.pmap, self.keyframes, self.initialized = pmap, kfs, True
         if self.sp.reobserve:
-            self._greys = {k0: normalise_grey(self.kf_store.get(("pending", k0))["image"]), k: normalise_grey(image)}
+            self._greys = {k0: grey0, k: grey}
         for kf in kfs:  # their images were held under the pending key
             self.kf_store.put(kf.frame_index, self.kf_store.pop(("pending", kf.frame_index)))
         for j, (ids_j, xy_j) in self._pre.items():  # the frames in between, by PnP against the new map
@@ -318,13 +321,13 @@ class SparseOdometry:
                        "tracked far enough before it)")
         return True
 
-    def _restart_init(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray) -> None:
+    def _restart_init(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray, grey: np.ndarray) -> None:
         for j in self._pre:
             self.kf_store.pop(("pending", j), None)
         if self._ref is not None:
             self.kf_store.pop(("pending", self._ref[0]), None)
         self._pre.clear()
-        self._ref = (k, ids, xy)
+        self._ref = (k, ids, xy, grey)
         self.kf_store.put(("pending", k), {"image": image})
 
     # -- tracking ----------------------------------------------------------------------------------
@@ -386,11 +389,11 @@ class SparseOdometry:
         return guess
 
     # -- mapping -----------------------------------------------------------------------------------
-    def _add_keyframe(self, kf: SparseKeyframe, image: np.ndarray) -> None:
+    def _add_keyframe(self, kf: SparseKeyframe, image: np.ndarray, grey: np.ndarray) -> None:
         sp = self.sp
         n_win = sp.window + sp.n_fixed
         if sp.reobserve:  # the map points its tracks lost, searched by projection (stvo.vo.reobserve)
-            self._greys[kf.frame_index] = normalise_grey(image)
+            self._greys[kf.frame_index] = grey
             found, _ = reobserve_forward(kf, self.keyframes[-(n_win - 1):], self.pmap, self._greys, self.K, self.size,
                                          sp.outlier_px)
             self.n_reobserved += len(found)

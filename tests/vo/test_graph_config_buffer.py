@@ -186,7 +186,7 @@ def test_spill_store_bounded_ram_roundtrip(tmp_path):
 
 def test_spill_store_byte_budget_keeps_what_fits_and_spills_the_oldest():
     entry = 4 * 5 * 4 + 8  # bytes of one entry below: a (4, 5) float32 and one int64
-    s = SpillStore(keep_in_ram=100, ram_bytes=3 * entry)
+    s = SpillStore(keep_in_ram=None, ram_bytes=3 * entry)
     arrays = {k: {"a": np.full((4, 5), k, np.float32), "b": np.array([k], np.int64)} for k in range(8)}
     for k in range(3):
         s.put(k, arrays[k])

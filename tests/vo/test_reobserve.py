@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from stvo.vo.reobserve import align_at_prediction, extend_backward, project, reobserve_forward
+from stvo.vo.reobserve import align_at_prediction, extend_backward, predict, reobserve_forward
 from stvo.vo.sparse_map import PointMap, SparseKeyframe
 
 W, H = 320, 240
@@ -85,7 +85,7 @@ def test_forward_search_adds_the_lost_points_at_their_true_positions():
     err = np.linalg.norm(kf_b.xy - truth_b[pos], axis=1)
     assert np.median(err) < 0.02 and err.max() < 0.1
     # the prediction was 0.8 px off: the positions are the image's, not the projection's
-    pred, _ = project(X[pos], kf_b.T_cw, K)
+    pred, _ = predict(X[pos], kf_b.T_cw, K)
     assert np.median(np.linalg.norm(pred - truth_b[pos], axis=1)) > 0.7
 
 
