@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Sets up everything `make demo` and `make test` need on a fresh machine:
 #   1. the Debian packages Open3D needs (libusb-1.0-0 to import, libvulkan1 + mesa-vulkan-drivers
-#      for offscreen rendering on the CPU), installed with apt-get when running as root;
+#      for offscreen rendering on the CPU), and a C compiler and Python's headers when missing (the
+#      point BA's inner loops, stvo/geom/_point_ba_c.c, are built at install), installed with
+#      apt-get when running as root;
 #   2. Debian's chromium for the test that opens report.html in a real headless browser (root only;
 #      otherwise that test is skipped outside CI and the command is printed);
 #   3. a virtual environment in $VENV (default .venv) with numpy and torch==2.13.0 installed FIRST
@@ -20,13 +22,16 @@ missing=""
 for p in $APT_PKGS; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"
 done
+command -v cc >/dev/null || missing="$missing gcc"
+"$PYTHON" -c "import os, sysconfig, sys; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))" \
+  || missing="$missing python3-dev"
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
     echo "[setup] installing Debian packages:$missing"
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing) >/dev/null \
       || { echo "[setup] apt-get failed; run: apt-get update && apt-get install -y$missing" >&2; exit 1; }
   else
-    echo "[setup] Open3D needs Debian packages that are missing. Run as root:" >&2
+    echo "[setup] Debian packages that Open3D or the build need are missing. Run as root:" >&2
     echo "        apt-get update && apt-get install -y$missing" >&2
   fi
 fi
@@ -62,7 +67,9 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PIP="$VENV/bin/python -m pip"
 stamp="$VENV/.stvo-setup-stamp"
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+# (re)install when the project's metadata or its compiled part changed, or the built extension is gone
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ setup.py -nt "$stamp" ] \
+    || [ stvo/geom/_point_ba_c.c -nt "$stamp" ] || ! ls stvo/geom/_point_ba_c*.so >/dev/null 2>&1; then
   echo "[setup] installing numpy and $TORCH_SPEC"
   # (the grep drops pip's noise about optional local index folders; pip's own status decides)
   $PIP install -q numpy "$TORCH_SPEC" 2>&1 | { grep -v "is ignored: it is neither" || true; }
@@ -71,7 +78,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "[setup] installing stvo-map (editable, with the dev and viewer extras)"
   $PIP install -q -e '.[dev,viewer]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
   [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev,viewer] failed" >&2; exit 1; }
-  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest" \
+  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest, stvo.geom._point_ba_c" \
     || { echo "[setup] the project's dependencies failed to import" >&2; exit 1; }
   touch "$stamp"
 fi

@@ -25,8 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
 from scipy.linalg import cho_factor, cho_solve
+
+from stvo.geom import point_ba_kernels as kernels
+from stvo.geom.point_ba_kernels import MIN_DEPTH
 
 # Huber threshold in pixels: KLT corners are accurate to a few tenths of a pixel (forward-backward
 # checked); residuals beyond ~1 px are outliers or moving objects and get weight 1/|r|.
@@ -38,9 +40,6 @@ LM_DOWN = 1.0 / 3.0
 LM_UP = 4.0
 # Stop when the relative cost decrease of an accepted step falls below this.
 REL_TOL = 1e-6
-# Points closer than this (camera z, in the map's units) have no useful Jacobian; they are dropped
-# from a step's normal equations.
-MIN_DEPTH = 1e-6
 
 
 @dataclass
@@ -105,121 +104,6 @@ def reprojection(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.n
     return r, Xc
 
 
-def _jacobians(T_cw: np.ndarray, Xc: np.ndarray, f_obs: np.ndarray, fx: float, fy: float):
-    """The reprojection Jacobian per observation, written out: ``J (M, 2, 9)``, of ``(u, v)`` with
-    respect to the left twist ``(omega, v)`` of the observing pose (columns 0-5, ``d Xc / d xi =
-    [-[Xc]x | I]``) and to the world point (columns 6-8, ``d Xc / d X = R``); zero where the point
-    is not in front of the camera."""
-    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
-    good = z > MIN_DEPTH
-    iz = np.where(good, 1.0 / np.where(good, z, 1.0), 0.0)
-    xz, yz = x * iz, y * iz
-    a, b = fx * iz, fy * iz
-    J = np.zeros((len(x), 2, 9))
-    Jc = J[:, :, :6]
-    Jc[:, 0, 0] = -fx * xz * yz
-    Jc[:, 0, 1] = fx * (1.0 + xz * xz) * good
-    Jc[:, 0, 2] = -fx * yz
-    Jc[:, 0, 3] = a
-    Jc[:, 0, 5] = -a * xz
-    Jc[:, 1, 0] = -fy * (1.0 + yz * yz) * good
-    Jc[:, 1, 1] = fy * xz * yz
-    Jc[:, 1, 2] = fy * xz
-    Jc[:, 1, 4] = b
-    Jc[:, 1, 5] = -b * yz
-    # d (u, v) / d X = (d (u, v) / d Xc) R, and d (u, v) / d Xc is the translation part of Jc
-    J[:, :, 6:] = Jc[:, :, 3:] @ T_cw[:, :3, :3][f_obs]
-    return J
-
-
-def _inv_sym3(A: np.ndarray, lam: float) -> np.ndarray:
-    """``(A + lam I)^-1`` for ``(P, 3, 3)`` symmetric positive semi-definite ``A`` and ``lam > 0``
-    (adjugate over determinant, vectorised: LAPACK's per-matrix call costs more at this size)."""
-    a, b, c = A[:, 0, 0] + lam, A[:, 0, 1], A[:, 0, 2]
-    d, e, f = A[:, 1, 1] + lam, A[:, 1, 2], A[:, 2, 2] + lam
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    idet = 1.0 / (a * c00 + b * c01 + c * c02)
-    return np.stack([np.stack([c00, c01, c02], -1), np.stack([c01, c11, c12], -1),
-                     np.stack([c02, c12, c22], -1)], -2) * idet[:, None, None]
-
-
-# The Schur product Hcp Hpp^-1 Hpc as one dense matrix product (BLAS) when that costs less than the
-# sparse block product: dense work 216 F^2 P multiply-adds against 108 per pair of observations of a
-# point (the sparse product's), with BLAS this many times faster per multiply-add than scipy's block
-# loops (measured on the sparse frontend's window BAs: 10 free keyframes, ~900 points, ~20,000 pairs).
-DENSE_SCHUR_SPEEDUP = 20.0
-
-
-class _Coupling:
-    """The pose-point coupling ``Hcp`` (6F x 3P: a 6 x 3 block per observation in a free frame) of
-    the normal equations, and the products the Schur complement needs. Its sparsity is the same
-    in every iteration; it is held as a dense matrix when small (:data:`DENSE_SCHUR_SPEEDUP`), else
-    as block-sparse (BSR) matrices.
-
-    Args:
-        fc: (M,) free-frame column of each observation (-1 in a fixed frame).
-        p_obs: (M,) point of each observation.
-        F, P: free frames, points.
-    """
-
-    def __init__(self, fc: np.ndarray, p_obs: np.ndarray, F: int, P: int):
-        self.F, self.P = F, P
-        om = np.nonzero(fc >= 0)[0]
-        self.om = om[np.lexsort((p_obs[om], fc[om]))]  # block-row order (by frame), as BSR wants
-        self.fc, self.p = fc[self.om], p_obs[self.om]
-        per_point = np.bincount(self.p, minlength=P)
-        self.dense = 216.0 * F * F * P <= DENSE_SCHUR_SPEEDUP * 108.0 * float(np.sum(per_point ** 2))
-        if not self.dense:
-            self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.fc, minlength=F))])
-            order = np.lexsort((self.fc, self.p))  # by point: Hpc's block rows
-            self.omT, self.fcT = self.om[order], self.fc[order]
-            self.indptrT = np.concatenate([[0], np.cumsum(per_point)])
-
-    def set_blocks(self, Hcp_m: np.ndarray) -> None:
-        """This iteration's blocks: ``Hcp_m (M, 6, 3)``, one per observation."""
-        self.blocks = Hcp_m[self.om]
-        if self.dense:
-            self.Hcp = self._scatter(self.blocks)
-        else:
-            self.HpcT = sparse.bsr_matrix((np.swapaxes(Hcp_m[self.omT], 1, 2), self.fcT, self.indptrT),
-                                          shape=(3 * self.P, 6 * self.F))
-
-    def _scatter(self, blocks: np.ndarray) -> np.ndarray:
-        D = np.zeros((self.F, 6, self.P, 3))
-        D[self.fc, :, self.p, :] = blocks  # a point is seen at most once per frame: no two blocks collide
-        return D.reshape(6 * self.F, 3 * self.P)
-
-    def schur(self, Hpp_inv: np.ndarray, gp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(Hcp Hpp^-1 Hpc (6F, 6F), Hcp Hpp^-1 gp (6F,))`` for the points' inverse blocks
-        ``Hpp_inv (P, 3, 3)`` and their gradient ``gp (3P,)``."""
-        if self.dense:  # Hcp Hpp^-1 column block by column block (zeros included: cheaper than a scatter)
-            Yd = np.einsum("apk,pkl->apl", self.Hcp.reshape(-1, self.P, 3), Hpp_inv, optimize=True)
-            Yd = Yd.reshape(6 * self.F, 3 * self.P)
-            return Yd @ self.Hcp.T, Yd @ gp
-        Y = self.blocks @ Hpp_inv[self.p]  # the blocks of Hcp Hpp^-1 (same sparsity)
-        Ys = sparse.bsr_matrix((Y, self.p, self.indptr), shape=(6 * self.F, 3 * self.P))
-        return (Ys @ self.HpcT).toarray(), Ys @ gp
-
-    def hpc_times(self, dc: np.ndarray) -> np.ndarray:
-        """``Hpc dc (3P,)`` for a pose step ``dc (6F,)``."""
-        return self.Hcp.T @ dc if self.dense else self.HpcT @ dc
-
-
-def _segment_matrix(index: np.ndarray, n: int) -> sparse.csr_matrix:
-    """The ``(n, M)`` 0/1 matrix with a one at ``(index[m], m)``: ``S @ values`` sums ``values``
-    per segment (built once per BA; one sparse product per sum instead of a bincount per component)."""
-    M = len(index)
-    return sparse.csr_matrix((np.ones(M), (np.asarray(index, np.int64), np.arange(M))), shape=(n, M))
-
-
-def _segment_sum(seg: sparse.csr_matrix, values: np.ndarray) -> np.ndarray:
-    """``out[i] = sum of values[m] with index[m] == i`` for the segments of :func:`_segment_matrix`:
-    ``(M, ...)`` -> ``(n, ...)``."""
-    flat = values.reshape(values.shape[0], -1)
-    return np.asarray(seg @ flat).reshape((seg.shape[0],) + values.shape[1:])
-
-
 def _add_prior(H: np.ndarray, g: np.ndarray, col: np.ndarray, info: np.ndarray, pairs: np.ndarray, e, Ji, Jj) -> None:
     """Add the priors' Gauss-Newton blocks ``J^T info J`` / ``J^T info e`` to the reduced camera
     system ``H (6F, 6F)``, ``g (6F,)`` in place (fixed frames, ``col < 0``, drop out); ``info``
@@ -237,16 +121,6 @@ def _add_prior(H: np.ndarray, g: np.ndarray, col: np.ndarray, info: np.ndarray, 
             np.add.at(H, (ra, rb), blk[ok])
         ok = ca >= 0
         np.add.at(g, (ca[ok][:, None] * 6 + np.arange(6)[None, :]), ga[ok])
-
-
-def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
-    n = np.linalg.norm(r, axis=1)
-    return np.where(n <= delta, 1.0, delta / np.maximum(n, 1e-12))
-
-
-def _robust_cost(r: np.ndarray, delta: float) -> float:
-    n = np.linalg.norm(r, axis=1)
-    return float(np.sum(np.where(n <= delta, 0.5 * n ** 2, delta * (n - 0.5 * delta))))
 
 
 @dataclass
@@ -348,10 +222,9 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     """
     T_cw = np.array(T_cw, dtype=np.float64)
     X = np.array(X, dtype=np.float64)
-    f_obs, p_obs = np.asarray(f_obs, np.int64), np.asarray(p_obs, np.int64)
-    uv = np.asarray(uv, np.float64)
+    f_obs, p_obs = np.ascontiguousarray(f_obs, np.int64), np.ascontiguousarray(p_obs, np.int64)
+    uv = np.ascontiguousarray(uv, np.float64)
     N, P, M = len(T_cw), len(X), len(f_obs)
-    fx, fy = (float(v) for v in np.asarray(intrinsics)[:2])
     is_fixed = np.zeros(N, bool)
     is_fixed[np.asarray(list(fixed), np.int64)] = True
     if not is_fixed.any():
@@ -359,46 +232,28 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
     col = np.cumsum(~is_fixed) - 1  # free pose -> block column
     col[is_fixed] = -1
     F = int((~is_fixed).sum())
-    r, Xc = reprojection(T_cw, X, f_obs, p_obs, uv, intrinsics)
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics)[:4])
     e_pr, Ji_pr, Jj_pr, cost_pr, w_pr = _prior_terms(T_cw, prior)
-    cost = _robust_cost(r, huber_px)
+    cost = kernels.robust_cost(T_cw, X, f_obs, p_obs, uv, fx, fy, cx, cy, huber_px)
     rms0 = float(np.sqrt(2.0 * cost / max(M, 1)))
     lam, accepted, it, last_chol = None, 0, 0, None
-    seg_p = _segment_matrix(p_obs, P)  # observation -> point
-    fc = col[f_obs]  # observation -> free frame (-1: a fixed frame, whose observations sum to nothing)
-    keep = fc >= 0
-    seg_c = sparse.csr_matrix((np.ones(int(keep.sum())), (fc[keep], np.nonzero(keep)[0])), shape=(F, M))
-    coupling = _Coupling(fc, p_obs, F, P)
-    diag6 = np.arange(F)[:, None] * 6 + np.arange(6)[None, :]
+    fc = col[f_obs]  # observation -> free frame (-1: a fixed frame)
+    order, indptr = kernels.point_groups(p_obs, P)
+    diag = np.diag_indices(6 * F)
     for it in range(1, iterations + 1):
-        J = _jacobians(T_cw, Xc, f_obs, fx, fy)  # (M, 2, 9): pose, then point
-        w = _huber_weights(r, huber_px) * (Xc[:, 2] > MIN_DEPTH)
-        J_wT = np.swapaxes(J * w[:, None, None], 1, 2)  # (M, 9, 2)
-        H_m = J_wT @ J  # (M, 9, 9): one product for the pose, point and coupling blocks
-        g_m = (J_wT @ r[:, :, None])[..., 0]  # (M, 9)
-        Hcc_m, Hpp_m, Hcp_m = H_m[:, :6, :6], H_m[:, 6:, 6:], H_m[:, :6, 6:]
-        gc_m, gp_m = g_m[:, :6], g_m[:, 6:]
-        Hpp = _segment_sum(seg_p, Hpp_m)
-        gp = _segment_sum(seg_p, gp_m)
-        Hcc = _segment_sum(seg_c, Hcc_m)
-        gc = _segment_sum(seg_c, gc_m)
+        Hcc, gc, Hpp, gp, Hcp = kernels.normal_equations(T_cw, X, f_obs, p_obs, uv, fx, fy, cx, cy, huber_px, fc, F)
         if lam is None:
-            diag_mean = np.mean(np.concatenate([np.einsum("fii->fi", Hcc).ravel(), np.einsum("pii->pi", Hpp).ravel()]))
+            diag_mean = np.mean(np.concatenate([np.diagonal(Hcc), np.einsum("pii->pi", Hpp).ravel()]))
             lam = LM_INIT * max(diag_mean, 1e-12)
-        coupling.set_blocks(Hcp_m)
-        Hcc_dense = np.zeros((6 * F, 6 * F))  # block diagonal
-        Hcc_dense[diag6[:, :, None], diag6[:, None, :]] = Hcc
-        gc_all = gc.reshape(-1).copy()
         if e_pr is not None:
-            _add_prior(Hcc_dense, gc_all, col, prior.info * w_pr[:, None, None], prior.pairs, e_pr, Ji_pr, Jj_pr)
+            _add_prior(Hcc, gc, col, prior.info * w_pr[:, None, None], prior.pairs, e_pr, Ji_pr, Jj_pr)
         improved = False
         for _ in range(10):  # LM retries with larger damping
-            Hpp_inv = _inv_sym3(Hpp, lam)
             # reduced camera system S = Hcc - Hcp Hpp^-1 Hpc, and its right-hand side gc - Hcp Hpp^-1 gp
-            reduction, rhs_reduction = coupling.schur(Hpp_inv, gp.reshape(-1))
-            Sm = Hcc_dense - reduction
-            Sm[np.diag_indices(6 * F)] += lam
-            rhs = gc_all - rhs_reduction
+            reduction, rhs_reduction, Hpp_inv = kernels.schur_complement(Hcp, Hpp, gp, lam, fc, order, indptr, F)
+            Sm = Hcc - reduction
+            Sm[diag] += lam
+            rhs = gc - rhs_reduction
             try:  # the damped reduced system is symmetric positive definite
                 chol = cho_factor(Sm, check_finite=False)
                 dc = -cho_solve(chol, rhs, check_finite=False).reshape(F, 6)
@@ -406,17 +261,15 @@ def point_ba(T_cw: np.ndarray, X: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarr
                 lam *= LM_UP
                 continue
             # back-substitution: dX = -Hpp^-1 (gp + Hpc dc)
-            t = gp.reshape(-1) + coupling.hpc_times(dc.reshape(-1))
-            dX = -(Hpp_inv @ t.reshape(P, 3)[:, :, None])[..., 0]
+            dX = kernels.back_substitute(Hcp, Hpp_inv, gp, dc, fc, order, indptr)
             T_new = T_cw.copy()
             T_new[~is_fixed] = se3_exp(dc) @ T_cw[~is_fixed]
             X_new = X + dX
-            r_new, Xc_new = reprojection(T_new, X_new, f_obs, p_obs, uv, intrinsics)
             pr_new = _prior_terms(T_new, prior)
-            cost_new = _robust_cost(r_new, huber_px)
+            cost_new = kernels.robust_cost(T_new, X_new, f_obs, p_obs, uv, fx, fy, cx, cy, huber_px)
             if np.isfinite(cost_new + pr_new[3]) and cost_new + pr_new[3] < cost + cost_pr:
                 rel = (cost + cost_pr - cost_new - pr_new[3]) / max(cost + cost_pr, 1e-12)
-                T_cw, X, r, Xc, cost = T_new, X_new, r_new, Xc_new, cost_new
+                T_cw, X, cost = T_new, X_new, cost_new
                 e_pr, Ji_pr, Jj_pr, cost_pr, w_pr = pr_new
                 last_chol = chol
                 lam *= LM_DOWN

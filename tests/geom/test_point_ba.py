@@ -48,25 +48,116 @@ def test_noise_free_observations_recover_the_true_poses_from_a_perturbed_start()
     np.testing.assert_array_equal(res.T_cw[:2], T0[:2])
 
 
-@pytest.mark.parametrize("dense_schur", [True, False])
-def test_the_dense_and_the_sparse_schur_products_solve_the_same_problem(monkeypatch, dense_schur):
-    """point_ba holds the pose-point coupling dense (BLAS) or block-sparse by size: both must recover
-    the true poses, and take the same steps (the sparse-frontend's window BAs use one, its final BA
-    the other)."""
-    import stvo.geom.point_ba as pba
+def _numeric_system(T_cw, X, f, p, uv, fixed, delta=1.0, eps=1e-6):
+    """The IRLS normal equations built the slow way, for the compiled ones to match: the full
+    (2M, 6F + 3P) Jacobian of :func:`reprojection` by central differences (left twists of the free
+    poses, then the points), Huber weights from the residuals."""
+    free = [k for k in range(len(T_cw)) if k not in fixed]
+    F, P, M = len(free), len(X), len(f)
+    r0 = reprojection(T_cw, X, f, p, uv, K)[0].ravel()
+    J = np.zeros((2 * M, 6 * F + 3 * P))
+    for c, k in enumerate(free):
+        for i in range(6):
+            xi = np.zeros((1, 6))
+            xi[0, i] = eps
+            Tp, Tm = T_cw.copy(), T_cw.copy()
+            Tp[k] = se3_exp(xi)[0] @ T_cw[k]
+            Tm[k] = se3_exp(-xi)[0] @ T_cw[k]
+            J[:, 6 * c + i] = (reprojection(Tp, X, f, p, uv, K)[0] - reprojection(Tm, X, f, p, uv, K)[0]).ravel() / (2 * eps)
+    for q in range(P):
+        for i in range(3):
+            Xp, Xm = X.copy(), X.copy()
+            Xp[q, i] += eps
+            Xm[q, i] -= eps
+            J[:, 6 * F + 3 * q + i] = (reprojection(T_cw, Xp, f, p, uv, K)[0]
+                                       - reprojection(T_cw, Xm, f, p, uv, K)[0]).ravel() / (2 * eps)
+    n = np.linalg.norm(r0.reshape(-1, 2), axis=1)
+    w = np.repeat(np.where(n <= delta, 1.0, delta / n), 2)
+    return J.T @ (w[:, None] * J), J.T @ (w * r0), F
 
+
+def _small_problem(seed=2):
+    T_cw, X, f, p, uv, rng = _scene(n_frames=6, n_points=40, seed=seed)
+    noisy = uv + rng.normal(0, 0.5, uv.shape)
+    noisy[::7] += 4.0  # beyond the Huber threshold: down-weighted observations
+    T0 = se3_exp(rng.normal(0, 0.003, (len(T_cw), 6))) @ T_cw
+    X0 = X + rng.normal(0, 0.02, X.shape)
+    return T0, X0, f, p, noisy
+
+
+def test_compiled_normal_equations_match_a_numerical_jacobian():
+    from stvo.geom import point_ba_kernels as kern
+
+    T, X, f, p, uv = _small_problem()
+    fixed = [0, 1]
+    H, g, F = _numeric_system(T, X, f, p, uv, fixed)
+    col = np.array([-1, -1] + list(range(len(T) - 2)))
+    Hcc, gc, Hpp, gp, Hcp = kern.normal_equations(T, X, f, p, uv, *K, 1.0, col[f], F)
+    n6 = 6 * F
+    scale = np.abs(H).max()
+    block_diag = np.kron(np.eye(F), np.ones((6, 6))) > 0  # a pose's own block; other pose pairs share nothing
+    np.testing.assert_allclose(Hcc[block_diag], H[:n6, :n6][block_diag], atol=1e-5 * scale)
+    assert not Hcc[~block_diag].any() and not H[:n6, :n6][~block_diag].any()
+    np.testing.assert_allclose(gc, g[:n6], atol=1e-5 * np.abs(g).max())
+    P = len(X)
+    Hpp_ref = np.stack([H[n6 + 3 * q:n6 + 3 * q + 3, n6 + 3 * q:n6 + 3 * q + 3] for q in range(P)])
+    np.testing.assert_allclose(Hpp, Hpp_ref, atol=1e-5 * scale)
+    np.testing.assert_allclose(gp.ravel(), g[n6:], atol=1e-5 * np.abs(g).max())
+    # the coupling, scattered per observation into (free pose, point) blocks
+    Hcp_ref = np.zeros((n6, 3 * P))
+    for m in np.nonzero(col[f] >= 0)[0]:
+        Hcp_ref[6 * col[f[m]]:6 * col[f[m]] + 6, 3 * p[m]:3 * p[m] + 3] += Hcp[m]
+    np.testing.assert_allclose(Hcp_ref, H[:n6, n6:], atol=1e-5 * scale)
+    assert not Hcp[col[f] < 0].any()
+    r = reprojection(T, X, f, p, uv, K)[0]
+    n = np.linalg.norm(r, axis=1)
+    assert kern.robust_cost(T, X, f, p, uv, *K, 1.0) == pytest.approx(
+        np.sum(np.where(n <= 1.0, 0.5 * n ** 2, n - 0.5)), rel=1e-12)
+
+
+def test_schur_complement_and_back_substitution_solve_the_full_damped_system():
+    from stvo.geom import point_ba_kernels as kern
+
+    T, X, f, p, uv = _small_problem(seed=5)
+    col = np.array([-1] + list(range(len(T) - 1)))
+    F, P = len(T) - 1, len(X)
+    Hcc, gc, Hpp, gp, Hcp = kern.normal_equations(T, X, f, p, uv, *K, 1.0, col[f], F)
+    n6 = 6 * F
+    H = np.zeros((n6 + 3 * P, n6 + 3 * P))  # the full system, assembled densely from the blocks
+    H[:n6, :n6] = Hcc
+    for q in range(P):
+        H[n6 + 3 * q:n6 + 3 * q + 3, n6 + 3 * q:n6 + 3 * q + 3] = Hpp[q]
+    for m in np.nonzero(col[f] >= 0)[0]:
+        H[6 * col[f[m]]:6 * col[f[m]] + 6, n6 + 3 * p[m]:n6 + 3 * p[m] + 3] = Hcp[m]
+    H[n6:, :n6] = H[:n6, n6:].T
+    lam = 0.3 * np.mean(np.diag(H))
+    full = -np.linalg.solve(H + lam * np.eye(len(H)), np.r_[gc, gp.ravel()])
+    order, indptr = kern.point_groups(p, P)
+    red, rhs, Hinv = kern.schur_complement(Hcp, Hpp, gp, lam, col[f], order, indptr, F)
+    np.testing.assert_allclose(red, red.T, atol=1e-9 * np.abs(red).max())
+    np.testing.assert_allclose(Hinv, np.linalg.inv(Hpp + lam * np.eye(3)), rtol=1e-9, atol=1e-12)
+    dc = -np.linalg.solve(Hcc - red + lam * np.eye(n6), gc - rhs).reshape(F, 6)
+    dX = kern.back_substitute(Hcp, Hinv, gp, dc, col[f], order, indptr)
+    step = np.abs(full).max()
+    np.testing.assert_allclose(dc.ravel(), full[:n6], atol=1e-8 * step)
+    np.testing.assert_allclose(dX.ravel(), full[n6:], atol=1e-8 * step)
+
+
+def test_kernels_refuse_arrays_of_the_wrong_size():
+    from stvo.geom import point_ba_kernels as kern
+
+    T, X, f, p, uv = _small_problem()
+    with pytest.raises(ValueError, match="uv"):
+        kern.robust_cost(T, X, f, p, uv[:-1], *K, 1.0)
+
+
+def test_noisy_observations_reach_the_least_squares_optimum():
     T_cw, X, f, p, uv, rng = _scene(seed=4)
     noisy = uv + rng.normal(0, 0.3, uv.shape)
     T0 = se3_exp(rng.normal(0, 0.01, (len(T_cw), 6))) @ T_cw
     T0[:2] = T_cw[:2]
     X0 = X + rng.normal(0, 0.05, X.shape)
-    monkeypatch.setattr(pba, "DENSE_SCHUR_SPEEDUP", 1e12 if dense_schur else 0.0)
-    assert pba._Coupling(np.where(f >= 2, f - 2, -1), p, len(T_cw) - 2, len(X)).dense == dense_schur
     res = point_ba(T0, X0, f, p, noisy, K, fixed=[0, 1], iterations=30)
-    monkeypatch.setattr(pba, "DENSE_SCHUR_SPEEDUP", 0.0 if dense_schur else 1e12)
-    other = point_ba(T0, X0, f, p, noisy, K, fixed=[0, 1], iterations=30)
-    assert res.iterations == other.iterations
-    np.testing.assert_allclose(res.T_cw, other.T_cw, atol=1e-9)
 
     def pos_err(T):
         return np.abs(np.linalg.inv(T)[:, :3, 3] - np.linalg.inv(T_cw)[:, :3, 3]).max()

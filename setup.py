@@ -1,0 +1,7 @@
+"""The compiled part of the package (everything else is in pyproject.toml): the point BA's inner
+loops (stvo/geom/_point_ba_c.c, wrapped by stvo.geom.point_ba_kernels). ``-ffp-contract=off``: no
+fused multiply-adds, so every machine computes the same IEEE results."""
+from setuptools import Extension, setup
+
+setup(ext_modules=[Extension("stvo.geom._point_ba_c", ["stvo/geom/_point_ba_c.c"],
+                             extra_compile_args=["-O2", "-ffp-contract=off"])])
