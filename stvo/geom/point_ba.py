@@ -1,4 +1,4 @@
-"""Sparse bundle adjustment of camera poses and 3D points from pixel observations (numpy, float64).
+"""Sparse bundle adjustment of camera poses and 3D points from pixel observations (float64).
 
 The VO's own BA (:mod:`stvo.geom.ba`) works on dense 1/8-resolution flow; this one works on
 full-resolution point tracks (e.g. KLT corners), the classical SfM problem:
@@ -10,6 +10,10 @@ over the world-to-camera poses ``T_cw`` of the free frames and the world points 
 equations; the point blocks (3 x 3 each) are eliminated by the Schur complement, so each step
 solves one dense ``6 F x 6 F`` system for the ``F`` free poses (Triggs et al., "Bundle Adjustment -
 A Modern Synthesis", 2000, section 6.1; the same reduction as COLMAP's and Ceres' Schur solver).
+
+The per-observation work of each iteration (residuals, Jacobians, the normal equations' blocks,
+the Schur complement, the back-substitution) runs in compiled loops
+(:mod:`stvo.geom.point_ba_kernels`); the damped reduced system is solved by Cholesky (LAPACK).
 
 Pose updates are left-multiplied: ``T_cw <- exp(xi) T_cw`` with ``xi = (omega, v)`` (rotation
 vector first). Monocular gauge: the caller fixes at least one pose; the global scale is held by
