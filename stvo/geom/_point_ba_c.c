@@ -1,8 +1,9 @@
 /* Inner loops of the point bundle adjustment (stvo.geom.point_ba), in C.
  *
- * Called through stvo/geom/point_ba_kernels.py, which documents the conventions and checks the
- * arrays (C-contiguous float64 / int64, the right sizes) before they reach these loops. Arrays
- * are passed by the buffer protocol; outputs are preallocated (zeroed) by the caller.
+ * Called through stvo/geom/point_ba_kernels.py, which documents the conventions and makes the
+ * arrays C-contiguous float64 / int64. Arrays are passed by the buffer protocol; outputs are
+ * preallocated (zeroed) by the caller. Every buffer's size and every index is checked here
+ * (ValueError) before a loop reads through it.
  * Plain IEEE double arithmetic in a fixed order: results are deterministic.
  */
 #define PY_SSIZE_T_CLEAN
@@ -29,6 +30,25 @@ static inline void project(const Obs *o, Py_ssize_t m, double *x, double *y, dou
     double zs = fabs(*z) < MIN_DEPTH ? MIN_DEPTH : *z;
     *u = o->fx * *x / zs + o->cx;
     *v = o->fy * *y / zs + o->cy;
+}
+
+/* 1 if every observation's frame is in [0, N) and its point in [0, P). */
+static int obs_in_range(const Obs *o, Py_ssize_t M, Py_ssize_t N, Py_ssize_t P) {
+    for (Py_ssize_t m = 0; m < M; m++)
+        if (o->f[m] < 0 || o->f[m] >= N || o->p[m] < 0 || o->p[m] >= P) return 0;
+    return 1;
+}
+
+/* 1 if the point groups are a valid CSR over M observations (indptr from 0 to M, non-decreasing;
+   order in [0, M)) and every free column in [-1, F). */
+static int groups_valid(const int64_t *order, const int64_t *indptr, const int64_t *fc, Py_ssize_t M,
+                        Py_ssize_t P, Py_ssize_t F) {
+    if (indptr[0] != 0 || indptr[P] != M) return 0;
+    for (Py_ssize_t q = 0; q < P; q++)
+        if (indptr[q + 1] < indptr[q]) return 0;
+    for (Py_ssize_t m = 0; m < M; m++)
+        if (order[m] < 0 || order[m] >= M || fc[m] < -1 || fc[m] >= F) return 0;
+    return 1;
 }
 
 static double robust_cost_c(const Obs *o, Py_ssize_t M, double delta) {
@@ -149,6 +169,11 @@ static void back_substitute_c(const double *Hcp, const double *Hinv, const doubl
 
 /* ---- Python bindings: buffers in, sizes checked against the declared counts -------------------- */
 
+static int fail(const char *msg) {
+    PyErr_SetString(PyExc_ValueError, msg);
+    return 0;
+}
+
 static int need(Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name) {
     if (b->len != items * itemsize) {
         PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, b->len, items * itemsize);
@@ -173,6 +198,9 @@ static PyObject *py_robust_cost(PyObject *self, PyObject *args) {
              && need(&uv, 2 * M, 8, "uv");
     if (ok) {
         o.T = T.buf; o.X = X.buf; o.uv = uv.buf; o.f = f.buf; o.p = p.buf;
+        ok = obs_in_range(&o, M, N, P) || fail("an observation's frame or point index is out of range");
+    }
+    if (ok) {
         Py_BEGIN_ALLOW_THREADS
         cost = robust_cost_c(&o, M, delta);
         Py_END_ALLOW_THREADS
@@ -195,6 +223,12 @@ static PyObject *py_normal_equations(PyObject *self, PyObject *args) {
              && need(&Hcp, 18 * M, 8, "Hcp");
     if (ok) {
         o.T = T.buf; o.X = X.buf; o.uv = uv.buf; o.f = f.buf; o.p = p.buf;
+        ok = obs_in_range(&o, M, N, P) || fail("an observation's frame or point index is out of range");
+        for (Py_ssize_t m = 0; ok && m < M; m++)
+            if (((const int64_t *)fc.buf)[m] < -1 || ((const int64_t *)fc.buf)[m] >= F)
+                ok = fail("a free-pose column is out of range");
+    }
+    if (ok) {
         Py_BEGIN_ALLOW_THREADS
         normal_equations_c(&o, M, delta, fc.buf, F, Hcc.buf, gc.buf, Hpp.buf, gp.buf, Hcp.buf);
         Py_END_ALLOW_THREADS
@@ -214,6 +248,7 @@ static PyObject *py_schur_complement(PyObject *self, PyObject *args) {
     int ok = need(&Hcp, 18 * M, 8, "Hcp") && need(&Hpp, 9 * P, 8, "Hpp") && need(&gp, 3 * P, 8, "gp")
              && need(&fc, M, 8, "fc") && need(&order, M, 8, "order") && need(&indptr, P + 1, 8, "indptr")
              && need(&red, 36 * F * F, 8, "red") && need(&rhs, 6 * F, 8, "rhs") && need(&Hinv, 9 * P, 8, "Hinv");
+    if (ok) ok = groups_valid(order.buf, indptr.buf, fc.buf, M, P, F) || fail("invalid point groups or free columns");
     if (ok) {
         Py_BEGIN_ALLOW_THREADS
         schur_c(Hcp.buf, Hpp.buf, gp.buf, lam, fc.buf, order.buf, indptr.buf, P, F, red.buf, rhs.buf, Hinv.buf);
@@ -232,6 +267,7 @@ static PyObject *py_back_substitute(PyObject *self, PyObject *args) {
     int ok = need(&Hcp, 18 * M, 8, "Hcp") && need(&Hinv, 9 * P, 8, "Hinv") && need(&gp, 3 * P, 8, "gp")
              && need(&dc, 6 * F, 8, "dc") && need(&fc, M, 8, "fc") && need(&order, M, 8, "order")
              && need(&indptr, P + 1, 8, "indptr") && need(&dX, 3 * P, 8, "dX");
+    if (ok) ok = groups_valid(order.buf, indptr.buf, fc.buf, M, P, F) || fail("invalid point groups or free columns");
     if (ok) {
         Py_BEGIN_ALLOW_THREADS
         back_substitute_c(Hcp.buf, Hinv.buf, gp.buf, dc.buf, fc.buf, order.buf, indptr.buf, P, dX.buf);

@@ -143,12 +143,32 @@ def test_schur_complement_and_back_substitution_solve_the_full_damped_system():
     np.testing.assert_allclose(dX.ravel(), full[n6:], atol=1e-8 * step)
 
 
-def test_kernels_refuse_arrays_of_the_wrong_size():
+def test_kernels_refuse_wrong_sizes_and_indices_out_of_range():
+    """The compiled loops read through raw pointers: every size and index is checked first."""
     from stvo.geom import point_ba_kernels as kern
 
     T, X, f, p, uv = _small_problem()
+    col = np.array([-1] + list(range(len(T) - 1)))
     with pytest.raises(ValueError, match="uv"):
         kern.robust_cost(T, X, f, p, uv[:-1], *K, 1.0)
+    bad_f = f.copy()
+    bad_f[3] = len(T)
+    with pytest.raises(ValueError, match="out of range"):
+        kern.normal_equations(T, X, bad_f, p, uv, *K, 1.0, col[f], len(T) - 1)
+    bad_p = p.copy()
+    bad_p[0] = -1
+    with pytest.raises(ValueError, match="out of range"):
+        kern.robust_cost(T, X, f, bad_p, uv, *K, 1.0)
+    with pytest.raises(ValueError, match="out of range"):
+        point_ba(T, X, bad_f, p, uv, K, fixed=[0])
+    Hcc, gc, Hpp, gp, Hcp = kern.normal_equations(T, X, f, p, uv, *K, 1.0, col[f], len(T) - 1)
+    order, indptr = kern.point_groups(p, len(X))
+    bad_order = order.copy()
+    bad_order[5] = len(f)
+    with pytest.raises(ValueError, match="point groups"):
+        kern.schur_complement(Hcp, Hpp, gp, 1.0, col[f], bad_order, indptr, len(T) - 1)
+    with pytest.raises(ValueError, match="point groups"):
+        kern.back_substitute(Hcp, Hpp, gp, np.zeros((len(T) - 1, 6)), col[f], order, indptr[::-1].copy())
 
 
 def test_noisy_observations_reach_the_least_squares_optimum():
