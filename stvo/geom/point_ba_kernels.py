@@ -15,7 +15,9 @@ world points ``X (P, 3)``, observation ``m`` of point ``p[m]`` in frame ``f[m]``
 ``(omega, v)`` (rotation first); ``fc[m]`` is the observing frame's block column among the ``F``
 free poses (-1: a fixed pose). Observations whose camera depth is at most :data:`MIN_DEPTH`
 contribute no Jacobian (their residual, with the depth clamped to it, still counts in the cost).
-Every array must be C-contiguous float64 (indices int64); :func:`point_ba` passes them so.
+The wrappers below make every array C-contiguous float64 (indices int64); the C code checks
+every buffer's size and every index (frame, point, free column, point groups) before its loops
+read through them, so bad input raises ValueError instead of reading out of bounds.
 """
 from __future__ import annotations
 
