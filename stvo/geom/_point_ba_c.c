@@ -39,16 +39,23 @@ static int obs_in_range(const Obs *o, Py_ssize_t M, Py_ssize_t N, Py_ssize_t P) 
     return 1;
 }
 
+/* 1 if every free column is in [-1, F) (-1: a fixed frame). */
+static int columns_valid(const int64_t *fc, Py_ssize_t M, Py_ssize_t F) {
+    for (Py_ssize_t m = 0; m < M; m++)
+        if (fc[m] < -1 || fc[m] >= F) return 0;
+    return 1;
+}
+
 /* 1 if the point groups are a valid CSR over M observations (indptr from 0 to M, non-decreasing;
-   order in [0, M)) and every free column in [-1, F). */
+   order in [0, M)) and every free column valid. */
 static int groups_valid(const int64_t *order, const int64_t *indptr, const int64_t *fc, Py_ssize_t M,
                         Py_ssize_t P, Py_ssize_t F) {
     if (indptr[0] != 0 || indptr[P] != M) return 0;
     for (Py_ssize_t q = 0; q < P; q++)
         if (indptr[q + 1] < indptr[q]) return 0;
     for (Py_ssize_t m = 0; m < M; m++)
-        if (order[m] < 0 || order[m] >= M || fc[m] < -1 || fc[m] >= F) return 0;
-    return 1;
+        if (order[m] < 0 || order[m] >= M) return 0;
+    return columns_valid(fc, M, F);
 }
 
 static double robust_cost_c(const Obs *o, Py_ssize_t M, double delta) {
@@ -223,10 +230,8 @@ static PyObject *py_normal_equations(PyObject *self, PyObject *args) {
              && need(&Hcp, 18 * M, 8, "Hcp");
     if (ok) {
         o.T = T.buf; o.X = X.buf; o.uv = uv.buf; o.f = f.buf; o.p = p.buf;
-        ok = obs_in_range(&o, M, N, P) || fail("an observation's frame or point index is out of range");
-        for (Py_ssize_t m = 0; ok && m < M; m++)
-            if (((const int64_t *)fc.buf)[m] < -1 || ((const int64_t *)fc.buf)[m] >= F)
-                ok = fail("a free-pose column is out of range");
+        ok = (obs_in_range(&o, M, N, P) || fail("an observation's frame or point index is out of range"))
+             && (columns_valid(fc.buf, M, F) || fail("a free-pose column is out of range"));
     }
     if (ok) {
         Py_BEGIN_ALLOW_THREADS

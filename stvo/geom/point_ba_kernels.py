@@ -5,8 +5,8 @@ residual and Jacobian, its blocks of the normal equations, its share of the Schu
 of the back-substitution. Written as numpy array expressions that was ~25 passes over
 ``(M, 9, 9)``-sized temporaries per iteration (11 ms for a 3,500-observation window BA of the
 sparse frontend, measured); as C loops (``_point_ba_c.c``, built with the package) each is one
-pass without temporaries: the sparse frontend's 53 window BAs on KITTI 07 stride 2 took 3.2 s
-as numpy and 0.8 s as compiled loops, its final BA 1.5 s and 0.35 s (docs/vo_sparse.md). The C
+pass without temporaries: the sparse frontend's window BAs on KITTI 07 stride 2, replayed, took
+2.80 s as numpy and 0.71 s as compiled loops, its final BA 1.44 s and 0.32 s (docs/vo_sparse.md). The C
 code uses plain IEEE double arithmetic in a fixed order: results are deterministic.
 
 Conventions (as :func:`stvo.geom.point_ba.point_ba`): world-to-camera poses ``T (N, 4, 4)``,
