@@ -129,9 +129,10 @@ class KeyframeMatcher:
         """Detect features in the new keyframe ``kf`` (its ``grey (H, W)`` uint8 image), match them
         to the held keyframes' and add the matched observations: to ``kf`` and, for tracks that
         start here, to the older keyframe of the pair (``keyframes``: frame index -> live keyframe,
-        with current poses). Returns the observations added to ``kf``."""
+        with current poses). Returns the number of observations added (to ``kf`` and to older keyframes)."""
         new = self._detect(grey, kf.frame_index)
         taken = kf.ids  # the keyframe's ids (sorted): a track is observed once per keyframe
+        n_added = 0
         for old in reversed(self._recent):  # newest first: the shortest baseline, the most matches
             okf = keyframes.get(old.frame_index)
             if okf is None:
@@ -149,6 +150,7 @@ class KeyframeMatcher:
             self._next_id += len(fresh)
             old.ids[r[start]] = fresh
             _add_observations(okf, fresh, old.xy[r[start]])
+            n_added += len(fresh)
             tid = old.ids[r]
             keep = ~np.isin(tid, taken)
             new.ids[q[keep]] = tid[keep]
@@ -156,4 +158,4 @@ class KeyframeMatcher:
         matched = new.ids >= 0
         _add_observations(kf, new.ids[matched], new.xy[matched])
         self._recent = (self._recent + [new])[-self.n_keyframes:]
-        return int(matched.sum())
+        return n_added + int(matched.sum())

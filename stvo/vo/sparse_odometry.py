@@ -152,6 +152,7 @@ class SparseOdometry:
         self._greys: dict[int, np.ndarray] = {}  # frame -> grey image of the window's keyframes (reobserve)
         self.n_reobserved = 0  # observations added by search by projection: forward / backward
         self.n_extended = 0
+        self.n_matched_features = 0  # keyframe observations added by descriptor matching (descriptors)
         self.n_ba = 0
         self.n_rejected_ba = 0
         self._result: VOResult | None = None
@@ -307,7 +308,7 @@ class SparseOdometry:
             self._features = KeyframeMatcher(self.K, self.sp.descriptor_keyframes, self.sp.descriptor_epipolar_px)
             by_frame = {kf.frame_index: kf for kf in kfs}
             self._features.add(grey0, kfs[0], by_frame)
-            self._features.add(grey, kfs[1], by_frame)
+            self.n_matched_features += self._features.add(grey, kfs[1], by_frame)
             triangulate_newest(kfs, self.pmap, self.K, self.sp.min_triangulation_angle, self.sp.outlier_px)
         if self.sp.reobserve:
             self._greys = {k0: grey0, k: grey}
@@ -409,7 +410,7 @@ class SparseOdometry:
         self.kf_store.put(kf.frame_index, {"image": image})
         win = self.keyframes[-n_win:]
         if self._features is not None:  # SIFT matches to the window's previous keyframes (keyframe_features)
-            self._features.add(grey, kf, {k.frame_index: k for k in win})
+            self.n_matched_features += self._features.add(grey, kf, {k.frame_index: k for k in win})
         before = self.pmap.ids
         triangulate_newest(win, self.pmap, self.K, sp.min_triangulation_angle, sp.outlier_px)
         if sp.reobserve:  # the new points, searched in the window's earlier keyframes
@@ -527,6 +528,7 @@ class SparseOdometry:
         stats = dict(frontend="sparse", frames=self.n_frames, keyframes=len(kf_frames), points=len(self.pmap),
                      pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba,
                      rejected_ba=self.n_rejected_ba, reobserved=self.n_reobserved, extended=self.n_extended,
+                     matched_features=self.n_matched_features,
                      seconds=dict(self.seconds))
         self._result = VOResult(timestamps=np.asarray(self.timestamps, np.float64),
                                 T_wc=np.stack([_inv(T) for T in poses]), is_keyframe=is_kf, keyframes=keyframes,
