@@ -220,17 +220,6 @@ class SparseConfig:
     # Fewest PnP inliers for a trusted pose; below it the frame is posed from the essential matrix
     # against the last keyframe (rotation, direction; the step length of the last motion).
     min_pnp_inliers: int = 15
-    # SIFT matches between keyframes as more BA observations (stvo.vo.keyframe_features: each
-    # keypoint located in its own image and matched across up to descriptor_keyframes keyframes,
-    # where KLT chains frame to frame and loses the near field). KITTI 06 five clips median ATE
-    # 0.049 -> 0.027 m (COLMAP 0.028) at about twice the CPU; off by default (docs/vo_sparse.md).
-    descriptors: bool = False
-    # Keyframes before each new one its features are matched to (COLMAP's sequential matcher
-    # overlaps 10 frames; 5 keyframes span about 10 KITTI frames).
-    descriptor_keyframes: int = 5
-    # Largest distance (px) of a match from the epipolar line of the keyframes' poses: the PnP
-    # inlier threshold (pnp_px's 2.0), the accuracy the new keyframe's pose has when it is matched.
-    descriptor_epipolar_px: float = 2.0
 
 
 @dataclass

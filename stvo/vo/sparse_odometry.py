@@ -54,7 +54,6 @@ from stvo.utils.blas import single_blas_thread
 from stvo.vo.buffer import SpillStore
 from stvo.vo.config import VOConfig
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo.vo.keyframe_features import KeyframeMatcher, is_klt_id
 from stvo.vo.klt import KLTTracker, NoTracks
 from stvo.vo.odometry import VOResult, check_frame, check_intrinsics
 from stvo.vo.reobserve import extend_backward, reobserve_forward
@@ -152,11 +151,9 @@ class SparseOdometry:
         self._greys: dict[int, np.ndarray] = {}  # frame -> grey image of the window's keyframes (reobserve)
         self.n_reobserved = 0  # observations added by search by projection: forward / backward
         self.n_extended = 0
-        self.n_matched_features = 0  # keyframe observations added by descriptor matching (descriptors)
         self.n_ba = 0
         self.n_rejected_ba = 0
         self._result: VOResult | None = None
-        self._features: KeyframeMatcher | None = None  # SIFT matches between keyframes (descriptors)
         self._pool: ThreadPoolExecutor | None = None  # the tracker's thread (pipeline)
         self._pending: deque = deque()  # (frame index, image, future of its tracks), oldest first (pipeline)
 
@@ -304,12 +301,6 @@ class SparseOdometry:
         if len(pmap) < MIN_INIT_POINTS:
             return False
         self.pmap, self.keyframes, self.initialized = pmap, kfs, True
-        if self.sp.descriptors:  # the first two keyframes' SIFT matches, triangulated like their tracks
-            self._features = KeyframeMatcher(self.K, self.sp.descriptor_keyframes, self.sp.descriptor_epipolar_px)
-            by_frame = {kf.frame_index: kf for kf in kfs}
-            self._features.add(grey0, kfs[0], by_frame)
-            self.n_matched_features += self._features.add(grey, kfs[1], by_frame)
-            triangulate_newest(kfs, self.pmap, self.K, self.sp.min_triangulation_angle, self.sp.outlier_px)
         if self.sp.reobserve:
             self._greys = {k0: grey0, k: grey}
         for kf in kfs:  # their images were held under the pending key
@@ -409,8 +400,6 @@ class SparseOdometry:
         self.keyframes.append(kf)
         self.kf_store.put(kf.frame_index, {"image": image})
         win = self.keyframes[-n_win:]
-        if self._features is not None:  # SIFT matches to the window's previous keyframes (keyframe_features)
-            self.n_matched_features += self._features.add(grey, kf, {k.frame_index: k for k in win})
         before = self.pmap.ids
         triangulate_newest(win, self.pmap, self.K, sp.min_triangulation_angle, sp.outlier_px)
         if sp.reobserve:  # the new points, searched in the window's earlier keyframes
@@ -423,7 +412,7 @@ class SparseOdometry:
                              hold_scale=early)
         self._count_ba(info, kf.frame_index)
         self._last[-1] = kf.T_cw
-        self._kf_tracked = int(self.pmap.find(kf.ids[is_klt_id(kf.ids)])[0].sum())  # what later frames can track
+        self._kf_tracked = int(self.pmap.find(kf.ids)[0].sum())
         if len(self.keyframes) > self._span:
             self._archive_oldest()
 
@@ -528,7 +517,6 @@ class SparseOdometry:
         stats = dict(frontend="sparse", frames=self.n_frames, keyframes=len(kf_frames), points=len(self.pmap),
                      pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba,
                      rejected_ba=self.n_rejected_ba, reobserved=self.n_reobserved, extended=self.n_extended,
-                     matched_features=self.n_matched_features,
                      seconds=dict(self.seconds))
         self._result = VOResult(timestamps=np.asarray(self.timestamps, np.float64),
                                 T_wc=np.stack([_inv(T) for T in poses]), is_keyframe=is_kf, keyframes=keyframes,
