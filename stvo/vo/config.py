@@ -197,8 +197,10 @@ class SparseConfig:
     # first frame reaches this fraction of max(W, H) (1.5 %: 10 px at 640), and at least 8 px
     # (stvo.vo.sparse_odometry.MIN_INIT_PARALLAX_PX).
     init_parallax: float = 0.015
-    # Triangulate a point only when two of its rays meet at this angle or more (degrees; COLMAP's
-    # mapper uses 1.5 for initial pairs and 1.0 as the general minimum, Schoenberger & Frahm 2016).
+    # Triangulate a point only when two of its rays meet at this angle or more (degrees). COLMAP
+    # (Schoenberger & Frahm 2016; pycolmap 4.2 defaults) triangulates at 1.5 (IncrementalTriangulator
+    # min_angle, and filter_min_tri_angle after its BAs; 16 for the initial pair); 1.5 here measured
+    # the same as 1.0 within the KITTI runs' spread (docs/vo_sparse.md, session 15), so 1.0 stays.
     min_triangulation_angle: float = 1.0
     # Windowed BA: this many newest keyframes free, the n_fixed before them held (gauge and scale).
     window: int = 10
