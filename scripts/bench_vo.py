@@ -18,7 +18,8 @@
    pinhole camera, largest model, 2 threads) on the same frames of every shared real sequence
    (KITTI 06 frames 0-50, KITTI 07 frames 0-159 at stride 1 and 2, all at 616x184; TartanAir
    P000, 100 frames), in this one process: Sim(3) ATE against ground truth, frames posed, wall
-   and CPU seconds, and the ratio of throughputs. ``--vo-preset`` / ``--vo-set`` choose the VO
+   and CPU seconds (both sides' clocks include reading the frames from disk), and the ratio of
+   throughputs. ``--vo-preset`` / ``--vo-set`` choose the VO
    configuration (the ``kitti`` preset runs the sparse frontend, ``default`` the dense one);
    ``--baseline-preset P`` also runs preset P (e.g. ``droid``) and ``--baseline-set KEY=VALUE``
    the sequence's preset with an override (e.g. ``frontend=dense``) for a same-process
@@ -199,7 +200,15 @@ def _ate(t, T, gt) -> float | None:
 
 def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
     """The VO over a frame source (the preset's frontend; dis matcher when dense): ATE, frames posed,
-    wall and CPU seconds."""
+    wall and CPU seconds.
+
+    The clocks include reading and resizing the frames from ``src``, as a user's run does and as
+    :func:`colmap_real`'s include COLMAP's (its images are read from ``src`` and written for it
+    inside its timer). Until session 16 the frames were read before the clocks started, which left
+    the reading out of the VO's side only: 7 ms of CPU per KITTI frame (1241x376 PNG decoded and
+    resized to 616x184), 1.0-1.4 s CPU and 0.65 s wall of a 160-frame KITTI 07 run (measured in one
+    process, docs/vo_sparse.md).
+    """
     import torch
 
     from stvo.vo.config import load_preset
@@ -208,18 +217,19 @@ def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
 
     cfg = load_preset(preset_name, overrides)
     torch.manual_seed(cfg.seed)
-    frames = list(src)
     t, c = time.perf_counter(), time.process_time()
     matcher = DISMatcher(cfg.dis, device=device) if cfg.frontend == "dense" else None
     vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
-    for fr in frames:
+    n_frames = 0
+    for fr in src:
         vo.track(fr)
+        n_frames += 1
     res = vo.terminate()
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     gt = src.ground_truth()
-    return {"preset": preset_name, "set": overrides, "frontend": cfg.frontend, "frames": len(frames), "posed": int(len(res.timestamps)),
+    return {"preset": preset_name, "set": overrides, "frontend": cfg.frontend, "frames": n_frames, "posed": int(len(res.timestamps)),
             "keyframes": len(res.keyframes), "ate": _ate(res.timestamps, res.T_wc, gt) if gt else None,
-            "seconds": wall, "cpu_seconds": cpu, "fps": len(frames) / wall,
+            "seconds": wall, "cpu_seconds": cpu, "fps": n_frames / wall,
             "mean_ba_edges": res.stats.get("mean_ba_edges"), "stages": {k: round(v, 2) for k, v in vo.seconds.items()}}
 
 
