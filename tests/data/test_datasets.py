@@ -11,7 +11,7 @@ from stvo.data.detect import detect_format
 from stvo.data.trajectory_io import read_kitti, write_tum
 from stvo.errors import InputError
 
-KITTI_K = [707.0912, 707.0912, 601.8873, 183.1104]  # P0 of sequences 06 / 07 (shared data README)
+KITTI_K = [707.0912, 707.0912, 601.8873, 183.1104]  # P0 of sequences 06 / 07 (their calib.txt)
 
 
 @pytest.mark.parametrize("seq,count", [("06", 51), ("07", 160)])
@@ -105,7 +105,7 @@ def test_tartanair_depth_and_ned_conversion(shared_data):
     assert detect_format(path) == "tartanair"
     src = open_input(path)
     assert len(src) == 100 and src.image_size == (320, 240)
-    assert np.allclose(src.intrinsics, [160, 160, 160, 120])  # the folder's README
+    assert np.allclose(src.intrinsics, [160, 160, 160, 120])  # TartanAir's camera, halved for 320x240
     f = src[10]
     assert f.depth.shape == (240, 320) and f.depth.dtype == np.float32
     assert np.allclose(f.depth, np.load(path / "depth_left" / "000010_left_depth.npy"))
