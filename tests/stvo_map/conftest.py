@@ -13,7 +13,8 @@ from stvo.vo.keyframe_set import KeyframeSet
 SYNTH_FRAMES, SYNTH_H, SYNTH_W, SYNTH_STRIDE = 40, 120, 160, 2
 # TartanAir P000: frames 0, 4, ..., 36 (10 keyframes; later frames turn fast and overlap little)
 TARTAN_KEYFRAMES = np.arange(0, 40, 4)
-TARTAN_INTRINSICS = np.array([160.0, 160.0, 160.0, 120.0])  # TartanAir's pinhole camera (fx = fy = 320, cx = 320, cy = 240 at 640x480), halved for 320x240
+# TartanAir's pinhole camera (fx = fy = 320, cx = 320, cy = 240 at 640x480), halved for 320x240
+TARTAN_INTRINSICS = np.array([160.0, 160.0, 160.0, 120.0])
 
 
 def keyframes_from_depth(images, depths, T_wc, intrinsics, timestamps, frame_index) -> KeyframeSet:
