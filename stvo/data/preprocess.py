@@ -9,6 +9,11 @@ Order of operations (each optional):
 2. **Resize** to ``(W, H)`` or to a target pixel area (DROID's rule: ``h1 = int(h0 * sqrt(area /
    (h0 w0)))``, same for ``w1``) with ``cv2.INTER_AREA``; the intrinsics follow cv2.resize's pixel
    mapping exactly: ``fx -> sx fx``, ``cx -> sx (cx + 0.5) - 0.5`` (OpenCV pixel centres).
+   **Auto** (:class:`AutoResize`, ``--resize auto``): a frame above a pixel budget (default
+   :data:`DROID_PIXEL_BUDGET`) is resized to the largest size under the budget with the same
+   aspect ratio and each side a multiple of ``crop_multiple`` (so nothing is cropped); a frame at
+   or under the budget keeps its size (never upscaled). The two sides' scales differ by less than
+   one ``crop_multiple`` step; the intrinsics follow each side's scale exactly.
 3. **Crop** the bottom / right remainder so that H and W are multiples of ``crop_multiple``
    (DROID: ``image[:h1 - h1 % 8, :w1 - w1 % 8]``); the crop keeps the top-left corner, so the
    intrinsics do not change.
@@ -28,6 +33,42 @@ from stvo.geom.pinhole import camera_matrix
 from stvo.geom.projective import scale_intrinsics  # exact for cv2.resize: cx -> s (cx + 0.5) - 0.5
 
 DEFAULT_CROP_MULTIPLE = 8  # DROID: feature maps at 1/8 resolution need H, W divisible by 8
+# DROID-SLAM's working size: its demo.py resizes every input to about 384 x 512 = 196,608 pixels
+# (``h1 = int(h0 * sqrt(384 * 512 / (h0 * w0)))``), the size its flow thresholds were set for.
+DROID_PIXEL_BUDGET = 384 * 512
+# Spelling of the automatic working size on the command line and in run.json ("auto -> WxH").
+AUTO_RESIZE = "auto"
+NATIVE_RESIZE = "native"
+
+
+@dataclass(frozen=True)
+class AutoResize:
+    """The automatic working size: at most ``budget`` pixels, the aspect ratio kept, each side a
+    multiple of ``multiple``; frames within the budget keep their size (module docstring)."""
+
+    budget: int = DROID_PIXEL_BUDGET
+    multiple: int = DEFAULT_CROP_MULTIPLE
+
+    def size_for(self, size_wh: tuple[int, int]) -> tuple[int, int] | None:
+        """``(W, H)`` to resize a ``size_wh`` frame to, or None to keep it (within the budget)."""
+        w0, h0 = int(size_wh[0]), int(size_wh[1])
+        if w0 * h0 <= self.budget:
+            return None
+        f = math.sqrt(self.budget / (w0 * h0))
+        m = max(int(self.multiple), 1)
+        return max(m, int(w0 * f) // m * m), max(m, int(h0 * f) // m * m)
+
+
+def describe_resize(resize, native_wh: tuple[int, int], working_wh: tuple[int, int]) -> str:
+    """The ``run.json`` / terminal spelling of a resize that :func:`parse_resize` reads back to the
+    same frames: ``"auto -> 584x328"``, ``"auto -> native 640x480"``, ``"native"`` or as given."""
+    if isinstance(resize, AutoResize):
+        w, h = working_wh
+        resized = resize.size_for(native_wh)
+        return f"{AUTO_RESIZE} -> {w}x{h}" if resized is not None else f"{AUTO_RESIZE} -> {NATIVE_RESIZE} {w}x{h}"
+    if resize is None:
+        return NATIVE_RESIZE
+    return f"{resize[0]}x{resize[1]}" if isinstance(resize, tuple) else str(resize)
 
 
 @dataclass
@@ -35,8 +76,8 @@ class PreprocessConfig:
     """What to do to every frame.
 
     Attributes:
-        resize: ``None`` (keep), ``(W, H)`` target size, or an ``int`` target area in pixels (DROID
-            uses 384 * 512); the aspect ratio is kept for an area.
+        resize: ``None`` (keep), ``(W, H)`` target size, an ``int`` target area in pixels (DROID
+            uses 384 * 512; the aspect ratio is kept), or :class:`AutoResize` (a pixel budget).
         crop_multiple: crop H and W down to multiples of this (1 or 0 disables).
         undistort: undistort when the camera has distortion coefficients.
     """
@@ -65,6 +106,8 @@ def to_bgr(image: np.ndarray) -> np.ndarray:
 def target_size(size_wh: tuple[int, int], resize: tuple[int, int] | int | None) -> tuple[int, int]:
     """Size ``(W, H)`` after the resize step (before cropping)."""
     w0, h0 = size_wh
+    if isinstance(resize, AutoResize):
+        resize = resize.size_for(size_wh)
     if resize is None:
         return w0, h0
     if isinstance(resize, (int, np.integer)):
@@ -148,7 +191,10 @@ class Preprocessor:
 def parse_resize(text) -> tuple[int, int] | int | None:
     """The project's one resize parser (command line and ``run.json``).
 
-    ``"WxH"`` or ``[W, H]`` -> ``(W, H)``, ``"N"`` or ``N`` -> area ``N``, ``None`` / empty -> None.
+    ``"WxH"`` or ``[W, H]`` -> ``(W, H)``, ``"N"`` or ``N`` -> area ``N``, ``None`` / empty /
+    ``"native"`` -> None, ``"auto"`` -> :class:`AutoResize` (DROID's pixel budget); what
+    :func:`describe_resize` wrote reads back as the size it chose: ``"auto -> WxH"`` -> ``(W, H)``,
+    ``"auto -> native WxH"`` -> None.
 
     Raises:
         InputError: anything else (non-positive sizes included).
@@ -157,11 +203,20 @@ def parse_resize(text) -> tuple[int, int] | int | None:
         return None
     if isinstance(text, (list, tuple)) and len(text) == 2:
         text = f"{text[0]}x{text[1]}"
+    if isinstance(text, AutoResize):
+        return text
     t = str(text).strip().lower()
+    if t == AUTO_RESIZE:
+        return AutoResize()
+    if t.startswith(AUTO_RESIZE) and "->" in t:  # run.json's record of an automatic size
+        t = t.split("->", 1)[1].strip()
+    if t.startswith(NATIVE_RESIZE):
+        return None
     try:
         if "x" in t:
             w, h = (int(v) for v in t.split("x"))
             return target_size((w, h), (w, h))
         return int(t) if int(t) > 0 else target_size((1, 1), int(t))
     except ValueError:
-        raise InputError(f"resize must be 'WxH' (e.g. 512x384) or a pixel area (e.g. 196608), got {text!r}")
+        raise InputError(f"resize must be 'WxH' (e.g. 512x384), a pixel area (e.g. 196608), 'auto' or 'native', "
+                         f"got {text!r}")

@@ -90,8 +90,7 @@ def _open(seq: Sequence, opt: BenchOptions):
 def _run_args(seq: Sequence, matcher: str, run_dir: Path, k: int, opt: BenchOptions) -> list[str]:
     argv = ["run", str(seq.path), "--out", str(run_dir), "--matcher", matcher, "--preset", opt.protocol().preset,
             "--stride", str(opt.effective_stride()), "--device", opt.device, "--quiet"]
-    if opt.resize_arg():
-        argv += ["--resize", opt.resize_arg()]
+    argv += ["--resize", opt.resize_arg() or "native"]  # the protocol's size: run's default is auto
     if opt.max_frames is not None:
         argv += ["--max-frames", str(opt.max_frames)]
     if opt.weights:

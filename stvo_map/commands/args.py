@@ -7,6 +7,7 @@ import argparse
 from typing import Callable
 
 from stvo.errors import InputError
+from stvo.data.preprocess import AUTO_RESIZE
 from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR
 
 MIN_RESIZE_PX = 32  # smallest working side: 4 cells of the network's 1/8 feature grid
@@ -25,8 +26,9 @@ def parse_intrinsics(text: str | None) -> list[float] | None:
     return vals
 
 
-def parse_resize(text: str | None) -> tuple[int, int] | int | None:
-    """``--resize``: ``"WxH"`` -> ``(W, H)``, ``"N"`` -> pixel area; ``None`` stays ``None``.
+def parse_resize(text: str | None):
+    """``--resize``: ``"WxH"`` -> ``(W, H)``, ``"N"`` -> pixel area, ``"auto"`` ->
+    :class:`stvo.data.preprocess.AutoResize`; ``None`` and ``"native"`` -> ``None``.
 
     Parsed by :func:`stvo.data.preprocess.parse_resize` (the one parser); this adds the size floor
     of a working image (:data:`MIN_RESIZE_PX` per side).
@@ -90,7 +92,10 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
                        help="override one VO parameter, e.g. --set warmup=12 --set dis.preset=fast (repeatable; "
                             "OmegaConf dotlist: unknown keys and badly typed values are errors)"),
         p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th frame"),
-        p.add_argument("--resize", metavar="WxH", help="resize frames to W x H before cropping to multiples of 8"),
+        p.add_argument("--resize", metavar="auto|WxH|N|native", default=AUTO_RESIZE,
+                       help="working size: auto (default) scales frames over DROID's 384x512 = 196,608 pixels "
+                            "down to that budget, aspect ratio kept, sides multiples of 8, never up; WxH: that "
+                            "size; N: a pixel area; native: the input's size (each then cropped to multiples of 8)"),
         p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)"),
         p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)"),
         p.add_argument("--gt", metavar="FILE", help=f"ground-truth trajectory (TUM, KITTI or EuRoC csv) for {ATE_JSON}"),

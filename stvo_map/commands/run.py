@@ -212,13 +212,16 @@ def run(args: argparse.Namespace) -> int:
     vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
 
     W, H = src.image_size
+    from stvo.data.preprocess import describe_resize
+
     info = {
         "version": __version__,
         "command": "stvo-map run",
         "inputs": {
             # absolute paths, so that later commands (colmap-check, render) work from any folder
             "input": _abspath(args.input), "format": src.name, "frames_selected": n_total, "stride": args.stride,
-            "max_frames": args.max_frames, "resize": args.resize, "working_size": [W, H],
+            "max_frames": args.max_frames, "working_size": [W, H],
+            "resize": describe_resize(parse_resize(args.resize), src.native_size, (W, H)),  # parse_resize reads it back
             "intrinsics": [float(v) for v in src.intrinsics], "calib": _abspath(calib), "gt": _abspath(args.gt),
             "intrinsics_arg": intrinsics,  # raw --intrinsics (with distortion), or the --calib auto estimate
             "native_intrinsics": [float(v) for v in src.native_intrinsics],
