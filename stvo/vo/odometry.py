@@ -334,7 +334,7 @@ class VisualOdometry:
             e = self.pending.pop(k)
             self._promotable.discard(k)
             self.anchors.pop(k, None)
-            entries.append((k, e.timestamp, self.matcher.unpack(e.data, self.device), e.image))
+            entries.append((k, e.timestamp, self.matcher.promote(e.data, e.image, k, self.device), e.image))
         for idx, ts, data, img in sorted(entries, key=lambda x: x[0]):
             w.append(ts, idx, data, img)
         return len(chosen)

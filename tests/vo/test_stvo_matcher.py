@@ -140,3 +140,26 @@ def test_stvo_motion_option_is_validated():
         preset("default", stvo__motion="both")
     assert preset("droid").stvo.motion == "network"
     assert preset("default").stvo.motion == "dis"
+
+
+def test_stvo_matcher_initialises_at_termination_with_the_shipped_checkpoint():
+    """Fewer keyframes than ``warmup`` when the stream ends: terminate() promotes pending frames to
+    keyframes and initialises then. The network's pending frames keep only their matching features,
+    so a promoted slot must get its context (``net`` / ``inp``) again (it crashed with KeyError 'net')."""
+    from stvo.vo.config import DEFAULT_STVO_CHECKPOINT
+
+    frames = 16
+    seq = synthetic("handheld", frames=frames, height=96, width=128)
+    # the DIS motion filter: which frames become keyframes does not depend on the checkpoint's weights;
+    # 0.3 (1/8 px) keeps a few of the 16 frames, fewer than warmup=12, at least min_init_keyframes
+    cfg = preset("default", warmup=12, filter_thresh=0.3, stvo__motion="dis", refine__enabled=False, **SMOKE_ITERS)
+    m = STVOMatcher(cfg.stvo, "cpu", weights=DEFAULT_STVO_CHECKPOINT)
+    vo = VisualOdometry(cfg, m, "cpu", intrinsics=seq.intrinsics)
+    for k, (t, im) in enumerate(zip(seq.timestamps, seq.images)):
+        vo.track(Frame(float(t), im, seq.intrinsics, index=k, source_index=k))
+    n_kf = vo.window.n
+    assert not vo.frontend.initialized and cfg.min_init_keyframes <= n_kf < cfg.warmup
+    res = vo.terminate()
+    assert any("initialised with them and" in w for w in res.warnings)
+    assert len(res.keyframes) > n_kf  # pending frames were promoted
+    _check(res, frames)

@@ -152,6 +152,13 @@ class Matcher(ABC):
                 out[k[2:]] = v.item() if np.ndim(v) == 0 else np.asarray(v)
         return out
 
+    def promote(self, arrays: dict[str, np.ndarray], image: np.ndarray | None, frame_index: int,
+                device: torch.device | str | None = None) -> FrameData:
+        """The full keyframe data of a pending frame (``arrays`` from :meth:`pack`, its BGR ``image``)
+        that becomes a keyframe after all (a late initialisation). Default: :meth:`unpack`, for
+        matchers whose :meth:`pack` keeps everything a keyframe slot needs."""
+        return self.unpack(arrays, device)
+
     def on_keyframe(self, data: FrameData) -> None:
         """Notification: the frame with ``data`` was accepted as a keyframe (default: nothing)."""
 

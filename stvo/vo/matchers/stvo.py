@@ -143,6 +143,18 @@ class STVOMatcher(Matcher):
             keep["gray"] = data["gray"]
         return super().pack(keep)
 
+    def promote(self, arrays: dict[str, np.ndarray], image: np.ndarray | None, frame_index: int,
+                device: torch.device | str | None = None) -> FrameData:
+        """A pending frame's keyframe data: :meth:`pack` dropped the context ``net`` / ``inp`` that
+        every keyframe slot needs (the GRU state of its edges), so the frame is encoded again from
+        its kept image (a frame is promotable only while its image is kept)."""
+        data = self.unpack(arrays, device)
+        if "net" in data and "inp" in data:
+            return data
+        if image is None:
+            raise RuntimeError(f"frame {frame_index}: a pending frame without its image cannot become a keyframe")
+        return self.prepare(image, frame_index)
+
     @torch.no_grad()
     def motion(self, ref: FrameData, new: FrameData) -> float:
         """DROID's motion filter: mean |delta| of one update from the identity (zero motion input);
