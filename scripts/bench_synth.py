@@ -11,8 +11,8 @@ For each scene / trajectory / option set it measures
 * the baseline in the same process: Open3D ``cast_rays`` alone on the same rays (the floor any
   ray-casting renderer pays), and the ratio render time / ray-casting time.
 
-Timings are the best of ``--repeats`` runs (robust to other load on a shared CPU). The target of
-issue 3 is >= 20 frames/s on the 2-core development machine.
+Timings are the best of ``--repeats`` runs (robust to other load on a shared CPU). The target
+is >= 20 frames/s on the 2-core development machine.
 
 Usage:
     .venv/bin/python scripts/bench_synth.py                # full table, outputs/bench_synth.json
@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from stvo.data.synthetic import RENDER_THREADS, SynthConfig, build, render_sequence  # noqa: E402
 from stvo.utils.atomic import write_text_atomic  # noqa: E402
 
-TARGET_FPS = 20.0  # issue 3: at least 20 frames/s at 320x240 on 2 cores
+TARGET_FPS = 20.0  # the generator's target: at least 20 frames/s at 320x240 on 2 cores
 CONFIGS = [  # (label, SynthConfig overrides)
     ("room handheld", dict(scene="room", trajectory="handheld")),
     ("corridor forward", dict(scene="corridor", trajectory="forward")),

@@ -47,7 +47,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-MEMORY_TOLERANCE = 0.10  # issue 6: memory at frame 2000 within 10 % of frame 500
+MEMORY_TOLERANCE = 0.10  # the long run's bound: memory at frame 2000 within 10 % of frame 500
 SAMPLE_EVERY = 100  # frames between memory samples of the long run
 
 
@@ -204,10 +204,9 @@ def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
 
     The clocks include reading and resizing the frames from ``src``, as a user's run does and as
     :func:`colmap_real`'s include COLMAP's (its images are read from ``src`` and written for it
-    inside its timer). Until session 16 the frames were read before the clocks started, which left
-    the reading out of the VO's side only: 7 ms of CPU per KITTI frame (1241x376 PNG decoded and
-    resized to 616x184), 1.0-1.4 s CPU and 0.65 s wall of a 160-frame KITTI 07 run (measured in one
-    process, docs/vo_sparse.md).
+    inside its timer). Reading the frames costs the VO 7 ms of CPU per KITTI frame (1241x376 PNG
+    decoded and resized to 616x184), 1.0-1.4 s CPU and 0.65 s wall of a 160-frame KITTI 07 run
+    (measured in one process, docs/experiments.md).
     """
     import torch
 

@@ -77,7 +77,7 @@ MAX_REPROJECTION_PX = 2.0  # COLMAP models of sharp images reproject to ~0.5-1 p
 HIGH_REPROJECTION_PX = 1.0
 MIN_FOCAL_CHANGE = 1e-3  # relative: a focal length still at its prior was not estimated
 # Two independent estimates (interleaved halves of the frames) must agree this well (relative): the
-# accuracy the estimate is meant to have (issue 15: focal length within 5%). A focal length that the
+# accuracy the estimate is meant to have (focal length within 5 %). A focal length that the
 # frames do not determine (low texture, little parallax) shows up as disagreement.
 MAX_FOCAL_DISAGREEMENT = 0.05
 

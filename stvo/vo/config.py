@@ -200,7 +200,7 @@ class SparseConfig:
     # Triangulate a point only when two of its rays meet at this angle or more (degrees). COLMAP
     # (Schoenberger & Frahm 2016; pycolmap 4.2 defaults) triangulates at 1.5 (IncrementalTriangulator
     # min_angle, and filter_min_tri_angle after its BAs; 16 for the initial pair); 1.5 here measured
-    # the same as 1.0 within the KITTI runs' spread (docs/vo_sparse.md, session 15), so 1.0 stays.
+    # the same as 1.0 within the KITTI runs' spread (docs/experiments.md, 2026-12-24), so 1.0 stays.
     min_triangulation_angle: float = 1.0
     # Windowed BA: this many newest keyframes free, the n_fixed before them held (gauge and scale).
     window: int = 10

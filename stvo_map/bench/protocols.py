@@ -31,7 +31,7 @@ from stvo.errors import InputError
 # pixels, aspect kept (DROID demo.py / test_eth3d.py: h1 = h0 sqrt(384*512 / (h0 w0))).
 DROID_AREA = 384 * 512
 # Fraction of the frames that must be posed (associated with ground truth) for a sequence to count;
-# below it the sequence is "failed" and printed "-" as in the paper (issue 15: "under 90% posed").
+# below it the sequence is "failed" and printed "-" as in the paper (the benchmark's requirement: "under 90% posed").
 MIN_POSED_FRACTION = 0.9
 # Runs per sequence averaged: the paper reports the average of five runs (STVO paper, Sec. 4.2, for
 # DPVO and itself).
