@@ -1,0 +1,198 @@
+#!/usr/bin/env python
+"""Print the reference tables of docs/ that are read from the code (markdown on stdout).
+
+The tables in docs/ that state the code's own values (presets, parameters, benchmark protocols)
+are produced by this script, so that ``scripts/check_docs.py`` can rerun it and compare: a value
+changed in the code and not in the docs (or the other way round) makes the check fail.
+
+Usage (from the repository root):
+    .venv/bin/python scripts/doc_tables.py presets          # per-preset values (stvo/vo/presets/*.yaml)
+    .venv/bin/python scripts/doc_tables.py params dense     # VOConfig's fields: default and meaning
+    .venv/bin/python scripts/doc_tables.py params sparse    # SparseConfig (also: refine, dis, stvo)
+    .venv/bin/python scripts/doc_tables.py params mvs       # MVSConfig (also: fusion, FusionConfig)
+    .venv/bin/python scripts/doc_tables.py protocols        # stvo-map bench's per-dataset protocols
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from stvo.errors import InputError  # noqa: E402
+
+CONFIG_SOURCE = REPO / "stvo" / "vo" / "config.py"
+# The dataclass behind each `params` section of the VO, and the attribute of VOConfig that holds it
+# (their fields are described by the comment above each field) ...
+SECTIONS = {"dense": ("VOConfig", None), "sparse": ("SparseConfig", "sparse"), "refine": ("TrackRefineConfig", "refine"),
+            "dis": ("DISConfig", "dis"), "stvo": ("STVOMatcherConfig", "stvo")}
+# ... and the mapping's settings (described by the "Attributes:" section of their docstrings).
+MAP_SECTIONS = {"mvs": ("stvo_map.mvs.config", "MVSConfig"), "fusion": ("stvo_map.fusion", "FusionConfig")}
+# Columns of the presets table: (header, dotted VOConfig field).
+PRESET_COLUMNS = [("frontend", "frontend"), ("filter", "filter_thresh"), ("warmup", "warmup"),
+                  ("keyframe", "keyframe_thresh"), ("frontend dist.", "frontend_thresh"), ("window", "frontend_window"),
+                  ("beta", "beta"), ("final BA updates", "final_ba_updates"), ("track refinement", "refine.enabled"),
+                  ("unique inactive", "unique_inactive"), ("reuse tracked flow", "dis.reuse_tracked_flow"),
+                  ("motion filter", "stvo.motion")]
+
+
+def fmt(v) -> str:
+    """A value as a table cell: floats in the shortest form that round-trips (`%g`, 6 digits)."""
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v).replace("|", "\\|")
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def presets_table() -> str:
+    from stvo.vo.config import PRESET_NAMES, load_preset
+
+    rows = []
+    for name in PRESET_NAMES:
+        cfg = load_preset(name)
+        row = [f"`{name}`"]
+        for _, dotted in PRESET_COLUMNS:
+            v = cfg
+            for part in dotted.split("."):
+                v = getattr(v, part)
+            row.append(fmt(v))
+        rows.append(row)
+    return table(["preset"] + [h for h, _ in PRESET_COLUMNS], rows)
+
+
+def _field_comments(class_name: str) -> dict[str, str]:
+    """The first sentence of the comment block above each field of ``class_name`` in config.py
+    (a field right after another without a comment of its own shares its comment: "as above")."""
+    src = CONFIG_SOURCE.read_text().splitlines()
+    tree = ast.parse("\n".join(src))
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == class_name)
+    out: dict[str, str] = {}
+    for node in cls.body:
+        if not isinstance(node, ast.AnnAssign) or not isinstance(node.target, ast.Name):
+            continue
+        i = node.lineno - 2  # the line above the field (0-based)
+        block: list[str] = []
+        while i >= 0 and src[i].strip().startswith("#"):
+            text = src[i].strip().lstrip("#").strip()
+            if text.startswith("---"):  # a section rule, not a comment
+                break
+            block.insert(0, text)
+            i -= 1
+        text = " ".join(block)
+        if not text:
+            out[node.target.id] = "as above"
+            continue
+        end = text.find(". ")
+        out[node.target.id] = text if end < 0 else text[:end + 1]
+    return out
+
+
+def _docstring_attributes(cls) -> dict[str, str]:
+    """``name: text`` of the "Attributes:" section of a class docstring (``a, b: text`` names two;
+    indented continuation lines are joined)."""
+    doc = (cls.__doc__ or "").splitlines()
+    out: dict[str, str] = {}
+    names: list[str] = []
+    inside = False
+    for line in doc:
+        s = line.strip()
+        if s == "Attributes:":
+            inside = True
+            continue
+        if not inside or not s:
+            continue
+        indent = len(line) - len(line.lstrip())
+        if indent <= 8 and ":" in s and all(n.strip().isidentifier() for n in s.split(":", 1)[0].split(",")):
+            names = [n.strip() for n in s.split(":", 1)[0].split(",")]
+            for n in names:
+                out[n] = s.split(":", 1)[1].strip()
+        elif names:
+            for n in names:
+                out[n] += " " + s
+    return out
+
+
+def map_params_table(section: str) -> str:
+    import importlib
+
+    module, class_name = MAP_SECTIONS[section]
+    cls = getattr(importlib.import_module(module), class_name)
+    obj = cls()
+    described = _docstring_attributes(cls)
+    rows = [[f"`{f.name}`", fmt(getattr(obj, f.name)), described.get(f.name, "").replace("|", "\\|")]
+            for f in dataclasses.fields(obj)]
+    return table(["field", "default", "what it does"], rows)
+
+
+def params_table(section: str) -> str:
+    from stvo.vo.config import VOConfig
+
+    if section in MAP_SECTIONS:
+        return map_params_table(section)
+    if section not in SECTIONS:
+        raise InputError(f"unknown section '{section}' (choose from {', '.join(list(SECTIONS) + list(MAP_SECTIONS))})")
+    class_name, attr = SECTIONS[section]
+    obj = VOConfig() if attr is None else getattr(VOConfig(), attr)
+    comments = _field_comments(class_name)
+    rows = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            continue  # a nested section has its own table
+        key = f.name if attr is None else f"{attr}.{f.name}"
+        if f.name == "weights":
+            v = "checkpoints/stvo.pth"  # the default resolves to an absolute path of this clone
+        rows.append([f"`{key}`", fmt(v), comments.get(f.name, "").replace("|", "\\|")])
+    return table(["key", "default", "what it does"], rows)
+
+
+def protocols_table() -> str:
+    from stvo_map.bench.protocols import DROID_AREA, PROTOCOLS
+
+    rows = []
+    for name, p in PROTOCOLS.items():
+        if p.resize is None:
+            size = "native"
+        elif isinstance(p.resize, int):
+            size = f"area {p.resize}" + (" (384x512)" if p.resize == DROID_AREA else "")
+        else:
+            size = f"{p.resize[0]}x{p.resize[1]}"
+        seqs = " ".join(label for label, _ in p.sequences) or "every trajectory found"
+        rows.append([name, size, str(p.stride), p.preset, "Sim(3)" if not p.scale_known else "SE(3)",
+                     "yes" if p.kitti_metrics else "no", seqs, p.origin.replace("|", "\\|")])
+    return table(["dataset", "frames resized to", "stride", "preset", "alignment", "KITTI drift", "sequences",
+                  "origin"], rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 epilog="example: .venv/bin/python scripts/doc_tables.py presets")
+    ap.add_argument("table", choices=["presets", "params", "protocols"])
+    ap.add_argument("section", nargs="?", default="dense", help="params: " + " | ".join(list(SECTIONS) + list(MAP_SECTIONS)))
+    args = ap.parse_args(argv)
+    try:
+        if args.table == "presets":
+            print(presets_table())
+        elif args.table == "params":
+            print(params_table(args.section))
+        else:
+            print(protocols_table())
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
