@@ -82,6 +82,15 @@ def guess_intrinsics(size_wh: tuple[int, int]) -> np.ndarray:
     return np.array([f, f, (w - 1) / 2.0, (h - 1) / 2.0])
 
 
+def guess_note(size_wh: tuple[int, int]) -> str:
+    """The warning that goes with :func:`guess_intrinsics` (terminal and run.json)."""
+    w, h = size_wh
+    f = DEFAULT_FOCAL_FACTOR * max(w, h)
+    return (f"intrinsics: no calibration and no EXIF focal length: guessed fx = fy = {DEFAULT_FOCAL_FACTOR} x "
+            f"{max(w, h)} = {f:.0f} px, principal point at the centre; a wrong focal length bends the trajectory "
+            "and the map: pass --calib auto, --calib FILE or --intrinsics fx,fy,cx,cy")
+
+
 def resolve_camera(
     calib: str | os.PathLike | None,
     intrinsics,

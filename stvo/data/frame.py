@@ -58,9 +58,16 @@ class FrameSource(ABC):
         image_size: ``(W, H)`` of the frames this source yields.
         has_ground_truth: at least one selected frame has a ground-truth pose.
         has_depth: the frames carry ground-truth depth.
+        intrinsics_source: where the camera came from: ``dataset`` (the format's own calibration),
+            or, for videos and image folders, ``--intrinsics``, ``calib file``, ``exif``, ``guess``.
+        intrinsics_note: one line saying so (``None`` for datasets).
+        exif_focal_px: the EXIF focal length of the upright images in pixels, or ``None``.
     """
 
     name: str = "?"
+    intrinsics_source: str = "dataset"
+    intrinsics_note: str | None = None
+    exif_focal_px: float | None = None
 
     def _setup(
         self,
