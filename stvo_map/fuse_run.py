@@ -117,6 +117,7 @@ def fuse_run(
     depth: str = DEPTH_AUTO,
     mvs_config=None,
     depth_prior=None,
+    mvs_size: int | None = None,
 ) -> dict:
     """Fuse ``run_dir/keyframes.npz`` and write the map files.
 
@@ -147,6 +148,9 @@ def fuse_run(
             inverse depth (:class:`stvo.net.depth_anything.DepthAnything`), run once on the
             keyframe images and used where the keyframe depth has low confidence
             (:mod:`stvo_map.depth_prior`); None: the keyframe depth only.
+        mvs_size: pixel budget of MVS and fusion (:mod:`stvo_map.map_size`; ``fuse --mvs-size``
+            defaults to :data:`~stvo_map.map_size.MVS_PIXEL_BUDGET`): larger keyframes are resized
+            to it first; None: the keyframes' own size.
 
     Returns:
         the summary written to ``out/map.json`` plus ``"files"`` (paths written) and
@@ -184,6 +188,11 @@ def fuse_run(
     depth, why = resolve_depth(run_dir, depth)
     kd = None
     kfs_fuse = kfs
+    from stvo_map.map_size import map_size, resize_keyframes
+
+    kfs_full, fuse_size = kfs, map_size(kfs.image_size, mvs_size)
+    if fuse_size is not None:  # MVS, filter, TSDF and the COLMAP model at the map's size; nerfstudio: the full one
+        kfs = kfs_fuse = resize_keyframes(kfs, fuse_size)
     if depth == "mvs":
         kd = refine_keyframe_depths(kfs, mvs_config)  # kd.depth / kd.confidence: (K, H, W)
         kfs_fuse = apply_depths(kfs, kd)  # a copy: poses and images as in keyframes.npz
@@ -221,6 +230,7 @@ def fuse_run(
         "filter": cfg.filter,
         "stats": result.stats,
         "depth": {"method": depth, "requested": requested, "why": why},
+        "map_size": {"budget": mvs_size, "size": [kfs.image_size[1], kfs.image_size[0]], "resized": fuse_size is not None},
     }
     if kd is not None:
         summary["depth"].update({
@@ -248,7 +258,7 @@ def fuse_run(
             "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
         }
     if nerfstudio:
-        write_nerfstudio(md.nerfstudio, kfs, points=result.points)
+        write_nerfstudio(md.nerfstudio, kfs_full, points=result.points)
         written.append(md.nerfstudio)
     names = fuse_outputs(formats, colmap, nerfstudio, depths=kd is not None)
     removed = remove_stale_outputs(out, previous, names)

@@ -134,6 +134,7 @@ class SparseOdometry:
         self.source_index: list[int] = []
         self.n_frames = 0
         self.messages: list[str] = []
+        self.pnp_inliers: dict[int, int] = {}  # frame -> PnP inliers of its pose (stvo.vo.quality's evidence)
         self.seconds = {"tracks": 0.0, "pose": 0.0, "mapping": 0.0, "finalize": 0.0}
         self.tracker: KLTTracker | None = None
         self.pmap = PointMap()
@@ -252,6 +253,7 @@ class SparseOdometry:
             return made
         t = time.perf_counter()
         T, n_inliers = self._pnp(ids, xy, self._guess())
+        self.pnp_inliers[k] = int(n_inliers)
         fallback = n_inliers < self.sp.min_pnp_inliers
         if fallback:
             T = self._essential_fallback(k, ids, xy, n_inliers)

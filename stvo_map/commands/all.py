@@ -14,6 +14,7 @@ With --rerun FILE.rrd, run and fuse log into one Rerun recording (``rerun FILE.r
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from stvo.errors import EXIT_INTERRUPTED, InputError
@@ -42,20 +43,52 @@ def add_parser(sub) -> None:
                    help=f"also export the keyframes as a COLMAP model / nerfstudio dataset (DIR/{MAP_DIR}/...)")
     p.add_argument("--colmap", action="store_true", help="also cross-check the trajectory with COLMAP SfM (colmap-check)")
     p.add_argument("--video", action="store_true", help=f"also render the fly-through video DIR/{RENDER_DIR}/{VIDEO_FILE}")
+    p.add_argument("--mvs-size", default="auto", metavar="auto|WxH|N|native",
+                   help="pixel budget of MVS and fusion (as fuse --mvs-size; default auto: 320x240 = 76,800 pixels)")
     add_rerun_arg(p, "frames, cameras, depths, trajectory and map")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+STAGE_SECONDS: dict[str, float] = {}  # wall time of each subcommand of the latest `all`, for its summary
+
+
 def _subcommand(name: str, argv: list[str], rerun_log=None) -> int:
+    import time
+
     from stvo_map.cli import build_parser
 
     print(f"[all] stvo-map {name.replace('_', '-')} {' '.join(argv)}", flush=True)
     args = build_parser(only=name).parse_args([name.replace("_", "-")] + argv)
     args.rerun_log = rerun_log
-    return int(args.func(args) or 0)
+    t = time.perf_counter()
+    try:
+        return int(args.func(args) or 0)
+    finally:
+        STAGE_SECONDS[name.replace("_", "-")] = time.perf_counter() - t
+
+
+def _print_summary(out: Path, quiet: bool) -> None:
+    """The closing summary (stvo_map.summary): stages, frames, breaks, warnings, files."""
+    import json
+
+    from stvo_map.summary import all_end_lines, print_lines
+
+    rd = RunDir(out)
+    info = rd.read_info() or {}
+    md = rd.map_dir()
+    map_info = json.loads(md.summary.read_text()) if md.summary.is_file() else None
+    files = [str(out / n) for n in info.get("outputs", [])]
+    files += [str(md.path / n) for n in (map_info or {}).get("outputs", [])]
+    files += [str(rd.render_dir().path) + "/", str(rd.report)]
+    if not quiet:
+        print_lines(all_end_lines(info, map_info, dict(STAGE_SECONDS), files), file=sys.stdout)
 
 
 def run(args: argparse.Namespace) -> int:
+    from stvo_map.map_size import parse_mvs_size
+
+    parse_mvs_size(args.mvs_size)  # a bad value fails now, not after the VO
+    STAGE_SECONDS.clear()
     out = Path(args.out)
     rlog = None
     if args.rerun:
@@ -76,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         if rc != 0:
             raise InputError(f"'stvo-map run' failed with exit code {rc}")
         fuse_argv = [str(out)] + [f"--{e}" for e in args.exports] + (["--no-progress"] if args.quiet else [])
+        fuse_argv += ["--mvs-size", args.mvs_size] if args.mvs_size != "auto" else []
         if _subcommand("fuse", fuse_argv, rlog) != 0:
             raise InputError("'stvo-map fuse' failed")
         if args.colmap:
@@ -94,5 +128,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("'stvo-map render' failed")
     if rlog is not None:
         print(f"[all] Rerun recording: {rlog.path}  (look: rerun {rlog.path})")
+    _print_summary(out, args.quiet)
     print(f"[all] report: {RunDir(out).report.resolve()}")
     return 0

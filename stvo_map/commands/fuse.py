@@ -103,6 +103,10 @@ def add_parser(sub) -> None:
                         "ba for keyframes written by other tools, which may carry measured depth)")
     p.add_argument("--mvs-views", type=int, default=None, metavar="N",
                    help=f"source keyframes per keyframe for --depth mvs (default {NUM_VIEWS})")
+    p.add_argument("--mvs-size", default="auto", metavar="auto|WxH|N|native",
+                   help="pixel budget of MVS and fusion: keyframes above it are resized to it, aspect ratio kept "
+                        "(default auto: 320x240 = 76,800 pixels, the size the MVS settings were chosen for; WxH: "
+                        "the budget W*H; N: N pixels; native: the keyframes' own size)")
     p.add_argument("--mvs-planes", type=int, default=None, metavar="N",
                    help=f"depth planes swept for --depth mvs (default {NUM_PLANES})")
     p.add_argument("--device", default="auto", help="torch device of --depth mvs and --depth-prior: cpu, cuda, cuda:N or auto (default)")
@@ -166,6 +170,9 @@ def run(args: argparse.Namespace) -> int:
     from stvo_map.mvs import MVSConfig
 
     mvs = MVSConfig(device=args.device, progress=not args.no_progress)
+    from stvo_map.map_size import parse_mvs_size
+
+    mvs_size = parse_mvs_size(args.mvs_size)
     if args.mvs_views is not None:
         if args.mvs_views < 1:
             raise InputError(f"--mvs-views must be at least 1, got {args.mvs_views}")
@@ -195,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
         depth=args.depth,
         mvs_config=mvs,
         depth_prior=prior,
+        mvs_size=mvs_size,
     )
     for w in summary.get("depth", {}).get("warnings", []):
         print(f"stvo-map fuse: warning: {w}", file=sys.stderr)
@@ -203,6 +211,10 @@ def run(args: argparse.Namespace) -> int:
         dd = summary["depth"]
         print(f"MVS depth: {dd['keyframes_mvs']} of {s['keyframes']} keyframes, {100 * dd['confident_fraction']:.1f} % "
               f"of pixels confident, {dd['seconds_per_keyframe']:.2f} s per keyframe")
+    ms = summary["map_size"]
+    print(f"map size: {ms['size'][0]}x{ms['size'][1]} "
+          + (f"(keyframes resized to the --mvs-size budget of {ms['budget']} pixels)" if ms["resized"] else
+             "(the keyframes' own size)"))
     print(
         f"fused {s['keyframes']} keyframes ({s['pixels_fused']} of {s['pixels_valid']} pixels kept), "
         f"voxel {summary['voxel_size']:.4g}: mesh {s['vertices']} vertices / {s['faces']} faces, {s['points']} points"

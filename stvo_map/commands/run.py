@@ -30,25 +30,27 @@ SAM depth: the STVO network's Spatial Activation Module attends with the BA inve
 ``--depth-prior dav2 --depth-weights depth_anything_v2_vits.pth`` with Depth Anything V2 (the
 paper's default), run once per keyframe (``--matcher stvo`` only).
 
-Ctrl-C stops after the current frame and still writes what was estimated so far (run.json says
-"partial": true; exit code 130).
+Ctrl-C or SIGTERM stops after the current frame and still writes what was estimated so far (run.json
+says "partial": true; exit code 130, or 143 for SIGTERM); a second Ctrl-C aborts at once
+(stvo.utils.interrupt). An unexpected error still writes run.json ("status": "error") and the
+trajectory when the VO can finish; its traceback goes to error.log in --out.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError, TrackingError
+from stvo.errors import InputError, STVOError, TrackingError
 from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, TRAJECTORY_FILE, RunDir
 from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
+from stvo.utils.interrupt import current as current_stop
 from stvo_map.commands.args import CALIB_AUTO, add_input_arg, add_rerun_arg, add_vo_args, parse_intrinsics, parse_resize
 from stvo_map.commands.depth_args import add_depth_prior_args, depth_prior_info, load_depth_prior
 
@@ -120,32 +122,6 @@ def resolve_frontend(cfg, frontend: str, matcher: str, weights: str | None):
     if cfg.frontend == "sparse":
         return cfg, "klt", "the sparse frontend tracks KLT corners itself"
     return (cfg, *_choose_matcher(matcher, cfg, weights))
-
-
-class _StopFlag:
-    """SIGINT handler: the first Ctrl-C sets a flag checked between frames; a second one aborts."""
-
-    def __init__(self):
-        self.stop = False
-        self._old = None
-
-    def __enter__(self):
-        try:
-            self._old = signal.signal(signal.SIGINT, self._handle)
-        except ValueError:  # not in the main thread: no handler, Ctrl-C behaves as usual
-            self._old = None
-        return self
-
-    def _handle(self, signum, frame):
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-        print("\nstvo-map run: stopping after this frame (Ctrl-C again to abort without output)", file=sys.stderr)
-
-    def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-        return False
 
 
 def run(args: argparse.Namespace) -> int:
@@ -238,11 +214,14 @@ def run(args: argparse.Namespace) -> int:
     n_done = 0
     t_track = time.perf_counter()
     status, error = "ok", None
-    with _StopFlag() as flag:
+    stop, crash = current_stop(), None  # the command line's interrupt policy (stvo.utils.interrupt)
+    with stop.unit("frame"):
         bar = tqdm(total=n_total, unit="frame", desc="stvo-map run", disable=args.quiet, dynamic_ncols=True,
                    file=sys.stderr)
         try:
             for frame in src:
+                if stop.requested:  # also a stop during the start-up: no frame tracked
+                    break
                 vo.track(frame)
                 n_done += 1
                 bar.update(1)
@@ -250,18 +229,25 @@ def run(args: argparse.Namespace) -> int:
                     rlog.log_frame(n_done - 1, frame.image)
                 if n_done % 10 == 0:
                     bar.set_postfix(keyframes=vo.n_keyframes)
-                if flag.stop:
+                if stop.requested:
                     break
+        except Exception as e:  # noqa: BLE001 - a bug: keep what the VO has, then the one-line message
+            crash = e
         finally:
             bar.close()
-        partial = flag.stop and n_done < n_total
+        partial = (stop.requested and n_done < n_total) or crash is not None
     track_s = time.perf_counter() - t_track
+    stop.enter("output file")  # from here on a stop waits: run.json records what there is
 
     result, failure = None, None
     try:
         result = vo.terminate(partial=partial)
     except (TrackingError, InputError) as e:
-        status, error, failure = "failed", str(e), e
+        status, error, failure = ("stopped" if stop.requested else "failed"), str(e), e
+    except Exception as e:  # noqa: BLE001 - a bug at the end: run.json still records the run
+        crash = crash or e
+    if crash is not None:
+        status, error, failure = "error", f"{type(crash).__name__}: {crash}", crash
     total_s = time.perf_counter() - t_start
     info.update({
         "status": status,
@@ -305,15 +291,19 @@ def run(args: argparse.Namespace) -> int:
         write_calib(rd.calib_estimated, calib_auto["native_intrinsics"], calib_auto["calib"][4:])
         info["outputs"].append(CALIB_ESTIMATED_FILE)
     write_json_atomic(rd.info, info)
+    if status == "stopped":  # stopped before the VO could initialise: run.json says so
+        print(f"stvo-map run: stopped after {n_done} frames, before tracking could start ({error}); "
+              f"nothing but {rd.info.name} written", file=sys.stderr)
+        return stop.exit_code
     if failure is not None:
-        raise failure  # after run.json recorded it
+        raise failure  # after run.json recorded it (a bug's traceback: the command line's error.log)
     if not args.quiet:
         ate = info.get("ate")
         msg = f"stvo-map run: {n_done} frames, {info['keyframes']} keyframes, {info['frames_per_second']:.1f} frames/s"
         if ate:
             msg += f", ATE {ate['rmse']:.4f} (Sim3, {ate['n_matched']} poses)"
         print(msg + (" [partial]" if partial else "") + f" -> {out}", file=sys.stderr)
-    return EXIT_INTERRUPTED if partial else 0
+    return stop.exit_code if partial else 0
 
 
 def _write_ate(path: Path, result, gt, partial: bool) -> dict | None:
