@@ -143,7 +143,7 @@ def make_clip(scenes: list[Scene], rng: np.random.Generator, cfg: DataConfig, au
     T_cw = np.linalg.inv(T_wc) @ T_wc[0]  # world = first frame of the clip
     valid = depths > MIN_VALID_DEPTH
     disps = np.where(valid, 1.0 / np.where(valid, depths, 1.0), 0.0).astype(np.float32)
-    scale = float(disps[valid].mean()) if valid.any() else 1.0
+    scale = float(disps[valid].mean()) if valid.any() else (s.scale_disp if s.scale_disp > 0 else 1.0)
     disps = disps / scale
     T_cw = T_cw.copy()
     T_cw[:, :3, 3] *= scale

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from stvo.errors import InputError
 
+FREEZABLE = ("fnet", "cnet")  # STVONet sub-modules model.freeze may hold fixed (feature / context encoder)
 SAM_DEPTH_SOURCES = ("ba", "gt")  # SAM depth in training: BA inverse depth, or ground truth ("external")
 
 
@@ -52,6 +53,13 @@ class DataConfig:
     jitter: float = 0.25  # DROID: brightness / contrast / saturation jitter 0.25
     hue: float = 0.127  # DROID: hue jitter 0.4 / pi
     grayscale_prob: float = 0.1  # DROID: random grayscale p = 0.1
+    # Real sequences with ground truth and their train / validation frame ranges (stvo.train.real_scenes)
+    real_root: str = "../shared/data"  # the folder data.real paths are relative to (relative: to the current folder)
+    real: list = field(default_factory=list)  # [{name, kind: tartanair|tum|kitti, path, train: [a, b], val: [a, b]}]
+    real_val_clips: int = 4  # fixed validation clips per real validation range
+    # Share of training clips drawn from the real sequences (each sequence equally often); 0: every
+    # scene, real or synthetic, in proportion to its frame count
+    real_share: float = 0.0
 
 
 @dataclass
@@ -65,6 +73,7 @@ class ModelConfig:
     iters: int = 8  # unrolled update iterations (DROID: 15)
     no_grad_iters: int = 0  # truncated back-propagation: leading iterations without gradients
     init: str = ""  # weights to start from (an STVO checkpoint or droid.pth; "" = random init)
+    freeze: list = field(default_factory=list)  # sub-modules kept fixed: any of "fnet", "cnet" (the encoders)
 
 
 @dataclass
@@ -122,8 +131,15 @@ class TrainConfig:
             raise InputError(f"data.image_size must be [H, W], multiples of 8 and >= 16, got {d.image_size}")
         if d.clip_frames < 3:
             raise InputError(f"data.clip_frames must be >= 3 (2 poses are held fixed), got {d.clip_frames}")
-        if not d.roots and d.synthetic_scenes <= 0:
-            raise InputError("no training data: set data.roots (TartanAir-layout folders) and/or data.synthetic_scenes")
+        if not d.roots and d.synthetic_scenes <= 0 and not any((e or {}).get("train") for e in d.real if isinstance(e, dict)):
+            raise InputError("no training data: set data.roots (TartanAir-layout folders), data.real and/or data.synthetic_scenes")
+        if not 0.0 <= d.real_share <= 1.0:
+            raise InputError(f"data.real_share must lie in [0, 1], got {d.real_share}")
+        from stvo.train.real_scenes import parse_entries
+        parse_entries(d.real, d.real_root)  # raises on a malformed entry or overlapping ranges
+        bad = [f for f in m.freeze if f not in FREEZABLE]
+        if bad:
+            raise InputError(f"model.freeze: unknown modules {bad}; choose from {FREEZABLE}")
         if m.sam_mode not in ("embedding", "literal"):
             raise InputError(f"model.sam_mode must be 'embedding' or 'literal', got {m.sam_mode!r}")
         if m.sam_depth not in SAM_DEPTH_SOURCES:

@@ -42,6 +42,9 @@ class Scene:
         intrinsics: ``(4,)`` ``fx fy cx cy`` at ``(H, W)``.
         graph: ``(N, N)`` float32 mean induced flow ``i -> j`` as a fraction of the width
             (1000 / W where fewer than 75 % of the pixels reproject, DROID's "far").
+        frame_ids: ``(N,)`` the frames' indices in their source sequence (real scenes), or None.
+        scale_disp: mean inverse depth that normalises a clip's scale when it has no valid depth
+            (poses-only scenes; 0: none, the clip keeps its units).
     """
 
     name: str
@@ -50,6 +53,8 @@ class Scene:
     T_wc: np.ndarray
     intrinsics: np.ndarray
     graph: np.ndarray
+    frame_ids: np.ndarray | None = None
+    scale_disp: float = 0.0
 
     def __len__(self) -> int:
         return len(self.images)

@@ -41,6 +41,7 @@ from stvo.net.stvonet import STVOConfig, STVONet
 from stvo.train.clips import Clip, make_clip, step_rng
 from stvo.train.config import TrainConfig
 from stvo.train.losses import LossWeights, sequence_loss
+from stvo.train.real_scenes import check_available, load_real, parse_entries, trained_frames, val_frames
 from stvo.train.scenes import Scene, find_scenes, load_scene
 from stvo.train.synthetic_scenes import ensure_scenes
 from stvo.train.validate import VAL_SEED_KEY, clip_metrics
@@ -54,7 +55,9 @@ TRAIN_LOG = "train_log.csv"
 VAL_LOG = "val_log.csv"
 SUMMARY = "summary.json"
 TRAIN_COLUMNS = ("step", "loss", "geo_t", "geo_r", "residual", "flow_epe", "grad_norm", "lr", "seconds")
-VAL_COLUMNS = ("step", "flow_epe", "flow_epe_init", "ate", "ate_rel", "clips")
+VAL_COLUMNS = ("step", "flow_epe", "flow_epe_init", "ate", "ate_rel", "clips", "real_flow_epe", "real_ate_rel", "real_clips")
+REAL_VAL_SEED_KEY = 104729  # real validation clips: a seed stream of their own (never a training step's)
+TRAINING_FRAMES = "training_frames.json"
 STATE_FORMAT = "stvo-train-state"
 SCHEDULE_EXTRA_STEPS = 1  # OneCycle is built for steps + 1 so the last step never overruns it
 ADAM_EPS = 1e-8  # DROID: Adam epsilon
@@ -92,7 +95,7 @@ def build_model(cfg: TrainConfig) -> STVONet:
     return STVONet(net_cfg)
 
 
-def _load_scenes(cfg: TrainConfig, dist_info: DistInfo, log) -> tuple[list[Scene], list[Scene]]:
+def _load_scenes(cfg: TrainConfig, dist_info: DistInfo, log) -> tuple[list[Scene], list[Scene], list[Scene]]:
     d = cfg.data
     folders: list[Path] = []
     for root in d.roots:
@@ -116,8 +119,15 @@ def _load_scenes(cfg: TrainConfig, dist_info: DistInfo, log) -> tuple[list[Scene
     train = [load_scene(f, d.cache_dir) for f in tqdm(folders, desc="load scenes", unit="scene",
                                                        disable=not (cfg.run.progress and dist_info.main))]
     val = [load_scene(f, d.cache_dir) for f in val_folders]
-    log(f"training scenes: {len(train)} ({sum(len(s) for s in train)} frames); validation scenes: {len(val)}")
-    return train, val
+    entries = parse_entries(d.real, d.real_root)
+    check_available(entries, d.real_root)
+    crop = tuple(int(v) for v in d.image_size)
+    real_train = load_real(entries, "train", crop, d.cache_dir)
+    real_val = load_real(entries, "val", crop, d.cache_dir)
+    log(f"training scenes: {len(train)} ({sum(len(s) for s in train)} frames; real: "
+        f"{', '.join(f'{s.name} {len(s)}' for s in real_train) or 'none'}); validation scenes: {len(val)} synthetic, "
+        f"{len(real_val)} real")
+    return train + real_train, val, real_val
 
 
 def _append_csv(path: Path, columns, row: dict) -> None:
@@ -252,7 +262,8 @@ class Trainer:
     def _save_weights(self, model, name: str, step: int, val: dict | None) -> None:
         if self.dist.main:
             save_checkpoint(self.ckpt_dir / name, model,
-                            extra={"train": {"step": step, "val": val or {}, "config": self.cfg.to_dict()}})
+                            extra={"train": {"step": step, "val": val or {}, "config": self.cfg.to_dict(),
+                                             "training_frames": getattr(self, "training_frames", {})}})
 
     # ------------------------------------------------------------------------------------------
     def _sam_disps(self, clip: Clip):
@@ -261,19 +272,38 @@ class Trainer:
         depth = torch.where(clip.disps_gt > 0, 1.0 / clip.disps_gt.clamp(min=1e-6), torch.zeros_like(clip.disps_gt))
         return depth_to_sam_disp(depth, tuple(clip.disps_init.shape[-2:]))
 
-    def validate(self, model, val_clips: list[Clip]) -> dict:
+    def validate(self, model, val_clips: list[Clip], real_clips: list[Clip] = ()) -> dict:
+        """Mean metrics of the synthetic validation clips, plus ``real_*`` over the real ones (flow EPE
+        over clips with depth), and ``real/<sequence>_ate_rel`` per real sequence."""
         model.eval()
         iters = self.cfg.run.val_iters or self.cfg.model.iters
         rows = [clip_metrics(model, c, iters, self._sam_disps(c)) for c in val_clips]
+        real = [(c, clip_metrics(model, c, iters, self._sam_disps(c))) for c in real_clips]
         model.train()
-        return {k: float(np.mean([r[k] for r in rows])) for k in ("flow_epe", "flow_epe_init", "ate", "ate_rel")} | {"clips": len(rows)}
+        out = {}
+        if rows:
+            out = {k: float(np.mean([r[k] for r in rows])) for k in ("flow_epe", "flow_epe_init", "ate", "ate_rel")}
+        out["clips"] = len(rows)
+        if real:
+            with_depth = [r for c, r in real if bool((c.disps_gt > 0).any())]
+            out["real_flow_epe"] = float(np.mean([r["flow_epe"] for r in with_depth])) if with_depth else math.nan
+            out["real_ate_rel"] = float(np.mean([r["ate_rel"] for _, r in real]))
+            out["real_clips"] = len(real)
+            for name in dict.fromkeys(c.scene for c, _ in real):
+                out[f"real/{name.rsplit(':', 1)[0]}_ate_rel"] = float(np.mean([r["ate_rel"] for c, r in real if c.scene == name]))
+        return out
 
     def train_step(self, model, opt, sched, step: int, scenes: list[Scene]) -> dict:
         cfg = self.cfg
         opt.zero_grad(set_to_none=True)
         metrics = []
+        real = getattr(self, "real_train", [])
         for k in range(cfg.optim.batch):
-            clip = make_clip(scenes, step_rng(cfg.data.seed, self.dist.rank, step, k), cfg.data).to(self.device)
+            rng = step_rng(cfg.data.seed, self.dist.rank, step, k)
+            pool = scenes
+            if real and (not scenes or (cfg.data.real_share > 0 and rng.random() < cfg.data.real_share)):
+                pool = [real[int(rng.integers(len(real)))]]  # every real sequence an equal share of the real clips
+            clip = make_clip(pool, rng, cfg.data).to(self.device)
             out = model(clip.images, clip.poses_init, clip.disps_init, clip.intrinsics8, clip.ii, clip.jj,
                         num_steps=cfg.model.iters, no_grad_steps=cfg.model.no_grad_iters,
                         sam_disps=self._sam_disps(clip), amp_dtype=self.amp_dtype)
@@ -298,12 +328,22 @@ class Trainer:
         cfg = self.cfg
         torch.manual_seed(cfg.data.seed)
         model = build_model(cfg).to(self.device)
+        for name in cfg.model.freeze:  # held fixed: no gradients, no optimiser updates
+            getattr(model, name).requires_grad_(False)
         opt, sched, step, best_epe = self._restore(model)
-        scenes, val_scenes = _load_scenes(cfg, self.dist, self.log)
-        if not scenes:
+        scenes, val_scenes, real_val_scenes = _load_scenes(cfg, self.dist, self.log)
+        if cfg.data.real_share > 0:  # real clips drawn as their own share (stvo.train.config.DataConfig.real_share)
+            self.real_train = [s for s in scenes if s.frame_ids is not None]
+            scenes = [s for s in scenes if s.frame_ids is None]
+        if not scenes and not getattr(self, "real_train", []):
             raise InputError("no training scenes found")
+        self.training_frames = trained_frames(scenes + getattr(self, "real_train", []))
+        self.val_frames = val_frames(parse_entries(cfg.data.real, cfg.data.real_root))
         val_clips = [make_clip([s], step_rng(cfg.data.seed + VAL_SEED_KEY, 0, v, c), cfg.data, augment=False).to(self.device)
                      for v, s in enumerate(val_scenes) for c in range(cfg.data.val_clips)]
+        real_clips = [make_clip([s], step_rng(cfg.data.seed + REAL_VAL_SEED_KEY, 0, v, c), cfg.data, augment=False).to(self.device)
+                      for v, s in enumerate(real_val_scenes) for c in range(cfg.data.real_val_clips)]
+        best_key = "real_flow_epe" if any(bool((c.disps_gt > 0).any()) for c in real_clips) else "flow_epe"
         ddp = model
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -315,6 +355,8 @@ class Trainer:
             write_text_atomic(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
             _truncate_csv(self.out / TRAIN_LOG, TRAIN_COLUMNS, step)
             _truncate_csv(self.out / VAL_LOG, VAL_COLUMNS, step)
+            write_text_atomic(self.out / TRAINING_FRAMES, json.dumps(
+                {"training_frames": self.training_frames, "validation_frames": self.val_frames}) + "\n")
         writer = None
         if cfg.run.tensorboard and self.dist.main:
             try:
@@ -340,16 +382,24 @@ class Trainer:
                             writer.add_scalar(f"train/{k}", row[k], step)
                 bar.set_postfix(loss=f"{row['loss']:.3f}", epe=f"{row['flow_epe']:.2f}", s_step=f"{row['seconds']:.1f}")
                 bar.update(1)
-                if val_clips and (step % max(1, cfg.run.val_every) == 0 or step == end) and self.dist.main:
-                    last_val = self.validate(model, val_clips)
+                if (val_clips or real_clips) and (step % max(1, cfg.run.val_every) == 0 or step == end) and self.dist.main:
+                    last_val = self.validate(model, val_clips, real_clips)
                     _append_csv(self.out / VAL_LOG, VAL_COLUMNS, {"step": step, **last_val})
                     if writer:
-                        for k in ("flow_epe", "ate", "ate_rel"):
-                            writer.add_scalar(f"val/{k}", last_val[k], step)
-                    self.log(f"step {step}: val flow EPE {last_val['flow_epe']:.3f} px, ATE {last_val['ate']:.4f} "
-                             f"({100 * last_val['ate_rel']:.2f}% of path)")
-                    if last_val["flow_epe"] < best_epe:
-                        best_epe = last_val["flow_epe"]
+                        for k in ("flow_epe", "ate", "ate_rel", "real_flow_epe", "real_ate_rel"):
+                            if k in last_val:
+                                writer.add_scalar(f"val/{k}", last_val[k], step)
+                    msg = f"step {step}:"
+                    if val_clips:
+                        msg += (f" val flow EPE {last_val['flow_epe']:.3f} px, ATE {last_val['ate']:.4f} "
+                                f"({100 * last_val['ate_rel']:.2f}% of path)")
+                    if real_clips:
+                        msg += (f"; real val flow EPE {last_val['real_flow_epe']:.3f} px, ATE "
+                                f"{100 * last_val['real_ate_rel']:.2f}% of path (" + ", ".join(
+                                    f"{k[5:-8]} {100 * v:.2f}%" for k, v in last_val.items() if k.startswith("real/")) + ")")
+                    self.log(msg)
+                    if last_val.get(best_key, math.inf) < best_epe:
+                        best_epe = last_val[best_key]
                         self._save_weights(model, BEST_NAME, step, last_val)
                 if step % max(1, cfg.run.save_every) == 0 or step == end:
                     self._save_state(model, opt, sched, step, best_epe)
@@ -371,6 +421,7 @@ class Trainer:
             dist.all_gather_object(gathered, checksums[0])
             checksums = gathered
         summary = {"step": step, "steps_total": cfg.optim.steps, "val": last_val, "best_val_flow_epe": best_epe,
+                   "training_frames": self.training_frames, "validation_frames": self.val_frames,
                    "world_size": self.dist.world, "param_checksums": checksums, "device": str(self.device)}
         if self.dist.main:
             write_text_atomic(self.out / SUMMARY, json.dumps(summary, indent=2) + "\n")

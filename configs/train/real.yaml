@@ -1,0 +1,48 @@
+# Fine-tuning the shipped STVO checkpoint (TPM + SAM) on real frames with ground truth, synthetic
+# scenes kept in the mix. The split below is the one the checkpoint's record lists: validation
+# frames are never trained on (stvo.train.real_scenes checks the ranges; tests/train/test_real_split.py
+# checks the record). See docs/training.md for the step costs behind the choices.
+data:
+  synthetic_scenes: 48      # the base's synthetic scenes stay in the mix
+  synthetic_frames: 64
+  synthetic_size: [120, 160]
+  val_scenes: 2
+  val_clips: 4
+  cache_dir: /work/train_runs/cache
+  image_size: [120, 160]    # DROID: 384x512; the evaluation's 160x120 working size (1.33x the step cost of 96x128)
+  clip_frames: 5            # DROID: 7
+  max_edges: 14             # DROID: 24
+  edge_radius: 2
+  real_root: ../shared/data # relative to the folder training starts in (the repository root)
+  real_val_clips: 4
+  real_share: 0.75          # three real clips for every synthetic one (project choice: the real frames are few)
+  real:
+    # TartanAir P000: rendered depth + poses; the last 40 % held out
+    - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}
+    # 7-Scenes: Kinect depth (every 5th frame, re-sampled into the colour camera) + KinectFusion poses; last 40 % held out
+    - {name: 7scenes_seq00, kind: tum, path: 7scenes/seq_0000_0399, train: [0, 240], val: [240, 400]}
+    # KITTI 07: poses only (pose loss); KITTI 06 entirely held out
+    - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160]}
+    - {name: kitti_06, kind: kitti, path: kitti/sequences/06, val: [0, 51]}
+model:
+  tpm: true
+  sam: true
+  iters: 6                  # DROID: 15; all back-propagated (the VO's motion filter uses the first update)
+  no_grad_iters: 0
+  init: checkpoints/stvo.pth
+  freeze: []
+optim:
+  steps: 3000
+  lr: 1.0e-4                # fine-tuning a trained network: 0.4x DROID's peak 2.5e-4 (project choice)
+  weight_decay: 1.0e-5
+  pct_start: 0.01
+  clip: 2.5
+  pixel_loss_ref_width: 512 # flow / residual weights x 512/W: DROID's balance of the loss terms
+  amp_cpu: true             # bfloat16 encoders + update operator
+run:
+  out: /work/train_runs/real
+  threads: 1
+  save_every: 25
+  val_every: 100
+  val_iters: 8
+  progress: true

@@ -1,0 +1,271 @@
+"""Real training and validation scenes from benchmark sequences with ground truth, and their split.
+
+Each entry of ``data.real`` names one sequence and the frames of it that train and that validate::
+
+    real_root: ../shared/data            # entries' paths are relative to it (relative: to the current folder)
+    real:
+      - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}
+      - {name: 7scenes, kind: tum, path: 7scenes/seq_0000_0399, train: [0, 240], val: [240, 400]}
+      - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160]}
+      - {name: kitti_06, kind: kitti, path: kitti/sequences/06, val: [0, 51]}
+
+``train`` / ``val`` are half-open ranges ``[start, end)`` of the sequence's own frame indices; the
+two ranges of an entry must not overlap, and no sequence may be named twice (:func:`parse_entries`
+raises :class:`stvo.errors.InputError`). The frames a training scene actually holds (its
+``frame_ids``) are what the trainer records as trained; validation never sees them.
+
+How each kind is labelled (no person involved):
+
+* ``tartanair``: rendered RGB, metric depth and poses (:class:`stvo.data.tartanair.TartanAirSource`).
+* ``tum`` (the 7-Scenes layout): the depth is from the Kinect's depth camera, which is not
+  registered to the colour camera, and exists for every 5th frame only. Training uses the frames
+  with depth; the depth is re-sampled into the colour camera assuming both cameras share the
+  optical centre and axis (the Kinect's ~2.5 cm baseline is ignored: at 1-3 m that misplaces a
+  depth sample by 1-3 % of the width at depth edges). The colour camera is modelled with focal
+  ``colour_focal`` (default :data:`KINECT_COLOUR_FOCAL`) and the depth camera with ``depth_focal``
+  (default :data:`KINECT_DEPTH_FOCAL`); both share the principal point. Colour pixels whose ray
+  falls outside the depth image have no depth (masked in the flow loss).
+* ``kitti``: ground-truth poses only (no depth without stereo or LiDAR). The clips train the pose
+  loss only (the flow loss has no valid pixel; the residual loss still applies). For the frame
+  graph and the scale normalisation a nominal depth is used: the road plane seen from the camera's
+  mounting height (:data:`KITTI_CAMERA_HEIGHT`) below the horizon, infinity above it. It never
+  serves as a flow target.
+
+Images are stored at a reduced size (:func:`storage_scale`): the smallest scale at which the
+training crop fits twice in each direction, never upsampled.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from stvo.errors import InputError
+from stvo.geom.projective import scale_intrinsics
+from stvo.utils.atomic import atomic_path
+
+KINDS = ("tartanair", "tum", "kitti")
+KINECT_DEPTH_FOCAL = 585.0  # 7-Scenes: the dataset's published calibration (the depth camera)
+KINECT_COLOUR_FOCAL = 525.0  # the Kinect v1 colour camera's commonly used focal length (7-Scenes publishes none)
+KITTI_CAMERA_HEIGHT = 1.65  # metres: KITTI's camera mounting height above the road (KITTI setup description)
+STORAGE_CROP_FACTOR = 2.0  # stored scenes are at least this many training crops high and wide (room for scale/crop)
+GRAPH_CACHE_VERSION = 1  # bump when a real scene's frame graph changes definition
+
+
+@dataclass
+class RealEntry:
+    """One sequence of ``data.real`` (see the module docstring)."""
+
+    name: str
+    kind: str
+    path: Path
+    train: tuple[int, int] | None
+    val: tuple[int, int] | None
+    colour_focal: float = KINECT_COLOUR_FOCAL
+    depth_focal: float = KINECT_DEPTH_FOCAL
+
+    def frames(self, split: str) -> tuple[int, int] | None:
+        return self.train if split == "train" else self.val
+
+
+def _range(value, where: str) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    if (not isinstance(value, (list, tuple)) or len(value) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value) or not 0 <= value[0] < value[1]):
+        raise InputError(f"{where} must be [start, end) frame indices with 0 <= start < end, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def resolve_root(real_root: str) -> Path:
+    """The folder that ``data.real`` paths are relative to (relative roots: to the current folder)."""
+    return Path(real_root).expanduser()
+
+
+def parse_entries(raw: list, real_root: str) -> list[RealEntry]:
+    """``data.real`` as :class:`RealEntry` objects (checked: kinds, ranges, overlaps, names)."""
+    root = resolve_root(real_root)
+    out: list[RealEntry] = []
+    names = set()
+    for k, e in enumerate(raw or []):
+        where = f"data.real[{k}]"
+        if not isinstance(e, dict):
+            raise InputError(f"{where} must be a mapping with name, kind, path, train and/or val")
+        unknown = set(e) - {"name", "kind", "path", "train", "val", "colour_focal", "depth_focal"}
+        if unknown:
+            raise InputError(f"{where}: unknown keys {sorted(unknown)}")
+        for key in ("name", "kind", "path"):
+            if not isinstance(e.get(key), str) or not e[key]:
+                raise InputError(f"{where}.{key} must be a non-empty string")
+        if e["kind"] not in KINDS:
+            raise InputError(f"{where}.kind must be one of {KINDS}, got {e['kind']!r}")
+        if e["name"] in names:
+            raise InputError(f"{where}: sequence name {e['name']!r} is used twice")
+        names.add(e["name"])
+        tr, va = _range(e.get("train"), f"{where}.train"), _range(e.get("val"), f"{where}.val")
+        if tr is None and va is None:
+            raise InputError(f"{where} has neither train nor val frames")
+        if tr and va and tr[0] < va[1] and va[0] < tr[1]:
+            raise InputError(f"{where}: train frames {list(tr)} overlap validation frames {list(va)}")
+        path = Path(e["path"])
+        out.append(RealEntry(e["name"], e["kind"], path if path.is_absolute() else root / path, tr, va,
+                             float(e.get("colour_focal", KINECT_COLOUR_FOCAL)),
+                             float(e.get("depth_focal", KINECT_DEPTH_FOCAL))))
+    paths = [e.path.resolve() for e in out]
+    for a in range(len(out)):
+        for b in range(a + 1, len(out)):
+            if paths[a] == paths[b]:
+                raise InputError(f"data.real: {out[a].name!r} and {out[b].name!r} are the same sequence; "
+                                 "give one entry both train and val ranges")
+    return out
+
+
+def check_available(entries: list[RealEntry], real_root: str) -> None:
+    """A clear error when a sequence folder is absent."""
+    for e in entries:
+        if not e.path.is_dir():
+            raise InputError(f"real training sequence {e.name!r} not found at {e.path} "
+                             f"(data.real_root = {real_root!r}; set it to the folder that holds the sequences)")
+
+
+def storage_scale(size_hw: tuple[int, int], crop_hw: tuple[int, int]) -> float:
+    """Resize factor of a stored scene: the crop fits :data:`STORAGE_CROP_FACTOR` times, never upsampled."""
+    h, w = size_hw
+    return min(1.0, max(STORAGE_CROP_FACTOR * crop_hw[0] / h, STORAGE_CROP_FACTOR * crop_hw[1] / w))
+
+
+def colour_depth_from_depth_camera(depth: np.ndarray, cx: float, cy: float, colour_focal: float,
+                                   depth_focal: float) -> np.ndarray:
+    """Depth camera image re-sampled into the colour camera (shared centre, axis and principal point).
+
+    A colour pixel ``u`` looks along ``(u - cx) / f_colour``, which the depth camera sees at
+    ``cx + f_depth (u - cx) / f_colour``; z-depth is unchanged by an intrinsics change.
+
+    Args:
+        depth: ``(H, W)`` float32 metres from the depth camera (0 invalid).
+    Returns:
+        ``(H, W)`` float32 at the colour camera's pixels (0 where the ray leaves the depth image).
+    """
+    h, w = depth.shape
+    r = depth_focal / colour_focal
+    u = (np.arange(w, dtype=np.float32) - cx) * r + cx
+    v = (np.arange(h, dtype=np.float32) - cy) * r + cy
+    mx, my = (m.astype(np.float32) for m in np.meshgrid(u, v))
+    return cv2.remap(depth.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0.0)
+
+
+def ground_plane_depth(K: np.ndarray, h: int, w: int, height_m: float = KITTI_CAMERA_HEIGHT) -> np.ndarray:
+    """``(h, w)`` depth of a level road plane ``height_m`` below the camera (0 at and above the horizon)."""
+    fy, cy = float(K[1]), float(K[3])
+    dv = np.arange(h, dtype=np.float64) - cy
+    z = np.where(dv > 0.5, fy * height_m / np.maximum(dv, 0.5), 0.0)
+    return np.repeat(z[:, None], w, axis=1).astype(np.float32)
+
+
+def _resize(images: np.ndarray, depths: np.ndarray, K: np.ndarray, s: float):
+    if s >= 1.0:
+        return images, depths, K
+    h0, w0 = images.shape[1:3]
+    w1, h1 = max(8, int(round(w0 * s))), max(8, int(round(h0 * s)))
+    imgs = np.stack([cv2.resize(im, (w1, h1), interpolation=cv2.INTER_AREA) for im in images])
+    deps = np.stack([cv2.resize(d, (w1, h1), interpolation=cv2.INTER_NEAREST) for d in depths])
+    return imgs, deps, scale_intrinsics(np.asarray(K, np.float64), w1 / w0, h1 / h0)
+
+
+def _graph_cache(cache_dir, e: RealEntry, ids: np.ndarray, shape) -> Path | None:
+    if cache_dir is None:
+        return None
+    stamp = f"{e.path.resolve()}|{e.kind}|{ids.tolist()}|{shape}|{e.colour_focal}|{e.depth_focal}|v{GRAPH_CACHE_VERSION}"
+    return Path(cache_dir) / "graphs" / f"real_{hashlib.sha1(stamp.encode()).hexdigest()[:16]}.npy"
+
+
+def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_dir=None):
+    """The :class:`stvo.train.scenes.Scene` of ``e``'s ``split`` frames (None when it has none).
+
+    Args:
+        e: the sequence.
+        split: ``"train"`` or ``"val"``.
+        crop_hw: the training crop ``(H, W)`` (sets the storage size, :func:`storage_scale`).
+    """
+    from stvo.data.kitti import KittiSource
+    from stvo.data.tartanair import TartanAirSource
+    from stvo.data.tum import TumSource
+    from stvo.train.scenes import MIN_SCENE_FRAMES, Scene, frame_graph
+
+    rng_ = e.frames(split)
+    if rng_ is None:
+        return None
+    start, end = rng_
+    scale_disp = 0.0
+    if e.kind == "tartanair":
+        src = TartanAirSource(e.path, depth=True, start=start, end=end)
+        ids = np.asarray(src.source_indices, np.int64)
+        frames = [src[i] for i in range(len(src))]
+        depths = np.stack([f.depth for f in frames]).astype(np.float32)
+        K = np.asarray(src.intrinsics, np.float64)
+    elif e.kind == "tum":
+        src = TumSource(e.path, depth=True, start=start, end=end)
+        if src.depth_files is None:
+            raise InputError(f"real sequence {e.name!r} ({e.path}) has no depth.txt")
+        ids_all = np.asarray(src.source_indices, np.int64)
+        keep = [i for i, raw in enumerate(ids_all) if src.depth_files[int(raw)] is not None]
+        if split == "val":  # validation clips may use every frame; depth where there is some
+            keep = list(range(len(ids_all)))
+        ids = ids_all[keep]
+        frames = [src[i] for i in keep]
+        K0 = np.asarray(src.intrinsics, np.float64)
+        K = np.array([e.colour_focal, e.colour_focal, K0[2], K0[3]], np.float64)
+        depths = np.stack([colour_depth_from_depth_camera(f.depth, K0[2], K0[3], e.colour_focal, e.depth_focal)
+                           if f.depth is not None else np.zeros(f.image.shape[:2], np.float32)
+                           for f in frames]).astype(np.float32)
+    else:
+        src = KittiSource(e.path, start=start, end=end)
+        ids = np.asarray(src.source_indices, np.int64)
+        frames = [src[i] for i in range(len(src))]
+        K = np.asarray(src.intrinsics, np.float64)
+        depths = np.zeros((len(frames),) + frames[0].image.shape[:2], np.float32)
+    if any(f.T_wc is None for f in frames):
+        raise InputError(f"real sequence {e.name!r} ({e.path}) lacks ground-truth poses for some frames")
+    if len(frames) < MIN_SCENE_FRAMES:
+        raise InputError(f"real sequence {e.name!r}: {len(frames)} {split} frames, need at least {MIN_SCENE_FRAMES}")
+    images = np.stack([f.image if f.image.ndim == 3 else np.repeat(f.image[..., None], 3, axis=-1) for f in frames])
+    T_wc = np.stack([f.T_wc for f in frames]).astype(np.float64)
+    images, depths, K = _resize(images, depths, K, storage_scale(images.shape[1:3], crop_hw))
+    graph_depths = depths
+    if e.kind == "kitti":
+        plane = ground_plane_depth(K, *images.shape[1:3])
+        graph_depths = np.broadcast_to(plane, depths.shape)
+        scale_disp = float((1.0 / plane[plane > 0]).mean())
+    cache = _graph_cache(cache_dir, e, ids, images.shape[1:3])
+    graph = np.load(cache) if cache is not None and cache.is_file() else None
+    if graph is None or graph.shape != (len(ids), len(ids)):
+        graph = frame_graph(T_wc, np.ascontiguousarray(graph_depths), K, images.shape[2])
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(cache, suffix=".npy") as tmp:
+                np.save(tmp, graph)
+    return Scene(f"{e.name}:{split}", images, depths, T_wc, K, graph, frame_ids=ids, scale_disp=scale_disp)
+
+
+def load_real(entries: list[RealEntry], split: str, crop_hw: tuple[int, int], cache_dir=None) -> list:
+    """The scenes of every entry with frames in ``split``."""
+    out = []
+    for e in entries:
+        s = load_real_scene(e, split, crop_hw, cache_dir)
+        if s is not None:
+            out.append(s)
+    return out
+
+
+def trained_frames(scenes: list) -> dict:
+    """``{sequence name: [frame indices]}`` of real training scenes (what the checkpoint records)."""
+    return {s.name.rsplit(":", 1)[0]: [int(i) for i in s.frame_ids] for s in scenes if s.frame_ids is not None}
+
+
+def val_frames(entries: list[RealEntry]) -> dict:
+    """``{sequence name: [frame indices]}`` of the validation ranges (every frame of each range)."""
+    return {e.name: list(range(*e.val)) for e in entries if e.val is not None}
