@@ -2,8 +2,9 @@
 """Check that every number-bearing table of README.md and docs/*.md names the command that produced
 it, and rerun those commands to compare the numbers.
 
-A table is *number-bearing* when a body cell holds a digit outside backticks (code spans such as
-`stvo/vo/presets/*.yaml` or `--resize 616x184` are names, not results). Each such table must have a
+A table is *number-bearing* when a body cell holds a number outside backticks (code spans such as
+`stvo/vo/presets/*.yaml` or `--resize 616x184` are names, not results; so are digits glued to a name
+before them, as in SE3 or V2). Each such table must have a
 marker comment on the line above it (blank lines between are allowed):
 
     <!-- produced-by: COMMAND [cheap] -->
@@ -25,6 +26,7 @@ Usage (from the repository root):
     .venv/bin/python scripts/check_docs.py                 # all tables rerun (hours: benchmarks)
     .venv/bin/python scripts/check_docs.py --list          # each table and its command
     .venv/bin/python scripts/check_docs.py --fast docs/vo.md   # only these files
+    .venv/bin/python scripts/check_docs.py --fast --update     # rewrite the cheap tables that differ
 Exit status: 0 when every check passed, 1 when one failed (each failure printed on one line).
 """
 from __future__ import annotations
@@ -42,7 +44,9 @@ REPO = Path(__file__).resolve().parents[1]
 # The pages checked: the README and the reference pages (the experiments log is history, not reference).
 EXCLUDED = {"experiments.md"}
 MARKER = re.compile(r"^\s*<!--\s*produced-by:\s*(?P<cmd>.+?)\s*\[(?P<opts>[^\]]*)\]\s*-->\s*$")
-NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+# A number: digits not glued to a name before them ("SE3", "V2", "fb_alpha1" are names; "616x184" holds
+# one number, 616, and the "x184" of the same cell stays text, compared exactly).
+NUMBER = re.compile(r"(?<![A-Za-z_\d.])[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
 CODE_SPAN = re.compile(r"`[^`]*`")
 # Wall-clock limit of one cheap command (the cheap ones take seconds; this catches a hung one).
 CHEAP_TIMEOUT_S = 120
@@ -196,12 +200,29 @@ def default_pages() -> list[Path]:
     return [p for p in pages if p.is_file() and p.name not in EXCLUDED]
 
 
-def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout) -> int:
-    """Check ``pages``; prints one line per table and per failure. Returns the number of failures."""
+def replace_table(page: Path, t: Table, new: Table, text: str) -> None:
+    """Write ``page`` with the lines of table ``t`` replaced by the markdown of ``new``."""
+    lines = page.read_text(encoding="utf-8").splitlines(keepends=True)
+    new_lines = [ln + "\n" for ln in markdown_lines(new, text)]
+    start = t.line - 1
+    lines[start:start + 2 + len(t.rows)] = new_lines
+    page.write_text("".join(lines), encoding="utf-8")
+
+
+def markdown_lines(t: Table, text: str) -> list[str]:
+    """The source lines of table ``t`` as printed in ``text`` (a command's output)."""
+    lines = text.splitlines()
+    return lines[t.line - 1:t.line + 1 + len(t.rows)]
+
+
+def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout, update: bool = False) -> int:
+    """Check ``pages``; prints one line per table and per failure. Returns the number of failures.
+    With ``update``, a table whose numbers differ is rewritten with the command's table instead
+    (bottom-up per page, so that the line numbers of the tables above stay valid)."""
     failures = 0
     cache: dict[str, tuple[int, str]] = {}
     for page in pages:
-        for t in parse_tables(page.read_text(encoding="utf-8"), page):
+        for t in reversed(parse_tables(page.read_text(encoding="utf-8"), page)):
             if not number_bearing(t) and t.command is None:
                 continue
             if t.marker_error:
@@ -232,7 +253,10 @@ def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout
                 continue
             same = [p for p in produced if p.header == t.header]
             errs = compare(t, same[0] if same else produced[0])
-            if errs:
+            if errs and update:
+                replace_table(page, t, same[0] if same else produced[0], text)
+                print(f"updated {t.where}: {t.command}", file=out)
+            elif errs:
                 failures += 1
                 for e in errs:
                     print(f"FAIL {t.where}: {e} ('{t.command}')", file=out)
@@ -248,13 +272,15 @@ def main(argv: list[str] | None = None) -> int:
                                                           "except docs/experiments.md)")
     ap.add_argument("--fast", action="store_true", help="rerun only the tables marked cheap")
     ap.add_argument("--list", action="store_true", help="list each number-bearing table and its command")
+    ap.add_argument("--update", action="store_true", help="rewrite the tables that differ with their command's "
+                                                          "output (after a change of the code they print)")
     args = ap.parse_args(argv)
     pages = args.pages or default_pages()
     for p in pages:
         if not p.is_file():
             print(f"error: {p} not found", file=sys.stderr)
             return 2
-    failures = check(pages, fast=args.fast, list_only=args.list)
+    failures = check(pages, fast=args.fast, list_only=args.list, update=args.update)
     if failures:
         print(f"{failures} failure(s)")
     return 1 if failures else 0

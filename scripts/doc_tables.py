@@ -9,14 +9,16 @@ Usage (from the repository root):
     .venv/bin/python scripts/doc_tables.py presets          # per-preset values (stvo/vo/presets/*.yaml)
     .venv/bin/python scripts/doc_tables.py params dense     # VOConfig's fields: default and meaning
     .venv/bin/python scripts/doc_tables.py params sparse    # SparseConfig (also: refine, dis, stvo)
-    .venv/bin/python scripts/doc_tables.py params mvs       # MVSConfig (also: fusion, FusionConfig)
+    .venv/bin/python scripts/doc_tables.py params mvs       # MVSConfig (also: fusion, calib)
     .venv/bin/python scripts/doc_tables.py protocols        # stvo-map bench's per-dataset protocols
+    .venv/bin/python scripts/doc_tables.py dav2             # the Depth Anything V2 checkpoints
 """
 from __future__ import annotations
 
 import argparse
 import ast
 import dataclasses
+import re
 import sys
 from pathlib import Path
 
@@ -31,13 +33,18 @@ CONFIG_SOURCE = REPO / "stvo" / "vo" / "config.py"
 SECTIONS = {"dense": ("VOConfig", None), "sparse": ("SparseConfig", "sparse"), "refine": ("TrackRefineConfig", "refine"),
             "dis": ("DISConfig", "dis"), "stvo": ("STVOMatcherConfig", "stvo")}
 # ... and the mapping's settings (described by the "Attributes:" section of their docstrings).
-MAP_SECTIONS = {"mvs": ("stvo_map.mvs.config", "MVSConfig"), "fusion": ("stvo_map.fusion", "FusionConfig")}
+MAP_SECTIONS = {"mvs": ("stvo_map.mvs.config", "MVSConfig"), "fusion": ("stvo_map.fusion", "FusionConfig"),
+                "calib": ("stvo_map.self_calib", "SelfCalibConfig")}
 # Columns of the presets table: (header, dotted VOConfig field).
 PRESET_COLUMNS = [("frontend", "frontend"), ("filter", "filter_thresh"), ("warmup", "warmup"),
                   ("keyframe", "keyframe_thresh"), ("frontend dist.", "frontend_thresh"), ("window", "frontend_window"),
                   ("beta", "beta"), ("final BA updates", "final_ba_updates"), ("track refinement", "refine.enabled"),
                   ("unique inactive", "unique_inactive"), ("reuse tracked flow", "dis.reuse_tracked_flow"),
                   ("motion filter", "stvo.motion")]
+
+
+# The end of a comment's first sentence (not the full stop of "e.g." or "i.e.").
+SENTENCE_END = re.compile(r"(?<!e\.g)(?<!i\.e)\.\s")
 
 
 def fmt(v) -> str:
@@ -93,8 +100,8 @@ def _field_comments(class_name: str) -> dict[str, str]:
         if not text:
             out[node.target.id] = "as above"
             continue
-        end = text.find(". ")
-        out[node.target.id] = text if end < 0 else text[:end + 1]
+        end = SENTENCE_END.search(text)
+        out[node.target.id] = text if end is None else text[:end.start() + 1]
     return out
 
 
@@ -175,10 +182,32 @@ def protocols_table() -> str:
                   "origin"], rows)
 
 
+# Licences of the official Depth Anything V2 checkpoints (the release's README: Small is Apache-2.0,
+# Base and Large CC-BY-NC-4.0).
+DAV2_LICENCES = {"vits": "Apache-2.0", "vitb": "CC-BY-NC-4.0", "vitl": "CC-BY-NC-4.0"}
+
+
+def dav2_table() -> str:
+    """The Depth Anything V2 checkpoints this project loads, with the parameter count of each model
+    as built here (on torch's meta device: shapes only, no memory), which the official files match."""
+    import torch
+
+    from stvo.net.depth_anything import ENCODERS, WEIGHTS_FILES, DepthAnythingV2
+
+    rows = []
+    for e in ENCODERS:
+        with torch.device("meta"):
+            sd = DepthAnythingV2(e).state_dict()
+        n = sum(v.numel() for v in sd.values())
+        label = f"`{e}`" + (" (default, the paper's)" if e == "vits" else "")
+        rows.append([label, f"`{WEIGHTS_FILES[e]}`", DAV2_LICENCES[e], f"{n:,} ({len(sd)} tensors)"])
+    return table(["`--depth-encoder`", "file (Depth Anything V2 release)", "licence", "parameters"], rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog="example: .venv/bin/python scripts/doc_tables.py presets")
-    ap.add_argument("table", choices=["presets", "params", "protocols"])
+    ap.add_argument("table", choices=["presets", "params", "protocols", "dav2"])
     ap.add_argument("section", nargs="?", default="dense", help="params: " + " | ".join(list(SECTIONS) + list(MAP_SECTIONS)))
     args = ap.parse_args(argv)
     try:
@@ -186,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             print(presets_table())
         elif args.table == "params":
             print(params_table(args.section))
+        elif args.table == "dav2":
+            print(dav2_table())
         else:
             print(protocols_table())
     except InputError as e:
