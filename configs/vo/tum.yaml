@@ -6,6 +6,6 @@ frontend_thresh: 12.0
 frontend_window: 25
 beta: 0.6
 # The track refinement when the stream ends, on in the presets for real video (why and what it
-# measured: stvo.vo.config.TrackRefineConfig, docs/vo_accuracy.md section 5).
+# measured: stvo.vo.config.TrackRefineConfig, docs/vo.md, docs/experiments.md).
 refine:
   enabled: true

@@ -6,7 +6,7 @@ of the back-substitution. Written as numpy array expressions that was ~25 passes
 ``(M, 9, 9)``-sized temporaries per iteration (11 ms for a 3,500-observation window BA of the
 sparse frontend, measured); as C loops (``_point_ba_c.c``, built with the package) each is one
 pass without temporaries: the sparse frontend's window BAs on KITTI 07 stride 2, replayed, took
-2.80 s as numpy and 0.71 s as compiled loops, its final BA 1.44 s and 0.32 s (docs/vo_sparse.md). The C
+2.80 s as numpy and 0.71 s as compiled loops, its final BA 1.44 s and 0.32 s (docs/experiments.md). The C
 code uses plain IEEE double arithmetic in a fixed order: results are deterministic.
 
 Conventions (as :func:`stvo.geom.point_ba.point_ba`): world-to-camera poses ``T (N, 4, 4)``,

@@ -4,7 +4,7 @@ numpy and scipy each bundle an OpenBLAS that starts one thread per core. On the 
 matrices (a few hundred rows) a second BLAS thread gains nothing and its spinning takes the core
 the KLT tracker (OpenCV's own threads) needs: on the 2-core benchmark machine, KITTI 07 frames
 0-159 at stride 2 took 11.2 s of CPU with the default two BLAS threads and 5.5 s with one, at the
-same wall time or less (docs/vo_sparse.md). One thread also makes the floating-point results
+same wall time or less (docs/experiments.md). One thread also makes the floating-point results
 independent of the machine's core count (BLAS splits sums differently per thread count).
 
 Example:

@@ -118,7 +118,7 @@ class TrackRefineConfig:
     ``droid``, ``fast`` and ``demo`` presets, **on in the presets for real video** (``default``,
     ``kitti``, ``tum``, ``euroc``, ``eth3d``). Measured with the ``dis`` VO (ATE in m): KITTI 06
     0-50 0.208 -> 0.152, TartanAir P000 0.258 -> 0.115, KITTI 07 0-159 0.499 -> 0.488, at stride 2
-    0.380 -> 0.384 (docs/vo_accuracy.md, section 5). Turn it off with ``--set refine.enabled=false``.
+    0.380 -> 0.384 (docs/experiments.md). Turn it off with ``--set refine.enabled=false``.
     """
 
     enabled: bool = False
@@ -156,7 +156,7 @@ class TrackRefineConfig:
     # (the whole pose, with the translation along and across the step as two variance
     # components). Measured (dis VO, ATE m, pose / scale / split): KITTI 06 0.152 / 0.117 / 0.119,
     # TartanAir P000 0.115 / 0.154 / 0.171, KITTI 07 stride 2 0.384 / 0.394 / 0.395, KITTI 07
-    # 0.488 / 0.461 / 0.463 (docs/vo_accuracy.md, section 5.4): the KITTI gains are inside the
+    # 0.488 / 0.461 / 0.463 (docs/experiments.md): the KITTI gains are inside the
     # +-0.07 m that float rounding alone moves KITTI's ATE, P000 loses 0.04-0.06 m, so "pose".
     prior_kind: str = "pose"
     # Rounds of variance component estimation (each a full BA from the last solution; it settles
@@ -170,12 +170,13 @@ class SparseConfig:
     corners tracked by pyramidal Lucas-Kanade at the working resolution, every frame posed by PnP
     against the triangulated map, a windowed point bundle adjustment per keyframe, a final BA over
     the recent keyframes (the classical keyframe VO of PTAM / ORB-SLAM's tracking and local
-    mapping, without relocalisation or loop closure). Why and what it measured: docs/vo_sparse.md.
+    mapping, without relocalisation or loop closure). How it works: docs/vo_sparse.md; what it
+    measured: docs/experiments.md.
     """
 
     # Corners kept per frame (new ones detected up to this number) and the Shi-Tomasi quality level:
     # 0.001 of the strongest response (OpenCV's 0.01 leaves ~200 corners on KITTI's 616x184 road
-    # scenes, too few to survive the forward motion; measured in docs/vo_sparse.md).
+    # scenes, too few to survive the forward motion; measured in docs/experiments.md).
     max_corners: int = 1000
     corner_quality: float = 0.001
     # Minimum corner spacing as a fraction of max(W, H): 1/80 = 8 px at 640, 4 px at 320.
@@ -186,7 +187,7 @@ class SparseConfig:
     # Search by projection at each keyframe (stvo.vo.reobserve): the window's map points its tracks
     # lost, aligned where its pose projects them, and the new points searched in the window's
     # earlier keyframes (ORB-SLAM's search by projection, with LK). KITTI 06, five 51-frame clips:
-    # median ATE 0.080 -> 0.046 m (docs/vo_sparse.md).
+    # median ATE 0.080 -> 0.046 m (docs/experiments.md).
     reobserve: bool = True
     # New keyframe when the median track displacement since the last keyframe exceeds this fraction
     # of max(W, H) (3 %: 19 px at 640, the parallax ORB-SLAM-style systems wait for), or when
@@ -207,12 +208,12 @@ class SparseConfig:
     n_fixed: int = 2
     ba_iterations: int = 8
     # The window BA stops early when an LM step lowers the cost by less than this fraction (the point
-    # BA's own default, 1e-6, is for the final BA): it runs again at the next keyframe, measured in docs/vo_sparse.md.
+    # BA's own default, 1e-6, is for the final BA): it runs again at the next keyframe, measured in docs/experiments.md.
     ba_rel_tol: float = 1e-2
     # Final BA when the stream ends over at most this many newest keyframes (older ones held; it also
     # bounds the observations kept in memory), and its iterations; 0 keyframes turns it off. 100: the
     # benchmark clips (<= 80 keyframes) are adjusted whole; on a 2000-frame video a 200-keyframe span
-    # made the final BA 50 s (docs/vo_sparse.md).
+    # made the final BA 50 s (docs/experiments.md).
     final_keyframes: int = 100
     final_iterations: int = 30
     # PnP RANSAC inlier threshold and the outlier gate of triangulation and BA (pixels): KLT corners
@@ -298,7 +299,7 @@ class VOConfig:
     # decision: as many updates as one stage of DROID's initialisation (warmup_iters = 8), which
     # also optimises a whole window jointly. On by default: it lowered the ATE on every shared
     # sequence (KITTI 06 0-50 0.237 -> 0.208 m, KITTI 07 0-159 0.595 -> 0.499 m, stride 2
-    # 0.455 -> 0.380 m, TartanAir P000 0.264 -> 0.258 m) for 3 % more CPU (docs/vo_accuracy.md).
+    # 0.455 -> 0.380 m, TartanAir P000 0.264 -> 0.258 m) for 3 % more CPU (docs/experiments.md).
     final_ba_updates: int = 8
     # --- trajectory filler (DROID PoseTrajectoryFiller) --------------------------------------
     # Non-keyframes are posed in batches of this size. DROID: 16.

@@ -3,7 +3,7 @@
 A KLT track ends for good the first time its forward-backward check fails (a blur, a passing
 occlusion, a frame where the patch deformed too much), and a track that starts after a keyframe
 is absent from it, though its point was in view. On KITTI 06 half the tracks end after one frame
-and the points of the window BA are seen by 3.5 keyframes on average (docs/vo_sparse.md), which
+and the points of the window BA are seen by 3.5 keyframes on average (docs/experiments.md), which
 constrains the slow scale drift weakly. ORB-SLAM (Mur-Artal et al. 2015) re-finds map points in
 each new keyframe by projecting them with the tracked pose and matching descriptors near the
 projection ("search by projection"); here the match is a Lucas-Kanade alignment started at the
@@ -18,7 +18,7 @@ projection. Two directions:
 
 An alignment (:func:`align_at_prediction`) is accepted when LK converges at the base level (the
 pose predicts the position within a few pixels; a pyramid lets LK leave for a similar patch
-further away, measured: docs/vo_sparse.md), the backward alignment returns within the tracker's
+further away, measured: docs/experiments.md), the backward alignment returns within the tracker's
 forward-backward bound (:data:`stvo.vo.klt.MAX_FB_ERROR_PX`) and the result lies within
 ``gate_px`` of the projection (the BA's outlier gate: an observation further away would be
 removed as an outlier anyway).

@@ -76,7 +76,7 @@ MAX_INIT_FRAMES = 100
 MIN_INIT_POINTS = 30
 # ... and at least this parallax in pixels, whatever the resolution: the essential matrix's direction
 # error grows as (track noise, ~0.3 px) / parallax; at 2.4 px (1.5 % of a 160-pixel-wide frame)
-# a synthetic handheld run drifted 9 degrees in 40 frames from its start (docs/vo_sparse.md).
+# a synthetic handheld run drifted 9 degrees in 40 frames from its start (docs/experiments.md).
 MIN_INIT_PARALLAX_PX = 8.0
 # Essential-matrix RANSAC: inlier threshold (px) and confidence (OpenCV's defaults).
 ESSENTIAL_PX = 1.0

@@ -1,7 +1,7 @@
 """Track refinement: every frame's pose refined by a sparse BA over anchored KLT corner tracks.
 
 Why: the VO's BA sees the scene at 1/8 resolution, through dense flow whose error grows with the
-frame gap (docs/vo_accuracy.md), and its window spans a few keyframes, so the scale drifts along
+frame gap (docs/experiments.md), and its window spans a few keyframes, so the scale drifts along
 the track. Corners tracked at the working resolution through every frame, anchored to their first
 frame's appearance (:mod:`stvo.vo.klt`), constrain the same poses with sub-pixel observations
 over tens of frames. The stage runs when the stream ends:
@@ -26,7 +26,7 @@ over tens of frames. The stage runs when the stream ends:
    rescaled by the median ratio of the refined to the VO depth of the track points it sees (the
    BA depth stays consistent with the new poses for mapping).
 
-Measured on the shared real sequences: docs/vo_accuracy.md, section 5.
+Measured on the shared real sequences: docs/experiments.md.
 
 The refined trajectory is rejected (VO poses kept, a warning returned) when the BA did not
 lower the reprojection error or when too few points support it.
@@ -72,7 +72,7 @@ MIN_SCALE_POINTS = 10
 # Starting weights of the VO's relative-motion priors (variance component estimation re-estimates
 # both from the data, so they only set where it starts): the step between consecutive frames
 # known to 50 % of its length and 1 degree (the VO's per-step scale varies by 10-50 % on KITTI,
-# docs/vo_accuracy.md), with the pixels at KLT's ~0.5 px.
+# docs/experiments.md), with the pixels at KLT's ~0.5 px.
 PRIOR_INIT_STEP_FRACTION = 0.5
 PRIOR_INIT_ROT_RAD = np.deg2rad(1.0)
 PRIOR_INIT_PX = 0.5

@@ -17,7 +17,7 @@ from tests.vo.conftest import path_length, run_vo
 # Measured with the presets (2026-12-15, final joint BA and track refinement on): KITTI 06 0-50
 # at 608x184, preset kitti: 0.300 m over 59.9 m (14 keyframes; 0.152 m at 616x184 in
 # scripts/bench_vo.py --vs-colmap: KITTI 06's ATE moves by 0.1 m with float rounding alone,
-# docs/vo_accuracy.md section 1); TartanAir P000 100 frames 320x240, preset default: 0.115 m over
+# docs/experiments.md, 2026-12-15); TartanAir P000 100 frames 320x240, preset default: 0.115 m over
 # 6.65 m (16 keyframes; 0.258 m without the refinement). KITTI 07 0-159 (0.523 m at 608x184) is
 # measured by the benchmark only: 180 s of the suite's 15-minute budget.
 # Bounds: measured x 1.5 (margin for platform differences).

@@ -7,6 +7,6 @@
 # it with `stvo-map run ... --preset my.yaml`; `--set KEY=VALUE` (e.g. `--set dis.preset=fast`)
 # overrides single values on top.
 # The track refinement when the stream ends, on in the presets for real video (why and what it
-# measured: stvo.vo.config.TrackRefineConfig, docs/vo_accuracy.md section 5).
+# measured: stvo.vo.config.TrackRefineConfig, docs/vo.md, docs/experiments.md).
 refine:
   enabled: true
