@@ -18,6 +18,7 @@ from stvo.errors import InputError
 from stvo.io.run_dir import (CAMERAS_FILE, COLMAP_DIR, DEPTHS_FILE, MAP_JSON, NERFSTUDIO_DIR, POINTS_FILE, MapDir,
                              RunDir, mesh_file)
 from stvo.utils.atomic import write_text_atomic
+from stvo.utils.interrupt import StopRequested, stop_requested
 from stvo_map.colmap_export import write_colmap
 from stvo_map.export import MESH_FORMATS, write_camera_scene, write_mesh, write_point_cloud
 from stvo_map.fusion import FusionConfig, fuse_keyframes, scale_keyframes
@@ -100,6 +101,28 @@ def resolve_depth(run_dir: str | os.PathLike, depth: str) -> tuple[str, str]:
     if info is not None and info.get("command") == VO_RUN_COMMAND:
         return "mvs", f"auto: the keyframes' depth is the VO's BA depth ({VO_RUN_COMMAND})"
     return "ba", "auto: keyframes not written by stvo-map run, their depth is fused as stored"
+
+
+def _write_partial(md: MapDir, kd, stopped_in: str, n_keyframes: int, t0: float) -> dict:
+    """After a stop: ``depths.npz`` when the stereo ran (its finished keyframes; the others keep
+    the BA depth, ``method`` says which) and a ``map.json`` with ``"partial": true``; the outputs of
+    an earlier fuse are left as they are (and stay listed, for the next fuse's clean-up)."""
+    previous = previous_outputs(md.path)
+    written = []
+    summary = {"partial": True, "stopped_in": stopped_in, "keyframes": n_keyframes}
+    if kd is not None:
+        kd.save(md.depths)
+        written.append(md.depths)
+        summary["depth"] = {"method": "mvs", "file": DEPTHS_FILE, "keyframes_mvs": int(np.sum(kd.method == "mvs")),
+                            "warnings": kd.warnings}
+    names = [DEPTHS_FILE] if kd is not None else []
+    summary["outputs"] = names + [MAP_JSON] + [n for n in previous if n not in names and n != MAP_JSON]
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    write_text_atomic(md.summary, json.dumps(summary, indent=2))
+    written.append(md.summary)
+    summary["files"] = [str(p) for p in written]
+    summary["removed"] = []
+    return summary
 
 
 def fuse_run(
@@ -196,11 +219,16 @@ def fuse_run(
     if depth == "mvs":
         kd = refine_keyframe_depths(kfs, mvs_config)  # kd.depth / kd.confidence: (K, H, W)
         kfs_fuse = apply_depths(kfs, kd)  # a copy: poses and images as in keyframes.npz
+    if stop_requested():  # Ctrl-C in the stereo: its finished keyframes are kept (depths.npz), no map
+        return _write_partial(md, kd, "mvs", len(kfs), t0)
     prior = None
     if depth_prior is not None:
         prior = depth_prior.infer(kfs.images, progress=cfg.progress)  # once per keyframe
     inv_sigma = None if kd is None else kd.inv_sigma  # the stereo's uncertainty: the filter's tolerance
-    result = fuse_keyframes(kfs_fuse, cfg, prior_inv_depth=prior, inv_sigma=inv_sigma)  # raises before writing
+    try:
+        result = fuse_keyframes(kfs_fuse, cfg, prior_inv_depth=prior, inv_sigma=inv_sigma)  # raises before writing
+    except StopRequested:  # Ctrl-C in the consistency filter or the TSDF: no map from a part of the keyframes
+        return _write_partial(md, kd, "fusion", len(kfs), t0)
     metrics = None
     if src is not None:
         from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES

@@ -39,6 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from stvo.errors import InputError
+from stvo.utils.interrupt import check_stop
 from stvo.eval.align import scale_poses, umeyama
 from stvo.geom.mesh_types import Mesh, Points
 from stvo.geom.pinhole import backproject, camera_matrix, invert_poses, project, transform_points
@@ -268,6 +269,7 @@ def consistency_counts(
         with np.errstate(invalid="ignore", over="ignore"):
             sz = np.where(valid, depths**2 * inv_sigma, 0.0)  # (K, H, W) depth std, inf allowed
     for i in tqdm(range(K), desc="consistency filter", unit="kf", disable=not progress, leave=False):
+        check_stop()  # Ctrl-C / SIGTERM: StopRequested at the next keyframe (stvo.utils.interrupt)
         Xw = transform_points(T_wc[i], backproject(depths[i], intrinsics[i]))  # (H, W, 3)
         sz_i2 = None if sz is None else sz[i] ** 2  # i's depth variance, the same for every neighbour
         for j in range(max(0, i - neighbor_radius), min(K, i + neighbor_radius + 1)):
@@ -444,6 +446,7 @@ def integrate_tsdf(
     trunc_mult = np.broadcast_to(np.asarray(truncation, np.float64) / voxel_size, (K_,))
     T_cw = invert_poses(T_wc)
     for i in tqdm(range(K_), desc="TSDF fusion", unit="kf", disable=not progress, leave=False):
+        check_stop()  # Ctrl-C / SIGTERM: StopRequested at the next keyframe, no map from a part of them
         if not masks[i].any():
             continue
         d = np.where(masks[i], depths[i], 0.0).astype(np.float32)

@@ -9,6 +9,7 @@ One place owns the layout, so that the commands (writers), the viewers and the b
       run.json                   run: inputs, settings, timings, warnings (written last)
       ate.json                   run, with ground truth: Sim(3) ATE
       calib_estimated.txt        run --calib auto: the self-calibrated camera
+      error.log                  any command, after an unexpected error: its traceback
       colmap_check.json          colmap-check: report (written last)
       colmap_trajectory_tum.txt  colmap-check: COLMAP's trajectory
       colmap_sfm/                colmap-check: COLMAP's model
@@ -39,6 +40,7 @@ KEYFRAMES_FILE = "keyframes.npz"
 RUN_JSON = "run.json"
 ATE_JSON = "ate.json"
 CALIB_ESTIMATED_FILE = "calib_estimated.txt"
+ERROR_LOG = "error.log"  # any command: the traceback of an unexpected error (the terminal gets one line)
 # stvo-map colmap-check (into the run folder by default)
 COLMAP_CHECK_JSON = "colmap_check.json"
 COLMAP_TRAJECTORY_FILE = "colmap_trajectory_tum.txt"

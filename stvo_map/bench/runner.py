@@ -16,7 +16,9 @@ from typing import Callable
 
 import numpy as np
 
-from stvo.errors import EXIT_INTERRUPTED, InputError, STVOError
+from stvo.errors import InputError, STVOError
+from stvo.utils.interrupt import current as current_stop
+from stvo.utils.interrupt import is_stop_code
 from stvo_map.bench.protocols import PROTOCOLS, Protocol, Sequence, find_sequences
 from stvo_map.bench.scoring import score_trajectory
 
@@ -121,8 +123,8 @@ def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
     seconds = time.perf_counter() - t0
     rec = {"run_dir": str(run_dir), "seconds": seconds, "rc": rc}
     rd = RunDir(run_dir)
-    if rc == EXIT_INTERRUPTED:
-        rec.update(status="interrupted", error="stopped by Ctrl-C")
+    if is_stop_code(rc):
+        rec.update(status="interrupted", error="stopped by Ctrl-C" if rc == 130 else "stopped by SIGTERM")
         return rec
     if error is not None or not rd.trajectory.is_file():
         rec.update(status="failed", error=error or "no trajectory written")
@@ -183,8 +185,12 @@ def run_benchmark(opt: BenchOptions) -> dict:
     bar = tqdm(total=len(jobs), desc=f"bench {opt.dataset}", unit="run", disable=opt.quiet, file=sys.stderr,
                dynamic_ncols=True)
     gts: dict[str, object] = {}
+    stop = current_stop()  # the command line's interrupt policy: stop between runs (a run stops itself)
     try:
         for m, s, k in jobs:
+            if stop.requested:
+                record["interrupted"] = True
+                break
             bar.set_postfix_str(f"{METHOD_LABELS.get(m, m)} {s.label} #{k + 1}")
             if s.label not in gts:
                 try:
@@ -210,6 +216,7 @@ def run_benchmark(opt: BenchOptions) -> dict:
         record["interrupted"] = True
     finally:
         bar.close()
+    record["partial"] = record["interrupted"]  # the tables hold the finished runs only
     return record
 
 

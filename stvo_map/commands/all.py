@@ -10,6 +10,10 @@ Runs, in order, the same code as the subcommands, with their default settings:
 5. ``report.html`` in DIR: everything above on one page (its path is printed last).
 
 With --rerun FILE.rrd, run and fuse log into one Rerun recording (``rerun FILE.rrd`` to look).
+
+Ctrl-C / SIGTERM (stvo.utils.interrupt) stops the stage running at its next unit of work (it writes
+what is complete, "partial": true); the later stages are not started; ``report.html`` shows what
+there is; exit code 130 (SIGINT) or 143 (SIGTERM).
 """
 from __future__ import annotations
 
@@ -17,7 +21,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from stvo.errors import EXIT_INTERRUPTED, InputError
+from stvo.errors import InputError
+from stvo.utils.interrupt import current as current_stop
+from stvo.utils.interrupt import is_stop_code
 from stvo.io.run_dir import MAP_DIR, RENDER_DIR, REPORT_FILE, VIDEO_FILE, RunDir
 from stvo_map.commands.args import CALIB_AUTO, add_input_arg, add_rerun_arg, add_vo_args, forward_argv, parse_exports
 
@@ -60,6 +66,9 @@ def _subcommand(name: str, argv: list[str], rerun_log=None) -> int:
     print(f"[all] stvo-map {name.replace('_', '-')} {' '.join(argv)}", flush=True)
     args = build_parser(only=name).parse_args([name.replace("_", "-")] + argv)
     args.rerun_log = rerun_log
+    stop = current_stop()
+    if stop.requested:  # stopped between stages: the next one is not started
+        return stop.exit_code
     t = time.perf_counter()
     try:
         return int(args.func(args) or 0)
@@ -100,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         if args.quiet:
             run_argv.append("--quiet")
         rc = _subcommand("run", run_argv, rlog)
-        if rc == EXIT_INTERRUPTED:
+        if is_stop_code(rc):
             from viewers.report import write_report
 
             print(f"[all] the run was interrupted: its partial result is in {out}; stopping", flush=True)
@@ -110,7 +119,11 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"'stvo-map run' failed with exit code {rc}")
         fuse_argv = [str(out)] + [f"--{e}" for e in args.exports] + (["--no-progress"] if args.quiet else [])
         fuse_argv += ["--mvs-size", args.mvs_size] if args.mvs_size != "auto" else []
-        if _subcommand("fuse", fuse_argv, rlog) != 0:
+        rc = _subcommand("fuse", fuse_argv, rlog)
+        if is_stop_code(rc):
+            print(f"[all] stopped in fuse: the run and what fuse completed are in {out}", flush=True)
+            return rc
+        if rc != 0:
             raise InputError("'stvo-map fuse' failed")
         if args.colmap:
             argv = [str(out)] + (["--quiet"] if args.quiet else [])
@@ -118,13 +131,19 @@ def run(args: argparse.Namespace) -> int:
             if calib or args.intrinsics:  # the raw camera (run.json keeps the working one)
                 argv += ["--calib", calib] if calib else ["--intrinsics", args.intrinsics]
             rc = _subcommand("colmap_check", argv)
+            if is_stop_code(rc):
+                print(f"[all] stopped in colmap-check: the run and the map are in {out}", flush=True)
+                return rc
             if rc not in (0, 1):  # 1: too few frames registered; colmap_check.json says so, the report shows it
                 raise InputError(f"'stvo-map colmap-check' failed with exit code {rc}")
     finally:
         if rlog is not None:
             rlog.close()
     render_argv = [str(out)] + (["--video"] if args.video else []) + (["--quiet"] if args.quiet else [])
-    if _subcommand("render", render_argv) != 0:
+    rc = _subcommand("render", render_argv)
+    if is_stop_code(rc):
+        return rc
+    if rc != 0:
         raise InputError("'stvo-map render' failed")
     if rlog is not None:
         print(f"[all] Rerun recording: {rlog.path}  (look: rerun {rlog.path})")

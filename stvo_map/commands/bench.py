@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from stvo.errors import EXIT_INTERRUPTED, InputError
+from stvo.utils.interrupt import current as current_stop
 
 EPILOG = """examples:
   stvo-map bench kitti /data/kitti --matcher stvo --runs 5 --out bench/kitti
@@ -103,4 +104,4 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(markdown(record))
         print(f"stvo-map bench: tables in {out / 'bench.md'}", file=sys.stderr)
-    return EXIT_INTERRUPTED if record["interrupted"] else 0
+    return (current_stop().exit_code or EXIT_INTERRUPTED) if record["interrupted"] else 0

@@ -51,7 +51,7 @@ from stvo.errors import InputError
 from stvo_map.commands.args import add_export_args, add_rerun_arg, choice_list
 from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export import MESH_FORMATS
-from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR
+from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR, MAP_JSON
 from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MAX_REL_DEPTH_TOL, MIN_CONSISTENT, REL_DEPTH_TOL, SIGMA_TOL
 from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
 from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
@@ -187,6 +187,10 @@ def run(args: argparse.Namespace) -> int:
         from stvo_map.commands.depth_args import load_depth_prior
 
         prior = load_depth_prior(args, pick_device(None if args.device == "auto" else args.device))
+    from stvo.utils.interrupt import current as current_stop
+
+    stop = current_stop()
+    stop.enter("keyframe")  # from here a Ctrl-C waits for the keyframe at work (MVS, filter, TSDF)
     summary = fuse_run(
         args.run_dir,
         out_dir=args.out,
@@ -206,6 +210,16 @@ def run(args: argparse.Namespace) -> int:
     )
     for w in summary.get("depth", {}).get("warnings", []):
         print(f"stvo-map fuse: warning: {w}", file=sys.stderr)
+    if summary.get("partial"):
+        done = summary.get("depth", {}).get("keyframes_mvs")
+        print(f"stvo-map fuse: stopped in {summary['stopped_in']}"
+              + (f" ({done} of {summary['keyframes']} keyframes have stereo depth)" if done is not None else "")
+              + f": no map written; {MAP_JSON} says partial", file=sys.stderr)
+        for p in summary["files"]:
+            print(f"  wrote {p}")
+        if rlog is not None and rlog_owned:
+            rlog.close()
+        return stop.exit_code
     s = summary["stats"]
     if summary["depth"]["method"] == "mvs":
         dd = summary["depth"]

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from stvo.errors import InputError
 from stvo.utils.atomic import atomic_path
 from stvo.utils.device import pick_device
+from stvo.utils.interrupt import units
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.geom.pinhole import invert_poses
 from stvo_map.mvs.config import DEPTH_PERCENTILE_LO, FAMILY_PLANE_FRACTION, MVSConfig
@@ -203,7 +204,9 @@ def refine_keyframe_depths(kfs: KeyframeSet, config: MVSConfig | None = None) ->
     done = np.zeros(K, bool)
     n_slanted = 0
     t_sweep = time.perf_counter()
-    for i in tqdm(range(K), desc="MVS depth", unit="kf", disable=not cfg.progress, leave=False):
+    # a stop (Ctrl-C, stvo.utils.interrupt) ends the sweep at the next keyframe: the keyframes not
+    # swept keep their BA depth, as those without a source view do
+    for i in units(tqdm(range(K), desc="MVS depth", unit="kf", disable=not cfg.progress, leave=False), "keyframe"):
         if len(views[i]) == 0:
             warnings.append(f"keyframe {i} (frame {int(kfs.source_index[i])}): no other keyframe overlaps it, "
                             "keeping its BA depth")
