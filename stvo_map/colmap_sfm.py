@@ -27,6 +27,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from stvo.errors import InputError
+from stvo.utils.interrupt import check_stop
 from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
 from stvo.geom.pinhole import invert_poses
 
@@ -83,6 +84,9 @@ class ColmapSfmConfig:
     # None: COLMAP's defaults (SIFT peak threshold 0.0067; initial-pair triangulation angle 16 deg)
     sift_peak_threshold: float | None = None
     init_min_tri_angle: float | None = None
+    # "incremental" (COLMAP's incremental mapper) or "global" (pycolmap.global_mapping: GLOMAP's
+    # rotation averaging + global positioning + BA, on the same features and matches), on the CPU.
+    mapper: str = "incremental"
 
 
 @dataclass
@@ -198,6 +202,28 @@ def _frames_to_folder(frames: Iterable, folder: Path, progress: bool, total: int
     return names, np.asarray(stamps, np.float64), K, size
 
 
+MAPPERS = ("incremental", "global")
+
+
+def _global_options(cfg: ColmapSfmConfig):
+    """``pycolmap.GlobalPipelineOptions`` matching the incremental settings of ``cfg`` (CPU only)."""
+    import pycolmap
+
+    opt = pycolmap.GlobalPipelineOptions()
+    opt.num_threads = cfg.num_threads
+    opt.random_seed = cfg.seed
+    opt.min_num_matches = cfg.min_num_matches
+    opt.min_model_size = cfg.min_model_size
+    m = opt.mapper
+    m.num_threads, m.random_seed = cfg.num_threads, cfg.seed
+    m.global_positioning.use_gpu = False
+    m.bundle_adjustment.ceres.use_gpu = False
+    m.bundle_adjustment.refine_focal_length = cfg.refine_intrinsics
+    m.bundle_adjustment.refine_extra_params = cfg.refine_intrinsics
+    m.bundle_adjustment.refine_principal_point = False
+    return opt
+
+
 def run_sfm(
     frames: Iterable,
     config: ColmapSfmConfig | None = None,
@@ -225,6 +251,8 @@ def run_sfm(
     from tqdm import tqdm
 
     cfg = config or ColmapSfmConfig()
+    if cfg.mapper not in MAPPERS:
+        raise InputError(f"colmap: mapper must be one of {', '.join(MAPPERS)}, got {cfg.mapper!r}")
     if cfg.overlap < 1:
         raise InputError(f"colmap-check: overlap must be >= 1, got {cfg.overlap}")
     total = len(frames) if hasattr(frames, "__len__") else None
@@ -291,19 +319,23 @@ def run_sfm(
             pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                       extraction_options=extraction, device=pycolmap.Device.cpu)
             seconds["features"] = time.perf_counter() - t
+            check_stop()  # Ctrl-C / SIGTERM (stvo.utils.interrupt): stop between COLMAP's steps
             t = time.perf_counter()
             if progress:
                 print(f"colmap: sequential matching (overlap {cfg.overlap}) ...", file=sys.stderr)
             pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
                                       device=pycolmap.Device.cpu)
             seconds["matching"] = time.perf_counter() - t
+            check_stop()
             t = time.perf_counter()
             bar = tqdm(total=len(names), desc="colmap: mapping", unit="image", disable=not progress,
                        file=sys.stderr, dynamic_ncols=True)
             try:
-                # the callback fires once per image registered after the initial pair
-                recs = pycolmap.incremental_mapping(db, img_dir, sparse, options=pipeline,
-                                                    next_image_callback=lambda: bar.update(1))
+                if cfg.mapper == "global":
+                    recs = pycolmap.global_mapping(db, img_dir, sparse, options=_global_options(cfg))
+                else:  # the callback fires once per image registered after the initial pair
+                    recs = pycolmap.incremental_mapping(db, img_dir, sparse, options=pipeline,
+                                                        next_image_callback=lambda: bar.update(1))
                 recs = list(recs.values()) if isinstance(recs, dict) else list(recs)
                 recs.sort(key=lambda r: r.num_reg_images(), reverse=True)
                 if recs:

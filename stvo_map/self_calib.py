@@ -16,9 +16,20 @@
    prior; their focal lengths and the one from all keyframes must agree within
    :data:`MAX_FOCAL_DISAGREEMENT` (largest minus smallest, over their mean).
 
+5. **Camera model** (``camera_model="auto"``, the default; :func:`choose_camera_model`): the best
+   pinhole's keyframes are reconstructed once more with ``SIMPLE_RADIAL`` from its focal length;
+   the radial model is kept only when its term is significant: the mean reprojection error drops
+   to at most :data:`RADIAL_MAX_ERROR_RATIO` of the pinhole's, the drop passes a chi-square test
+   (:data:`RADIAL_SIGNIFICANCE_CHI2`), AND the radial term moves the image corner by at least
+   :data:`MIN_CORNER_DISPLACEMENT_PX` pixels (:func:`corner_displacement_px`);
+   otherwise the pinhole is kept (on a short clip the focal length and a weak radial coefficient
+   trade off against each other). ``pinhole`` / ``radial`` force a model.
+6. **EXIF check**: when the images carry a focal length (:mod:`stvo.data.exif`), it is one more
+   prior of step 3, and an estimate more than :data:`EXIF_FOCAL_TOLERANCE` away from it is
+   reported in :attr:`CalibEstimate.warnings`.
+
 The principal point stays at the image centre, as COLMAP does by default (from a video it is
-poorly constrained; real cameras have it within a few % of the centre). The pinhole is the
-default: on a short clip the focal length and a radial coefficient trade off against each other.
+poorly constrained; real cameras have it within a few % of the centre).
 
 The estimate is checked before it is used:
 
@@ -81,8 +92,35 @@ MIN_FOCAL_CHANGE = 1e-3  # relative: a focal length still at its prior was not e
 # frames do not determine (low texture, little parallax) shows up as disagreement.
 MAX_FOCAL_DISAGREEMENT = 0.05
 
-# --calib-model names of the COLMAP camera models
-CALIB_MODELS = {"pinhole": "SIMPLE_PINHOLE", "radial": "SIMPLE_RADIAL"}
+# Radial model kept only when significant (choose_camera_model), both conditions:
+# - statistically: the radial model is the pinhole plus one parameter (nested), so under "no
+#   distortion" the drop of the residual sum of squares, over the noise variance, is chi-square with
+#   one degree of freedom (likelihood-ratio test). With N observations, RSS ~ N e^2 (e the mean
+#   reprojection error) and the noise variance estimated by the radial fit, the statistic is
+#   N (e_pinhole^2 - e_radial^2) / e_radial^2; it must exceed the chi-square(1) 99.9 % quantile,
+#   10.83. N is bounded from below by 2 observations per 3D point (each is seen twice at least).
+#   (A necessary condition only: track residuals are correlated along a track, so N overstates
+#   the evidence; the ratio below is the stronger condition on long clips.)
+RADIAL_SIGNIFICANCE_CHI2 = 10.83
+# - the radial fit's mean reprojection error is at most this share of the pinhole's. On a short
+#   clip the focal length and k1 trade off: a spurious k1 buys a small drop (the synthetic
+#   distortion-free room, 24 frames at 256x192: k1 = +0.046, "5.2 px at the corner", for a 1.2 %
+#   lower error and a focal length 5 % off), while a real distortion that the pinhole has to absorb
+#   into its focal length leaves a larger one (k1 = -0.1, 12 px at the corner: 9.4 % lower error,
+#   the pinhole's focal length 21 % off). A 5 % drop lies between the two, 4x the spurious one.
+RADIAL_MAX_ERROR_RATIO = 0.95
+# - the radial term moves the image corner by at least this many pixels at the working size: below
+#   one pixel it is under the VO's resolution (its flow lives on the 1/8 grid, KLT tracks to
+#   ~0.1-0.5 px) and undistorting would only resample the frames. The same bound decides whether
+#   frames are undistorted before the VO (calibrate_input).
+MIN_CORNER_DISPLACEMENT_PX = 1.0
+# The EXIF focal length (35 mm equivalent, rounded to whole mm: ~2 % at 26 mm) and the estimate
+# may differ by the equivalence convention (long side vs diagonal: 4 %) and by a video's
+# stabilisation crop (5-10 %); beyond 15 % one of them is wrong and the user is told.
+EXIF_FOCAL_TOLERANCE = 0.15
+
+# --calib-model names of the COLMAP camera models ("auto": choose_camera_model)
+CALIB_MODELS = {"auto": "auto", "pinhole": "SIMPLE_PINHOLE", "radial": "SIMPLE_RADIAL"}
 
 ADVICE = ("pass the camera with --intrinsics fx,fy,cx,cy or --calib FILE (e.g. from an OpenCV checkerboard "
           "calibration), or use a clip where the camera moves (translates) through a textured scene")
@@ -94,7 +132,8 @@ class SelfCalibConfig:
 
     Attributes:
         n_frames: keyframes per half (up to ``2 n_frames`` keyframes are reconstructed).
-        camera_model: ``SIMPLE_PINHOLE`` (one focal length) or ``SIMPLE_RADIAL`` (+ one radial coefficient).
+        camera_model: ``auto`` (pinhole, or radial when significant: :func:`choose_camera_model`),
+            ``SIMPLE_PINHOLE`` (one focal length) or ``SIMPLE_RADIAL`` (+ one radial coefficient).
         overlap: each keyframe is matched with its next ``overlap`` keyframes.
         seed: COLMAP's random seed.
         consistency_check: also reconstruct the two interleaved halves of the keyframes and require
@@ -105,7 +144,7 @@ class SelfCalibConfig:
     """
 
     n_frames: int = DEFAULT_CALIB_FRAMES
-    camera_model: str = "SIMPLE_PINHOLE"
+    camera_model: str = "auto"
     overlap: int = 10
     seed: int = 0
     consistency_check: bool = True
@@ -130,6 +169,11 @@ class CalibEstimate:
         seconds: COLMAP wall time.
         keyframes: the frames reconstructed (numbers in the raw input).
         candidates: per focal prior: registered images, refined focal length, reprojection error.
+        camera_model: the COLMAP model of the estimate (``SIMPLE_PINHOLE`` or ``SIMPLE_RADIAL``).
+        model_selection: with ``camera_model="auto"``: both models' fits and the reason for the choice.
+        exif_focal_px: the images' EXIF focal length at these frames' size, or ``None``.
+        warnings: lines for the user (an EXIF focal length that disagrees).
+        exif_agreement: relative difference to the EXIF focal length and its bound, or ``None``.
     """
 
     intrinsics: np.ndarray
@@ -144,6 +188,11 @@ class CalibEstimate:
     seconds: float = 0.0
     keyframes: list = field(default_factory=list)
     candidates: list = field(default_factory=list)
+    camera_model: str = "SIMPLE_PINHOLE"
+    model_selection: dict | None = None
+    exif_focal_px: float | None = None
+    warnings: list = field(default_factory=list)
+    exif_agreement: dict | None = None
 
     @property
     def trusted(self) -> bool:
@@ -154,7 +203,9 @@ class CalibEstimate:
                 "image_size": list(self.image_size), "confidence": self.confidence, "checks": self.checks,
                 "problems": self.problems, "registered": self.registered, "frames": self.frames,
                 "reprojection_error_px": self.reprojection_error_px, "seconds": round(self.seconds, 3),
-                "keyframes": self.keyframes, "candidates": self.candidates}
+                "keyframes": self.keyframes, "candidates": self.candidates, "camera_model": self.camera_model,
+                "model_selection": self.model_selection, "exif_focal_px": self.exif_focal_px,
+                "warnings": self.warnings, "exif_agreement": self.exif_agreement}
 
 
 def focal_bounds(width: int) -> tuple[float, float]:
@@ -195,8 +246,62 @@ def choose_model(results: list, focal_range: tuple[float, float] | None = None) 
     return max(range(len(results)), key=key)
 
 
+def corner_displacement_px(k1: float, focal: float, size_wh: tuple[int, int]) -> float:
+    """Pixels by which the radial term ``x_d = x (1 + k1 r^2)`` (COLMAP's SIMPLE_RADIAL, OpenCV's
+    ``k1``; ``r`` on normalised coordinates) moves the image corner farthest from the centre:
+    ``|k1| r_n^2 r_px`` with ``r_px`` the centre-to-corner distance and ``r_n = r_px / f``."""
+    w, h = size_wh
+    r_px = math.hypot((w - 1) / 2.0, (h - 1) / 2.0)
+    return abs(float(k1)) * (r_px / float(focal)) ** 2 * r_px
+
+
+def choose_camera_model(pinhole, radial, size_wh: tuple[int, int]) -> tuple[bool, dict]:
+    """Keep the radial fit instead of the pinhole one? ``(keep, record)`` (module docstring, step 5).
+
+    Args:
+        pinhole, radial: :class:`~stvo_map.track_sfm.TrackSfmResult` of the same keyframes.
+        size_wh: the frames' ``(W, H)``.
+    """
+    def fit(r):
+        ok = r is not None and r.camera_params is not None and r.mean_reprojection_error is not None
+        return {"registered": None if r is None else r.n_registered,
+                "focal_px": float(r.camera_params[0]) if ok else None,
+                "reprojection_error_px": r.mean_reprojection_error if ok else None}
+
+    rec = {"pinhole": fit(pinhole), "radial": fit(radial), "min_chi2": RADIAL_SIGNIFICANCE_CHI2,
+           "max_error_ratio": RADIAL_MAX_ERROR_RATIO,
+           "min_corner_displacement_px": MIN_CORNER_DISPLACEMENT_PX}
+    if rec["radial"]["focal_px"] is None or rec["pinhole"]["focal_px"] is None:
+        rec.update(chosen="pinhole" if rec["pinhole"]["focal_px"] is not None else "radial",
+                   reason="the other model built no reconstruction")
+        return rec["chosen"] == "radial", rec
+    k1 = float(radial.camera_params[3])
+    disp = corner_displacement_px(k1, rec["radial"]["focal_px"], size_wh)
+    e_p, e_r = rec["pinhole"]["reprojection_error_px"], rec["radial"]["reprojection_error_px"]
+    n_obs = 2 * min(pinhole.n_points3D, radial.n_points3D)  # lower bound (see RADIAL_SIGNIFICANCE_CHI2)
+    chi2 = n_obs * (e_p**2 - e_r**2) / max(e_r**2, 1e-12)
+    rec["radial"].update(k1=k1, corner_displacement_px=disp)
+    rec.update(error_ratio=e_r / max(e_p, 1e-12), chi2=chi2, n_observations_min=n_obs)
+    keep = (radial.n_registered >= pinhole.n_registered and chi2 >= RADIAL_SIGNIFICANCE_CHI2
+            and rec["error_ratio"] <= RADIAL_MAX_ERROR_RATIO and disp >= MIN_CORNER_DISPLACEMENT_PX
+            and abs(k1) <= MAX_ABS_K1)
+    if keep:
+        why = (f"radial: reprojection error {e_r:.3f} px vs the pinhole's {e_p:.3f} px (chi-square {chi2:.0f}), "
+               f"the corner moved {disp:.1f} px by k1 = {k1:.3f}")
+    elif radial.n_registered < pinhole.n_registered:
+        why = f"pinhole: the radial model registered fewer frames ({radial.n_registered} < {pinhole.n_registered})"
+    elif abs(k1) > MAX_ABS_K1:
+        why = f"pinhole: the radial fit's k1 = {k1:.2f} is beyond {MAX_ABS_K1}"
+    else:
+        why = (f"pinhole: the radial term is not significant (error ratio {rec['error_ratio']:.3f}, needs <= "
+               f"{RADIAL_MAX_ERROR_RATIO}; chi-square {chi2:.1f}, needs >= {RADIAL_SIGNIFICANCE_CHI2}; corner "
+               f"displacement {disp:.2f} px, needs >= {MIN_CORNER_DISPLACEMENT_PX} px)")
+    rec.update(chosen="radial" if keep else "pinhole", reason=why)
+    return keep, rec
+
+
 def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool = True,
-                   raise_untrusted: bool = True) -> CalibEstimate:
+                   raise_untrusted: bool = True, exif_focal_px: float | None = None) -> CalibEstimate:
     """Estimate the pinhole (+ radial) camera of ``source`` with COLMAP on KLT tracks.
 
     Args:
@@ -206,6 +311,8 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         progress: progress on stderr.
         raise_untrusted: raise when the estimate cannot be trusted (else return it with
             ``confidence="untrusted"``).
+        exif_focal_px: the images' EXIF focal length at the source's frame size (one more prior,
+            and a check), or ``None``.
     Raises:
         InputError: too few frames, or (``raise_untrusted``) an untrusted estimate; the message
             says what failed and what to do.
@@ -231,22 +338,35 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     kf = select_keyframes(tracks, 2 * cfg.n_frames if cfg.consistency_check else cfg.n_frames,
                           min_keyframes=2 * MIN_REGISTERED_IMAGES if cfg.consistency_check else MIN_REGISTERED_IMAGES)
     seconds = 0.0
+    auto = cfg.camera_model == "auto"
+    model = "SIMPLE_PINHOLE" if auto else cfg.camera_model
 
-    def sfm(keyframes, f0):
-        r = run_track_sfm(grey, tracks, keyframes, [f0, f0, *centre], camera_model=cfg.camera_model,
+    def sfm(keyframes, f0, camera_model):
+        r = run_track_sfm(grey, tracks, keyframes, [f0, f0, *centre], camera_model=camera_model,
                           overlap=cfg.overlap, seed=cfg.seed, num_threads=cfg.num_threads)
         if progress:
             f = "-" if r.camera_params is None else f"{r.camera_params[0]:.1f} px"
-            print(f"calib: prior {f0:.0f} px -> {r.n_registered}/{r.n_frames} registered, focal {f}, "
+            k = f", k1 {r.camera_params[3]:.4f}" if camera_model == "SIMPLE_RADIAL" and r.camera_params is not None else ""
+            print(f"calib: {camera_model} prior {f0:.0f} px -> {r.n_registered}/{r.n_frames} registered, focal {f}{k}, "
                   f"reprojection {r.mean_reprojection_error or float('nan'):.2f} px ({r.seconds:.0f} s)",
                   file=sys.stderr)
         return r
 
+    priors = [fac * max(W, H) for fac in cfg.prior_factors] + ([float(exif_focal_px)] if exif_focal_px else [])
     results = []
-    for fac in cfg.prior_factors:
-        results.append(sfm(kf, fac * max(W, H)))
+    for f0 in priors:
+        results.append(sfm(kf, f0, model))
         seconds += results[-1].seconds
     best = results[choose_model(results, focal_bounds(W))]
+    selection = None
+    if auto and best.camera_params is not None:
+        radial = sfm(kf, float(best.camera_params[0]), "SIMPLE_RADIAL")  # from the pinhole's focal length
+        seconds += radial.seconds
+        keep, selection = choose_camera_model(best, radial, (W, H))
+        if keep:
+            model, best = "SIMPLE_RADIAL", radial
+        if progress:
+            print(f"calib: camera model {selection['reason']}", file=sys.stderr)
     K, dist = np.array([best.prior_focal, best.prior_focal, *centre]), np.zeros(4)
     checks, problems = {}, []
     frac = best.n_registered / max(best.n_frames, 1)
@@ -256,18 +376,20 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         problems.append(f"COLMAP registered only {best.n_registered} of {best.n_frames} frames "
                         "(static camera, too little texture, or too fast motion)")
     if best.camera_params is not None and best.n_registered >= 2:
-        K, dist = _focal(best.camera_params, cfg.camera_model)
+        K, dist = _focal(best.camera_params, model)
         f = float(K[0])
         lo, hi = focal_bounds(W)
         checks["focal_px"] = {"value": f, "min": lo, "max": hi, "ok": bool(lo <= f <= hi)}
         if not checks["focal_px"]["ok"]:
             problems.append(f"focal length {f:.1f} px is outside {lo:.0f}..{hi:.0f} px "
                             f"(a {FOV_RANGE_DEG[0]:.0f}..{FOV_RANGE_DEG[1]:.0f} degree field of view)")
-        change = abs(f - best.prior_focal) / best.prior_focal
+        # (the radial fit starts from the pinhole's refined focal length: compare with the pinhole's prior)
+        prior = results[choose_model(results, focal_bounds(W))].prior_focal
+        change = abs(f - prior) / prior
         checks["focal_refined"] = {"value": change, "min": MIN_FOCAL_CHANGE, "ok": bool(change >= MIN_FOCAL_CHANGE)}
         if not checks["focal_refined"]["ok"]:
             problems.append("bundle adjustment did not refine the focal length (it stayed at its prior)")
-        if cfg.camera_model == "SIMPLE_RADIAL":
+        if model == "SIMPLE_RADIAL":
             checks["k1"] = {"value": float(dist[0]), "max_abs": MAX_ABS_K1, "ok": bool(abs(dist[0]) <= MAX_ABS_K1)}
             if not checks["k1"]["ok"]:
                 problems.append(f"radial distortion k1={dist[0]:.2f} is beyond {MAX_ABS_K1} (a fisheye lens?)")
@@ -281,7 +403,7 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     confirmed = False
     if not problems and cfg.consistency_check and len(kf) >= 2 * MIN_REGISTERED_IMAGES:
         # two independent estimates from the interleaved halves of the keyframes, from the kept prior
-        halves = [sfm(h, best.prior_focal) for h in (kf[0::2], kf[1::2])]
+        halves = [sfm(h, best.prior_focal, model) for h in (kf[0::2], kf[1::2])]
         seconds += sum(h.seconds for h in halves)
         if all(h.camera_params is not None and h.n_registered >= MIN_REGISTERED_IMAGES for h in halves):
             fh = [float(h.camera_params[0]) for h in halves]
@@ -307,11 +429,22 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
                    "focal_px": None if r.camera_params is None else float(r.camera_params[0]),
                    "reprojection_error_px": r.mean_reprojection_error, "seconds": round(r.seconds, 3)}
                   for r in results]
+    warnings, exif_agreement = [], None
+    if exif_focal_px and best.camera_params is not None:
+        rel = abs(float(K[0]) - exif_focal_px) / exif_focal_px
+        checks_exif = {"value": rel, "max": EXIF_FOCAL_TOLERANCE, "exif_focal_px": float(exif_focal_px)}
+        if rel > EXIF_FOCAL_TOLERANCE:
+            warnings.append(f"--calib auto: the estimated focal length {K[0]:.0f} px differs by {100 * rel:.0f} % "
+                            f"from the images' EXIF focal length {exif_focal_px:.0f} px (more than "
+                            f"{100 * EXIF_FOCAL_TOLERANCE:.0f} %): one of them is wrong; check with --intrinsics")
+        exif_agreement = dict(checks_exif, ok=bool(rel <= EXIF_FOCAL_TOLERANCE))
     est = CalibEstimate(intrinsics=K, distortion=dist, image_size=(W, H), confidence=confidence, checks=checks,
                         problems=problems, registered=best.n_registered, frames=best.n_frames,
                         reprojection_error_px=err, seconds=seconds,
                         keyframes=[source_index[int(k)] for k in kf],
-                        candidates=candidates)
+                        candidates=candidates, camera_model=model, model_selection=selection,
+                        exif_focal_px=None if exif_focal_px is None else float(exif_focal_px), warnings=warnings,
+                        exif_agreement=exif_agreement)
     if raise_untrusted and not est.trusted:
         raise InputError(f"--calib auto: the estimated camera cannot be trusted ({'; '.join(problems)}); {ADVICE}")
     return est
@@ -336,10 +469,16 @@ def calibrate_input(path, *, stride: int = 1, end: int | None = None, resize=Non
     The frames are read as ``stvo-map run`` will read them (same stride, end and resize), with a
     placeholder camera; the estimate is mapped back to the native images.
 
+    The images' EXIF focal length (image folders, :mod:`stvo.data.exif`) is a prior and a check
+    (:func:`self_calibrate`). The radial coefficient is used, and the frames undistorted before the
+    VO, only when it moves the image corner by at least :data:`MIN_CORNER_DISPLACEMENT_PX` at the
+    calibrated (working) size; otherwise ``calib`` carries zeros and no frame is resampled.
+
     Returns:
         the estimate's :meth:`CalibEstimate.summary` plus ``native_intrinsics`` (4,),
-        ``native_size`` (W, H) and ``calib``: ``fx fy cx cy k1 k2 p1 p2`` of the native images
-        (the numbers to pass as ``--intrinsics``, or to write as a calibration file).
+        ``native_size`` (W, H), ``calib``: ``fx fy cx cy k1 k2 p1 p2`` of the native images
+        (the numbers to pass as ``--intrinsics``, or to write as a calibration file) and
+        ``undistort``: ``{"applied", "corner_displacement_px", "min_corner_displacement_px"}``.
     Raises:
         InputError: unreadable input, too few frames, or an untrusted estimate.
     """
@@ -348,11 +487,17 @@ def calibrate_input(path, *, stride: int = 1, end: int | None = None, resize=Non
     # any distortion-free camera opens the input; its pixels do not depend on it (colmap_check's rule)
     placeholder = [1.0, 1.0, 0.0, 0.0]
     src = open_input(path, intrinsics=placeholder, stride=stride, end=end, resize=resize)
-    est = self_calibrate(src, config, progress=progress)
     # resize scale of the reader, exact: the placeholder's fx = 1 became sx (fy: sy)
     scale = (float(src.intrinsics[0]), float(src.intrinsics[1]))
+    exif = getattr(src, "exif_focal_px", None)
+    est = self_calibrate(src, config, progress=progress,
+                         exif_focal_px=None if exif is None else exif * 0.5 * (scale[0] + scale[1]))
     K = to_native(est, scale)
+    disp = corner_displacement_px(est.distortion[0], est.intrinsics[0], est.image_size)
+    undistort = bool(np.any(est.distortion != 0) and disp >= MIN_CORNER_DISPLACEMENT_PX)
     out = est.summary()
     out.update(native_intrinsics=[float(v) for v in K], native_size=list(src.native_size),
-               calib=[float(v) for v in K] + [float(v) for v in est.distortion])
+               calib=[float(v) for v in K] + [float(v) if undistort else 0.0 for v in est.distortion],
+               undistort={"applied": undistort, "corner_displacement_px": disp,
+                          "min_corner_displacement_px": MIN_CORNER_DISPLACEMENT_PX})
     return out

@@ -48,8 +48,8 @@ def _read_rows(path: str | os.PathLike, min_cols: int, what: str, sep: str | Non
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read {what} file {path}: {e}") from e
     for lineno, line in enumerate(text.splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#") or line.startswith("%"):
+        line = line.split("#", 1)[0].strip()  # a comment, also after the numbers ("... qw  # IMG_0001.jpg")
+        if not line or line.startswith("%"):
             continue
         parts = line.replace(",", " ").split() if sep is None else [p for p in line.split(sep)]
         try:

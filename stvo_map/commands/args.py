@@ -73,9 +73,10 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
                          "estimate the camera with COLMAP self-calibration on tracked keyframes, checked "
                          f"and written to {CALIB_ESTIMATED_FILE} (exit 2 when it cannot be trusted)"),
         cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images"),
-        p.add_argument("--calib-model", choices=["pinhole", "radial"], default="pinhole",
-                       help="camera model of --calib auto: pinhole (one focal length, default) or radial "
-                            "(+ one radial distortion coefficient)"),
+        p.add_argument("--calib-model", choices=["auto", "pinhole", "radial"], default="auto",
+                       help="camera model of --calib auto: auto (default: pinhole, or radial when its distortion "
+                            "term is significant; frames are then undistorted before the VO), pinhole (one focal "
+                            "length) or radial (+ one radial distortion coefficient)"),
         p.add_argument("--matcher", choices=["auto", "dis", "stvo"], default="auto",
                        help="correspondence source (default auto: stvo with --weights, or when the project "
                             "checkpoint beat dis in its recorded evaluation; else dis)"),

@@ -88,6 +88,26 @@ def _abspath(path: str | None) -> str | None:
     return None if path is None else os.path.abspath(path)
 
 
+def intrinsics_source(src, calib, intrinsics, calib_auto: dict | None) -> tuple[str, str, list[str]]:
+    """Where the camera came from: ``(source, line, warnings)``; source is one of ``calib file``,
+    ``--intrinsics``, ``dataset``, ``calib auto``, ``exif``, ``guess`` (a guess is a warning)."""
+    if calib_auto is not None:
+        und = calib_auto.get("undistort") or {}
+        model = {"SIMPLE_RADIAL": "radial"}.get(calib_auto.get("camera_model"), "pinhole")
+        line = (f"intrinsics: calib auto ({model}, confidence {calib_auto.get('confidence')}) -> fx "
+                f"{calib_auto['native_intrinsics'][0]:.0f} px" +
+                (f"; frames undistorted (k1 {calib_auto['calib'][4]:.4f} moves the corner "
+                 f"{und['corner_displacement_px']:.1f} px)" if und.get("applied") else ""))
+        return "calib auto", line, list(calib_auto.get("warnings") or [])
+    if intrinsics is not None:
+        return "--intrinsics", f"intrinsics: --intrinsics -> fx {src.native_intrinsics[0]:.0f} px", []
+    if calib is not None:
+        return "calib file", f"intrinsics: calib file {calib} -> fx {src.native_intrinsics[0]:.0f} px", []
+    source = getattr(src, "intrinsics_source", "dataset")
+    line = getattr(src, "intrinsics_note", None) or f"intrinsics: the {src.name} dataset's -> fx {src.native_intrinsics[0]:.0f} px"
+    return source, line, [line] if source == "guess" else []
+
+
 
 
 def _choose_matcher(name: str, cfg, weights: str | None) -> tuple[str, str]:
@@ -168,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
         calib, intrinsics = None, calib_auto["calib"]
     src = open_input(args.input, calib=calib, intrinsics=intrinsics,
                      stride=args.stride, end=end, resize=parse_resize(args.resize))
+    intr_source, intr_line, intr_warnings = intrinsics_source(src, calib, intrinsics, calib_auto)
     n_total = len(src)
     if n_total == 0:
         raise InputError(f"{args.input}: no frames selected")
@@ -202,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
             "intrinsics_arg": intrinsics,  # raw --intrinsics (with distortion), or the --calib auto estimate
             "native_intrinsics": [float(v) for v in src.native_intrinsics],
             "distortion": [float(v) for v in src.distortion],
+            "intrinsics_source": intr_source, "intrinsics_note": intr_line, "undistorted": src.undistorts,
         },
         "matcher": {"name": matcher_name, "why": matcher_why, "weights": getattr(matcher, "weights_path", None)},
         "depth_prior": depth_prior_info(depth_prior),
@@ -211,6 +233,9 @@ def run(args: argparse.Namespace) -> int:
     }
     if calib_auto is not None:
         info["calib_auto"] = calib_auto
+    # the camera's source (not with --quiet); a guess or a disagreement is a warning (always)
+    for line in ([] if args.quiet or intr_line in intr_warnings else [intr_line]) + [f"warning: {w}" for w in intr_warnings]:
+        print(f"stvo-map run: {line}", file=sys.stderr)
     n_done = 0
     t_track = time.perf_counter()
     status, error = "ok", None
@@ -261,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
         "peak_memory_mb": peak_memory_mb(),
         "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
         "sam_depth_keyframes": getattr(matcher, "n_prior_keyframes", None) if depth_prior is not None else None,
-        "warnings": [] if result is None else result.warnings,
+        "warnings": intr_warnings + ([] if result is None else result.warnings),
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
         "outputs": [],
     })

@@ -103,3 +103,14 @@ def test_read_trajectory_dispatch_and_errors(tmp_path):
         read_tum(tmp_path / "bad2.txt")
     with pytest.raises(InputError, match="not found"):
         read_kitti(tmp_path / "missing.txt")
+
+
+def test_tum_rows_with_a_trailing_comment(tmp_path):
+    """A row may end in a comment (an image name after the pose): the numbers before it are read."""
+    T = _random_poses(3, seed=4)
+    write_tum(tmp_path / "a.txt", np.arange(3) / 30.0, T)
+    rows = (tmp_path / "a.txt").read_text().splitlines()
+    (tmp_path / "b.txt").write_text("# header\n" + "\n".join(f"{r}  # IMG_{i}.jpg" for i, r in enumerate(rows)) + "\n")
+    ts, Tb = read_tum(tmp_path / "b.txt")
+    ts0, Ta = read_tum(tmp_path / "a.txt")
+    assert np.array_equal(ts, ts0) and np.array_equal(Tb, Ta)

@@ -43,9 +43,12 @@ def test_calib_auto_recovers_synthetic_focal(rendered, tmp_path):
     assert abs(K[0] - F) / F < 0.05 and abs(K[1] - F) / F < 0.05  # the issue's bound: 5%
     true_c = np.array([(W - 1) / 2.0, (H - 1) / 2.0])  # the generator's principal point
     assert np.all(np.abs(K[2:] - true_c) / np.array([W, H]) < 0.05)
-    assert not np.any(dist)  # the default model is a pinhole
+    assert not np.any(dist)  # a distortion-free camera: the automatic choice keeps the pinhole
     info = json.loads((out / "run.json").read_text())
     ca = info["calib_auto"]
+    assert ca["camera_model"] == "SIMPLE_PINHOLE" and ca["model_selection"]["chosen"] == "pinhole"
+    assert ca["undistort"]["applied"] is False and info["inputs"]["undistorted"] is False
+    assert info["inputs"]["intrinsics_source"] == "calib auto"
     assert ca["confidence"] in ("high", "medium") and all(c["ok"] for c in ca["checks"].values())
     assert "focal_agreement" in ca["checks"]  # the two halves were both reconstructed and agree
     assert "calib_estimated.txt" in info["outputs"]
@@ -115,8 +118,15 @@ def test_calib_auto_radial_model(rendered, tmp_path):
     est = calibrate_input(video, config=cfg, progress=False)  # all 48 frames: the radial term needs the views
     f = est["native_intrinsics"][0]
     assert abs(f - F) / F < 0.05
-    k1 = est["calib"][4]
-    assert k1 != 0.0 and abs(k1) < 0.05 and est["calib"][5:] == [0.0, 0.0, 0.0]
+    k1 = est["distortion"][0]
+    assert k1 != 0.0 and abs(k1) < 0.05 and est["camera_model"] == "SIMPLE_RADIAL"
+    # forced: the coefficient is used (frames undistorted) exactly when it moves the corner >= 1 px
+    from stvo_map.self_calib import corner_displacement_px
+
+    disp = corner_displacement_px(k1, f, (W, H))
+    assert est["undistort"]["corner_displacement_px"] == pytest.approx(disp)
+    assert est["undistort"]["applied"] == (disp >= 1.0)
+    assert est["calib"][4:] == ([k1] if disp >= 1.0 else [0.0]) + [0.0, 0.0, 0.0]
     assert est["confidence"] == "low"  # no second estimate to confirm it
 
 
@@ -134,3 +144,86 @@ def test_choose_model_rule():
     assert choose_model(results, (100.0, 900.0)) == 2  # 80 px is outside; 54 registered; 0.68 < 0.85 px
     assert choose_model(results) == 0  # without bounds the most registered wins
     assert choose_model([TrackSfmResult(n_frames=60), res(300.0, 3, 1.5)], (100.0, 900.0)) == 1
+
+
+# ---- the automatic camera model on a distorted lens ------------------------------------------------
+K1 = -0.1  # barrel distortion (OpenCV / COLMAP SIMPLE_RADIAL k1 on normalised coordinates)
+WD, HD = 256, 192  # distorted frames, cut from a wider 320x240 rendering so that no corner is empty
+
+
+def _distort(images: np.ndarray, f: float, k1: float) -> np.ndarray:
+    """Frames of a lens with radial distortion ``k1``: output pixel ``p_d`` samples the pinhole
+    rendering at ``undistort(p_d)`` (OpenCV's model, inverted by cv2.undistortPoints)."""
+    import cv2
+
+    K_out = np.array([[f, 0, (WD - 1) / 2], [0, f, (HD - 1) / 2], [0, 0, 1]])
+    v, u = np.mgrid[0:HD, 0:WD].astype(np.float64)
+    pts = np.stack([u.ravel(), v.ravel()], -1).reshape(-1, 1, 2)
+    xu = cv2.undistortPoints(pts, K_out, np.array([k1, 0, 0, 0])).reshape(HD, WD, 2)
+    h0, w0 = images.shape[1:3]
+    mx = (f * xu[..., 0] + (w0 - 1) / 2).astype(np.float32)
+    my = (f * xu[..., 1] + (h0 - 1) / 2).astype(np.float32)
+    assert mx.min() >= 0 and mx.max() <= w0 - 1 and my.min() >= 0 and my.max() <= h0 - 1
+    return np.stack([cv2.remap(im, mx, my, cv2.INTER_LINEAR) for im in images])
+
+
+@pytest.fixture(scope="module")
+def wide():
+    return render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=2 * FRAMES, width=320,
+                                       height=240, fx=F, fy=F, seed=3))
+
+
+def test_calib_auto_chooses_radial_and_undistorts_a_distorted_lens(wide, tmp_path):
+    """A lens with k1 = -0.1 (the corner moves ~12 px): the automatic choice keeps the radial model,
+    recovers k1 and the focal length, and the frames the VO then reads are the undistorted ones
+    (close to the pinhole rendering, unlike the distorted frames)."""
+    import dataclasses
+
+    from stvo.data import open_input
+    from stvo_map.self_calib import SelfCalibConfig, calibrate_input, corner_displacement_px
+
+    seq = dataclasses.replace(wide, images=_distort(wide.images, F, K1), intrinsics=np.array([F, F, 127.5, 95.5]))
+    video = write_video(seq, tmp_path / "video", codec="ffv1")
+    (video.parent / "calib.txt").unlink()
+    cfg = SelfCalibConfig(prior_factors=(0.8,), consistency_check=False)  # one prior: test time
+    est = calibrate_input(video, config=cfg, progress=False)
+    sel = est["model_selection"]
+    assert est["camera_model"] == "SIMPLE_RADIAL" and sel["chosen"] == "radial", sel
+    assert sel["chi2"] >= 10.83 and sel["error_ratio"] <= 0.95 and sel["radial"]["corner_displacement_px"] >= 1.0
+    assert abs(est["distortion"][0] - K1) < 0.3 * abs(K1)
+    assert abs(est["native_intrinsics"][0] - F) / F < 0.05
+    assert est["undistort"]["applied"] and est["calib"][4] == est["distortion"][0]
+    true_disp = corner_displacement_px(K1, F, (WD, HD))
+    assert abs(est["undistort"]["corner_displacement_px"] - true_disp) < 0.3 * true_disp
+    # what `run` reads with the estimate: undistorted frames, close to the pinhole rendering's centre
+    src = open_input(video, intrinsics=est["calib"])
+    assert src.undistorts
+    i = 5
+    ref = wide.images[i][24:24 + HD, 32:32 + WD].astype(float)  # the pinhole view of the same pixels
+    inner = (slice(20, HD - 20), slice(20, WD - 20))  # away from the border the remap leaves empty
+    err_und = np.abs(src[i].image.astype(float) - ref)[inner].mean()
+    err_dist = np.abs(seq.images[i].astype(float) - ref)[inner].mean()
+    assert err_und < 0.5 * err_dist, (err_und, err_dist)
+
+
+def test_choose_camera_model_rule():
+    """Radial only when the error drops to <= 0.95 x the pinhole's, the drop is significant
+    (chi-square(1) >= 10.83 with 2 observations per point) AND the corner moves >= 1 px."""
+    from stvo_map.self_calib import choose_camera_model
+    from stvo_map.track_sfm import TrackSfmResult
+
+    def res(err, k=None, reg=40, f=180.0, points=500):
+        p = [f, 128.0, 96.0] + ([k] if k is not None else [])
+        return TrackSfmResult(n_frames=40, n_registered=reg, camera_params=np.array(p), mean_reprojection_error=err,
+                              n_points3D=points)
+
+    # corner radius of 256x192: 159.4 px; k1 = -0.1 at f = 180 moves it 12.5 px
+    assert choose_camera_model(res(1.0), res(0.5, -0.1), (WD, HD))[0]
+    assert not choose_camera_model(res(1.0), res(0.96, -0.1), (WD, HD))[0]  # a 4 % drop: not enough
+    assert choose_camera_model(res(1.0), res(0.94, -0.1), (WD, HD))[0]
+    # 1000 observations: 0.94 x the error gives 1000 (1 - 0.8836) / 0.8836 = 132 >= 10.83; 10 give 1.3
+    assert not choose_camera_model(res(1.0, points=5), res(0.94, -0.1, points=5), (WD, HD))[0]
+    assert not choose_camera_model(res(1.0), res(0.5, -0.005), (WD, HD))[0]  # 0.6 px at the corner
+    assert not choose_camera_model(res(1.0), res(0.5, -0.1, reg=30), (WD, HD))[0]  # fewer registered
+    keep, rec = choose_camera_model(res(1.0), res(0.5, -0.1), (WD, HD))
+    assert rec["chosen"] == "radial" and abs(rec["radial"]["corner_displacement_px"] - 12.5) < 0.1
