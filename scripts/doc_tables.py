@@ -12,6 +12,7 @@ Usage (from the repository root):
     .venv/bin/python scripts/doc_tables.py params mvs       # MVSConfig (also: fusion, calib)
     .venv/bin/python scripts/doc_tables.py protocols        # stvo-map bench's per-dataset protocols
     .venv/bin/python scripts/doc_tables.py dav2             # the Depth Anything V2 checkpoints
+    .venv/bin/python scripts/doc_tables.py synthetic-vo     # the presets' ATE on the synthetic room
 """
 from __future__ import annotations
 
@@ -182,6 +183,47 @@ def protocols_table() -> str:
                   "origin"], rows)
 
 
+# The synthetic benchmark: the generator's handheld room at the tests' size (tests/vo use the same
+# 120 frames of 240x320), through the presets of each frontend; the VO runs on the CPU, one thread.
+SYNTH_FRAMES, SYNTH_HEIGHT, SYNTH_WIDTH = 120, 240, 320
+SYNTH_PRESETS = ("sparse", "default")  # the sparse frontend; the dense one (dis) with the track refinement
+
+
+def synthetic_vo_table() -> str:
+    """ATE of the VO's presets on the synthetic handheld room (Sim(3)-aligned, against the
+    generator's exact poses), with the frames posed and the keyframes."""
+    import numpy as np
+    import torch
+
+    from stvo.data.frame import Frame
+    from stvo.data.synthetic import SynthConfig, render_sequence
+    from stvo.eval.ate import ate
+    from stvo.vo.config import preset
+    from stvo.vo.matchers.dis import DISMatcher
+    from stvo.vo.odometry import make_odometry
+
+    torch.set_num_threads(1)
+    seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=SYNTH_FRAMES,
+                                      height=SYNTH_HEIGHT, width=SYNTH_WIDTH, seed=0))
+    K = np.asarray(seq.intrinsics, dtype=np.float64)
+    path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+    rows = []
+    for name in SYNTH_PRESETS:
+        torch.manual_seed(0)
+        cfg = preset(name)
+        matcher = None if cfg.frontend == "sparse" else DISMatcher(cfg.dis)
+        vo = make_odometry(cfg, matcher, "cpu", intrinsics=K)
+        for k, (ts, im) in enumerate(zip(seq.timestamps, seq.images)):
+            vo.track(Frame(float(ts), im, K, index=k, source_index=k))
+        res = vo.terminate()
+        r = ate(res.timestamps, res.T_wc, seq.timestamps, seq.T_wc, align="sim3")
+        refine = "on" if (cfg.frontend == "dense" and cfg.refine.enabled) else "off"
+        rows.append([f"`{name}`", cfg.frontend, refine, f"{r.n_matched}/{len(seq.images)}",
+                     str(len(res.keyframes.frame_index)), f"{1000 * r.rmse:.2f}", f"{100 * r.rmse / path:.3f}"])
+    return table(["preset", "frontend", "track refinement", "frames posed", "keyframes", "ATE [mm]",
+                  "ATE [% of path]"], rows)
+
+
 # Licences of the official Depth Anything V2 checkpoints (the release's README: Small is Apache-2.0,
 # Base and Large CC-BY-NC-4.0).
 DAV2_LICENCES = {"vits": "Apache-2.0", "vitb": "CC-BY-NC-4.0", "vitl": "CC-BY-NC-4.0"}
@@ -207,7 +249,7 @@ def dav2_table() -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog="example: .venv/bin/python scripts/doc_tables.py presets")
-    ap.add_argument("table", choices=["presets", "params", "protocols", "dav2"])
+    ap.add_argument("table", choices=["presets", "params", "protocols", "dav2", "synthetic-vo"])
     ap.add_argument("section", nargs="?", default="dense", help="params: " + " | ".join(list(SECTIONS) + list(MAP_SECTIONS)))
     args = ap.parse_args(argv)
     try:
@@ -215,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             print(presets_table())
         elif args.table == "params":
             print(params_table(args.section))
+        elif args.table == "synthetic-vo":
+            print(synthetic_vo_table())
         elif args.table == "dav2":
             print(dav2_table())
         else:

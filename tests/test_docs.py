@@ -45,13 +45,17 @@ def test_page_passes_fast_check(page):
     assert failures == 0, out.getvalue()
 
 
-def _cheap_table_page() -> tuple[Path, str]:
-    """A reference page with a cheap table, and the first number in that table's body."""
+def _cheap_table_page():
+    """A reference page with a cheap table (the quickest: one read from the code, not a VO run),
+    and that table."""
+    found = []
     for page in [p for p in PAGES if str(p.relative_to(REPO)) not in PENDING]:
         for t in check_docs.parse_tables(page.read_text(encoding="utf-8"), page):
             if t.command and t.cheap and check_docs.number_bearing(t):
-                return page, t
-    pytest.fail("no page has a cheap produced-by table")
+                found.append((page, t))
+    assert found, "no page has a cheap produced-by table"
+    quick = [(p, t) for p, t in found if "doc_tables.py presets" in t.command]
+    return (quick or found)[0]
 
 
 def test_changed_number_fails(tmp_path):
