@@ -103,9 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     first = argv[0].replace("-", "_") if argv else None
     name = argv[0] if first in COMMANDS else None
-    # before the heavy imports: a signal during start-up stops the command cleanly
-    stop = interrupt.install(f"stvo-map {name}" if name else "stvo-map")
-    if hasattr(signal, "SIGXFSZ"):
+    # before the heavy imports: a signal during start-up stops the command cleanly; a command that
+    # runs others through main() (demo) keeps its own policy for them
+    nested = interrupt.current().installed
+    stop = interrupt.current() if nested else interrupt.install(f"stvo-map {name}" if name else "stvo-map")
+    if hasattr(signal, "SIGXFSZ") and not nested:
         # a file size limit (ulimit -f) makes a write fail with EFBIG instead of killing the process
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:
@@ -143,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stvo-map {args.command}: internal error: {type(e).__name__}: {e}{where}", file=sys.stderr)
         return EXIT_INTERNAL
     finally:
-        interrupt.uninstall()
+        if not nested:
+            interrupt.uninstall()
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ from stvo.data.preprocess import parse_resize
 from stvo.eval.align import transform_poses_by
 from stvo.io.run_dir import COLMAP_CHECK_JSON, COLMAP_SFM_DIR, COLMAP_TRAJECTORY_FILE, RUN_JSON, TRAJECTORY_FILE, RunDir
 from stvo.utils.atomic import atomic_dir, write_json_atomic
+from stvo.utils.interrupt import StopRequested
 from stvo.utils.memory import peak_memory_mb
 from stvo_map.colmap_sfm import (
     DEFAULT_MAX_FEATURES,
@@ -303,14 +304,29 @@ def _status(sfm: SfmResult) -> tuple[str, str | None]:
 
 
 def _sfm_report(src, config: ColmapSfmConfig | None, gt, progress: bool):
-    """Run COLMAP on ``src``; the report's common fields (``run_dir`` None, ``inputs`` to be filled)."""
+    """Run COLMAP on ``src``; the report's common fields (``run_dir`` None, ``inputs`` to be filled).
+    A stop (Ctrl-C / SIGTERM between COLMAP's steps) gives ``(None, report)`` with ``"status":
+    "stopped"``, ``"partial": true``: no COLMAP model is complete."""
     cfg = config or ColmapSfmConfig()
-    sfm = run_sfm(src, cfg, progress=progress)
+    try:
+        sfm = run_sfm(src, cfg, progress=progress)
+    except StopRequested as e:
+        return None, {"command": "stvo-map colmap-check", "status": "stopped", "partial": True,
+                      "message": f"{e} before COLMAP finished: no model", "run_dir": None, "inputs": {},
+                      "config": asdict(cfg), "colmap": None, "ground_truth": gt is not None, "comparison": None}
     status, message = _status(sfm)
     report = {"command": "stvo-map colmap-check", "status": status, "message": message, "run_dir": None,
               "inputs": {}, "config": asdict(cfg), "colmap": sfm.summary(), "ground_truth": gt is not None,
-              "comparison": None}
+              "comparison": None, "partial": False}
     return sfm, report
+
+
+def _write_stopped(out_dir: Path, report: dict) -> dict:
+    """The report of a stopped check: only ``colmap_check.json`` (earlier COLMAP outputs are left)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report["outputs"] = [COLMAP_CHECK_JSON]
+    write_json_atomic(RunDir(out_dir).colmap_check, report)
+    return report
 
 
 def colmap_check_run(
@@ -352,6 +368,8 @@ def colmap_check_run(
         gt = None  # KITTI-style file without timestamps cannot be associated
     sfm, report = _sfm_report(src, config, gt, progress)
     report["run_dir"] = str(run_dir)
+    if sfm is None:
+        return _write_stopped(Path(out_dir) if out_dir is not None else run_dir, report)
     report["inputs"] = {"input": str(src.path), "format": src.name, "stride_over_run": stride, "max_frames": max_frames,
                         "source_stride": int(info["inputs"].get("stride") or 1) * stride,
                         "working_size": list(sfm.image_size),
@@ -395,6 +413,8 @@ def colmap_check_input(
         raise InputError(f"colmap-check: {len(src)} frames selected; COLMAP needs at least {MIN_FRAMES}")
     gt = src.ground_truth() if src.has_ground_truth else None
     sfm, report = _sfm_report(src, config, gt, progress)
+    if sfm is None:
+        return _write_stopped(Path(out_dir), report)
     report["inputs"] = {"input": str(input_path), "format": src.name, "stride": stride, "max_frames": max_frames,
                         "resize": resize, "working_size": list(sfm.image_size)}
     if sfm.ok and gt is not None:

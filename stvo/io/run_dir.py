@@ -29,8 +29,12 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from stvo.errors import InputError
 
@@ -56,6 +60,7 @@ POINTS_FILE = "points.ply"
 CAMERAS_FILE = "cameras.glb"
 MAP_JSON = "map.json"
 DEPTHS_FILE = "depths.npz"  # fuse --depth mvs: refined keyframe depths and confidences
+DEPTHS_KEYS = ("depth", "confidence", "method", "source_index")  # its arrays (stvo_map.mvs.KeyframeDepths.save)
 COLMAP_DIR = "colmap"
 NERFSTUDIO_DIR = "nerfstudio"
 # render folder (stvo-map render)
@@ -87,15 +92,50 @@ OUTPUT_DESCRIPTIONS = {
 }
 
 
+# what a damaged file raises inside numpy / zipfile / zlib when it is read
+_DAMAGED_NPZ = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+def _reason(e: BaseException) -> str:
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return text[:160]
+
+
 def read_json(path: str | os.PathLike) -> dict | None:
-    """A JSON file as a dict; None when absent. Raises InputError when unreadable."""
+    """A JSON file as a dict; None when absent. Raises InputError when unreadable, damaged
+    (truncated, not UTF-8 text, not JSON) or not a JSON object."""
     path = Path(path)
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
+        obj = json.loads(path.read_text())
     except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
+        raise InputError(f"{path}: damaged or not a JSON file ({_reason(e)})") from None
+    if not isinstance(obj, dict):
+        raise InputError(f"{path}: not a record of this program (a JSON {type(obj).__name__}, not an object)")
+    return obj
+
+
+def read_npz(path: str | os.PathLike, keys: tuple[str, ...], what: str) -> dict:
+    """The arrays ``keys`` (and any others) of an ``.npz`` file, read completely (so a truncated
+    or corrupted member fails here, not later). Raises InputError naming the file and what is wrong:
+    missing, damaged (truncated, not a zip archive, bad CRC), or of another kind (keys missing)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found: {path}")
+    if not zipfile.is_zipfile(path):
+        raise InputError(f"{path}: damaged or not a {what} (not an .npz archive: {path.stat().st_size} bytes "
+                         "without a zip directory)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise InputError(f"{path}: not a {what} (keys {missing} missing; it has {sorted(z.files)[:8]})")
+            return {k: np.asarray(z[k]) for k in z.files}
+    except InputError:
+        raise
+    except _DAMAGED_NPZ as e:
+        raise InputError(f"{path}: damaged or not a {what} (an .npz archive): {_reason(e)}") from None
 
 
 def mesh_file(fmt: str) -> str:
@@ -146,6 +186,15 @@ class MapDir(_Folder):
     def read_summary(self) -> dict | None:
         """``map.json`` (settings, counts, metrics, ``scale``), or None without one."""
         return read_json(self.summary)
+
+    def read_depths(self) -> dict:
+        """``depths.npz`` of ``fuse --depth mvs``: ``depth``, ``confidence`` (K, H, W), ``method`` (K,),
+        ``source_index`` (K,) and the others present (InputError when absent, damaged or another kind)."""
+        z = read_npz(self.depths, DEPTHS_KEYS, "keyframe depth file")
+        if z["depth"].ndim != 3 or z["confidence"].shape != z["depth"].shape or len(z["method"]) != len(z["depth"]):
+            raise InputError(f"{self.depths}: not a keyframe depth file (depth {z['depth'].shape}, confidence "
+                             f"{z['confidence'].shape}, {len(z['method'])} methods)")
+        return z
 
     def scale(self) -> float:
         """The scale ``fuse --scale`` applied to the map (1 without a ``map.json``)."""
@@ -218,7 +267,10 @@ class RunDir(_Folder):
 
         if not self.trajectory.is_file():
             raise InputError(f"{self.path}: no {TRAJECTORY_FILE} (not a finished 'stvo-map run' folder)")
-        return read_tum(self.trajectory)
+        t, T_wc = read_tum(self.trajectory)  # InputError for a damaged / wrong-kind file
+        if len(t) == 0:
+            raise InputError(f"{self.trajectory}: empty (no poses); the run that wrote it did not finish")
+        return t, T_wc
 
     def read_colmap_trajectory(self):
         """``(timestamps, T_wc)`` of COLMAP's registered frames, or None before ``colmap-check``."""
@@ -227,7 +279,16 @@ class RunDir(_Folder):
         return read_tum(self.colmap_trajectory) if self.colmap_trajectory.is_file() else None
 
     def load_keyframes(self):
-        """The run's :class:`~stvo.vo.keyframe_set.KeyframeSet` (InputError when absent or broken)."""
+        """The run's :class:`~stvo.vo.keyframe_set.KeyframeSet` (InputError when absent, damaged
+        (truncated, not an .npz archive) or another kind of file)."""
         from stvo.vo.keyframe_set import KeyframeSet
 
-        return KeyframeSet.load(self.keyframes)
+        if self.keyframes.is_file() and not zipfile.is_zipfile(self.keyframes):
+            raise InputError(f"{self.keyframes}: damaged or not a keyframe set (not an .npz archive: "
+                             f"{self.keyframes.stat().st_size} bytes without a zip directory)")
+        try:
+            return KeyframeSet.load(self.keyframes)
+        except InputError:
+            raise
+        except _DAMAGED_NPZ as e:
+            raise InputError(f"{self.keyframes}: damaged or not a keyframe set (an .npz archive): {_reason(e)}") from None

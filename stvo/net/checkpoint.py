@@ -176,3 +176,23 @@ def save_checkpoint(path: str | os.PathLike, model: STVONet, extra: dict | None 
                    model={k: v.detach().cpu() for k, v in model.state_dict().items()})
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
+
+
+def read_training_state(path: str | os.PathLike) -> dict:
+    """A resumable training state (``checkpoints/last.pt``, written by the trainer) as a dict.
+
+    It holds the optimiser and the random generators' states (numpy's is not a tensor), so it is
+    read with ``weights_only=False``: only the trainer's own file in its own output folder is read
+    this way. Raises :class:`InputError` naming the file when it is damaged (truncated, not a torch
+    file) or of another kind (not a dictionary).
+    """
+    path = Path(path)
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unpickling / zip error means a damaged file
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path}: damaged or not a training state (torch.load failed: {reason[:200]}); "
+                         "delete it to resume from the weights, or pass --no-resume") from None
+    if not isinstance(obj, Mapping):
+        raise InputError(f"{path}: not a training state (it holds a {type(obj).__name__})")
+    return dict(obj)

@@ -35,7 +35,8 @@ import torch
 from tqdm import tqdm
 
 from stvo.errors import InputError
-from stvo.net.checkpoint import load_checkpoint, read_checkpoint_extra, save_checkpoint
+from stvo.net.checkpoint import load_checkpoint, read_checkpoint_extra, read_training_state, save_checkpoint
+from stvo.utils.interrupt import check_stop
 from stvo.net.sam import SAMConfig, depth_to_sam_disp
 from stvo.net.stvonet import STVOConfig, STVONet
 from stvo.train.clips import Clip, make_clip, step_rng
@@ -153,10 +154,21 @@ def _truncate_csv(path: Path, columns, max_step: int) -> None:
 
 
 def _term_as_interrupt():
-    """Treat SIGTERM like Ctrl-C (save a resumable state, then stop); returns the undo function."""
+    """Treat SIGTERM like Ctrl-C (save a resumable state, then stop); returns the undo function.
+
+    Under the command line's interrupt policy (:mod:`stvo.utils.interrupt`) the training step is
+    its unit: a signal stops the loop at the next step boundary (:func:`~stvo.utils.interrupt.check_stop`
+    raises :class:`~stvo.utils.interrupt.StopRequested`, a ``KeyboardInterrupt``), exit 130 / 143.
+    Without it (library use) SIGTERM raises ``KeyboardInterrupt`` where it lands."""
     import signal
     import threading
 
+    from stvo.utils.interrupt import current
+
+    stop = current()
+    if stop.installed:
+        stop.enter("training step")
+        return stop.leave
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
 
@@ -222,7 +234,7 @@ class Trainer:
         opt, sched = self._make_optim(model)
         state_path = self.ckpt_dir / STATE_NAME
         if self.cfg.run.resume and state_path.is_file():
-            st = torch.load(state_path, map_location="cpu", weights_only=False)
+            st = read_training_state(state_path)
             if st.get("format") != STATE_FORMAT:
                 raise InputError(f"{state_path} is not a training state written by stvo-map train")
             model.load_state_dict(st["model"])
@@ -371,6 +383,7 @@ class Trainer:
                    disable=not (cfg.run.progress and self.dist.main))
         try:
             while step < end:
+                check_stop()  # Ctrl-C / SIGTERM under the command line: stop between steps
                 t0 = time.perf_counter()
                 row = self.train_step(ddp, opt, sched, step, scenes)
                 step += 1

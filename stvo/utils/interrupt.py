@@ -158,6 +158,11 @@ class StopRequest:
         """Enter a unit of work for the rest of the command (e.g. writing the outputs after its loop)."""
         self._unit.append(name)
 
+    def leave(self) -> None:
+        """Leave the unit last entered with :meth:`enter`."""
+        if self.in_unit:
+            self._unit.pop()
+
     def on_stop(self, callback: Callable[[], None]) -> Callable[[], None]:
         """Run ``callback`` at the first signal (at once if a stop is already requested); returns
         the function that unregisters it."""

@@ -112,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
         if is_stop_code(rc):
             from viewers.report import write_report
 
+            if not RunDir(out).info.is_file():  # stopped before the run wrote anything
+                print("[all] stopped before the run wrote anything", flush=True)
+                return rc
             print(f"[all] the run was interrupted: its partial result is in {out}; stopping", flush=True)
             print(f"[all] report of the partial run: {write_report(out).resolve()}")
             return rc

@@ -16,7 +16,8 @@ With --input PATH instead of RUN_DIR, COLMAP runs on any sequence open_input rea
 folder, dataset) for reference numbers (against its ground truth, if any); --out is then required.
 
 Exit codes: 0 compared; 1 COLMAP registered fewer than 3 frames (colmap_check.json says so);
-2 bad input.
+2 bad input; 130 / 143 stopped by Ctrl-C / SIGTERM (stvo.utils.interrupt: between COLMAP's steps,
+colmap_check.json says "status": "stopped", "partial": true; an earlier model is left as it was).
 """
 from __future__ import annotations
 
@@ -95,6 +96,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = ColmapSfmConfig(overlap=args.overlap, max_num_features=args.max_features, num_threads=args.threads)
     intrinsics = parse_intrinsics(args.intrinsics)
     progress = not args.quiet
+    from stvo.utils.interrupt import current as current_stop
+
+    current_stop().enter("COLMAP step")  # Ctrl-C / SIGTERM: stop between features, matching and mapping
     if args.run_dir is not None:
         report = colmap_check_run(args.run_dir, out_dir=args.out, stride=args.stride, max_frames=args.max_frames,
                                   input_path=args.input, calib=args.calib, intrinsics=intrinsics, config=cfg,
@@ -106,6 +110,12 @@ def run(args: argparse.Namespace) -> int:
                                     max_frames=args.max_frames, config=cfg, progress=progress)
         out = args.out
     c = report["colmap"]
+    if report["status"] == "stopped":
+        from stvo.io.run_dir import RunDir
+        from stvo.utils.interrupt import current as current_stop
+
+        print(f"stvo-map colmap-check: {report['message']} -> {RunDir(out).colmap_check} (partial)", file=sys.stderr)
+        return current_stop().exit_code
     if report["status"] != "ok":
         from stvo.io.run_dir import RunDir
 

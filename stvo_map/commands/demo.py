@@ -8,6 +8,9 @@
 
 Every step is the same code path as the corresponding subcommand, so the demo is also a smoke test
 of a fresh installation. It needs no weights, data or network access.
+
+Ctrl-C / SIGTERM stops the running step at its next unit of work (stvo.utils.interrupt; what it
+completed is kept, "partial": true) and the demo there; exit code 130 / 143.
 """
 from __future__ import annotations
 
@@ -48,12 +51,23 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+class _Stopped(Exception):
+    """A step was stopped by Ctrl-C / SIGTERM (its exit code in ``rc``)."""
+
+    def __init__(self, name: str, rc: int):
+        super().__init__(name)
+        self.name, self.rc = name, rc
+
+
 def _step(name: str, argv: list[str]) -> float:
+    from stvo.utils.interrupt import is_stop_code
     from stvo_map.cli import main
 
     print(f"[demo] {name}: stvo-map {' '.join(argv)}", flush=True)
     t = time.perf_counter()
     rc = main(argv)
+    if is_stop_code(rc):
+        raise _Stopped(name, rc)
     if rc != 0:
         raise InputError(f"demo step '{name}' failed with exit code {rc}")
     return time.perf_counter() - t
@@ -66,8 +80,6 @@ def _path_length(T_wc) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvo.data.trajectory_io import read_tum
-    from stvo.eval.ate import ate
     from stvo_map.commands.args import parse_resize
 
     out = Path(args.out)
@@ -77,6 +89,20 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     quiet = ["--quiet"] if args.quiet else []
     timings = {}
+    from stvo.utils.interrupt import current as current_stop
+
+    current_stop().enter("step")  # Ctrl-C / SIGTERM: the running step stops at its next unit
+    try:
+        return _run(args, out, scene_dir, run_dir, w, h, quiet, timings)
+    except _Stopped as e:
+        print(f"[demo] stopped in {e.name}: what it completed is in {out}", flush=True)
+        return e.rc
+
+
+def _run(args, out: Path, scene_dir: Path, run_dir: Path, w: int, h: int, quiet: list[str], timings: dict) -> int:
+    from stvo.data.trajectory_io import read_tum
+    from stvo.eval.ate import ate
+
     timings["synth"] = _step("synth", [
         "synth", "--out", str(scene_dir), "--scene", "room", "--trajectory", "handheld",
         "--frames", str(args.frames), "--seed", str(args.seed), "--width", str(w), "--height", str(h),

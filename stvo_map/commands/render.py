@@ -21,10 +21,14 @@ and ``RUN_DIR/report.html`` (unless --no-report): one self-contained page with t
 timings, accuracy, figures, map and warnings, for a browser on a laptop or a phone.
 
 ``--view keyframe:K`` renders the map from keyframe K's pose and intrinsics instead (its exact view).
+
+Ctrl-C / SIGTERM stops after the current image (stvo.utils.interrupt): the images written are kept,
+render.json says "partial": true, exit code 130 / 143.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +36,7 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.eval.align import scale_poses
+from stvo.utils.interrupt import current as current_stop
 from stvo_map.commands.args import choice_list
 from stvo.io.run_dir import (COMPARE_FILE, KEYFRAMES_FILE, MAP_DIR, POINTS_FILE, RENDER_DIR, REPORT_FILE, VIDEO_FILE,
                              RenderDir, RunDir, mesh_file)
@@ -139,6 +144,8 @@ def _depth_pngs(out: Path, kfs, n: int) -> list[Path]:
     hi = hi if hi > lo else lo + 1.0
     paths = []
     for k in idx:
+        if current_stop().requested:  # Ctrl-C: the images written so far are kept
+            break
         p = RenderDir(out).depth(kfs.source_index[k])  # raw input frame number
         write_png(p, inverse_depth_to_color(kfs.disps_up[k], vmin=float(lo), vmax=float(hi)))
         paths.append(p)
@@ -195,8 +202,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"run folder not found: {run_dir}")
     out = RunDir(run_dir).render_dir(args.out).path
     warnings: list[str] = []
+    stop = current_stop()
+    stop.enter("image")  # Ctrl-C / SIGTERM: the images done are kept, render.json says partial
     written = _render_run(args, run_dir, out, warnings)
-    if args.compare:
+    if args.compare and not stop.requested:
         written.append(_compare(args, out))
     for w in warnings:
         print(f"stvo-map render: warning: {w}")
@@ -204,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
 
     record = {"command": "stvo-map render", "seconds": round(time.perf_counter() - t0, 3),
               "peak_memory_mb": peak_memory_mb(), "warnings": warnings,
-              "outputs": [p.name for p in written]}
+              "outputs": [p.name for p in written], "partial": stop.requested}
     write_json_atomic(RenderDir(out).record, record)
     for p in written:
         print(f"  wrote {p}")
@@ -212,7 +221,10 @@ def run(args: argparse.Namespace) -> int:
         from viewers.report import write_report
 
         print(f"  wrote {write_report(run_dir, render_dir=out)}")
-    return 0
+    if stop.requested:
+        print(f"stvo-map render: stopped: {len(written)} images written, the others not "
+              f"({RenderDir(out).record.name} says partial)", file=sys.stderr)
+    return stop.exit_code
 
 
 def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: list[str]) -> list[Path]:
@@ -257,7 +269,10 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
     jobs = [(item, sources[item]) for item in what if item in sources]  # (item, source)
     written: list[Path] = []
     skipped: list[str] = []
+    stop = current_stop()
     for item, src in jobs:
+        if stop.requested:
+            break
         if src is None:
             msg = f"no {'mesh or point cloud' if item == 'map' else item} in {map_dir} (run 'stvo-map fuse {run_dir}' first)"
             if explicit:
@@ -266,7 +281,7 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
             continue
         render_map(src, rend.image(item), camera=cam, trajectory=trajectory, keyframes=frustums, config=cfg)
         written.append(rend.image(item))
-    if "trajectory" in what:
+    if "trajectory" in what and not stop.requested:
         if rd.trajectory.is_file():
             written += _trajectory_pngs(out, run_dir, args.figure_formats, warnings)
         elif kfs is not None:  # an interrupted run without a full trajectory: the keyframes alone
@@ -280,20 +295,20 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
             raise InputError(f"{run_dir}: no {rd.trajectory.name} or {rd.keyframes.name}")
         else:
             skipped.append(f"no {rd.trajectory.name} or {rd.keyframes.name}")
-    if "depth" in what:
+    if "depth" in what and not stop.requested:
         if kfs is not None:
             written += _depth_pngs(out, kfs, args.depth_keyframes)
         elif explicit:
             raise InputError(f"keyframe file not found: {kf_path}")
         else:
             skipped.append(f"no {kf_path.name}")
-    if args.video:
+    if args.video and not stop.requested:
         if mesh is None and points is None:
             raise InputError(f"--video: no mesh or point cloud in {map_dir} (run 'stvo-map fuse {run_dir}' first)")
         if kfs is None:
             raise InputError(f"--video: keyframe file not found: {kf_path} (the video uses the keyframes' camera)")
         written.append(_video(args, rend.video, mesh or points, rd, kfs, scale, cfg))
-    if not written:
+    if not written and not stop.requested:
         raise InputError(f"{run_dir}: nothing to render ({'; '.join(skipped)})")
     for s in skipped:
         print(f"stvo-map render: skipped: {s}")

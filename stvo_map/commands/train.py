@@ -4,7 +4,8 @@ Data: TartanAir-layout folders with ground-truth depth and poses (``data.roots``
 scenes rendered into ``data.cache_dir`` (``data.synthetic_scenes``). Outputs in ``run.out``:
 resumable ``checkpoints/last.pt``, weights-only ``checkpoints/weights.pth`` / ``best.pth``,
 ``train_log.csv``, ``val_log.csv``, ``summary.json``. Re-running the same command resumes.
-Ctrl-C saves a resumable checkpoint.
+Ctrl-C or SIGTERM stops at the next training step and saves a resumable checkpoint (exit 130 /
+143, stvo.utils.interrupt); a damaged ``last.pt`` or checkpoint is one line, exit 2.
 
 Several processes or GPUs: ``torchrun --nproc_per_node=N -m stvo_map.cli train --config FILE``
 (DDP; gloo on CPU, nccl on CUDA).
@@ -15,6 +16,7 @@ Presets: ``configs/train/cpu.yaml`` (the recipe used on a 2-core CPU), ``configs
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def add_parser(sub) -> None:
@@ -52,7 +54,13 @@ def run(args: argparse.Namespace) -> int:
         cfg.run.resume = False
     if args.quiet:
         cfg.run.progress = False
-    summary = Trainer(cfg).run()
+    from stvo.utils.interrupt import StopRequested
+
+    try:
+        summary = Trainer(cfg).run()
+    except StopRequested as e:
+        print(f"stvo-map train: {e}: resumable state saved in {cfg.run.out} (the same command resumes)", file=sys.stderr)
+        return e.exit_code
     if summary.get("val"):
         v = summary["val"]
         print(f"step {summary['step']}: validation flow EPE {v['flow_epe']:.3f} px, ATE {v['ate']:.4f}")
