@@ -218,11 +218,12 @@ def markdown_lines(t: Table, text: str) -> list[str]:
 def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout, update: bool = False) -> int:
     """Check ``pages``; prints one line per table and per failure. Returns the number of failures.
     With ``update``, a table whose numbers differ is rewritten with the command's table instead
-    (bottom-up per page, so that the line numbers of the tables above stay valid)."""
+    (bottom-up once the page is checked, so that the line numbers of the tables above stay valid)."""
     failures = 0
     cache: dict[str, tuple[int, str]] = {}
     for page in pages:
-        for t in reversed(parse_tables(page.read_text(encoding="utf-8"), page)):
+        updates = []
+        for t in parse_tables(page.read_text(encoding="utf-8"), page):
             if not number_bearing(t) and t.command is None:
                 continue
             if t.marker_error:
@@ -254,7 +255,7 @@ def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout
             same = [p for p in produced if p.header == t.header]
             errs = compare(t, same[0] if same else produced[0])
             if errs and update:
-                replace_table(page, t, same[0] if same else produced[0], text)
+                updates.append((t, same[0] if same else produced[0], text))
                 print(f"updated {t.where}: {t.command}", file=out)
             elif errs:
                 failures += 1
@@ -262,6 +263,8 @@ def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout
                     print(f"FAIL {t.where}: {e} ('{t.command}')", file=out)
             else:
                 print(f"ok   {t.where}: {t.command}", file=out)
+        for t, new, text in reversed(updates):
+            replace_table(page, t, new, text)
     return failures
 
 

@@ -42,7 +42,8 @@ def _page_param(p: Path):
 def test_page_passes_fast_check(page):
     out = io.StringIO()
     failures = check_docs.check([page], fast=True, out=out)
-    assert failures == 0, out.getvalue()
+    assert failures == 0, (out.getvalue() + "\nafter a change of the code a table prints (a config field, a preset, a "
+                           f"protocol), rewrite it: .venv/bin/python scripts/check_docs.py --fast --update {page}")
 
 
 def _cheap_table_page():
@@ -86,6 +87,11 @@ def test_changed_number_fails(tmp_path):
                          capture_output=True, text=True, cwd=REPO)
     assert bad.returncode == 1, bad.stdout + bad.stderr
     assert re.search(r"FAIL .*doc [-0-9.e+]+, output", bad.stdout), bad.stdout
+    # --update writes the command's table back: the copy is the page again
+    upd = subprocess.run([sys.executable, str(REPO / "scripts" / "check_docs.py"), "--fast", "--update", str(copy)],
+                         capture_output=True, text=True, cwd=REPO)
+    assert upd.returncode == 0 and "updated" in upd.stdout, upd.stdout + upd.stderr
+    assert copy.read_text(encoding="utf-8") == page.read_text(encoding="utf-8")
 
 
 def test_table_without_marker_fails(tmp_path):
