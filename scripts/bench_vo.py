@@ -26,7 +26,8 @@
    comparison; ``--no-colmap`` skips COLMAP.
 
 Prints a table and writes JSON (``--json``, default ``outputs/bench_vo.json``, with
-``--vs-colmap`` ``outputs/bench_vo_vs_colmap.json``).
+``--vs-colmap`` ``outputs/bench_vo_vs_colmap.json``); ``--vs-colmap`` ends with the results as one
+markdown table (``markdown_table``), the form docs/ and the README show.
 
 Usage: ``.venv/bin/python scripts/bench_vo.py [--quick] [--device cpu|cuda] [--json PATH] [--long-preset sparse]``
        ``.venv/bin/python scripts/bench_vo.py --vs-colmap [--only kitti07] [--baseline-set frontend=dense]``
@@ -267,6 +268,8 @@ def vs_colmap(args) -> int:
             row["colmap"] = colmap_real(open_input(str(path), **kw))
         rows.append(row)
         _print_row(row)
+    print()
+    print(markdown_table(rows))
     out = {"device": args.device, "rows": rows}
     from stvo.utils.atomic import write_text_atomic
 
@@ -278,6 +281,41 @@ def vs_colmap(args) -> int:
 
 def _fmt(v, f="{:.3f}") -> str:
     return "-" if v is None else f.format(v)
+
+
+# Row labels of the markdown table (the sequences and frames REAL_SEQUENCES selects).
+SEQUENCE_LABELS = {"kitti06": "KITTI 06 frames 0-50, 616x184", "kitti07": "KITTI 07 frames 0-159, 616x184",
+                   "kitti07_s2": "KITTI 07 frames 0-159, stride 2", "tartanair_p000": "TartanAir P000, 100 frames"}
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The --vs-colmap results as one markdown table (what docs and the README show, and what
+    scripts/check_docs.py compares): ATE, frames posed, CPU / wall seconds, throughput ratio."""
+    has_base = any("vo_baseline" in r for r in rows)
+    has_colmap = any("colmap" in r for r in rows)
+    head = ["sequence", "VO (frontend) ATE [m]"] + (["baseline ATE [m]"] if has_base else []) \
+        + (["COLMAP ATE [m]"] if has_colmap else []) + ["VO posed"] + (["COLMAP posed"] if has_colmap else []) \
+        + ["VO CPU / wall s"] + (["COLMAP CPU / wall s", "throughput VO / COLMAP (CPU; wall)"] if has_colmap else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        vo, c, b = r["vo"], r.get("colmap"), r.get("vo_baseline")
+        cells = [SEQUENCE_LABELS.get(r["sequence"], r["sequence"]), f"{_fmt(vo['ate'])} ({vo['frontend']})"]
+        if has_base:
+            cells.append(_fmt(b["ate"]) if b else "-")
+        if has_colmap:
+            cells.append(_fmt(c["ate"]) if c else "-")
+        cells.append(f"{vo['posed']}/{vo['frames']}")
+        if has_colmap:
+            cells.append(f"{c['posed']}/{c['frames']}" if c else "-")
+        cells.append(f"{vo['cpu_seconds']:.1f} / {vo['seconds']:.1f}")
+        if has_colmap:
+            if c:
+                cells += [f"{c['cpu_seconds']:.1f} / {c['seconds']:.1f}",
+                          f"{c['cpu_seconds'] / vo['cpu_seconds']:.2f}x; {c['seconds'] / vo['seconds']:.2f}x"]
+            else:
+                cells += ["-", "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _print_row(row: dict) -> None:
