@@ -26,7 +26,7 @@ def test_committed_png_is_the_scripts_drawing(tmp_path):
     out = mod.draw(tmp_path / "architecture.png")
     fresh, committed = mpimg.imread(out), mpimg.imread(REPO / "docs" / "images" / "architecture.png")
     assert fresh.shape == committed.shape, "re-render: .venv/bin/python scripts/render_architecture.py"
-    # the same drawing (one changed label moves the mean by ~2e-4; the project's pinned matplotlib
+    # the same drawing (one letter taken from a box title moves the mean by 1.4e-4; the pinned matplotlib
     # rasterises identically, so the two are equal in practice)
     assert np.abs(fresh - committed).mean() < 1e-4, "re-render: .venv/bin/python scripts/render_architecture.py"
 
