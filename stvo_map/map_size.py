@@ -7,7 +7,7 @@ consistency filter and the TSDF, with the aspect ratio kept and each side a mult
 
 Why 320x240: the MVS settings were chosen for keyframes of that size (stvo_map.mvs.config: 7 x 7
 ZNCC windows, "320x240 keyframes are half of [COLMAP's full-resolution window] or less"; the
-TartanAir and synthetic measurements of docs/mvs.md are at 320x240), and the TSDF's voxel follows
+TartanAir and synthetic measurements of docs/experiments.md are at 320x240), and the TSDF's voxel follows
 the median depth, not the pixel count, so more pixels per keyframe add time and memory (a full
 1080x1920 phone frame is 27 times as many pixels: 19-28 s of plane sweep per keyframe and 7 GB
 resident memory in fusion, measured) without a finer surface.
