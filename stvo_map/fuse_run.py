@@ -80,7 +80,7 @@ def resolve_depth(run_dir: str | os.PathLike, depth: str) -> tuple[str, str]:
     ``stvo-map run``: their depth is the VO's 1/8-resolution BA depth, which the multi-view stereo
     depth beats on every VO run measured (map F-score of the point cloud: synthetic handheld room
     0.540 -> 0.823, TartanAir P000 0.043 -> 0.300 with the VO's poses and 0.201 -> 0.963 with
-    ground-truth poses; docs/mvs.md). Otherwise (``keyframes.npz`` written by another tool, no
+    ground-truth poses; docs/experiments.md). Otherwise (``keyframes.npz`` written by another tool, no
     ``run.json``) it keeps ``ba``, the depth as stored: such keyframes may carry measured depth (a
     depth sensor, a dataset's ground truth), which stereo depth would only make worse
     (docs/mvs.md, "Known limits").

@@ -23,7 +23,7 @@ consistency filter and TSDF fusion use them (the filter admits differences up to
 are less precise); ``keyframes.npz`` is left unchanged. Keyframes
 with no overlapping keyframe (or a one-keyframe run) keep their BA depth, with a warning. The
 default, ``auto``, is ``mvs`` for the keyframes of ``stvo-map run`` (``run.json`` says so; stereo
-depth beat the BA depth on every VO run measured, docs/mvs.md) and ``ba`` for a ``keyframes.npz``
+depth beat the BA depth on every VO run measured, docs/experiments.md) and ``ba`` for a ``keyframes.npz``
 written by another tool, whose depth may be measured (a depth sensor, ground truth) and is fused as
 stored.
 
