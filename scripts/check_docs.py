@@ -236,6 +236,11 @@ def check(pages: list[Path], fast: bool, list_only: bool = False, out=sys.stdout
                 failures += 1
                 continue
             kind = "cheap" if t.cheap else "expensive"
+            missing = [a for a in shlex.split(t.command) if a.endswith(".py") and not (REPO / a).is_file()]
+            if missing:  # an expensive command is not run by --fast, but its script must exist
+                print(f"FAIL {t.where}: '{t.command}' names {', '.join(missing)}, which does not exist", file=out)
+                failures += 1
+                continue
             if list_only:
                 print(f"{t.where} [{kind}] {t.command}", file=out)
                 continue

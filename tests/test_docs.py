@@ -115,3 +115,17 @@ def test_tolerance_is_applied(tmp_path):
     assert check_docs.compare(doc, out)
     other_text = check_docs.parse_tables("| a | b |\n|---|---|\n| y | 0.52 |\n")[0]
     assert check_docs.compare(doc, other_text)  # the text around the numbers must match
+
+
+def test_expensive_table_is_listed_not_run_and_its_script_must_exist(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("# t\n\n<!-- produced-by: python scripts/bench_vo.py --vs-colmap [expensive, rtol=0.5] -->\n"
+                    "| a | b |\n|---|---|\n| x | 0.5 |\n", encoding="utf-8")
+    out = io.StringIO()
+    assert check_docs.check([page], fast=True, out=out) == 0
+    assert "skip" in out.getvalue() and "not rerun in --fast" in out.getvalue()
+    page.write_text("# t\n\n<!-- produced-by: python scripts/no_such_script.py [expensive] -->\n"
+                    "| a | b |\n|---|---|\n| x | 0.5 |\n", encoding="utf-8")
+    out = io.StringIO()
+    assert check_docs.check([page], fast=True, out=out) == 1
+    assert "does not exist" in out.getvalue()
