@@ -227,3 +227,30 @@ def test_choose_camera_model_rule():
     assert not choose_camera_model(res(1.0), res(0.5, -0.1, reg=30), (WD, HD))[0]  # fewer registered
     keep, rec = choose_camera_model(res(1.0), res(0.5, -0.1), (WD, HD))
     assert rec["chosen"] == "radial" and abs(rec["radial"]["corner_displacement_px"] - 12.5) < 0.1
+
+
+@pytest.mark.parametrize("f35,warns", [(25, False), (35, True)])
+def test_calib_auto_exif_focal_is_a_prior_and_a_check(rendered, tmp_path, f35, warns):
+    """A photo folder with an EXIF 35 mm focal length: it is one more focal prior, and an estimate
+    more than 15 % from it is a warning (25 mm on a 256 px wide image: 177.8 px, 1 % from the true
+    180 px; 35 mm: 248.9 px, 38 % off)."""
+    from PIL import Image
+
+    from stvo.data.exif import EXIF_IFD_TAG, FOCAL_35MM_TAG
+    from stvo_map.self_calib import CALIB_MODELS, EXIF_FOCAL_TOLERANCE, SelfCalibConfig, calibrate_input
+
+    ex = Image.Exif()
+    ex.get_ifd(EXIF_IFD_TAG)[FOCAL_35MM_TAG] = f35
+    for i, img in enumerate(rendered.images[::2]):
+        Image.fromarray(img[..., ::-1]).save(tmp_path / f"IMG_{i}.jpg", quality=95, exif=ex.tobytes())
+    cfg = SelfCalibConfig(camera_model=CALIB_MODELS["pinhole"], prior_factors=(0.8,), consistency_check=False)
+    est = calibrate_input(tmp_path, config=cfg, progress=False)
+    f_exif = f35 / 36 * W
+    assert est["exif_focal_px"] == pytest.approx(f_exif)
+    assert [c["prior_focal_px"] for c in est["candidates"]] == pytest.approx([0.8 * W, f_exif])
+    assert abs(est["native_intrinsics"][0] - F) / F < 0.05
+    assert est["exif_agreement"]["ok"] is (not warns)
+    assert (abs(est["native_intrinsics"][0] - f_exif) / f_exif > EXIF_FOCAL_TOLERANCE) is warns
+    assert len(est["warnings"]) == int(warns)
+    if warns:
+        assert "EXIF focal length 249 px" in est["warnings"][0]
