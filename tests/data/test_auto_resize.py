@@ -63,3 +63,19 @@ def test_run_json_spelling_reads_back_to_the_same_frames():
     text = describe_resize(auto, (322, 241), small.out_size)
     assert text == "auto -> native 320x240" and parse_resize(text) is None  # cropped, not resized
     assert parse_resize("native") is None and describe_resize(None, (8, 8), (8, 8)) == "native"
+
+
+def test_auto_size_is_the_size_droids_pixel_distances_were_set_for():
+    """The VO scales its flow distances by sqrt(H W / thresh_ref_pixels) of the working size it is
+    given (VOConfig.for_image_size, called with the frames' size): at the auto size of any input
+    they are DROID's values to within the multiple-of-8 rounding, whatever the input resolution."""
+    from stvo.vo.config import load_preset
+
+    cfg = load_preset("default", ["thresh_ref_pixels=196608"])
+    for native in ((1920, 1080), (1080, 1920), (3840, 2160), (4032, 3024)):
+        w, h = AutoResize().size_for(native)
+        scaled = cfg.for_image_size(h, w)
+        for name in ("filter_thresh", "keyframe_thresh", "frontend_thresh"):
+            assert getattr(scaled, name) == pytest.approx(getattr(cfg, name), rel=0.03)
+    native = cfg.for_image_size(1080, 1920)  # the same input at its native size: 3.25 times the distances
+    assert native.filter_thresh == pytest.approx(cfg.filter_thresh * (1920 * 1080 / 196608) ** 0.5)
