@@ -217,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
         "inputs": {
             # absolute paths, so that later commands (colmap-check, render) work from any folder
             "input": _abspath(args.input), "format": src.name, "frames_selected": n_total, "stride": args.stride,
-            "max_frames": args.max_frames, "working_size": [W, H],
+            "max_frames": args.max_frames, "working_size": [W, H], "native_size": list(src.native_size),
             "resize": describe_resize(parse_resize(args.resize), src.native_size, (W, H)),  # parse_resize reads it back
             "intrinsics": [float(v) for v in src.intrinsics], "calib": _abspath(calib), "gt": _abspath(args.gt),
             "intrinsics_arg": intrinsics,  # raw --intrinsics (with distortion), or the --calib auto estimate
@@ -225,7 +225,8 @@ def run(args: argparse.Namespace) -> int:
             "distortion": [float(v) for v in src.distortion],
             "intrinsics_source": intr_source, "intrinsics_note": intr_line, "undistorted": src.undistorts,
         },
-        "matcher": {"name": matcher_name, "why": matcher_why, "weights": getattr(matcher, "weights_path", None)},
+        "matcher": {"name": matcher_name, "why": matcher_why, "requested": args.matcher,
+                    "weights": getattr(matcher, "weights_path", None)},
         "depth_prior": depth_prior_info(depth_prior),
         "preset": args.preset,
         "config": cfg.to_dict(),
@@ -236,6 +237,12 @@ def run(args: argparse.Namespace) -> int:
     # the camera's source (not with --quiet); a guess or a disagreement is a warning (always)
     for line in ([] if args.quiet or intr_line in intr_warnings else [intr_line]) + [f"warning: {w}" for w in intr_warnings]:
         print(f"stvo-map run: {line}", file=sys.stderr)
+    from stvo.vo.quality import TrackingQuality
+    from stvo_map.summary import breaks_text, print_lines, run_end_lines, start_lines
+
+    if not args.quiet:
+        print_lines(start_lines(info))
+    quality, quality_s = TrackingQuality(), 0.0  # ok / weak / lost per frame (watches; the poses do not change)
     n_done = 0
     t_track = time.perf_counter()
     status, error = "ok", None
@@ -248,6 +255,9 @@ def run(args: argparse.Namespace) -> int:
                 if stop.requested:  # also a stop during the start-up: no frame tracked
                     break
                 vo.track(frame)
+                t_q = time.perf_counter()
+                quality.push(frame.image)
+                quality_s += time.perf_counter() - t_q
                 n_done += 1
                 bar.update(1)
                 if rlog is not None:
@@ -265,6 +275,10 @@ def run(args: argparse.Namespace) -> int:
     stop.enter("output file")  # from here on a stop waits: run.json records what there is
 
     result, failure = None, None
+    if not args.quiet:  # no bar inside (one call): say what the wait is for
+        print(f"stvo-map run: {n_done} frames tracked in {track_s:.0f} s; final bundle adjustment, poses of the "
+              "ordinary frames" + (" and track refinement" if cfg.refine.enabled else "") + " ...",
+              file=sys.stderr, flush=True)
     try:
         result = vo.terminate(partial=partial)
     except (TrackingError, InputError) as e:
@@ -274,19 +288,28 @@ def run(args: argparse.Namespace) -> int:
     if crash is not None:
         status, error, failure = "error", f"{type(crash).__name__}: {crash}", crash
     total_s = time.perf_counter() - t_start
+    min_inliers = cfg.sparse.min_pnp_inliers
+    for k, n in getattr(vo, "pnp_inliers", {}).items():  # the sparse frontend's own evidence
+        if n < min_inliers:
+            quality.mark(k, "weak", f"{n} PnP inliers (< {min_inliers})")
+    tracking = quality.summary(getattr(vo, "source_index", None))
     info.update({
         "status": status,
         "error": error,
         "partial": partial,
         "frames": n_done,
         "keyframes": 0 if result is None else len(result.keyframes),
-        "seconds": {"open": open_s, "tracking": track_s, "total": total_s,
+        "seconds": {"open": open_s, "tracking": track_s, "quality": round(quality_s, 4), "total": total_s,
                     **({} if result is None else {k: round(v, 4) for k, v in result.stats["seconds"].items()})},
         "frames_per_second": n_done / track_s if track_s > 0 else None,
         "peak_memory_mb": peak_memory_mb(),
         "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
         "sam_depth_keyframes": getattr(matcher, "n_prior_keyframes", None) if depth_prior is not None else None,
-        "warnings": intr_warnings + ([] if result is None else result.warnings),
+        "warnings": intr_warnings + ([] if result is None else result.warnings) + (
+            [f"tracking broke or was weak at {breaks_text(tracking['breaks'])}: poses there (and the scale after a "
+             "lost span) are not to be trusted (run.json tracking_breaks)"] if tracking["breaks"] else []),
+        "tracking_quality": tracking,
+        "tracking_breaks": tracking["breaks"],
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
         "outputs": [],
     })
@@ -323,11 +346,7 @@ def run(args: argparse.Namespace) -> int:
     if failure is not None:
         raise failure  # after run.json recorded it (a bug's traceback: the command line's error.log)
     if not args.quiet:
-        ate = info.get("ate")
-        msg = f"stvo-map run: {n_done} frames, {info['keyframes']} keyframes, {info['frames_per_second']:.1f} frames/s"
-        if ate:
-            msg += f", ATE {ate['rmse']:.4f} (Sim3, {ate['n_matched']} poses)"
-        print(msg + (" [partial]" if partial else "") + f" -> {out}", file=sys.stderr)
+        print_lines(run_end_lines(info, out))
     return stop.exit_code if partial else 0
 
 
