@@ -23,6 +23,12 @@ Usage::
     .venv/bin/python scripts/ablation.py --base runs/train_base/checkpoints/weights.pth \\
         --config configs/train/cpu.yaml --steps 1000 --out runs/ablation \\
         --tartanair ../shared/data/tartanair/P000_320x240
+    # on the real validation frames of a split (rows fine-tuned on the real recipe's data):
+    .venv/bin/python scripts/ablation.py --base checkpoints/stvo_base.pth --config configs/train/real.yaml \
+        --steps 250 --out runs/ablation_real --real-val configs/train/real.yaml --vo-size 160x120
+
+With ``--real-val`` the table has the real validation flow EPE (the trainer's real held-out clips)
+and the ATE of every real validation sequence.
 """
 from __future__ import annotations
 
@@ -110,11 +116,46 @@ def run_vo(row: Row | None, args) -> dict:
             "fps": info.get("frames_per_second"), "peak_mb": info.get("peak_memory_mb")}
 
 
+def run_vo_real(row: Row | None, args) -> dict:
+    """The VO on the real validation frames of ``args.real_val`` (``scripts/eval_real_val.py``):
+    ``{sequence: {ate, frames, posed, fps, peak_mb, command}}``; ``None`` row: the ``dis`` reference."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    import eval_real_val
+
+    if row is None:
+        label, matcher, weights = "dis", "dis", None
+    else:
+        label, matcher = row.key, "stvo"
+        weights = str(Path(args.out) / row.key / "checkpoints" / "weights.pth")
+    res = eval_real_val.evaluate(args.real_val, [(label, matcher, weights)], Path(args.out) / "vo_real",
+                                 size=args.vo_size, device=args.device, log=(lambda m: None) if args.quiet else print)
+    return {name: r[label] for name, r in res.items()}
+
+
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
+def table_real(results: list[dict]) -> str:
+    """The table of rows evaluated on real validation frames (``vo_real``): ATE per sequence."""
+    seqs = list(dict.fromkeys(k for r in results for k in (r.get("vo_real") or {})))
+    lines = ["| Method | synthetic val flow EPE (px) | real val flow EPE (px) | " + " | ".join(f"{s} ATE (m)" for s in seqs)
+             + " | frames posed | FPS (mean) | peak memory (MB) |", "|---|---|---|" + "---|" * len(seqs) + "---|---|---|"]
+    for r in results:
+        v, vo = r.get("val") or {}, r.get("vo_real") or {}
+        runs = [vo[s] for s in seqs if s in vo and vo[s].get("ate") is not None]
+        posed = f"{sum(x['posed'] or 0 for x in runs)}/{sum(x['frames'] or 0 for x in runs)}" if runs else "-"
+        fps = sum(x["fps"] for x in runs) / len(runs) if runs else None
+        peak = max(x["peak_mb"] for x in runs) if runs else None
+        ates = " | ".join(_fmt((vo.get(s) or {}).get("ate"), ".3f") for s in seqs)
+        lines.append(f"| {r['label']} | {_fmt(v.get('flow_epe'), '.3f')} | {_fmt(v.get('real_flow_epe'), '.3f')} | {ates} "
+                     f"| {posed} | {_fmt(fps, '.2f')} | {_fmt(peak, '.0f')} |")
+    return "\n".join(lines) + "\n"
+
+
 def table(results: list[dict]) -> str:
+    if any(r.get("vo_real") for r in results):
+        return table_real(results)
     lines = ["| Method | val flow EPE (px) | val ATE (% of path) | TartanAir ATE (m) | frames posed | FPS | peak memory (MB) |",
              "|---|---|---|---|---|---|---|"]
     for r in results:
@@ -138,6 +179,10 @@ def main(argv=None) -> int:
     p.add_argument("--vo-size", default=DEFAULT_VO_SIZE, help="WxH of the VO evaluation")
     p.add_argument("--device", default="auto")
     p.add_argument("--skip-vo", action="store_true", help="only the held-out synthetic validation")
+    p.add_argument("--real-val", default="", metavar="CONFIG",
+                   help="evaluate the VO on the real validation frames of this training config's data.real "
+                        "(e.g. configs/train/real.yaml; scripts/eval_real_val.py) instead of --tartanair; "
+                        "use --vo-size 160x120 there")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     from stvo.errors import InputError
@@ -156,11 +201,16 @@ def main(argv=None) -> int:
         for row in (r for r in ROWS if r.key in keys):
             s = finetune(row, args)
             res = {"key": row.key, "label": row.label, "steps": s.get("step"), "val": s.get("val")}
-            if not args.skip_vo and row.sam_depth == "ba" and Path(args.tartanair).is_dir():
+            if not args.skip_vo and row.sam_depth == "ba" and args.real_val:
+                res["vo_real"] = run_vo_real(row, args)
+            elif not args.skip_vo and row.sam_depth == "ba" and Path(args.tartanair).is_dir():
                 res["vo"] = run_vo(row, args)
             results.append(res)
             print(f"{row.label}: {res['val']}" + (f", VO {res.get('vo')}" if res.get("vo") else ""))
-        if not args.skip_vo and Path(args.tartanair).is_dir():
+        if not args.skip_vo and args.real_val:
+            results.append({"key": "dis", "label": "classical dis matcher (reference, no training)", "steps": 0,
+                            "val": None, "vo_real": run_vo_real(None, args)})
+        elif not args.skip_vo and Path(args.tartanair).is_dir():
             results.append({"key": "dis", "label": "classical dis matcher (reference, no training)", "steps": 0,
                             "val": None, "vo": run_vo(None, args)})
     except InputError as e:

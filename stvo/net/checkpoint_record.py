@@ -9,6 +9,15 @@ evaluation against the classical ``dis`` matcher on a real sequence it was never
 
 ``auto`` uses the network only when it was the more accurate of the two there (lower ATE with
 every frame posed); a checkpoint without the entry is used whenever it exists.
+
+``scripts/select_matcher.py`` writes the entry from several real validation sequences: then
+``per_sequence`` holds each sequence's ATE and frames posed for both matchers, and ``use_stvo``
+is its decision (the network on a majority of the sequences more accurate, every frame posed by
+it everywhere); ``stvo_ate_m`` / ``dis_ate_m`` are the mean ATE over the sequences::
+
+    "auto_select": {"sequence": "real validation split ...", "use_stvo": false, "stvo_wins": 1,
+                    "per_sequence": {"kitti_06": {"stvo_ate_m": 0.61, "dis_ate_m": 0.56, "stvo_posed": true}, ...},
+                    "stvo_ate_m": 0.25, "dis_ate_m": 0.21}
 """
 from __future__ import annotations
 
@@ -43,6 +52,19 @@ def auto_verdict(record: dict | None) -> tuple[bool, str] | None:
     except (KeyError, TypeError, ValueError):
         return None
     where = sel.get("sequence", "its evaluation sequence")
+    per = sel.get("per_sequence")
+    if isinstance(sel.get("use_stvo"), bool) and isinstance(per, dict) and per:
+        try:
+            parts = ", ".join(f"{k} {float(v['stvo_ate_m']):.3f} vs {float(v['dis_ate_m']):.3f} m" for k, v in per.items())
+        except (KeyError, TypeError, ValueError):
+            return None
+        wins = sum(float(v["stvo_ate_m"]) < float(v["dis_ate_m"]) for v in per.values())
+        if sel["use_stvo"]:
+            return True, f"the project checkpoint beat dis on {wins} of {len(per)} real validation sequences ({parts})"
+        lost = [k for k, v in per.items() if v.get("stvo_posed") is False]
+        return False, (f"the project checkpoint beat dis on {wins} of {len(per)} real validation sequences ({parts}"
+                       + (f"; it lost frames on {', '.join(lost)}" if lost else "")
+                       + "; recorded next to it): using dis; --matcher stvo uses the network anyway")
     if net < dis:
         return True, f"the project checkpoint beat dis on {where} (ATE {net:.3f} vs {dis:.3f} m)"
     return False, (f"the project checkpoint is less accurate than dis on {where} (ATE {net:.3f} vs {dis:.3f} m, "

@@ -269,3 +269,78 @@ def trained_frames(scenes: list) -> dict:
 def val_frames(entries: list[RealEntry]) -> dict:
     """``{sequence name: [frame indices]}`` of the validation ranges (every frame of each range)."""
     return {e.name: list(range(*e.val)) for e in entries if e.val is not None}
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.is_symlink() or dst.exists():
+        dst.unlink()
+    dst.symlink_to(src.resolve())
+
+
+def _data_lines(path: Path) -> tuple[list[str], list[str]]:
+    """``(comment lines, data lines)`` of a TUM-style list file."""
+    lines = path.read_text().splitlines()
+    return [ln for ln in lines if ln.startswith("#")], [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+
+
+def write_view(e: RealEntry, split: str, out_dir) -> Path:
+    """A folder in the sequence's own layout holding only ``e``'s ``split`` frames (images linked, not
+    copied; ground truth cut to the same frames), for ``stvo-map run`` to read as any sequence.
+
+    Returns:
+        the folder to pass to ``stvo-map run`` (KITTI: ``out_dir/sequences/<name>``).
+    """
+    rng_ = e.frames(split)
+    if rng_ is None:
+        raise InputError(f"real sequence {e.name!r} has no {split} frames")
+    a, b = rng_
+    out = Path(out_dir)
+    if e.kind == "tartanair":
+        files = sorted((e.path / "image_left").iterdir())
+        poses = [ln for ln in (e.path / "pose_left.txt").read_text().splitlines() if ln.strip()]
+        if b > len(files):
+            raise InputError(f"{e.name}: {split} frames [{a}, {b}) but the sequence has {len(files)}")
+        img = out / "image_left"
+        if img.is_dir():
+            for f in img.iterdir():
+                f.unlink()
+        for f in files[a:b]:
+            _link(f, img / f.name)
+        for extra in ("calib.txt", "times.txt"):
+            if (e.path / extra).is_file():
+                rows = [ln for ln in (e.path / extra).read_text().splitlines() if ln.strip()]
+                (out / extra).write_text("\n".join(rows[a:b] if extra == "times.txt" else rows) + "\n")
+        (out / "pose_left.txt").write_text("\n".join(poses[a:b]) + "\n")
+        return out
+    if e.kind == "tum":
+        out.mkdir(parents=True, exist_ok=True)
+        head, rows = _data_lines(e.path / "rgb.txt")
+        if b > len(rows):
+            raise InputError(f"{e.name}: {split} frames [{a}, {b}) but the sequence has {len(rows)}")
+        (out / "rgb.txt").write_text("\n".join(head + rows[a:b]) + "\n")
+        for name in ("groundtruth.txt", "calib.txt", "calibration.txt"):
+            if (e.path / name).is_file():
+                _link(e.path / name, out / name)
+        _link(e.path / "rgb", out / "rgb")
+        return out
+    seq = out / "sequences" / e.path.name
+    files = sorted((e.path / "image_0").iterdir()) if (e.path / "image_0").is_dir() else sorted((e.path / "image_2").iterdir())
+    if b > len(files):
+        raise InputError(f"{e.name}: {split} frames [{a}, {b}) but the sequence has {len(files)}")
+    img = seq / files[0].parent.name
+    if img.is_dir():
+        for f in img.iterdir():
+            f.unlink()
+    for f in files[a:b]:
+        _link(f, img / f.name)
+    _link(e.path / "calib.txt", seq / "calib.txt")
+    if (e.path / "times.txt").is_file():
+        rows = [ln for ln in (e.path / "times.txt").read_text().splitlines() if ln.strip()]
+        (seq / "times.txt").write_text("\n".join(rows[a:b]) + "\n")
+    gt = e.path.parent.parent / "poses" / f"{e.path.name}.txt"
+    if gt.is_file():
+        rows = [ln for ln in gt.read_text().splitlines() if ln.strip()]
+        (out / "poses").mkdir(parents=True, exist_ok=True)
+        (out / "poses" / gt.name).write_text("\n".join(rows[a:b]) + "\n")
+    return seq

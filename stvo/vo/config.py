@@ -106,6 +106,12 @@ class STVOMatcherConfig:
     motion: str = "dis"
     # OpenCV DIS preset of motion="dis" (as DISConfig.preset).
     motion_dis_preset: str = "medium"
+    # Precision of the network's encoders and update operator (correlation, BA and the kept state
+    # stay float32): "bf16" runs them under bfloat16 autocast in channels-last layout, "fp32" in
+    # float32, "auto" picks bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX, oneDNN's check)
+    # and fp32 elsewhere. Measured on an AVX512-BF16 CPU, one thread, 24 edges at 15x20: one update
+    # 0.36 s fp32, 0.18 s bf16 + channels-last (docs/training.md). Project choice.
+    precision: str = "auto"
 
 
 @dataclass
@@ -382,6 +388,8 @@ class VOConfig:
             raise InputError(f"config: dis.robust must be huber|cauchy|none, got '{self.dis.robust}'")
         if self.stvo.motion not in ("network", "dis"):
             raise InputError(f"config: stvo.motion must be network|dis, got '{self.stvo.motion}'")
+        if self.stvo.precision not in ("auto", "bf16", "fp32"):
+            raise InputError(f"config: stvo.precision must be auto|bf16|fp32, got '{self.stvo.precision}'")
         if self.stvo.motion_dis_preset not in ("ultrafast", "fast", "medium"):
             raise InputError(f"config: stvo.motion_dis_preset must be ultrafast|fast|medium, got '{self.stvo.motion_dis_preset}'")
         return self

@@ -49,3 +49,39 @@ def test_malformed_records_are_ignored(tmp_path):
     assert read_checkpoint_record(w) is None
     assert auto_verdict({"auto_select": {"stvo_ate_m": "x"}}) is None
     assert auto_verdict({}) is None
+
+
+def _select_script():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "select_matcher.py"
+    spec = importlib.util.spec_from_file_location("select_matcher_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["select_matcher_script"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_select_matcher_verdict_from_several_real_sequences(tmp_path):
+    """The network is chosen only when it wins on a majority of the sequences with every frame posed;
+    run's reason names each sequence's ATE."""
+    mod = _select_script()
+    run = lambda ate, posed=40: {"ate": ate, "frames": 40, "posed": posed, "fps": 1.0, "peak_mb": 1.0}
+    res = {"p000": {"frames": [60, 100], "new": run(0.03), "dis": run(0.04)},
+           "7scenes": {"frames": [240, 400], "new": run(0.05), "dis": run(0.03)},
+           "kitti_06": {"frames": [0, 51], "new": run(0.50), "dis": run(0.56)}}
+    sel = mod.verdict(res, "new", "160x120", "cmd")
+    assert sel["use_stvo"] and sel["stvo_wins"] == 2 and sel["sequences"] == 3
+    w = tmp_path / "stvo.pth"
+    w.write_bytes(b"weights")
+    (tmp_path / "stvo.json").write_text(json.dumps({"steps": 1, "auto_select": sel}))
+    name, why = _choose_matcher("auto", _cfg(w), None)
+    assert name == "stvo" and "2 of 3" in why and "p000 0.030 vs 0.040 m" in why
+    res["kitti_06"]["new"] = run(0.50, posed=39)  # a frame lost: never the network
+    sel = mod.verdict(res, "new", "160x120", "cmd")
+    assert not sel["use_stvo"]
+    (tmp_path / "stvo.json").write_text(json.dumps({"steps": 1, "auto_select": sel}))
+    name, why = _choose_matcher("auto", _cfg(w), None)
+    assert name == "dis" and "--matcher stvo" in why and "lost frames on kitti_06" in why

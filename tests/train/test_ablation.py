@@ -54,3 +54,15 @@ def test_ablation_rows_start_from_the_base(tiny_scene, tmp_path):
     assert mod.main(["--base", str(tmp_path / "base.pth"), "--config", str(tmp_path / "cfg.yaml"), "--steps", "1",
                      "--rows", "stvo", "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"]) == 0
     assert (tmp_path / "abl" / "stvo" / "checkpoints" / "weights.pth").stat().st_mtime_ns == mtime
+
+
+def test_real_table_lists_every_validation_sequence():
+    mod = _script()
+    vo = lambda a, b: {"p000": {"ate": a, "frames": 40, "posed": 40, "fps": 1.0, "peak_mb": 700.0},
+                       "kitti_06": {"ate": b, "frames": 51, "posed": 50, "fps": 2.0, "peak_mb": 800.0}}
+    rows = [{"label": "STVO", "val": {"flow_epe": 0.65, "real_flow_epe": 9.5}, "vo_real": vo(0.05, 0.61)},
+            {"label": "classical dis matcher (reference, no training)", "val": None, "vo_real": vo(0.04, 0.56)}]
+    md = mod.table(rows).splitlines()
+    assert md[0].startswith("| Method |") and "p000 ATE (m)" in md[0] and "kitti_06 ATE (m)" in md[0]
+    assert md[2] == "| STVO | 0.650 | 9.500 | 0.050 | 0.610 | 90/91 | 1.50 | 800 |"
+    assert md[3].startswith("| classical dis matcher") and "| - | - | 0.040 | 0.560 |" in md[3]

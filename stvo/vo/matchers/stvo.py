@@ -20,6 +20,8 @@ when explicitly allowed (tests, smoke runs).
 """
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
 from typing import Sequence
 
@@ -39,6 +41,31 @@ from stvo.vo.matchers.dis_motion import TrackedDISMotion
 MAX_CACHED_EDGES = 48
 # Prefix of the edge-state keys holding the cached correlation pyramid levels.
 _CORR_KEY = "corr"
+
+
+def inference_dtype(precision: str, device) -> torch.dtype | None:
+    """The autocast dtype of ``STVOMatcherConfig.precision`` on ``device`` (None: float32)."""
+    dev = torch.device(device)
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    if dev.type == "cpu":
+        return torch.bfloat16 if torch.ops.mkldnn._is_mkldnn_bf16_supported() else None
+    if dev.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return None
+
+
+def _float_output(out):
+    """An :class:`~stvo.net.stvonet.UpdateOutput` with its floating tensors in float32 and the GRU
+    state contiguous (the frontend indexes and concatenates it with float32 states)."""
+    def f(t):
+        return t.float().contiguous() if isinstance(t, torch.Tensor) and t.is_floating_point() else t
+    states = out.states
+    if states is not None and states.data.dtype != torch.float32:
+        states = dataclasses.replace(states, data=f(states.data))
+    return type(out)(f(out.net), f(out.delta), f(out.weight), f(out.eta), f(out.upmask), out.sources, states)
 
 
 def pyramid_bytes(h: int, w: int, levels: int, bytes_per_value: int = 4) -> int:
@@ -89,6 +116,9 @@ class STVOMatcher(Matcher):
         self.model = model.to(self.device).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
+        self.amp_dtype = inference_dtype(self.cfg.precision, self.device)
+        if self.amp_dtype is not None:  # bfloat16 convolutions are fastest on channels-last weights
+            self.model.to(memory_format=torch.channels_last)
         self.depth_prior = depth_prior
         if depth_prior is not None and self.model.sam is None:
             raise InputError("an external SAM depth (--depth-prior) needs an STVO checkpoint with the Spatial "
@@ -98,13 +128,22 @@ class STVOMatcher(Matcher):
         self._dis_motion = TrackedDISMotion(self.cfg.motion_dis_preset) if self.cfg.motion == "dis" else None
         self.n_prior_keyframes = 0  # keyframes whose SAM depth came from depth_prior
 
+    def _autocast(self):
+        """bfloat16 autocast of the network's convolutions (``precision``), else a no-op context."""
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.amp_dtype)
+
     # -- frames ------------------------------------------------------------------------------------
     @torch.no_grad()
     def prepare(self, image: np.ndarray, frame_index: int) -> FrameData:
         """Features ``fmap``, context ``net`` / ``inp`` (128, h, w) of a BGR uint8 image; with
         ``motion="dis"`` also the grey image ``gray`` (H, W) uint8 the motion filter tracks."""
         x = torch.from_numpy(np.ascontiguousarray(image)).to(self.device).permute(2, 0, 1)[None].float()
-        f = self.model.extract_features(x)
+        with self._autocast():
+            f = self.model.extract_features(x)
+        if self.amp_dtype is not None:  # the kept per-frame data stays float32 (correlation, GRU state)
+            f = type(f)(*(t.float().contiguous() for t in (f.fmaps, f.net, f.inp)))
         if self.depth_prior is not None:
             self._last_frame = (int(frame_index), image)  # the monocular depth is for keyframes only
         data = {"fmap": f.fmaps[0], "net": f.net[0], "inp": f.inp[0], "index": int(frame_index)}
@@ -244,8 +283,11 @@ class STVOMatcher(Matcher):
         states = slot_states if temporal else None
         if states is not None and len(states) > N:
             states = states.select(torch.arange(N, device=dev))
-        out = self.model.update(state["net"], inp, corr, motion, ii_d, jj_d, states=states, sam_disps=sam,
-                                num_frames=N)
+        with self._autocast():
+            out = self.model.update(state["net"], inp, corr, motion, ii_d, jj_d, states=states, sam_disps=sam,
+                                    num_frames=N)
+        if self.amp_dtype is not None:
+            out = _float_output(out)
         targets = coords1 + out.delta
         new_state = dict(state, net=out.net)
         src = out.sources
