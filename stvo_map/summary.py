@@ -19,7 +19,8 @@ from pathlib import Path
 # Warnings listed one per line at the end; more are counted (all are in run.json).
 MAX_WARNINGS_SHOWN = 5
 # Stages of run.json "seconds" shown at the end (the VO's inner clocks stay in run.json).
-RUN_STAGES = ("open", "tracking", "quality", "refine", "total")
+# "finish": from the last frame to the end (final BA, the last frames' poses, the track refinement).
+RUN_STAGES = ("open", "tracking", "quality", "finish", "refine", "total")
 
 
 def _fmt_s(s) -> str:
@@ -81,7 +82,9 @@ def _warning_lines(prefix: str, warnings: list[str]) -> list[str]:
 
 def run_end_lines(info: dict, out: str | Path, prefix: str = "stvo-map run") -> list[str]:
     """What the run did, from the final ``run.json`` dict."""
-    sec = info.get("seconds", {})
+    sec = dict(info.get("seconds", {}))
+    if {"open", "tracking", "total"} <= set(sec):  # after the last frame: final BA, filler, refinement
+        sec["finish"] = max(0.0, sec["total"] - sec["open"] - sec["tracking"])
     stages = ", ".join(f"{k} {_fmt_s(sec[k])}" for k in RUN_STAGES if k in sec)
     q = info.get("tracking_quality", {}).get("counts")
     frames = f"{info.get('frames')} of {info.get('inputs', {}).get('frames_selected')} posed, " \

@@ -63,7 +63,7 @@ def test_cut_is_found_recorded_warned_and_summarised(scenes, tmp_path):
     # start lines: input, size (auto, under the budget: native), camera, frontend and matcher's reason
     assert f"{CUT + 20} frames" in err and f"size     {W}x{H} (auto -> native {W}x{H}" in err
     assert "fx, fy, cx, cy = " in err and "frontend dense" in err and "matcher dis (requested)" in err
-    assert "time     open" in err and "files    " in err and "trajectory_tum.txt" in err
+    assert "time     open" in err and ", finish " in err and "files    " in err and "trajectory_tum.txt" in err
     assert info["inputs"]["resize"] == f"auto -> native {W}x{H}" and info["inputs"]["working_size"] == [W, H]
 
 
