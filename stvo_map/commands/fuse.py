@@ -10,6 +10,11 @@ replaces every output, and deletes the outputs of the earlier fuse (listed in it
 the new options do not produce (e.g. ``mesh.obj`` after ``--formats ply``, ``colmap/`` without
 ``--colmap``); other files in it are kept.
 
+Ctrl-C / SIGTERM (stvo.utils.interrupt) stops at the next keyframe of the stereo, the consistency
+filter or the TSDF: the stereo's finished keyframes are kept in ``depths.npz`` (the others with
+their BA depth), no mesh is made from a part of the keyframes, ``map.json`` says ``"partial": true``
+and ``"stopped_in"``; an earlier fuse's files are left as they were; exit code 130 / 143.
+
 ``--depth`` chooses the keyframe depth that is fused: ``ba``, the VO's bundle-adjusted depth as
 stored in ``keyframes.npz`` (1/8 resolution, upsampled), or ``mvs``, dense multi-view stereo on the
 keyframes' full-resolution images with the VO's poses (a plane sweep with ZNCC over the best
