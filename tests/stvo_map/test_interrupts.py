@@ -361,3 +361,29 @@ def test_unexpected_error_keeps_the_run(tmp_path, frames_dir, capsys, monkeypatc
     KeyframeSet.load(out / "keyframes.npz")
     log = (out / ERROR_LOG).read_text()
     assert "Traceback" in log and "ZeroDivisionError: injected fault" in log
+
+
+# -- stvo-map train ------------------------------------------------------------------------------------
+def test_train_stops_between_steps_and_resumes(tmp_path):
+    import yaml
+
+    from stvo.data.synthetic import write_tartanair
+    from stvo.net.checkpoint import read_training_state
+    from stvo.train.trainer import STATE_NAME
+
+    scene = write_tartanair(render_sequence(SynthConfig(frames=12, height=64, width=64, seed=11, fps=10.0)),
+                            tmp_path / "scene")
+    steps = 200
+    raw = {"data": {"roots": [str(scene)], "synthetic_scenes": 0, "val_scenes": 0, "cache_dir": str(tmp_path / "cache"),
+                    "image_size": [64, 64], "clip_frames": 3, "max_edges": 4},
+           "model": {"iters": 1, "no_grad_iters": 0}, "optim": {"steps": steps},
+           "run": {"out": str(tmp_path / "run"), "save_every": 1000, "tensorboard": False}}
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    p = Proc("train", "--config", cfg)
+    p.wait_for(rf"train: [^\n]*\b[1-9]\d*/{steps}\b")  # past its first step
+    p.p.send_signal(signal.SIGINT)
+    assert p.finish() == EXIT_SIGINT, p.text
+    assert "resumable state saved" in p.text and "Traceback" not in p.text
+    state = read_training_state(next((tmp_path / "run").rglob(STATE_NAME)))
+    assert 1 <= int(state["step"]) < steps
