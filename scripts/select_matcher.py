@@ -58,7 +58,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(REPO / "configs" / "train" / "real.yaml"))
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--out", default="runs/select_matcher")
-    ap.add_argument("--from-eval", default="", help="eval.json of scripts/eval_real_val.py instead of running")
+    ap.add_argument("--from-eval", action="append", default=[],
+                    help="eval.json of scripts/eval_real_val.py instead of running (repeatable: rows are merged)")
     ap.add_argument("--label", default="stvo", help="the checkpoint's row label in --from-eval")
     ap.add_argument("--dry-run", action="store_true", help="print the entry, do not write the record")
     args = ap.parse_args(argv)
@@ -67,9 +68,12 @@ def main(argv=None) -> int:
     from stvo.utils.atomic import write_text_atomic
 
     if args.from_eval:
-        res = json.loads(Path(args.from_eval).read_text())
+        res = {}
+        for f in args.from_eval:
+            for name, r in json.loads(Path(f).read_text()).items():
+                res.setdefault(name, {}).update(r)
         label = args.label
-        command = f"scripts/eval_real_val.py (--size {args.size}), {args.from_eval}"
+        command = f"scripts/eval_real_val.py --size {args.size} (rows dis and {label}: {', '.join(args.from_eval)})"
     else:
         import eval_real_val
 
