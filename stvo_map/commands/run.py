@@ -272,7 +272,9 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
         partial = (stop.requested and n_done < n_total) or crash is not None
     track_s = time.perf_counter() - t_track
-    stop.enter("output file")  # from here on a stop waits: run.json records what there is
+    # from here on a stop waits for the VO's final optimisation (it poses every frame tracked) and the
+    # outputs: run.json records what there is
+    stop.enter("final optimisation (the poses of every frame tracked)")
 
     result, failure = None, None
     if not args.quiet:  # no bar inside (one call): say what the wait is for
