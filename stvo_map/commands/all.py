@@ -7,7 +7,13 @@ Runs, in order, the same code as the subcommands, with their default settings:
 3. ``colmap-check`` (with --colmap): COLMAP structure-from-motion on the same frames, compared;
 4. ``render``: figures -> DIR/render (map, trajectory against the ground truth, depth; --video:
    the fly-through MP4);
-5. ``report.html`` in DIR: everything above on one page (its path is printed last).
+5. ``report.html`` in DIR: everything above on one page (its path is printed last), after a
+   summary (stvo_map.summary): wall time of each stage, frames posed, tracking breaks, warnings,
+   the files written.
+
+The frames run at the automatic working size (``--resize auto``: DROID's 384x512 pixel budget,
+aspect ratio kept, never upscaled), the map at its own budget (``--mvs-size``, 320x240 pixels);
+docs/working_size.md.
 
 With --rerun FILE.rrd, run and fuse log into one Rerun recording (``rerun FILE.rrd`` to look).
 
