@@ -44,6 +44,7 @@ COMMANDS = [
     "demo",
     "train",
     "bench",
+    "batch",
 ]
 
 
@@ -100,6 +101,7 @@ def _os_error_line(e: OSError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv_given = argv is not None  # main(argv) from Python (tests, demo) restores the handlers at the end
     argv = sys.argv[1:] if argv is None else list(argv)
     first = argv[0].replace("-", "_") if argv else None
     name = argv[0] if first in COMMANDS else None
@@ -145,8 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stvo-map {args.command}: internal error: {type(e).__name__}: {e}{where}", file=sys.stderr)
         return EXIT_INTERNAL
     finally:
-        if not nested:
+        if argv_given and not nested:
             interrupt.uninstall()
+        elif not nested:  # the program itself: keep the handlers to the end, a late Ctrl-C is ignored
+            stop.closing = True
 
 
 if __name__ == "__main__":

@@ -106,6 +106,7 @@ class StopRequest:
         self._callbacks: list[Callable[[], None]] = []
         self._old: dict[int, object] = {}
         self._lock = threading.Lock()
+        self.closing = False  # the command has returned: a late signal is ignored (no traceback at exit)
 
     # -- state -----------------------------------------------------------------------------------
     @property
@@ -191,6 +192,8 @@ class StopRequest:
 
     # -- handlers --------------------------------------------------------------------------------
     def _handle(self, signum, frame) -> None:
+        if self.closing:
+            return
         if self.signum is not None:
             raise Aborted(signum)
         self.request(signum)

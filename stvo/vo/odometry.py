@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from stvo.errors import InputError, TrackingError
+from stvo.utils.interrupt import stop_requested
 from stvo.geom import lie
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, downsample_intrinsics
 from stvo.vo.buffer import ArchivedKeyframe, KeyframeWindow, PendingFrame, PendingFrames, SpillStore
@@ -454,7 +455,8 @@ class VisualOdometry:
         for wmsg in caught:
             self._warn(str(wmsg.message))
         result = self._build(partial)
-        if self.tracker is not None and partial:  # cut short (Ctrl-C): save what there is, at once
+        if self.tracker is not None and (partial or stop_requested()):  # cut short (Ctrl-C): save what there is, at once
+            result.partial = True  # a stop while finishing: the refinement is the part left out
             self._warn("track refinement skipped: the stream was cut short")
             result.warnings = list(self.messages)
             self.tracker.tracks.close()

@@ -50,6 +50,7 @@ import cv2
 import numpy as np
 
 from stvo.errors import InputError, TrackingError
+from stvo.utils.interrupt import stop_requested
 from stvo.utils.blas import single_blas_thread
 from stvo.vo.buffer import SpillStore
 from stvo.vo.config import VOConfig
@@ -463,6 +464,7 @@ class SparseOdometry:
     def _finish(self, partial: bool) -> VOResult:
         """:meth:`terminate` (one BLAS thread)."""
         self._flush_pending()
+        partial = partial or stop_requested()  # a stop while finishing: no final BA, saved at once
         if not self.initialized:
             self.kf_store.close()
             if self.n_frames < self.cfg.warmup and not partial:

@@ -274,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
     track_s = time.perf_counter() - t_track
     # from here on a stop waits for the VO's final optimisation (it poses every frame tracked) and the
     # outputs: run.json records what there is
-    stop.enter("final optimisation (the poses of every frame tracked)")
+    stop.enter("stage (the poses of the frames tracked so far)")
 
     result, failure = None, None
     if not args.quiet:  # no bar inside (one call): say what the wait is for
@@ -283,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
     try:
         result = vo.terminate(partial=partial)
+        partial = partial or bool(result.partial)  # a stop while finishing: the VO left its refinement out
     except (TrackingError, InputError) as e:
         status, error, failure = ("stopped" if stop.requested else "failed"), str(e), e
     except Exception as e:  # noqa: BLE001 - a bug at the end: run.json still records the run
