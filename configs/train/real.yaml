@@ -43,6 +43,6 @@ run:
   out: /work/train_runs/real
   threads: 1
   save_every: 25
-  val_every: 100
+  val_every: 50
   val_iters: 8
   progress: true

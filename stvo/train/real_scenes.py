@@ -18,8 +18,8 @@ How each kind is labelled (no person involved):
 
 * ``tartanair``: rendered RGB, metric depth and poses (:class:`stvo.data.tartanair.TartanAirSource`).
 * ``tum`` (the 7-Scenes layout): the depth is from the Kinect's depth camera, which is not
-  registered to the colour camera, and exists for every 5th frame only. Training uses the frames
-  with depth; the depth is re-sampled into the colour camera assuming both cameras share the
+  registered to the colour camera, and exists for every 5th frame only. Training and validation clips use
+  the frames with depth; the depth is re-sampled into the colour camera assuming both cameras share the
   optical centre and axis (the Kinect's ~2.5 cm baseline is ignored: at 1-3 m that misplaces a
   depth sample by 1-3 % of the width at depth edges). The colour camera is modelled with focal
   ``colour_focal`` (default :data:`KINECT_COLOUR_FOCAL`) and the depth camera with ``depth_focal``
@@ -212,9 +212,9 @@ def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_di
         if src.depth_files is None:
             raise InputError(f"real sequence {e.name!r} ({e.path}) has no depth.txt")
         ids_all = np.asarray(src.source_indices, np.int64)
+        # the frames with depth only (training and validation clips alike): the frame graph and the
+        # flow targets need depth; the VO evaluation of the held-out range still reads every frame
         keep = [i for i, raw in enumerate(ids_all) if src.depth_files[int(raw)] is not None]
-        if split == "val":  # validation clips may use every frame; depth where there is some
-            keep = list(range(len(ids_all)))
         ids = ids_all[keep]
         frames = [src[i] for i in keep]
         K0 = np.asarray(src.intrinsics, np.float64)

@@ -103,6 +103,8 @@ def test_real_scenes_hold_only_their_split_frames(shared_data, tmp_path):
     s7 = load_real_scene(e["7scenes_seq00"], "train", (120, 160), tmp_path)
     assert (s7.frame_ids % 5 == 0).all() and s7.frame_ids.max() < 240  # the frames with depth, before the held-out part
     assert s7.images.shape[1:3] == (240, 320) and s7.intrinsics[0] == pytest.approx(525.0 / 2)
+    v7 = load_real_scene(e["7scenes_seq00"], "val", (120, 160), tmp_path)
+    assert v7.frame_ids.tolist() == list(range(240, 400, 5))  # validation clips: the held-out frames with depth
     frac = (s7.depths > 0).mean()
     assert 0.5 < frac < 0.95 and not (s7.depths[:, :, 0] > 0).any()  # colour camera wider than the depth camera
 
