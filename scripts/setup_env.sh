@@ -9,7 +9,7 @@
 #   3. a virtual environment in $VENV (default .venv) with numpy and torch==2.13.0 installed FIRST
 #      (the CPU wheel on this machine's disk; any other torch spec would download a multi-GB CUDA
 #      build; numpy in the same step, so that torch never starts without it and warns), then this
-#      project with its dev and viewer (rerun-sdk) extras.
+#      project with its dev, viewer (rerun-sdk) and batch (ray) extras.
 # Re-running is cheap: each step is skipped when already done.
 set -euo pipefail
 VENV=${VENV:-.venv}
@@ -75,10 +75,10 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ setup.py -nt "$stam
   $PIP install -q numpy "$TORCH_SPEC" 2>&1 | { grep -v "is ignored: it is neither" || true; }
   [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install $TORCH_SPEC failed" >&2; exit 1; }
   $VENV/bin/python -c "import torch" || { echo "[setup] torch failed to import" >&2; exit 1; }
-  echo "[setup] installing stvo-map (editable, with the dev and viewer extras)"
-  $PIP install -q -e '.[dev,viewer]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
-  [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev,viewer] failed" >&2; exit 1; }
-  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest, stvo.geom._point_ba_c" \
+  echo "[setup] installing stvo-map (editable, with the dev, viewer and batch extras)"
+  $PIP install -q -e '.[dev,viewer,batch]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
+  [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev,viewer,batch] failed" >&2; exit 1; }
+  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest, ray, stvo.geom._point_ba_c" \
     || { echo "[setup] the project's dependencies failed to import" >&2; exit 1; }
   touch "$stamp"
 fi

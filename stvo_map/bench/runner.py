@@ -46,6 +46,9 @@ class BenchOptions:
         run_command: runs one ``stvo-map run`` from its argument list and returns its exit code
             (given by the command-line layer, ``stvo_map.commands.bench``: the mapping library never
             imports the CLI).
+        run_many: instead of ``run_command`` one after another: runs every VO run's argument list
+            at once (``stvo-map bench --ray``: as Ray tasks) and returns ``(exit code or None when
+            cancelled, one-line error or None, seconds)`` for each, in order; scored as sequential.
     """
 
     dataset: str
@@ -63,6 +66,7 @@ class BenchOptions:
     calib: str | None = None
     overrides: list[str] = field(default_factory=list)
     run_command: Callable[[list[str]], int] | None = None
+    run_many: Callable[[list[list[str]]], list[tuple[int | None, str | None, float]]] | None = None
     quiet: bool = False
 
     def protocol(self) -> Protocol:
@@ -106,21 +110,33 @@ def _run_args(seq: Sequence, matcher: str, run_dir: Path, k: int, opt: BenchOpti
     return argv
 
 
-def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions) -> dict:
-    """One ``stvo-map run`` of ``seq``, scored. Returns the score dict plus ``run_dir``, ``seconds``, ``rc``."""
+def _vo_run_dir(seq: Sequence, matcher: str, k: int, opt: BenchOptions) -> Path:
+    return opt.out / "runs" / matcher / seq.label.replace("/", "_") / f"run{k}"
+
+
+def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions,
+           done: tuple[int | None, str | None, float] | None = None) -> dict:
+    """One ``stvo-map run`` of ``seq``, scored. Returns the score dict plus ``run_dir``, ``seconds``, ``rc``.
+
+    ``done``: the run already ran (``BenchOptions.run_many``): its exit code, error and seconds.
+    """
     from stvo.io.run_dir import RunDir
 
-    if opt.run_command is None:
+    if opt.run_command is None and done is None:
         raise ValueError("BenchOptions.run_command is not set (the CLI layer provides it)")
-    run_dir = opt.out / "runs" / matcher / seq.label.replace("/", "_") / f"run{k}"
-    argv = _run_args(seq, matcher, run_dir, k, opt)
-    t0 = time.perf_counter()
-    rc, error = 0, None
-    try:
-        rc = int(opt.run_command(argv) or 0)
-    except STVOError as e:  # tracking lost / could not start, bad calibration...: the row shows "-"
-        error = str(e)
-    seconds = time.perf_counter() - t0
+    run_dir = _vo_run_dir(seq, matcher, k, opt)
+    if done is not None:
+        rc, error, seconds = done
+        rc = 130 if rc is None else rc  # cancelled before it started: as a stopped run
+    else:
+        argv = _run_args(seq, matcher, run_dir, k, opt)
+        t0 = time.perf_counter()
+        rc, error = 0, None
+        try:
+            rc = int(opt.run_command(argv) or 0)
+        except STVOError as e:  # tracking lost / could not start, bad calibration...: the row shows "-"
+            error = str(e)
+        seconds = time.perf_counter() - t0
     rec = {"run_dir": str(run_dir), "seconds": seconds, "rc": rc}
     rd = RunDir(run_dir)
     if is_stop_code(rc):
@@ -186,11 +202,19 @@ def run_benchmark(opt: BenchOptions) -> dict:
                dynamic_ncols=True)
     gts: dict[str, object] = {}
     stop = current_stop()  # the command line's interrupt policy: stop between runs (a run stops itself)
+    ran: dict[tuple, tuple] = {}
     try:
+        if opt.run_many is not None:  # every VO run at once (Ray); scored below in the sequential order
+            vo = [(m, s, k) for m, s, k in jobs if m != COLMAP_METHOD]
+            ran = dict(zip([(m, s.label, k) for m, s, k in vo],
+                           opt.run_many([_run_args(s, m, _vo_run_dir(s, m, k, opt), k, opt) for m, s, k in vo])))
         for m, s, k in jobs:
             if stop.requested:
                 record["interrupted"] = True
-                break
+                if opt.run_many is None:
+                    break
+                if m == COLMAP_METHOD or (m, s.label, k) not in ran:
+                    continue  # after a stop, only the runs that already ran are scored
             bar.set_postfix_str(f"{METHOD_LABELS.get(m, m)} {s.label} #{k + 1}")
             if s.label not in gts:
                 try:
@@ -206,11 +230,12 @@ def run_benchmark(opt: BenchOptions) -> dict:
             elif m == COLMAP_METHOD:
                 runs.append(run_colmap(s, gt, opt))
             else:
-                rec = run_vo(s, m, k, gt, opt)
+                rec = run_vo(s, m, k, gt, opt, ran.get((m, s.label, k)))
                 runs.append(rec)
                 if rec.get("status") == "interrupted":
                     record["interrupted"] = True
-                    break
+                    if opt.run_many is None:
+                        break
             bar.update(1)
     except KeyboardInterrupt:
         record["interrupted"] = True

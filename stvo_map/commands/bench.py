@@ -18,6 +18,11 @@ found under ROOT is reported and skipped.
 Writes into --out: bench.md (the tables), bench.json, bench_<metric>.csv (same layout),
 bench_runs.csv (every run), bench_ate.png (bar chart). Ctrl-C stops after the current frame
 and still writes the tables of the runs finished so far (exit code 130).
+
+With --ray (or --jobs N) the VO runs go side by side as Ray tasks, each an ``stvo-map run``
+subprocess with one CPU, on a local Ray or the cluster at --ray ADDRESS (see ``stvo-map batch
+--help`` and docs/batch.md: on a cluster OUT and ROOT must be on a shared filesystem); they are
+scored in the same order, so the tables are those of the sequential benchmark.
 """
 from __future__ import annotations
 
@@ -28,10 +33,12 @@ from pathlib import Path
 from stvo.errors import EXIT_INTERRUPTED, InputError
 from stvo.utils.interrupt import current as current_stop
 
+LOCAL_RAY = "local"  # --ray without an address: start a local Ray
 EPILOG = """examples:
   stvo-map bench kitti /data/kitti --matcher stvo --runs 5 --out bench/kitti
   stvo-map bench tum /data/tum --sequences xyz desk --matcher dis stvo --colmap
   stvo-map bench tartanair datasets/tartanair --matcher dis --runs 1 --max-frames 60
+  stvo-map bench kitti /data/kitti --matcher dis --runs 5 --ray --jobs 2
 """
 
 
@@ -64,7 +71,43 @@ def add_parser(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="VO override, as for run")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or table on stdout")
+    p.add_argument("--ray", nargs="?", const=LOCAL_RAY, default=None, metavar="ADDRESS",
+                   help="run the VO runs side by side as Ray tasks (one CPU each, as stvo-map batch): --ray "
+                        "alone starts a local Ray, --ray HOST:PORT joins a cluster; the tables are the same")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="CPUs of the local Ray (default: all of this machine's); implies --ray")
     p.set_defaults(func=run)
+
+
+def _ray_run_many(args: argparse.Namespace, out: Path):
+    """``BenchOptions.run_many`` on Ray: every ``stvo-map run`` a task (``stvo_map.batch``), its log in
+    OUT/logs/; returns ``(exit code or None, error, seconds)`` per run."""
+    import os
+
+    from stvo_map.batch import (DEFAULT_CPUS, DEFAULT_MEMORY, LOG_DIR, STOP_FILE, RayOptions, StageJob, log_path,
+                                python_command, run_jobs, start_ray)
+    from stvo_map.commands.batch import CLI_MODULE, RUN_ERROR_PREFIX
+
+    def run_many(argvs: list[list[str]]) -> list[tuple[int | None, str | None, float]]:
+        stop_file = str(out.resolve() / LOG_DIR / STOP_FILE)
+        names = ["_".join(Path(a[a.index("--out") + 1]).parts[-3:]) for a in argvs]  # matcher_sequence_runK
+        jobs = [[StageJob(n, "run", a, log_path(out, n, "run"), stop_file=stop_file, cwd=os.getcwd(),
+                          cpus=DEFAULT_CPUS, memory=DEFAULT_MEMORY["run"])] for n, a in zip(names, argvs)]
+        ray = start_ray(RayOptions(address=None if args.ray == LOCAL_RAY else args.ray, num_cpus=args.jobs))
+        stop = current_stop()
+        if stop.installed:  # ray.init puts its own SIGTERM handler in place: the project's policy again
+            stop.uninstall()
+            stop.install()
+        try:
+            outcome = run_jobs(ray, jobs, python_command(CLI_MODULE), stop_file)
+        finally:
+            ray.shutdown()
+        done = [outcome.results[n][0] for n in names]
+        # the error as the in-process run raises it (bench_runs.csv reads the same either way)
+        return [(r.rc, (r.error or "").removeprefix(RUN_ERROR_PREFIX) or None if r.status == "failed" else None,
+                 r.seconds) for r in done]
+
+    return run_many
 
 
 def _run_subcommand(argv: list[str]) -> int:
@@ -87,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
     if args.stride is not None and args.stride < 1:
         raise InputError(f"--stride must be >= 1, got {args.stride}")
     parse_resize(args.resize)  # one-line error now, not once per run
+    if args.jobs is not None and args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
@@ -94,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
                        matchers=list(dict.fromkeys(args.matcher)), runs=args.runs, colmap=args.colmap, out=out,
                        max_frames=args.max_frames, resize=args.resize, stride=args.stride, weights=args.weights,
                        device=args.device, calib=args.calib, overrides=list(args.set), quiet=args.quiet,
-                       run_command=_run_subcommand)
+                       run_command=_run_subcommand,
+                       run_many=_ray_run_many(args, out) if args.ray or args.jobs else None)
     record = run_benchmark(opt)
     if not record["sequences"]:
         write_reports(record, out)
