@@ -52,7 +52,7 @@ def inputs(tmp_path_factory) -> list[Path]:
 def test_batch_two_runs_one_clear_error_same_as_sequential(tmp_path, inputs):
     out = tmp_path / "batch"
     p = subprocess.run([sys.executable, "-m", "stvo_map.cli", "batch", *map(str, inputs), "--out", str(out),
-                        "--stages", "run", "--jobs", "2", *VO], capture_output=True, text=True, cwd=REPO,
+                        "--stages", "run,fuse", "--jobs", "2", *VO], capture_output=True, text=True, cwd=REPO,
                        env=_env(), timeout=WAIT_S)
     assert p.returncode == 1, p.stdout + p.stderr  # one input failed, the others finished
     assert "Traceback" not in p.stderr
@@ -65,6 +65,7 @@ def test_batch_two_runs_one_clear_error_same_as_sequential(tmp_path, inputs):
     assert bad["status"] == "failed" and bad["stages"][0]["rc"] == 2
     assert bad["error"].startswith("stvo-map run: error: ") and "000000.png" in bad["error"]
     assert "\n" not in bad["error"] and bad["frames"] is None
+    assert [s["status"] for s in bad["stages"]] == ["failed", "skipped"]  # its fuse never ran
     assert bad["error"] in p.stdout  # the printed table shows it too
 
     for name, inp in zip(("room_a", "room_b"), inputs):
@@ -75,7 +76,12 @@ def test_batch_two_runs_one_clear_error_same_as_sequential(tmp_path, inputs):
         assert info["frames"] == FRAMES == row["frames"] and row["keyframes"] == info["keyframes"] >= 3
         assert len(rd.load_keyframes()) == info["keyframes"]
         assert row["ate_rmse"] == pytest.approx(rd.read_ate()["rmse"]) and np.isfinite(row["ate_rmse"])
-        assert row["seconds"]["run"] > 0
+        assert row["seconds"]["run"] > 0 and row["seconds"]["fuse"] > 0
+        md = rd.map_dir()  # the fuse task read the run folder the run task wrote
+        summary = md.read_summary()  # a complete fuse: no "partial", every output it lists written
+        assert not summary.get("partial") and summary["keyframes"] == info["keyframes"]
+        assert md.find_mesh() is not None and md.find_points() is not None
+        assert all((md.path / f).is_file() for f in summary["outputs"])
         # sequential `stvo-map run` of the same input with the same options: the same bytes
         ref = tmp_path / f"seq_{name}"
         assert main(["run", str(inp), "--out", str(ref), *VO, "--quiet"]) == 0
