@@ -19,7 +19,8 @@ A task runs its stage as a subprocess (``command + argv``, the caller's command 
 * the exit code and the one-line error message are the command's own (2 and
   ``stvo-map run: error: ...`` for bad input), so a batch row says what a single run would.
 
-It costs a Python start-up and the stage's imports per task (about 1-3 s), small beside a stage.
+It costs a Python start-up and the stage's imports per task (seconds: 8-17 s for a run on a 2-core
+machine under load, docs/experiments.md), small beside a stage of a real sequence.
 
 Outputs are written by the stage itself into its run folder: a path the driver and every node
 read and write (on a cluster: a shared filesystem mounted at the same path on every node). The
@@ -57,12 +58,13 @@ CONTINUE_CODES = {"colmap-check": (0, 1)}
 DEFAULT_CPUS = 1
 GIB = 2 ** 30
 # Memory declared per stage task (Ray schedules by it; it is not a hard limit): about 3x the peak
-# resident memory measured (run.json / map.json "peak_memory_mb"): the VO 0.36-0.72 GB (sparse at
-# 160x120 up to the dense STVO network at 320x240, README's ablation table), fuse 0.55 GB at its
-# default 320x240 MVS budget; COLMAP's SfM and the renderer hold every frame / the mesh at once.
+# resident memory the commands record (run.json / map.json "peak_memory_mb"): the VO 0.36 GB (sparse,
+# 24 frames at 160x120) to 0.72 GB (the dense STVO network, README's ablation table), fuse 0.55 GB
+# (MVS and TSDF, 160x120 keyframes; its default budget is 320x240 pixels); COLMAP's SfM holds every
+# frame's features at once (3 GiB); the renderer one mesh and its images.
 DEFAULT_MEMORY = {"run": 2 * GIB, "fuse": 2 * GIB, "colmap-check": 3 * GIB, "render": 2 * GIB}
-# The local Ray's object store holds only the tasks' small result records: its minimum-sized store
-# keeps the default (30 % of RAM in /dev/shm) from being reserved on a shared machine.
+# The local Ray's object store holds only the tasks' small result records: a small store keeps the
+# default (30 % of RAM, in /dev/shm) from being reserved on a shared machine.
 OBJECT_STORE_BYTES = 128 * 2 ** 20
 POLL_S = 0.25  # the driver looks at the stop flag this often while tasks run
 LOG_DIR = "logs"  # <out>/logs/<input>.<stage>.log: each stage's stdout and stderr
