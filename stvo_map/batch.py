@@ -236,7 +236,7 @@ class BatchOutcome:
 
 
 def run_jobs(ray, jobs: Iterable[list[StageJob]], command: list[str], stop_file: str,
-             on_result: Callable[[StageResult], None] | None = None) -> BatchOutcome:
+             on_result: Callable[[StageResult], None] | None = None, unit: str = "stage") -> BatchOutcome:
     """Submit every input's chain of stages and wait for all of them (module docstring).
 
     ``jobs``: one list of stages per input, in order (their ``stop_file`` is ``stop_file``). The
@@ -245,6 +245,7 @@ def run_jobs(ray, jobs: Iterable[list[StageJob]], command: list[str], stop_file:
     queued one never starts; a running one is told through ``stop_file`` and its stage stops after
     its current unit, writing what is complete), and the driver waits for the running ones; a
     second Ctrl-C aborts the running stages (a second SIGINT) and waits only for them to exit.
+    ``unit`` names a task in the Ctrl-C message ("stopping after the current <unit>").
     """
     Path(stop_file).parent.mkdir(parents=True, exist_ok=True)
     Path(stop_file).unlink(missing_ok=True)
@@ -263,7 +264,7 @@ def run_jobs(ray, jobs: Iterable[list[StageJob]], command: list[str], stop_file:
     pending = list(refs)
     stop = current_stop()
     cancelled = False
-    with stop.unit("stage"):
+    with stop.unit(unit):
         while pending:
             try:
                 if stop.requested and not cancelled:

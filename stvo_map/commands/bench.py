@@ -99,7 +99,7 @@ def _ray_run_many(args: argparse.Namespace, out: Path):
             stop.uninstall()
             stop.install()
         try:
-            outcome = run_jobs(ray, jobs, python_command(CLI_MODULE), stop_file)
+            outcome = run_jobs(ray, jobs, python_command(CLI_MODULE), stop_file, unit="run")
         finally:
             ray.shutdown()
         done = [outcome.results[n][0] for n in names]
