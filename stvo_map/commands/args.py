@@ -49,6 +49,24 @@ def parse_resize(text: str | None):
 # ----------------------------------------------------------------------------------------------
 # Option groups shared by several subcommands (one definition: same flags, defaults and help).
 CALIB_AUTO = "auto"  # --calib auto: self-calibration (stvo_map.self_calib)
+# --calib guess: keep the guessed camera (1.2 x the longer side) of an input with no calibration,
+# instead of self-calibrating it (the default for such an input); the guess is a warning
+CALIB_GUESS = "guess"
+
+
+def calib_file_of(args) -> str | None:
+    """``--calib FILE`` for a later stage (``colmap-check``), or None (``auto``, ``guess``, none);
+    a run that self-calibrated is asked with :func:`self_calibrated`."""
+    if args.calib == CALIB_GUESS:
+        return None
+    return args.calib if args.calib not in (None, CALIB_AUTO) else None
+
+
+def self_calibrated(run_dir) -> bool:
+    """Whether the run in ``run_dir`` (a :class:`stvo.io.run_dir.RunDir`) used its own
+    self-calibrated camera (``run.json`` inputs.intrinsics_source), written to calib_estimated.txt."""
+    info = run_dir.read_info() or {}
+    return (info.get("inputs") or {}).get("intrinsics_source") == "calib auto" and run_dir.calib_estimated.is_file()
 RERUN_NEEDS = "open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]'"
 # fuse --colmap / --nerfstudio (all --exports colmap,nerfstudio): what each writes, and where
 EXPORTS = {"colmap": ("a COLMAP model", COLMAP_DIR), "nerfstudio": ("a nerfstudio dataset", NERFSTUDIO_DIR)}
@@ -68,10 +86,13 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
 
     cam = p.add_mutually_exclusive_group()
     return [
-        cam.add_argument("--calib", metavar="FILE|auto", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
-                         "(default: the dataset's, or calib.txt next to a video / in an image folder); 'auto': "
+        cam.add_argument("--calib", metavar="FILE|auto|guess", help="calibration file 'fx fy cx cy [k1 k2 p1 p2 [k3]]' "
+                         "(default: the dataset's, calib.txt next to a video / in an image folder, or the EXIF "
+                         "focal length; with none of them the camera is self-calibrated as with 'auto' and, "
+                         "when that cannot be trusted, guessed with a warning); 'auto': "
                          "estimate the camera with COLMAP self-calibration on tracked keyframes, checked "
-                         f"and written to {CALIB_ESTIMATED_FILE} (exit 2 when it cannot be trusted)"),
+                         f"and written to {CALIB_ESTIMATED_FILE} (exit 2 when it cannot be trusted); 'guess': "
+                         "fx = fy = 1.2 x the longer side without self-calibrating (a warning)"),
         cam.add_argument("--intrinsics", metavar="fx,fy,cx,cy", help="pinhole intrinsics of the raw images"),
         p.add_argument("--calib-model", choices=["auto", "pinhole", "radial"], default="auto",
                        help="camera model of --calib auto: auto (default: pinhole, or radial when its distortion "

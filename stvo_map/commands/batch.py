@@ -46,7 +46,7 @@ from pathlib import Path
 from stvo.errors import InputError
 from stvo.utils.atomic import write_json_atomic
 from stvo.utils.interrupt import current as current_stop
-from stvo_map.commands.args import CALIB_AUTO, add_vo_args, choice_list, forward_argv
+from stvo_map.commands.args import calib_file_of, self_calibrated, add_vo_args, choice_list, forward_argv
 
 EPILOG = """examples:
   stvo-map batch clips/*.mp4 --out runs/ --intrinsics 525,525,319.5,239.5
@@ -101,7 +101,8 @@ def stage_argv(stage: str, inp: str, run_dir: Path, args: argparse.Namespace) ->
         return ["fuse", str(run_dir), "--no-progress"] + (["--mvs-size", args.mvs_size] if args.mvs_size != "auto" else [])
     if stage == "colmap-check":
         argv = ["colmap-check", str(run_dir), "--quiet"]
-        calib = str(RunDir(run_dir).calib_estimated) if args.calib == CALIB_AUTO else args.calib
+        rd = RunDir(run_dir)
+        calib = str(rd.calib_estimated) if self_calibrated(rd) else calib_file_of(args)
         if calib or args.intrinsics:
             argv += ["--calib", calib] if calib else ["--intrinsics", args.intrinsics]
         return argv

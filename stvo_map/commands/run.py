@@ -51,7 +51,7 @@ from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, TRAJ
 from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo.utils.interrupt import current as current_stop
-from stvo_map.commands.args import CALIB_AUTO, add_input_arg, add_rerun_arg, add_vo_args, parse_intrinsics, parse_resize
+from stvo_map.commands.args import CALIB_AUTO, CALIB_GUESS, add_input_arg, add_rerun_arg, add_vo_args, parse_intrinsics, parse_resize
 from stvo_map.commands.depth_args import add_depth_prior_args, depth_prior_info, load_depth_prior
 
 
@@ -86,6 +86,17 @@ def add_parser(sub) -> None:
 # ----------------------------------------------------------------------------------------------
 def _abspath(path: str | None) -> str | None:
     return None if path is None else os.path.abspath(path)
+
+
+def _self_calibrate(args, end: int | None) -> dict:
+    """``--calib auto`` (or the default for an unknown camera): COLMAP self-calibration on the
+    input's tracked keyframes (:func:`stvo_map.self_calib.calibrate_input`); InputError when the
+    estimate cannot be trusted."""
+    from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
+
+    return calibrate_input(args.input, stride=args.stride, end=end, resize=parse_resize(args.resize),
+                           config=SelfCalibConfig(camera_model=CALIB_MODELS[args.calib_model]),
+                           progress=not args.quiet)
 
 
 def intrinsics_source(src, calib, intrinsics, calib_auto: dict | None) -> tuple[str, str, list[str]]:
@@ -179,16 +190,29 @@ def run(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     end = None if args.max_frames is None else args.max_frames * args.stride
     calib, intrinsics, calib_auto = args.calib, parse_intrinsics(args.intrinsics), None
+    if calib == CALIB_GUESS:
+        calib = None
     if calib == CALIB_AUTO:  # self-calibration (stvo_map.self_calib); untrusted -> InputError, exit 2
-        from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
-
-        calib_auto = calibrate_input(args.input, stride=args.stride, end=end, resize=parse_resize(args.resize),
-                                     config=SelfCalibConfig(camera_model=CALIB_MODELS[args.calib_model]),
-                                     progress=not args.quiet)
+        calib_auto = _self_calibrate(args, end)
         calib, intrinsics = None, calib_auto["calib"]
     src = open_input(args.input, calib=calib, intrinsics=intrinsics,
                      stride=args.stride, end=end, resize=parse_resize(args.resize))
+    fallback = []
+    if args.calib is None and intrinsics is None and getattr(src, "intrinsics_source", None) == "guess":
+        # no calibration, no EXIF focal length: self-calibrate by default; a guess only when that fails
+        if not args.quiet:
+            print("stvo-map run: no calibration and no EXIF focal length: self-calibrating the camera "
+                  "(--calib guess skips this)", file=sys.stderr)
+        try:
+            calib_auto = _self_calibrate(args, end)
+        except InputError as e:
+            fallback = [f"self-calibration could not be trusted ({e}); the camera is guessed"]
+        else:
+            intrinsics = calib_auto["calib"]
+            src = open_input(args.input, calib=None, intrinsics=intrinsics,
+                             stride=args.stride, end=end, resize=parse_resize(args.resize))
     intr_source, intr_line, intr_warnings = intrinsics_source(src, calib, intrinsics, calib_auto)
+    intr_warnings = fallback + intr_warnings
     n_total = len(src)
     if n_total == 0:
         raise InputError(f"{args.input}: no frames selected")

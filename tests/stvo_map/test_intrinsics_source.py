@@ -34,16 +34,16 @@ def _folder(path, seq, f35=None):
     return path
 
 
-def _run(folder, out, capsys):
+def _run(folder, out, capsys, *extra):
     from stvo_map.cli import main
 
-    rc = main(["run", str(folder), "--out", str(out), "--frontend", "sparse", "--device", "cpu", "--quiet"])
+    rc = main(["run", str(folder), "--out", str(out), "--frontend", "sparse", "--device", "cpu", "--quiet", *extra])
     return rc, capsys.readouterr().err, json.loads((out / "run.json").read_text())
 
 
 def test_guess_is_a_warning_on_the_terminal_and_in_run_json(frames, tmp_path, capsys):
     folder = _folder(tmp_path / "plain", frames)
-    rc, err, info = _run(folder, tmp_path / "out", capsys)
+    rc, err, info = _run(folder, tmp_path / "out", capsys, "--calib", "guess")
     assert rc == 0, err
     f = 1.2 * W
     assert info["inputs"]["intrinsics_source"] == "guess"
@@ -81,3 +81,22 @@ def test_other_sources(frames, tmp_path):
           "undistort": {"applied": True, "corner_displacement_px": 7.9}, "warnings": ["w"]}
     source, line, warnings = intrinsics_source(src, None, ca["calib"], ca)
     assert source == "calib auto" and "radial" in line and "undistorted" in line and warnings == ["w"]
+
+
+def test_unknown_camera_is_self_calibrated_by_default(frames, tmp_path, capsys):
+    """No calibration file, no --intrinsics, no EXIF focal length: run self-calibrates (as --calib
+    auto) instead of keeping the 1.2 x width guess, and writes calib_estimated.txt."""
+    from stvo.io.run_dir import RunDir
+
+    folder = _folder(tmp_path / "unknown", frames)
+    out = tmp_path / "out"
+    rc, err, info = _run(folder, out, capsys)
+    assert rc == 0, err
+    assert info["inputs"]["intrinsics_source"] == "calib auto", info["warnings"]
+    f_true = frames.intrinsics[0]
+    f_est = info["calib_auto"]["native_intrinsics"][0]
+    # 40 frames at 160x120 self-calibrate to within ~15 %; the guess (1.2 x 160 = 192 px) is 100 % off
+    assert f_est == pytest.approx(f_true, rel=0.15)
+    assert abs(f_est - f_true) < 0.25 * abs(1.2 * W - f_true)
+    assert RunDir(out).calib_estimated.is_file()
+    assert not [w for w in info["warnings"] if "guessed" in w]
