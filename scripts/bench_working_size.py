@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stvo.data.preprocess import DROID_PIXEL_BUDGET, AutoResize  # noqa: E402
+from stvo.io.run_dir import RunDir  # noqa: E402
 from stvo.utils.atomic import write_json_atomic  # noqa: E402
 
 SHARED = Path(os.environ.get("STVO_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -81,11 +82,9 @@ def run_one(seq: dict, frontend: str, budget: int, out: Path) -> dict:
     if proc.returncode != 0:
         rec["error"] = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
         return rec
-    info = json.loads((out / "run.json").read_text())
-    ate = json.loads((out / "ate.json").read_text()) if (out / "ate.json").is_file() else None
-    from stvo.data import read_trajectory
-
-    t, _ = read_trajectory(out / "trajectory_tum.txt")
+    run = RunDir(out)
+    info, ate = run.read_info(), run.read_ate()
+    t, _ = run.read_trajectory()
     ext = extent(seq["gt"], t)
     rec.update(working_size=info["inputs"]["working_size"], frames=info["frames"], keyframes=info["keyframes"],
                wall_s=info["seconds"]["total"], frames_per_cpu_s=info["frames"] / cpu, peak_rss_mb=info["peak_memory_mb"],

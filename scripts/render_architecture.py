@@ -49,7 +49,7 @@ NODES = [
     ("map", 4.1, 3.6, "file", f"{rd.MAP_DIR}/", f"{rd.MESH_STEM}.ply, {rd.POINTS_FILE},\n{rd.CAMERAS_FILE}, {rd.DEPTHS_FILE},\n{rd.MAP_JSON}"),
     ("colmap", 12.7, 5.3, "stvo_map", "colmap-check", "COLMAP SfM on the same\nframes -> " + rd.COLMAP_CHECK_JSON),
     ("bench", 12.7, 3.6, "stvo_map", "stvo_map.bench", "per-dataset protocols,\nruns, tables against\nCOLMAP"),
-    ("viewers", 4.1, 1.6, "viewers", "viewers", "render (PNG) of the run\nfolder and map/, report.html,\nflythrough.mp4, .rrd"),
+    ("viewers", 4.1, 1.6, "viewers", "viewers", f"render (PNG) of the run\nfolder and map/, {rd.REPORT_FILE},\n{rd.VIDEO_FILE}, .rrd"),
     ("render", 1.4, 1.6, "file", f"{rd.RENDER_DIR}/", f"{rd.TRAJECTORY_PNG}, map.png,\n{rd.VIDEO_FILE}"),
 ]
 # (from, to, label): the data that flows

@@ -16,6 +16,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from stvo.io.run_dir import RUN_JSON
+
 # Warnings listed one per line at the end; more are counted (all are in run.json).
 MAX_WARNINGS_SHOWN = 5
 # Stages of run.json "seconds" shown at the end (the VO's inner clocks stay in run.json).
@@ -76,7 +78,7 @@ def _warning_lines(prefix: str, warnings: list[str]) -> list[str]:
     lines = [f"{prefix}: warnings {len(warnings)}"]
     lines += [f"{prefix}:   - {w}" for w in warnings[:MAX_WARNINGS_SHOWN]]
     if len(warnings) > MAX_WARNINGS_SHOWN:
-        lines.append(f"{prefix}:   ... {len(warnings) - MAX_WARNINGS_SHOWN} more in run.json")
+        lines.append(f"{prefix}:   ... {len(warnings) - MAX_WARNINGS_SHOWN} more in {RUN_JSON}")
     return lines
 
 

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError, STVOError, TrackingError
-from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, TRAJECTORY_FILE, RunDir
+from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, RUN_JSON, TRAJECTORY_FILE, RunDir
 from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo.utils.interrupt import current as current_stop
@@ -334,7 +334,7 @@ def run(args: argparse.Namespace) -> int:
         "sam_depth_keyframes": getattr(matcher, "n_prior_keyframes", None) if depth_prior is not None else None,
         "warnings": intr_warnings + ([] if result is None else result.warnings) + (
             [f"tracking broke or was weak at {breaks_text(tracking['breaks'])}: poses there (and the scale after a "
-             "lost span) are not to be trusted (run.json tracking_breaks)"] if tracking["breaks"] else []),
+             f"lost span) are not to be trusted ({RUN_JSON} tracking_breaks)"] if tracking["breaks"] else []),
         "tracking_quality": tracking,
         "tracking_breaks": tracking["breaks"],
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
