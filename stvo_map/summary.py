@@ -38,7 +38,9 @@ def _intrinsics_line(inp: dict) -> str:
                                                                      "the input's own")
     if isinstance(src, dict):  # a structured record: its kind and detail
         src = ", ".join(f"{v}" for v in src.values() if v not in (None, ""))
-    return f"fx, fy, cx, cy = {k} (source: {src})"
+    note = inp.get("intrinsics_note") or ""
+    detail = note.split(": ", 1)[1] if note.startswith("intrinsics: ") and src in ("exif", "calib auto") else ""
+    return f"fx, fy, cx, cy = {k} (source: {src}{'; ' + detail if detail else ''})"
 
 
 def start_lines(info: dict, prefix: str = "stvo-map run") -> list[str]:

@@ -31,7 +31,7 @@ from stvo.errors import InputError
 from stvo.utils.interrupt import current as current_stop
 from stvo.utils.interrupt import is_stop_code
 from stvo.io.run_dir import MAP_DIR, RENDER_DIR, REPORT_FILE, VIDEO_FILE, RunDir
-from stvo_map.commands.args import calib_file_of, self_calibrated, add_input_arg, add_rerun_arg, add_vo_args, forward_argv, parse_exports
+from stvo_map.commands.args import calib_file_of, add_input_arg, add_rerun_arg, add_vo_args, forward_argv, parse_exports
 
 EPILOG = """examples:
   stvo-map all my_video.mp4 --out runs/v1 --intrinsics 525,525,319.5,239.5
@@ -136,8 +136,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("'stvo-map fuse' failed")
         if args.colmap:
             argv = [str(out)] + (["--quiet"] if args.quiet else [])
-            run_folder = RunDir(out)
-            calib = str(run_folder.calib_estimated) if self_calibrated(run_folder) else calib_file_of(args)
+            # a self-calibrated run's camera is in its run.json (inputs.intrinsics_arg), which colmap-check reads
+            calib = calib_file_of(args)
             if calib or args.intrinsics:  # the raw camera (run.json keeps the working one)
                 argv += ["--calib", calib] if calib else ["--intrinsics", args.intrinsics]
             rc = _subcommand("colmap_check", argv)

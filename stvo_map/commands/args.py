@@ -55,18 +55,13 @@ CALIB_GUESS = "guess"
 
 
 def calib_file_of(args) -> str | None:
-    """``--calib FILE`` for a later stage (``colmap-check``), or None (``auto``, ``guess``, none);
-    a run that self-calibrated is asked with :func:`self_calibrated`."""
+    """``--calib FILE`` for a later stage (``colmap-check``), or None (``auto``, ``guess``, none: a
+    run that self-calibrated records its camera in run.json ``inputs.intrinsics_arg``, which
+    colmap-check reads)."""
     if args.calib == CALIB_GUESS:
         return None
     return args.calib if args.calib not in (None, CALIB_AUTO) else None
 
-
-def self_calibrated(run_dir) -> bool:
-    """Whether the run in ``run_dir`` (a :class:`stvo.io.run_dir.RunDir`) used its own
-    self-calibrated camera (``run.json`` inputs.intrinsics_source), written to calib_estimated.txt."""
-    info = run_dir.read_info() or {}
-    return (info.get("inputs") or {}).get("intrinsics_source") == "calib auto" and run_dir.calib_estimated.is_file()
 RERUN_NEEDS = "open with 'rerun FILE.rrd'; needs pip install 'stvo-map[viewer]'"
 # fuse --colmap / --nerfstudio (all --exports colmap,nerfstudio): what each writes, and where
 EXPORTS = {"colmap": ("a COLMAP model", COLMAP_DIR), "nerfstudio": ("a nerfstudio dataset", NERFSTUDIO_DIR)}

@@ -46,7 +46,7 @@ from pathlib import Path
 from stvo.errors import InputError
 from stvo.utils.atomic import write_json_atomic
 from stvo.utils.interrupt import current as current_stop
-from stvo_map.commands.args import calib_file_of, self_calibrated, add_vo_args, choice_list, forward_argv
+from stvo_map.commands.args import calib_file_of, add_vo_args, choice_list, forward_argv
 
 EPILOG = """examples:
   stvo-map batch clips/*.mp4 --out runs/ --intrinsics 525,525,319.5,239.5
@@ -93,16 +93,15 @@ def input_name(path: str) -> str:
 
 def stage_argv(stage: str, inp: str, run_dir: Path, args: argparse.Namespace) -> list[str]:
     """The command line of one stage on one input (the same words ``stvo-map all`` uses)."""
-    from stvo.io.run_dir import RunDir
-
     if stage == "run":
         return ["run", inp, "--out", str(run_dir), *forward_argv(args, args.run_actions), "--quiet"]
     if stage == "fuse":
         return ["fuse", str(run_dir), "--no-progress"] + (["--mvs-size", args.mvs_size] if args.mvs_size != "auto" else [])
     if stage == "colmap-check":
         argv = ["colmap-check", str(run_dir), "--quiet"]
-        rd = RunDir(run_dir)
-        calib = str(rd.calib_estimated) if self_calibrated(rd) else calib_file_of(args)
+        # a self-calibrated run's camera is in its run.json (inputs.intrinsics_arg), which colmap-check reads
+        # when the task starts (this argv is built before the run stage has written anything)
+        calib = calib_file_of(args)
         if calib or args.intrinsics:
             argv += ["--calib", calib] if calib else ["--intrinsics", args.intrinsics]
         return argv

@@ -258,9 +258,10 @@ def run(args: argparse.Namespace) -> int:
     }
     if calib_auto is not None:
         info["calib_auto"] = calib_auto
-    # the camera's source (not with --quiet); a guess or a disagreement is a warning (always)
-    for line in ([] if args.quiet or intr_line in intr_warnings else [intr_line]) + [f"warning: {w}" for w in intr_warnings]:
-        print(f"stvo-map run: {line}", file=sys.stderr)
+    # a guessed camera or a disagreement with EXIF is a warning (printed even with --quiet); the
+    # camera and its source are the summary's "camera" line
+    for w in intr_warnings:
+        print(f"stvo-map run: warning: {w}", file=sys.stderr)
     from stvo.vo.quality import TrackingQuality
     from stvo_map.summary import breaks_text, print_lines, run_end_lines, start_lines
 
