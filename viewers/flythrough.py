@@ -4,6 +4,11 @@ Each video frame is the headless renderer's image (:func:`viewers.map_render.ren
 the mesh seen from one pose of the trajectory with the keyframes' intrinsics, so the video replays
 the input's camera motion inside the map. Poses are taken evenly along the trajectory (by index);
 with fewer poses than frames the poses are repeated, never extrapolated.
+
+The video is rendered into a temporary file renamed only once its last frame is written; the
+stop policy (:mod:`stvo.utils.interrupt`) is looked at before each frame, and a stop (Ctrl-C,
+SIGTERM) removes the temporary: a stopped video is not written at all (an earlier complete one is
+left as it was).
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ import numpy as np
 from stvo.errors import InputError
 from stvo.geom.mesh_types import Mesh, Points
 from stvo.utils.atomic import atomic_path
+from stvo.utils.interrupt import current as current_stop
 from viewers.render_camera import RenderCamera
 
 VIDEO_FOURCC = "mp4v"  # MPEG-4 part 2: the MP4 codec OpenCV's bundled FFmpeg writes everywhere
@@ -64,6 +70,8 @@ def write_flythrough(
         the number of frames written.
     Raises:
         InputError: not an ``.mp4`` path, empty trajectory, or OpenCV cannot write MP4 here.
+        stvo.utils.interrupt.StopRequested: a stop was requested before the last frame (nothing
+            written at ``path``, the temporary removed).
     """
     import cv2
     from tqdm import tqdm
@@ -82,12 +90,14 @@ def write_flythrough(
     K = np.array([fx * sx, fy * sy, sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5])
     poses = flythrough_poses(T_wc, cfg.max_frames)
     viewpoints = np.asarray(T_wc, np.float64).reshape(-1, 4, 4)[:, :3, 3]
-    with atomic_path(path, suffix=".mp4") as tmp:
+    stop = current_stop()
+    with stop.unit("fly-through frame"), atomic_path(path, suffix=".mp4") as tmp:
         writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), float(cfg.fps), (w, h))
         if not writer.isOpened():
             raise InputError(f"fly-through: OpenCV cannot write {VIDEO_FOURCC} MP4 video on this system")
         try:
             for T in tqdm(poses, desc="fly-through", unit="frame", disable=not progress):
+                stop.check()  # a stop: the temporary is removed, no half-written video
                 fb = render_geometry(geometry, RenderCamera(T, K, width=w, height=h), rcfg, viewpoints=viewpoints)
                 writer.write(np.ascontiguousarray(fb.rgb[..., ::-1]))
         finally:

@@ -36,7 +36,7 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.eval.align import scale_poses
-from stvo.utils.interrupt import current as current_stop
+from stvo.utils.interrupt import StopRequested, current as current_stop
 from stvo_map.commands.args import choice_list
 from stvo.io.run_dir import (COMPARE_FILE, KEYFRAMES_FILE, MAP_DIR, POINTS_FILE, RENDER_DIR, REPORT_FILE, VIDEO_FILE,
                              RenderDir, RunDir, mesh_file)
@@ -45,6 +45,7 @@ WHAT = ("map", "mesh", "points", "trajectory", "depth")
 DEFAULT_WHAT = ("map", "trajectory", "depth")
 DEPTH_KEYFRAMES = 4  # keyframes (evenly spaced) that get a depth image
 EPILOG = """examples:
+  stvo-map render outputs/run
   stvo-map render runs/kitchen
   stvo-map render runs/kitchen --what map --elevation 90 --size 1280x960
   stvo-map render runs/kitchen --what mesh --view keyframe:5 --out /tmp/kf5
@@ -307,7 +308,10 @@ def _render_run(args: argparse.Namespace, run_dir: Path, out: Path, warnings: li
             raise InputError(f"--video: no mesh or point cloud in {map_dir} (run 'stvo-map fuse {run_dir}' first)")
         if kfs is None:
             raise InputError(f"--video: keyframe file not found: {kf_path} (the video uses the keyframes' camera)")
-        written.append(_video(args, rend.video, mesh or points, rd, kfs, scale, cfg))
+        try:
+            written.append(_video(args, rend.video, mesh or points, rd, kfs, scale, cfg))
+        except StopRequested:  # stopped mid-video: no video written (render.json says partial)
+            pass
     if not written and not stop.requested:
         raise InputError(f"{run_dir}: nothing to render ({'; '.join(skipped)})")
     for s in skipped:

@@ -193,6 +193,34 @@ def test_render_keeps_the_images_done(tmp_path, gt_run):
     _no_temporaries(gt_run)
 
 
+def test_render_video_stops_mid_video_and_writes_none(gt_run, synth_scene):
+    """Ctrl-C once the fly-through's frames are being rendered: the video stops at the next frame,
+    no flythrough.mp4 (and no temporary) is left, render.json says partial."""
+    from stvo.data.trajectory_io import write_tum
+
+    assert main(["fuse", str(gt_run), "--depth", "ba", "--no-progress", "--formats", "ply"]) == 0
+    seq = synth_scene.seq
+    repeat = 8  # each pose of the sequence 8 times: a 320-frame video, far longer than the stop takes
+    write_tum(gt_run / "trajectory_tum.txt", np.linspace(0.0, 1.0, len(seq.T_wc) * repeat),
+              np.repeat(seq.T_wc, repeat, axis=0))
+    n = len(seq.T_wc) * repeat
+    p = Proc("render", gt_run, "--what", "depth", "--depth-keyframes", "1", "--video", "--video-frames", n, "--no-report")
+    p.wait_for(rf"fly-through: +\d+%\|[^\n]*\| *[1-9]\d*/{n}\b")  # past its first frame
+    p.p.send_signal(signal.SIGINT)
+    assert p.finish() == EXIT_SIGINT, p.text
+    assert "Traceback" not in p.text and "stopping after the current fly-through frame" in p.text
+    assert not re.search(rf"\b{n}/{n}\b", p.text), p.text  # stopped before the last frame
+    rd = RunDir(gt_run)
+    assert not rd.render_dir().video.exists()
+    record = rd.render_dir().read_record()
+    assert record["partial"] is True and "flythrough.mp4" not in record["outputs"]
+    import cv2
+
+    for name in record["outputs"]:  # the depth image done before the video is kept, complete
+        assert cv2.imread(str(rd.render_dir().path / name)) is not None, name
+    _no_temporaries(gt_run)
+
+
 # -- damaged run folders ------------------------------------------------------------------------------
 def _damage(path: Path, kind: str) -> None:
     data = path.read_bytes()
