@@ -13,6 +13,9 @@ Usage (from the repository root):
     .venv/bin/python scripts/doc_tables.py protocols        # stvo-map bench's per-dataset protocols
     .venv/bin/python scripts/doc_tables.py dav2             # the Depth Anything V2 checkpoints
     .venv/bin/python scripts/doc_tables.py synthetic-vo     # the presets' ATE on the synthetic room
+    .venv/bin/python scripts/doc_tables.py train-modules    # stvo/train/ modules with TrainConfig's defaults
+    .venv/bin/python scripts/doc_tables.py train-recipe     # configs/train/cpu.yaml next to paper.yaml (DROID)
+    .venv/bin/python scripts/doc_tables.py train-real       # configs/train/real.yaml's real sequences and split
 """
 from __future__ import annotations
 
@@ -246,10 +249,111 @@ def dav2_table() -> str:
     return table(["`--depth-encoder`", "file (Depth Anything V2 release)", "licence", "parameters"], rows)
 
 
+TRAIN_CONFIGS = REPO / "configs" / "train"
+FEATURE_STRIDE = 8  # DROID: features at 1/8 of the image resolution
+CORR_LEVELS = 4  # DROID: correlation pyramid levels (each halves the feature map)
+
+
+def train_modules_table() -> str:
+    """The modules of stvo/train/ and their job, with the defaults of TrainConfig (DROID's recipe)."""
+    from stvo.train.config import TrainConfig
+
+    c = TrainConfig()
+    d, o = c.data, c.optim
+    rows = [
+        ["`config.py`", "typed config (sections `data`, `model`, `optim`, `run`); unknown keys exit 2 with one line"],
+        ["`scenes.py`", "TartanAir-layout scenes (`image_left/`, `depth_left/`, `pose_left.txt`) in memory, with the "
+                        "frame graph (mean ground-truth induced flow between all frame pairs, cached per scene)"],
+        ["`synthetic_scenes.py`", "synthetic training / validation scenes from `stvo.data.synthetic`, seeded per split "
+                                  "(rooms and corridors, procedural textures, four motion kinds, exposure variation, "
+                                  "sensor noise, motion blur)"],
+        ["`clips.py`", f"a clip per step: frames chained along the frame graph, edges (co-visibility or "
+                       f"`abs(i - j) <= {d.edge_radius}`), augmentation, scale normalisation, DROID's initial state"],
+        ["`augment.py`", f"DROID's augmentation: colour jitter ({fmt(d.jitter)} / {fmt(d.jitter)} / {fmt(d.jitter)}, "
+                         f"hue {fmt(round(d.hue * 3.141592653589793, 2))}/pi), grayscale p = {fmt(d.grayscale_prob)}, "
+                         f"random scale then crop"],
+        ["`losses.py`", f"`{fmt(o.w_pose)} * geodesic + {fmt(o.w_residual)} * residual + {fmt(o.w_flow)} * flow`, "
+                        f"step weights `{fmt(o.gamma)} ** (n - k - 1)`"],
+        ["`trainer.py`", f"AdamW + OneCycle (pct_start {fmt(o.pct_start)}, linear) + gradient clip {fmt(o.clip)}; "
+                         f"checkpoints; CSV / TensorBoard logs; validation; DDP"],
+        ["`validate.py`", "held-out clips: flow EPE and Sim(3) ATE of the unrolled forward"],
+    ]
+    return table(["module", "job"], rows)
+
+
+def train_recipe_table() -> str:
+    """configs/train/cpu.yaml's choices next to DROID's (configs/train/paper.yaml), and why."""
+    from stvo.train.config import load_config
+
+    p, c = load_config(TRAIN_CONFIGS / "paper.yaml"), load_config(TRAIN_CONFIGS / "cpu.yaml")
+    ph, pw = p.data.image_size
+    ch, cw = c.data.image_size
+    fh, fw = ch // FEATURE_STRIDE, cw // FEATURE_STRIDE
+    top = 2 ** (CORR_LEVELS - 1)
+    ref = c.optim.pixel_loss_ref_width
+    iters = f"{c.model.iters}, all back-propagated" if not c.model.no_grad_iters else \
+        f"{c.model.iters}, the first {c.model.no_grad_iters} without gradients"
+    prec = "bfloat16 autocast of the encoders and the update operator; BA, geometry and losses in float32" \
+        if c.optim.amp_cpu else "float32"
+    sh, sw = c.data.synthetic_size
+    rows = [
+        ["crop", f"{ph}x{pw}", f"{ch}x{cw}",
+         f"cost is linear in pixels; {fh}x{fw} features still give the {CORR_LEVELS}-level correlation pyramid a "
+         f"{fh // top}x{fw // top} top level"],
+        ["clip", f"{p.data.clip_frames} frames, {p.data.max_edges} edges",
+         f"{c.data.clip_frames} frames, up to {c.data.max_edges} edges", "cost is linear in edges"],
+        ["iterations", str(p.model.iters), iters,
+         "cost is linear in back-propagated iterations; truncation is cheaper per iteration but leaves the first "
+         "update untrained, and the VO's motion filter uses exactly that update (below)"],
+        ["precision", "float32 (fp16 on GPU)" if p.optim.amp else "float32", prec, "see the measurement below"],
+        ["flow / residual weights", f"{fmt(p.optim.w_flow)} / {fmt(p.optim.w_residual)} at {pw} px",
+         f"x {ref}/{cw} (`pixel_loss_ref_width: {ref}`)" if ref else "as given",
+         f"both losses are in pixels and shrink {fmt(pw / cw)}x at "
+         f"{f'1/{pw // cw}' if pw % cw == 0 else fmt(cw / pw)} of the width next to the scale-free "
+         f"pose loss; the factor keeps DROID's balance"],
+        ["data", "TartanAir", f"{c.data.synthetic_scenes} synthetic scenes x {c.data.synthetic_frames} frames at "
+                              f"{sh}x{sw} (+ any TartanAir-layout folders)",
+         "TartanAir is not on this machine; the real TartanAir P000 stays held out for evaluation"],
+    ]
+    return table(["choice", "DROID", "CPU recipe", "why"], rows)
+
+
+# How each kind of real sequence is labelled (stvo.train.real_scenes reads the labels from the datasets).
+REAL_KIND_LABELS = {"tartanair": "rendered metric depth + poses",
+                    "tum": "Kinect depth re-sampled into the colour camera + KinectFusion poses",
+                    "kitti": "poses only"}
+# The sequences of configs/train/real.yaml as the reader knows them (frame size, rate) ...
+REAL_SEQUENCE_LABELS = {"tartanair_p000": "TartanAir P000 (320x240)", "7scenes_seq00": "7-Scenes clip (640x480, 30 Hz)",
+                        "kitti_07": "KITTI 07 (1226x370)", "kitti_06": "KITTI 06"}
+# ... and the 7-Scenes clip's depth, which exists for every 5th frame only (stvo/train/real_scenes.py).
+SEVEN_SCENES_DEPTH_EVERY = 5
+SEVEN_SCENES_HZ = 30
+
+
+def train_real_table() -> str:
+    """configs/train/real.yaml's real sequences: the frames each trains on and validates with."""
+    from stvo.train.config import load_config
+
+    cfg = load_config(TRAIN_CONFIGS / "real.yaml")
+    rows = []
+    k = SEVEN_SCENES_DEPTH_EVERY
+    for e in cfg.data.real:
+        tr, va = e.get("train"), e.get("val")
+        if e["kind"] == "tum":
+            trains = (f"the frames with depth among {tr[0]}-{tr[1] - 1} (every {k}th: {(tr[1] - tr[0] + k - 1) // k} "
+                      f"frames, {fmt(SEVEN_SCENES_HZ / k)} Hz)")
+            val = f"frames {va[0]}-{va[1] - 1} (clips: the {(va[1] - va[0] + k - 1) // k} with depth)"
+        else:
+            trains = f"frames {tr[0]}-{tr[1] - 1}" if tr else "-"
+            val = f"frames {va[0]}-{va[1] - 1}" if va else "-"
+        rows.append([REAL_SEQUENCE_LABELS.get(e["name"], f"`{e['name']}`"), trains, val, REAL_KIND_LABELS[e["kind"]]])
+    return table(["sequence (`data.real`)", "trains on", "validation (never trained)", "labels"], rows)
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog="example: .venv/bin/python scripts/doc_tables.py presets")
-    ap.add_argument("table", choices=["presets", "params", "protocols", "dav2", "synthetic-vo"])
+    ap.add_argument("table", choices=["presets", "params", "protocols", "dav2", "synthetic-vo",
+                                          "train-modules", "train-recipe", "train-real"])
     ap.add_argument("section", nargs="?", default="dense", help="params: " + " | ".join(list(SECTIONS) + list(MAP_SECTIONS)))
     args = ap.parse_args(argv)
     try:
@@ -261,6 +365,12 @@ def main(argv: list[str] | None = None) -> int:
             print(synthetic_vo_table())
         elif args.table == "dav2":
             print(dav2_table())
+        elif args.table == "train-modules":
+            print(train_modules_table())
+        elif args.table == "train-recipe":
+            print(train_recipe_table())
+        elif args.table == "train-real":
+            print(train_real_table())
         else:
             print(protocols_table())
     except InputError as e:

@@ -102,6 +102,22 @@ def table(res: dict, labels: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def ate_table(res: dict, labels: list[str]) -> str:
+    """The ATE of every row per sequence and the frames they posed ("40/40" when every row posed the
+    same, else one count per row), the summary docs/training.md shows."""
+    lines = ["| sequence (validation frames) | " + " | ".join(f"{lb} ATE (m)" for lb in labels)
+             + " | frames posed (all) |",
+             "|---|" + "---|" * (len(labels) + 1)]
+    for name, r in res.items():
+        xs = [r.get(lb, {}) for lb in labels]
+        ates = [x.get("error", "-") if x.get("ate") is None else f"{x['ate']:.3f}" for x in xs]
+        posed = sorted({f"{x['posed']}/{x['frames']}" for x in xs if "posed" in x})
+        posed_cell = posed[0] if len(posed) == 1 else \
+            ", ".join(f"{x.get('posed', '-')}/{x.get('frames', '-')}" for x in xs)
+        lines.append(f"| {name} [{r['frames'][0]}, {r['frames'][1]}) | " + " | ".join(ates) + f" | {posed_cell} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(REPO / "configs/train/real.yaml"), help="training config with data.real")
@@ -123,6 +139,7 @@ def main(argv=None) -> int:
                    args.extra_set)
     md = table(res, [r[0] for r in rows])
     print(md)
+    print(ate_table(res, [r[0] for r in rows]))
     (out / "eval.json").write_text(json.dumps(res, indent=2) + "\n")
     (out / "eval.md").write_text(md)
     return 0

@@ -28,7 +28,6 @@ PAGES = check_docs.default_pages()
 # work: expected to fail until then (an XPASS says the entry can go).
 PENDING = {
     "README.md": "the README is being rewritten as a user's guide; its result tables get their markers then",
-    "docs/training.md": "being edited; its training tables get their markers (scripts/ablation.py, ...) then",
 }
 
 
