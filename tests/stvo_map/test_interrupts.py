@@ -160,6 +160,96 @@ def test_fuse_stops_in_the_fusion(gt_run):
     _no_temporaries(gt_run)
 
 
+# -- stvo-map all / bench -----------------------------------------------------------------------------
+def test_all_stops_in_fuse_and_keeps_the_run(tmp_path, frames_dir):
+    """Ctrl-C while `all`'s fuse stage sweeps its stereo: the run is complete (run.json not partial),
+    map.json says partial (stopped in the stereo), the later stages are not started."""
+    out = tmp_path / "all"
+    p = Proc("all", frames_dir, "--out", out, "--frontend", "sparse", "--device", "cpu", "--max-frames", 40)
+    p.wait_for(r"MVS depth: +\d+%\|[^\n]*\| *[1-9]\d*/\d+")  # fuse's sweep past its first keyframe
+    p.p.send_signal(signal.SIGINT)
+    assert p.finish() == EXIT_SIGINT, p.text
+    assert "[all] stopped in fuse" in p.text and "Traceback" not in p.text
+    assert "[all] stvo-map render" not in p.text  # the later stages are not started
+    rd = RunDir(out)
+    info = rd.read_info()
+    assert info["partial"] is False and info["status"] == "ok" and info["frames"] == 40
+    t, T = rd.read_trajectory()
+    assert len(t) == 40 and np.isfinite(T).all()
+    kfs = rd.load_keyframes()
+    assert len(kfs) == info["keyframes"]
+    md = rd.map_dir()
+    summary = md.read_summary()
+    assert summary["partial"] is True and summary["stopped_in"] == "mvs"
+    depths = md.read_depths()
+    assert 1 <= int(np.sum(depths["method"] == "mvs")) < len(kfs)
+    assert md.find_mesh() is None and md.find_points() is None
+    assert not rd.render_dir().path.exists()
+    _no_temporaries(out)
+
+
+def test_all_stops_in_the_run(tmp_path, frames_dir):
+    """Ctrl-C while `all`'s VO runs: a partial run.json and trajectory, its report, no map."""
+    out = tmp_path / "all"
+    p = Proc("all", frames_dir, "--out", out, "--frontend", "sparse", "--device", "cpu")
+    p.wait_for(_frames_at_least(12))
+    p.p.send_signal(signal.SIGINT)
+    assert p.finish() == EXIT_SIGINT, p.text
+    assert "[all] the run was interrupted" in p.text and "Traceback" not in p.text
+    assert "[all] stvo-map fuse" not in p.text
+    rd = RunDir(out)
+    info = rd.read_info()
+    assert info["partial"] is True and 12 <= info["frames"] < FRAMES
+    t, T = rd.read_trajectory()
+    assert len(t) == info["frames"] and np.isfinite(T).all()
+    assert len(rd.load_keyframes()) == info["keyframes"]
+    assert rd.report.is_file() and not rd.map_dir().path.exists()
+    _no_temporaries(out)
+
+
+def test_bench_stops_between_runs_and_writes_the_finished(tmp_path):
+    """Ctrl-C after the first of three runs: exit 130, the tables of the finished runs written
+    (bench.json partial), every output loads, no temporaries."""
+    import csv
+
+    import cv2
+
+    root = tmp_path / "tartan"
+    # 24 frames at 5 fps: enough motion per frame for the dense VO's keyframes at 160x120 (at 30 fps
+    # only 1-2 of 24 frames become keyframes and every run fails to start)
+    bench_frames, bench_fps = 24, 5
+    assert main(["synth", "--out", str(root / "seq"), "--frames", str(bench_frames), "--width", str(W),
+                 "--height", str(H), "--fps", str(bench_fps)]) == 0
+    out = tmp_path / "bench"
+    runs = 3
+    p = Proc("bench", "tartanair", root, "--matcher", "dis", "--runs", runs, "--device", "cpu", "--out", out)
+    p.wait_for(rf"bench tartanair: +\d+%\|[^\n]*\| *[1-9]/{runs}\b")  # its first run scored
+    p.p.send_signal(signal.SIGINT)
+    assert p.finish() == EXIT_SIGINT, p.text
+    assert "Traceback" not in p.text
+    rec = json.loads((out / "bench.json").read_text())
+    assert rec["interrupted"] is True and rec["partial"] is True
+    seq_runs = rec["results"]["dis"]["seq"]
+    finished = [r for r in seq_runs if r.get("status") != "interrupted"]
+    assert 1 <= len(finished) < runs and all(r["status"] == "ok" for r in finished), seq_runs
+    assert rec["tables"]["ate"]["dis"]["seq"] == pytest.approx(np.mean([r["ate"] for r in finished]))
+    for r in seq_runs:  # each run folder: complete, or (the one stopped) partial or not begun
+        info = RunDir(r["run_dir"]).read_info()
+        if r.get("status") == "interrupted":
+            assert info is None or info["partial"] is True, info
+        else:
+            assert info["partial"] is False and len(RunDir(r["run_dir"]).read_trajectory()[0]) == info["frames"]
+    for name in rec["outputs"]:
+        path = out / name
+        if name.endswith(".csv"):
+            assert len(list(csv.reader(path.open()))) >= 2, name
+        elif name.endswith(".png"):
+            assert cv2.imread(str(path)) is not None, name
+        else:
+            assert path.stat().st_size > 0, name
+    _no_temporaries(out)
+
+
 # -- stvo-map colmap-check / render -------------------------------------------------------------------
 def test_colmap_check_stops_between_steps(tmp_path, frames_dir):
     out = tmp_path / "cc"
