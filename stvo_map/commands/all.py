@@ -34,6 +34,8 @@ from stvo.io.run_dir import MAP_DIR, RENDER_DIR, REPORT_FILE, VIDEO_FILE, RunDir
 from stvo_map.commands.args import calib_file_of, add_input_arg, add_rerun_arg, add_vo_args, forward_argv, parse_exports
 
 EPILOG = """examples:
+  stvo-map all outputs/scene/video.mkv --out outputs/all --calib outputs/scene/calib.txt \
+      --gt outputs/scene/groundtruth.txt --video
   stvo-map all my_video.mp4 --out runs/v1 --intrinsics 525,525,319.5,239.5
   stvo-map all frames/ --out runs/f --calib calib.txt --colmap --video --rerun runs/f/run.rrd
   stvo-map all ../data/kitti/sequences/07 --out runs/k07 --preset kitti --resize 613x185 --max-frames 200

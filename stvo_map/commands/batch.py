@@ -49,6 +49,7 @@ from stvo.utils.interrupt import current as current_stop
 from stvo_map.commands.args import calib_file_of, add_vo_args, choice_list, forward_argv
 
 EPILOG = """examples:
+  stvo-map batch outputs/scene/video.mkv --out outputs/batch --calib outputs/scene/calib.txt --jobs 1
   stvo-map batch clips/*.mp4 --out runs/ --intrinsics 525,525,319.5,239.5
   stvo-map batch kitti/sequences/0? --out runs/kitti --preset kitti --stages run --jobs 2
   stvo-map batch /nfs/captures/* --out /nfs/runs --stages run,fuse,render --ray head-node:6379

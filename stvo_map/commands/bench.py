@@ -35,6 +35,7 @@ from stvo.utils.interrupt import current as current_stop
 
 LOCAL_RAY = "local"  # --ray without an address: start a local Ray
 EPILOG = """examples:
+  stvo-map bench tartanair outputs/tartan --matcher dis --runs 1 --out outputs/bench
   stvo-map bench kitti /data/kitti --matcher stvo --runs 5 --out bench/kitti
   stvo-map bench tum /data/tum --sequences xyz desk --matcher dis stvo --colmap
   stvo-map bench tartanair datasets/tartanair --matcher dis --runs 1 --max-frames 60

@@ -29,6 +29,7 @@ from stvo.io.run_dir import RUN_JSON, TRAJECTORY_FILE
 from stvo_map.commands.args import parse_intrinsics, parse_resize
 
 EPILOG = """examples:
+  stvo-map colmap-check outputs/run
   stvo-map colmap-check out/kitti07 --stride 2
   stvo-map colmap-check out/room --max-frames 60 --out out/room/check
   stvo-map colmap-check --input datasets/tartanair/P000 --out out/p000_colmap

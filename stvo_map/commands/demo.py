@@ -26,12 +26,19 @@ DEMO_SIZE = (320, 240)  # width, height: the working resolution of DROID's TUM s
 DEMO_SEED = 0
 DEMO_FPS = 30.0
 
+EPILOG = """examples:
+  stvo-map demo
+  stvo-map demo --out outputs/demo_short --frames 60 --no-video
+  stvo-map demo --out outputs/demo_stvo --matcher stvo --weights checkpoints/stvo.pth
+"""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "demo",
         help="run the whole pipeline on a built-in synthetic scene",
         description=__doc__,
+        epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="outputs/demo", help="output folder (default outputs/demo)")

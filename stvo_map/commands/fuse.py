@@ -80,12 +80,19 @@ def _positive(text: str) -> float:
 
 _formats = choice_list(MESH_FORMATS, "mesh format", file_suffixes=True)
 
+EPILOG = """examples:
+  stvo-map fuse outputs/run
+  stvo-map fuse outputs/run --depth mvs --formats ply,glb
+  stvo-map fuse outputs/run --depth ba --voxel 0.02 --out outputs/run/map_ba
+"""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "fuse",
         help="fuse keyframes into a TSDF mesh and point cloud; export COLMAP / nerfstudio",
         description=__doc__,
+        epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help=f"folder with {KEYFRAMES_FILE} (from 'stvo-map run')")

@@ -56,6 +56,8 @@ from stvo_map.commands.depth_args import add_depth_prior_args, depth_prior_info,
 
 
 EPILOG = """examples:
+  stvo-map run outputs/scene/video.mkv --out outputs/run --calib outputs/scene/calib.txt \
+      --gt outputs/scene/groundtruth.txt
   stvo-map run video.mp4 --out out/ --intrinsics 525,525,319.5,239.5
   stvo-map run datasets/kitti/sequences/07 --out out/kitti07 --preset kitti --resize 613x185
   stvo-map run frames/ --out out/ --calib calib.txt --matcher stvo --weights stvo.pth --device cuda

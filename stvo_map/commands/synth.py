@@ -14,12 +14,19 @@ from stvo.data.scenes import SCENES
 from stvo.data.trajectories import TRAJECTORIES
 from stvo.utils.atomic import write_text_atomic
 
+EPILOG = """examples:
+  stvo-map synth --out outputs/scene --frames 120 --video
+  stvo-map synth --out outputs/tartan/P000 --frames 40
+  stvo-map synth --out outputs/corridor --scene corridor --trajectory forward --frames 200 --video --codec mp4v
+"""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "synth",
         help="render a synthetic RGB-D sequence with ground truth (TartanAir layout or video)",
         description=__doc__,
+        epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", required=True, help="output folder")

@@ -18,12 +18,19 @@ from __future__ import annotations
 import argparse
 import sys
 
+EPILOG = """examples:
+  stvo-map train --config configs/train/cpu.yaml --out outputs/train --max-steps 20
+  stvo-map train --config configs/train/cpu.yaml
+  stvo-map train --config configs/train/paper.yaml --device cuda
+"""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "train",
         help="train the STVO network from a YAML config (resumable, DDP through torchrun)",
         description=__doc__,
+        epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", required=True, help="YAML training config (see configs/train/)")
