@@ -13,6 +13,10 @@ between the nearest anchors-or-brackets in time (piecewise, same formula), so th
 between two surviving keyframes (e.g. a turn away and back, which the rotation-discounting frame
 distance does not keep keyframes for) starts from poses optimised inside the window; a frame that
 is itself an anchor starts at the anchor's pose.
+
+A stop (Ctrl-C / SIGTERM, :mod:`stvo.utils.interrupt`) is looked at before each batch: once it is
+requested, the remaining frames keep their initialisation (the interpolated poses, no motion-only
+BA), so that the trajectory is complete at once; :attr:`TrajectoryFiller.n_interpolated` counts them.
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ import torch
 from stvo.geom import ba as geom_ba
 from stvo.geom import lie
 from stvo.geom.projective import coords_grid, reproject
+from stvo.utils.interrupt import stop_requested
 from stvo.vo.config import VOConfig
 from stvo.vo.matchers.base import FrameData, Matcher
 
@@ -113,16 +118,24 @@ class TrajectoryFiller:
         self.matcher = matcher
         self.K8 = intrinsics8
         self.n_fallback = 0  # frames that kept the interpolated pose because BA was not finite
+        self.n_interpolated = 0  # frames left at the interpolated pose because a stop was requested
 
     def fill(self, a: Bracket, b: Bracket | None, times: Sequence[float], data: Sequence[FrameData],
              anchors: Sequence[Anchor] = ()) -> torch.Tensor:
         """World-to-camera poses (M, 7) of the frames at ``times`` with matcher ``data``.
 
         ``anchors``: poses of removed keyframes between ``a`` and ``b`` (knots of the initialisation).
+        After a stop request (checked before each batch) the remaining frames get the interpolated
+        initialisation only (module docstring).
         """
         out = []
         bs = self.cfg.filler_batch
         for s in range(0, len(times), bs):
+            if stop_requested():  # stopping: the rest at its initialisation, no BA
+                rest = torch.tensor(list(times[s:]), dtype=torch.float64, device=a.pose_cw.device)
+                out.append(interpolate_piecewise(a, b, anchors, rest))
+                self.n_interpolated += rest.numel()
+                break
             out.append(self._fill_batch(a, b, list(times[s:s + bs]), list(data[s:s + bs]), anchors))
         if not out:
             return torch.zeros(0, 7, dtype=a.pose_cw.dtype, device=a.pose_cw.device)

@@ -455,6 +455,11 @@ class VisualOdometry:
         for wmsg in caught:
             self._warn(str(wmsg.message))
         result = self._build(partial)
+        if self.filler.n_interpolated:  # stopped while filling: those frames are not refined
+            result.partial = True
+            self._warn(f"{self.filler.n_interpolated} frames posed by interpolation between their keyframes "
+                       "only (the stream was cut short while they were filled)")
+            result.warnings = list(self.messages)
         if self.tracker is not None and (partial or stop_requested()):  # cut short (Ctrl-C): save what there is, at once
             result.partial = True  # a stop while finishing: the refinement is the part left out
             self._warn("track refinement skipped: the stream was cut short")
