@@ -23,7 +23,8 @@ timings, accuracy, figures, map and warnings, for a browser on a laptop or a pho
 ``--view keyframe:K`` renders the map from keyframe K's pose and intrinsics instead (its exact view).
 
 Ctrl-C / SIGTERM stops after the current image (stvo.utils.interrupt): the images written are kept,
-render.json says "partial": true, exit code 130 / 143.
+render.json says "partial": true, exit code 130 / 143. The fly-through stops after its current video
+frame and is then not written at all (it is rendered into a temporary file, renamed when complete).
 """
 from __future__ import annotations
 
