@@ -26,9 +26,7 @@ check_docs = _checker()
 PAGES = check_docs.default_pages()
 # Pages whose tables do not carry produced-by markers yet, each being rewritten by its own piece of
 # work: expected to fail until then (an XPASS says the entry can go).
-PENDING = {
-    "README.md": "the README is being rewritten as a user's guide; its result tables get their markers then",
-}
+PENDING: dict[str, str] = {}  # page -> why it may fail for now (xfail); empty: every page must pass
 
 
 def _page_param(p: Path):
