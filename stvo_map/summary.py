@@ -40,7 +40,9 @@ def _intrinsics_line(inp: dict) -> str:
         src = ", ".join(f"{v}" for v in src.values() if v not in (None, ""))
     note = inp.get("intrinsics_note") or ""
     detail = note.split(": ", 1)[1] if note.startswith("intrinsics: ") and src in ("exif", "calib auto") else ""
-    return f"fx, fy, cx, cy = {k} (source: {src}{'; ' + detail if detail else ''})"
+    detail = detail[len(src):].strip() if detail.startswith(src) else detail  # "calib auto (pinhole, ...)"
+    sep = " " if detail.startswith("(") else "; "  # "calib auto (pinhole, ...)", "exif; EXIF 35 mm ..."
+    return f"fx, fy, cx, cy = {k} (source: {src}{sep + detail if detail else ''})"
 
 
 def start_lines(info: dict, prefix: str = "stvo-map run") -> list[str]:
