@@ -27,10 +27,12 @@ A value whose field of view is outside :data:`PLAUSIBLE_FOV_DEG` is ignored (a w
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -106,26 +108,34 @@ def _positive(v) -> float | None:
     return f if math.isfinite(f) and f > 0 else None
 
 
+@contextlib.contextmanager
+def _pil_image(path: Path) -> Iterator:
+    """Pillow's image of ``path`` (the HEIF opener registered for HEIC/HEIF files); an unreadable
+    or corrupt file, when opened or read inside the block, is an :class:`InputError`."""
+    from PIL import Image, UnidentifiedImageError
+
+    if is_heif(path):
+        _register_heif()
+    try:
+        with Image.open(path) as im:
+            yield im
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise InputError(f"cannot read image {path}: not an image or corrupt ({e.__class__.__name__})") from e
+
+
 def read_meta(path: str | os.PathLike) -> ImageMeta:
     """Size, orientation and focal-length tags of an image file (header only, no pixel decoding).
 
     Raises:
         InputError: not a readable image.
     """
-    from PIL import Image, UnidentifiedImageError
-
     path = Path(path)
-    if is_heif(path):
-        _register_heif()
-    try:
-        with Image.open(path) as im:
-            size = im.size
-            # Pillow's PNG reader decodes the whole image to look for an eXIf chunk: formats that
-            # carry EXIF in their header only (PNG frames of datasets are read at full speed)
-            exif = im.getexif() if im.format in EXIF_FORMATS else None
-            sub = exif.get_ifd(EXIF_IFD_TAG) if exif else {}
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
-        raise InputError(f"cannot read image {path}: not an image or corrupt ({e.__class__.__name__})") from e
+    with _pil_image(path) as im:
+        size = im.size
+        # Pillow's PNG reader decodes the whole image to look for an eXIf chunk: formats that
+        # carry EXIF in their header only (PNG frames of datasets are read at full speed)
+        exif = im.getexif() if im.format in EXIF_FORMATS else None
+        sub = exif.get_ifd(EXIF_IFD_TAG) if exif else {}
     orientation = exif.get(ORIENTATION_TAG, 1) if exif else 1
     try:
         orientation = int(orientation)
@@ -178,14 +188,8 @@ def read_upright(path: str | os.PathLike, meta: ImageMeta | None = None) -> np.n
 
     path = Path(path)
     if is_heif(path):
-        from PIL import Image
-
-        _register_heif()
-        try:
-            with Image.open(path) as im:
-                rgb = np.asarray(im.convert("RGB"))
-        except OSError as e:
-            raise InputError(f"cannot read image {path}: not an image or corrupt ({e.__class__.__name__})") from e
+        with _pil_image(path) as im:
+            rgb = np.asarray(im.convert("RGB"))
         return np.ascontiguousarray(rgb[..., ::-1])
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
