@@ -71,10 +71,11 @@ def evaluate(config: str, rows: list[tuple[str, str, str | None]], out: Path, si
     """``{sequence: {row label: run metrics}}`` for ``rows`` = ``[(label, matcher, weights or None)]``."""
     import yaml
 
+    from stvo.train.config import DataConfig
     from stvo.train.real_scenes import parse_entries, write_view
 
     raw = (yaml.safe_load(Path(config).read_text()) or {}).get("data", {})
-    entries = [e for e in parse_entries(raw.get("real", []), raw.get("real_root", "../shared/data")) if e.val]
+    entries = [e for e in parse_entries(raw.get("real", []), raw.get("real_root", DataConfig().real_root)) if e.val]
     if sequences:
         entries = [e for e in entries if e.name in sequences]
     res: dict = {}

@@ -54,7 +54,9 @@ class DataConfig:
     hue: float = 0.127  # DROID: hue jitter 0.4 / pi
     grayscale_prob: float = 0.1  # DROID: random grayscale p = 0.1
     # Real sequences with ground truth and their train / validation frame ranges (stvo.train.real_scenes)
-    real_root: str = "../shared/data"  # the folder data.real paths are relative to (relative: to the current folder)
+    # the folder data.real paths are relative to (relative: to the current folder); a training
+    # config with data.real sets it to where the benchmark sequences are (configs/train/real.yaml)
+    real_root: str = ""
     real: list = field(default_factory=list)  # [{name, kind: tartanair|tum|kitti, path, train: [a, b], val: [a, b]}]
     real_val_clips: int = 4  # fixed validation clips per real validation range
     # Share of training clips drawn from the real sequences (each sequence equally often); 0: every

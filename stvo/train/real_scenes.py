@@ -2,7 +2,7 @@
 
 Each entry of ``data.real`` names one sequence and the frames of it that train and that validate::
 
-    real_root: ../shared/data            # entries' paths are relative to it (relative: to the current folder)
+    real_root: /data/benchmarks          # entries' paths are relative to it (relative: to the current folder)
     real:
       - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}
       - {name: 7scenes, kind: tum, path: 7scenes/seq_0000_0399, train: [0, 240], val: [240, 400]}
