@@ -56,29 +56,31 @@ def exit_code_for(signum: int | None) -> int:
     return EXIT_SIGTERM if signum == signal.SIGTERM else EXIT_SIGINT
 
 
-class StopRequested(KeyboardInterrupt):
+class _SignalInterrupt(KeyboardInterrupt):
+    """An interrupt caused by signal ``signum``; :attr:`exit_code` is the shell's 128 + signal."""
+
+    def __init__(self, message: str, signum: int | None):
+        super().__init__(message)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return exit_code_for(self.signum)
+
+
+class StopRequested(_SignalInterrupt):
     """Raised by :func:`check_stop` at a unit boundary after the first signal; the command catches
     it, writes what is complete (``partial: true``) and exits with :attr:`exit_code`."""
 
     def __init__(self, signum: int | None = None):
-        super().__init__(f"stopped by {_describe(signum)}")
-        self.signum = signum
-
-    @property
-    def exit_code(self) -> int:
-        return exit_code_for(self.signum)
+        super().__init__(f"stopped by {_describe(signum)}", signum)
 
 
-class Aborted(KeyboardInterrupt):
+class Aborted(_SignalInterrupt):
     """Raised by the handler itself at the second signal: abort at once."""
 
     def __init__(self, signum: int | None = None):
-        super().__init__(f"aborted by a second {_describe(signum)}")
-        self.signum = signum
-
-    @property
-    def exit_code(self) -> int:
-        return exit_code_for(self.signum)
+        super().__init__(f"aborted by a second {_describe(signum)}", signum)
 
 
 def _describe(signum: int | None) -> str:
