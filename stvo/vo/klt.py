@@ -166,6 +166,27 @@ def _lk_params(levels: int = LK_LEVELS) -> dict:
                 criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, LK_ITERATIONS, LK_EPS))
 
 
+def track_forward_backward(prev: np.ndarray, grey: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal LK of ``pts`` ``(N, 2)`` float32 from ``prev`` into ``grey`` (both ``(H, W)``
+    uint8), checked backwards (Kalal et al., ICPR 2010).
+
+    Returns:
+        ``(xy (N, 2), ok (N,) bool)``: the tracked positions in ``grey``; ``ok`` where both
+        directions converged, the round trip ends within :data:`MAX_FB_ERROR_PX` of the start and
+        the point lies inside ``grey``.
+    """
+    import cv2
+
+    lk = _lk_params()
+    fwd, st, _ = cv2.calcOpticalFlowPyrLK(prev, grey, pts.reshape(-1, 1, 2), None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, prev, fwd, None, **lk)
+    fwd, back = fwd.reshape(-1, 2), back.reshape(-1, 2)
+    H, W = grey.shape[:2]
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - pts.reshape(-1, 2), axis=1) < MAX_FB_ERROR_PX)
+    ok &= (fwd[:, 0] >= 0) & (fwd[:, 0] <= W - 1) & (fwd[:, 1] >= 0) & (fwd[:, 1] <= H - 1)
+    return fwd, ok
+
+
 class KLTTracker:
     """Online KLT tracker (module docstring).
 
@@ -204,8 +225,6 @@ class KLTTracker:
 
     def push(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Track into the next frame ``grey`` ((H, W) uint8); returns its ``(ids (M,), xy (M, 2))``."""
-        import cv2
-
         grey = np.ascontiguousarray(grey)
         H, W = grey.shape[:2]
         k = self._k
@@ -213,13 +232,7 @@ class KLTTracker:
             self.tracks.image_size = (W, H)
             self._spacing = max(2, int(round(self.spacing * max(W, H))))
         elif len(self._pts):
-            lk = _lk_params()
-            p0 = self._pts.reshape(-1, 1, 2)
-            fwd, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, grey, p0, None, **lk)
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev, fwd, None, **lk)
-            fwd, back = fwd.reshape(-1, 2), back.reshape(-1, 2)
-            ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - self._pts, axis=1) < MAX_FB_ERROR_PX)
-            ok &= (fwd[:, 0] >= 0) & (fwd[:, 0] <= W - 1) & (fwd[:, 1] >= 0) & (fwd[:, 1] <= H - 1)
+            fwd, ok = track_forward_backward(self._prev, grey, self._pts)
             self._keep(ok)
             self._pts = fwd[ok].astype(np.float32)
             if self.anchor_max_shift is not None:

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from stvo.vo.klt import CORNER_QUALITY, CORNER_SPACING, LK_EPS, LK_ITERATIONS, LK_LEVELS, LK_WINDOW, MAX_FB_ERROR_PX
+from stvo.vo.klt import CORNER_QUALITY, CORNER_SPACING, track_forward_backward
 
 STATES = ("ok", "weak", "lost")
 _RANK = {s: i for i, s in enumerate(STATES)}
@@ -96,14 +96,7 @@ class TrackingQuality:
         p0 = self._corners
         if p0 is None or len(p0) == 0:
             return 0
-        lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=LK_LEVELS,
-                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, LK_ITERATIONS, LK_EPS))
-        fwd, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, grey, p0.reshape(-1, 1, 2), None, **lk)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev, fwd, None, **lk)
-        fwd, back = fwd.reshape(-1, 2), back.reshape(-1, 2)
-        H, W = grey.shape
-        ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - p0, axis=1) < MAX_FB_ERROR_PX)
-        ok &= (fwd[:, 0] >= 0) & (fwd[:, 0] <= W - 1) & (fwd[:, 1] >= 0) & (fwd[:, 1] <= H - 1)
+        fwd, ok = track_forward_backward(self._prev, grey, p0)
         a, b = p0[ok], fwd[ok]
         if len(a) < 8:  # the 8-point minimum of a fundamental matrix
             return 0
