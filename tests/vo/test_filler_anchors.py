@@ -69,7 +69,7 @@ def test_filler_after_a_stop_keeps_the_interpolation(stop_policy):
 def test_vo_stopped_at_terminate_fills_by_interpolation(stop_policy):
     """A stop requested before terminate: the keyframes are the same as without it, the frames
     between them are interpolated (not refined), every pose finite, the result partial."""
-    from conftest import run_vo
+    from tests.vo.conftest import run_vo
 
     from stvo.data.frame import Frame
     from stvo.data.synthetic import SynthConfig, render_sequence
