@@ -1,0 +1,91 @@
+"""Parameters of the global optimization (:mod:`stvo.globalopt`), with the origin of each value."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass
+class GlobalOptConfig:
+    """Retrieval, geometric verification, pose graph and global bundle adjustment (package docstring)."""
+
+    # Run the stage at all (``stvo-map run --no-global-opt`` turns it off).
+    enabled: bool = True
+
+    # --- local features (stvo.globalopt.features) ---
+    # SIFT keypoints per keyframe (OpenCV; COLMAP extracts up to 8192 on full-size photos, the
+    # keyframes here are at the VO's working size of about 0.2 Mpixel, where ~1000 cover the image).
+    max_features: int = 1000
+    # Lowe's ratio test (Lowe, IJCV 2004, section 7.1: 0.8 rejects 90 % of the false matches and
+    # 5 % of the correct ones), applied in both directions (mutual nearest neighbours).
+    ratio: float = 0.8
+
+    # --- retrieval (stvo.globalopt.retrieval) ---
+    # VLAD vocabulary size (Jegou et al., CVPR 2010, use 16-256; NetVLAD's 64), trained by k-means
+    # (faiss) on the run's own keyframe descriptors; fewer when the run has too few descriptors
+    # (at least VOCAB_POINTS_PER_CENTROID per centre).
+    vocabulary: int = 64
+    # Candidates retrieved per keyframe (MASt3R-SLAM retrieves 3, DPV-SLAM's image retrieval a few;
+    # each is verified geometrically, so a few more cost little and catch more revisits).
+    top_k: int = 5
+    # Loop candidates in the same segment must be at least this many keyframes apart: nearer ones
+    # share the VO's sliding window (frontend_window = 25 keyframes of edges reach back, but the
+    # motion between keyframes a few apart is already measured directly by the VO's dense BA).
+    temporal_exclude: int = 8
+    # Smallest cosine similarity of two global descriptors for a pair to be verified at all.
+    min_similarity: float = 0.1
+
+    # --- geometric verification (stvo.globalopt.verify) ---
+    # PnP RANSAC inlier distance in pixels at the working size (COLMAP's two-view and absolute pose
+    # default max_error is 4 px at full size; SIFT at ~0.2 Mpixel localises to about a pixel).
+    pnp_px: float = 3.0
+    # A verified pair needs this many PnP inliers (ORB-SLAM accepts a loop with 40 matches after its
+    # Sim3 guided search, 20 before it) and this share of the putative matches.
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.25
+    # The pair is posed both ways (i's depths -> j's pixels and j's -> i's); the two estimates must
+    # agree to these (degrees, and relative scale as |log|): a false match rarely agrees with itself.
+    max_rotation_disagreement_deg: float = 2.0
+    max_scale_disagreement: float = 0.1
+    # Pixels whose VO confidence is at most this give no 3D point (0: the filled, unmeasured cells of
+    # the sparse frontend's depth have confidence 0).
+    min_depth_confidence: float = 0.0
+
+    # --- pose graph (stvo.globalopt.pose_graph) ---
+    # Standard deviations of an odometry edge (VO relative pose between consecutive keyframes):
+    # rotation (rad), translation (as a fraction of the median keyframe step), log-scale.
+    # ORB-SLAM's essential graph weights every edge alike; the VO's relative poses are measured by
+    # hundreds of pixels each, so 0.01 (0.6 degrees, 1 % of a step) is their order of accuracy.
+    odometry_sigma_rot: float = 0.01
+    odometry_sigma_trans: float = 0.01
+    odometry_sigma_scale: float = 0.01
+    # A loop / relocalization edge from one PnP: twice the odometry sigmas (one image pair against
+    # the VO's many; Gaussian, stvo.globalopt.pose_graph says why).
+    loop_sigma_factor: float = 2.0
+    # An odometry edge across a lost frame (a cut) is kept only as a weak link (sigmas times this),
+    # so that a segment no verified edge links keeps the VO's placement instead of floating.
+    break_sigma_factor: float = 1000.0
+    # Loop edges whose whitened error after the first solve exceeds this (chi-square, 7 degrees of
+    # freedom at 99.9 %: 24.3) are dropped and the graph solved again.
+    max_loop_chi2: float = 24.3
+
+    # --- global bundle adjustment (stvo.globalopt.bundle) ---
+    bundle_adjust: bool = True
+    # LM iterations (stvo.geom.point_ba) and Huber threshold (px): SIFT keypoints at the working size
+    # are good to about a pixel.
+    ba_iterations: int = 20
+    ba_huber_px: float = 2.0
+    # Rounds of variance component estimation between the feature reprojections and the priors on
+    # the pose graph's relative poses (stvo.geom.point_ba.point_ba_vce).
+    ba_vce_rounds: int = 3
+    # Consecutive keyframes whose features are matched for the tracks (besides the verified loops).
+    ba_neighbours: int = 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# faiss k-means: at least this many training descriptors per centre (faiss warns below 39).
+VOCAB_POINTS_PER_CENTROID = 39
+# k-means iterations (faiss' default is 25) and seed.
+KMEANS_ITERATIONS = 20
+KMEANS_SEED = 1234

@@ -1,0 +1,223 @@
+"""The global-optimization stage: VO keyframes and trajectory in, corrected ones out.
+
+Steps (package docstring): features per keyframe, VLAD retrieval of candidate pairs (not temporal
+neighbours of one segment; across a cut every pair is a candidate, and the keyframes on both sides
+of each cut are always tried), geometric verification, segments placed by their relocalization
+edges, the Sim(3) pose graph, the optional global bundle adjustment, then the keyframes take the
+optimised poses (their inverse depths divided by the node's scale) and every ordinary frame keeps
+its VO pose relative to its reference keyframe (the last keyframe at or before it in its segment,
+else the first after it).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from stvo.globalopt import sim3
+from stvo.globalopt.config import GlobalOptConfig
+from stvo.globalopt.features import extract
+from stvo.globalopt.pose_graph import Edge, optimize
+from stvo.globalopt.retrieval import candidates, train_vocabulary, vlad
+from stvo.globalopt.segments import UnionFind, segment_of
+from stvo.globalopt.verify import PairEstimate, verify_pair
+
+# Keyframes on each side of a cut that are always tried against each other (besides retrieval).
+CUT_NEIGHBOURS = 2
+
+
+@dataclass
+class GlobalOptResult:
+    """Output of :func:`global_optimize`.
+
+    Attributes:
+        keyframes: the corrected :class:`~stvo.vo.keyframe_set.KeyframeSet` (poses, inverse depths).
+        T_wc: (N, 4, 4) camera-to-world pose of every frame.
+        record: ``run.json`` ``global_opt`` (seconds, counts, segments, verified edges).
+        warnings: what the user should know (segments left apart).
+    """
+
+    keyframes: object
+    T_wc: np.ndarray
+    record: dict
+    warnings: list[str] = field(default_factory=list)
+
+
+def _odometry_sigmas(cfg: GlobalOptConfig, step: float) -> np.ndarray:
+    r, t, s = cfg.odometry_sigma_rot, cfg.odometry_sigma_trans * step, cfg.odometry_sigma_scale
+    return np.array([r, r, r, t, t, t, s], np.float64)
+
+
+def _place_segments(X: np.ndarray, seg: np.ndarray, pairs: list[PairEstimate]):
+    """Initial guess: each segment linked to an earlier-placed one moved rigidly (a similarity) so
+    that its strongest such edge holds exactly. Returns ``(X, UnionFind over segments)``."""
+    n_seg = int(seg.max()) + 1 if len(seg) else 0
+    uf = UnionFind(n_seg)
+    X = X.copy()
+    for g in range(1, n_seg):
+        links = [p for p in pairs if (seg[p.i] == g) != (seg[p.j] == g) and max(seg[p.i], seg[p.j]) == g]
+        if not links:
+            continue
+        best = max(links, key=lambda p: p.inliers)
+        a, b = (best.i, best.j) if seg[best.i] < g else (best.j, best.i)  # a earlier, b in g
+        S_ab = sim3.inverse(best.S_ji) if a == best.i else best.S_ji  # b's points -> a's points
+        C = X[a] @ S_ab @ sim3.inverse(X[b])  # world correction of segment g
+        X[seg == g] = C @ X[seg == g]
+        for p in links:
+            uf.union(int(seg[p.i]), int(seg[p.j]))
+    return X, uf
+
+
+def _reference_keyframes(n_frames: int, frame_index: np.ndarray, frame_seg: np.ndarray, kf_seg: np.ndarray) -> np.ndarray:
+    """(N,) the reference keyframe of every frame (class docstring)."""
+    ref = np.empty(n_frames, np.int64)
+    order = np.argsort(frame_index, kind="stable")
+    fi = frame_index[order]
+    for f in range(n_frames):
+        same = order[kf_seg[order] == frame_seg[f]]
+        if len(same) == 0:  # a segment without keyframes: the last keyframe before it (or the first)
+            ref[f] = order[max(int(np.searchsorted(fi, f, side="right")) - 1, 0)]
+            continue
+        before = same[frame_index[same] <= f]
+        ref[f] = before[-1] if len(before) else same[0]
+    return ref
+
+
+def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
+                    config: GlobalOptConfig | None = None, progress=None) -> GlobalOptResult:
+    """Loop closure, relocalization and global optimization of one VO run.
+
+    Args:
+        keyframes: the VO's :class:`~stvo.vo.keyframe_set.KeyframeSet`.
+        T_wc: (N, 4, 4) camera-to-world pose of every tracked frame (``keyframes.frame_index`` index it).
+        cuts: tracked-stream indices of the lost frames (:func:`stvo.globalopt.segments.cut_frames`).
+        config: :class:`GlobalOptConfig`.
+        progress: optional ``progress(step_name, done, total)`` callback.
+    Returns:
+        :class:`GlobalOptResult` (when there is nothing to do, the inputs unchanged).
+    """
+    cfg = config or GlobalOptConfig()
+    t0 = time.perf_counter()
+    T_wc = np.asarray(T_wc, np.float64)
+    cuts = np.zeros(0, np.int64) if cuts is None else np.asarray(cuts, np.int64)
+    K, N = len(keyframes), len(T_wc)
+    fidx = np.asarray(keyframes.frame_index, np.int64)
+    seg = segment_of(fidx, cuts)
+    n_seg = int(seg.max()) + 1
+    seconds: dict[str, float] = {}
+    record = {"keyframes": K, "frames": N, "cuts": cuts.tolist(), "segments_vo": n_seg}
+    say = progress or (lambda *a: None)
+
+    t = time.perf_counter()
+    feats = []
+    for k in range(K):
+        feats.append(extract(keyframes.images[k], keyframes.disps_up[k], keyframes.confidence[k], cfg.max_features,
+                             cfg.min_depth_confidence))
+        say("features", k + 1, K)
+    seconds["features"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    centres = train_vocabulary([f.desc for f in feats], cfg.vocabulary)
+    vec = np.stack([vlad(f.desc, centres) for f in feats])
+
+    def allowed(i: int, j: int) -> bool:
+        return seg[i] != seg[j] or abs(i - j) >= cfg.temporal_exclude
+
+    cand = {(i, j): s for i, j, s in candidates(vec, cfg.top_k, allowed) if s >= cfg.min_similarity}
+    for c in cuts:  # the keyframes on both sides of each cut
+        before = np.nonzero(fidx < c)[0][-CUT_NEIGHBOURS:]
+        after = np.nonzero(fidx >= c)[0][:CUT_NEIGHBOURS]
+        for i in before:
+            for j in after:
+                if seg[i] != seg[j]:
+                    cand.setdefault((int(i), int(j)), float(vec[i] @ vec[j]))
+    seconds["retrieval"] = time.perf_counter() - t
+    record["vocabulary"] = int(len(centres))
+    record["candidates"] = len(cand)
+
+    t = time.perf_counter()
+    size = keyframes.image_size
+    pairs: list[PairEstimate] = []
+    for n, (i, j) in enumerate(sorted(cand)):
+        p = verify_pair(i, j, feats[i], feats[j], keyframes.intrinsics[i], keyframes.intrinsics[j], size, cfg)
+        if p is not None:
+            pairs.append(p)
+        say("verification", n + 1, len(cand))
+    seconds["verification"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    X0 = T_wc[fidx].copy()  # (K, 4, 4) camera-to-world, scale 1
+    steps = np.linalg.norm(np.diff(X0[:, :3, 3], axis=0), axis=1)
+    step = float(np.median(steps[steps > 0])) if np.any(steps > 0) else 1.0
+    sig = _odometry_sigmas(cfg, step)
+    edges: list[Edge] = []
+    for k in range(K - 1):
+        S = sim3.inverse(X0[k]) @ X0[k + 1]
+        cut = seg[k] != seg[k + 1]
+        edges.append(Edge(k, k + 1, S, sig * (cfg.break_sigma_factor if cut else 1.0),
+                          "break" if cut else "odometry"))
+    loop_start = len(edges)
+    for p in pairs:
+        edges.append(Edge(p.i, p.j, sim3.inverse(p.S_ji), sig * cfg.loop_sigma_factor, "loop"))
+    X_init, uf = _place_segments(X0, seg, pairs)
+    if len(pairs):
+        res = optimize(X_init, edges, cfg.max_loop_chi2)
+        X = res.X
+        kept = [pairs[n - loop_start] for n in res.kept]
+        removed = [pairs[n - loop_start] for n in res.removed]
+        graph_error = res.error
+    else:
+        X, kept, removed, graph_error = X_init, [], [], (0.0, 0.0)
+    seconds["pose_graph"] = time.perf_counter() - t
+    uf = UnionFind(n_seg)  # the segments joined by the edges that were kept
+    for p in kept:
+        uf.union(int(seg[p.i]), int(seg[p.j]))
+    comp = uf.components()
+
+    new_T = X.copy()
+    s_kf = sim3.scale(X)
+    new_T[:, :3, :3] = sim3.rotation(X)
+    ba_record = None
+    if cfg.bundle_adjust and kept:
+        from stvo.globalopt.bundle import global_bundle_adjust
+
+        t = time.perf_counter()
+        new_T, s_kf, ba_record = global_bundle_adjust(keyframes, feats, new_T, s_kf, seg, kept, cfg)
+        seconds["bundle_adjustment"] = time.perf_counter() - t
+
+    # ordinary frames: their VO pose relative to the reference keyframe, in its corrected units
+    kf_raw = np.searchsorted(cuts, fidx, side="right")
+    f_raw = np.searchsorted(cuts, np.arange(N), side="right")
+    ref = _reference_keyframes(N, fidx, f_raw, kf_raw)
+    rel = np.einsum("nij,njk->nik", sim3.inverse(T_wc[fidx][ref]), T_wc)  # (N, 4, 4) frame in its keyframe
+    rel[:, :3, 3] *= s_kf[ref][:, None]
+    out_T = np.einsum("nij,njk->nik", new_T[ref], rel)
+    out_T[fidx] = new_T
+
+    kf = replace(keyframes, T_wc=new_T, disps=(keyframes.disps / s_kf[:, None, None]).astype(np.float32),
+                 disps_up=(keyframes.disps_up / s_kf[:, None, None]).astype(np.float32))
+    seconds["total"] = time.perf_counter() - t0
+    n_final = int(comp.max()) + 1
+    loops = [p for p in kept if seg[p.i] == seg[p.j]]
+    relocs = [p for p in kept if seg[p.i] != seg[p.j]]
+    spans = []
+    for g in range(n_final):
+        members = np.nonzero(comp[seg] == g)[0]
+        spans.append({"keyframes": int(len(members)), "first_frame": int(fidx[members].min()),
+                      "last_frame": int(fidx[members].max())})
+    record.update({
+        "seconds": {k: round(v, 4) for k, v in seconds.items()},
+        "verified": len(pairs), "loops": len(loops), "relocalizations": len(relocs), "rejected": len(removed),
+        "segments": n_final, "merged": n_seg - n_final, "segment_spans": spans,
+        "graph_error": [round(e, 6) for e in graph_error],
+        "scale_range": [round(float(s_kf.min()), 6), round(float(s_kf.max()), 6)],
+        "edges": [p.record() | {"kind": "loop" if seg[p.i] == seg[p.j] else "relocalization"} for p in kept],
+        "bundle_adjustment": ba_record,
+    })
+    warnings = []
+    if n_final > 1:
+        warnings.append(f"the trajectory is {n_final} segments that no verified match links (frames "
+                        + ", ".join(f"{s['first_frame']}-{s['last_frame']}" for s in spans)
+                        + "): their relative placement is the VO's, across a lost frame")
+    return GlobalOptResult(kf, out_T, record, warnings)
