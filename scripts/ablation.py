@@ -29,6 +29,21 @@ Usage::
 
 With ``--real-val`` the table has the real validation flow EPE (the trainer's real held-out clips)
 and the ATE of every real validation sequence.
+
+Without fine-tuning (``--from-weights STVO_WEIGHTS``): the rows are the trained checkpoints as the
+architecture allows, evaluated on the same held-out clips and VO runs:
+
+    DROID-VO      ``--base`` as it is (TPM and SAM off)
+    + TPM         the STVO weights with the SAM left out (its parameters dropped, the context
+                  features reach the update operator unchanged, as in DROID-VO)
+    + SAM         the STVO weights with the TPM left out (the correlation features reach the GRU
+                  unchanged)
+    STVO          the STVO weights as they are
+    ``--weights LABEL=PATH`` adds a row per further checkpoint (its network flags from the file)::
+
+    OMP_NUM_THREADS=1 .venv/bin/python scripts/ablation.py --base checkpoints/stvo_base.pth \
+        --from-weights checkpoints/stvo.pth --config configs/train/real.yaml --real-val configs/train/real.yaml \
+        --vo-size 160x120 --out runs/ablation_real
 """
 from __future__ import annotations
 
@@ -93,6 +108,75 @@ def finetune(row: Row, args) -> dict:
     return Trainer(cfg, log=(lambda m: None) if args.quiet else print).run()
 
 
+# Rows of --from-weights: which modules of the STVO checkpoint each keeps (None: the --base file as it is)
+FROM_WEIGHTS_MODULES = {"base": None, "tpm": (True, False), "sam": (False, True), "stvo": (True, True)}
+
+
+def weights_path(row: Row, args) -> Path:
+    """The checkpoint a row evaluates: its fine-tuned weights, or a checkpoint evaluated as it is
+    (``args.row_weights``: ``--weights`` rows, ``--base`` for the base row of ``--from-weights``)."""
+    given = getattr(args, "row_weights", {})
+    return Path(given[row.key]) if row.key in given else Path(args.out) / row.key / "checkpoints" / "weights.pth"
+
+
+def derive_weights(row: Row, args) -> dict:
+    """Write the ``--from-weights`` checkpoint of a row: the STVO weights loaded into the network
+    with the row's modules (a module left out drops its parameters); ``{"what": ...}``."""
+    from stvo.net.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+    from stvo.net.stvonet import STVOConfig
+
+    mods = FROM_WEIGHTS_MODULES[row.key]
+    if mods is None:
+        return {"what": f"{args.base} as it is", "weights": str(args.base)}
+    _, _, stored = read_checkpoint(args.from_weights)  # the STVO file's network config, modules switched below
+    cfg = STVOConfig.from_dict(stored) if stored else STVOConfig()
+    if (mods[0] and not cfg.tpm) or (mods[1] and not cfg.sam):
+        from stvo.errors import InputError
+        raise InputError(f"{args.from_weights} has no {'TPM' if mods[0] and not cfg.tpm else 'SAM'} for the row {row.label!r}")
+    cfg.tpm, cfg.sam = mods
+    model, report = load_checkpoint(args.from_weights, config=cfg)
+    out = weights_path(row, args)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    left = [m for m, on in (("SAM", mods[1]), ("TPM", mods[0])) if not on]
+    save_checkpoint(out, model, extra={"derived_from": str(args.from_weights), "left_out": left,
+                                       "dropped_parameters": len(report.unexpected)})
+    return {"what": f"{args.from_weights}" + (f" with the {' and '.join(left)} left out" if left else " as it is"),
+            "weights": str(out), "source": str(args.from_weights)}
+
+
+def validate_weights(path: Path, args) -> dict:
+    """The trainer's validation of a checkpoint (no training): held-out synthetic clips and the real
+    validation clips of ``--config`` (flow EPE, ATE), as :meth:`stvo.train.trainer.Trainer.validate`."""
+    from stvo.net.checkpoint import load_checkpoint
+    from stvo.train.config import load_config
+    from stvo.train.trainer import Trainer, load_val_scenes, validation_clips
+
+    cfg = load_config(args.config)
+    if args.cache_dir:
+        cfg.data.cache_dir = args.cache_dir
+    model, _ = load_checkpoint(path)
+    cfg.model.tpm, cfg.model.sam = model.config.tpm, model.config.sam
+    cfg.model.sam_depth = "gt" if model.config.sam_depth == "external" else "ba"
+    tr = Trainer(cfg, log=lambda m: None)
+    val, real = validation_clips(cfg, *load_val_scenes(cfg), tr.device)
+    return tr.validate(model.to(tr.device), val, real)
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _previous_rows(out: Path) -> dict:
+    """Rows of an earlier ``ablation.json`` in ``out`` by key (a checkpoint row with the same file
+    hash is not measured again); ``{}`` when there is none."""
+    try:
+        return {r["key"]: r for r in json.loads((out / "ablation.json").read_text())["rows"] if "sha256" in r}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
 def run_vo(row: Row | None, args) -> dict:
     """``stvo-map run`` on the real sequence with the row's fine-tuned weights (``None``: the
     classical ``dis`` matcher with the same VO parameters, the reference row)."""
@@ -100,7 +184,7 @@ def run_vo(row: Row | None, args) -> dict:
         out, matcher = Path(args.out) / "dis" / "vo_tartanair", ["--matcher", "dis"]
     else:
         out = Path(args.out) / row.key / "vo_tartanair"
-        matcher = ["--matcher", "stvo", "--weights", str(Path(args.out) / row.key / "checkpoints" / "weights.pth")]
+        matcher = ["--matcher", "stvo", "--weights", str(weights_path(row, args))]
     cmd = [sys.executable, "-m", "stvo_map.cli", "run", str(args.tartanair), *matcher, "--resize", args.vo_size,
            "--out", str(out), "--quiet", "--device", args.device]
     for kv in VO_SET:
@@ -126,7 +210,7 @@ def run_vo_real(row: Row | None, args) -> dict:
         label, matcher, weights = "dis", "dis", None
     else:
         label, matcher = row.key, "stvo"
-        weights = str(Path(args.out) / row.key / "checkpoints" / "weights.pth")
+        weights = str(weights_path(row, args))
     res = eval_real_val.evaluate(args.real_val, [(label, matcher, weights)], Path(args.out) / "vo_real",
                                  size=args.vo_size, device=args.device, log=(lambda m: None) if args.quiet else print)
     return {name: r[label] for name, r in res.items()}
@@ -183,24 +267,65 @@ def main(argv=None) -> int:
                    help="evaluate the VO on the real validation frames of this training config's data.real "
                         "(e.g. configs/train/real.yaml; scripts/eval_real_val.py) instead of --tartanair; "
                         "use --vo-size 160x120 there")
+    p.add_argument("--from-weights", default="", metavar="STVO_WEIGHTS",
+                   help="no fine-tuning: the rows are --base and these STVO weights with the TPM / SAM left out "
+                        "(rows base, tpm, sam, stvo)")
+    p.add_argument("--weights", action="append", default=[], metavar="LABEL=PATH",
+                   help="a further row: a checkpoint evaluated as it is (repeatable)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
+    if args.from_weights and not Path(args.from_weights).is_file():
+        print(f"ablation: STVO weights not found: {args.from_weights}", file=sys.stderr)
+        return 2
+    if args.from_weights and args.rows == p.get_default("rows"):
+        args.rows = ",".join(FROM_WEIGHTS_MODULES)
+    extra_rows = []
+    args.row_weights = {}
+    for w in args.weights:
+        label, sep, path = w.partition("=")
+        if not sep or not label or not Path(path).is_file():
+            print(f"ablation: --weights wants LABEL=PATH of an existing file, got {w!r}", file=sys.stderr)
+            return 2
+        key = "w_" + "".join(ch if ch.isalnum() else "_" for ch in label.lower())
+        extra_rows.append(Row(key, label, True, True))
+        args.row_weights[key] = path
+    if args.from_weights:
+        args.row_weights["base"] = args.base
     from stvo.errors import InputError
     from stvo.utils.atomic import write_text_atomic
 
     keys = [k.strip() for k in args.rows.split(",") if k.strip()]
-    unknown = [k for k in keys if k not in {r.key for r in ROWS}]
+    known = list(FROM_WEIGHTS_MODULES) if args.from_weights else [r.key for r in ROWS]
+    unknown = [k for k in keys if k not in known]
     if unknown:
-        print(f"ablation: unknown rows {unknown}; known: {[r.key for r in ROWS]}", file=sys.stderr)
+        print(f"ablation: unknown rows {unknown}; known{' with --from-weights' if args.from_weights else ''}: {known}",
+              file=sys.stderr)
         return 2
     if not Path(args.base).is_file():
         print(f"ablation: base weights not found: {args.base}", file=sys.stderr)
         return 2
     results = []
     try:
-        for row in (r for r in ROWS if r.key in keys):
-            s = finetune(row, args)
-            res = {"key": row.key, "label": row.label, "steps": s.get("step"), "val": s.get("val")}
+        prev = _previous_rows(Path(args.out))
+        for row in [r for r in ROWS if r.key in keys] + extra_rows:
+            if args.from_weights or row in extra_rows:  # a trained checkpoint, evaluated as it is
+                if row.key in args.row_weights:
+                    what = {"what": f"{args.row_weights[row.key]} as it is", "weights": str(args.row_weights[row.key])}
+                else:
+                    what = derive_weights(row, args)
+                path = Path(what["weights"])
+                what["sha256"] = _sha256(what.get("source", path))  # the measured weights' origin (same key, same file)
+                old = prev.get(row.key, {})
+                if old.get("sha256") == what["sha256"] and old.get("val") and (args.skip_vo or old.get("vo_real") or old.get("vo")):
+                    results.append({**old, **what, "label": row.label})  # the same weights measured before: reused
+                    print(f"{row.label}: reused from {Path(args.out) / 'ablation.json'}")
+                    continue
+                from stvo.net.checkpoint import read_checkpoint_extra
+                steps = (read_checkpoint_extra(path).get("train") or {}).get("step")
+                res = {"key": row.key, "label": row.label, "steps": steps, "val": validate_weights(path, args), **what}
+            else:
+                s = finetune(row, args)
+                res = {"key": row.key, "label": row.label, "steps": s.get("step"), "val": s.get("val")}
             if not args.skip_vo and row.sam_depth == "ba" and args.real_val:
                 res["vo_real"] = run_vo_real(row, args)
             elif not args.skip_vo and row.sam_depth == "ba" and Path(args.tartanair).is_dir():
@@ -219,7 +344,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     md = table(results)
-    write_text_atomic(out / "ablation.json", json.dumps({"base": str(args.base), "steps": args.steps,
+    write_text_atomic(out / "ablation.json", json.dumps({"base": str(args.base), "steps": None if args.from_weights else args.steps,
                                                          "config": str(args.config), "rows": results}, indent=2) + "\n")
     write_text_atomic(out / "ablation.md", md)
     print(md)

@@ -14,7 +14,7 @@ For every capture folder given (default: every folder under ``../shared/data/cap
    of the reference trajectory's extent (the diagonal of its camera centres' bounding box, over the
    frames scored), the median rotation error of consecutive frames' relative poses (degrees), and,
    where the capture has depth ground truth (7-Scenes, synthetic), the accuracy of the fused mesh
-   (stvo_map.map_reference: Sim(3)-aligned by the keyframes, mean distance to the reference cloud
+   (stvo_map.quality.map_reference: Sim(3)-aligned by the keyframes, mean distance to the reference cloud
    and F-score at 1 % of its extent).
 
 A capture folder is either ``images/`` + ``groundtruth.txt`` (TUM poses, one row per image in
@@ -101,7 +101,7 @@ def trajectory_scores(t, T, ref_t, ref_T) -> dict:
     """ATE (Sim(3), m and % of the reference extent), median relative rotation error (deg), frames scored."""
     from stvo.eval.ate import ate
     from stvo.eval.rpe import rpe
-    from stvo_map.map_metrics import scene_extent
+    from stvo_map.quality.map_metrics import scene_extent
 
     try:
         a = ate(t, T, ref_t, ref_T, align="sim3")
@@ -118,7 +118,7 @@ def map_scores(run_dir: Path, inp: Path) -> dict | None:
     """Accuracy of the fused mesh against the input's depth ground truth (None without depth)."""
     from stvo.data import open_input
     from stvo.geom.mesh_types import Mesh, Points
-    from stvo_map.map_reference import evaluate_against_source
+    from stvo_map.quality.map_reference import evaluate_against_source
     import open3d as o3d
 
     try:
@@ -169,7 +169,7 @@ def run_stvo(inp: Path, gt_file: Path | None, out: Path, max_frames: int | None,
 
 def run_colmap(inp: Path, intrinsics, max_frames: int | None, mapper: str, quiet: bool) -> dict:
     from stvo.data import open_input
-    from stvo_map.colmap_sfm import ColmapSfmConfig, run_sfm
+    from stvo_map.colmap.sfm import ColmapSfmConfig, run_sfm
 
     src = open_input(inp, intrinsics=list(intrinsics), end=max_frames)  # native size, the run's starting camera
     cfg = ColmapSfmConfig(camera_model="SIMPLE_RADIAL", refine_intrinsics=True, mapper=mapper)

@@ -35,7 +35,7 @@ from stvo.data import open_input  # noqa: E402
 from stvo.errors import STVOError  # noqa: E402
 from stvo.io.run_dir import RUN_JSON, RunDir  # noqa: E402
 from stvo.utils.atomic import write_json_atomic  # noqa: E402
-from stvo_map.colmap_check import ColmapSfmConfig, ate_summary, compare_trajectories, path_length, run_sfm  # noqa: E402
+from stvo_map.colmap.check import ColmapSfmConfig, ate_summary, compare_trajectories, path_length, run_sfm  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("STVO_SHARED_DATA", REPO.parent / "shared" / "data"))

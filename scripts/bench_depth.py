@@ -16,7 +16,7 @@ it reports
   (``dense``: MVS plus the BA-prior fill) and on the confident pixels only (``conf``, with their
   share of the image);
 * map F-score (mesh / points, 1 % of the reference extent) of ``fuse_keyframes`` on that depth
-  against the ground-truth cloud (:func:`stvo_map.map_reference.evaluate_against_source`);
+  against the ground-truth cloud (:func:`stvo_map.quality.map_reference.evaluate_against_source`);
 * seconds per keyframe of the MVS sweeps: wall time and process CPU time (the latter is what an
   idle core would take; the wall time depends on the load of a shared machine).
 
@@ -46,7 +46,7 @@ from stvo.vo.keyframe_set import KeyframeSet  # noqa: E402
 def _gt_keyframes(kfs: KeyframeSet, src) -> tuple[KeyframeSet, float]:
     """The keyframes with ground-truth poses and the BA depth in metres (Sim(3) scale of the VO)."""
     from stvo.data.poses import associate_poses
-    from stvo_map.fusion import scale_from_trajectory
+    from stvo_map.fusion.tsdf import scale_from_trajectory
 
     gt_t, gt_T = src.ground_truth()
     T_gt, ok = associate_poses(kfs.timestamps, gt_t, gt_T, 0.02)
@@ -98,8 +98,8 @@ def main() -> int:
     torch.set_num_threads(1)
     from stvo.data import open_input
     from stvo_map.cli import main as cli_main
-    from stvo_map.fusion import FusionConfig, fuse_keyframes
-    from stvo_map.map_reference import evaluate_against_source
+    from stvo_map.fusion.tsdf import FusionConfig, fuse_keyframes
+    from stvo_map.quality.map_reference import evaluate_against_source
     from stvo_map.mvs import MVSConfig, apply_depths, ba_keyframe_depths, refine_keyframe_depths
     from stvo_map.mvs.config import FUSION_MIN_CONSISTENT
 

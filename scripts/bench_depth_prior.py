@@ -10,10 +10,10 @@ the map's standard deviation. Steps:
 1. ``stvo-map run INPUT --matcher dis`` (CPU) unless ``--run-dir`` already holds ``keyframes.npz``;
 2. ground-truth depth of every keyframe from the input (TartanAir / TUM / ETH3D / synthetic);
 3. ``fuse`` without the prior, and with the stand-in prior at each noise level
-   (:func:`stvo_map.fusion.fuse_keyframes` with ``prior_inv_depth``: robust scale / shift fit to the
+   (:func:`stvo_map.fusion.tsdf.fuse_keyframes` with ``prior_inv_depth``: robust scale / shift fit to the
    confident BA depth, fill where the BA confidence is below 0.5, then the consistency filter);
 4. map metrics against the input's ground-truth depth and poses
-   (:func:`stvo_map.map_reference.evaluate_against_source`, metres after the Sim(3) alignment of the
+   (:func:`stvo_map.quality.map_reference.evaluate_against_source`, metres after the Sim(3) alignment of the
    keyframe trajectory): accuracy, completeness, precision / recall / F-score (mesh and points).
 
 Usage:
@@ -66,9 +66,9 @@ def main() -> int:
     torch.set_num_threads(1)
     from stvo.data import open_input
     from stvo_map.cli import main as cli
-    from stvo_map.depth_prior import MIN_CONFIDENCE
-    from stvo_map.fusion import FusionConfig, fuse_keyframes
-    from stvo_map.map_reference import evaluate_against_source, open_reference
+    from stvo_map.fusion.depth_prior import MIN_CONFIDENCE
+    from stvo_map.fusion.tsdf import FusionConfig, fuse_keyframes
+    from stvo_map.quality.map_reference import evaluate_against_source, open_reference
 
     run = Path(args.run_dir)
     t = time.perf_counter()

@@ -1,10 +1,10 @@
 #!/usr/bin/env python
-"""Benchmark of the mapping stage (stvo_map.fusion): time per keyframe of each step, and map quality.
+"""Benchmark of the mapping stage (stvo_map.fusion.tsdf): time per keyframe of each step, and map quality.
 
 A synthetic room (:mod:`stvo.data.synthetic`) is rendered with ground-truth depth; every
 ``--stride``-th frame becomes a keyframe. For each configuration the script times (best of
 ``--repeats`` after one warm-up, robust to other load on a shared CPU) the consistency filter, the
-TSDF integration + mesh extraction, and the whole :func:`stvo_map.fusion.fuse_keyframes`, and measures
+TSDF integration + mesh extraction, and the whole :func:`stvo_map.fusion.tsdf.fuse_keyframes`, and measures
 the F-score at 1 % of the scene extent against the generator's mesh (completeness on its observed part).
 
 Configurations (speed is reported as a ratio to the first, in the same process):
@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from stvo.data.synthetic import SynthConfig, render_sequence  # noqa: E402
 from stvo.utils.atomic import write_text_atomic  # noqa: E402
 from stvo.vo.keyframe_set import KeyframeSet  # noqa: E402
-from stvo_map.fusion import (  # noqa: E402
+from stvo_map.fusion.tsdf import (  # noqa: E402
     VOXEL_PER_MEDIAN_DEPTH,
     FusionConfig,
     consistency_filter,
@@ -43,7 +43,7 @@ from stvo_map.fusion import (  # noqa: E402
     keyframe_depths,
 )
 from stvo.geom.mesh_types import Mesh  # noqa: E402
-from stvo_map.map_metrics import evaluate_map, observed_mesh_samples, scene_extent  # noqa: E402
+from stvo_map.quality.map_metrics import evaluate_map, observed_mesh_samples, scene_extent  # noqa: E402
 
 
 def keyframes(frames: int, height: int, width: int, stride: int):

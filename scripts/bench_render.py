@@ -2,7 +2,7 @@
 """Benchmark of the map renderers (viewers): ray casting (the default) vs Open3D's OffscreenRenderer.
 
 A synthetic room (``stvo.data.synthetic``, 20 frames at 120x160, ground-truth depths) is fused into
-a TSDF mesh (``stvo_map.fusion``); the overview view of it is rendered at several image sizes with
+a TSDF mesh (``stvo_map.fusion.tsdf``); the overview view of it is rendered at several image sizes with
 
 * ``raycast``: :func:`viewers.raycast_renderer.render_mesh` (back-face culling on, the default);
 * ``raycast-nocull``: the same without culling (one ray cast per pixel);
@@ -51,7 +51,7 @@ def main() -> None:
 
     from stvo.data.synthetic import SynthConfig, render_sequence
     from stvo.vo.keyframe_set import KeyframeSet
-    from stvo_map.fusion import FusionConfig, fuse_keyframes
+    from stvo_map.fusion.tsdf import FusionConfig, fuse_keyframes
     from viewers.map_render import MapRenderConfig, default_camera
     from viewers.o3d_renderer import offscreen_available, render_open3d
     from viewers.raycast_renderer import RasterConfig, render_mesh

@@ -234,7 +234,7 @@ def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
 
 
 def colmap_real(src) -> dict:
-    from stvo_map.colmap_check import ColmapSfmConfig, run_sfm
+    from stvo_map.colmap.check import ColmapSfmConfig, run_sfm
 
     t, c = time.perf_counter(), time.process_time()
     sfm = run_sfm(src, ColmapSfmConfig(num_threads=COLMAP_THREADS), progress=False)

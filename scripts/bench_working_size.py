@@ -61,7 +61,7 @@ def sequences(max_frames: int) -> dict[str, dict]:
 def extent(gt_file: Path, timestamps) -> float:
     """Bounding-box diagonal of the reference camera centres at ``timestamps`` (the frames scored)."""
     from stvo.data import read_trajectory
-    from stvo_map.map_metrics import scene_extent
+    from stvo_map.quality.map_metrics import scene_extent
 
     t, T = read_trajectory(gt_file)
     idx = np.abs(t[:, None] - np.asarray(timestamps)[None, :]).argmin(0)

@@ -37,8 +37,8 @@ CONFIG_SOURCE = REPO / "stvo" / "vo" / "config.py"
 SECTIONS = {"dense": ("VOConfig", None), "sparse": ("SparseConfig", "sparse"), "refine": ("TrackRefineConfig", "refine"),
             "dis": ("DISConfig", "dis"), "stvo": ("STVOMatcherConfig", "stvo")}
 # ... and the mapping's settings (described by the "Attributes:" section of their docstrings).
-MAP_SECTIONS = {"mvs": ("stvo_map.mvs.config", "MVSConfig"), "fusion": ("stvo_map.fusion", "FusionConfig"),
-                "calib": ("stvo_map.self_calib", "SelfCalibConfig")}
+MAP_SECTIONS = {"mvs": ("stvo_map.mvs.config", "MVSConfig"), "fusion": ("stvo_map.fusion.tsdf", "FusionConfig"),
+                "calib": ("stvo_map.calib.self_calib", "SelfCalibConfig")}
 # Columns of the presets table: (header, dotted VOConfig field).
 PRESET_COLUMNS = [("frontend", "frontend"), ("filter", "filter_thresh"), ("warmup", "warmup"),
                   ("keyframe", "keyframe_thresh"), ("frontend dist.", "frontend_thresh"), ("window", "frontend_window"),

@@ -19,10 +19,10 @@ from stvo.io.run_dir import (CAMERAS_FILE, COLMAP_DIR, DEPTHS_FILE, MAP_JSON, NE
                              RunDir, mesh_file)
 from stvo.utils.atomic import write_text_atomic
 from stvo.utils.interrupt import StopRequested, stop_requested
-from stvo_map.colmap_export import write_colmap
-from stvo_map.export import MESH_FORMATS, write_camera_scene, write_mesh, write_point_cloud
-from stvo_map.fusion import FusionConfig, fuse_keyframes, scale_keyframes
-from stvo_map.nerfstudio_export import write_nerfstudio
+from stvo_map.export.colmap import write_colmap
+from stvo_map.export.mesh import MESH_FORMATS, write_camera_scene, write_mesh, write_point_cloud
+from stvo_map.export.nerfstudio import write_nerfstudio
+from stvo_map.fusion.tsdf import FusionConfig, fuse_keyframes, scale_keyframes
 
 
 def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = True, depths: bool = True) -> list[str]:
@@ -156,10 +156,10 @@ def fuse_run(
         formats: mesh formats among ``ply``, ``glb``, ``obj``.
         colmap / nerfstudio: also write ``out/colmap`` / ``out/nerfstudio``.
         scale: multiply depths and positions; ``scale_from``: compute it from a reference
-            (trajectory file or COLMAP model, :mod:`stvo_map.metric_scale`) instead.
+            (trajectory file or COLMAP model, :mod:`stvo_map.quality.metric_scale`) instead.
         reference: a dataset input with ground-truth depth and poses (TartanAir, TUM RGB-D,
             ETH3D, synthetic): the map is Sim(3)-aligned to it by the trajectories and its metrics
-            (:func:`stvo_map.map_reference.evaluate_against_source`) go to ``map.json["metrics"]``.
+            (:func:`stvo_map.quality.map_reference.evaluate_against_source`) go to ``map.json["metrics"]``.
         reference_threshold: precision / recall distance in metres (None: 1 % of the extent).
         reference_frames: most ground-truth frames in the reference cloud (None: the default).
         depth: keyframe depth to fuse: ``"ba"`` (the VO's, as in ``keyframes.npz``), ``"mvs"``
@@ -170,9 +170,9 @@ def fuse_run(
         depth_prior: a monocular depth model with ``infer(images_bgr) -> (K, H, W)`` relative
             inverse depth (:class:`stvo.net.depth_anything.DepthAnything`), run once on the
             keyframe images and used where the keyframe depth has low confidence
-            (:mod:`stvo_map.depth_prior`); None: the keyframe depth only.
-        mvs_size: pixel budget of MVS and fusion (:mod:`stvo_map.map_size`; ``fuse --mvs-size``
-            defaults to :data:`~stvo_map.map_size.MVS_PIXEL_BUDGET`): larger keyframes are resized
+            (:mod:`stvo_map.fusion.depth_prior`); None: the keyframe depth only.
+        mvs_size: pixel budget of MVS and fusion (:mod:`stvo_map.fusion.map_size`; ``fuse --mvs-size``
+            defaults to :data:`~stvo_map.fusion.map_size.MVS_PIXEL_BUDGET`): larger keyframes are resized
             to it first; None: the keyframes' own size.
 
     Returns:
@@ -195,14 +195,14 @@ def fuse_run(
     out = md.path
     cfg = config or FusionConfig()
     if scale_from is not None:
-        from stvo_map.metric_scale import scale_from_reference
+        from stvo_map.quality.metric_scale import scale_from_reference
 
         scale = scale_from_reference(kfs, scale_from)
     if scale != 1.0:
         kfs = scale_keyframes(kfs, scale)
     src = None
     if reference is not None:
-        from stvo_map.map_reference import open_reference
+        from stvo_map.quality.map_reference import open_reference
 
         src = open_reference(reference)  # bad reference: fail before fusing
     from stvo_map.mvs import apply_depths, refine_keyframe_depths
@@ -211,7 +211,7 @@ def fuse_run(
     depth, why = resolve_depth(run_dir, depth)
     kd = None
     kfs_fuse = kfs
-    from stvo_map.map_size import map_size, resize_keyframes
+    from stvo_map.fusion.map_size import map_size, resize_keyframes
 
     kfs_full, fuse_size = kfs, map_size(kfs.image_size, mvs_size)
     if fuse_size is not None:  # MVS, filter, TSDF and the COLMAP model at the map's size; nerfstudio: the full one
@@ -231,8 +231,8 @@ def fuse_run(
         return _write_partial(md, kd, "fusion", len(kfs), t0)
     metrics = None
     if src is not None:
-        from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
-        from stvo_map.map_reference import evaluate_against_source
+        from stvo_map.quality.map_metrics import DEFAULT_REFERENCE_FRAMES
+        from stvo_map.quality.map_reference import evaluate_against_source
 
         metrics = evaluate_against_source(
             result, kfs, src, threshold=reference_threshold,
@@ -271,7 +271,7 @@ def fuse_run(
             "warnings": kd.warnings,
         })
     if depth_prior is not None:
-        from stvo_map.depth_prior import depth_prior_info
+        from stvo_map.fusion.depth_prior import depth_prior_info
 
         summary["depth_prior"] = depth_prior_info(depth_prior)
     if metrics is not None:
@@ -294,7 +294,7 @@ def fuse_run(
     from stvo.geom.mesh_types import GLTF_FROM_WORLD
     from stvo.utils.memory import peak_memory_mb
 
-    # .glb files are y-up (glTF): x_gltf = matrix @ x_world (stvo_map.export)
+    # .glb files are y-up (glTF): x_gltf = matrix @ x_world (stvo_map.export.mesh)
     summary["gltf_transform"] = {"files": [n for n in names if n.endswith(".glb")],
                                  "matrix": GLTF_FROM_WORLD.tolist(),
                                  "from": "world (first camera's OpenCV axes: y down, z forward)",

@@ -1,4 +1,4 @@
-"""Camera glyphs shared by the map files (``stvo_map.export``) and the renderers (``viewers``).
+"""Camera glyphs shared by the map files (``stvo_map.export.mesh``) and the renderers (``viewers``).
 
 A keyframe is drawn as a pyramid (apex at the camera centre, base = the image rectangle at some
 depth), coloured by time from blue (first) to red (last); the same sizes and colours are used in

@@ -8,7 +8,7 @@ key names unchanged, and reproduces the official preprocessing (``image2tensor``
 Output: relative inverse depth (affine-invariant disparity: ``a / depth + b`` with unknown
 ``a > 0``, ``b``), non-negative, at the image resolution. Uses in this project: the SAM's external
 depth (:func:`sam_disp_from_inverse_depth`) and the maps' monocular prior
-(``stvo_map.depth_prior``). Facts (preprocessing, key names, sizes): ``docs/depth_anything.md``.
+(``stvo_map.fusion.depth_prior``). Facts (preprocessing, key names, sizes): ``docs/depth_anything.md``.
 
 Example:
     >>> est = DepthAnything.from_checkpoint("depth_anything_v2_vits.pth", encoder="vits", device="cpu",

@@ -115,20 +115,41 @@ def _load_scenes(cfg: TrainConfig, dist_info: DistInfo, log) -> tuple[list[Scene
     if d.synthetic_scenes > 0:
         folders += ensure_scenes(d.cache_dir, "train", d.synthetic_scenes, seed=d.seed, frames=d.synthetic_frames,
                                  height=h, width=w, progress=False)
-    val_folders = ensure_scenes(d.cache_dir, "val", d.val_scenes, seed=d.seed, frames=d.synthetic_frames,
-                                height=h, width=w, progress=False) if d.val_scenes > 0 else []
     train = [load_scene(f, d.cache_dir) for f in tqdm(folders, desc="load scenes", unit="scene",
                                                        disable=not (cfg.run.progress and dist_info.main))]
-    val = [load_scene(f, d.cache_dir) for f in val_folders]
     entries = parse_entries(d.real, d.real_root)
     check_available(entries, d.real_root)
-    crop = tuple(int(v) for v in d.image_size)
-    real_train = load_real(entries, "train", crop, d.cache_dir)
-    real_val = load_real(entries, "val", crop, d.cache_dir)
+    real_train = load_real(entries, "train", tuple(int(v) for v in d.image_size), d.cache_dir)
+    val, real_val = load_val_scenes(cfg)
     log(f"training scenes: {len(train)} ({sum(len(s) for s in train)} frames; real: "
         f"{', '.join(f'{s.name} {len(s)}' for s in real_train) or 'none'}); validation scenes: {len(val)} synthetic, "
         f"{len(real_val)} real")
     return train + real_train, val, real_val
+
+
+def load_val_scenes(cfg: TrainConfig) -> tuple[list[Scene], list[Scene]]:
+    """``(synthetic validation scenes, real validation ranges)`` of a config, loaded (the synthetic
+    ones rendered into ``data.cache_dir`` when missing)."""
+    d = cfg.data
+    h, w = (int(v) for v in d.synthetic_size)
+    val_folders = ensure_scenes(d.cache_dir, "val", d.val_scenes, seed=d.seed, frames=d.synthetic_frames,
+                                height=h, width=w, progress=False) if d.val_scenes > 0 else []
+    entries = parse_entries(d.real, d.real_root)
+    check_available(entries, d.real_root)
+    real_val = load_real(entries, "val", tuple(int(v) for v in d.image_size), d.cache_dir)
+    return [load_scene(f, d.cache_dir) for f in val_folders], real_val
+
+
+def validation_clips(cfg: TrainConfig, val_scenes: list[Scene], real_val_scenes: list[Scene],
+                     device: torch.device) -> tuple[list[Clip], list[Clip]]:
+    """The fixed validation clips of a config: ``data.val_clips`` per synthetic validation scene and
+    ``data.real_val_clips`` per real validation range (their seeds never a training step's)."""
+    d = cfg.data
+    val = [make_clip([s], step_rng(d.seed + VAL_SEED_KEY, 0, v, c), d, augment=False).to(device)
+           for v, s in enumerate(val_scenes) for c in range(d.val_clips)]
+    real = [make_clip([s], step_rng(d.seed + REAL_VAL_SEED_KEY, 0, v, c), d, augment=False).to(device)
+            for v, s in enumerate(real_val_scenes) for c in range(d.real_val_clips)]
+    return val, real
 
 
 def _append_csv(path: Path, columns, row: dict) -> None:
@@ -351,10 +372,7 @@ class Trainer:
             raise InputError("no training scenes found")
         self.training_frames = trained_frames(scenes + getattr(self, "real_train", []))
         self.val_frames = val_frames(parse_entries(cfg.data.real, cfg.data.real_root))
-        val_clips = [make_clip([s], step_rng(cfg.data.seed + VAL_SEED_KEY, 0, v, c), cfg.data, augment=False).to(self.device)
-                     for v, s in enumerate(val_scenes) for c in range(cfg.data.val_clips)]
-        real_clips = [make_clip([s], step_rng(cfg.data.seed + REAL_VAL_SEED_KEY, 0, v, c), cfg.data, augment=False).to(self.device)
-                      for v, s in enumerate(real_val_scenes) for c in range(cfg.data.real_val_clips)]
+        val_clips, real_clips = validation_clips(cfg, val_scenes, real_val_scenes, self.device)
         best_key = "real_flow_epe" if any(bool((c.disps_gt > 0).any()) for c in real_clips) else "flow_epe"
         ddp = model
         if self.dist.world > 1:

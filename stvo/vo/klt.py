@@ -3,7 +3,7 @@
 Shi-Tomasi corners followed by pyramidal Lucas-Kanade (OpenCV), forward-backward checked (Kalal
 et al., "Forward-Backward Error", ICPR 2010). Each track keeps one id along the frames it survives;
 correspondences between two frames are the tracks they share. Used by the self-calibration
-(:mod:`stvo_map.self_calib`) and by the VO's track refinement (:mod:`stvo.vo.track_refine`).
+(:mod:`stvo_map.calib.self_calib`) and by the VO's track refinement (:mod:`stvo.vo.track_refine`).
 
 **Anchored tracking** (``anchor_max_shift``): a track followed frame to frame drifts (each LK step
 adds a small error that nothing corrects; on TartanAir P000 with ground-truth poses the median

@@ -3,7 +3,7 @@
 Each VO run IS an ``stvo-map run`` (the subcommand's own code, called in-process with the
 protocol's options), so the benchmark's numbers are the ones ``run`` gives for the same sequence
 and options; its outputs stay in ``OUT/runs/<method>/<sequence>/run<k>/``. COLMAP (``--colmap``)
-runs once per sequence on the same frames (:func:`stvo_map.colmap_sfm.run_sfm`); the share of
+runs once per sequence on the same frames (:func:`stvo_map.colmap.sfm.run_sfm`); the share of
 frames it registers is its posed fraction.
 """
 from __future__ import annotations
@@ -156,7 +156,7 @@ def run_vo(seq: Sequence, matcher: str, k: int, gt, opt: BenchOptions,
 
 def run_colmap(seq: Sequence, gt, opt: BenchOptions) -> dict:
     """COLMAP SfM on the same frames, scored like a VO run (posed fraction = registered fraction)."""
-    from stvo_map.colmap_sfm import run_sfm
+    from stvo_map.colmap.sfm import run_sfm
 
     t0 = time.perf_counter()
     try:

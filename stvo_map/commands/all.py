@@ -102,7 +102,7 @@ def _print_summary(out: Path, quiet: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvo_map.map_size import parse_mvs_size
+    from stvo_map.fusion.map_size import parse_mvs_size
 
     parse_mvs_size(args.mvs_size)  # a bad value fails now, not after the VO
     STAGE_SECONDS.clear()

@@ -48,7 +48,7 @@ def parse_resize(text: str | None):
 
 # ----------------------------------------------------------------------------------------------
 # Option groups shared by several subcommands (one definition: same flags, defaults and help).
-CALIB_AUTO = "auto"  # --calib auto: self-calibration (stvo_map.self_calib)
+CALIB_AUTO = "auto"  # --calib auto: self-calibration (stvo_map.calib.self_calib)
 # --calib guess: keep the guessed camera (1.2 x the longer side) of an input with no calibration,
 # instead of self-calibrating it (the default for such an input); the guess is a warning
 CALIB_GUESS = "guess"

@@ -151,7 +151,7 @@ def table_lines(rows: list[dict], stages: list[str]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from stvo_map.batch import (DEFAULT_MEMORY, GIB, LOG_DIR, STOP_FILE, RayOptions, StageJob, log_path,
                                 python_command, ray_summary, run_jobs, start_ray)
-    from stvo_map.map_size import parse_mvs_size
+    from stvo_map.fusion.map_size import parse_mvs_size
 
     parse_mvs_size(args.mvs_size)  # a bad value fails now, not in every task
     if args.jobs is not None and args.jobs < 1:

@@ -38,7 +38,7 @@ EPILOG = """examples:
 
 
 def add_parser(sub) -> None:
-    from stvo_map.colmap_check import DEFAULT_MAX_FEATURES, DEFAULT_OVERLAP
+    from stvo_map.colmap.check import DEFAULT_MAX_FEATURES, DEFAULT_OVERLAP
 
     p = sub.add_parser(
         "colmap-check",
@@ -78,7 +78,7 @@ def _fmt_ate(d: dict | None, unit: str = "") -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvo_map.colmap_check import ColmapSfmConfig, colmap_check_input, colmap_check_run
+    from stvo_map.colmap.check import ColmapSfmConfig, colmap_check_input, colmap_check_run
 
     if args.stride < 1:
         raise InputError(f"--stride must be >= 1, got {args.stride}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 
 from stvo.errors import InputError
-from stvo_map.depth_prior import depth_prior_info  # noqa: F401  (re-exported for the commands)
+from stvo_map.fusion.depth_prior import depth_prior_info  # noqa: F401  (re-exported for the commands)
 
 DEPTH_PRIORS = ("none", "dav2")
 # Default network input (shorter side) per device: the official 518 on CUDA; on CPU 392, which

@@ -55,11 +55,11 @@ from pathlib import Path
 from stvo.errors import InputError
 from stvo_map.commands.args import add_export_args, add_rerun_arg, choice_list
 from stvo_map.commands.depth_args import add_depth_prior_args
-from stvo_map.export import MESH_FORMATS
+from stvo_map.export.mesh import MESH_FORMATS
 from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR, MAP_JSON
-from stvo_map.fusion import DEPTH_MAX_PERCENTILE, MAX_REL_DEPTH_TOL, MIN_CONSISTENT, REL_DEPTH_TOL, SIGMA_TOL
+from stvo_map.fusion.tsdf import DEPTH_MAX_PERCENTILE, MAX_REL_DEPTH_TOL, MIN_CONSISTENT, REL_DEPTH_TOL, SIGMA_TOL
 from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
-from stvo_map.map_metrics import DEFAULT_REFERENCE_FRAMES
+from stvo_map.quality.map_metrics import DEFAULT_REFERENCE_FRAMES
 from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
 from stvo_map.mvs.pipeline import DEPTH_METHODS
 
@@ -146,7 +146,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from stvo_map.fuse_run import fuse_run
-    from stvo_map.fusion import FusionConfig
+    from stvo_map.fusion.tsdf import FusionConfig
 
     method = args.depth
     if (Path(args.run_dir) / KEYFRAMES_FILE).is_file():  # else fuse_run says what is missing
@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     from stvo_map.mvs import MVSConfig
 
     mvs = MVSConfig(device=args.device, progress=not args.no_progress)
-    from stvo_map.map_size import parse_mvs_size
+    from stvo_map.fusion.map_size import parse_mvs_size
 
     mvs_size = parse_mvs_size(args.mvs_size)
     if args.mvs_views is not None:
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
     for p in summary["removed"]:
         print(f"  removed stale {p}")
     if "metrics" in summary:
-        from stvo_map.map_reference import format_metrics
+        from stvo_map.quality.map_reference import format_metrics
 
         for line in format_metrics(summary["metrics"]):
             print(line)
@@ -276,7 +276,7 @@ def _log_map(rlog, args, summary: dict, shared: bool) -> None:
     mesh = load_geometry(mesh_file) if mesh_file is not None else None
     points = load_geometry(points_file) if points_file is not None else None
     if not shared:  # a fuse of its own: cameras in the map's units (--scale)
-        from stvo_map.fusion import scale_keyframes
+        from stvo_map.fusion.tsdf import scale_keyframes
 
         kfs = rd.load_keyframes()
         if summary.get("scale", 1.0) != 1.0:

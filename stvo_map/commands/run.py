@@ -92,9 +92,9 @@ def _abspath(path: str | None) -> str | None:
 
 def _self_calibrate(args, end: int | None) -> dict:
     """``--calib auto`` (or the default for an unknown camera): COLMAP self-calibration on the
-    input's tracked keyframes (:func:`stvo_map.self_calib.calibrate_input`); InputError when the
+    input's tracked keyframes (:func:`stvo_map.calib.self_calib.calibrate_input`); InputError when the
     estimate cannot be trusted."""
-    from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
+    from stvo_map.calib.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
 
     return calibrate_input(args.input, stride=args.stride, end=end, resize=parse_resize(args.resize),
                            config=SelfCalibConfig(camera_model=CALIB_MODELS[args.calib_model]),
@@ -194,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     calib, intrinsics, calib_auto = args.calib, parse_intrinsics(args.intrinsics), None
     if calib == CALIB_GUESS:
         calib = None
-    if calib == CALIB_AUTO:  # self-calibration (stvo_map.self_calib); untrusted -> InputError, exit 2
+    if calib == CALIB_AUTO:  # self-calibration (stvo_map.calib.self_calib); untrusted -> InputError, exit 2
         calib_auto = _self_calibrate(args, end)
         calib, intrinsics = None, calib_auto["calib"]
     src = open_input(args.input, calib=calib, intrinsics=intrinsics,

@@ -10,7 +10,7 @@ so view ``j`` fixes ``w`` to ``MATCH_SIGMA_PX / |dp_j / dw|``; the best view (th
 rate) bounds the estimate. Near the epipole of a forward baseline the rate goes to 0 and the
 uncertainty grows without bound: that is where forward-moving cameras (driving) see no depth.
 In depth, ``sigma_z = z^2 sigma_w`` (first order). Fusion's consistency filter admits this much
-disagreement between keyframes (:func:`stvo_map.fusion.consistency_counts`).
+disagreement between keyframes (:func:`stvo_map.fusion.tsdf.consistency_counts`).
 """
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from stvo.io.run_dir import MapDir, RunDir, read_json
 REPO = Path(__file__).resolve().parents[2]
 # string literals that are a run-folder name but name something else: (file, literal, why)
 OTHER_LAYOUTS = {
-    ("stvo_map/nerfstudio_export.py", "points.ply"),  # inside the nerfstudio dataset (nerfstudio's own layout)
+    ("stvo_map/export/nerfstudio.py", "points.ply"),  # inside the nerfstudio dataset (nerfstudio's own layout)
 }
 
 

@@ -91,7 +91,7 @@ def test_calib_auto_tartanair_p000(shared_data):
 
     Two of the default priors (test time): the widest and COLMAP's own 1.2 max(W, H), from which
     bundle adjustment ends in a worse-fitting minimum (~260 px) that the choice must reject."""
-    from stvo_map.self_calib import PRIOR_FOCAL_FACTORS, SelfCalibConfig, calibrate_input
+    from stvo_map.calib.self_calib import PRIOR_FOCAL_FACTORS, SelfCalibConfig, calibrate_input
 
     priors = (PRIOR_FOCAL_FACTORS[0], PRIOR_FOCAL_FACTORS[-1])
     est = calibrate_input(shared_data / "tartanair" / "P000_320x240", progress=False,
@@ -110,7 +110,7 @@ def test_calib_auto_tartanair_p000(shared_data):
 def test_calib_auto_radial_model(rendered, tmp_path):
     """``--calib-model radial`` (SIMPLE_RADIAL): the focal length within 5 % and a small radial
     coefficient for the generator's distortion-free camera (one prior, one model: test time)."""
-    from stvo_map.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
+    from stvo_map.calib.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
 
     video = write_video(rendered, tmp_path / "video", codec="ffv1")
     (video.parent / "calib.txt").unlink()
@@ -121,7 +121,7 @@ def test_calib_auto_radial_model(rendered, tmp_path):
     k1 = est["distortion"][0]
     assert k1 != 0.0 and abs(k1) < 0.05 and est["camera_model"] == "SIMPLE_RADIAL"
     # forced: the coefficient is used (frames undistorted) exactly when it moves the corner >= 1 px
-    from stvo_map.self_calib import corner_displacement_px
+    from stvo_map.calib.self_calib import corner_displacement_px
 
     disp = corner_displacement_px(k1, f, (W, H))
     assert est["undistort"]["corner_displacement_px"] == pytest.approx(disp)
@@ -132,8 +132,8 @@ def test_calib_auto_radial_model(rendered, tmp_path):
 
 def test_choose_model_rule():
     """Inside the field-of-view bounds first, then most registered, then lowest reprojection error."""
-    from stvo_map.self_calib import choose_model
-    from stvo_map.track_sfm import TrackSfmResult
+    from stvo_map.calib.self_calib import choose_model
+    from stvo_map.colmap.track_sfm import TrackSfmResult
 
     def res(f, reg, err):
         return TrackSfmResult(n_frames=60, n_registered=reg, camera_params=np.array([f, 160.5, 120.5]),
@@ -180,7 +180,7 @@ def test_calib_auto_chooses_radial_and_undistorts_a_distorted_lens(wide, tmp_pat
     import dataclasses
 
     from stvo.data import open_input
-    from stvo_map.self_calib import SelfCalibConfig, calibrate_input, corner_displacement_px
+    from stvo_map.calib.self_calib import SelfCalibConfig, calibrate_input, corner_displacement_px
 
     seq = dataclasses.replace(wide, images=_distort(wide.images, F, K1), intrinsics=np.array([F, F, 127.5, 95.5]))
     video = write_video(seq, tmp_path / "video", codec="ffv1")
@@ -209,8 +209,8 @@ def test_calib_auto_chooses_radial_and_undistorts_a_distorted_lens(wide, tmp_pat
 def test_choose_camera_model_rule():
     """Radial only when the error drops to <= 0.95 x the pinhole's, the drop is significant
     (chi-square(1) >= 10.83 with 2 observations per point) AND the corner moves >= 1 px."""
-    from stvo_map.self_calib import choose_camera_model
-    from stvo_map.track_sfm import TrackSfmResult
+    from stvo_map.calib.self_calib import choose_camera_model
+    from stvo_map.colmap.track_sfm import TrackSfmResult
 
     def res(err, k=None, reg=40, f=180.0, points=500):
         p = [f, 128.0, 96.0] + ([k] if k is not None else [])
@@ -237,7 +237,7 @@ def test_calib_auto_exif_focal_is_a_prior_and_a_check(rendered, tmp_path, f35, w
     from PIL import Image
 
     from stvo.data.exif import EXIF_IFD_TAG, FOCAL_35MM_TAG
-    from stvo_map.self_calib import CALIB_MODELS, EXIF_FOCAL_TOLERANCE, SelfCalibConfig, calibrate_input
+    from stvo_map.calib.self_calib import CALIB_MODELS, EXIF_FOCAL_TOLERANCE, SelfCalibConfig, calibrate_input
 
     ex = Image.Exif()
     ex.get_ifd(EXIF_IFD_TAG)[FOCAL_35MM_TAG] = f35

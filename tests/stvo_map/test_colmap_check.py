@@ -1,4 +1,4 @@
-"""COLMAP cross-check (stvo_map.colmap_check, ``stvo-map colmap-check``) with real pycolmap SfM.
+"""COLMAP cross-check (stvo_map.colmap.check, ``stvo-map colmap-check``) with real pycolmap SfM.
 
 One COLMAP run (module fixture) on a synthetic textured room, as a finished ``stvo-map run`` folder
 whose "VO" trajectory is the ground truth moved by a known similarity (so every number the check
@@ -14,7 +14,7 @@ import pytest
 from stvo.data import read_tum, write_tum
 from stvo.errors import InputError
 from stvo_map.cli import main
-from stvo_map.colmap_check import (
+from stvo_map.colmap.check import (
     MIN_REGISTERED,
     ColmapSfmConfig,
     compare_trajectories,
@@ -22,7 +22,7 @@ from stvo_map.colmap_check import (
     path_length,
     run_sfm,
 )
-from stvo_map.colmap_export import read_colmap_poses
+from stvo_map.export.colmap import read_colmap_poses
 
 # 20 frames at 10 fps of the handheld room, seed 0 (0.84 m of path at ~3 m depth): enough parallax
 # for COLMAP's initial pair (init_min_tri_angle 16 deg); 25 frames at 30 fps register none (measured).

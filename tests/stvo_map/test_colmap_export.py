@@ -9,7 +9,7 @@ import pycolmap
 import pytest
 
 from stvo.errors import InputError
-from stvo_map.colmap_export import read_colmap_poses, write_colmap
+from stvo_map.export.colmap import read_colmap_poses, write_colmap
 from stvo.geom.pinhole import invert_poses
 
 

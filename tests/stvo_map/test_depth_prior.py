@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from stvo.errors import InputError
-from stvo_map.depth_prior import DepthPriorConfig, fill_depth, fit_scale_shift
+from stvo_map.fusion.depth_prior import DepthPriorConfig, fill_depth, fit_scale_shift
 
 FIT_TOL = 0.02  # issue 17: scale and shift within 2 %
 
@@ -119,9 +119,9 @@ def _low_confidence_right(kfs, frac=0.4):
 
 
 def test_fuse_with_stand_in_prior_completes_the_map(synth_scene):
-    from stvo_map.fusion import FusionConfig, fuse_keyframes
+    from stvo_map.fusion.tsdf import FusionConfig, fuse_keyframes
     from stvo.geom.mesh_types import Mesh
-    from stvo_map.map_metrics import evaluate_map
+    from stvo_map.quality.map_metrics import evaluate_map
 
     kfs = _low_confidence_right(synth_scene.kfs)
     prior = stand_in_prior(synth_scene.depths, np.random.default_rng(0))
@@ -145,7 +145,7 @@ def test_fuse_with_stand_in_prior_completes_the_map(synth_scene):
 def test_consistency_filter_still_applies_to_prior_pixels(synth_scene):
     """A prior that is wrong (not affine in the true inverse depth) where it fills is rejected by
     the multi-view filter, as wrong multi-view depth would be."""
-    from stvo_map.fusion import FusionConfig, fuse_keyframes
+    from stvo_map.fusion.tsdf import FusionConfig, fuse_keyframes
 
     kfs = _low_confidence_right(synth_scene.kfs)
     rng = np.random.default_rng(1)

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from stvo.errors import InputError
-from stvo_map.export import frustum_mesh, write_camera_scene, write_mesh, write_point_cloud
+from stvo_map.export.mesh import frustum_mesh, write_camera_scene, write_mesh, write_point_cloud
 from stvo.geom.mesh_types import Mesh, Points
 from stvo.geom.pinhole import invert_poses, project, transform_points
 

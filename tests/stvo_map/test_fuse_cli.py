@@ -13,7 +13,7 @@ import trimesh
 from stvo.errors import EXIT_USAGE
 from stvo_map.cli import main
 from stvo.geom.mesh_types import Mesh
-from stvo_map.map_metrics import evaluate_map
+from stvo_map.quality.map_metrics import evaluate_map
 
 
 def test_fuse_end_to_end(tmp_path, synth_scene, capsys):
@@ -68,9 +68,9 @@ def test_fuse_end_to_end(tmp_path, synth_scene, capsys):
 
 def test_metric_scale_from_ground_truth_and_colmap(tmp_path, synth_scene):
     from stvo.data.trajectory_io import write_tum
-    from stvo_map.colmap_export import write_colmap
-    from stvo_map.fusion import scale_keyframes
-    from stvo_map.metric_scale import scale_from_reference
+    from stvo_map.export.colmap import write_colmap
+    from stvo_map.fusion.tsdf import scale_keyframes
+    from stvo_map.quality.metric_scale import scale_from_reference
 
     kfs = synth_scene.kfs
     seq = synth_scene.seq

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from stvo.errors import InputError
-from stvo_map.fusion import (
+from stvo_map.fusion.tsdf import (
     FusionConfig,
     consistency_filter,
     fuse_keyframes,
@@ -16,7 +16,7 @@ from stvo_map.fusion import (
     scale_keyframes,
 )
 from stvo.geom.mesh_types import Mesh
-from stvo_map.map_metrics import (
+from stvo_map.quality.map_metrics import (
     evaluate_map,
     map_distances,
     observed_mesh_samples,
@@ -66,7 +66,7 @@ def test_monocular_map_aligned_by_trajectory(synth_scene):
     """A map in an arbitrary VO frame and scale, brought back by the Sim(3) of the trajectories."""
     from scipy.spatial.transform import Rotation
 
-    from stvo_map.map_metrics import align_to_ground_truth
+    from stvo_map.quality.map_metrics import align_to_ground_truth
 
     seq, kfs = synth_scene.seq, synth_scene.kfs
     s, R, t = 0.3, Rotation.from_rotvec([0.4, -1.0, 0.2]).as_matrix(), np.array([5.0, -1.0, 2.0])
@@ -167,7 +167,7 @@ def test_degenerate_keyframes_raise_clear_errors(synth_scene):
 def test_canonical_order_ignores_vertex_and_face_order():
     """The same surface listed in any vertex / face order (and any face rotation) comes out
     identical, with each face's winding (its normal) kept."""
-    from stvo_map.fusion import canonical_order
+    from stvo_map.fusion.tsdf import canonical_order
 
     rng = np.random.default_rng(3)
     v = rng.normal(size=(40, 3))
@@ -204,7 +204,7 @@ def test_fused_mesh_is_identical_between_runs(synth_scene):
 
 
 def test_unique_rows_matches_numpy_unique():
-    from stvo_map.fusion import _unique_rows
+    from stvo_map.fusion.tsdf import _unique_rows
 
     rng = np.random.default_rng(5)
     a = rng.integers(0, 4, size=(500, 3)).astype(np.float64)  # many exact duplicates

@@ -1,10 +1,10 @@
-"""KLT tracks and parallax keyframes (stvo_map.klt_tracks) on images moved by known shifts."""
+"""KLT tracks and parallax keyframes (stvo_map.calib.klt_tracks) on images moved by known shifts."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from stvo_map.klt_tracks import KEYFRAME_PARALLAX, select_keyframes, track_frames
+from stvo_map.calib.klt_tracks import KEYFRAME_PARALLAX, select_keyframes, track_frames
 
 W, H = 160, 120
 

@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from stvo.errors import InputError
 from stvo.geom.mesh_types import Mesh, Points
-from stvo_map.map_metrics import (
+from stvo_map.quality.map_metrics import (
     align_to_reference,
     evaluate_map,
     observed_mesh_samples,

@@ -16,7 +16,7 @@ from stvo.data.trajectory_io import write_tum
 from stvo.errors import EXIT_USAGE, InputError
 from stvo_map.cli import main
 from stvo.geom.mesh_types import Mesh
-from stvo_map.map_metrics import point_to_mesh_distance, reference_from_source, reference_points_from_depth
+from stvo_map.quality.map_metrics import point_to_mesh_distance, reference_from_source, reference_points_from_depth
 
 TUM_DEPTH_SCALE = 5000.0  # TUM RGB-D: depth PNG value / 5000 = metres
 T0 = 1305031102.175304  # a TUM-like first timestamp (fr1/xyz)

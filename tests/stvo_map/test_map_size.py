@@ -1,4 +1,4 @@
-"""MVS / fusion at their own pixel budget (stvo_map.map_size, ``fuse --mvs-size``)."""
+"""MVS / fusion at their own pixel budget (stvo_map.fusion.map_size, ``fuse --mvs-size``)."""
 from __future__ import annotations
 
 import json
@@ -11,8 +11,8 @@ from stvo.errors import InputError
 from stvo.geom.mesh_types import Mesh
 from stvo.geom.projective import scale_intrinsics
 from stvo_map.cli import main
-from stvo_map.map_metrics import evaluate_map
-from stvo_map.map_size import MVS_PIXEL_BUDGET, map_size, parse_mvs_size, resize_keyframes
+from stvo_map.quality.map_metrics import evaluate_map
+from stvo_map.fusion.map_size import MVS_PIXEL_BUDGET, map_size, parse_mvs_size, resize_keyframes
 
 
 def test_parse_mvs_size():

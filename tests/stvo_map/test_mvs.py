@@ -328,7 +328,7 @@ def test_fuse_cli_depth_mvs(tmp_path, synth_scene, kf_from_depth, capsys):
 
     from stvo_map.cli import main
     from stvo.geom.mesh_types import Mesh
-    from stvo_map.map_metrics import evaluate_map
+    from stvo_map.quality.map_metrics import evaluate_map
 
     k = synth_scene.kfs.select(np.array([0, 5, 10, 15, 19]))
     H, W = k.image_size

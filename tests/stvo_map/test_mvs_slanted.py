@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from stvo.geom.pinhole import invert_poses
-from stvo_map.fusion import consistency_counts
+from stvo_map.fusion.tsdf import consistency_counts
 from stvo_map.mvs import MVSConfig
 from stvo_map.mvs.planes import dominant_plane, gravity_from_cameras, ground_family, plane_family
 from stvo_map.mvs.sweep import _warp_params, plane_sweep
@@ -263,7 +263,7 @@ def test_view_scoring_depth_takes_the_ground_where_the_ba_depth_misses_or_oversh
 def test_grazing_truncation_widens_for_the_road_and_not_for_a_wall(road):
     """A ray at angle theta to a surface sees a voxel one voxel off it at voxel / tan(theta) along
     the ray: the band must be that wide for marching cubes to find a sign change there."""
-    from stvo_map.fusion import MAX_TRUNC_VOXELS, TRUNC_VOXELS, grazing_sines, grazing_truncation
+    from stvo_map.fusion.tsdf import MAX_TRUNC_VOXELS, TRUNC_VOXELS, grazing_sines, grazing_truncation
 
     _, _, depth, on_road = road
     d = np.where(np.isfinite(depth), depth, 0.0)

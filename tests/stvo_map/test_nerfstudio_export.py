@@ -9,7 +9,7 @@ import trimesh
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.geom.mesh_types import Points
 from stvo.geom.pinhole import invert_poses, project, transform_points
-from stvo_map.nerfstudio_export import (
+from stvo_map.export.nerfstudio import (
     OPENCV_TO_Z_UP,
     nerfstudio_to_opencv,
     opencv_to_nerfstudio,

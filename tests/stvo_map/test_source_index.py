@@ -12,9 +12,9 @@ from stvo.data import open_input
 from stvo.data.synthetic import write_tartanair
 from stvo.data.trajectory_io import write_kitti
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.colmap_export import ColmapExportConfig, image_names, read_colmap_poses, write_colmap
-from stvo_map.fusion import scale_keyframes
-from stvo_map.metric_scale import reference_poses, scale_from_reference
+from stvo_map.export.colmap import ColmapExportConfig, image_names, read_colmap_poses, write_colmap
+from stvo_map.fusion.tsdf import scale_keyframes
+from stvo_map.quality.metric_scale import reference_poses, scale_from_reference
 
 START, STRIDE, N_KF = 5, 3, 10  # raw frames 5, 8, ..., 32 of the 40-frame synthetic sequence
 
@@ -59,7 +59,7 @@ def test_colmap_model_is_matched_by_raw_frame_number(tmp_path, synth_scene, kf_f
 
 def test_keyframe_export_and_colmap_sfm_name_frames_alike(tmp_path, synth_scene):
     """The keyframe COLMAP export and the SfM input of ``colmap-check`` give a frame one name."""
-    from stvo_map.colmap_sfm import _frames_to_folder
+    from stvo_map.colmap.sfm import _frames_to_folder
 
     root = write_tartanair(synth_scene.seq, tmp_path / "tartan")
     src = open_input(root, start=START, stride=STRIDE, end=START + STRIDE * N_KF)

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 import yaml
 
@@ -66,3 +67,46 @@ def test_real_table_lists_every_validation_sequence():
     assert md[0].startswith("| Method |") and "p000 ATE (m)" in md[0] and "kitti_06 ATE (m)" in md[0]
     assert md[2] == "| STVO | 0.650 | 9.500 | 0.050 | 0.610 | 90/91 | 1.50 | 800 |"
     assert md[3].startswith("| classical dis matcher") and "| - | - | 0.040 | 0.560 |" in md[3]
+
+
+def test_from_weights_rows_switch_modules_off(tiny_scene, tmp_path):
+    """``--from-weights``: no fine-tuning; the +TPM / +SAM rows are the STVO weights with the other
+    module left out, evaluated on the trainer's real validation clips."""
+    torch.manual_seed(5)
+    stvo = STVONet(STVOConfig(tpm=True, sam=True))
+    save_checkpoint(tmp_path / "stvo.pth", stvo)
+    base, _ = load_checkpoint(tmp_path / "stvo.pth", config=STVOConfig.droid_vo())  # the STVO file's DROID part
+    save_checkpoint(tmp_path / "base.pth", base)
+    real = [{"name": "tiny", "kind": "tartanair", "path": tiny_scene.name, "val": [0, 24]}]
+    raw = {"data": {"roots": [str(tiny_scene)], "synthetic_scenes": 0, "val_scenes": 0, "cache_dir": str(tmp_path / "c"),
+                    "image_size": [64, 64],
+                    "clip_frames": 3, "max_edges": 4, "real_root": str(tiny_scene.parent), "real": real,
+                    "real_val_clips": 1},
+           "model": {"iters": 2}, "run": {"val_iters": 2, "progress": False, "tensorboard": False}}
+    (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(raw))
+    mod = _script()
+    rc = mod.main(["--base", str(tmp_path / "base.pth"), "--from-weights", str(tmp_path / "stvo.pth"),
+                   "--weights", f"again={tmp_path / 'stvo.pth'}", "--config", str(tmp_path / "cfg.yaml"),
+                   "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"])
+    assert rc == 0
+    rows = {r["key"]: r for r in json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"]}
+    assert list(rows) == ["base", "tpm", "sam", "stvo", "w_again"]
+    assert rows["base"]["weights"] == str(tmp_path / "base.pth") and "SAM left out" in rows["tpm"]["what"]
+    ref = stvo.state_dict()
+    for key, (tpm, sam) in (("tpm", (True, False)), ("sam", (False, True))):
+        net, _ = load_checkpoint(rows[key]["weights"])
+        assert (net.config.tpm, net.config.sam) == (tpm, sam)
+        own = net.state_dict()
+        assert own and all(torch.equal(v, ref[k]) for k, v in own.items())  # every kept parameter the STVO file's
+        assert any(k.startswith("sam.") for k in ref) and (sam or not any(k.startswith("sam.") for k in own))
+    # a fresh TPM / SAM leaves DROID-VO's update unchanged: every row sees the same real clip alike
+    epe = [rows[k]["val"]["real_flow_epe"] for k in rows]
+    assert rows["stvo"]["val"]["real_clips"] == 1 and all(e == pytest.approx(epe[0], rel=1e-4) for e in epe)
+    assert rows["w_again"]["val"] == rows["stvo"]["val"]
+    # a re-run with the same files measures nothing again (rows reused by their weights' hash)
+    mtime = (tmp_path / "abl" / "ablation.json").stat().st_mtime_ns
+    assert mod.main(["--base", str(tmp_path / "base.pth"), "--from-weights", str(tmp_path / "stvo.pth"),
+                     "--config", str(tmp_path / "cfg.yaml"), "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"]) == 0
+    again = json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"]
+    assert [r["val"] for r in again] == [rows[k]["val"] for k in ("base", "tpm", "sam", "stvo")]
+    assert (tmp_path / "abl" / "ablation.json").stat().st_mtime_ns > mtime

@@ -7,7 +7,7 @@ import pytest
 from matplotlib.path import Path as PolyPath
 
 from stvo.errors import InputError
-from stvo_map.export import write_mesh, write_point_cloud
+from stvo_map.export.mesh import write_mesh, write_point_cloud
 from stvo.geom.mesh_types import Mesh, Points
 from viewers.geometry_io import load_geometry
 from viewers.map_render import KeyframeCameras, MapRenderConfig, keyframe_camera, render_map

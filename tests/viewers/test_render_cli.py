@@ -32,7 +32,7 @@ def _keyframes(seq) -> KeyframeSet:
 def run_dir(tmp_path_factory):
     from stvo.data.synthetic import SynthConfig, render_sequence
     from stvo_map.fuse_run import fuse_run
-    from stvo_map.fusion import FusionConfig
+    from stvo_map.fusion.tsdf import FusionConfig
 
     seq = render_sequence(SynthConfig(frames=FRAMES, height=HEIGHT, width=WIDTH, seed=0, noise_sigma=0.0,
                                       exposure_variation=0.0, texture_size=64, fps=5.0))

@@ -11,7 +11,7 @@ unknown ``a > 0`` and ``b`` per image. Per keyframe:
 3. every pixel without confident depth gets ``z = 1 / (s p + t)`` where that is positive
    (:func:`fill_depth`); other pixels keep their depth.
 
-What "confident" means is the caller's: in ``fuse`` (:func:`stvo_map.fusion.fuse_keyframes`) it
+What "confident" means is the caller's: in ``fuse`` (:func:`stvo_map.fusion.tsdf.fuse_keyframes`) it
 is the multi-view consistency of the keyframe depth (pixels that pass the consistency filter;
 the matchers' confidences are not on one scale: the network's are sigmoid weights, DIS's are
 products of texture and robust weights, median ~1e-4 on TartanAir), or, without the filter, the

@@ -2,7 +2,7 @@
 COLMAP model (e.g. one with known scale, or the ``colmap`` cross-check).
 
 The scale is the ``s`` of the Umeyama Sim(3) alignment of the keyframes' camera centres to the
-reference centres of the same frames (:func:`stvo_map.fusion.scale_from_trajectory`).
+reference centres of the same frames (:func:`stvo_map.fusion.tsdf.scale_from_trajectory`).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 from stvo.data.poses import MAX_TIME_DIFF
 from stvo.errors import InputError
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.fusion import scale_from_trajectory
+from stvo_map.fusion.tsdf import scale_from_trajectory
 
 # Fewest matched keyframes for a scale (3 non-collinear centres fix a Sim(3)).
 MIN_MATCHED = 3
@@ -28,7 +28,7 @@ def reference_poses(kfs: KeyframeSet, path: str | os.PathLike, max_diff: float =
         path: a trajectory file (TUM / EuRoC csv matched by timestamp; KITTI, one row per raw
             input frame, by ``source_index``) or a COLMAP model folder (``.../sparse/0`` or a
             folder holding ``sparse/0``), matched by image name ``{source_index:06d}.png``
-            (:func:`stvo_map.colmap_export.image_names`, the names of both COLMAP exports).
+            (:func:`stvo_map.export.colmap.image_names`, the names of both COLMAP exports).
         max_diff: timestamp tolerance in seconds.
 
     Returns:
@@ -39,7 +39,7 @@ def reference_poses(kfs: KeyframeSet, path: str | os.PathLike, max_diff: float =
 
     path = Path(path)
     if path.is_dir():
-        from stvo_map.colmap_export import image_names, read_colmap_poses
+        from stvo_map.export.colmap import image_names, read_colmap_poses
 
         model = path / "sparse" / "0" if (path / "sparse" / "0").is_dir() else path
         poses = read_colmap_poses(model)

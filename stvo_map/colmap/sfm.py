@@ -28,7 +28,7 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.utils.interrupt import check_stop
-from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
+from stvo_map.export.colmap import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
 from stvo.geom.pinhole import invert_poses
 
 # COLMAP sequential matching: each image is matched with its next OVERLAP images (brief; COLMAP's
@@ -48,7 +48,7 @@ MIN_MODEL_SIZE = MIN_REGISTERED
 # "Failed to create any sparse model", which the result reports itself).
 COLMAP_LOG_LEVEL = 3
 # Image file names of the frames given to COLMAP: the frame's number in the raw input (the same names
-# as the keyframe COLMAP export, stvo_map.colmap_export.image_names).
+# as the keyframe COLMAP export, stvo_map.export.colmap.image_names).
 NAME_FORMAT = IMAGE_NAME_FORMAT
 
 
@@ -76,7 +76,7 @@ class ColmapSfmConfig:
     num_threads: int = -1
     seed: int = 0
     max_runtime_seconds: int = -1
-    # Self-calibration (stvo_map.self_calib): "PINHOLE" with the frames' intrinsics held fixed is the
+    # Self-calibration (stvo_map.calib.self_calib): "PINHOLE" with the frames' intrinsics held fixed is the
     # cross-check; "SIMPLE_RADIAL" / "PINHOLE" with refine_intrinsics=True lets bundle adjustment
     # refine the focal length (and the radial coefficient), starting from the frames' intrinsics.
     camera_model: str = "PINHOLE"

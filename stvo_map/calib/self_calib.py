@@ -1,14 +1,14 @@
 """``--calib auto``: estimate the camera of an uncalibrated video with COLMAP self-calibration.
 
-1. **Tracks**: corners are tracked through the clip (KLT, :mod:`stvo_map.klt_tracks`; up to
+1. **Tracks**: corners are tracked through the clip (KLT, :mod:`stvo_map.calib.klt_tracks`; up to
    :data:`MAX_TRACK_FRAMES` consecutive frames of the input): frame-to-frame tracking finds
    correspondences on low-texture, repetitive scenes where SIFT matching does not (TartanAir P000:
    COLMAP's SIFT registered 9 of 50 frames, the tracks 54 of 60).
 2. **Keyframes by image motion**: a frame is kept when the tracks moved far enough since the
-   previous keyframe (parallax, :data:`stvo_map.klt_tracks.KEYFRAME_PARALLAX`), up to
+   previous keyframe (parallax, :data:`stvo_map.calib.klt_tracks.KEYFRAME_PARALLAX`), up to
    ``2 n_frames`` (:attr:`SelfCalibConfig.n_frames`).
 3. **SfM from several focal priors**: COLMAP incremental SfM on the tracks
-   (:func:`stvo_map.track_sfm.run_track_sfm`) with a ``SIMPLE_PINHOLE`` camera (one focal length;
+   (:func:`stvo_map.colmap.track_sfm.run_track_sfm`) with a ``SIMPLE_PINHOLE`` camera (one focal length;
    ``SIMPLE_RADIAL`` adds one radial coefficient), bundle adjustment refining the focal length from
    each prior of :data:`PRIOR_FOCAL_FACTORS` ``x max(W, H)``; the model with the most registered
    images, then the lowest reprojection error, is kept (:func:`choose_model`).
@@ -62,7 +62,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET
+from stvo_map.export.colmap import COLMAP_PIXEL_OFFSET
 
 # Keyframes given to COLMAP: enough views for a stable focal length, few enough for seconds per
 # reconstruction on a CPU (60 keyframes of 320x240: ~10 s).
@@ -259,7 +259,7 @@ def choose_camera_model(pinhole, radial, size_wh: tuple[int, int]) -> tuple[bool
     """Keep the radial fit instead of the pinhole one? ``(keep, record)`` (module docstring, step 5).
 
     Args:
-        pinhole, radial: :class:`~stvo_map.track_sfm.TrackSfmResult` of the same keyframes.
+        pinhole, radial: :class:`~stvo_map.colmap.track_sfm.TrackSfmResult` of the same keyframes.
         size_wh: the frames' ``(W, H)``.
     """
     def fit(r):
@@ -319,8 +319,8 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     """
     import sys
 
-    from stvo_map.klt_tracks import select_keyframes, track_frames
-    from stvo_map.track_sfm import run_track_sfm
+    from stvo_map.calib.klt_tracks import select_keyframes, track_frames
+    from stvo_map.colmap.track_sfm import run_track_sfm
 
     cfg = config or SelfCalibConfig()
     n = len(source)

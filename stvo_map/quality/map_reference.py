@@ -2,14 +2,14 @@
 
 1. the keyframes are associated by timestamp with the input's ground-truth poses and the map
    (mesh and point cloud) is moved into the ground-truth frame by the Umeyama Sim(3) of the
-   camera centres (:func:`stvo_map.map_metrics.align_to_reference`): monocular scale and gauge
+   camera centres (:func:`stvo_map.quality.map_metrics.align_to_reference`): monocular scale and gauge
    are arbitrary;
 2. the reference cloud is built from the input's ground-truth depth and poses
-   (:func:`stvo_map.map_metrics.reference_from_source`) over the keyframes' time span, dropping
+   (:func:`stvo_map.quality.map_metrics.reference_from_source`) over the keyframes' time span, dropping
    depths beyond the fusion's own depth cut-off (in metres: times the alignment scale), which the
    map cannot contain;
 3. accuracy, completeness, Chamfer, precision / recall / F-score of the mesh and of the point cloud
-   (:func:`stvo_map.map_metrics.evaluate_map`), at ``threshold`` metres (default 1 % of the
+   (:func:`stvo_map.quality.map_metrics.evaluate_map`), at ``threshold`` metres (default 1 % of the
    reference's bounding-box diagonal).
 
 Example:
@@ -27,16 +27,16 @@ from stvo.data.poses import MAX_TIME_DIFF
 from stvo.errors import InputError
 from stvo.eval.align import apply_sim3
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.fusion import FusionResult
+from stvo_map.fusion.tsdf import FusionResult
 from stvo.geom.mesh_types import Points
-from stvo_map.map_metrics import (
+from stvo_map.quality.map_metrics import (
     DEFAULT_MESH_SAMPLES,
     DEFAULT_REFERENCE_FRAMES,
     align_to_reference,
     map_distances,
     reference_from_source,
 )
-from stvo_map.metric_scale import MIN_MATCHED
+from stvo_map.quality.metric_scale import MIN_MATCHED
 
 
 def open_reference(path: str | os.PathLike, calib: str | os.PathLike | None = None):
@@ -70,7 +70,7 @@ def evaluate_against_source(
     """Map metrics of a fusion result against a dataset's ground-truth depth and poses.
 
     Args:
-        result: :func:`stvo_map.fusion.fuse_keyframes` output of ``kfs`` (VO frame and units).
+        result: :func:`stvo_map.fusion.tsdf.fuse_keyframes` output of ``kfs`` (VO frame and units).
         kfs: the keyframes fused (their ``timestamps`` and ``T_wc`` give the alignment).
         source: :class:`stvo.data.FrameSource` with depth and ground truth (:func:`open_reference`).
         threshold: precision / recall distance in metres (None: 1 % of the reference extent).
@@ -83,7 +83,7 @@ def evaluate_against_source(
         JSON-friendly dict: ``reference`` (input, format, frames, points, pixel stride, depth
         cut-off), ``alignment`` (Sim(3) ``scale``, ``rotation``, ``translation``, matched
         keyframes, RMSE of the aligned keyframe centres), ``threshold``, and ``mesh`` / ``points``
-        (:class:`~stvo_map.map_metrics.MapMetrics` as dicts; metres).
+        (:class:`~stvo_map.quality.map_metrics.MapMetrics` as dicts; metres).
 
     Raises:
         InputError: fewer than 3 keyframes have a ground-truth pose, or no reference depth.

@@ -641,7 +641,7 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
             keyframes first (:func:`scale_keyframes`; ``fuse_run(scale=...)`` does).
         prior_inv_depth: optional (K, H, W) monocular relative inverse depth (e.g. Depth Anything
             V2): per keyframe fitted to the confident depth and used where confidence is low
-            (:func:`stvo_map.depth_prior.fill_depth`, settings ``prior_config``): "confident"
+            (:func:`stvo_map.fusion.depth_prior.fill_depth`, settings ``prior_config``): "confident"
             are the pixels that pass the consistency filter (without the filter: keyframe
             confidence >= ``prior_config.min_confidence``); the filled depth is filtered again.
             Voxel size and depth cut still come from the keyframes' own depth.
@@ -678,7 +678,7 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
     masks = _filter(depths, valid)
     prior_stats = None
     if prior_inv_depth is not None:
-        from stvo_map.depth_prior import apply_prior
+        from stvo_map.fusion.depth_prior import apply_prior
 
         # confident = multi-view consistent (without the filter: the keyframe confidence); the
         # filled depth is filtered again, so prior pixels must agree across keyframes as well

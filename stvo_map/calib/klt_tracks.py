@@ -1,6 +1,6 @@
 """Feature tracks through a video (KLT) and keyframes chosen by image motion (parallax).
 
-Self-calibration (:mod:`stvo_map.self_calib`) needs correspondences across views with enough
+Self-calibration (:mod:`stvo_map.calib.self_calib`) needs correspondences across views with enough
 parallax; the tracks come from :mod:`stvo.vo.klt` (frame-to-frame KLT). SIFT matching between frames far apart fails on low-texture, repetitive scenes (TartanAir
 P000: COLMAP's SIFT registered 9 of 50 frames), while corners tracked from frame to frame
 (Shi-Tomasi corners followed by pyramidal Lucas-Kanade, OpenCV) survive there: the motion between

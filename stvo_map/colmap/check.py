@@ -1,6 +1,6 @@
 """Cross-check a VO trajectory against COLMAP structure-from-motion (``stvo-map colmap-check``).
 
-COLMAP (:func:`stvo_map.colmap_sfm.run_sfm`: known fixed camera, SIFT, sequential matching,
+COLMAP (:func:`stvo_map.colmap.sfm.run_sfm`: known fixed camera, SIFT, sequential matching,
 incremental mapping) runs on the same frames the VO saw (same input, frame selection and working
 resolution, read from the run's ``run.json``; optionally every N-th one). The comparison
 (:func:`compare_trajectories`) reports
@@ -38,7 +38,7 @@ from stvo.io.run_dir import COLMAP_CHECK_JSON, COLMAP_SFM_DIR, COLMAP_TRAJECTORY
 from stvo.utils.atomic import atomic_dir, write_json_atomic
 from stvo.utils.interrupt import StopRequested
 from stvo.utils.memory import peak_memory_mb
-from stvo_map.colmap_sfm import (
+from stvo_map.colmap.sfm import (
     DEFAULT_MAX_FEATURES,
     DEFAULT_OVERLAP,
     MIN_FRAMES,

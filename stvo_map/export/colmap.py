@@ -31,10 +31,10 @@ import numpy as np
 from stvo.errors import InputError
 from stvo.utils.atomic import atomic_dir
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo_map.fusion import NEIGHBOR_RADIUS, REL_DEPTH_TOL, keyframe_depths
+from stvo_map.fusion.tsdf import NEIGHBOR_RADIUS, REL_DEPTH_TOL, keyframe_depths
 from stvo.geom.pinhole import backproject, invert_poses, project, transform_points
 
-# Image file names: the frame's number in the raw input (stvo_map.colmap_sfm.NAME_FORMAT is this one).
+# Image file names: the frame's number in the raw input (stvo_map.colmap.sfm.NAME_FORMAT is this one).
 IMAGE_NAME_FORMAT = "{:06d}.png"
 # COLMAP pixel centres are OpenCV's + 0.5 (docs/library_notes.md, pycolmap 4.2.1).
 COLMAP_PIXEL_OFFSET = 0.5
@@ -69,7 +69,7 @@ def image_names(kfs: KeyframeSet) -> list[str]:
     """File names of the keyframe images: ``{source_index:06d}.png`` (unique per keyframe).
 
     ``source_index`` is the raw frame number in the input (before ``start`` / ``stride``), so the
-    names are those :mod:`stvo_map.colmap_sfm` gives the same frames (``NAME_FORMAT``) and the
+    names are those :mod:`stvo_map.colmap.sfm` gives the same frames (``NAME_FORMAT``) and the
     dataset's own frame numbers. Keyframes whose source indices repeat are named by position.
     """
     names = [IMAGE_NAME_FORMAT.format(int(i)) for i in kfs.source_index]
@@ -256,7 +256,7 @@ def write_colmap(
 def read_colmap_poses(model_dir: str | os.PathLike) -> dict[str, np.ndarray]:
     """Camera-to-world poses ``{image name: T_wc (4, 4)}`` of a COLMAP model folder.
 
-    Useful for a metric scale or a cross-check (:func:`stvo_map.fusion.scale_from_trajectory`).
+    Useful for a metric scale or a cross-check (:func:`stvo_map.fusion.tsdf.scale_from_trajectory`).
     """
     import pycolmap
 

@@ -28,9 +28,9 @@ import numpy as np
 from stvo.errors import InputError
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.utils.atomic import atomic_dir
-from stvo_map.colmap_export import image_names
-from stvo_map.export import write_point_cloud
-from stvo_map.fusion import keyframe_depths
+from stvo_map.export.colmap import image_names
+from stvo_map.export.mesh import write_point_cloud
+from stvo_map.fusion.tsdf import keyframe_depths
 from stvo.geom.mesh_types import Points
 
 # OpenCV camera axes -> OpenGL camera axes (flip y and z), right-multiplied onto T_wc.

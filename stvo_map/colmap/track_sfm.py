@@ -1,6 +1,6 @@
 """COLMAP incremental SfM (pycolmap 4.2.1, CPU) on given feature tracks, refining the camera.
 
-The keypoints and matches come from :mod:`stvo_map.klt_tracks` instead of COLMAP's SIFT: the
+The keypoints and matches come from :mod:`stvo_map.calib.klt_tracks` instead of COLMAP's SIFT: the
 images are imported into a COLMAP database (``pycolmap.import_images``, one camera), each image's
 keypoints are its tracked points (``+0.5``: COLMAP's pixel centres), each pair of images within
 ``overlap`` keyframes gets the tracks they share as matches, COLMAP verifies them geometrically
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
-from stvo_map.colmap_export import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
-from stvo_map.colmap_sfm import COLMAP_LOG_LEVEL, DEFAULT_OVERLAP, MIN_MODEL_SIZE, _colmap_log_level
+from stvo_map.export.colmap import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
+from stvo_map.colmap.sfm import COLMAP_LOG_LEVEL, DEFAULT_OVERLAP, MIN_MODEL_SIZE, _colmap_log_level
 from stvo.vo.klt import Tracks
 
 # Fewest shared tracks for a pair of images to be matched (COLMAP's min_num_matches default, 15).
@@ -62,7 +62,7 @@ def run_track_sfm(images, tracks: Tracks, keyframes, prior, camera_model: str = 
 
     Args:
         images: the tracked frames (``(H, W)`` uint8), indexed like ``tracks``.
-        tracks: :class:`~stvo_map.klt_tracks.Tracks`.
+        tracks: :class:`~stvo_map.calib.klt_tracks.Tracks`.
         keyframes: frame indices to reconstruct.
         prior: ``(4,)`` ``fx fy cx cy`` (OpenCV pixel centres): the focal length BA starts from
             (mean of fx, fy) and the fixed principal point.
