@@ -21,8 +21,9 @@ from stvo.io.run_dir import RUN_JSON
 # Warnings listed one per line at the end; more are counted (all are in run.json).
 MAX_WARNINGS_SHOWN = 5
 # Stages of run.json "seconds" shown at the end (the VO's inner clocks stay in run.json).
-# "finish": from the last frame to the end (final BA, the last frames' poses, the track refinement).
-RUN_STAGES = ("open", "tracking", "quality", "finish", "refine", "total")
+# "finish": from the last frame to the end (final BA, the last frames' poses, the track refinement);
+# "global_opt": the global optimization after the VO (stvo.globalopt), not counted in "finish".
+RUN_STAGES = ("open", "tracking", "quality", "finish", "refine", "global_opt", "total")
 
 
 def _fmt_s(s) -> str:
@@ -90,7 +91,7 @@ def run_end_lines(info: dict, out: str | Path, prefix: str = "stvo-map run") -> 
     """What the run did, from the final ``run.json`` dict."""
     sec = dict(info.get("seconds", {}))
     if {"open", "tracking", "total"} <= set(sec):  # after the last frame: final BA, filler, refinement
-        sec["finish"] = max(0.0, sec["total"] - sec["open"] - sec["tracking"])
+        sec["finish"] = max(0.0, sec["total"] - sec["open"] - sec["tracking"] - sec.get("global_opt", 0.0))
     stages = ", ".join(f"{k} {_fmt_s(sec[k])}" for k in RUN_STAGES if k in sec)
     q = info.get("tracking_quality", {}).get("counts")
     frames = f"{info.get('frames')} of {info.get('inputs', {}).get('frames_selected')} posed, " \
@@ -104,6 +105,10 @@ def run_end_lines(info: dict, out: str | Path, prefix: str = "stvo-map run") -> 
     if ate and "rmse" in ate:
         lines.append(f"{prefix}: ATE      {ate['rmse']:.4f} (Sim3, {ate['n_matched']} poses)")
     lines.append(f"{prefix}: breaks   {breaks_text(info.get('tracking_breaks', []))}")
+    go = info.get("global_opt")
+    if go:  # the global optimization after the VO (stvo.globalopt)
+        lines.append(f"{prefix}: global   {go['loops']} loops, {go['relocalizations']} relocalizations, "
+                     f"{go['segments']} segment(s) ({go['merged']} merged)")
     lines += _warning_lines(prefix, info.get("warnings", []))
     lines.append(f"{prefix}: files    {Path(out)}/: {', '.join(info.get('outputs', []))}")
     return lines

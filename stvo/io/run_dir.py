@@ -5,6 +5,7 @@ One place owns the layout, so that the commands (writers), the viewers and the b
 
     RUN_DIR/
       trajectory_tum.txt         run: a camera-to-world pose of every frame (TUM)
+      trajectory_vo_tum.txt      run, when the global optimization ran: the VO's own poses, before it
       keyframes.npz              run: keyframe poses, depths, images, intrinsics
       run.json                   run: inputs, settings, timings, warnings (written last)
       ate.json                   run, with ground truth: Sim(3) ATE
@@ -40,6 +41,7 @@ from stvo.errors import InputError
 
 # run folder (stvo-map run)
 TRAJECTORY_FILE = "trajectory_tum.txt"
+TRAJECTORY_VO_FILE = "trajectory_vo_tum.txt"  # the VO's poses before the global optimization (stvo.globalopt)
 KEYFRAMES_FILE = "keyframes.npz"
 RUN_JSON = "run.json"
 ATE_JSON = "ate.json"
@@ -75,6 +77,7 @@ MAP_RENDERS = ("map", "mesh", "points")  # render --what items drawn as <item>.p
 # what each output is (the report's file list), by path relative to the run folder
 OUTPUT_DESCRIPTIONS = {
     TRAJECTORY_FILE: "camera-to-world pose of every frame (TUM)",
+    TRAJECTORY_VO_FILE: "the VO's poses before the global optimization (TUM)",
     KEYFRAMES_FILE: "keyframe poses, depths, images, intrinsics",
     RUN_JSON: "inputs, settings, timings, warnings of the run",
     ATE_JSON: "absolute trajectory error against the ground truth",
@@ -231,6 +234,7 @@ class RunDir(_Folder):
 
     # files of stvo-map run
     trajectory = _child(TRAJECTORY_FILE)
+    trajectory_vo = _child(TRAJECTORY_VO_FILE)
     keyframes = _child(KEYFRAMES_FILE)
     info = _child(RUN_JSON, '``run.json``.')
     ate = _child(ATE_JSON)

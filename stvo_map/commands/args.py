@@ -8,7 +8,7 @@ from typing import Callable
 
 from stvo.errors import InputError
 from stvo.data.preprocess import AUTO_RESIZE
-from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR
+from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR, TRAJECTORY_VO_FILE
 
 MIN_RESIZE_PX = 32  # smallest working side: 4 cells of the network's 1/8 feature grid
 
@@ -116,6 +116,10 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
         p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)"),
         p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)"),
         p.add_argument("--gt", metavar="FILE", help=f"ground-truth trajectory (TUM, KITTI or EuRoC csv) for {ATE_JSON}"),
+        p.add_argument("--no-global-opt", action="store_true",
+                       help="leave out the global optimization after the VO (loop closure, relocalization across "
+                            f"lost frames, Sim(3) pose graph, global BA; {TRAJECTORY_VO_FILE} keeps the VO's own "
+                            "trajectory when it runs; docs/global_optimization.md)"),
     ]
 
 

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError, STVOError, TrackingError
-from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, RUN_JSON, TRAJECTORY_FILE, RunDir
+from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, KEYFRAMES_FILE, RUN_JSON, TRAJECTORY_FILE, TRAJECTORY_VO_FILE, RunDir
 from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo.utils.interrupt import current as current_stop
@@ -323,6 +323,14 @@ def run(args: argparse.Namespace) -> int:
         if n < min_inliers:
             quality.mark(k, "weak", f"{n} PnP inliers (< {min_inliers})")
     tracking = quality.summary(getattr(vo, "source_index", None))
+    global_opt, vo_T_wc = None, None
+    if result is not None and not partial and crash is None and not args.no_global_opt:
+        try:  # loop closure, relocalization across lost frames, pose graph, global BA (stvo.globalopt)
+            global_opt, vo_T_wc, result = _global_opt(result, tracking, args.quiet)
+        except Exception as e:  # noqa: BLE001 - a bug in the stage: the VO's outputs are still written
+            crash = e
+            status, error, failure = "error", f"{type(e).__name__}: {e}", e
+        total_s = time.perf_counter() - t_start
     info.update({
         "status": status,
         "error": error,
@@ -330,22 +338,28 @@ def run(args: argparse.Namespace) -> int:
         "frames": n_done,
         "keyframes": 0 if result is None else len(result.keyframes),
         "seconds": {"open": open_s, "tracking": track_s, "quality": round(quality_s, 4), "total": total_s,
+                    **({} if global_opt is None else {"global_opt": global_opt["seconds"]["total"]}),
                     **({} if result is None else {k: round(v, 4) for k, v in result.stats["seconds"].items()})},
         "frames_per_second": n_done / track_s if track_s > 0 else None,
         "peak_memory_mb": peak_memory_mb(),
         "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
         "sam_depth_keyframes": getattr(matcher, "n_prior_keyframes", None) if depth_prior is not None else None,
         "warnings": intr_warnings + ([] if result is None else result.warnings) + (
+            [] if global_opt is None else global_opt.pop("warnings")) + (
             [f"tracking broke or was weak at {breaks_text(tracking['breaks'])}: poses there (and the scale after a "
              f"lost span) are not to be trusted ({RUN_JSON} tracking_breaks)"] if tracking["breaks"] else []),
         "tracking_quality": tracking,
         "tracking_breaks": tracking["breaks"],
+        "global_opt": global_opt,  # None when it did not run (--no-global-opt, a partial run)
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
         "outputs": [],
     })
     if result is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_tum(rd.trajectory, result.timestamps, result.T_wc)
+        if vo_T_wc is not None:  # the VO's own poses, before the global optimization
+            write_tum(rd.trajectory_vo, result.timestamps, vo_T_wc)
+            info["outputs"].append(TRAJECTORY_VO_FILE)
         result.keyframes.save(rd.keyframes)
         info["outputs"] += [TRAJECTORY_FILE, KEYFRAMES_FILE]
         if rlog is not None:
@@ -358,6 +372,11 @@ def run(args: argparse.Namespace) -> int:
             gt = src.ground_truth()
         if gt is not None and gt[0] is not None:
             info["ate"] = _write_ate(rd.ate, result, gt, partial)
+            if vo_T_wc is not None and info["ate"] is not None and "rmse" in info["ate"]:
+                from dataclasses import replace
+
+                vo_ate = _write_ate(None, replace(result, T_wc=vo_T_wc), gt, partial)
+                info["global_opt"]["ate_rmse_vo"] = vo_ate.get("rmse")
             if info["ate"] is not None:
                 info["outputs"].append(ATE_JSON)
     if rlog is not None and rlog_owned:
@@ -380,8 +399,31 @@ def run(args: argparse.Namespace) -> int:
     return stop.exit_code if partial else 0
 
 
-def _write_ate(path: Path, result, gt, partial: bool) -> dict | None:
-    """Sim(3) ATE of the estimate against ``gt = (timestamps, T_wc)``; None when it cannot be computed."""
+def _global_opt(result, tracking: dict, quiet: bool):
+    """The global-optimization stage on the VO's result (:func:`stvo.globalopt.global_optimize`, cuts
+    at the lost frames of ``tracking``): ``(run.json record with its warnings, the VO's T_wc, the
+    corrected result)``."""
+    from dataclasses import replace
+
+    from stvo.globalopt import GlobalOptConfig, global_optimize
+    from stvo.globalopt.segments import cut_frames
+
+    if not quiet:
+        print(f"stvo-map run: global optimization of {len(result.keyframes)} keyframes (loop closure, "
+              "relocalization, pose graph, bundle adjustment) ...", file=sys.stderr, flush=True)
+    cfg = GlobalOptConfig()
+    go = global_optimize(result.keyframes, result.T_wc, cut_frames(tracking), cfg)
+    record = {"config": cfg.to_dict(), **go.record, "warnings": go.warnings}
+    if not quiet:
+        print(f"stvo-map run: global optimization: {record['loops']} loops, {record['relocalizations']} "
+              f"relocalizations, {record['segments']} segment(s) ({record['merged']} merged) in "
+              f"{record['seconds']['total']:.1f} s", file=sys.stderr, flush=True)
+    return record, result.T_wc, replace(result, T_wc=go.T_wc, keyframes=go.keyframes)
+
+
+def _write_ate(path: Path | None, result, gt, partial: bool) -> dict | None:
+    """Sim(3) ATE of the estimate against ``gt = (timestamps, T_wc)`` (written to ``path`` unless
+    None); None when it cannot be computed."""
     from stvo.eval.ate import ate
 
     try:
@@ -392,6 +434,7 @@ def _write_ate(path: Path, result, gt, partial: bool) -> dict | None:
     d = {"rmse": r.rmse, "mean": r.mean, "median": r.median, "max": r.max, "n_matched": r.n_matched,
          "scale": r.scale, "alignment": np.asarray(r.alignment).tolist(), "align": "sim3",
          "gt_path_length": float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()), "partial": partial}
-    write_text_atomic(path, json.dumps(d, indent=2) + "\n")
+    if path is not None:
+        write_text_atomic(path, json.dumps(d, indent=2) + "\n")
     return d
 
