@@ -105,8 +105,58 @@ def _check_coords(coords: torch.Tensor, num_edges: int, h: int, w: int) -> None:
         raise ValueError(f"coords must have shape (E, h, w, 2) = {(num_edges, h, w, 2)}, got {tuple(coords.shape)}")
 
 
+def window_lookup(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: torch.Tensor, radius: int) -> torch.Tensor:
+    """The ``(2r+1)^2`` bilinear windows of every level in one gather.
+
+    Same values as the per-level gather and :func:`_bilinear_window` (within float rounding: the
+    bilinear weights are applied separably, along x then y, and out-of-volume corners get weight 0
+    instead of value 0). Indices, bounds and masks are per level and axis (``(P, L, 2r+2)``), only
+    the gather and the two interpolations run over all ``(2r+2)^2`` corners: 24 edges at 15x20,
+    4 levels, one thread, 11.7 ms against 31.6 ms for the per-level version.
+
+    Args:
+        volume: ``(P, S)`` the levels of each lookup pixel side by side (level ``l`` is
+            ``volume[:, off_l:off_l + h_l*w_l]``, row-major ``(h_l, w_l)``).
+        sizes: ``[(h_l, w_l)]`` per level.
+        coords: ``(P, 2)`` lookup centres (x, y) at level 0.
+        radius: lookup radius ``r``.
+    Returns:
+        ``(P, L, 2r+1, 2r+1)`` windows, indexed ``[level, ix, iy]`` (DROID's channel order
+        ``ix * (2r+1) + iy`` after flattening).
+    """
+    p_n, dev, dt = coords.shape[0], coords.device, coords.dtype
+    n = 2 * radius + 2
+    lv = len(sizes)
+    hl = torch.tensor([s[0] for s in sizes], device=dev)
+    wl = torch.tensor([s[1] for s in sizes], device=dev)
+    off = torch.cumsum(hl * wl, 0) - hl * wl
+    scale = torch.tensor([2.0 ** -k for k in range(lv)], device=dev, dtype=dt)  # exact: powers of two
+    c = coords[:, None, :] * scale[None, :, None]  # (P, L, 2)
+    p0 = torch.floor(c)
+    frac = c - p0
+    ar = torch.arange(n, device=dev)
+    first = p0.long() - radius
+    xs = first[..., 0:1] + ar  # (P, L, n) corner columns
+    ys = first[..., 1:2] + ar  # (P, L, n) corner rows
+    mx = ((xs >= 0) & (xs < wl[:, None])).to(dt)
+    my = ((ys >= 0) & (ys < hl[:, None])).to(dt)
+    xs = torch.minimum(xs.clamp(min=0), (wl - 1)[:, None])
+    ys = torch.minimum(ys.clamp(min=0), (hl - 1)[:, None])
+    idx = (ys * wl[:, None] + off[:, None])[..., :, None] + xs[..., None, :]  # (P, L, n[y], n[x])
+    v = torch.gather(volume, 1, idx.reshape(p_n, lv * n * n)).view(p_n, lv, n, n)
+    dx, dy = frac[..., 0:1], frac[..., 1:2]  # (P, L, 1)
+    wx0, wx1 = (1 - dx) * mx[..., :-1], dx * mx[..., 1:]  # (P, L, 2r+1) weights of corners a, a+1 along x
+    wy0, wy1 = (1 - dy) * my[..., :-1], dy * my[..., 1:]
+    vx = v[..., :-1] * wx0[..., None, :] + v[..., 1:] * wx1[..., None, :]  # (P, L, n[y], 2r+1[x])
+    vy = vx[..., :-1, :] * wy0[..., :, None] + vx[..., 1:, :] * wy1[..., :, None]  # (P, L, iy, ix)
+    return vy.transpose(-1, -2)
+
+
 class CorrPyramid:
     """DROID's all-pairs correlation pyramid for a set of edges.
+
+    The levels of each source pixel are stored side by side in one ``(E*h*w, S)`` tensor
+    (``S = sum_l h_l w_l``), so that a lookup is one gather (:func:`window_lookup`).
 
     Args:
         fmap1: ``(E, D, h, w)`` source features of each edge.
@@ -126,13 +176,22 @@ class CorrPyramid:
         f1 = fmap1.reshape(e, d, h * w) / FEATURE_SCALE
         f2 = fmap2.reshape(e, d, h * w) / FEATURE_SCALE
         corr = torch.matmul(f1.transpose(1, 2), f2).reshape(e * h * w, 1, h, w)
-        self.levels: list[torch.Tensor] = []  # each (E*h*w, h_l * w_l), with its (h_l, w_l)
-        self.sizes: list[tuple[int, int]] = []
+        levels: list[torch.Tensor] = []
+        self.sizes: list[tuple[int, int]] = []  # (h_l, w_l) per level
         for level in range(num_levels):
-            self.levels.append(corr.reshape(e * h * w, -1))
+            levels.append(corr.reshape(e * h * w, -1))
             self.sizes.append(tuple(corr.shape[-2:]))
             if level + 1 < num_levels:
                 corr = F.avg_pool2d(corr, 2, stride=2)
+        self.volume = torch.cat(levels, dim=1)  # (E*h*w, S)
+
+    @classmethod
+    def from_volume(cls, volume: torch.Tensor, sizes: list[tuple[int, int]], shape: tuple[int, int, int],
+                    num_levels: int, radius: int) -> "CorrPyramid":
+        """A pyramid from its stored ``volume`` ``(E*h*w, S)`` (levels side by side), sizes ``(h_l, w_l)``, shape ``(E, h, w)``."""
+        obj = cls.__new__(cls)
+        obj.volume, obj.sizes, obj.shape, obj.num_levels, obj.radius = volume, list(sizes), shape, num_levels, radius
+        return obj
 
     @classmethod
     def from_frames(cls, fmaps: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, **kwargs) -> "CorrPyramid":
@@ -143,9 +202,16 @@ class CorrPyramid:
     def from_levels(cls, levels: list[torch.Tensor], sizes: list[tuple[int, int]], shape: tuple[int, int, int],
                     num_levels: int, radius: int) -> "CorrPyramid":
         """A pyramid from already computed levels (each ``(E*h*w, h_l*w_l)``, sizes ``(h_l, w_l)``, shape ``(E, h, w)``)."""
-        obj = cls.__new__(cls)
-        obj.levels, obj.sizes, obj.shape, obj.num_levels, obj.radius = levels, sizes, shape, num_levels, radius
-        return obj
+        return cls.from_volume(torch.cat(levels, dim=1), sizes, shape, num_levels, radius)
+
+    @property
+    def levels(self) -> list[torch.Tensor]:
+        """The levels ``[(E*h*w, h_l*w_l)]`` (views of :attr:`volume`)."""
+        out, start = [], 0
+        for hl, wl in self.sizes:
+            out.append(self.volume[:, start:start + hl * wl])
+            start += hl * wl
+        return out
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -153,38 +219,33 @@ class CorrPyramid:
     def select(self, index: torch.Tensor) -> "CorrPyramid":
         """The pyramid of a subset / reordering of the edges (``index (K,)`` long or ``(E,)`` bool)."""
         e, h, w = self.shape
-        levels = [v.view(e, h * w, -1)[index].reshape(-1, v.shape[-1]) for v in self.levels]
-        k = levels[0].shape[0] // (h * w)
-        return CorrPyramid.from_levels(levels, self.sizes, (k, h, w), self.num_levels, self.radius)
+        vol = self.volume.view(e, h * w, -1)[index]
+        return CorrPyramid.from_volume(vol.reshape(-1, vol.shape[-1]), self.sizes, (vol.shape[0], h, w),
+                                       self.num_levels, self.radius)
 
     @staticmethod
     def cat(pyramids: list["CorrPyramid"]) -> "CorrPyramid":
         """Concatenate edge sets (DROID's frontend appends the volumes of new edges)."""
         p0 = pyramids[0]
-        levels = [torch.cat([p.levels[k] for p in pyramids]) for k in range(p0.num_levels)]
         e = sum(p.shape[0] for p in pyramids)
-        return CorrPyramid.from_levels(levels, p0.sizes, (e, *p0.shape[1:]), p0.num_levels, p0.radius)
+        return CorrPyramid.from_volume(torch.cat([p.volume for p in pyramids]), p0.sizes, (e, *p0.shape[1:]),
+                                       p0.num_levels, p0.radius)
 
-    def __call__(self, coords: torch.Tensor) -> torch.Tensor:
+    def __call__(self, coords: torch.Tensor, memory_format: torch.memory_format = torch.contiguous_format) -> torch.Tensor:
         """Look up the windows.
 
         Args:
             coords: ``(E, h, w, 2)`` lookup positions (x, y) in the target frame at 1/8 resolution.
+            memory_format: of the result; ``torch.channels_last`` returns the lookup's own layout
+                without a copy (the input of a channels-last convolution).
         Returns:
             ``(E, num_levels * (2r+1)^2, h, w)``.
         """
         e, h, w = self.shape
         _check_coords(coords, e, h, w)
-        flat = coords.reshape(e * h * w, 2)
-        out = []
-        for level, (vol, (hl, wl)) in enumerate(zip(self.levels, self.sizes)):
-            x, y, dx, dy = _corner_grid(flat / 2**level, self.radius)
-            inside = (x >= 0) & (x < wl) & (y >= 0) & (y < hl)
-            idx = (y.clamp(0, hl - 1) * wl + x.clamp(0, wl - 1))
-            vals = torch.gather(vol, 1, idx) * inside.to(vol.dtype)
-            out.append(_bilinear_window(vals, dx.to(vol.dtype), dy.to(vol.dtype), self.radius))
-        corr = torch.cat(out, dim=1)  # (E*h*w, C)
-        return corr.view(e, h, w, -1).permute(0, 3, 1, 2).contiguous()
+        win = window_lookup(self.volume, self.sizes, coords.reshape(e * h * w, 2).to(self.volume.dtype), self.radius)
+        corr = win.reshape(e, h, w, -1).permute(0, 3, 1, 2)  # channels-last layout
+        return corr.contiguous(memory_format=memory_format)
 
 
 class OnDemandCorr:

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stvo.net.update import CORR_FEATURE_DIM, scatter_mean
+from stvo.net.update import CORR_FEATURE_DIM, cat_features, scatter_mean
 
 
 @dataclass
@@ -192,7 +192,7 @@ class TemporalEncoder(nn.Module):
         Returns:
             ``F_motion (E, 128, h, w)``, local state ``(E, D_m, h, w)``.
         """
-        x = torch.relu(self.conv1(torch.cat([corr_feat, motion_state], dim=1)))
+        x = torch.relu(self.conv1(cat_features([corr_feat, motion_state], dim=1)))
         x = self.conv2(x)
         return corr_feat + x[:, : self.corr_dim], torch.tanh(x[:, self.corr_dim:])
 

@@ -22,6 +22,34 @@ UPSAMPLE_FACTOR = 8  # 1/8 feature maps -> full resolution
 UPMASK_DIM = UPSAMPLE_FACTOR * UPSAMPLE_FACTOR * 9  # DROID: 8*8 sub-pixels x 3x3 neighbours = 576
 
 
+def cat_features(tensors, dim: int = 1) -> torch.Tensor:
+    """``torch.cat`` of feature maps that go into a convolution, in the convolution's dtype and layout.
+
+    Under ``torch.autocast`` every floating tensor is cast to the autocast dtype first (the
+    convolution would cast the float32 result to it anyway, so the values are the same), and when
+    one of the 4-d inputs is channels-last (a convolution output with channels-last weights) all
+    are made channels-last. A concatenation of mixed dtypes or memory formats takes PyTorch's slow
+    element-wise path: 24 edges of (128 + 128 + 64, 15, 20) maps, one thread, measured 6.0 ms
+    mixed (float32 NCHW + bfloat16 channels-last) against 0.18 ms all bfloat16 channels-last.
+    Without autocast and with NCHW inputs it is ``torch.cat`` itself.
+
+    Args:
+        tensors: ``(E, C_k, h, w)`` maps (any sequence).
+        dim: concatenation dimension.
+    Returns:
+        ``(E, sum C_k, h, w)``.
+    """
+    tensors = list(tensors)
+    dev = tensors[0].device.type
+    if torch.is_autocast_enabled(dev):
+        dt = torch.get_autocast_dtype(dev)
+        tensors = [t.to(dt) if t.is_floating_point() else t for t in tensors]
+    cl = torch.channels_last
+    if any(t.dim() == 4 and not t.is_contiguous() and t.is_contiguous(memory_format=cl) for t in tensors):
+        tensors = [t.contiguous(memory_format=cl) if t.dim() == 4 else t for t in tensors]
+    return torch.cat(tensors, dim)
+
+
 class _GradientClipFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x):  # noqa: D401 - identity
@@ -70,13 +98,20 @@ class ConvGRU(nn.Module):
         Returns:
             ``(E, 128, h, w)`` new hidden state.
         """
-        x = torch.cat(inputs, dim=1)
-        hx = torch.cat([h, x], dim=1)
-        glo = (torch.sigmoid(self.w(h)) * h).mean(dim=(2, 3), keepdim=True)
+        # Under autocast the gates are bfloat16 and ``h`` float32: the products are written with
+        # explicit casts to h's dtype, the values of type promotion (a bfloat16 value is exact in
+        # float32), which skips PyTorch's slow mixed-dtype element-wise path (24 edges at 15x20,
+        # one thread: the last line 13.3 ms promoted, 2.9 ms cast).
+        x = cat_features(inputs, dim=1)
+        if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+            h = h.contiguous(memory_format=torch.channels_last)  # the element-wise ops below in one layout
+        hx = cat_features([h, x], dim=1)
+        dt = h.dtype
+        glo = (torch.sigmoid(self.w(h)).to(dt) * h).mean(dim=(2, 3), keepdim=True)
         z = torch.sigmoid(self.convz(hx) + self.convz_glo(glo))
         r = torch.sigmoid(self.convr(hx) + self.convr_glo(glo))
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + self.convq_glo(glo))
-        return (1 - z) * h + z * q
+        q = torch.tanh(self.convq(cat_features([r.to(dt) * h, x], dim=1)) + self.convq_glo(glo))
+        return (1 - z).to(dt) * h + (z * q).to(dt)
 
 
 def scatter_mean(x: torch.Tensor, index: torch.Tensor, num: int) -> torch.Tensor:
