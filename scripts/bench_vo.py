@@ -89,7 +89,7 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
     from stvo.data.synthetic import SynthConfig, render_sequence
     from stvo.vo.config import STVOMatcherConfig, preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import make_odometry
+    from stvo.vo.factory import make_odometry
 
     seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=frames, height=240, width=320))
     H, W = seq.images[0].shape[:2]
@@ -136,7 +136,7 @@ def long_memory(frames: int, probe: int, device: str, preset_name: str = "defaul
     from stvo.data import open_input
     from stvo.vo.config import preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import make_odometry
+    from stvo.vo.factory import make_odometry
 
     with tempfile.TemporaryDirectory(prefix="bench_vo_") as tmp:
         # rendered in a subprocess so that the sequence never sits in this process's memory
@@ -213,7 +213,7 @@ def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
 
     from stvo.vo.config import load_preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import make_odometry
+    from stvo.vo.factory import make_odometry
 
     cfg = load_preset(preset_name, overrides)
     torch.manual_seed(cfg.seed)

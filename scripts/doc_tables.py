@@ -203,7 +203,7 @@ def synthetic_vo_table() -> str:
     from stvo.eval.ate import ate
     from stvo.vo.config import preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import make_odometry
+    from stvo.vo.factory import make_odometry
 
     torch.set_num_threads(1)
     seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=SYNTH_FRAMES,

@@ -44,7 +44,7 @@ def profile_one(name: str, data: Path, n: int, overrides: list[str], tmp: Path, 
 
     from stvo.vo.config import load_preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.dense.odometry import VisualOdometry
 
     src, preset_name = _frames(name, data, n, tmp)
     cfg = load_preset(preset or preset_name, overrides)

@@ -92,7 +92,7 @@ def test_every_import_points_down():
     ("viewers.x", "def f():\n    from stvo_map.geometry import Mesh\n", 1),  # hidden in a function
     ("viewers.x", "import stvo_map.export.mesh as e\n", 1),
     ("stvo_map.fusion.tsdf", "from viewers import map_render\n", 1),
-    ("stvo.vo.frontend", "from stvo_map import fuse_run\nimport viewers\n", 2),
+    ("stvo.vo.dense.frontend", "from stvo_map import fuse_run\nimport viewers\n", 2),
     ("stvo_map.commands.render", "from viewers.map_render import render_map\nfrom stvo_map.fuse_run import fuse_run\n", 0),
     ("stvo_map.commands.x", "from ..fuse_run import fuse_run\nfrom ... import viewers\n", 0),
     ("stvo_map.report_lib", "from .commands import render\n", 1),  # library -> app: up

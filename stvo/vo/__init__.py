@@ -1,14 +1,16 @@
-"""Visual odometry: DROID-VO frontend with a pluggable matcher (``dis`` classical, ``stvo`` network).
+"""Visual odometry: two frontends with one interface (``track(frame)``, ``terminate()``).
 
-* :class:`~stvo.vo.odometry.VisualOdometry` (``odometry.py``): ``track(timestamp, image)`` per
-  frame, ``terminate()`` -> :class:`~stvo.vo.odometry.VOResult` (a pose for every frame + the
-  :class:`~stvo.vo.keyframe_set.KeyframeSet`).
-* ``config.py``: :class:`VOConfig` and the presets (DROID-SLAM's published values).
-* ``motion_filter.py``, ``graph.py`` (keyframe graph), ``frontend.py`` (init + sliding-window BA),
-  ``filler.py`` (non-keyframe poses), ``buffer.py`` (bounded window, archive and disk spill).
-* ``matchers/``: :class:`~stvo.vo.matchers.base.Matcher`, ``dis.py``, ``stvo.py``.
-* ``sparse_odometry.py`` / ``sparse_map.py``: the sparse frontend (``frontend: sparse``: KLT corners,
-  PnP, point BA), with the same interface; :func:`~stvo.vo.odometry.make_odometry` picks by config.
+* ``dense/`` (``frontend: dense``): DROID-VO with a pluggable matcher (``dis`` classical, ``stvo``
+  network), :class:`~stvo.vo.dense.odometry.VisualOdometry`.
+* ``sparse/`` (``frontend: sparse``): KLT corners, PnP, point BA,
+  :class:`~stvo.vo.sparse.odometry.SparseOdometry`.
+* shared by both (importing neither): ``result.py`` (:class:`~stvo.vo.result.VOResult`: a pose for
+  every frame + the :class:`~stvo.vo.keyframe_set.KeyframeSet`), ``checks.py`` (frame and
+  intrinsics checks), ``keyframe_set.py``, ``spill.py`` (bounded-RAM store), ``klt.py`` (corner
+  tracks), ``track_refine.py`` (BA over the tracks), ``quality.py`` (tracking quality),
+  ``config.py`` (:class:`VOConfig` and the presets).
+* ``factory.py``: :func:`~stvo.vo.factory.make_odometry` builds the frontend a config asks for.
+* ``matchers/``: :class:`~stvo.vo.matchers.base.Matcher`, ``dis.py``, ``stvo.py`` (the dense frontend's).
 """
 from stvo.vo.config import PRESET_NAMES, VOConfig, preset
 from stvo.vo.keyframe_set import KeyframeSet
@@ -17,8 +19,12 @@ __all__ = ["PRESET_NAMES", "KeyframeSet", "VOConfig", "VOResult", "VisualOdometr
 
 
 def __getattr__(name):  # lazy: importing stvo.vo must not import OpenCV / the network
-    if name in ("VisualOdometry", "VOResult"):
-        from stvo.vo import odometry
+    if name == "VisualOdometry":
+        from stvo.vo.dense.odometry import VisualOdometry
 
-        return getattr(odometry, name)
+        return VisualOdometry
+    if name == "VOResult":
+        from stvo.vo.result import VOResult
+
+        return VOResult
     raise AttributeError(name)

@@ -172,7 +172,7 @@ class TrackRefineConfig:
 
 @dataclass
 class SparseConfig:
-    """The ``sparse`` frontend (:mod:`stvo.vo.sparse_odometry`, ``frontend: sparse``): Shi-Tomasi
+    """The ``sparse`` frontend (:mod:`stvo.vo.sparse.odometry`, ``frontend: sparse``): Shi-Tomasi
     corners tracked by pyramidal Lucas-Kanade at the working resolution, every frame posed by PnP
     against the triangulated map, a windowed point bundle adjustment per keyframe, a final BA over
     the recent keyframes (the classical keyframe VO of PTAM / ORB-SLAM's tracking and local
@@ -190,7 +190,7 @@ class SparseConfig:
     # Track each frame in a second thread while the frame before it is posed and mapped (the tracker
     # needs nothing from the poses, so the results are the same either way; the two cores overlap).
     pipeline: bool = True
-    # Search by projection at each keyframe (stvo.vo.reobserve): the window's map points its tracks
+    # Search by projection at each keyframe (stvo.vo.sparse.reobserve): the window's map points its tracks
     # lost, aligned where its pose projects them, and the new points searched in the window's
     # earlier keyframes (ORB-SLAM's search by projection, with LK). KITTI 06, five 51-frame clips:
     # median ATE 0.080 -> 0.046 m (docs/experiments.md).
@@ -202,7 +202,7 @@ class SparseConfig:
     keyframe_track_ratio: float = 0.5
     # Initialisation (two-view, essential matrix): wait until the median displacement from the
     # first frame reaches this fraction of max(W, H) (1.5 %: 10 px at 640), and at least 8 px
-    # (stvo.vo.sparse_odometry.MIN_INIT_PARALLAX_PX).
+    # (stvo.vo.sparse.odometry.MIN_INIT_PARALLAX_PX).
     init_parallax: float = 0.015
     # Triangulate a point only when two of its rays meet at this angle or more (degrees). COLMAP
     # (Schoenberger & Frahm 2016; pycolmap 4.2 defaults) triangulates at 1.5 (IncrementalTriangulator
@@ -315,7 +315,7 @@ class VOConfig:
     # --- memory bounds (project decision) -----------------------------------------------------
     # Pending non-keyframes (waiting for the filler) kept in RAM before spilling to a temporary
     # folder on disk; bounds memory independently of the sequence length. (Archived keyframes'
-    # images and depths are spilled at once: stvo.vo.odometry.ARCHIVE_KEEP_IN_RAM.)
+    # images and depths are spilled at once: stvo.vo.dense.odometry.ARCHIVE_KEEP_IN_RAM.)
     spill_after: int = 32
     # --- track refinement (project stage after the VO) ----------------------------------------
     refine: TrackRefineConfig = field(default_factory=TrackRefineConfig)

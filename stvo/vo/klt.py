@@ -93,7 +93,7 @@ class SpilledTracks:
     """Frame-by-frame track observations in bounded RAM (module docstring, "Bounded memory").
 
     Takes :meth:`append` like :class:`Tracks`; every :data:`TRACK_CHUNK_FRAMES` frames the chunk is
-    written, as one concatenated array per field, to a :class:`~stvo.vo.buffer.SpillStore` that
+    written, as one concatenated array per field, to a :class:`~stvo.vo.spill.SpillStore` that
     keeps nothing in RAM. :meth:`load` returns all frames as a :class:`Tracks`.
 
     Args:
@@ -101,7 +101,7 @@ class SpilledTracks:
     """
 
     def __init__(self, chunk_frames: int = TRACK_CHUNK_FRAMES):
-        from stvo.vo.buffer import SpillStore
+        from stvo.vo.spill import SpillStore
 
         self.chunk_frames = max(int(chunk_frames), 1)
         self.image_size: tuple[int, int] = (0, 0)

@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     from stvo.utils.memory import peak_memory_mb
     from stvo.vo.config import load_preset
     from stvo.vo.matchers import build_matcher
-    from stvo.vo.odometry import make_odometry
+    from stvo.vo.factory import make_odometry
 
     t_start = time.perf_counter()
     if not os.path.exists(args.input):

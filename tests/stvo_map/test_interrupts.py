@@ -456,7 +456,7 @@ def test_read_only_output_folder(gt_run, capsys):
 def test_unexpected_error_keeps_the_run(tmp_path, frames_dir, capsys, monkeypatch):
     """A bug at frame 20 (injected into the sparse frontend): the frames before it are saved,
     run.json says "status": "error", the terminal gets one line, the traceback goes to error.log."""
-    from stvo.vo.sparse_odometry import SparseOdometry
+    from stvo.vo.sparse.odometry import SparseOdometry
 
     real = SparseOdometry.track
 

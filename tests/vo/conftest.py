@@ -28,7 +28,7 @@ def run_vo(images, timestamps, K, matcher=None, config=None, **overrides):
     test_track_refine.py and runs on the real sequences in test_vo_real_data.py)."""
     from stvo.vo.config import preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.dense.odometry import VisualOdometry
 
     cfg = config or preset("default", **{"refine__enabled": False, **overrides})
     vo = VisualOdometry(cfg, matcher or DISMatcher(cfg.dis), "cpu", intrinsics=K)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from stvo.geom import lie
-from stvo.vo.filler import Anchor, interpolate_piecewise, interpolate_poses
+from stvo.vo.dense.filler import Anchor, interpolate_piecewise, interpolate_poses
 
 
 def _pose(seed: int) -> torch.Tensor:
@@ -52,7 +52,7 @@ def test_filler_after_a_stop_keeps_the_interpolation(stop_policy):
     """Once a stop is requested the filler runs no BA: every frame gets the piecewise interpolation
     (analytic reference) at once, counted in n_interpolated; no matcher is called (there is none)."""
     from stvo.vo.config import preset
-    from stvo.vo.filler import Bracket, TrajectoryFiller
+    from stvo.vo.dense.filler import Bracket, TrajectoryFiller
 
     cfg = preset("default")
     disps = torch.ones(4, 5, dtype=torch.float64)
@@ -75,7 +75,7 @@ def test_vo_stopped_at_terminate_fills_by_interpolation(stop_policy):
     from stvo.data.synthetic import SynthConfig, render_sequence
     from stvo.vo.config import preset
     from stvo.vo.matchers.dis import DISMatcher
-    from stvo.vo.odometry import VisualOdometry
+    from stvo.vo.dense.odometry import VisualOdometry
 
     # 24 frames at 5 fps: enough motion per frame for keyframes at 160x120 (30 fps would give 2)
     seq = render_sequence(SynthConfig(scene="room", trajectory="handheld", frames=24, height=120, width=160, fps=5.0))

@@ -8,7 +8,7 @@ from stvo.data.frame import Frame
 from stvo.geom.projective import reproject
 from stvo.vo.config import preset
 from stvo.vo.matchers.dis import DISMatcher
-from stvo.vo.odometry import VisualOdometry
+from stvo.vo.dense.odometry import VisualOdometry
 from tests.vo.conftest import synthetic
 
 

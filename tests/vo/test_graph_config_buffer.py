@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from stvo.errors import InputError
-from stvo.vo.buffer import KeyframeWindow, SpillStore
+from stvo.vo.dense.buffer import KeyframeWindow
+from stvo.vo.spill import SpillStore
 from stvo.vo.config import PRESET_DIR, PRESET_NAMES, VOConfig, load_preset, preset
-from stvo.vo.graph import FactorGraph, neighborhood_edges, proximity_edges
+from stvo.vo.dense.graph import FactorGraph, neighborhood_edges, proximity_edges
 
 
 # -- config ------------------------------------------------------------------------------------

@@ -1,12 +1,12 @@
-"""Search by projection (stvo.vo.reobserve): lost map points found again where the pose predicts
+"""Search by projection (stvo.vo.sparse.reobserve): lost map points found again where the pose predicts
 them, at the true position (not the prediction), and rejected where the image does not match."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from stvo.vo.reobserve import align_at_prediction, extend_backward, predict, reobserve_forward
-from stvo.vo.sparse_map import PointMap, SparseKeyframe
+from stvo.vo.sparse.reobserve import align_at_prediction, extend_backward, predict, reobserve_forward
+from stvo.vo.sparse.point_map import PointMap, SparseKeyframe
 
 W, H = 320, 240
 MARGIN = 60

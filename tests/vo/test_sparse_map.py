@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stvo.geom.point_ba import se3_exp
-from stvo.vo.sparse_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, scale_gauge,
+from stvo.vo.sparse.point_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, scale_gauge,
                                 sorted_observations, triangulate_newest)
 
 K = np.array([200.0, 200.0, 160.0, 120.0])

@@ -9,8 +9,8 @@ from stvo.data.frame import Frame
 from stvo.errors import InputError, TrackingError
 from stvo.eval.ate import ate
 from stvo.vo.config import preset
-from stvo.vo.odometry import make_odometry
-from stvo.vo.sparse_odometry import SparseOdometry, normalise_grey
+from stvo.vo.factory import make_odometry
+from stvo.vo.sparse.odometry import SparseOdometry, normalise_grey
 from tests.vo.conftest import path_length, rotation_error_deg, synthetic
 
 # Measured (2026-12-19, preset sparse, 240x320): handheld 120 frames ATE 0.0041 m over 1.56 m, orientation

@@ -9,7 +9,7 @@ from stvo.data.frame import Frame
 from stvo.errors import InputError
 from stvo.vo.config import STVOMatcherConfig, preset
 from stvo.vo.matchers.stvo import STVOMatcher
-from stvo.vo.odometry import VisualOdometry
+from stvo.vo.dense.odometry import VisualOdometry
 from tests.vo.conftest import run_vo, synthetic
 
 FRAMES = 10

@@ -8,7 +8,7 @@ from stvo.data.frame import Frame
 from stvo.errors import InputError
 from stvo.vo.config import preset
 from stvo.vo.matchers.dis import DISMatcher
-from stvo.vo.odometry import VisualOdometry
+from stvo.vo.dense.odometry import VisualOdometry
 from tests.vo.conftest import synthetic
 
 DROID_PIXELS = 384 * 512

@@ -9,7 +9,7 @@ from stvo.data.frame import Frame
 from stvo.errors import InputError, TrackingError
 from stvo.vo.config import preset
 from stvo.vo.matchers.dis import DISMatcher
-from stvo.vo.odometry import VisualOdometry
+from stvo.vo.dense.odometry import VisualOdometry
 from tests.vo.conftest import run_vo, synthetic
 
 K = np.array([120.0, 120.0, 63.5, 47.5])

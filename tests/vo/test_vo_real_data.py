@@ -65,7 +65,7 @@ def test_tartanair_p000_100_frames(shared_data):
 @pytest.mark.shared_data
 def test_kitti06_sparse_frontend(shared_data):
     from stvo.vo.config import preset
-    from stvo.vo.odometry import make_odometry
+    from stvo.vo.factory import make_odometry
 
     src = open_input(shared_data / "kitti" / "sequences" / "06", end=51, resize=(613, 185))
     vo = make_odometry(preset("kitti"), None, intrinsics=src.intrinsics)

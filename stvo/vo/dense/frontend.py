@@ -16,7 +16,7 @@ its distance to ``t1 - 3`` is below ``keyframe_thresh`` (else ``iters2`` more up
 Matcher-specific steps come from the matcher's :class:`~stvo.vo.matchers.base.FrontendSchedule`
 (``dis``: consecutive edges first at initialisation, motion-only pre-alignment of each new
 keyframe). All slot-indexed state, the graph included, lives in the
-:class:`~stvo.vo.buffer.KeyframeWindow`; :meth:`Frontend.snapshot` / :meth:`Frontend.restore`
+:class:`~stvo.vo.dense.buffer.KeyframeWindow`; :meth:`Frontend.snapshot` / :meth:`Frontend.restore`
 roll back the window and the frontend's own counters together.
 """
 from __future__ import annotations
@@ -25,9 +25,9 @@ import torch
 
 from stvo.geom import ba as geom_ba
 from stvo.geom.projective import coords_grid, frame_distance, reproject
-from stvo.vo.buffer import KeyframeWindow
+from stvo.vo.dense.buffer import KeyframeWindow
 from stvo.vo.config import VOConfig
-from stvo.vo.graph import neighborhood_edges, proximity_edges
+from stvo.vo.dense.graph import neighborhood_edges, proximity_edges
 from stvo.vo.matchers.base import Matcher
 
 # DROID __initialize: after init, edges with a source older than n - 4 are made inactive.
@@ -60,7 +60,7 @@ class Frontend:
 
     @property
     def graph(self):
-        """The window's frame graph (:class:`~stvo.vo.graph.FactorGraph`)."""
+        """The window's frame graph (:class:`~stvo.vo.dense.graph.FactorGraph`)."""
         return self.window.graph
 
     # -- rollback ----------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ import numpy as np
 
 from stvo.geom.pinhole import project, transform_points
 from stvo.vo.klt import LK_EPS, LK_ITERATIONS, LK_WINDOW, MAX_FB_ERROR_PX
-from stvo.vo.sparse_map import PointMap, SparseKeyframe, sorted_observations
+from stvo.vo.sparse.point_map import PointMap, SparseKeyframe, sorted_observations
 
 # A prediction must leave LK's whole window inside the image: half a window from every edge.
 EDGE_PX = LK_WINDOW // 2

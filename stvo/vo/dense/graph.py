@@ -1,6 +1,6 @@
 """The keyframe graph (DROID's FactorGraph, index logic only).
 
-Nodes are keyframe slots ``0..N-1`` of the sliding window (:class:`stvo.vo.buffer.KeyframeWindow`);
+Nodes are keyframe slots ``0..N-1`` of the sliding window (:class:`stvo.vo.dense.buffer.KeyframeWindow`);
 a directed edge ``(i, j)`` says "match frame ``i`` into frame ``j``". The graph keeps
 
 * active edges ``ii, jj (E,)`` with their age (number of updates they took part in) and the

@@ -19,7 +19,7 @@ Mur-Artal et al. 2015), with KLT tracks instead of descriptors:
 4. **Keyframes** when the median displacement since the last keyframe exceeds
    ``keyframe_parallax`` or the tracked map points fall below ``keyframe_track_ratio`` of the last
    keyframe's: with ``reobserve``, the window's map points its tracks lost are searched where its
-   pose projects them (:mod:`stvo.vo.reobserve`, search by projection); its unmapped tracks are
+   pose projects them (:mod:`stvo.vo.sparse.reobserve`, search by projection); its unmapped tracks are
    triangulated against the window (and, with ``reobserve``, searched back through the window's
    earlier keyframes), and a point BA (:func:`~stvo.geom.point_ba.point_ba`, Huber, Schur
    complement) refines the newest ``window`` keyframes with the ``n_fixed`` before them held.
@@ -52,14 +52,15 @@ import numpy as np
 from stvo.errors import InputError, TrackingError
 from stvo.utils.interrupt import stop_requested
 from stvo.utils.blas import single_blas_thread
-from stvo.vo.buffer import SpillStore
+from stvo.vo.checks import check_frame, check_intrinsics
 from stvo.vo.config import VOConfig
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, NoTracks
-from stvo.vo.odometry import VOResult, check_frame, check_intrinsics
-from stvo.vo.reobserve import extend_backward, reobserve_forward
-from stvo.vo.sparse_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, sorted_observations,
-                                triangulate_newest)
+from stvo.vo.result import VOResult
+from stvo.vo.sparse.point_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, sorted_observations,
+                                      triangulate_newest)
+from stvo.vo.sparse.reobserve import extend_backward, reobserve_forward
+from stvo.vo.spill import SpillStore
 
 if TYPE_CHECKING:
     from stvo.data.frame import Frame
@@ -118,7 +119,7 @@ def _shared(ids_a, xy_a, ids_b, xy_b):
 
 
 class SparseOdometry:
-    """Sparse keyframe VO (module docstring), with :class:`~stvo.vo.odometry.VisualOdometry`'s interface.
+    """Sparse keyframe VO (module docstring), with :class:`~stvo.vo.dense.odometry.VisualOdometry`'s interface.
 
     Args:
         config: :class:`~stvo.vo.config.VOConfig` (its ``sparse`` section; ``frontend`` is not read).
@@ -395,7 +396,7 @@ class SparseOdometry:
     def _add_keyframe(self, kf: SparseKeyframe, image: np.ndarray, grey: np.ndarray) -> None:
         sp = self.sp
         n_win = sp.window + sp.n_fixed
-        if sp.reobserve:  # the map points its tracks lost, searched by projection (stvo.vo.reobserve)
+        if sp.reobserve:  # the map points its tracks lost, searched by projection (stvo.vo.sparse.reobserve)
             self._greys[kf.frame_index] = grey
             found, _ = reobserve_forward(kf, self.keyframes[-(n_win - 1):], self.pmap, self._greys, self.K, self.size,
                                          sp.outlier_px)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import cv2
@@ -34,14 +33,17 @@ from stvo.errors import InputError, TrackingError
 from stvo.utils.interrupt import stop_requested
 from stvo.geom import lie
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, downsample_intrinsics
-from stvo.vo.buffer import ArchivedKeyframe, KeyframeWindow, PendingFrame, PendingFrames, SpillStore
+from stvo.vo.checks import check_frame, check_intrinsics
 from stvo.vo.config import VOConfig
-from stvo.vo.filler import Anchor, Bracket, TrajectoryFiller
-from stvo.vo.frontend import Frontend
+from stvo.vo.dense.buffer import ArchivedKeyframe, KeyframeWindow, PendingFrame, PendingFrames
+from stvo.vo.dense.filler import Anchor, Bracket, TrajectoryFiller
+from stvo.vo.dense.frontend import Frontend
+from stvo.vo.dense.motion_filter import MotionFilter
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, SpilledTracks
 from stvo.vo.matchers.base import Matcher
-from stvo.vo.motion_filter import MotionFilter
+from stvo.vo.result import VOResult
+from stvo.vo.spill import SpillStore
 from stvo.vo.track_refine import refine_trajectory
 
 if TYPE_CHECKING:  # only the type: any object with these attributes works
@@ -50,68 +52,6 @@ if TYPE_CHECKING:  # only the type: any object with these attributes works
 # Extra window slots beyond those the graph can reference (frontend_window + new_edge_span +
 # inactive_margin): room for keyframes whose edges have not aged out yet.
 _WINDOW_SLACK = 8
-
-
-@dataclass
-class VOResult:
-    """Output of :meth:`VisualOdometry.terminate`.
-
-    Attributes:
-        timestamps: (N,) float64 of every input frame.
-        T_wc: (N, 4, 4) float64 camera-to-world poses of every input frame.
-        is_keyframe: (N,) bool.
-        keyframes: the :class:`KeyframeSet` (final keyframes).
-        partial: True when the stream was stopped early (:meth:`VisualOdometry.terminate` with
-            ``partial=True``).
-        warnings: messages about rejected frames, fallbacks, ...
-        stats: counters and seconds per stage.
-    """
-
-    timestamps: np.ndarray
-    T_wc: np.ndarray
-    is_keyframe: np.ndarray
-    keyframes: KeyframeSet
-    partial: bool = False
-    warnings: list[str] = field(default_factory=list)
-    stats: dict = field(default_factory=dict)
-
-
-def check_intrinsics(K) -> np.ndarray:
-    """``K`` as a (4,) float64 ``fx fy cx cy``; raises :class:`InputError` unless finite with fx, fy > 0."""
-    K = np.asarray(K, dtype=np.float64).reshape(-1)
-    if K.shape != (4,) or not np.isfinite(K).all() or K[0] <= 0 or K[1] <= 0:
-        raise InputError(f"intrinsics must be 4 finite numbers fx fy cx cy with fx, fy > 0, got {K.tolist()}")
-    return K
-
-
-def check_frame(image: np.ndarray, size: tuple[int, int] | None, index: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """Check frame ``index``: (H, W, 3) uint8, H and W multiples of 8 and >= 32, the size of the
-    earlier frames (``size`` = ``(H, W)`` or None for the first). Returns the contiguous image and
-    ``(H, W)``; raises :class:`InputError`."""
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise InputError(f"frames must be (H, W, 3) uint8 BGR images, got {image.shape} {image.dtype}")
-    H, W = image.shape[:2]
-    f = FEATURE_DOWNSAMPLE
-    if H % f or W % f or H < 4 * f or W < 4 * f:
-        raise InputError(f"frame size {W}x{H}: width and height must be multiples of {f} and >= {4 * f} "
-                         "(crop or resize the input)")
-    if size is not None and size != (H, W):
-        raise InputError(f"frame {index} is {W}x{H}, earlier frames were {size[1]}x{size[0]}")
-    return np.ascontiguousarray(image), (H, W)
-
-
-def make_odometry(config: VOConfig, matcher: Matcher | None, device: torch.device | str = "cpu", intrinsics=None):
-    """The odometry of ``config.frontend``: :class:`VisualOdometry` (``dense``, with ``matcher``) or
-    :class:`~stvo.vo.sparse_odometry.SparseOdometry` (``sparse``: its own KLT tracks; ``matcher``
-    is not used). Both have ``track(frame)``, ``terminate(partial)`` and ``n_keyframes``."""
-    if config.frontend == "sparse":
-        from stvo.vo.sparse_odometry import SparseOdometry
-
-        return SparseOdometry(config, intrinsics=intrinsics)
-    if matcher is None:
-        raise ValueError("the dense frontend needs a matcher")
-    return VisualOdometry(config, matcher, device, intrinsics=intrinsics)
 
 
 def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
