@@ -4,7 +4,7 @@ Every variant runs the same clips (the same steps of the same config) in one pro
 and reports the median process (CPU) time of a step after one warm-up step: forward (the unrolled
 update iterations with BA), losses and backward, plus the optimiser step. Variants differ from the
 config in one choice each: crop size, iterations, clip length / edges, frozen feature encoder,
-bfloat16 autocast.
+bfloat16 autocast, correlation lookup (``model.corr``).
 
 Usage::
 
@@ -26,12 +26,16 @@ sys.path.insert(0, str(REPO))
 # name -> overrides {section: {key: value}} of the config (the first row is the config itself)
 VARIANTS = {
     "config": {},
+    "96x128 crop": {"data": {"image_size": [96, 128]}},
     "120x160 crop": {"data": {"image_size": [120, 160]}},
     "4 iterations": {"model": {"iters": 4}},
+    "8 iterations": {"model": {"iters": 8}},
     "4 frames, <= 8 edges": {"data": {"clip_frames": 4, "max_edges": 8}},
+    "5 frames, <= 8 edges": {"data": {"max_edges": 8}},
     "frozen feature encoder": {"model": {"freeze": ["fnet"]}},
     "frozen fnet + cnet": {"model": {"freeze": ["fnet", "cnet"]}},
     "float32 (no autocast)": {"optim": {"amp_cpu": False}},
+    "on-demand correlation": {"model": {"corr": "on_demand"}},
 }
 
 

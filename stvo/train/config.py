@@ -26,6 +26,7 @@ from pathlib import Path
 from stvo.errors import InputError
 
 FREEZABLE = ("fnet", "cnet")  # STVONet sub-modules model.freeze may hold fixed (feature / context encoder)
+CORR_IMPLS = ("volume", "on_demand")  # model.corr: the correlation lookup of the training forward
 SAM_DEPTH_SOURCES = ("ba", "gt")  # SAM depth in training: BA inverse depth, or ground truth ("external")
 
 
@@ -76,6 +77,9 @@ class ModelConfig:
     no_grad_iters: int = 0  # truncated back-propagation: leading iterations without gradients
     init: str = ""  # weights to start from (an STVO checkpoint or droid.pth; "" = random init)
     freeze: list = field(default_factory=list)  # sub-modules kept fixed: any of "fnet", "cnet" (the encoders)
+    # correlation lookup of the training forward: "volume" (DROID's all-pairs pyramid per edge) or
+    # "on_demand" (stvo.net.corr.OnDemandCorr: the same values without the (hw)^2 volume)
+    corr: str = "volume"
 
 
 @dataclass
@@ -142,6 +146,8 @@ class TrainConfig:
         bad = [f for f in m.freeze if f not in FREEZABLE]
         if bad:
             raise InputError(f"model.freeze: unknown modules {bad}; choose from {FREEZABLE}")
+        if m.corr not in CORR_IMPLS:
+            raise InputError(f"model.corr must be one of {CORR_IMPLS}, got {m.corr!r}")
         if m.sam_mode not in ("embedding", "literal"):
             raise InputError(f"model.sam_mode must be 'embedding' or 'literal', got {m.sam_mode!r}")
         if m.sam_depth not in SAM_DEPTH_SOURCES:

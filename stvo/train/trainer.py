@@ -339,7 +339,8 @@ class Trainer:
             clip = make_clip(pool, rng, cfg.data).to(self.device)
             out = model(clip.images, clip.poses_init, clip.disps_init, clip.intrinsics8, clip.ii, clip.jj,
                         num_steps=cfg.model.iters, no_grad_steps=cfg.model.no_grad_iters,
-                        sam_disps=self._sam_disps(clip), amp_dtype=self.amp_dtype)
+                        sam_disps=self._sam_disps(clip), amp_dtype=self.amp_dtype,
+                        memory_light=cfg.model.corr == "on_demand")
             loss, m = sequence_loss(out, clip.poses_gt, clip.disps_gt, clip.intrinsics, self.weights)
             loss = loss / cfg.optim.batch
             (self.scaler.scale(loss) if self.scaler else loss).backward()

@@ -141,3 +141,21 @@ def test_bad_input_exit_2(tiny_scene, tmp_path, case):
 def test_config_type_error():
     with pytest.raises(InputError, match="model.iters"):
         from_dict({"data": {"synthetic_scenes": 1}, "model": {"iters": "many"}})
+
+
+def test_on_demand_correlation_trains_the_same_step(tiny_scene, tmp_path):
+    """``model.corr: on_demand`` (no correlation volume) gives the volume's loss and gradients (float32)."""
+    scenes = [load_scene(tiny_scene, tmp_path / "cache")]
+    rows, grads = [], []
+    for corr in ("volume", "on_demand"):
+        cfg = from_dict(_cfg(tiny_scene, tmp_path, model__corr=corr))
+        tr = Trainer(cfg, log=lambda m: None)
+        torch.manual_seed(0)
+        model = build_model(cfg)
+        opt, sched = tr._make_optim(model)
+        rows.append(tr.train_step(model, opt, sched, 3, scenes))
+        grads.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
+    assert rows[0]["loss"] == pytest.approx(rows[1]["loss"], rel=1e-4)
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-3, atol=1e-5)
+    with pytest.raises(InputError, match="model.corr"):
+        from_dict(_cfg(tiny_scene, tmp_path, model__corr="sparse")).validate()
