@@ -15,7 +15,8 @@ data:
   edge_radius: 2
   real_root: ../shared/data # relative to the folder training starts in (the repository root)
   real_val_clips: 4
-  real_share: 0.75          # three real clips for every synthetic one (project choice: the real frames are few)
+  real_share: 0.5           # one real clip for every synthetic one: the real frames are few (~270), the synthetic half keeps
+                            # the prior of its 10,000 synthetic steps (at 0.75 the synthetic validation EPE rose 0.75 -> 0.78-0.88 px)
   real:
     # TartanAir P000: rendered depth + poses; the last 40 % held out
     - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}
@@ -32,15 +33,17 @@ model:
   init: checkpoints/stvo.pth
   freeze: []
 optim:
-  steps: 3000
-  lr: 1.0e-4                # fine-tuning a trained network: 0.4x DROID's peak 2.5e-4 (project choice)
+  steps: 600                # about 2 CPU s a step: the schedule (its decay to 0 included) fits the spare CPU of a day
+  lr: 2.5e-5                # fine-tuning a trained network: 1/10 of the synthetic recipe's peak 2.5e-4 (small steps
+                            # around the trained weights; at 1e-4 the real validation EPE was lowest at step 100, then rose)
   weight_decay: 1.0e-5
-  pct_start: 0.01
+  pct_start: 0.05           # 30 warm-up steps from lr/25 (DROID: 0.01 of 250k, i.e. 2,500): the fresh AdamW moments
+                            # need a few dozen steps before full-size updates
   clip: 2.5
   pixel_loss_ref_width: 512 # flow / residual weights x 512/W: DROID's balance of the loss terms
   amp_cpu: true             # bfloat16 encoders + update operator
 run:
-  out: /work/train_runs/real
+  out: /work/train_runs/real_b
   threads: 1
   save_every: 25
   val_every: 50
