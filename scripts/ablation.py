@@ -48,6 +48,7 @@ architecture allows, evaluated on the same held-out clips and VO runs:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -177,6 +178,12 @@ def _previous_rows(out: Path) -> dict:
         return {}
 
 
+def _vo_complete(row: dict) -> bool:
+    """Whether a row's VO runs all gave an ATE (a failed run is measured again)."""
+    runs = list((row.get("vo_real") or {}).values()) or ([row["vo"]] if row.get("vo") else [])
+    return bool(runs) and all(r.get("ate") is not None for r in runs)
+
+
 def run_vo(row: Row | None, args) -> dict:
     """``stvo-map run`` on the real sequence with the row's fine-tuned weights (``None``: the
     classical ``dis`` matcher with the same VO parameters, the reference row)."""
@@ -200,20 +207,28 @@ def run_vo(row: Row | None, args) -> dict:
             "fps": info.get("frames_per_second"), "peak_mb": info.get("peak_memory_mb")}
 
 
-def run_vo_real(row: Row | None, args) -> dict:
+def run_vo_real(row: Row | None, args, done: dict | None = None) -> dict:
     """The VO on the real validation frames of ``args.real_val`` (``scripts/eval_real_val.py``):
-    ``{sequence: {ate, frames, posed, fps, peak_mb, command}}``; ``None`` row: the ``dis`` reference."""
+    ``{sequence: {ate, frames, posed, fps, peak_mb, command}}``; ``None`` row: the ``dis`` reference.
+    ``done``: runs of the same weights measured before, by sequence (those with an ATE are kept)."""
     sys.path.insert(0, str(REPO / "scripts"))
     import eval_real_val
+    from stvo.train.config import load_config
+    from stvo.train.real_scenes import parse_entries
 
     if row is None:
         label, matcher, weights = "dis", "dis", None
     else:
         label, matcher = row.key, "stvo"
         weights = str(weights_path(row, args))
+    cfg = load_config(args.real_val)
+    names = [e.name for e in parse_entries(cfg.data.real, cfg.data.real_root) if e.val]
+    kept = {k: v for k, v in (done or {}).items() if k in names and v.get("ate") is not None}
+    todo = [n for n in names if n not in kept]
     res = eval_real_val.evaluate(args.real_val, [(label, matcher, weights)], Path(args.out) / "vo_real",
-                                 size=args.vo_size, device=args.device, log=(lambda m: None) if args.quiet else print)
-    return {name: r[label] for name, r in res.items()}
+                                 size=args.vo_size, device=args.device, sequences=todo,
+                                 log=(lambda m: None) if args.quiet else print) if todo else {}
+    return {name: kept[name] if name in kept else res[name][label] for name in names}
 
 
 def _fmt(v, spec):
@@ -308,6 +323,9 @@ def main(argv=None) -> int:
     try:
         prev = _previous_rows(Path(args.out))
         for row in [r for r in ROWS if r.key in keys] + extra_rows:
+            old = {}  # this row's measurements of an earlier run with the same weights
+            if args.from_weights and row.key == "base":  # not continued: the base file as it is
+                row = dataclasses.replace(row, label="DROID-VO")
             if args.from_weights or row in extra_rows:  # a trained checkpoint, evaluated as it is
                 if row.key in args.row_weights:
                     what = {"what": f"{args.row_weights[row.key]} as it is", "weights": str(args.row_weights[row.key])}
@@ -316,18 +334,21 @@ def main(argv=None) -> int:
                 path = Path(what["weights"])
                 what["sha256"] = _sha256(what.get("source", path))  # the measured weights' origin (same key, same file)
                 old = prev.get(row.key, {})
-                if old.get("sha256") == what["sha256"] and old.get("val") and (args.skip_vo or old.get("vo_real") or old.get("vo")):
+                if old.get("sha256") != what["sha256"]:
+                    old = {}
+                if old.get("val") and (args.skip_vo or _vo_complete(old)):
                     results.append({**old, **what, "label": row.label})  # the same weights measured before: reused
                     print(f"{row.label}: reused from {Path(args.out) / 'ablation.json'}")
                     continue
                 from stvo.net.checkpoint import read_checkpoint_extra
                 steps = (read_checkpoint_extra(path).get("train") or {}).get("step")
-                res = {"key": row.key, "label": row.label, "steps": steps, "val": validate_weights(path, args), **what}
+                res = {"key": row.key, "label": row.label, "steps": steps,
+                       "val": old.get("val") or validate_weights(path, args), **what}
             else:
                 s = finetune(row, args)
                 res = {"key": row.key, "label": row.label, "steps": s.get("step"), "val": s.get("val")}
             if not args.skip_vo and row.sam_depth == "ba" and args.real_val:
-                res["vo_real"] = run_vo_real(row, args)
+                res["vo_real"] = run_vo_real(row, args, old.get("vo_real"))
             elif not args.skip_vo and row.sam_depth == "ba" and Path(args.tartanair).is_dir():
                 res["vo"] = run_vo(row, args)
             results.append(res)
