@@ -32,7 +32,7 @@ class GlobalOptConfig:
     # motion between keyframes a few apart is already measured directly by the VO's dense BA).
     temporal_exclude: int = 8
     # Smallest cosine similarity of two global descriptors for a pair to be verified at all.
-    min_similarity: float = 0.1
+    min_similarity: float = -1.0
 
     # --- geometric verification (stvo.globalopt.verify) ---
     # PnP RANSAC inlier distance in pixels at the working size (COLMAP's two-view and absolute pose
@@ -43,8 +43,10 @@ class GlobalOptConfig:
     min_inliers: int = 30
     min_inlier_ratio: float = 0.25
     # The pair is posed both ways (i's depths -> j's pixels and j's -> i's); the two estimates must
-    # agree to these (degrees, and relative scale as |log|): a false match rarely agrees with itself.
-    max_rotation_disagreement_deg: float = 2.0
+    # agree to these (degrees, and relative scale as |log|): a false match rarely agrees with itself
+    # (correct pairs of the iPhone capture agree to 0.1-0.3 degrees; one 22 degrees off in its
+    # translation direction, to 1.9).
+    max_rotation_disagreement_deg: float = 1.0
     max_scale_disagreement: float = 0.1
     # Pixels whose VO confidence is at most this give no 3D point (0: the filled, unmeasured cells of
     # the sparse frontend's depth have confidence 0).
@@ -58,9 +60,13 @@ class GlobalOptConfig:
     odometry_sigma_rot: float = 0.01
     odometry_sigma_trans: float = 0.01
     odometry_sigma_scale: float = 0.01
-    # A loop / relocalization edge from one PnP: twice the odometry sigmas (one image pair against
-    # the VO's many; Gaussian, stvo.globalopt.pose_graph says why).
+    # A loop / relocalization edge from one PnP: twice the odometry sigmas in rotation and translation
+    # (one image pair against the VO's many; Gaussian, stvo.globalopt.pose_graph says why). Its scale
+    # is the ratio of two keyframes' depth maps, whose units differ from their poses' by several
+    # percent where the VO saw a keyframe from few others (the window's ends: 7-10 % between the first
+    # and the last keyframe of the iPhone capture, where the poses agree to 1 %): log-scale sigma 0.1.
     loop_sigma_factor: float = 2.0
+    loop_sigma_scale: float = 0.1
     # An odometry edge across a lost frame (a cut) is kept only as a weak link (sigmas times this),
     # so that a segment no verified edge links keeps the VO's placement instead of floating.
     break_sigma_factor: float = 1000.0

@@ -159,7 +159,9 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
                           "break" if cut else "odometry"))
     loop_start = len(edges)
     for p in pairs:
-        edges.append(Edge(p.i, p.j, sim3.inverse(p.S_ji), sig * cfg.loop_sigma_factor, "loop"))
+        loop_sig = sig * cfg.loop_sigma_factor
+        loop_sig[6] = cfg.loop_sigma_scale
+        edges.append(Edge(p.i, p.j, sim3.inverse(p.S_ji), loop_sig, "loop"))
     X_init, uf = _place_segments(X0, seg, pairs)
     if len(pairs):
         res = optimize(X_init, edges, cfg.max_loop_chi2)

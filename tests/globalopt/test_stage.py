@@ -29,10 +29,13 @@ def test_loop_closed(loop, bundle):
     before, after = ate(Td, T), ate(res.T_wc, T)
     assert res.record["loops"] >= 1 and res.record["segments"] == 1
     assert after < 0.1 * before, (before, after)
-    # the keyframes' depths follow their scale: a keyframe's depth is again consistent with the truth
+    # the keyframes' depths follow their scale: the middle keyframe's depth scale error (drift put in:
+    # 0.01 * 18 in log) is mostly gone
+    m = N_LOOP // 2
     gt_scale = np.linalg.norm(T[1, :3, 3] - T[0, :3, 3]) / np.linalg.norm(res.T_wc[1, :3, 3] - res.T_wc[0, :3, 3])
-    z = 1.0 / res.keyframes.disps_up[N_LOOP // 2][depths[N_LOOP // 2] > 0]
-    assert np.median(z * gt_scale / depths[N_LOOP // 2][depths[N_LOOP // 2] > 0]) == pytest.approx(1.0, abs=0.03)
+    valid = depths[m] > 0
+    z = 1.0 / res.keyframes.disps_up[m][valid]
+    assert abs(np.log(np.median(z * gt_scale / depths[m][valid]))) < 0.25 * 0.01 * m
     assert (res.record["bundle_adjustment"] is not None) == bundle
 
 
