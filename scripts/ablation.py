@@ -231,6 +231,20 @@ def run_vo_real(row: Row | None, args, done: dict | None = None) -> dict:
     return {name: kept[name] if name in kept else res[name][label] for name in names}
 
 
+def eval_layout(results: list[dict], config: str) -> dict:
+    """The rows' real validation runs as :func:`eval_real_val.evaluate` returns them,
+    ``{sequence: {"frames": [a, b], "kind": KIND, row key: run}}``."""
+    from stvo.train.config import load_config
+    from stvo.train.real_scenes import parse_entries
+
+    cfg = load_config(config)
+    out = {e.name: {"frames": list(e.val), "kind": e.kind} for e in parse_entries(cfg.data.real, cfg.data.real_root) if e.val}
+    for r in results:
+        for name, run in (r.get("vo_real") or {}).items():
+            out.setdefault(name, {})[r["key"]] = run
+    return out
+
+
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
@@ -368,6 +382,8 @@ def main(argv=None) -> int:
     write_text_atomic(out / "ablation.json", json.dumps({"base": str(args.base), "steps": None if args.from_weights else args.steps,
                                                          "config": str(args.config), "rows": results}, indent=2) + "\n")
     write_text_atomic(out / "ablation.md", md)
+    if any(r.get("vo_real") for r in results):  # the runs in eval_real_val's layout (select_matcher.py --from-eval)
+        write_text_atomic(out / "vo_real" / "eval.json", json.dumps(eval_layout(results, args.real_val), indent=2) + "\n")
     print(md)
     return 0
 

@@ -110,3 +110,23 @@ def test_from_weights_rows_switch_modules_off(tiny_scene, tmp_path):
     again = json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"]
     assert [r["val"] for r in again] == [rows[k]["val"] for k in ("base", "tpm", "sam", "stvo")]
     assert (tmp_path / "abl" / "ablation.json").stat().st_mtime_ns > mtime
+
+
+def test_eval_layout_feeds_select_matcher(tmp_path):
+    """The ablation's real runs in eval_real_val's layout give select_matcher's verdict."""
+    mod = _script()
+    real = [{"name": "p000", "kind": "tartanair", "path": "P000", "train": [0, 60], "val": [60, 100]},
+            {"name": "k06", "kind": "kitti", "path": "06", "val": [0, 51]}]
+    (tmp_path / "cfg.yaml").write_text(yaml.safe_dump({"data": {"real": real, "real_root": str(tmp_path)}}))
+    run = lambda ate, posed: {"ate": ate, "frames": 40, "posed": posed, "fps": 1.0, "peak_mb": 700.0}
+    results = [{"key": "stvo", "vo_real": {"p000": run(0.03, 40), "k06": run(0.5, 40)}},
+               {"key": "dis", "vo_real": {"p000": run(0.04, 40), "k06": run(0.6, 40)}}]
+    lay = mod.eval_layout(results, str(tmp_path / "cfg.yaml"))
+    assert lay["p000"]["frames"] == [60, 100] and lay["k06"]["kind"] == "kitti" and lay["k06"]["dis"]["ate"] == 0.6
+    spec = importlib.util.spec_from_file_location("select_matcher_script", REPO / "scripts" / "select_matcher.py")
+    sel_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sel_mod)
+    sel = sel_mod.verdict(lay, "stvo", "160x120", "test")
+    assert sel["stvo_wins"] == 2 and sel["use_stvo"] is True
+    results[0]["vo_real"]["k06"]["posed"] = 39  # a lost frame: dis stays
+    assert sel_mod.verdict(mod.eval_layout(results, str(tmp_path / "cfg.yaml")), "stvo", "160x120", "test")["use_stvo"] is False
