@@ -68,6 +68,9 @@ class FrameSource(ABC):
     intrinsics_source: str = "dataset"
     intrinsics_note: str | None = None
     exif_focal_px: float | None = None
+    # preprocessed images kept by hold_images / handed over by reuse_images: frame index -> (H, W, 3)
+    _held: dict | None = None
+    _holds: bool = False  # this source fills _held (else it takes from it)
 
     def _setup(
         self,
@@ -125,6 +128,11 @@ class FrameSource(ABC):
         return self._pre.out_size
 
     @property
+    def resize_scale(self) -> tuple[float, float]:
+        """``(sx, sy)``: working size over native size (before the crop; intrinsics scale by it)."""
+        return self._pre.scale
+
+    @property
     def undistorts(self) -> bool:
         """Whether frames are undistorted."""
         return self._pre.undistorts
@@ -163,7 +171,8 @@ class FrameSource(ABC):
     def __len__(self) -> int:
         return len(self._indices)
 
-    def _make_frame(self, i: int, raw: int, image: np.ndarray) -> Frame:
+    def _make_frame(self, i: int, raw: int, raw_image: np.ndarray | None, image: np.ndarray | None = None) -> Frame:
+        """The frame of raw image ``raw_image``, or of the already preprocessed ``image``."""
         T = None
         if self._raw_T_wc is not None and np.isfinite(self._raw_T_wc[raw]).all():
             T = self._raw_T_wc[raw].copy()
@@ -173,7 +182,7 @@ class FrameSource(ABC):
             depth = None if d is None else self._pre.depth(d)
         return Frame(
             timestamp=float(self.raw_timestamps[raw]),
-            image=self._pre.image(image),
+            image=self._pre.image(raw_image) if image is None else image,
             intrinsics=self.intrinsics,
             T_wc=T,
             depth=depth,
@@ -187,7 +196,47 @@ class FrameSource(ABC):
             raise IndexError(f"frame {i} out of range ({n} frames)")
         i %= n
         raw = int(self._indices[i])
-        return self._make_frame(i, raw, self._load_image(raw))
+        return self._frame(i, raw, lambda: self._load_image(raw))
+
+    def _frame(self, i: int, raw: int, load) -> Frame:
+        """Frame ``i`` (raw number ``raw``): its image handed over (:meth:`reuse_images`) or
+        ``load()``-ed and preprocessed; kept when this source holds its images."""
+        if self._held is not None and not self._holds and i in self._held:  # decoded before
+            frame = self._make_frame(i, raw, None, image=self._held.pop(i))
+        else:
+            frame = self._make_frame(i, raw, load())
+        if self._holds:
+            self._held[i] = frame.image
+        return frame
+
+    # -- one decoding for two readers of the same frames ------------------------------------------
+    def hold_images(self) -> None:
+        """Keep the preprocessed image of every frame read from now on, for another source of the
+        same frames to take (:meth:`reuse_images`) instead of decoding it again (self-calibration
+        reads the first frames of an input before the VO reads them all: ``(H, W, 3)`` uint8 each,
+        584x328: 0.57 MB)."""
+        self._held, self._holds = {}, True
+
+    def release_images(self) -> None:
+        """Stop holding images (:meth:`hold_images`) and drop those held."""
+        self._held, self._holds = None, False
+
+    def _pixels_key(self) -> tuple:
+        return (type(self).__name__, str(self.path), tuple(self._indices.tolist()), self.native_size,
+                self._pre.out_size, self._pre.config.crop_multiple)
+
+    def reuse_images(self, other: "FrameSource") -> int:
+        """Take the images ``other`` held (:meth:`hold_images`) when they are this source's own
+        pixels: the same input, frames and sizes, and neither source undistorts (the camera then
+        changes only the intrinsics, not the pixels). Each taken image is handed over once (its
+        memory goes when the frame has been read). Returns the number of images taken."""
+        if not other._holds or other._held is None:
+            return 0
+        if self._pre.undistorts or other._pre.undistorts or self._pixels_key() != other._pixels_key():
+            return 0
+        self._held, self._holds = other._held, False
+        other._held, other._holds = None, False
+        return len(self._held)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

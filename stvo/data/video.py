@@ -132,10 +132,12 @@ class VideoSource(FrameSource):
                 if not ok:
                     raise InputError(f"video {self.path} ended early at frame {raw} (corrupt file?)")
                 if raw == nxt[1]:
-                    ok, img = cap.retrieve()
-                    if not ok:
-                        raise InputError(f"cannot decode frame {raw} of video {self.path}")
-                    yield self._make_frame(nxt[0], raw, _upright(img, rotation))
+                    def load():
+                        ok, img = cap.retrieve()
+                        if not ok:
+                            raise InputError(f"cannot decode frame {raw} of video {self.path}")
+                        return _upright(img, rotation)
+                    yield self._frame(nxt[0], raw, load)  # (a frame handed over is not retrieved)
                     nxt = next(wanted, None)
                 raw += 1
         finally:
