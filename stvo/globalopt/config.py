@@ -24,15 +24,20 @@ class GlobalOptConfig:
     # (faiss) on the run's own keyframe descriptors; fewer when the run has too few descriptors
     # (at least VOCAB_POINTS_PER_CENTROID per centre).
     vocabulary: int = 64
-    # Candidates retrieved per keyframe (MASt3R-SLAM retrieves 3, DPV-SLAM's image retrieval a few;
-    # each is verified geometrically, so a few more cost little and catch more revisits).
-    top_k: int = 5
+    # Candidates retrieved per keyframe (MASt3R-SLAM retrieves 3; each is verified geometrically).
+    top_k: int = 3
     # Loop candidates in the same segment must be at least this many keyframes apart: nearer ones
     # share the VO's sliding window (frontend_window = 25 keyframes of edges reach back, but the
     # motion between keyframes a few apart is already measured directly by the VO's dense BA).
     temporal_exclude: int = 8
-    # Smallest cosine similarity of two global descriptors for a pair to be verified at all.
-    min_similarity: float = -1.0
+    # ... and be a revisit (ORB-SLAM takes loop candidates only among keyframes not covisible with the
+    # current one; the VO's chain stands in for covisibility): the path the VO walked between them is
+    # at least revisit_path_ratio times their distance (the camera went away and came back at least
+    # half-way), or it turned revisit_turn_deg more than their relative rotation (turned away and
+    # back). Forward motion (driving) has none: the keyframes a few apart that see the same road ahead
+    # are measured by the VO already, and the stage costs only the check.
+    revisit_path_ratio: float = 2.0
+    revisit_turn_deg: float = 90.0
 
     # --- geometric verification (stvo.globalopt.verify) ---
     # PnP RANSAC inlier distance in pixels at the working size (COLMAP's two-view and absolute pose

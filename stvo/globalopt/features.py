@@ -60,23 +60,27 @@ def extract(image: np.ndarray, disp: np.ndarray, confidence: np.ndarray, max_fea
 
 
 def match(a: Features, b: Features, ratio: float) -> np.ndarray:
-    """Mutual nearest neighbours passing Lowe's ratio test both ways: ``(P, 2)`` int indices ``(ia, ib)``."""
+    """Mutual nearest neighbours passing Lowe's ratio test both ways: ``(P, 2)`` int indices ``(ia, ib)``.
+
+    One distance matrix serves both directions (unit descriptors: ``|x - y|^2 = 2 - 2 x.y``)."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_L2)
+    d2 = np.maximum(2.0 - 2.0 * (a.desc @ b.desc.T), 0.0)  # (Ma, Mb) squared distances
 
-    def one_way(x, y):
-        knn = bf.knnMatch(x, y, k=2)
-        best = np.array([m[0].trainIdx for m in knn], np.int64)
-        d = np.array([[m[0].distance, m[1].distance] for m in knn])
-        return best, d[:, 0] < ratio * d[:, 1]
+    def best_two(d):  # per row: nearest index and the ratio test on distances (not squared)
+        two = np.argpartition(d, 1, axis=1)[:, :2]
+        d_two = np.take_along_axis(d, two, 1)
+        first = np.argmin(d_two, 1)
+        nn = np.take_along_axis(two, first[:, None], 1)[:, 0]
+        d1, d2nd = np.sort(d_two, 1).T
+        return nn, np.sqrt(d1) < ratio * np.sqrt(d2nd)
 
-    ab, ok_ab = one_way(a.desc, b.desc)
-    ba, ok_ba = one_way(b.desc, a.desc)
+    ab, ok_ab = best_two(d2)
+    ba, ok_ba = best_two(d2.T)
     ia = np.nonzero(ok_ab)[0]
     ib = ab[ia]
     keep = ok_ba[ib] & (ba[ib] == ia)
-    return np.stack([ia[keep], ib[keep]], 1)
+    return np.stack([ia[keep], ib[keep]], 1).astype(np.int64)
 
 
 def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:

@@ -9,9 +9,26 @@ exact inner-product index (``faiss.IndexFlatIP``: cosine similarity of the unit 
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from stvo.globalopt.config import KMEANS_ITERATIONS, KMEANS_SEED, VOCAB_POINTS_PER_CENTROID
+
+
+@contextmanager
+def _one_thread():
+    """faiss on one OpenMP thread: the vocabulary and the index are small (well under a second on
+    one core), and on a busy machine OpenMP's waiting threads made k-means 10 times slower (0.7 s on
+    one thread, 7.6 s on two, 11,000 descriptors, 64 centres, load 20 on 2 cores)."""
+    import faiss
+
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
 
 
 def train_vocabulary(descriptors: list[np.ndarray], k: int) -> np.ndarray:
@@ -25,7 +42,8 @@ def train_vocabulary(descriptors: list[np.ndarray], k: int) -> np.ndarray:
         return np.zeros((1, 128), np.float32)
     k = int(max(1, min(k, len(X) // VOCAB_POINTS_PER_CENTROID)))
     km = faiss.Kmeans(X.shape[1], k, niter=KMEANS_ITERATIONS, seed=KMEANS_SEED, verbose=False)
-    km.train(X)
+    with _one_thread():
+        km.train(X)
     return np.ascontiguousarray(km.centroids, dtype=np.float32)
 
 
@@ -59,8 +77,9 @@ def candidates(vectors: np.ndarray, top_k: int, allowed) -> list[tuple[int, int,
     if K < 2:
         return []
     index = faiss.IndexFlatIP(vectors.shape[1])
-    index.add(np.ascontiguousarray(vectors, np.float32))
-    sim, nn = index.search(np.ascontiguousarray(vectors, np.float32), K)  # K is small: every neighbour
+    with _one_thread():
+        index.add(np.ascontiguousarray(vectors, np.float32))
+        sim, nn = index.search(np.ascontiguousarray(vectors, np.float32), K)  # K is small: every neighbour
     pairs: dict[tuple[int, int], float] = {}
     for i in range(K):
         taken = 0

@@ -84,6 +84,27 @@ def _reference_keyframes(n_frames: int, frame_index: np.ndarray, frame_seg: np.n
     return ref
 
 
+def revisit_pairs(X: np.ndarray, seg: np.ndarray, cfg: GlobalOptConfig) -> np.ndarray:
+    """(K, K) bool: the keyframe pairs that may be loops (:class:`GlobalOptConfig` ``temporal_exclude``,
+    ``revisit_*``; ``X`` (K, 4, 4) camera-to-world) or relocalizations (different segments)."""
+    K = len(X)
+    c = X[:, :3, 3]
+    step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    R = sim3.rotation(X)
+    turn = sim3.angle_deg(np.einsum("nji,njk->nik", R[:-1], R[1:]))
+    cum_p = np.concatenate([[0.0], np.cumsum(step)])
+    cum_r = np.concatenate([[0.0], np.cumsum(turn)])
+    path = np.abs(cum_p[:, None] - cum_p[None])
+    walked = np.abs(cum_r[:, None] - cum_r[None])
+    dist = np.linalg.norm(c[:, None] - c[None], axis=2)
+    tr = R.reshape(K, 9) @ R.reshape(K, 9).T  # trace(R_a^T R_b)
+    direct = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+    idx = np.arange(K)
+    far = np.abs(idx[:, None] - idx[None]) >= cfg.temporal_exclude
+    revisit = (path > cfg.revisit_path_ratio * dist) | (walked - direct >= cfg.revisit_turn_deg)
+    return (seg[:, None] != seg[None]) | (far & revisit)
+
+
 def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
                     config: GlobalOptConfig | None = None, progress=None) -> GlobalOptResult:
     """Loop closure, relocalization and global optimization of one VO run.
@@ -109,6 +130,16 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     record = {"keyframes": K, "frames": N, "cuts": cuts.tolist(), "segments_vo": n_seg}
     say = progress or (lambda *a: None)
 
+    X0 = T_wc[fidx].copy()  # (K, 4, 4) camera-to-world, scale 1
+    eligible = revisit_pairs(X0, seg, cfg)
+    record["eligible_pairs"] = int(np.triu(eligible, 1).sum())
+    if not eligible.any():  # no revisit, no cut: nothing to close
+        record.update({"seconds": {"total": round(time.perf_counter() - t0, 4)}, "candidates": 0, "verified": 0,
+                       "loops": 0, "relocalizations": 0, "rejected": 0, "segments": 1, "merged": 0,
+                       "segment_spans": [{"keyframes": K, "first_frame": int(fidx.min()), "last_frame": int(fidx.max())}],
+                       "edges": [], "bundle_adjustment": None})
+        return GlobalOptResult(keyframes, T_wc.copy(), record, [])
+
     t = time.perf_counter()
     feats = []
     for k in range(K):
@@ -120,11 +151,7 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     t = time.perf_counter()
     centres = train_vocabulary([f.desc for f in feats], cfg.vocabulary)
     vec = np.stack([vlad(f.desc, centres) for f in feats])
-
-    def allowed(i: int, j: int) -> bool:
-        return seg[i] != seg[j] or abs(i - j) >= cfg.temporal_exclude
-
-    cand = {(i, j): s for i, j, s in candidates(vec, cfg.top_k, allowed) if s >= cfg.min_similarity}
+    cand = {(i, j): s for i, j, s in candidates(vec, cfg.top_k, lambda i, j: bool(eligible[i, j]))}
     for c in cuts:  # the keyframes on both sides of each cut
         before = np.nonzero(fidx < c)[0][-CUT_NEIGHBOURS:]
         after = np.nonzero(fidx >= c)[0][:CUT_NEIGHBOURS]
@@ -147,7 +174,6 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     seconds["verification"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    X0 = T_wc[fidx].copy()  # (K, 4, 4) camera-to-world, scale 1
     steps = np.linalg.norm(np.diff(X0[:, :3, 3], axis=0), axis=1)
     step = float(np.median(steps[steps > 0])) if np.any(steps > 0) else 1.0
     sig = _odometry_sigmas(cfg, step)
