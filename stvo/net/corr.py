@@ -4,10 +4,14 @@ Two implementations return the same values (within float rounding):
 
 * :class:`CorrPyramid` -- DROID's ``CorrBlock``: the all-pairs volume ``(f1/4)^T (f2/4)`` per edge
   at 1/8 resolution, a pyramid of ``num_levels`` levels by 2x2 average pooling over the *target*
-  dimensions, and a ``(2r+1)^2`` window lookup per level. Memory ``E * (hw)^2``.
+  dimensions (the levels of a pixel side by side in one row), and a ``(2r+1)^2`` window lookup of
+  all levels in one gather (:func:`window_lookup`). Memory ``E * (hw)^2 * 4/3``.
 * :class:`OnDemandCorr` -- memory-light (DROID's ``AltCorrBlock`` idea): keeps only per-frame
   feature pyramids (average pooling commutes with the dot product) and computes the dot products of
   the ``(2r+2)^2`` integer neighbours of each lookup on demand. Memory ``E * hw * (2r+2)^2``.
+  Slower where the volume is small: at 15x20 features (120x160 images), 24 edges, one thread,
+  0.9 s per lookup against 20 ms (it gathers 64 feature vectors of 128 values per pixel and level,
+  where the volume's row of a pixel has 392 values), so it is the fallback for large images.
 
 Lookup semantics (DROID's CUDA ``corr_index`` kernel, checked against
 ``droid_corr_lookup_vectors.pt``): at level ``l`` the coordinate ``p = coords / 2^l`` (pixel
@@ -51,46 +55,23 @@ def coords_grid(h: int, w: int, dtype: torch.dtype = torch.float32, device=None)
     return torch.stack([x, y], dim=-1)
 
 
-def _corner_grid(coords: torch.Tensor, radius: int):
-    """Integer corners and bilinear fractions of a window lookup.
+def _separable_window(v: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, mx: torch.Tensor,
+                      my: torch.Tensor) -> torch.Tensor:
+    """Bilinear ``(2r+1)^2`` windows from the ``(2r+2)^2`` integer corners, along x then y.
 
     Args:
-        coords: ``(P, 2)`` lookup centres (x, y) at this level.
+        v: ``(..., n, n)`` corner values indexed ``[y, x]`` (``n = 2r+2``).
+        dx, dy: ``(..., 1)`` fractional parts of the lookup centre.
+        mx, my: ``(..., n)`` 1 for corners inside the volume along x / y, 0 outside (an outside
+            corner contributes zero whatever its value).
     Returns:
-        ``x (P, K)``, ``y (P, K)`` integer corner coordinates (``K = (2r+2)^2``, corner ``a * (2r+2) + b``
-        is at ``(floor(x) - r + a, floor(y) - r + b)``), and fractions ``dx (P,)``, ``dy (P,)``.
+        ``(..., 2r+1, 2r+1)`` indexed ``[ix, iy]``.
     """
-    n = 2 * radius + 2
-    p0 = torch.floor(coords)
-    frac = coords - p0
-    off = torch.arange(n, device=coords.device, dtype=coords.dtype) - radius
-    x = p0[:, 0:1, None] + off[None, :, None]  # (P, n, 1)  corner index a along x
-    y = p0[:, 1:2, None] + off[None, None, :]  # (P, 1, n)  corner index b along y
-    x = x.expand(-1, n, n).reshape(coords.shape[0], n * n)
-    y = y.expand(-1, n, n).reshape(coords.shape[0], n * n)
-    return x.long(), y.long(), frac[:, 0], frac[:, 1]
-
-
-def _bilinear_window(values: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, radius: int) -> torch.Tensor:
-    """Combine corner values into the window.
-
-    Args:
-        values: ``(P, (2r+2)^2)`` volume values at the integer corners (zero outside).
-        dx, dy: ``(P,)`` fractional parts.
-    Returns:
-        ``(P, (2r+1)^2)`` with channel ``ix * (2r+1) + iy``.
-    """
-    n = 2 * radius + 2
-    v = values.view(-1, n, n)  # [a (x), b (y)]
-    dx = dx[:, None, None]
-    dy = dy[:, None, None]
-    out = (
-        v[:, :-1, :-1] * ((1 - dx) * (1 - dy))
-        + v[:, 1:, :-1] * (dx * (1 - dy))
-        + v[:, :-1, 1:] * ((1 - dx) * dy)
-        + v[:, 1:, 1:] * (dx * dy)
-    )
-    return out.reshape(values.shape[0], (n - 1) * (n - 1))
+    wx0, wx1 = (1 - dx) * mx[..., :-1], dx * mx[..., 1:]  # weights of corners a, a+1 along x
+    wy0, wy1 = (1 - dy) * my[..., :-1], dy * my[..., 1:]
+    vx = v[..., :-1] * wx0[..., None, :] + v[..., 1:] * wx1[..., None, :]  # (..., n[y], 2r+1[x])
+    vy = vx[..., :-1, :] * wy0[..., :, None] + vx[..., 1:, :] * wy1[..., :, None]  # (..., iy, ix)
+    return vy.transpose(-1, -2)
 
 
 def _check_size(h: int, w: int, num_levels: int) -> None:
@@ -108,11 +89,11 @@ def _check_coords(coords: torch.Tensor, num_edges: int, h: int, w: int) -> None:
 def window_lookup(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: torch.Tensor, radius: int) -> torch.Tensor:
     """The ``(2r+1)^2`` bilinear windows of every level in one gather.
 
-    Same values as the per-level gather and :func:`_bilinear_window` (within float rounding: the
-    bilinear weights are applied separably, along x then y, and out-of-volume corners get weight 0
-    instead of value 0). Indices, bounds and masks are per level and axis (``(P, L, 2r+2)``), only
-    the gather and the two interpolations run over all ``(2r+2)^2`` corners: 24 edges at 15x20,
-    4 levels, one thread, 11.7 ms against 31.6 ms for the per-level version.
+    DROID's lookup semantics (module docstring); the bilinear weights are applied separably (along
+    x, then y: :func:`_separable_window`) and an out-of-volume corner gets weight 0. Indices, bounds
+    and masks are per level and axis (``(P, L, 2r+2)``), only the gather and the two interpolations
+    run over all ``(2r+2)^2`` corners: 24 edges at 15x20, 4 levels, one thread, 20 ms against 28 ms
+    for a gather per level with a mask and four weighted corner sums per window.
 
     Args:
         volume: ``(P, S)`` the levels of each lookup pixel side by side (level ``l`` is
@@ -144,12 +125,7 @@ def window_lookup(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: to
     ys = torch.minimum(ys.clamp(min=0), (hl - 1)[:, None])
     idx = (ys * wl[:, None] + off[:, None])[..., :, None] + xs[..., None, :]  # (P, L, n[y], n[x])
     v = torch.gather(volume, 1, idx.reshape(p_n, lv * n * n)).view(p_n, lv, n, n)
-    dx, dy = frac[..., 0:1], frac[..., 1:2]  # (P, L, 1)
-    wx0, wx1 = (1 - dx) * mx[..., :-1], dx * mx[..., 1:]  # (P, L, 2r+1) weights of corners a, a+1 along x
-    wy0, wy1 = (1 - dy) * my[..., :-1], dy * my[..., 1:]
-    vx = v[..., :-1] * wx0[..., None, :] + v[..., 1:] * wx1[..., None, :]  # (P, L, n[y], 2r+1[x])
-    vy = vx[..., :-1, :] * wy0[..., :, None] + vx[..., 1:, :] * wy1[..., :, None]  # (P, L, iy, ix)
-    return vy.transpose(-1, -2)
+    return _separable_window(v, frac[..., 0:1], frac[..., 1:2], mx, my)
 
 
 class CorrPyramid:
@@ -302,19 +278,28 @@ class OnDemandCorr:
         src_rows = (ii.to(coords.device)[:, None] * hw + pix[None]).reshape(-1)  # (P,)
         frame = jj.to(coords.device)[:, None].expand(e, hw).reshape(-1)  # (P,)
         f1_all = self.fmap1.reshape(n * hw, d)
+        nc = 2 * self.radius + 2
         chunk = max(1, self.chunk_elems // (k * d))
+        ar = torch.arange(nc, device=coords.device)
         out = []
         for level, (vol, (hl, wl)) in enumerate(zip(self.levels, self.sizes)):
-            x, y, dx, dy = _corner_grid(flat / 2**level, self.radius)
-            inside = (x >= 0) & (x < wl) & (y >= 0) & (y < hl)
-            rows = frame[:, None] * (hl * wl) + y.clamp(0, hl - 1) * wl + x.clamp(0, wl - 1)  # (P, K)
+            c = flat / 2**level
+            p0 = torch.floor(c)
+            first = p0.long() - self.radius
+            xs, ys = first[:, 0:1] + ar, first[:, 1:2] + ar  # (P, n) corner columns / rows
+            mx = ((xs >= 0) & (xs < wl)).to(vol.dtype)
+            my = ((ys >= 0) & (ys < hl)).to(vol.dtype)
+            cell = ys.clamp(0, hl - 1)[:, :, None] * wl + xs.clamp(0, wl - 1)[:, None, :]  # (P, n[y], n[x])
+            rows = frame[:, None] * (hl * wl) + cell.reshape(-1, k)  # (P, K)
             vals = []
             for start in range(0, rows.shape[0], chunk):  # memory chunks over pixels, not edges
                 sl = slice(start, start + chunk)
                 f2 = vol[rows[sl]]  # (p, K, D)
                 f1 = f1_all[src_rows[sl]].unsqueeze(-1)  # (p, D, 1)
                 vals.append(torch.bmm(f2, f1).squeeze(-1))
-            v = torch.cat(vals, 0) * inside.to(vol.dtype)
-            out.append(_bilinear_window(v, dx.to(vol.dtype), dy.to(vol.dtype), self.radius))
+            v = torch.cat(vals, 0).view(-1, nc, nc)
+            frac = (c - p0).to(vol.dtype)
+            win = _separable_window(v, frac[:, 0:1], frac[:, 1:2], mx, my)
+            out.append(win.reshape(v.shape[0], -1))
         corr = torch.cat(out, dim=1)
         return corr.view(e, h, w, -1).permute(0, 3, 1, 2).contiguous()

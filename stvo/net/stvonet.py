@@ -35,6 +35,9 @@ Notes:
   per-source means (:func:`stvo.net.update.scatter_mean`, ``index_add``) use atomic adds, so the
   outputs agree only to float rounding there, unless ``torch.use_deterministic_algorithms(True)``
   (deterministic ``index_add``; with ``torch.backends.cudnn.benchmark`` off) is set.
+* Without autograd (inference) the GRU computes the context's share of its gate convolutions once
+  per source frame (:meth:`stvo.net.update.ConvGRU.forward_shared`, the same function to float
+  rounding); with autograd (training) it runs on the per-edge copies (:meth:`ConvGRU.forward`).
 * ``sam_disps`` ``(N, h, w)`` (required when the SAM is on) is the inverse depth per keyframe the
   SAM attends with: the current BA inverse depth (``config.sam_depth == "ba"``) or an external one
   (``"external"``; see :func:`stvo.net.sam.depth_to_sam_disp` for metric depth maps). The attention
@@ -296,8 +299,12 @@ class STVONet(nn.Module):
             rank = torch.arange(e, device=net.device) - first[group]
             # attention once per source frame; context per source frame, motion feature per edge
             ctx, feat = self.sam(sam_disps[sources].to(net.dtype), inp[first], feat, group, rank, counts)
-            inp = ctx[group]
-        net = ub.gru(net, inp, feat, flow_feat)
+        else:
+            ctx = inp[first]  # DROID's convention: the edges of a source carry its context
+        if torch.is_grad_enabled():
+            net = ub.gru(net, ctx[group], feat, flow_feat)
+        else:  # inference: the context's share of the gate convolutions once per source frame
+            net = ub.gru.forward_shared(net, ctx, group, feat, flow_feat)
         delta = ub.delta(net).permute(0, 2, 3, 1)
         weight = ub.weight(net).permute(0, 2, 3, 1)
         eta_u, upmask_u = ub.agg(net, group, int(sources.shape[0]))

@@ -8,6 +8,7 @@ The module :class:`UpdateBlock` holds them; :class:`stvo.net.stvonet.STVONet` wi
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 HIDDEN_DIM = 128  # DROID: GRU hidden state (cnet's first 128 channels)
@@ -111,6 +112,69 @@ class ConvGRU(nn.Module):
         z = torch.sigmoid(self.convz(hx) + self.convz_glo(glo))
         r = torch.sigmoid(self.convr(hx) + self.convr_glo(glo))
         q = torch.tanh(self.convq(cat_features([r.to(dt) * h, x], dim=1)) + self.convq_glo(glo))
+        return (1 - z).to(dt) * h + (z * q).to(dt)
+
+    def _shared_weights(self, dtype: torch.dtype, memory_format: torch.memory_format) -> dict[str, torch.Tensor]:
+        """The gate convolutions' weights split by input (cached per dtype / layout and parameter version).
+
+        ``c``: the context's share of z, r, q ``(384, 128, 3, 3)`` with the three biases; ``m``: the
+        motion and flow features' share ``(384, 192, 3, 3)``; ``h_zr``: the hidden state's share of
+        z and r ``(256, 128, 3, 3)``; ``q_h``: q's share of ``r * h`` ``(128, 128, 3, 3)``.
+        """
+        convs = (self.convz, self.convr, self.convq)
+        version = tuple(p._version for c in convs for p in (c.weight, c.bias)) + tuple(id(p) for c in convs for p in (c.weight, c.bias))
+        cache = self.__dict__.setdefault("_shared_cache", {})
+        key = (dtype, memory_format)
+        hit = cache.get(key)
+        if hit is not None and hit[0] == version:
+            return hit[1]
+        hd = self.convz.out_channels
+        ws = [c.weight for c in convs]
+        out = {
+            "c": torch.cat([w[:, hd:2 * hd] for w in ws]),
+            "c_bias": torch.cat([c.bias for c in convs]),
+            "m": torch.cat([w[:, 2 * hd:] for w in ws]),
+            "h_zr": torch.cat([w[:, :hd] for w in ws[:2]]),
+            "q_h": ws[2][:, :hd],
+        }
+        out = {k: (v.to(dtype).contiguous(memory_format=memory_format) if v.dim() == 4 else v.to(dtype)).detach()
+               for k, v in out.items()}
+        cache[key] = (version, out)
+        return out
+
+    def forward_shared(self, h: torch.Tensor, ctx: torch.Tensor, group: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
+        """``forward(h, ctx[group], *inputs)`` (the same function, float rounding apart), with the
+        context's share of the three gate convolutions computed once per source frame.
+
+        DROID's context input is the source frame's (every edge of a source carries the same
+        map), so a gate convolution over ``[h, ctx, features]`` is the sum of convolutions over
+        each part, and the context's part is per source: 29 % fewer multiply-adds per edge
+        (1.11 M against 1.55 M per pixel), plus 0.44 M per source. Inference only (the weights are
+        cached detached): :meth:`forward` is the training path.
+
+        Args:
+            h: ``(E, 128, h, w)`` hidden state.
+            ctx: ``(U, 128, h, w)`` context of each source frame.
+            group: ``(E,)`` long, the source of each edge in ``[0, U)``.
+            inputs: the other input maps ``(E, C_k, h, w)`` (192 channels: corr / motion feature, flow feature).
+        Returns:
+            ``(E, 128, h, w)`` new hidden state.
+        """
+        x = cat_features(inputs, dim=1)
+        cl = x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+        if cl:
+            h = h.contiguous(memory_format=torch.channels_last)
+        dev = x.device.type
+        wdt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else self.convz.weight.dtype
+        w = self._shared_weights(wdt, torch.channels_last if cl else torch.contiguous_format)
+        hd = self.convz.out_channels
+        dt = h.dtype
+        glo = (torch.sigmoid(self.w(h)).to(dt) * h).mean(dim=(2, 3), keepdim=True)
+        pre = F.conv2d(ctx.to(wdt), w["c"], w["c_bias"], padding=1)[group] + F.conv2d(x.to(wdt), w["m"], padding=1)
+        zr = pre[:, :2 * hd] + F.conv2d(h.to(wdt), w["h_zr"], padding=1)
+        z = torch.sigmoid(zr[:, :hd] + self.convz_glo(glo))
+        r = torch.sigmoid(zr[:, hd:] + self.convr_glo(glo))
+        q = torch.tanh(pre[:, 2 * hd:] + F.conv2d((r.to(dt) * h).to(wdt), w["q_h"], padding=1) + self.convq_glo(glo))
         return (1 - z).to(dt) * h + (z * q).to(dt)
 
 

@@ -7,10 +7,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from stvo.net.corr import CorrPyramid, OnDemandCorr, coords_grid, corr_channels
+from stvo.net.corr import CorrPyramid, OnDemandCorr, coords_grid, corr_channels, window_lookup
 from stvo.net.sam import SAMConfig, SpatialActivation, depth_to_sam_disp
 from stvo.net.tpm import MotionStates, TemporalPropagation, TPMConfig, warp_bilinear
-from stvo.net.update import GradientClip, scatter_mean
+from stvo.net.update import ConvGRU, GradientClip, cat_features, scatter_mean
 from stvo.net.upsample import upsample_disp
 
 
@@ -44,6 +44,44 @@ def test_corr_pyramid_matches_independent_grid_sample():
     assert torch.allclose(out, ref, atol=1e-5)
 
 
+def _window_by_definition(vol: torch.Tensor, hl: int, wl: int, c: torch.Tensor, radius: int) -> torch.Tensor:
+    """DROID's window at one level from the materialised volume, written out per tap: the bilinear
+    interpolation of the four integer neighbours of ``c + (ix, iy)``, zero outside; ``(P, 2r+1, 2r+1)`` [ix, iy]."""
+    p = vol.shape[0]
+    v = vol.view(p, hl, wl)
+    rows = torch.arange(p)
+    out = torch.zeros(p, 2 * radius + 1, 2 * radius + 1, dtype=vol.dtype)
+    x0, y0 = torch.floor(c[:, 0]), torch.floor(c[:, 1])
+    fx, fy = c[:, 0] - x0, c[:, 1] - y0
+    for a, ix in enumerate(range(-radius, radius + 1)):
+        for b, iy in enumerate(range(-radius, radius + 1)):
+            for cx, cy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+                x, y = (x0 + ix + cx).long(), (y0 + iy + cy).long()
+                inside = (x >= 0) & (x < wl) & (y >= 0) & (y < hl)
+                val = v[rows, y.clamp(0, hl - 1), x.clamp(0, wl - 1)] * inside
+                out[:, a, b] += wgt * val
+    return out
+
+
+@pytest.mark.parametrize("radius,hw", [(3, (9, 13)), (1, (8, 12)), (2, (5, 7))])
+def test_window_lookup_matches_the_definition_on_the_materialised_volume(radius, hw):
+    """The one-gather lookup against the per-tap definition on every level of the full volume,
+    with most lookups partly or wholly outside (the 5x7 case has a 1x1 last level)."""
+    h, w = hw
+    g = torch.Generator().manual_seed(5)
+    f1, f2 = torch.randn(2, 3, 8, h, w, generator=g)
+    coords = coords_grid(h, w).expand(3, h, w, 2) + 5 * torch.randn(3, h, w, 2, generator=g)
+    pyr = CorrPyramid(f1, f2, num_levels=3, radius=radius)
+    win = window_lookup(pyr.volume, pyr.sizes, coords.reshape(-1, 2), radius)  # (P, L, 2r+1, 2r+1)
+    assert pyr.sizes[-1] == (h // 4, w // 4)
+    for level, (vol, (hl, wl)) in enumerate(zip(pyr.levels, pyr.sizes)):
+        ref = _window_by_definition(vol, hl, wl, coords.reshape(-1, 2) / 2**level, radius)
+        assert torch.allclose(win[:, level], ref, atol=1e-5)
+    # the channels-last result is the same tensor in another layout
+    a, b = pyr(coords), pyr(coords, memory_format=torch.channels_last)
+    assert b.is_contiguous(memory_format=torch.channels_last) and torch.equal(a, b)
+
+
 @pytest.mark.parametrize("hw", [(9, 13), (8, 12)])  # odd sizes: pooling truncates like DROID
 def test_on_demand_equals_pyramid(hw):
     h, w = hw
@@ -66,6 +104,47 @@ def test_on_demand_equals_pyramid(hw):
 
 
 # ------------------------------------------------------------------------------ update pieces
+def test_cat_features_casts_to_the_autocast_dtype_and_one_layout():
+    a = torch.randn(2, 3, 4, 5).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    b = torch.randn(2, 2, 4, 5)
+    out = cat_features([a, b])
+    assert out.is_contiguous(memory_format=torch.channels_last) and torch.equal(out, torch.cat([a.float(), b], 1))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = cat_features([a, b])
+    assert out.dtype == torch.bfloat16 and torch.equal(out, torch.cat([a, b.to(torch.bfloat16)], 1))
+
+
+def test_gru_shared_context_equals_the_gru_on_per_edge_context():
+    """``forward_shared`` (the context's share of the gates once per source) is ``forward`` on the
+    per-edge copies: float32 to rounding; under bfloat16 autocast with channels-last weights its
+    error against float32 stays at bfloat16's level (the partial convolutions round apart)."""
+    torch.manual_seed(0)
+    gru = ConvGRU().eval()
+    for p in gru.parameters():
+        p.requires_grad_(False)
+    e, u, h, w = 7, 3, 6, 8
+    group = torch.tensor([0, 0, 0, 1, 2, 2, 2])
+    hid, ctx = torch.randn(e, 128, h, w).tanh(), torch.randn(u, 128, h, w).relu()
+    feat, flow = torch.randn(e, 128, h, w), torch.randn(e, 64, h, w).relu()
+    ref = gru(hid, ctx[group], feat, flow)
+    with torch.no_grad():
+        assert torch.allclose(gru.forward_shared(hid, ctx, group, feat, flow), ref, atol=1e-5)
+        gru.to(memory_format=torch.channels_last)
+        cl = torch.channels_last
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            fb, fl = feat.to(torch.bfloat16).contiguous(memory_format=cl), flow.to(torch.bfloat16).contiguous(memory_format=cl)
+            full = gru(hid, ctx[group], fb, fl).float()
+            shared = gru.forward_shared(hid, ctx, group, fb, fl).float()
+        assert shared.is_contiguous(memory_format=cl)
+        err_full, err_shared = (full - ref).abs().mean(), (shared - ref).abs().mean()
+        assert err_full < 0.01 and err_shared < 1.5 * err_full
+        # the weight cache follows in-place parameter changes (load_state_dict, optimiser steps)
+        gru.convz.bias.add_(1.0)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            moved = gru.forward_shared(hid, ctx, group, fb, fl).float()
+        assert float((moved - shared).abs().max()) > 1e-3
+
+
 def test_gradient_clip_zeroes_large_and_nan_entries():
     x = torch.zeros(4, requires_grad=True)
     GradientClip()(x).backward(torch.tensor([0.005, -0.02, float("nan"), -0.01]))

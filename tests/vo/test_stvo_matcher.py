@@ -47,7 +47,7 @@ def test_stvo_matcher_runs_every_synthetic_trajectory(trajectory):
         vo.track(Frame(float(t), im, seq.intrinsics, index=k, source_index=k))
     # the TPM motion states live in the window and follow its slots (at most one per slot)
     assert vo.window.slot_states is not None and 0 < len(vo.window.slot_states) <= vo.window.n
-    res = vo.terminate()
+    res = vo.finish()
     assert vo.window.slot_states is None  # every slot archived
     _check(res, SMOKE_FRAMES)
     assert len(res.keyframes) >= cfg.warmup
@@ -77,13 +77,16 @@ def test_cached_volumes_match_on_demand_lookup():
     """Edges that keep DROID's all-pairs pyramid give the same update as the memory-light lookup,
     also after the graph drops and reorders edges (the cached volumes follow their edges)."""
     seq = synthetic("handheld", frames=4, height=96, width=128)
-    cached = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True), "cpu")
-    light = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True, corr_cache_mb=0.0), "cpu")
+    # float32: the two lookups agree to float rounding (1.5e-5 on these random features), which a
+    # random network in bfloat16 amplifies to 2e-3 in the targets
+    cached = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True, precision="fp32"), "cpu")
+    light = STVOMatcher(STVOMatcherConfig(weights="", allow_random_init=True, corr_cache_mb=0.0, precision="fp32"), "cpu")
     assert cached.caches_volumes(12, 16) and not light.caches_volumes(12, 16)
     data = [cached.prepare(im, k) for k, im in enumerate(seq.images)]
     ii, jj = torch.tensor([0, 1, 2, 3, 1]), torch.tensor([1, 0, 3, 2, 3])
     s_c, s_l = cached.init_edges(data, ii, jj), light.init_edges(data, ii, jj)
-    assert "corr0" in s_c and "corr0" not in s_l and s_c["corr0"].shape == (5, 12 * 16, 12 * 16)
+    # the 4 levels 12x16, 6x8, 3x4, 1x2 side by side per source pixel
+    assert "corr" in s_c and "corr" not in s_l and s_c["corr"].shape == (5, 12 * 16, 12 * 16 + 6 * 8 + 3 * 4 + 1 * 2)
     # a subset in a new order, as after removals / renumbering
     keep = torch.tensor([4, 0, 2])
     s_c = {k: v[keep] for k, v in s_c.items()}
@@ -97,7 +100,7 @@ def test_cached_volumes_match_on_demand_lookup():
     out_l = light.step(s_l, data, ii, jj, coords1, valid, temporal=False)
     assert torch.allclose(out_c.targets, out_l.targets, atol=1e-4)
     assert torch.allclose(out_c.weights, out_l.weights, atol=1e-4)
-    assert "corr3" in out_c.state and torch.equal(out_c.state["corr0"], s_c["corr0"])
+    assert torch.equal(out_c.state["corr"], s_c["corr"])
 
 
 def _shifted_pair(dx: int, dy: int, seed: int = 0):
@@ -143,7 +146,7 @@ def test_stvo_motion_option_is_validated():
 
 
 def test_stvo_matcher_initialises_at_termination_with_the_shipped_checkpoint():
-    """Fewer keyframes than ``warmup`` when the stream ends: terminate() promotes pending frames to
+    """Fewer keyframes than ``warmup`` when the stream ends: finish() promotes pending frames to
     keyframes and initialises then. The network's pending frames keep only their matching features,
     so a promoted slot must get its context (``net`` / ``inp``) again (it crashed with KeyError 'net')."""
     from stvo.vo.config import DEFAULT_STVO_CHECKPOINT
@@ -159,7 +162,7 @@ def test_stvo_matcher_initialises_at_termination_with_the_shipped_checkpoint():
         vo.track(Frame(float(t), im, seq.intrinsics, index=k, source_index=k))
     n_kf = vo.window.n
     assert not vo.frontend.initialized and cfg.min_init_keyframes <= n_kf < cfg.warmup
-    res = vo.terminate()
+    res = vo.finish()
     assert any("initialised with them and" in w for w in res.warnings)
     assert len(res.keyframes) > n_kf  # pending frames were promoted
     _check(res, frames)

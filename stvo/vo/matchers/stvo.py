@@ -39,7 +39,7 @@ from stvo.vo.matchers.dis_motion import TrackedDISMotion
 
 # Edges the volume cache must hold at once: DROID's frontend max_factors (48 active edges).
 MAX_CACHED_EDGES = 48
-# Prefix of the edge-state keys holding the cached correlation pyramid levels.
+# Edge-state key of the cached correlation pyramid (its levels side by side, CorrPyramid.volume).
 _CORR_KEY = "corr"
 
 
@@ -58,10 +58,15 @@ def inference_dtype(precision: str, device) -> torch.dtype | None:
 
 
 def _float_output(out):
-    """An :class:`~stvo.net.stvonet.UpdateOutput` with its floating tensors in float32 and the GRU
-    state contiguous (the frontend indexes and concatenates it with float32 states)."""
+    """An :class:`~stvo.net.stvonet.UpdateOutput` with its floating tensors in float32 (the frontend
+    indexes and concatenates them with float32 states), dense in their layout: the GRU state stays
+    channels-last, the layout the next update's convolutions and element-wise ops work in."""
     def f(t):
-        return t.float().contiguous() if isinstance(t, torch.Tensor) and t.is_floating_point() else t
+        if not (isinstance(t, torch.Tensor) and t.is_floating_point()):
+            return t
+        t = t.float()
+        cl = t.dim() == 4 and t.is_contiguous(memory_format=torch.channels_last)
+        return t if cl or t.is_contiguous() else t.contiguous()
     states = out.states
     if states is not None and states.data.dtype != torch.float32:
         states = dataclasses.replace(states, data=f(states.data))
@@ -225,8 +230,9 @@ class STVOMatcher(Matcher):
         """Per-edge state (DROID ``add_factors``).
 
         ``net`` (E, 128, h, w): GRU hidden state, the source frame's context. When
-        :meth:`caches_volumes`: ``corr0..corr{L-1}`` (E, h*w, h_l*w_l), the edge's all-pairs
-        correlation pyramid, built once here (it depends only on the two frames' features).
+        :meth:`caches_volumes`: ``corr`` (E, h*w, S), the edge's all-pairs correlation pyramid
+        (``CorrPyramid.volume``: the ``S = sum_l h_l*w_l`` values of its levels side by side),
+        built once here (it depends only on the two frames' features).
         """
         if ii.numel() == 0:
             return {"net": torch.zeros(0, 1, 1, 1, device=self.device)}
@@ -238,19 +244,22 @@ class STVOMatcher(Matcher):
             cfg = self.model.config
             pyr = CorrPyramid.from_frames(fmaps, ii.to(self.device), jj.to(self.device),
                                           num_levels=cfg.corr_levels, radius=cfg.corr_radius)
-            for k, vol in enumerate(pyr.levels):
-                state[f"{_CORR_KEY}{k}"] = vol.view(len(ii), h * w, -1)
+            state[_CORR_KEY] = pyr.volume.view(len(ii), h * w, -1)
         return state
 
     def _lookup(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
                 coords1: torch.Tensor) -> torch.Tensor:
-        """Correlation windows ``(E, 196, h, w)``: from the cached pyramids, else on demand."""
+        """Correlation windows ``(E, 196, h, w)``: from the cached pyramids (channels-last when the
+        network runs channels-last: the lookup's own layout, no copy), else on demand."""
         cfg = self.model.config
         E, h, w = coords1.shape[:3]
-        if f"{_CORR_KEY}0" in state:
-            levels = [state[f"{_CORR_KEY}{k}"].reshape(E * h * w, -1) for k in range(cfg.corr_levels)]
+        if _CORR_KEY in state:
+            vol = state[_CORR_KEY]
             sizes = [(h >> k, w >> k) for k in range(cfg.corr_levels)]
-            return CorrPyramid.from_levels(levels, sizes, (E, h, w), cfg.corr_levels, cfg.corr_radius)(coords1)
+            pyr = CorrPyramid.from_volume(vol.reshape(E * h * w, vol.shape[-1]), sizes, (E, h, w),
+                                          cfg.corr_levels, cfg.corr_radius)
+            fmt = torch.channels_last if self.amp_dtype is not None else torch.contiguous_format
+            return pyr(coords1, memory_format=fmt)
         fmaps = torch.stack([d["fmap"] for d in data])
         return self.model.correlation(fmaps, memory_light=True)(coords1, ii, jj)
 
