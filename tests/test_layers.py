@@ -1,9 +1,9 @@
 """The layer contract: imports only point down.
 
-    app (stvo_map.cli, stvo_map.commands)  ->  stvo_map (library), viewers  ->  stvo
+    app (stvo_map.cli, stvo_map.commands, stvo_map.pipeline)  ->  stvo_map (library), viewers  ->  stvo
 
 ``stvo`` imports neither ``stvo_map`` nor ``viewers``; ``viewers`` does not import ``stvo_map``;
-the mapping library (``stvo_map`` outside ``cli`` / ``commands``) does not import ``viewers``.
+the mapping library (``stvo_map`` outside ``cli`` / ``commands`` / ``pipeline``) does not import ``viewers``.
 Every import statement counts, including the ones inside functions (a cycle hidden by a
 function-level import is still a cycle). The test walks the source with :mod:`ast`.
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-APP_MODULES = ("stvo_map.cli", "stvo_map.commands")  # the command line: the top layer
+APP_MODULES = ("stvo_map.cli", "stvo_map.commands", "stvo_map.pipeline")  # the command line and its stages: the top layer
 
 
 def _layer(module: str) -> str | None:
@@ -92,9 +92,9 @@ def test_every_import_points_down():
     ("viewers.x", "def f():\n    from stvo_map.geometry import Mesh\n", 1),  # hidden in a function
     ("viewers.x", "import stvo_map.export.mesh as e\n", 1),
     ("stvo_map.fusion.tsdf", "from viewers import map_render\n", 1),
-    ("stvo.vo.dense.frontend", "from stvo_map import fuse_run\nimport viewers\n", 2),
-    ("stvo_map.commands.render", "from viewers.map_render import render_map\nfrom stvo_map.fuse_run import fuse_run\n", 0),
-    ("stvo_map.commands.x", "from ..fuse_run import fuse_run\nfrom ... import viewers\n", 0),
+    ("stvo.vo.dense.frontend", "from stvo_map import pipeline\nimport viewers\n", 2),
+    ("stvo_map.commands.render", "from viewers.map_render import render_map\nfrom stvo_map.pipeline import fuse_map\n", 0),
+    ("stvo_map.commands.x", "from ..pipeline import fuse_map\nfrom ... import viewers\n", 0),
     ("stvo_map.report_lib", "from .commands import render\n", 1),  # library -> app: up
     ("viewers.x", "from stvo.geom.mesh_types import Mesh\nimport numpy\n", 0),
 ])

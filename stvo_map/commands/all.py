@@ -1,6 +1,7 @@
 """``stvo-map all INPUT --out DIR``: video to mesh in one command (run + fuse + render + report).
 
-Runs, in order, the same code as the subcommands, with their default settings:
+Runs, in order, the stages of the subcommands (stvo_map.pipeline), with the options of ``run`` (the VO)
+and ``fuse`` (the map) and their defaults:
 
 1. ``run``: visual odometry on INPUT -> DIR (trajectory_tum.txt, keyframes.npz, run.json, ate.json);
 2. ``fuse``: TSDF mesh and point cloud -> DIR/map (mesh.ply/.glb/.obj, points.ply, cameras.glb);
@@ -31,7 +32,8 @@ from stvo.errors import InputError
 from stvo.utils.interrupt import current as current_stop
 from stvo.utils.interrupt import is_stop_code
 from stvo.io.run_dir import MAP_DIR, RENDER_DIR, REPORT_FILE, VIDEO_FILE, RunDir
-from stvo_map.commands.args import calib_file_of, add_input_arg, add_rerun_arg, add_vo_args, forward_argv, parse_exports
+from stvo_map.commands.args import calib_file_of, add_input_arg, add_rerun_arg, add_vo_args, parse_exports
+from stvo_map.commands.fuse import add_map_args
 
 EPILOG = """examples:
   stvo-map all outputs/scene/video.mkv --out outputs/all --calib outputs/scene/calib.txt \
@@ -52,36 +54,33 @@ def add_parser(sub) -> None:
     )
     add_input_arg(p)
     p.add_argument("--out", required=True, metavar="DIR", help="run folder (created if needed)")
-    p.set_defaults(func=run, run_actions=add_vo_args(p))  # passed on to `stvo-map run` as given
+    # the option groups of `run` (the VO) and `fuse` (the map): the same definitions
+    p.set_defaults(func=run, run_actions=add_vo_args(p), map_actions=add_map_args(p))
     p.add_argument("--exports", type=parse_exports, default=[], metavar="colmap,nerfstudio",
                    help=f"also export the keyframes as a COLMAP model / nerfstudio dataset (DIR/{MAP_DIR}/...)")
     p.add_argument("--colmap", action="store_true", help="also cross-check the trajectory with COLMAP SfM (colmap-check)")
     p.add_argument("--video", action="store_true", help=f"also render the fly-through video DIR/{RENDER_DIR}/{VIDEO_FILE}")
-    p.add_argument("--mvs-size", default="auto", metavar="auto|WxH|N|native",
-                   help="pixel budget of MVS and fusion (as fuse --mvs-size; default auto: 320x240 = 76,800 pixels)")
     add_rerun_arg(p, "frames, cameras, depths, trajectory and map")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-STAGE_SECONDS: dict[str, float] = {}  # wall time of each subcommand of the latest `all`, for its summary
+STAGE_SECONDS: dict[str, float] = {}  # wall time of each stage chain of the latest `all`, for its summary
 
 
-def _subcommand(name: str, argv: list[str], rerun_log=None) -> int:
+def _stage(name: str, what: str, call) -> int:
+    """Run one command's chain of stages (``call()``, its exit code) unless a stop came before it;
+    its wall time goes to :data:`STAGE_SECONDS`."""
     import time
 
-    from stvo_map.cli import build_parser
-
-    print(f"[all] stvo-map {name.replace('_', '-')} {' '.join(argv)}", flush=True)
-    args = build_parser(only=name).parse_args([name.replace("_", "-")] + argv)
-    args.rerun_log = rerun_log
+    print(f"[all] stvo-map {name} {what}", flush=True)
     stop = current_stop()
     if stop.requested:  # stopped between stages: the next one is not started
         return stop.exit_code
     t = time.perf_counter()
     try:
-        return int(args.func(args) or 0)
+        return int(call() or 0)
     finally:
-        STAGE_SECONDS[name.replace("_", "-")] = time.perf_counter() - t
+        STAGE_SECONDS[name] = time.perf_counter() - t
 
 
 def _print_summary(out: Path, quiet: bool) -> None:
@@ -102,21 +101,25 @@ def _print_summary(out: Path, quiet: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stvo_map.fusion.map_size import parse_mvs_size
+    from stvo_map.commands import colmap_check, fuse, render
+    from stvo_map.commands.run import run_options
+    from stvo_map.pipeline import CheckOptions, ReportOptions, run_vo
+    from viewers.run_render import RenderOptions
 
-    parse_mvs_size(args.mvs_size)  # a bad value fails now, not after the VO
-    STAGE_SECONDS.clear()
     out = Path(args.out)
+    # every stage's options from the one command line; a bad value fails now, not after the VO
+    map_opts = fuse.map_options(args, out=None, device=args.device, colmap="colmap" in args.exports,
+                                nerfstudio="nerfstudio" in args.exports, progress=not args.quiet)
+    map_opts.check()
+    STAGE_SECONDS.clear()
     rlog = None
     if args.rerun:
         from viewers.rerun_log import RerunLog
 
         rlog = RerunLog(args.rerun)  # a missing rerun-sdk fails before anything runs
+    fr, cam, vo = run_options(args, rerun=None, rerun_log=rlog)
     try:
-        run_argv = [args.input, "--out", str(out)] + forward_argv(args, args.run_actions)
-        if args.quiet:
-            run_argv.append("--quiet")
-        rc = _subcommand("run", run_argv, rlog)
+        rc = _stage("run", f"{args.input} --out {out}", lambda: run_vo(fr, cam, vo).exit_code)
         if is_stop_code(rc):
             from viewers.report import write_report
 
@@ -128,21 +131,18 @@ def run(args: argparse.Namespace) -> int:
             return rc
         if rc != 0:
             raise InputError(f"'stvo-map run' failed with exit code {rc}")
-        fuse_argv = [str(out)] + [f"--{e}" for e in args.exports] + (["--no-progress"] if args.quiet else [])
-        fuse_argv += ["--mvs-size", args.mvs_size] if args.mvs_size != "auto" else []
-        rc = _subcommand("fuse", fuse_argv, rlog)
+        rc = _stage("fuse", str(out), lambda: fuse.fuse(str(out), map_opts, rlog))
         if is_stop_code(rc):
             print(f"[all] stopped in fuse: the run and what fuse completed are in {out}", flush=True)
             return rc
         if rc != 0:
             raise InputError("'stvo-map fuse' failed")
         if args.colmap:
-            argv = [str(out)] + (["--quiet"] if args.quiet else [])
-            # a self-calibrated run's camera is in its run.json (inputs.intrinsics_arg), which colmap-check reads
+            # a self-calibrated run's camera is in its run.json (inputs.intrinsics_arg), which colmap-check reads;
+            # otherwise the raw camera (run.json keeps the working one)
             calib = calib_file_of(args)
-            if calib or args.intrinsics:  # the raw camera (run.json keeps the working one)
-                argv += ["--calib", calib] if calib else ["--intrinsics", args.intrinsics]
-            rc = _subcommand("colmap_check", argv)
+            check = CheckOptions(calib=calib, intrinsics=None if calib else args.intrinsics, progress=not args.quiet)
+            rc = _stage("colmap-check", str(out), lambda: colmap_check.check(str(out), check))
             if is_stop_code(rc):
                 print(f"[all] stopped in colmap-check: the run and the map are in {out}", flush=True)
                 return rc
@@ -151,8 +151,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if rlog is not None:
             rlog.close()
-    render_argv = [str(out)] + (["--video"] if args.video else []) + (["--quiet"] if args.quiet else [])
-    rc = _subcommand("render", render_argv)
+    images = ReportOptions(render=RenderOptions(video=args.video, progress=not args.quiet))
+    rc = _stage("render", str(out), lambda: render.render(str(out), images))
     if is_stop_code(rc):
         return rc
     if rc != 0:

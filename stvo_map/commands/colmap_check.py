@@ -77,49 +77,54 @@ def _fmt_ate(d: dict | None, unit: str = "") -> str:
     return f"{d['rmse']:.4g}{unit}" + (f" ({100 * rel:.2f}% of path)" if rel is not None else "")
 
 
-def run(args: argparse.Namespace) -> int:
-    from stvo_map.colmap.check import ColmapSfmConfig, colmap_check_input, colmap_check_run
+def check_options(args: argparse.Namespace):
+    """The :class:`stvo_map.pipeline.CheckOptions` of ``colmap-check``'s arguments."""
+    from stvo_map.pipeline import CheckOptions
 
-    if args.stride < 1:
-        raise InputError(f"--stride must be >= 1, got {args.stride}")
-    if args.max_frames is not None and args.max_frames < 1:
-        raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
-    if args.overlap < 1:
-        raise InputError(f"--overlap must be >= 1, got {args.overlap}")
-    if args.max_features < 64:
-        raise InputError(f"--max-features must be >= 64, got {args.max_features}")
+    return CheckOptions(out=args.out, input=args.input, calib=args.calib, intrinsics=args.intrinsics,
+                        stride=args.stride, max_frames=args.max_frames, overlap=args.overlap,
+                        max_features=args.max_features, threads=args.threads, progress=not args.quiet)
+
+
+def run(args: argparse.Namespace) -> int:
+    opts = check_options(args)
+    opts.check()
     if args.run_dir is None and args.input is None:
         raise InputError("give a RUN_DIR (output of 'stvo-map run') or --input PATH")
     if args.run_dir is None and args.out is None:
         raise InputError("--input without RUN_DIR needs --out DIR")
     if args.run_dir is not None and args.resize is not None:
         raise InputError("--resize is for --input without RUN_DIR; a run's frames keep the run's size")
-    cfg = ColmapSfmConfig(overlap=args.overlap, max_num_features=args.max_features, num_threads=args.threads)
-    intrinsics = parse_intrinsics(args.intrinsics)
-    progress = not args.quiet
+    if args.run_dir is not None:
+        return check(args.run_dir, opts)
     from stvo.utils.interrupt import current as current_stop
+    from stvo_map.colmap.check import colmap_check_input
 
     current_stop().enter("COLMAP step")  # Ctrl-C / SIGTERM: stop between features, matching and mapping
-    if args.run_dir is not None:
-        report = colmap_check_run(args.run_dir, out_dir=args.out, stride=args.stride, max_frames=args.max_frames,
-                                  input_path=args.input, calib=args.calib, intrinsics=intrinsics, config=cfg,
-                                  progress=progress)
-        out = args.out or args.run_dir
-    else:
-        report = colmap_check_input(args.input, args.out, calib=args.calib, intrinsics=intrinsics,
-                                    resize=parse_resize(args.resize), stride=args.stride,
-                                    max_frames=args.max_frames, config=cfg, progress=progress)
-        out = args.out
+    report = colmap_check_input(args.input, args.out, calib=args.calib, intrinsics=parse_intrinsics(args.intrinsics),
+                                resize=parse_resize(args.resize), stride=args.stride, max_frames=args.max_frames,
+                                config=opts.sfm_config(), progress=opts.progress)
+    return _print_report(report, args.out)
+
+
+def check(run_dir: str, opts) -> int:
+    """The checks stage on ``run_dir`` (:func:`stvo_map.pipeline.checks`) and what ``colmap-check``
+    prints; 0, 1 (too few frames registered: colmap_check.json says so) or the stop's exit code."""
+    from stvo.io.run_dir import RunDir
+    from stvo_map.pipeline import checks
+
+    return _print_report(checks(RunDir(run_dir), opts), opts.out or run_dir)
+
+
+def _print_report(report: dict, out) -> int:
+    from stvo.io.run_dir import RunDir
+    from stvo.utils.interrupt import current as current_stop
+
     c = report["colmap"]
     if report["status"] == "stopped":
-        from stvo.io.run_dir import RunDir
-        from stvo.utils.interrupt import current as current_stop
-
         print(f"stvo-map colmap-check: {report['message']} -> {RunDir(out).colmap_check} (partial)", file=sys.stderr)
         return current_stop().exit_code
     if report["status"] != "ok":
-        from stvo.io.run_dir import RunDir
-
         print(f"stvo-map colmap-check: {report['message']} -> {RunDir(out).colmap_check}", file=sys.stderr)
         return 1
     msg = f"stvo-map colmap-check: COLMAP registered {c['registered']}/{c['frames']} frames"

@@ -50,21 +50,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from stvo.errors import InputError
+from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR, MAP_JSON, RunDir
 from stvo_map.commands.args import add_export_args, add_rerun_arg, choice_list
 from stvo_map.commands.depth_args import add_depth_prior_args
 from stvo_map.export.mesh import MESH_FORMATS
-from stvo.io.run_dir import KEYFRAMES_FILE, MAP_DIR, MAP_JSON
 from stvo_map.fusion.tsdf import DEPTH_MAX_PERCENTILE, MAX_REL_DEPTH_TOL, MIN_CONSISTENT, REL_DEPTH_TOL, SIGMA_TOL
-from stvo_map.fuse_run import DEPTH_AUTO, resolve_depth
-from stvo_map.quality.map_metrics import DEFAULT_REFERENCE_FRAMES
 from stvo_map.mvs.config import FUSION_MIN_CONSISTENT, NUM_PLANES, NUM_VIEWS
 from stvo_map.mvs.pipeline import DEPTH_METHODS
+from stvo_map.pipeline import DEPTH_AUTO, MapOptions
+from stvo_map.quality.map_metrics import DEFAULT_REFERENCE_FRAMES
 
 # Depth fused by default: auto = mvs for the keyframes of `stvo-map run`, ba (as stored) for
-# keyframes written by other tools (stvo_map.fuse_run.resolve_depth says why).
+# keyframes written by other tools (stvo_map.pipeline.resolve_depth says why).
 DEFAULT_DEPTH = DEPTH_AUTO
 
 
@@ -98,45 +96,9 @@ def add_parser(sub) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR", help=f"folder with {KEYFRAMES_FILE} (from 'stvo-map run')")
     p.add_argument("--out", default=None, help=f"output folder (default RUN_DIR/{MAP_DIR}); it keeps the latest "
                    "fuse's outputs only: stale formats / colmap / nerfstudio of an earlier fuse are deleted")
-    p.add_argument("--voxel", type=_positive, default=None, help="TSDF voxel size in scene units (default: from depth statistics)")
-    p.add_argument("--depth-max", type=_positive, default=None, help=f"ignore depths beyond this (default: {DEPTH_MAX_PERCENTILE:g}th percentile)")
-    scale = p.add_mutually_exclusive_group()
-    scale.add_argument("--scale", type=_positive, default=1.0, help="multiply depths and positions (e.g. a metric scale)")
-    scale.add_argument(
-        "--scale-from",
-        metavar="REF",
-        default=None,
-        help="metric scale from a ground-truth trajectory (TUM / KITTI / EuRoC) or a COLMAP model folder",
-    )
-    p.add_argument("--formats", type=_formats, default=list(MESH_FORMATS), help="mesh formats, comma separated (default ply,glb,obj)")
-    p.add_argument("--depth", choices=[DEPTH_AUTO, *DEPTH_METHODS], default=DEFAULT_DEPTH,
-                   help="keyframe depth to fuse: ba (as stored: the VO's 1/8-resolution BA depth), mvs (multi-view "
-                        "stereo on the full-resolution keyframes) or auto (default: mvs for a run of stvo-map run, "
-                        "ba for keyframes written by other tools, which may carry measured depth)")
-    p.add_argument("--mvs-views", type=int, default=None, metavar="N",
-                   help=f"source keyframes per keyframe for --depth mvs (default {NUM_VIEWS})")
-    p.add_argument("--mvs-size", default="auto", metavar="auto|WxH|N|native",
-                   help="pixel budget of MVS and fusion: keyframes above it are resized to it, aspect ratio kept "
-                        "(default auto: 320x240 = 76,800 pixels, the size the MVS settings were chosen for; WxH: "
-                        "the budget W*H; N: N pixels; native: the keyframes' own size)")
-    p.add_argument("--mvs-planes", type=int, default=None, metavar="N",
-                   help=f"depth planes swept for --depth mvs (default {NUM_PLANES})")
+    add_map_args(p)
     p.add_argument("--device", default="auto", help="torch device of --depth mvs and --depth-prior: cpu, cuda, cuda:N or auto (default)")
-    p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter")
-    p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})")
-    p.add_argument("--filter-sigmas", type=float, default=None, metavar="N",
-                   help=f"with --depth mvs the filter also admits depths that differ by up to N standard "
-                        f"deviations of the stereo's depth uncertainty, at most {MAX_REL_DEPTH_TOL:g} of the depth "
-                        f"(default {SIGMA_TOL:g}; 0: the relative tolerance only)")
-    p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT}; "
-                   f"{FUSION_MIN_CONSISTENT} with --depth mvs, whose depth is cross-checked already)")
     add_export_args(p)
-    p.add_argument("--reference", metavar="INPUT", default=None,
-                   help="dataset with ground-truth depth + poses (TartanAir, TUM, ETH3D, synthetic): report map metrics")
-    p.add_argument("--reference-threshold", type=_positive, default=None, metavar="M",
-                   help="precision / recall distance in metres (default: 1%% of the reference extent)")
-    p.add_argument("--reference-frames", type=int, default=None, metavar="N",
-                   help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_rerun_arg(p, "the keyframe cameras and depths, the trajectory, the mesh and the point cloud")
     add_depth_prior_args(p, "fitted per keyframe to the multi-view consistent keyframe depth and used "
@@ -144,82 +106,86 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from stvo_map.fuse_run import fuse_run
-    from stvo_map.fusion.tsdf import FusionConfig
+def add_map_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
+    """The options of the map stages that ``fuse`` and ``all`` share (keyframe depth, fusion, scale,
+    mesh formats, map metrics); their values become a :class:`stvo_map.pipeline.MapOptions`
+    (:func:`map_options`). Returns their actions."""
+    scale = p.add_mutually_exclusive_group()
+    return [
+        p.add_argument("--voxel", type=_positive, default=None, help="TSDF voxel size in scene units (default: from depth statistics)"),
+        p.add_argument("--depth-max", type=_positive, default=None, help=f"ignore depths beyond this (default: {DEPTH_MAX_PERCENTILE:g}th percentile)"),
+        scale.add_argument("--scale", type=_positive, default=1.0, help="multiply depths and positions (e.g. a metric scale)"),
+        scale.add_argument("--scale-from", metavar="REF", default=None,
+                           help="metric scale from a ground-truth trajectory (TUM / KITTI / EuRoC) or a COLMAP model folder"),
+        p.add_argument("--formats", type=_formats, default=list(MESH_FORMATS), help="mesh formats, comma separated (default ply,glb,obj)"),
+        p.add_argument("--depth", choices=[DEPTH_AUTO, *DEPTH_METHODS], default=DEFAULT_DEPTH,
+                       help="keyframe depth to fuse: ba (as stored: the VO's 1/8-resolution BA depth), mvs (multi-view "
+                            "stereo on the full-resolution keyframes) or auto (default: mvs for a run of stvo-map run, "
+                            "ba for keyframes written by other tools, which may carry measured depth)"),
+        p.add_argument("--mvs-views", type=int, default=None, metavar="N",
+                       help=f"source keyframes per keyframe for --depth mvs (default {NUM_VIEWS})"),
+        p.add_argument("--mvs-size", default="auto", metavar="auto|WxH|N|native",
+                       help="pixel budget of MVS and fusion: keyframes above it are resized to it, aspect ratio kept "
+                            "(default auto: 320x240 = 76,800 pixels, the size the MVS settings were chosen for; WxH: "
+                            "the budget W*H; N: N pixels; native: the keyframes' own size)"),
+        p.add_argument("--mvs-planes", type=int, default=None, metavar="N",
+                       help=f"depth planes swept for --depth mvs (default {NUM_PLANES})"),
+        p.add_argument("--no-filter", action="store_true", help="skip the multi-view depth consistency filter"),
+        p.add_argument("--filter-tol", type=_positive, default=None, help=f"relative depth tolerance of the filter (default {REL_DEPTH_TOL})"),
+        p.add_argument("--filter-sigmas", type=float, default=None, metavar="N",
+                       help=f"with --depth mvs the filter also admits depths that differ by up to N standard "
+                            f"deviations of the stereo's depth uncertainty, at most {MAX_REL_DEPTH_TOL:g} of the depth "
+                            f"(default {SIGMA_TOL:g}; 0: the relative tolerance only)"),
+        p.add_argument("--min-views", type=int, default=None, help=f"neighbouring keyframes that must agree (default {MIN_CONSISTENT}; "
+                       f"{FUSION_MIN_CONSISTENT} with --depth mvs, whose depth is cross-checked already)"),
+        p.add_argument("--reference", metavar="INPUT", default=None,
+                       help="dataset with ground-truth depth + poses (TartanAir, TUM, ETH3D, synthetic): report map metrics"),
+        p.add_argument("--reference-threshold", type=_positive, default=None, metavar="M",
+                       help="precision / recall distance in metres (default: 1%% of the reference extent)"),
+        p.add_argument("--reference-frames", type=int, default=None, metavar="N",
+                       help=f"most ground-truth frames in the reference cloud (default {DEFAULT_REFERENCE_FRAMES})"),
+    ]
 
-    method = args.depth
-    if (Path(args.run_dir) / KEYFRAMES_FILE).is_file():  # else fuse_run says what is missing
-        method, why = resolve_depth(args.run_dir, args.depth)
-        if why != "requested":
-            print(f"keyframe depth: {method} ({why})")
 
-    cfg = FusionConfig(
-        voxel_size=args.voxel,
-        depth_max=args.depth_max,
-        filter=not args.no_filter,
-        progress=not args.no_progress,
-    )
-    if args.filter_tol is not None:
-        cfg.rel_depth_tol = args.filter_tol
-    if args.filter_sigmas is not None:
-        if args.filter_sigmas < 0:
-            raise InputError(f"--filter-sigmas must be >= 0, got {args.filter_sigmas}")
-        cfg.sigma_tol = args.filter_sigmas
-    if args.min_views is not None:
-        if args.min_views < 1:
-            raise InputError(f"--min-views must be at least 1, got {args.min_views}")
-        cfg.min_consistent = args.min_views
-    elif method == "mvs":
-        cfg.min_consistent = FUSION_MIN_CONSISTENT  # MVS depth is cross-checked already
-    if args.reference is None and (args.reference_threshold is not None or args.reference_frames is not None):
-        raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
-    if args.reference_frames is not None and args.reference_frames < 1:
-        raise InputError(f"--reference-frames must be at least 1, got {args.reference_frames}")
-    from viewers.rerun_log import rerun_for
-
-    rlog, rlog_owned = rerun_for(args)  # a missing rerun-sdk fails before the fusion
-    from stvo_map.mvs import MVSConfig
-
-    mvs = MVSConfig(device=args.device, progress=not args.no_progress)
+def map_options(args: argparse.Namespace, out: str | None, device: str, colmap: bool, nerfstudio: bool,
+                progress: bool, depth_prior=None) -> MapOptions:
+    """The :class:`~stvo_map.pipeline.MapOptions` of the values :func:`add_map_args` parsed into
+    ``args``, with the options that ``fuse`` and ``all`` spell differently given explicitly."""
     from stvo_map.fusion.map_size import parse_mvs_size
 
-    mvs_size = parse_mvs_size(args.mvs_size)
-    if args.mvs_views is not None:
-        if args.mvs_views < 1:
-            raise InputError(f"--mvs-views must be at least 1, got {args.mvs_views}")
-        mvs.num_views = args.mvs_views
-    if args.mvs_planes is not None:
-        if args.mvs_planes < 3:
-            raise InputError(f"--mvs-planes must be at least 3, got {args.mvs_planes}")
-        mvs.num_planes = args.mvs_planes
-    prior = None
+    return MapOptions(out=out, depth=args.depth, mvs_views=args.mvs_views, mvs_planes=args.mvs_planes,
+                      mvs_size=parse_mvs_size(args.mvs_size), device=device, scale=args.scale,
+                      scale_from=args.scale_from, voxel=args.voxel, depth_max=args.depth_max,
+                      filter=not args.no_filter, filter_tol=args.filter_tol, filter_sigmas=args.filter_sigmas,
+                      min_views=args.min_views, formats=args.formats, reference=args.reference,
+                      reference_threshold=args.reference_threshold, reference_frames=args.reference_frames,
+                      colmap=colmap, nerfstudio=nerfstudio, depth_prior=depth_prior, progress=progress)
+
+
+def run(args: argparse.Namespace) -> int:
+    from viewers.rerun_log import rerun_for
+
+    opts = map_options(args, out=args.out, device=args.device, colmap=args.colmap, nerfstudio=args.nerfstudio,
+                       progress=not args.no_progress)
+    opts.check()
+    rlog, rlog_owned = rerun_for(args)  # a missing rerun-sdk fails before the fusion
     if args.depth_prior != "none" or args.depth_weights is not None:
         from stvo.utils.device import pick_device
         from stvo_map.commands.depth_args import load_depth_prior
 
-        prior = load_depth_prior(args, pick_device(None if args.device == "auto" else args.device))
+        opts.depth_prior = load_depth_prior(args, pick_device(None if args.device == "auto" else args.device))
+    return fuse(args.run_dir, opts, rlog, rlog_owned)
+
+
+def fuse(run_dir: str, opts: MapOptions, rlog=None, rlog_owned: bool = False) -> int:
+    """The map stages on ``run_dir`` (:func:`stvo_map.pipeline.fuse_map`) and what ``fuse`` prints;
+    ``rlog``: a Rerun recording to log the map into (closed here when ``rlog_owned``)."""
     from stvo.utils.interrupt import current as current_stop
+    from stvo_map.pipeline import fuse_map
 
     stop = current_stop()
     stop.enter("keyframe")  # from here a Ctrl-C waits for the keyframe at work (MVS, filter, TSDF)
-    summary = fuse_run(
-        args.run_dir,
-        out_dir=args.out,
-        config=cfg,
-        formats=args.formats,
-        colmap=args.colmap,
-        nerfstudio=args.nerfstudio,
-        scale=args.scale,
-        scale_from=args.scale_from,
-        reference=args.reference,
-        reference_threshold=args.reference_threshold,
-        reference_frames=args.reference_frames,
-        depth=args.depth,
-        mvs_config=mvs,
-        depth_prior=prior,
-        mvs_size=mvs_size,
-    )
+    summary = fuse_map(RunDir(run_dir), opts)
     for w in summary.get("depth", {}).get("warnings", []):
         print(f"stvo-map fuse: warning: {w}", file=sys.stderr)
     if summary.get("partial"):
@@ -251,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
     for p in summary["files"]:
         print(f"  wrote {p}")
     if rlog is not None:
-        _log_map(rlog, args, summary, shared=not rlog_owned)
+        _log_map(rlog, run_dir, opts.out, summary, shared=not rlog_owned)
         if rlog_owned:
             rlog.close()
         print(f"  wrote {rlog.path}" if rlog_owned else f"  logged the map to {rlog.path}")
@@ -265,13 +231,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _log_map(rlog, args, summary: dict, shared: bool) -> None:
+def _log_map(rlog, run_dir: str, out: str | None, summary: dict, shared: bool) -> None:
     """Log the written map (and, unless the run already logged them, the keyframes) to Rerun."""
-    from stvo.io.run_dir import RunDir
     from viewers.geometry_io import load_geometry
 
-    rd = RunDir(args.run_dir)
-    md = rd.map_dir(args.out)
+    rd = RunDir(run_dir)
+    md = rd.map_dir(out)
     mesh_file, points_file = md.find_mesh(), md.find_points()
     mesh = load_geometry(mesh_file) if mesh_file is not None else None
     points = load_geometry(points_file) if points_file is not None else None

@@ -638,7 +638,7 @@ def fuse_keyframes(kfs: KeyframeSet, config: FusionConfig | None = None, prior_i
         kfs: keyframes (poses ``T_wc``, inverse depths ``disps_up``, images, intrinsics, confidence).
         config: :class:`FusionConfig` (defaults derive voxel size and depth cut from the data).
             The map is in the keyframes' units; for another scale (a metric one), scale the
-            keyframes first (:func:`scale_keyframes`; ``fuse_run(scale=...)`` does).
+            keyframes first (:func:`scale_keyframes`; the pipeline's ``MapOptions(scale=...)`` does).
         prior_inv_depth: optional (K, H, W) monocular relative inverse depth (e.g. Depth Anything
             V2): per keyframe fitted to the confident depth and used where confidence is low
             (:func:`stvo_map.fusion.depth_prior.fill_depth`, settings ``prior_config``): "confident"

@@ -56,7 +56,7 @@ def test_metric_scale_and_scale_invariance(synth_scene):
     half = scale_keyframes(kfs, 0.5)  # a "monocular" copy at half the metric scale
     s = scale_from_trajectory(half.T_wc, kfs.T_wc)
     assert s == pytest.approx(2.0, rel=1e-9)
-    rescaled = fuse_keyframes(scale_keyframes(half, s), _quiet())  # the one scale path (fuse_run(scale=) does this)
+    rescaled = fuse_keyframes(scale_keyframes(half, s), _quiet())  # the one scale path (the pipeline's MapOptions(scale=) does this)
     assert rescaled.voxel_size == pytest.approx(full.voxel_size, rel=1e-9)
     m = evaluate_map(rescaled.mesh, reference_mesh=full.mesh, threshold=0.01 * full.voxel_size, n_samples=20_000)
     assert m.precision > 0.99 and m.recall > 0.99

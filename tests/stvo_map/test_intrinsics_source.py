@@ -13,7 +13,7 @@ from PIL import Image
 from stvo.data import open_input
 from stvo.data.exif import EXIF_IFD_TAG, FOCAL_35MM_TAG
 from stvo.data.synthetic import SynthConfig, render_sequence
-from stvo_map.commands.run import intrinsics_source
+from stvo_map.pipeline import intrinsics_source
 
 W, H = 160, 120
 FRAMES = 40

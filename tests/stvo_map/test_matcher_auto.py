@@ -5,7 +5,7 @@ import json
 
 from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record, record_path
 from stvo.vo.config import VOConfig
-from stvo_map.commands.run import _choose_matcher
+from stvo_map.pipeline import choose_matcher as _choose_matcher
 
 
 def _cfg(weights):

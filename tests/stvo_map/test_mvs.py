@@ -302,7 +302,7 @@ def test_resolve_depth_auto_is_mvs_only_for_the_vos_keyframes(tmp_path):
     import json
 
     from stvo.errors import InputError
-    from stvo_map.fuse_run import resolve_depth
+    from stvo_map.pipeline import resolve_depth
 
     run = tmp_path / "run"
     run.mkdir()

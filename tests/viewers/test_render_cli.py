@@ -31,8 +31,8 @@ def _keyframes(seq) -> KeyframeSet:
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     from stvo.data.synthetic import SynthConfig, render_sequence
-    from stvo_map.fuse_run import fuse_run
-    from stvo_map.fusion.tsdf import FusionConfig
+    from stvo.io.run_dir import RunDir
+    from stvo_map.pipeline import MapOptions, fuse_map
 
     seq = render_sequence(SynthConfig(frames=FRAMES, height=HEIGHT, width=WIDTH, seed=0, noise_sigma=0.0,
                                       exposure_variation=0.0, texture_size=64, fps=5.0))
@@ -48,7 +48,7 @@ def run_dir(tmp_path_factory):
     seq.T_wc, seq.depths = T_est, seq.depths * SIM3_SCALE
     _keyframes(seq).save(d / "keyframes.npz")
     (d / "run.json").write_text(json.dumps({"inputs": {"gt": str(d / "groundtruth.txt")}}))
-    fuse_run(d, config=FusionConfig(progress=False), formats=("ply",))
+    fuse_map(RunDir(d), MapOptions(formats=("ply",), progress=False))
     return d
 
 

@@ -167,7 +167,7 @@ def test_sparse_frontend_run_and_its_matcher_rules(tmp_path, video):
 
 def test_frontend_resolution():
     from stvo.vo.config import preset
-    from stvo_map.commands.run import resolve_frontend
+    from stvo_map.pipeline import resolve_frontend
 
     cfg, m, _ = resolve_frontend(preset("kitti"), "preset", "auto", None)
     assert cfg.frontend == "sparse" and m == "klt"

@@ -1,0 +1,1184 @@
+"""The stvo-map pipeline, one function per stage, in the order the data flows:
+
+    frames -> calibration -> odometry -> global optimization -> keyframe depth -> fusion -> exports
+           -> checks -> report
+
+Each stage takes an options dataclass (built by the commands from their arguments,
+:mod:`stvo_map.commands`) and the previous stage's typed result, and returns its own. The stages
+from the keyframe depth on read what they need from the run folder and write their files there,
+through :mod:`stvo.io.run_dir` (``RunDir``, ``MapDir``, ``RenderDir``); given no previous result
+they read it from the folder, so each reruns alone on an existing run folder. Odometry and the
+global optimization hand the VO's result on in memory; :func:`save_odometry` writes the run's files
+after them (run.json records both).
+
+    stage              reads                              writes
+    frames             INPUT                              -
+    calibration        INPUT                              (calib_estimated.txt, with run.json)
+    odometry           the frames                         -
+    global optim.      the VO's result                    -  (then save_odometry: trajectory_tum.txt,
+                                                             trajectory_vo_tum.txt, keyframes.npz,
+                                                             ate.json, run.json)
+    keyframe depth     keyframes.npz, run.json            map/depths.npz (--depth mvs)
+    fusion             keyframes.npz, map/depths.npz      map/mesh.*, map/points.ply, map/cameras.glb
+    exports            the fusion (alone: fused again     map/colmap/, map/nerfstudio/, map/map.json
+                       from map/depths.npz)
+    checks             run.json, trajectory_tum.txt       colmap_check.json, colmap_sfm/, colmap_trajectory_tum.txt
+    report             the run folder                     render/*.png, render/render.json, report.html
+
+The checks run before the report so that the report shows them. The commands chain the stages
+(:func:`run_vo` and :func:`fuse_map` at the end of this module; ``stvo_map.commands``): ``run`` =
+frames .. global optimization; ``fuse`` = keyframe depth, fusion, exports; ``colmap-check`` = checks;
+``render`` = report; ``all`` = all of them in order; ``bench`` runs ``run`` per sequence, ``batch``
+each command as a Ray task.
+
+Interrupts (:mod:`stvo.utils.interrupt`): every stage looks at the stop policy once per unit of
+work; a stopped stage writes what is complete with ``"partial": true`` and its chain returns
+``stop.exit_code`` (130 / 143); ``all`` starts no later stage after a stop.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from stvo.data.preprocess import AUTO_RESIZE
+from stvo.errors import InputError, STVOError, TrackingError
+from stvo.io.run_dir import (ATE_JSON, CALIB_ESTIMATED_FILE, CAMERAS_FILE, COLMAP_DIR, DEPTHS_FILE, KEYFRAMES_FILE,
+                             MAP_JSON, NERFSTUDIO_DIR, POINTS_FILE, RUN_JSON, TRAJECTORY_FILE, TRAJECTORY_VO_FILE,
+                             MapDir, RunDir, mesh_file)
+from stvo.utils.atomic import write_json_atomic, write_text_atomic
+from stvo.utils.interrupt import StopRequested, current as current_stop, stop_requested
+from stvo_map.commands.args import CALIB_AUTO, CALIB_GUESS, parse_intrinsics, parse_resize
+from stvo_map.export.mesh import MESH_FORMATS
+
+
+# ==============================================================================================
+# 1. frames: which frames of which input
+@dataclass
+class FramesOptions:
+    """``INPUT``, ``--stride``, ``--max-frames``, ``--resize`` of ``run`` / ``all``."""
+
+    input: str
+    stride: int = 1
+    max_frames: int | None = None
+    resize: str | None = AUTO_RESIZE
+
+
+@dataclass
+class Frames:
+    """The frame selection: every ``stride``-th raw frame before ``end``, at the working size ``resize``
+    (parsed: :func:`stvo_map.commands.args.parse_resize`)."""
+
+    input: str
+    stride: int
+    max_frames: int | None
+    end: int | None
+    resize: object
+
+
+def frames(opts: FramesOptions) -> Frames:
+    """Check the input and the frame selection (InputError: a missing input, a bad stride or count)."""
+    if not os.path.exists(opts.input):
+        raise InputError(f"input not found: {opts.input}")
+    if opts.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {opts.stride}")
+    if opts.max_frames is not None and opts.max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {opts.max_frames}")
+    end = None if opts.max_frames is None else opts.max_frames * opts.stride
+    return Frames(opts.input, opts.stride, opts.max_frames, end, opts.resize)
+
+
+# ==============================================================================================
+# 2. calibration: the camera (a file, --intrinsics, the dataset's, EXIF, self-calibration, a guess)
+@dataclass
+class CameraOptions:
+    """``--calib FILE|auto|guess``, ``--intrinsics``, ``--calib-model``."""
+
+    calib: str | None = None
+    intrinsics: str | None = None
+    calib_model: str = "auto"
+    quiet: bool = False
+
+
+@dataclass
+class Camera:
+    """The input opened with its camera.
+
+    Attributes:
+        source: the frame source (:func:`stvo.data.open_input`) with these intrinsics.
+        calib: the calibration file used (None: none).
+        intrinsics: the raw ``--intrinsics`` values or the self-calibration's estimate (None: none).
+        calib_auto: the self-calibration's record (run.json ``calib_auto``), None when it did not run.
+        source_name / line / warnings: where the camera came from (:func:`intrinsics_source`).
+    """
+
+    source: object
+    calib: str | None
+    intrinsics: list[float] | None
+    calib_auto: dict | None
+    source_name: str
+    line: str
+    warnings: list[str]
+
+
+def calibration(fr: Frames, opts: CameraOptions) -> Camera:
+    """The camera of the frames: ``--calib auto`` self-calibrates (:mod:`stvo_map.calib.self_calib`;
+    untrusted -> InputError, exit 2); an input with no calibration, no ``--intrinsics`` and no EXIF
+    focal length is self-calibrated too, and guessed (a warning) when that cannot be trusted."""
+    from stvo.data import open_input
+
+    calib, intrinsics, calib_auto = opts.calib, parse_intrinsics(opts.intrinsics), None
+    if calib == CALIB_GUESS:
+        calib = None
+    if calib == CALIB_AUTO:
+        calib_auto = _self_calibrate(fr, opts)
+        calib, intrinsics = None, calib_auto["calib"]
+    src = open_input(fr.input, calib=calib, intrinsics=intrinsics, stride=fr.stride, end=fr.end,
+                     resize=parse_resize(fr.resize))
+    fallback = []
+    if opts.calib is None and intrinsics is None and getattr(src, "intrinsics_source", None) == "guess":
+        # no calibration, no EXIF focal length: self-calibrate by default; a guess only when that fails
+        if not opts.quiet:
+            print("stvo-map run: no calibration and no EXIF focal length: self-calibrating the camera "
+                  "(--calib guess skips this)", file=sys.stderr)
+        try:
+            calib_auto = _self_calibrate(fr, opts)
+        except InputError as e:
+            fallback = [f"self-calibration could not be trusted ({e}); the camera is guessed"]
+        else:
+            intrinsics = calib_auto["calib"]
+            src = open_input(fr.input, calib=None, intrinsics=intrinsics, stride=fr.stride, end=fr.end,
+                             resize=parse_resize(fr.resize))
+    name, line, warnings = intrinsics_source(src, calib, intrinsics, calib_auto)
+    return Camera(src, calib, intrinsics, calib_auto, name, line, fallback + warnings)
+
+
+def _self_calibrate(fr: Frames, opts: CameraOptions) -> dict:
+    """COLMAP self-calibration on the input's tracked keyframes
+    (:func:`stvo_map.calib.self_calib.calibrate_input`); InputError when it cannot be trusted."""
+    from stvo_map.calib.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
+
+    return calibrate_input(fr.input, stride=fr.stride, end=fr.end, resize=parse_resize(fr.resize),
+                           config=SelfCalibConfig(camera_model=CALIB_MODELS[opts.calib_model]),
+                           progress=not opts.quiet)
+
+
+def intrinsics_source(src, calib, intrinsics, calib_auto: dict | None) -> tuple[str, str, list[str]]:
+    """Where the camera came from: ``(source, line, warnings)``; source is one of ``calib file``,
+    ``--intrinsics``, ``dataset``, ``calib auto``, ``exif``, ``guess`` (a guess is a warning)."""
+    if calib_auto is not None:
+        und = calib_auto.get("undistort") or {}
+        model = {"SIMPLE_RADIAL": "radial"}.get(calib_auto.get("camera_model"), "pinhole")
+        line = (f"intrinsics: calib auto ({model}, confidence {calib_auto.get('confidence')}) -> fx "
+                f"{calib_auto['native_intrinsics'][0]:.0f} px" +
+                (f"; frames undistorted (k1 {calib_auto['calib'][4]:.4f} moves the corner "
+                 f"{und['corner_displacement_px']:.1f} px)" if und.get("applied") else ""))
+        return "calib auto", line, list(calib_auto.get("warnings") or [])
+    if intrinsics is not None:
+        return "--intrinsics", f"intrinsics: --intrinsics -> fx {src.native_intrinsics[0]:.0f} px", []
+    if calib is not None:
+        return "calib file", f"intrinsics: calib file {calib} -> fx {src.native_intrinsics[0]:.0f} px", []
+    source = getattr(src, "intrinsics_source", "dataset")
+    line = getattr(src, "intrinsics_note", None) or f"intrinsics: the {src.name} dataset's -> fx {src.native_intrinsics[0]:.0f} px"
+    return source, line, [line] if source == "guess" else []
+
+
+# ==============================================================================================
+# 3. odometry: every frame tracked, the VO's final optimisation
+@dataclass
+class DepthPriorOptions:
+    """``--depth-prior``, ``--depth-weights``, ``--depth-encoder``, ``--depth-input-size``
+    (:func:`stvo_map.commands.depth_args.load_depth_prior` reads these names)."""
+
+    depth_prior: str = "none"
+    depth_weights: str | None = None
+    depth_encoder: str = "vits"
+    depth_input_size: int | None = None
+
+
+@dataclass
+class OdometryOptions:
+    """The VO options of ``run`` / ``all`` (:func:`stvo_map.commands.args.add_vo_args`) and the
+    run folder.
+
+    Attributes:
+        out: the run folder. preset / overrides: ``--preset`` / ``--set``. frontend, matcher,
+        weights, device, gt: as the options. global_opt: the global optimization after the VO
+        (``--no-global-opt``: off). depth_prior: the SAM's depth (``--depth-prior``).
+        rerun / rerun_log: a Rerun recording path, or a recording shared with the later stages.
+    """
+
+    out: str
+    preset: str = "default"
+    overrides: list[str] = field(default_factory=list)
+    frontend: str = "preset"
+    matcher: str = "auto"
+    weights: str | None = None
+    device: str = "auto"
+    gt: str | None = None
+    global_opt: bool = True
+    depth_prior: DepthPriorOptions = field(default_factory=DepthPriorOptions)
+    rerun: str | None = None
+    rerun_log: object = None
+    quiet: bool = False
+
+
+@dataclass
+class VOSetup:
+    """The VO configuration resolved before the (slow) calibration: a bad preset fails first."""
+
+    config: object
+    device: object
+
+
+def odometry_setup(opts: OdometryOptions) -> VOSetup:
+    """Check the run folder and the ground truth, load the preset, pick the device, seed."""
+    import torch
+
+    from stvo.utils.device import pick_device
+    from stvo.vo.config import load_preset
+
+    out = Path(opts.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder")
+    if opts.gt is not None and not os.path.isfile(opts.gt):
+        raise InputError(f"ground-truth file not found: {opts.gt}")
+    cfg = load_preset(opts.preset, opts.overrides)
+    device = pick_device(None if opts.device == "auto" else opts.device)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    return VOSetup(cfg, device)
+
+
+@dataclass
+class Odometry:
+    """The VO's result and the run record, between the stages that make them and
+    :func:`save_odometry`, which writes them.
+
+    Attributes:
+        result: the :class:`~stvo.vo.result.VOResult` (None: the VO could not finish).
+        info: run.json so far (inputs, matcher, config); tracking: the tracking quality summary.
+        status / error / failure: ``ok``, ``stopped``, ``failed`` or ``error``, its message and the
+            exception raised after run.json is written (None: none).
+        partial: stopped before the last frame, or the VO left its refinement out.
+        frames_done: frames tracked. seconds: open, tracking, quality; total_s: since the command began.
+        vo_T_wc: the VO's own poses when the global optimization changed them (None: it did not run).
+        global_opt: the global optimization's record (run.json ``global_opt``), None when it did not run.
+        exit_code: the command's (0, or the stop's 130 / 143 after a partial run).
+    """
+
+    result: object
+    info: dict
+    tracking: dict
+    status: str
+    error: str | None
+    failure: BaseException | None
+    partial: bool
+    frames_done: int
+    seconds: dict
+    total_s: float
+    handles: dict = field(default_factory=dict)
+    vo_T_wc: object = None
+    global_opt: dict | None = None
+    exit_code: int = 0
+
+
+def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_start: float,
+             open_s: float) -> Odometry:
+    """Track every frame and run the VO's final optimisation (:func:`stvo.vo.factory.make_odometry`).
+
+    A stop (Ctrl-C) ends the tracking after the current frame; the frames tracked are posed,
+    ``partial`` says so. A tracking failure or a bug is recorded (``status``, ``failure``): the
+    files are still written (:func:`save_odometry`), then it is raised.
+    """
+    from tqdm import tqdm
+
+    from stvo import __version__
+    from stvo.data.preprocess import describe_resize
+    from stvo.vo.matchers import build_matcher
+    from stvo.vo.factory import make_odometry
+    from stvo.vo.quality import TrackingQuality
+    from stvo_map.commands.depth_args import depth_prior_info, load_depth_prior
+    from stvo_map.summary import print_lines, start_lines
+    from viewers.rerun_log import rerun_for
+
+    cfg, device, src = setup.config, setup.device, cam.source
+    n_total = len(src)
+    if n_total == 0:
+        raise InputError(f"{fr.input}: no frames selected")
+    if n_total < cfg.warmup:
+        raise InputError(f"{fr.input}: only {n_total} frames; the VO needs at least {cfg.warmup} "
+                         f"(preset '{opts.preset}' warmup) to initialise")
+    rlog, rlog_owned = rerun_for(opts)  # before the long part: a missing rerun-sdk fails at once
+    cfg, matcher_name, matcher_why = resolve_frontend(cfg, opts.frontend, opts.matcher, opts.weights)
+    if opts.depth_prior.depth_prior != "none" and matcher_name != "stvo":
+        raise InputError(f"--depth-prior is the SAM's depth of the stvo matcher; the matcher is {matcher_name} "
+                         f"({matcher_why}): pass --frontend dense --matcher stvo --weights PATH")
+    depth_prior = load_depth_prior(opts.depth_prior, device)
+    matcher = None if cfg.frontend == "sparse" else build_matcher(matcher_name, cfg, device=device,
+                                                                  weights=opts.weights, depth_prior=depth_prior)
+    vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
+
+    W, H = src.image_size
+    info = {
+        "version": __version__,
+        "command": VO_RUN_COMMAND,
+        "inputs": {
+            # absolute paths, so that later commands (colmap-check, render) work from any folder
+            "input": _abspath(fr.input), "format": src.name, "frames_selected": n_total, "stride": fr.stride,
+            "max_frames": fr.max_frames, "working_size": [W, H], "native_size": list(src.native_size),
+            "resize": describe_resize(parse_resize(fr.resize), src.native_size, (W, H)),  # parse_resize reads it back
+            "intrinsics": [float(v) for v in src.intrinsics], "calib": _abspath(cam.calib), "gt": _abspath(opts.gt),
+            "intrinsics_arg": cam.intrinsics,  # raw --intrinsics (with distortion), or the --calib auto estimate
+            "native_intrinsics": [float(v) for v in src.native_intrinsics],
+            "distortion": [float(v) for v in src.distortion],
+            "intrinsics_source": cam.source_name, "intrinsics_note": cam.line, "undistorted": src.undistorts,
+        },
+        "matcher": {"name": matcher_name, "why": matcher_why, "requested": opts.matcher,
+                    "weights": getattr(matcher, "weights_path", None)},
+        "depth_prior": depth_prior_info(depth_prior),
+        "preset": opts.preset,
+        "config": cfg.to_dict(),
+        "device": str(device),
+    }
+    if cam.calib_auto is not None:
+        info["calib_auto"] = cam.calib_auto
+    # a guessed camera or a disagreement with EXIF is a warning (printed even with --quiet); the
+    # camera and its source are the summary's "camera" line
+    for w in cam.warnings:
+        print(f"stvo-map run: warning: {w}", file=sys.stderr)
+    if not opts.quiet:
+        print_lines(start_lines(info))
+    quality, quality_s = TrackingQuality(), 0.0  # ok / weak / lost per frame (watches; the poses do not change)
+    n_done = 0
+    t_track = time.perf_counter()
+    status, error = "ok", None
+    stop, crash = current_stop(), None  # the command line's interrupt policy (stvo.utils.interrupt)
+    with stop.unit("frame"):
+        bar = tqdm(total=n_total, unit="frame", desc="stvo-map run", disable=opts.quiet, dynamic_ncols=True,
+                   file=sys.stderr)
+        try:
+            for frame in src:
+                if stop.requested:  # also a stop during the start-up: no frame tracked
+                    break
+                vo.track(frame)
+                t_q = time.perf_counter()
+                quality.push(frame.image)
+                quality_s += time.perf_counter() - t_q
+                n_done += 1
+                bar.update(1)
+                if rlog is not None:
+                    rlog.log_frame(n_done - 1, frame.image)
+                if n_done % 10 == 0:
+                    bar.set_postfix(keyframes=vo.n_keyframes)
+                if stop.requested:
+                    break
+        except Exception as e:  # noqa: BLE001 - a bug: keep what the VO has, then the one-line message
+            crash = e
+        finally:
+            bar.close()
+        partial = (stop.requested and n_done < n_total) or crash is not None
+    track_s = time.perf_counter() - t_track
+    # from here on a stop waits for the VO's final optimisation (it poses every frame tracked) and the
+    # outputs: run.json records what there is
+    stop.enter("stage (the poses of the frames tracked so far)")
+
+    result, failure = None, None
+    if not opts.quiet:  # no bar inside (one call): say what the wait is for
+        print(f"stvo-map run: {n_done} frames tracked in {track_s:.0f} s; final bundle adjustment, poses of the "
+              "ordinary frames" + (" and track refinement" if cfg.refine.enabled else "") + " ...",
+              file=sys.stderr, flush=True)
+    try:
+        result = vo.terminate(partial=partial)
+        partial = partial or bool(result.partial)  # a stop while finishing: the VO left its refinement out
+    except (TrackingError, InputError) as e:
+        status, error, failure = ("stopped" if stop.requested else "failed"), str(e), e
+    except Exception as e:  # noqa: BLE001 - a bug at the end: run.json still records the run
+        crash = crash or e
+    if crash is not None:
+        status, error, failure = "error", f"{type(crash).__name__}: {crash}", crash
+    total_s = time.perf_counter() - t_start
+    min_inliers = cfg.sparse.min_pnp_inliers
+    for k, n in getattr(vo, "pnp_inliers", {}).items():  # the sparse frontend's own evidence
+        if n < min_inliers:
+            quality.mark(k, "weak", f"{n} PnP inliers (< {min_inliers})")
+    tracking = quality.summary(getattr(vo, "source_index", None))
+    return Odometry(result, info, tracking, status, error, failure, partial, n_done,
+                    {"open": open_s, "tracking": track_s, "quality": round(quality_s, 4)}, total_s,
+                    handles={"source": src, "rlog": rlog, "rlog_owned": rlog_owned, "matcher": matcher,
+                             "depth_prior": depth_prior, "device": device, "camera": cam, "size": (W, H),
+                             "t_start": t_start})
+
+
+def _abspath(path: str | None) -> str | None:
+    return None if path is None else os.path.abspath(path)
+
+
+def choose_matcher(name: str, cfg, weights: str | None) -> tuple[str, str]:
+    """Resolve ``--matcher auto``: ``(matcher, why)``. ``auto`` picks ``stvo`` when ``weights`` is
+    given, or when the project checkpoint exists and its record (``stvo.json`` beside it) shows it
+    more accurate than ``dis`` on its real evaluation sequence; otherwise ``dis``."""
+    from stvo.net.checkpoint_record import auto_verdict, read_checkpoint_record
+
+    if name != "auto":
+        return name, "requested"
+    path = weights or cfg.stvo.weights
+    if not (path and os.path.isfile(path)):
+        return "dis", f"no STVO weights at {path}: using the classical dis matcher"
+    if weights:  # a checkpoint the user chose
+        return "stvo", f"weights given: {path}"
+    record = read_checkpoint_record(path)
+    verdict = auto_verdict(record)
+    if verdict is None:
+        return "stvo", f"weights found at {path}"
+    pick, why = verdict
+    return ("stvo" if pick else "dis"), why
+
+
+def resolve_frontend(cfg, frontend: str, matcher: str, weights: str | None):
+    """``(config, matcher, why)`` for ``--frontend`` / ``--matcher`` / ``--weights``: a matcher or
+    weights asked for with a sparse preset run the dense frontend; with an explicit
+    ``--frontend sparse`` they are an :class:`InputError`."""
+    if frontend != "preset":
+        cfg = cfg.override(frontend=frontend)
+    if cfg.frontend == "sparse" and (matcher != "auto" or weights):
+        asked = f"--matcher {matcher}" if matcher != "auto" else "--weights"
+        if frontend == "sparse":
+            raise InputError(f"{asked} is for a matcher of the dense frontend; the sparse frontend tracks its own "
+                             "corners: leave it out, or pass --frontend dense")
+        cfg = cfg.override(frontend="dense")  # a matcher asked for: the preset's values, the dense frontend
+    if cfg.frontend == "sparse":
+        return cfg, "klt", "the sparse frontend tracks KLT corners itself"
+    return (cfg, *choose_matcher(matcher, cfg, weights))
+
+
+def write_ate(path: Path | None, result, gt, partial: bool) -> dict | None:
+    """Sim(3) ATE of the estimate against ``gt = (timestamps, T_wc)`` (written to ``path`` unless
+    None); None when it cannot be computed."""
+    from stvo.eval.ate import ate
+
+    try:
+        r = ate(result.timestamps, result.T_wc, gt[0], gt[1], align="sim3")
+    except STVOError as e:
+        return {"error": str(e)}
+    pos = gt[1][:, :3, 3]
+    d = {"rmse": r.rmse, "mean": r.mean, "median": r.median, "max": r.max, "n_matched": r.n_matched,
+         "scale": r.scale, "alignment": np.asarray(r.alignment).tolist(), "align": "sim3",
+         "gt_path_length": float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()), "partial": partial}
+    if path is not None:
+        write_text_atomic(path, json.dumps(d, indent=2) + "\n")
+    return d
+
+
+# ==============================================================================================
+# 4. global optimization: loop closure, relocalization across lost frames, Sim(3) pose graph,
+#    global BA (stvo.globalopt), on the VO's result; then the run's files
+def global_optimization(odo: Odometry, opts: OdometryOptions) -> Odometry:
+    """The global optimization on the VO's result (:func:`stvo.globalopt.global_optimize`, cuts at
+    the lost frames of the tracking summary), unless ``opts.global_opt`` is off or the run is
+    partial or failed; a bug in it is recorded (``status`` ``error``) and the VO's result is kept."""
+    if odo.result is None or odo.partial or odo.status == "error" or not opts.global_opt:
+        return odo
+    try:  # loop closure, relocalization across lost frames, pose graph, global BA (stvo.globalopt)
+        odo.global_opt, odo.vo_T_wc, odo.result = _global_opt(odo.result, odo.tracking, opts.quiet)
+    except Exception as e:  # noqa: BLE001 - a bug in the stage: the VO's outputs are still written
+        odo.status, odo.error, odo.failure = "error", f"{type(e).__name__}: {e}", e
+    odo.total_s = time.perf_counter() - odo.handles["t_start"]
+    return odo
+
+
+def _global_opt(result, tracking: dict, quiet: bool):
+    """The global-optimization stage on the VO's result (:func:`stvo.globalopt.global_optimize`, cuts
+    at the lost frames of ``tracking``): ``(run.json record with its warnings, the VO's T_wc, the
+    corrected result)``."""
+    from dataclasses import replace
+
+    from stvo.globalopt import GlobalOptConfig, global_optimize
+    from stvo.globalopt.segments import cut_frames
+
+    if not quiet:
+        print(f"stvo-map run: global optimization of {len(result.keyframes)} keyframes (loop closure, "
+              "relocalization, pose graph, bundle adjustment) ...", file=sys.stderr, flush=True)
+    cfg = GlobalOptConfig()
+    go = global_optimize(result.keyframes, result.T_wc, cut_frames(tracking), cfg)
+    record = {"config": cfg.to_dict(), **go.record, "warnings": go.warnings}
+    if not quiet:
+        print(f"stvo-map run: global optimization: {record['loops']} loops, {record['relocalizations']} "
+              f"relocalizations, {record['segments']} segment(s) ({record['merged']} merged) in "
+              f"{record['seconds']['total']:.1f} s", file=sys.stderr, flush=True)
+    return record, result.T_wc, replace(result, T_wc=go.T_wc, keyframes=go.keyframes)
+
+
+def save_odometry(run: RunDir, odo: Odometry, opts: OdometryOptions) -> Odometry:
+    """Write the run's files, each atomically, run.json last: ``trajectory_tum.txt``,
+    ``trajectory_vo_tum.txt`` (the VO's poses, when the global optimization ran),
+    ``keyframes.npz``, ``ate.json`` (with ground truth), ``calib_estimated.txt`` (self-calibrated),
+    ``run.json``; then raise the recorded failure, or print the summary. Sets ``odo.exit_code``."""
+    import torch
+
+    from stvo.data import read_trajectory, write_tum
+    from stvo.utils.memory import peak_memory_mb
+    from stvo_map.summary import breaks_text, print_lines, run_end_lines
+
+    h, info, result, tracking, global_opt = odo.handles, odo.info, odo.result, odo.tracking, odo.global_opt
+    src, rlog, device, cam = h["source"], h["rlog"], h["device"], h["camera"]
+    W, H = h["size"]
+    out, partial, stop = run.path, odo.partial, current_stop()
+    info.update({
+        "status": odo.status,
+        "error": odo.error,
+        "partial": partial,
+        "frames": odo.frames_done,
+        "keyframes": 0 if result is None else len(result.keyframes),
+        "seconds": {**odo.seconds, "total": odo.total_s,
+                    **({} if global_opt is None else {"global_opt": global_opt["seconds"]["total"]}),
+                    **({} if result is None else {k: round(v, 4) for k, v in result.stats["seconds"].items()})},
+        "frames_per_second": odo.frames_done / odo.seconds["tracking"] if odo.seconds["tracking"] > 0 else None,
+        "peak_memory_mb": peak_memory_mb(),
+        "peak_gpu_memory_mb": (torch.cuda.max_memory_allocated() / 2**20) if device.type == "cuda" else None,
+        "sam_depth_keyframes": (getattr(h["matcher"], "n_prior_keyframes", None) if h["depth_prior"] is not None
+                                else None),
+        "warnings": cam.warnings + ([] if result is None else result.warnings) + (
+            [] if global_opt is None else global_opt.pop("warnings")) + (
+            [f"tracking broke or was weak at {breaks_text(tracking['breaks'])}: poses there (and the scale after a "
+             f"lost span) are not to be trusted ({RUN_JSON} tracking_breaks)"] if tracking["breaks"] else []),
+        "tracking_quality": tracking,
+        "tracking_breaks": tracking["breaks"],
+        "global_opt": global_opt,  # None when it did not run (--no-global-opt, a partial run)
+        "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
+        "outputs": [],
+    })
+    if result is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_tum(run.trajectory, result.timestamps, result.T_wc)
+        if odo.vo_T_wc is not None:  # the VO's own poses, before the global optimization
+            write_tum(run.trajectory_vo, result.timestamps, odo.vo_T_wc)
+            info["outputs"].append(TRAJECTORY_VO_FILE)
+        result.keyframes.save(run.keyframes)
+        info["outputs"] += [TRAJECTORY_FILE, KEYFRAMES_FILE]
+        if rlog is not None:
+            rlog.log_trajectory(result.T_wc, src.intrinsics, (H, W))
+            rlog.log_keyframes(result.keyframes)
+        gt = None
+        if opts.gt is not None:
+            gt = read_trajectory(opts.gt)
+        elif src.has_ground_truth:
+            gt = src.ground_truth()
+        if gt is not None and gt[0] is not None:
+            info["ate"] = write_ate(run.ate, result, gt, partial)
+            if odo.vo_T_wc is not None and info["ate"] is not None and "rmse" in info["ate"]:
+                from dataclasses import replace
+
+                vo_ate = write_ate(None, replace(result, T_wc=odo.vo_T_wc), gt, partial)
+                info["global_opt"]["ate_rmse_vo"] = vo_ate.get("rmse")
+            if info["ate"] is not None:
+                info["outputs"].append(ATE_JSON)
+    if rlog is not None and h["rlog_owned"]:
+        rlog.close()
+    out.mkdir(parents=True, exist_ok=True)
+    if cam.calib_auto is not None:
+        from stvo.data.calib import write_calib
+
+        write_calib(run.calib_estimated, cam.calib_auto["native_intrinsics"], cam.calib_auto["calib"][4:])
+        info["outputs"].append(CALIB_ESTIMATED_FILE)
+    write_json_atomic(run.info, info)
+    if odo.status == "stopped":  # stopped before the VO could initialise: run.json says so
+        print(f"stvo-map run: stopped after {odo.frames_done} frames, before tracking could start ({odo.error}); "
+              f"nothing but {run.info.name} written", file=sys.stderr)
+        odo.exit_code = stop.exit_code
+        return odo
+    if odo.failure is not None:
+        raise odo.failure  # after run.json recorded it (a bug's traceback: the command line's error.log)
+    if not opts.quiet:
+        print_lines(run_end_lines(info, out))
+    odo.exit_code = stop.exit_code if partial else 0
+    return odo
+
+
+# ==============================================================================================
+# 5. keyframe depth: the depth that is fused (the VO's BA depth, or multi-view stereo)
+# ``fuse --depth auto`` (the default): multi-view stereo for the keyframes of ``stvo-map run``,
+# whose depth is the VO's 1/8-resolution BA estimate; the keyframe depth as given otherwise.
+DEPTH_AUTO = "auto"
+# ``run.json["command"]`` of the runs whose keyframe depth is the VO's own estimate.
+VO_RUN_COMMAND = "stvo-map run"
+
+
+@dataclass
+class MapOptions:
+    """The options of the map stages (``fuse``; ``all`` shares them: :func:`stvo_map.commands.args.add_map_args`).
+
+    Attributes:
+        out: the map folder (None: ``RUN_DIR/map``).
+        depth: ``auto``, ``ba`` or ``mvs`` (:func:`resolve_depth`); mvs_views / mvs_planes /
+            mvs_size: the stereo's source views, depth planes and pixel budget (``--mvs-size``,
+            parsed: :func:`stvo_map.fusion.map_size.parse_mvs_size`); device: the stereo's.
+        scale / scale_from: multiply depths and positions, or take the scale from a reference.
+        voxel, depth_max, filter, filter_tol, filter_sigmas, min_views: the fusion's settings
+            (None: :class:`stvo_map.fusion.tsdf.FusionConfig`'s defaults).
+        formats: mesh formats; reference / reference_threshold / reference_frames: map metrics
+            against a dataset's ground truth.
+        colmap / nerfstudio: the exports. depth_prior: a monocular depth model (or None).
+        progress: progress bars.
+    """
+
+    out: str | None = None
+    depth: str = DEPTH_AUTO
+    mvs_views: int | None = None
+    mvs_planes: int | None = None
+    mvs_size: int | None = None
+    device: str = "auto"
+    scale: float = 1.0
+    scale_from: str | None = None
+    voxel: float | None = None
+    depth_max: float | None = None
+    filter: bool = True
+    filter_tol: float | None = None
+    filter_sigmas: float | None = None
+    min_views: int | None = None
+    formats: tuple[str, ...] | list[str] = MESH_FORMATS
+    reference: str | None = None
+    reference_threshold: float | None = None
+    reference_frames: int | None = None
+    colmap: bool = False
+    nerfstudio: bool = False
+    depth_prior: object = None
+    progress: bool = True
+
+    def check(self) -> None:
+        """InputError for a bad value (before any stage runs)."""
+        bad = [f for f in self.formats if f not in MESH_FORMATS]
+        if bad:
+            raise InputError(f"unknown mesh format(s) {bad}; choose from {', '.join(MESH_FORMATS)}")
+        if self.filter_sigmas is not None and self.filter_sigmas < 0:
+            raise InputError(f"--filter-sigmas must be >= 0, got {self.filter_sigmas}")
+        if self.min_views is not None and self.min_views < 1:
+            raise InputError(f"--min-views must be at least 1, got {self.min_views}")
+        if self.reference is None and (self.reference_threshold is not None or self.reference_frames is not None):
+            raise InputError("--reference-threshold / --reference-frames need --reference INPUT")
+        if self.reference_frames is not None and self.reference_frames < 1:
+            raise InputError(f"--reference-frames must be at least 1, got {self.reference_frames}")
+        if self.mvs_views is not None and self.mvs_views < 1:
+            raise InputError(f"--mvs-views must be at least 1, got {self.mvs_views}")
+        if self.mvs_planes is not None and self.mvs_planes < 3:
+            raise InputError(f"--mvs-planes must be at least 3, got {self.mvs_planes}")
+
+    def fusion_config(self, method: str):
+        """The :class:`~stvo_map.fusion.tsdf.FusionConfig` for keyframe depth ``method``."""
+        from stvo_map.fusion.tsdf import FusionConfig
+        from stvo_map.mvs.config import FUSION_MIN_CONSISTENT
+
+        cfg = FusionConfig(voxel_size=self.voxel, depth_max=self.depth_max, filter=self.filter,
+                           progress=self.progress)
+        if self.filter_tol is not None:
+            cfg.rel_depth_tol = self.filter_tol
+        if self.filter_sigmas is not None:
+            cfg.sigma_tol = self.filter_sigmas
+        if self.min_views is not None:
+            cfg.min_consistent = self.min_views
+        elif method == "mvs":
+            cfg.min_consistent = FUSION_MIN_CONSISTENT  # MVS depth is cross-checked already
+        return cfg
+
+    def mvs_config(self):
+        """The :class:`~stvo_map.mvs.MVSConfig` of ``--depth mvs``."""
+        from stvo_map.mvs import MVSConfig
+
+        mvs = MVSConfig(device=self.device, progress=self.progress)
+        if self.mvs_views is not None:
+            mvs.num_views = self.mvs_views
+        if self.mvs_planes is not None:
+            mvs.num_planes = self.mvs_planes
+        return mvs
+
+
+def resolve_depth(run_dir: str | os.PathLike, depth: str) -> tuple[str, str]:
+    """The keyframe depth that ``fuse`` uses for ``depth``, with ``"auto"`` resolved, and why.
+
+    ``auto`` picks ``mvs`` when ``RUN_DIR/run.json`` says the keyframes were written by
+    ``stvo-map run``: their depth is the VO's 1/8-resolution BA depth, which the multi-view stereo
+    depth beats on every VO run measured (map F-score of the point cloud: synthetic handheld room
+    0.540 -> 0.823, TartanAir P000 0.043 -> 0.300 with the VO's poses and 0.201 -> 0.963 with
+    ground-truth poses; docs/experiments.md). Otherwise (``keyframes.npz`` written by another tool, no
+    ``run.json``) it keeps ``ba``, the depth as stored: such keyframes may carry measured depth (a
+    depth sensor, a dataset's ground truth), which stereo depth would only make worse
+    (docs/mvs.md, "Known limits").
+
+    Returns:
+        ``(method, why)``: ``method`` in :data:`stvo_map.mvs.DEPTH_METHODS`.
+
+    Raises:
+        InputError: unknown ``depth``, unreadable ``run.json``.
+    """
+    from stvo_map.mvs import DEPTH_METHODS
+
+    if depth in DEPTH_METHODS:
+        return depth, "requested"
+    if depth != DEPTH_AUTO:
+        raise InputError(f"unknown depth {depth!r}; choose from {', '.join((DEPTH_AUTO,) + tuple(DEPTH_METHODS))}")
+    info = RunDir(run_dir).read_info()
+    if info is not None and info.get("command") == VO_RUN_COMMAND:
+        return "mvs", f"auto: the keyframes' depth is the VO's BA depth ({VO_RUN_COMMAND})"
+    return "ba", "auto: keyframes not written by stvo-map run, their depth is fused as stored"
+
+
+@dataclass
+class KeyframeDepth:
+    """The keyframes as the fusion takes them.
+
+    Attributes:
+        keyframes: at the map's size (``mvs_size``), scaled (``scale``); keyframes_full: scaled, at
+            their own size (the nerfstudio export's images).
+        fuse_input: ``keyframes`` with the stereo's depth and confidence applied (``method == "mvs"``).
+        depths: the stereo's :class:`~stvo_map.mvs.KeyframeDepths` (None for ``ba``).
+        method / requested / why: the depth fused, the one asked for, and why (:func:`resolve_depth`).
+        scale: the scale applied. fuse_size: the map's ``(W, H)``, None when the keyframes kept theirs.
+        partial: after a stop in the stereo, the partial map.json written (the chain returns it).
+        t0: when the map stages started (map.json ``seconds``).
+    """
+
+    keyframes: object
+    keyframes_full: object
+    fuse_input: object
+    depths: object
+    method: str
+    requested: str
+    why: str
+    scale: float
+    fuse_size: tuple[int, int] | None
+    partial: dict | None = None
+    t0: float = 0.0
+
+
+def _map_keyframes(run: RunDir, opts: MapOptions):
+    """The run's keyframes scaled (``--scale`` / ``--scale-from``) and at the map's size:
+    ``(keyframes, keyframes_full, scale, fuse_size)``."""
+    from stvo_map.fusion.map_size import map_size, resize_keyframes
+    from stvo_map.fusion.tsdf import scale_keyframes
+
+    if not run.path.is_dir():
+        raise InputError(f"run folder not found: {run.path}")
+    kfs = run.load_keyframes()
+    scale = opts.scale
+    if opts.scale_from is not None:
+        from stvo_map.quality.metric_scale import scale_from_reference
+
+        scale = scale_from_reference(kfs, opts.scale_from)
+    if scale != 1.0:
+        kfs = scale_keyframes(kfs, scale)
+    kfs_full, fuse_size = kfs, map_size(kfs.image_size, opts.mvs_size)
+    if fuse_size is not None:  # MVS, filter, TSDF and the COLMAP model at the map's size; nerfstudio: the full one
+        kfs = resize_keyframes(kfs, fuse_size)
+    return kfs, kfs_full, scale, fuse_size
+
+
+def keyframe_depth(run: RunDir, opts: MapOptions, t0: float | None = None) -> KeyframeDepth:
+    """Multi-view stereo depth for the keyframes (``method == "mvs"``, written to ``map/depths.npz``:
+    :func:`stvo_map.mvs.refine_keyframe_depths`), or their depth as stored (``ba``).
+
+    A stop in the stereo keeps its finished keyframes (``depths.npz``, the others with their BA
+    depth) and writes a partial ``map.json`` (``KeyframeDepth.partial``); no map is made.
+    """
+    from stvo_map.mvs import apply_depths, refine_keyframe_depths
+
+    t0 = time.perf_counter() if t0 is None else t0
+    kfs, kfs_full, scale, fuse_size = _map_keyframes(run, opts)
+    method, why = resolve_depth(run.path, opts.depth)
+    if why != "requested":
+        print(f"keyframe depth: {method} ({why})")
+    md = run.map_dir(opts.out)
+    kd, kfs_fuse = None, kfs
+    if method == "mvs":
+        kd = refine_keyframe_depths(kfs, opts.mvs_config())  # kd.depth / kd.confidence: (K, H, W)
+        kfs_fuse = apply_depths(kfs, kd)  # a copy: poses and images as in keyframes.npz
+    kdepth = KeyframeDepth(kfs, kfs_full, kfs_fuse, kd, method, opts.depth, why, scale, fuse_size, t0=t0)
+    if stop_requested():  # Ctrl-C in the stereo: its finished keyframes are kept (depths.npz), no map
+        kdepth.partial = _write_partial(md, kd, "mvs", len(kfs), t0)
+        return kdepth
+    if kd is not None:
+        kd.save(md.depths)
+    return kdepth
+
+
+def read_keyframe_depth(run: RunDir, opts: MapOptions) -> KeyframeDepth:
+    """The keyframe depth stage's result from the run folder (``map/depths.npz`` for ``mvs``), for
+    a fusion rerun alone."""
+    from stvo_map.mvs import KeyframeDepths, apply_depths
+
+    t0 = time.perf_counter()
+    kfs, kfs_full, scale, fuse_size = _map_keyframes(run, opts)
+    method, why = resolve_depth(run.path, opts.depth)
+    md = run.map_dir(opts.out)
+    kd, kfs_fuse = None, kfs
+    if method == "mvs":
+        if not md.depths.is_file():
+            raise InputError(f"{md.depths} not found: run the keyframe depth stage first (stvo-map fuse)")
+        z = md.read_depths()
+        views = [[int(v) for v in row if v >= 0] for row in z.get("views", np.zeros((len(z["depth"]), 0), int))]
+        kd = KeyframeDepths(depth=z["depth"], confidence=z["confidence"], method=z["method"],
+                            inv_sigma=z.get("inv_sigma"), views=views, source_index=z.get("source_index"))
+        kfs_fuse = apply_depths(kfs, kd)
+    return KeyframeDepth(kfs, kfs_full, kfs_fuse, kd, method, opts.depth, why, scale, fuse_size, t0=t0)
+
+
+def _write_partial(md: MapDir, kd, stopped_in: str, n_keyframes: int, t0: float) -> dict:
+    """After a stop: ``depths.npz`` when the stereo ran (its finished keyframes; the others keep
+    the BA depth, ``method`` says which) and a ``map.json`` with ``"partial": true``; the outputs of
+    an earlier fuse are left as they are (and stay listed, for the next fuse's clean-up)."""
+    previous = previous_outputs(md.path)
+    written = []
+    summary = {"partial": True, "stopped_in": stopped_in, "keyframes": n_keyframes}
+    if kd is not None:
+        kd.save(md.depths)
+        written.append(md.depths)
+        summary["depth"] = {"method": "mvs", "file": DEPTHS_FILE, "keyframes_mvs": int(np.sum(kd.method == "mvs")),
+                            "warnings": kd.warnings}
+    names = [DEPTHS_FILE] if kd is not None else []
+    summary["outputs"] = names + [MAP_JSON] + [n for n in previous if n not in names and n != MAP_JSON]
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    write_text_atomic(md.summary, json.dumps(summary, indent=2))
+    written.append(md.summary)
+    summary["files"] = [str(p) for p in written]
+    summary["removed"] = []
+    return summary
+
+
+# ==============================================================================================
+# 6. fusion: consistency filter, TSDF mesh and point cloud, the camera scene
+@dataclass
+class Fused:
+    """The fusion's result (:class:`~stvo_map.fusion.tsdf.FusionResult`: mesh, points, per-keyframe
+    masks of the fused pixels), its config, the map metrics (with a reference), the files written,
+    and, after a stop in the filter or the TSDF, the partial map.json written."""
+
+    result: object
+    config: object
+    metrics: dict | None
+    written: list[Path]
+    partial: dict | None = None
+
+
+def fusion(run: RunDir, opts: MapOptions, depth: KeyframeDepth | None = None, reference=None) -> Fused:
+    """Fuse the keyframes (:func:`stvo_map.fusion.tsdf.fuse_keyframes`) and write ``map/mesh.*``,
+    ``map/points.ply``, ``map/cameras.glb``; with ``reference`` (an opened dataset,
+    :func:`stvo_map.quality.map_reference.open_reference`) the map metrics against it. ``depth``
+    None: read from the run folder (:func:`read_keyframe_depth`; no stereo is run again)."""
+    from stvo_map.export.mesh import write_camera_scene, write_mesh, write_point_cloud
+    from stvo_map.fusion.tsdf import fuse_keyframes
+
+    depth = read_keyframe_depth(run, opts) if depth is None else depth
+    md = run.map_dir(opts.out)
+    cfg = opts.fusion_config(depth.method)
+    kfs, kd = depth.keyframes, depth.depths
+    prior = None
+    if opts.depth_prior is not None:
+        prior = opts.depth_prior.infer(kfs.images, progress=cfg.progress)  # once per keyframe
+    inv_sigma = None if kd is None else kd.inv_sigma  # the stereo's uncertainty: the filter's tolerance
+    try:
+        result = fuse_keyframes(depth.fuse_input, cfg, prior_inv_depth=prior, inv_sigma=inv_sigma)  # raises before writing
+    except StopRequested:  # Ctrl-C in the consistency filter or the TSDF: no map from a part of the keyframes
+        return Fused(None, cfg, None, [], partial=_write_partial(md, kd, "fusion", len(kfs), depth.t0))
+    metrics = None
+    if reference is not None:
+        from stvo_map.quality.map_metrics import DEFAULT_REFERENCE_FRAMES
+        from stvo_map.quality.map_reference import evaluate_against_source
+
+        metrics = evaluate_against_source(
+            result, kfs, reference, threshold=opts.reference_threshold,
+            max_frames=DEFAULT_REFERENCE_FRAMES if opts.reference_frames is None else opts.reference_frames,
+            progress=cfg.progress,
+        )
+    written = [write_mesh(md.mesh(fmt), result.mesh) for fmt in opts.formats]
+    written.append(write_point_cloud(md.points, result.points))
+    written.append(
+        write_camera_scene(md.cameras, kfs.T_wc, kfs.intrinsics, kfs.image_size, median_depth=result.stats["median_depth"])
+    )
+    if kd is not None:
+        written.append(md.depths)  # written by the keyframe depth stage
+    return Fused(result, cfg, metrics, written)
+
+
+# ==============================================================================================
+# 7. exports: COLMAP model, nerfstudio dataset; map.json closes the map folder
+def exports(run: RunDir, opts: MapOptions, depth: KeyframeDepth | None = None, fused: Fused | None = None) -> dict:
+    """Write ``map/colmap/`` and ``map/nerfstudio/`` (as ``opts`` asks), delete the outputs of an
+    earlier fuse that this one did not write (:func:`remove_stale_outputs`) and write
+    ``map/map.json``. The COLMAP model's points come from the fusion's masks, which are not stored:
+    run alone (``fused`` None), the stage fuses again first (from ``map/depths.npz``, no stereo).
+
+    Returns:
+        the summary written to ``map/map.json`` plus ``"files"`` (paths written) and ``"removed"``
+        (stale outputs deleted).
+    """
+    from stvo.geom.mesh_types import GLTF_FROM_WORLD
+    from stvo.utils.memory import peak_memory_mb
+    from stvo_map.export.colmap import write_colmap
+    from stvo_map.export.nerfstudio import write_nerfstudio
+
+    depth = read_keyframe_depth(run, opts) if depth is None else depth
+    fused = fusion(run, opts, depth) if fused is None else fused
+    md = run.map_dir(opts.out)
+    out, kfs, kd, result, cfg = md.path, depth.keyframes, depth.depths, fused.result, fused.config
+    previous = previous_outputs(out)  # before map.json is replaced
+    written = list(fused.written)
+    summary = {
+        "keyframes": len(kfs),
+        "voxel_size": result.voxel_size,
+        "truncation": result.truncation,
+        "depth_max": result.depth_max,
+        "scale": depth.scale,
+        "filter": cfg.filter,
+        "stats": result.stats,
+        "depth": {"method": depth.method, "requested": depth.requested, "why": depth.why},
+        "map_size": {"budget": opts.mvs_size, "size": [kfs.image_size[1], kfs.image_size[0]],
+                     "resized": depth.fuse_size is not None},
+    }
+    if kd is not None:
+        summary["depth"].update({
+            "file": DEPTHS_FILE,
+            "keyframes_mvs": int(np.sum(kd.method == "mvs")),
+            "confident_fraction": float(np.mean(kd.confidence > 0)),
+            "seconds": kd.seconds,
+            "seconds_per_keyframe": kd.seconds_per_keyframe,
+            "slanted_keyframes": kd.slanted_keyframes,
+            "warnings": kd.warnings,
+        })
+    if opts.depth_prior is not None:
+        from stvo_map.fusion.depth_prior import depth_prior_info
+
+        summary["depth_prior"] = depth_prior_info(opts.depth_prior)
+    if fused.metrics is not None:
+        summary["metrics"] = fused.metrics
+    if opts.colmap:
+        rec = write_colmap(md.colmap, depth.fuse_input, masks=result.masks)
+        written.append(md.colmap)
+        summary["colmap"] = {
+            "images": rec.num_images(),
+            "points3D": rec.num_points3D(),
+            "mean_track_length": rec.compute_mean_track_length(),
+            "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
+        }
+    if opts.nerfstudio:
+        write_nerfstudio(md.nerfstudio, depth.keyframes_full, points=result.points)
+        written.append(md.nerfstudio)
+    names = fuse_outputs(opts.formats, opts.colmap, opts.nerfstudio, depths=kd is not None)
+    removed = remove_stale_outputs(out, previous, names)
+    summary["outputs"] = names
+    # .glb files are y-up (glTF): x_gltf = matrix @ x_world (stvo_map.export.mesh)
+    summary["gltf_transform"] = {"files": [n for n in names if n.endswith(".glb")],
+                                 "matrix": GLTF_FROM_WORLD.tolist(),
+                                 "from": "world (first camera's OpenCV axes: y down, z forward)",
+                                 "to": "glTF (y up, -z forward)"}
+    summary["seconds"] = round(time.perf_counter() - depth.t0, 3)
+    summary["peak_memory_mb"] = peak_memory_mb()
+    write_text_atomic(md.summary, json.dumps(summary, indent=2))
+    written.append(md.summary)
+    summary["files"] = [str(p) for p in written]
+    summary["removed"] = [str(p) for p in removed]
+    return summary
+
+
+def fuse_outputs(formats=MESH_FORMATS, colmap: bool = True, nerfstudio: bool = True, depths: bool = True) -> list[str]:
+    """Names (inside the output folder) that ``fuse`` writes with these options (``depths``: the
+    refined keyframe depths of ``--depth mvs``)."""
+    names = [mesh_file(fmt) for fmt in formats] + [POINTS_FILE, CAMERAS_FILE] + ([DEPTHS_FILE] if depths else [])
+    names.append(MAP_JSON)
+    return names + ([COLMAP_DIR] if colmap else []) + ([NERFSTUDIO_DIR] if nerfstudio else [])
+
+
+def previous_outputs(out: Path) -> list[str]:
+    """Names an earlier fuse wrote into ``out``, from its ``map.json`` (``outputs``; a map.json of
+    an older version without that list: every name fuse can write); none without a map.json."""
+    path = MapDir(out).summary
+    if not path.is_file():
+        return []
+    try:
+        names = json.loads(path.read_text()).get("outputs")
+    except (OSError, ValueError, AttributeError):
+        names = None
+    if not isinstance(names, list):
+        return fuse_outputs()
+    known = set(fuse_outputs())
+    return [n for n in names if n in known]  # never anything fuse does not write itself
+
+
+def remove_stale_outputs(out: Path, previous: list[str], written: list[str]) -> list[Path]:
+    """Delete the outputs of an earlier fuse (``previous``) that the current one did not write
+    (e.g. ``mesh.obj`` after ``--formats ply``, ``colmap/`` without ``--colmap``), so that the folder
+    holds one fuse's map only; other files are left alone. Returns the paths removed."""
+    import shutil
+
+    removed = []
+    for name in previous:
+        p = out / name
+        if name in written or not (p.exists() or p.is_symlink()):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+        removed.append(p)
+    return removed
+
+
+# ==============================================================================================
+# 8. checks: the trajectory against COLMAP structure-from-motion on the same frames
+@dataclass
+class CheckOptions:
+    """The options of ``colmap-check`` on a run folder (:mod:`stvo_map.colmap.check`)."""
+
+    out: str | None = None
+    input: str | None = None
+    calib: str | None = None
+    intrinsics: str | None = None
+    stride: int = 1
+    max_frames: int | None = None
+    overlap: int | None = None
+    max_features: int | None = None
+    threads: int = -1
+    progress: bool = True
+
+    def check(self) -> None:
+        """InputError for a bad value."""
+        if self.stride < 1:
+            raise InputError(f"--stride must be >= 1, got {self.stride}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise InputError(f"--max-frames must be >= 1, got {self.max_frames}")
+        if self.overlap is not None and self.overlap < 1:
+            raise InputError(f"--overlap must be >= 1, got {self.overlap}")
+        if self.max_features is not None and self.max_features < 64:
+            raise InputError(f"--max-features must be >= 64, got {self.max_features}")
+
+    def sfm_config(self):
+        """The :class:`~stvo_map.colmap.sfm.ColmapSfmConfig` of these options."""
+        from stvo_map.colmap.check import DEFAULT_MAX_FEATURES, DEFAULT_OVERLAP, ColmapSfmConfig
+
+        return ColmapSfmConfig(overlap=DEFAULT_OVERLAP if self.overlap is None else self.overlap,
+                               max_num_features=DEFAULT_MAX_FEATURES if self.max_features is None else self.max_features,
+                               num_threads=self.threads)
+
+
+def checks(run: RunDir, opts: CheckOptions) -> dict:
+    """COLMAP on the run's frames, compared with its trajectory
+    (:func:`stvo_map.colmap.check.colmap_check_run`): writes ``colmap_check.json`` (``"status"``:
+    ``ok``, ``too_few_registered`` or, after a stop between COLMAP steps, ``stopped``), the COLMAP
+    model and trajectory; returns the report."""
+    from stvo_map.colmap.check import colmap_check_run
+
+    opts.check()
+    current_stop().enter("COLMAP step")  # Ctrl-C / SIGTERM: stop between features, matching and mapping
+    return colmap_check_run(run.path, out_dir=opts.out, stride=opts.stride, max_frames=opts.max_frames,
+                            input_path=opts.input, calib=opts.calib, intrinsics=parse_intrinsics(opts.intrinsics),
+                            config=opts.sfm_config(), progress=opts.progress)
+
+
+# ==============================================================================================
+# 9. report: the figures (map, trajectory against the ground truth, depths, fly-through) and report.html
+@dataclass
+class ReportOptions:
+    """``render``'s options: the images (:class:`viewers.run_render.RenderOptions`), the render
+    folder (None: ``RUN_DIR/render``), runs drawn with this one (``--compare``), report.html or not."""
+
+    render: object = None
+    out: str | None = None
+    compare: list[str] | None = None
+    html: bool = True
+
+
+@dataclass
+class Report:
+    """What the report stage wrote: images, render.json, report.html (None: not written)."""
+
+    written: list[Path]
+    warnings: list[str]
+    record: Path
+    html: Path | None
+    partial: bool
+
+
+def report(run: RunDir, opts: ReportOptions) -> Report:
+    """Render the run's images into the render folder (:func:`viewers.run_render.render_run`),
+    ``render.json`` (seconds, peak memory, warnings, ``"partial"`` after a stop) and
+    ``report.html`` (:func:`viewers.report.write_report`)."""
+    from stvo.io.run_dir import RenderDir
+    from stvo.utils.memory import peak_memory_mb
+    from viewers.run_render import RenderOptions, compare_runs, render_run
+
+    t0 = time.perf_counter()
+    if not run.path.is_dir():
+        raise InputError(f"run folder not found: {run.path}")
+    render = opts.render or RenderOptions()
+    out = run.render_dir(opts.out).path
+    warnings: list[str] = []
+    stop = current_stop()
+    stop.enter("image")  # Ctrl-C / SIGTERM: the images done are kept, render.json says partial
+    written = render_run(run.path, out, render, warnings)
+    if opts.compare and not stop.requested:
+        written.append(compare_runs(RenderDir(out).compare, [str(run.path)] + list(opts.compare),
+                                    render.figure_formats))
+    for w in warnings:
+        print(f"stvo-map render: warning: {w}")
+    record = {"command": "stvo-map render", "seconds": round(time.perf_counter() - t0, 3),
+              "peak_memory_mb": peak_memory_mb(), "warnings": warnings,
+              "outputs": [p.name for p in written], "partial": stop.requested}
+    write_json_atomic(RenderDir(out).record, record)
+    html = None
+    if opts.html:
+        from viewers.report import write_report
+
+        html = write_report(run.path, render_dir=out)
+    return Report(written, warnings, RenderDir(out).record, html, stop.requested)
+
+
+# ==============================================================================================
+# The commands: chains of the stages above
+def run_vo(fr_opts: FramesOptions, cam_opts: CameraOptions, vo_opts: OdometryOptions) -> Odometry:
+    """``stvo-map run``: frames -> calibration -> odometry -> global optimization, then the run's files."""
+    t_start = time.perf_counter()
+    fr = frames(fr_opts)
+    setup = odometry_setup(vo_opts)  # a bad preset fails before the (slow) self-calibration
+    t = time.perf_counter()
+    cam = calibration(fr, cam_opts)
+    open_s = time.perf_counter() - t
+    odo = odometry(fr, cam, vo_opts, setup, t_start, open_s)
+    odo = global_optimization(odo, vo_opts)
+    return save_odometry(RunDir(vo_opts.out), odo, vo_opts)
+
+
+def fuse_map(run: RunDir, opts: MapOptions) -> dict:
+    """``stvo-map fuse``: keyframe depth -> fusion -> exports. Returns map.json's summary (partial
+    after a stop) with ``"files"`` and ``"removed"``.
+
+    The output folder holds the outputs of the latest fuse only: every output is replaced
+    atomically, and the fuse outputs these options do not produce (other mesh formats,
+    ``colmap/``, ``nerfstudio/``) are deleted; other files there are kept.
+    """
+    t0 = time.perf_counter()
+    opts.check()
+    if not run.path.is_dir():
+        raise InputError(f"run folder not found: {run.path}")
+    if not run.keyframes.is_file():
+        run.load_keyframes()  # InputError: says what is missing, before anything else
+    reference = None
+    if opts.reference is not None:
+        from stvo_map.quality.map_reference import open_reference
+
+        reference = open_reference(opts.reference)  # bad reference: fail before fusing
+    depth = keyframe_depth(run, opts, t0)
+    if depth.partial is not None:
+        return depth.partial
+    fused = fusion(run, opts, depth, reference)
+    if fused.partial is not None:
+        return fused.partial
+    return exports(run, opts, depth, fused)
+
+
+# The stages, in the order the data flows through them (scripts/render_architecture.py draws them).
+STAGES = (frames, calibration, odometry, global_optimization, keyframe_depth, fusion, exports, checks, report)
