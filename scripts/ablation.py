@@ -34,6 +34,7 @@ Without fine-tuning (``--from-weights STVO_WEIGHTS``): the rows are the trained 
 architecture allows, evaluated on the same held-out clips and VO runs:
 
     DROID-VO      ``--base`` as it is (TPM and SAM off)
+    DROID-VO part the STVO weights with the TPM and the SAM left out
     + TPM         the STVO weights with the SAM left out (its parameters dropped, the context
                   features reach the update operator unchanged, as in DROID-VO)
     + SAM         the STVO weights with the TPM left out (the correlation features reach the GRU
@@ -110,7 +111,10 @@ def finetune(row: Row, args) -> dict:
 
 
 # Rows of --from-weights: which modules of the STVO checkpoint each keeps (None: the --base file as it is)
-FROM_WEIGHTS_MODULES = {"base": None, "tpm": (True, False), "sam": (False, True), "stvo": (True, True)}
+FROM_WEIGHTS_MODULES = {"base": None, "stvo_droid": (False, False), "tpm": (True, False), "sam": (False, True),
+                        "stvo": (True, True)}
+# the row only --from-weights has: the STVO file's DROID-VO part (what its TPM and SAM add, in the same weights)
+STVO_DROID_ROW = Row("stvo_droid", "DROID-VO part of STVO (TPM and SAM left out)", False, False)
 
 
 def weights_path(row: Row, args) -> Path:
@@ -298,7 +302,7 @@ def main(argv=None) -> int:
                         "use --vo-size 160x120 there")
     p.add_argument("--from-weights", default="", metavar="STVO_WEIGHTS",
                    help="no fine-tuning: the rows are --base and these STVO weights with the TPM / SAM left out "
-                        "(rows base, tpm, sam, stvo)")
+                        "(rows base, stvo_droid, tpm, sam, stvo)")
     p.add_argument("--weights", action="append", default=[], metavar="LABEL=PATH",
                    help="a further row: a checkpoint evaluated as it is (repeatable)")
     p.add_argument("--quiet", action="store_true")
@@ -336,7 +340,9 @@ def main(argv=None) -> int:
     results = []
     try:
         prev = _previous_rows(Path(args.out))
-        for row in [r for r in ROWS if r.key in keys] + extra_rows:
+        table_rows = [r for r in (*ROWS[:1], STVO_DROID_ROW, *ROWS[1:]) if r.key in keys
+                      and (args.from_weights or r is not STVO_DROID_ROW)]
+        for row in table_rows + extra_rows:
             old = {}  # this row's measurements of an earlier run with the same weights
             if args.from_weights and row.key == "base":  # not continued: the base file as it is
                 row = dataclasses.replace(row, label="DROID-VO")

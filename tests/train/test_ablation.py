@@ -90,10 +90,10 @@ def test_from_weights_rows_switch_modules_off(tiny_scene, tmp_path):
                    "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"])
     assert rc == 0
     rows = {r["key"]: r for r in json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"]}
-    assert list(rows) == ["base", "tpm", "sam", "stvo", "w_again"]
+    assert list(rows) == ["base", "stvo_droid", "tpm", "sam", "stvo", "w_again"]
     assert rows["base"]["weights"] == str(tmp_path / "base.pth") and "SAM left out" in rows["tpm"]["what"]
     ref = stvo.state_dict()
-    for key, (tpm, sam) in (("tpm", (True, False)), ("sam", (False, True))):
+    for key, (tpm, sam) in (("stvo_droid", (False, False)), ("tpm", (True, False)), ("sam", (False, True))):
         net, _ = load_checkpoint(rows[key]["weights"])
         assert (net.config.tpm, net.config.sam) == (tpm, sam)
         own = net.state_dict()
@@ -108,7 +108,7 @@ def test_from_weights_rows_switch_modules_off(tiny_scene, tmp_path):
     assert mod.main(["--base", str(tmp_path / "base.pth"), "--from-weights", str(tmp_path / "stvo.pth"),
                      "--config", str(tmp_path / "cfg.yaml"), "--out", str(tmp_path / "abl"), "--skip-vo", "--quiet"]) == 0
     again = json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"]
-    assert [r["val"] for r in again] == [rows[k]["val"] for k in ("base", "tpm", "sam", "stvo")]
+    assert [r["val"] for r in again] == [rows[k]["val"] for k in ("base", "stvo_droid", "tpm", "sam", "stvo")]
     assert (tmp_path / "abl" / "ablation.json").stat().st_mtime_ns > mtime
 
 
