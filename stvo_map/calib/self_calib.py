@@ -8,16 +8,19 @@
    previous keyframe (parallax, :data:`stvo_map.calib.klt_tracks.KEYFRAME_PARALLAX`), up to
    ``2 n_frames`` (:attr:`SelfCalibConfig.n_frames`).
 3. **SfM from several focal priors**: COLMAP incremental SfM on the tracks
-   (:func:`stvo_map.colmap.track_sfm.run_track_sfm`) with a ``SIMPLE_PINHOLE`` camera (one focal length;
-   ``SIMPLE_RADIAL`` adds one radial coefficient), bundle adjustment refining the focal length from
-   each prior of :data:`PRIOR_FOCAL_FACTORS` ``x max(W, H)``; the model with the most registered
-   images, then the lowest reprojection error, is kept (:func:`choose_model`).
+   (:class:`stvo_map.colmap.track_sfm.TrackSfm`: one workspace, each pair verified once) with a
+   ``SIMPLE_PINHOLE`` camera (one focal length; ``SIMPLE_RADIAL`` adds one radial coefficient),
+   bundle adjustment refining the focal length from each prior of :data:`PRIOR_FOCAL_FACTORS`
+   ``x max(W, H)``, on the first interleaved half of the keyframes (the same motion as all of them,
+   for a fraction of the cost); the prior whose model has the most registered images, then the
+   lowest reprojection error, is kept (:func:`choose_model`) and maps all keyframes.
 4. **Consistency**: the interleaved halves of the keyframes are reconstructed again from the kept
-   prior; their focal lengths and the one from all keyframes must agree within
-   :data:`MAX_FOCAL_DISAGREEMENT` (largest minus smallest, over their mean).
+   prior (the first is the sweep's); their focal lengths and the one from all keyframes must agree
+   within :data:`MAX_FOCAL_DISAGREEMENT` (largest minus smallest, over their mean).
 
 5. **Camera model** (``camera_model="auto"``, the default; :func:`choose_camera_model`): the best
-   pinhole's keyframes are reconstructed once more with ``SIMPLE_RADIAL`` from its focal length;
+   pinhole's reconstruction is refitted with ``SIMPLE_RADIAL`` from its focal length (one bundle
+   adjustment on the same observations, :meth:`~stvo_map.colmap.track_sfm.TrackSfm.refit`);
    the radial model is kept only when its term is significant: the mean reprojection error drops
    to at most :data:`RADIAL_MAX_ERROR_RATIO` of the pinhole's, the drop passes a chi-square test
    (:data:`RADIAL_SIGNIFICANCE_CHI2`), AND the radial term moves the image corner by at least
@@ -168,12 +171,15 @@ class CalibEstimate:
         reprojection_error_px: mean reprojection error of the model.
         seconds: COLMAP wall time.
         keyframes: the frames reconstructed (numbers in the raw input).
-        candidates: per focal prior: registered images, refined focal length, reprojection error.
+        candidates: per focal prior, its map of the first interleaved half of the keyframes (all of
+            them without the consistency check): registered images, refined focal length,
+            reprojection error.
         camera_model: the COLMAP model of the estimate (``SIMPLE_PINHOLE`` or ``SIMPLE_RADIAL``).
         model_selection: with ``camera_model="auto"``: both models' fits and the reason for the choice.
         exif_focal_px: the images' EXIF focal length at these frames' size, or ``None``.
         warnings: lines for the user (an EXIF focal length that disagrees).
         exif_agreement: relative difference to the EXIF focal length and its bound, or ``None``.
+        prior_focal_px: the focal prior the kept model was mapped from (the candidate that fitted best).
     """
 
     intrinsics: np.ndarray
@@ -193,6 +199,7 @@ class CalibEstimate:
     exif_focal_px: float | None = None
     warnings: list = field(default_factory=list)
     exif_agreement: dict | None = None
+    prior_focal_px: float | None = None
 
     @property
     def trusted(self) -> bool:
@@ -205,7 +212,8 @@ class CalibEstimate:
                 "reprojection_error_px": self.reprojection_error_px, "seconds": round(self.seconds, 3),
                 "keyframes": self.keyframes, "candidates": self.candidates, "camera_model": self.camera_model,
                 "model_selection": self.model_selection, "exif_focal_px": self.exif_focal_px,
-                "warnings": self.warnings, "exif_agreement": self.exif_agreement}
+                "warnings": self.warnings, "exif_agreement": self.exif_agreement,
+                "prior_focal_px": self.prior_focal_px}
 
 
 def focal_bounds(width: int) -> tuple[float, float]:
@@ -320,7 +328,7 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     import sys
 
     from stvo_map.calib.klt_tracks import select_keyframes, track_frames
-    from stvo_map.colmap.track_sfm import run_track_sfm
+    from stvo_map.colmap.track_sfm import TrackSfm
 
     cfg = config or SelfCalibConfig()
     n = len(source)
@@ -330,20 +338,27 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     centre = ((W - 1) / 2.0, (H - 1) / 2.0)  # the principal point stays at the image centre (module docstring)
     tracked = np.arange(min(n, cfg.max_track_frames))  # contiguous: the tracker needs small steps
     grey, source_index = [], []
-    for i in tracked:
-        fr = source[int(i)]
-        grey.append(_grey(fr.image))
-        source_index.append(int(getattr(fr, "source_index", i)))
+    frames = iter(source)  # in order: a video is decoded once, not sought frame by frame
+    try:
+        for i in tracked:
+            fr = next(frames)
+            grey.append(_grey(fr.image))
+            source_index.append(int(getattr(fr, "source_index", i)))
+    finally:
+        if hasattr(frames, "close"):
+            frames.close()
     tracks = track_frames(grey, progress=progress)
     kf = select_keyframes(tracks, 2 * cfg.n_frames if cfg.consistency_check else cfg.n_frames,
                           min_keyframes=2 * MIN_REGISTERED_IMAGES if cfg.consistency_check else MIN_REGISTERED_IMAGES)
     seconds = 0.0
     auto = cfg.camera_model == "auto"
-    model = "SIMPLE_PINHOLE" if auto else cfg.camera_model
+    model = sweep_model = "SIMPLE_PINHOLE" if auto else cfg.camera_model
+
+    # one COLMAP workspace for every run below: frames written once, each pair verified once
+    colmap = TrackSfm(grey, tracks, overlap=cfg.overlap, seed=cfg.seed, num_threads=cfg.num_threads)
 
     def sfm(keyframes, f0, camera_model):
-        r = run_track_sfm(grey, tracks, keyframes, [f0, f0, *centre], camera_model=camera_model,
-                          overlap=cfg.overlap, seed=cfg.seed, num_threads=cfg.num_threads)
+        r = colmap.run(keyframes, [f0, f0, *centre], camera_model=camera_model)
         if progress:
             f = "-" if r.camera_params is None else f"{r.camera_params[0]:.1f} px"
             k = f", k1 {r.camera_params[3]:.4f}" if camera_model == "SIMPLE_RADIAL" and r.camera_params is not None else ""
@@ -353,15 +368,31 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
         return r
 
     priors = [fac * max(W, H) for fac in cfg.prior_factors] + ([float(exif_focal_px)] if exif_focal_px else [])
+    # The priors are tried on the first interleaved half of the keyframes: it spans the same motion as
+    # all of them, so the start from which bundle adjustment reaches the best-fitting focal length is
+    # the same, at a fraction of the cost (mapping grows faster than linearly with the images). The
+    # kept prior then maps every keyframe, and its run of that half is the consistency check's first
+    # half; the check then also catches a full run that went elsewhere than the halves.
+    halves_kf = (kf[0::2], kf[1::2])
+    check_halves = cfg.consistency_check and len(kf) >= 2 * MIN_REGISTERED_IMAGES
     results = []
     for f0 in priors:
-        results.append(sfm(kf, f0, model))
+        results.append(sfm(halves_kf[0] if check_halves else kf, f0, model))
         seconds += results[-1].seconds
     best = results[choose_model(results, focal_bounds(W))]
+    swept_half = best if check_halves else None  # (keyframes halves_kf[0], prior, model) of the sweep
+    if check_halves:
+        best = sfm(kf, best.prior_focal, model)
+        seconds += best.seconds
     selection = None
     if auto and best.camera_params is not None:
-        radial = sfm(kf, float(best.camera_params[0]), "SIMPLE_RADIAL")  # from the pinhole's focal length
+        # the pinhole's reconstruction refitted with the radial term (TrackSfm.refit: the same observations)
+        radial = colmap.refit(best, "SIMPLE_RADIAL")
         seconds += radial.seconds
+        if progress:
+            k = "-" if radial.camera_params is None else f"{radial.camera_params[0]:.1f} px, k1 {radial.camera_params[3]:.4f}"
+            print(f"calib: SIMPLE_RADIAL refit of the pinhole -> focal {k}, reprojection "
+                  f"{radial.mean_reprojection_error or float('nan'):.2f} px ({radial.seconds:.0f} s)", file=sys.stderr)
         keep, selection = choose_camera_model(best, radial, (W, H))
         if keep:
             model, best = "SIMPLE_RADIAL", radial
@@ -403,8 +434,10 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
     confirmed = False
     if not problems and cfg.consistency_check and len(kf) >= 2 * MIN_REGISTERED_IMAGES:
         # two independent estimates from the interleaved halves of the keyframes, from the kept prior
-        halves = [sfm(h, best.prior_focal, model) for h in (kf[0::2], kf[1::2])]
-        seconds += sum(h.seconds for h in halves)
+        # (the sweep already mapped the first half from this prior with this model)
+        reuse = swept_half is not None and model == sweep_model and swept_half.prior_focal == best.prior_focal
+        halves = [swept_half if reuse else sfm(halves_kf[0], best.prior_focal, model), sfm(halves_kf[1], best.prior_focal, model)]
+        seconds += sum(h.seconds for h in halves[0 if not reuse else 1:])
         if all(h.camera_params is not None and h.n_registered >= MIN_REGISTERED_IMAGES for h in halves):
             fh = [float(h.camera_params[0]) for h in halves]
             # the halves must agree with each other and with the estimate from all keyframes
@@ -417,6 +450,7 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
                                 f"{K[0]:.1f} px, two halves of them {fh[0]:.1f} and {fh[1]:.1f} px")
             else:
                 confirmed = True
+    colmap.close()
     if problems or not all(c["ok"] for c in checks.values()):
         confidence = "untrusted"
     elif confirmed and frac >= HIGH_REGISTERED_FRACTION and err <= HIGH_REPROJECTION_PX:
@@ -444,7 +478,8 @@ def self_calibrate(source, config: SelfCalibConfig | None = None, progress: bool
                         keyframes=[source_index[int(k)] for k in kf],
                         candidates=candidates, camera_model=model, model_selection=selection,
                         exif_focal_px=None if exif_focal_px is None else float(exif_focal_px), warnings=warnings,
-                        exif_agreement=exif_agreement)
+                        exif_agreement=exif_agreement,
+                        prior_focal_px=float(results[choose_model(results, focal_bounds(W))].prior_focal))
     if raise_untrusted and not est.trusted:
         raise InputError(f"--calib auto: the estimated camera cannot be trusted ({'; '.join(problems)}); {ADVICE}")
     return est
@@ -463,11 +498,14 @@ def to_native(est: CalibEstimate, scale: tuple[float, float]) -> np.ndarray:
 
 
 def calibrate_input(path, *, stride: int = 1, end: int | None = None, resize=None,
-                    config: SelfCalibConfig | None = None, progress: bool = True) -> dict:
+                    config: SelfCalibConfig | None = None, progress: bool = True, source=None) -> dict:
     """Self-calibrate an input (video, image folder or dataset sequence), ignoring any calibration it has.
 
     The frames are read as ``stvo-map run`` will read them (same stride, end and resize), with a
-    placeholder camera; the estimate is mapped back to the native images.
+    placeholder camera; the estimate is mapped back to the native images. ``source``: the input
+    already opened that way with any distortion-free camera (its pixels do not depend on it), read
+    instead of opening it again; the caller may have it keep the frames it decodes
+    (:meth:`~stvo.data.frame.FrameSource.hold_images`) for the VO's reader to take.
 
     The images' EXIF focal length (image folders, :mod:`stvo.data.exif`) is a prior and a check
     (:func:`self_calibrate`). The radial coefficient is used, and the frames undistorted before the
@@ -486,9 +524,11 @@ def calibrate_input(path, *, stride: int = 1, end: int | None = None, resize=Non
 
     # any distortion-free camera opens the input; its pixels do not depend on it (colmap_check's rule)
     placeholder = [1.0, 1.0, 0.0, 0.0]
-    src = open_input(path, intrinsics=placeholder, stride=stride, end=end, resize=resize)
-    # resize scale of the reader, exact: the placeholder's fx = 1 became sx (fy: sy)
-    scale = (float(src.intrinsics[0]), float(src.intrinsics[1]))
+    if source is not None and source.undistorts:
+        raise ValueError("calibrate_input: the source given must be opened without distortion")
+    src = source if source is not None else open_input(path, intrinsics=placeholder, stride=stride, end=end,
+                                                       resize=resize)
+    scale = tuple(float(v) for v in src.resize_scale)  # working size / native size: intrinsics scale by it
     exif = getattr(src, "exif_focal_px", None)
     est = self_calibrate(src, config, progress=progress,
                          exif_focal_px=None if exif is None else exif * 0.5 * (scale[0] + scale[1]))

@@ -101,10 +101,13 @@ def test_calib_auto_tartanair_p000(shared_data):
     assert abs(fx - 160.0) / 160.0 < 0.05 and abs(fy - 160.0) / 160.0 < 0.05
     assert abs(cx - 160.0) / 320 < 0.05 and abs(cy - 120.0) / 240 < 0.05
     assert est["confidence"] in ("high", "medium") and est["checks"]["focal_agreement"]["ok"]
-    # the kept model is the best-fitting of the priors' (most registered, then lowest reprojection error)
+    # the kept model is mapped from the best-fitting of the priors' (most registered, then lowest
+    # reprojection error; the priors are tried on the first half of the keyframes)
     cands = [c for c in est["candidates"] if c["focal_px"] is not None]
     top = max(c["registered"] for c in cands)
-    assert est["reprojection_error_px"] == min(c["reprojection_error_px"] for c in cands if c["registered"] == top)
+    best = min((c for c in cands if c["registered"] == top), key=lambda c: c["reprojection_error_px"])
+    assert est["prior_focal_px"] == best["prior_focal_px"]
+    assert all(c["frames"] == len(est["keyframes"][0::2]) for c in est["candidates"])
 
 
 def test_calib_auto_radial_model(rendered, tmp_path):
