@@ -32,12 +32,17 @@ class GlobalOptConfig:
     temporal_exclude: int = 8
     # ... and be a revisit (ORB-SLAM takes loop candidates only among keyframes not covisible with the
     # current one; the VO's chain stands in for covisibility): the path the VO walked between them is
-    # at least revisit_path_ratio times their distance (the camera went away and came back at least
-    # half-way), or it turned revisit_turn_deg more than their relative rotation (turned away and
-    # back). Forward motion (driving) has none: the keyframes a few apart that see the same road ahead
-    # are measured by the VO already, and the stage costs only the check.
+    # more than revisit_path_ratio times their distance (the camera went away and came back at least
+    # half-way; a camera turning on the spot walks a random path of small steps, whose length grows
+    # faster than its distance). Forward motion (driving, turns included) has none: the keyframes a
+    # few apart that see the same road ahead are measured by the VO already, and the stage costs
+    # only the check.
     revisit_path_ratio: float = 2.0
-    revisit_turn_deg: float = 90.0
+    # ... and look the same way: SIFT matches between views up to about 50-60 degrees apart
+    # (Mikolajczyk & Schmid, PAMI 2005; Morel & Yu, ASIFT 2009), so a pair whose VO orientations
+    # differ by more (a street driven back the other way) cannot be verified and is not tried. The
+    # VO's rotation drift is a few degrees; across a cut its rotation is not used.
+    max_view_angle_deg: float = 60.0
 
     # --- geometric verification (stvo.globalopt.verify) ---
     # PnP RANSAC inlier distance in pixels at the working size (COLMAP's two-view and absolute pose

@@ -86,23 +86,21 @@ def _reference_keyframes(n_frames: int, frame_index: np.ndarray, frame_seg: np.n
 
 def revisit_pairs(X: np.ndarray, seg: np.ndarray, cfg: GlobalOptConfig) -> np.ndarray:
     """(K, K) bool: the keyframe pairs that may be loops (:class:`GlobalOptConfig` ``temporal_exclude``,
-    ``revisit_*``; ``X`` (K, 4, 4) camera-to-world) or relocalizations (different segments)."""
+    ``revisit_path_ratio``, ``max_view_angle_deg``; ``X`` (K, 4, 4) camera-to-world) or relocalizations (different
+    segments)."""
     K = len(X)
     c = X[:, :3, 3]
     step = np.linalg.norm(np.diff(c, axis=0), axis=1)
     R = sim3.rotation(X)
-    turn = sim3.angle_deg(np.einsum("nji,njk->nik", R[:-1], R[1:]))
     cum_p = np.concatenate([[0.0], np.cumsum(step)])
-    cum_r = np.concatenate([[0.0], np.cumsum(turn)])
     path = np.abs(cum_p[:, None] - cum_p[None])
-    walked = np.abs(cum_r[:, None] - cum_r[None])
     dist = np.linalg.norm(c[:, None] - c[None], axis=2)
     tr = R.reshape(K, 9) @ R.reshape(K, 9).T  # trace(R_a^T R_b)
     direct = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
     idx = np.arange(K)
     far = np.abs(idx[:, None] - idx[None]) >= cfg.temporal_exclude
-    revisit = (path > cfg.revisit_path_ratio * dist) | (walked - direct >= cfg.revisit_turn_deg)
-    return (seg[:, None] != seg[None]) | (far & revisit)
+    revisit = path > cfg.revisit_path_ratio * dist
+    return (seg[:, None] != seg[None]) | (far & revisit & (direct <= cfg.max_view_angle_deg))
 
 
 def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
