@@ -132,14 +132,16 @@ def calibration(fr: Frames, opts: CameraOptions) -> Camera:
     focal length is self-calibrated too, and guessed (a warning) when that cannot be trusted."""
     from stvo.data import open_input
 
-    calib, intrinsics, calib_auto = opts.calib, parse_intrinsics(opts.intrinsics), None
+    calib, intrinsics, calib_auto, calib_src = opts.calib, parse_intrinsics(opts.intrinsics), None, None
     if calib == CALIB_GUESS:
         calib = None
     if calib == CALIB_AUTO:
-        calib_auto = _self_calibrate(fr, opts)
+        calib_auto, calib_src = _self_calibrate(fr, opts)
         calib, intrinsics = None, calib_auto["calib"]
     src = open_input(fr.input, calib=calib, intrinsics=intrinsics, stride=fr.stride, end=fr.end,
                      resize=parse_resize(fr.resize))
+    if calib_src is not None:
+        src.reuse_images(calib_src)  # the frames self-calibration decoded are not decoded again
     fallback = []
     if opts.calib is None and intrinsics is None and getattr(src, "intrinsics_source", None) == "guess":
         # no calibration, no EXIF focal length: self-calibrate by default; a guess only when that fails
@@ -147,25 +149,40 @@ def calibration(fr: Frames, opts: CameraOptions) -> Camera:
             print("stvo-map run: no calibration and no EXIF focal length: self-calibrating the camera "
                   "(--calib guess skips this)", file=sys.stderr)
         try:
-            calib_auto = _self_calibrate(fr, opts)
+            calib_auto, calib_src = _self_calibrate(fr, opts, source=src)  # the guessed camera's reader
         except InputError as e:
             fallback = [f"self-calibration could not be trusted ({e}); the camera is guessed"]
         else:
             intrinsics = calib_auto["calib"]
             src = open_input(fr.input, calib=None, intrinsics=intrinsics, stride=fr.stride, end=fr.end,
                              resize=parse_resize(fr.resize))
+            src.reuse_images(calib_src)  # the frames self-calibration decoded are not decoded again
     name, line, warnings = intrinsics_source(src, calib, intrinsics, calib_auto)
     return Camera(src, calib, intrinsics, calib_auto, name, line, fallback + warnings)
 
 
-def _self_calibrate(fr: Frames, opts: CameraOptions) -> dict:
+def _self_calibrate(fr: Frames, opts: CameraOptions, source=None) -> tuple[dict, object]:
     """COLMAP self-calibration on the input's tracked keyframes
-    (:func:`stvo_map.calib.self_calib.calibrate_input`); InputError when it cannot be trusted."""
+    (:func:`stvo_map.calib.self_calib.calibrate_input`); InputError when it cannot be trusted.
+
+    ``source``: the input already opened with a distortion-free camera (else it is opened here).
+    Returns the estimate and that reader, which holds the frames it decoded for the VO's reader to
+    take (:meth:`~stvo.data.frame.FrameSource.reuse_images`)."""
+    from stvo.data import open_input
     from stvo_map.calib.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
 
-    return calibrate_input(fr.input, stride=fr.stride, end=fr.end, resize=parse_resize(fr.resize),
-                           config=SelfCalibConfig(camera_model=CALIB_MODELS[opts.calib_model]),
-                           progress=not opts.quiet)
+    if source is None or source.undistorts:
+        source = open_input(fr.input, intrinsics=[1.0, 1.0, 0.0, 0.0], stride=fr.stride, end=fr.end,
+                            resize=parse_resize(fr.resize))  # any distortion-free camera: the same pixels
+    source.hold_images()
+    try:
+        est = calibrate_input(fr.input, stride=fr.stride, end=fr.end, resize=parse_resize(fr.resize),
+                              config=SelfCalibConfig(camera_model=CALIB_MODELS[opts.calib_model]),
+                              progress=not opts.quiet, source=source)
+    except BaseException:
+        source.release_images()
+        raise
+    return est, source
 
 
 def intrinsics_source(src, calib, intrinsics, calib_auto: dict | None) -> tuple[str, str, list[str]]:
