@@ -123,7 +123,7 @@ def speed(matcher_name: str, frames: int, device: str, corr_cache_mb: float | No
     for k, (ts, im) in enumerate(zip(seq.timestamps, seq.images)):
         vo.track(Frame(float(ts), im, seq.intrinsics, index=k, source_index=k))
         peak = max(peak, rss_mb())
-    res = vo.terminate()
+    res = vo.finish()
     dt = time.perf_counter() - t
     out = {"matcher": matcher_name, "frames": frames, "size": f"{H}x{W}", "seconds": dt, "fps": frames / dt,
            "keyframes": len(res.keyframes), "rss_growth_mb": peak - base, "peak_rss_mb": peak, "note": note}
@@ -162,7 +162,7 @@ def long_memory(frames: int, probe: int, device: str, preset_name: str = "defaul
                     at_probe = curve[-1]
         at_end = (frames, round(rss_mb(), 1), round(in_use_rss_mb(), 1))
         dt = time.perf_counter() - t
-        res = vo.terminate()
+        res = vo.finish()
         after_terminate = in_use_rss_mb()  # includes the full-trajectory output (filler, keyframe set)
     ratio = at_end[2] / at_probe[2]
     return {"frames": frames, "probe_frame": probe,
@@ -224,7 +224,7 @@ def vo_real(src, preset_name: str, overrides: list[str], device: str) -> dict:
     for fr in src:
         vo.track(fr)
         n_frames += 1
-    res = vo.terminate()
+    res = vo.finish()
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     gt = src.ground_truth()
     return {"preset": preset_name, "set": overrides, "frontend": cfg.frontend, "frames": n_frames, "posed": int(len(res.timestamps)),

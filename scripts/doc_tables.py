@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import inspect
 import re
 import sys
 from pathlib import Path
@@ -31,11 +32,9 @@ sys.path.insert(0, str(REPO))
 
 from stvo.errors import InputError  # noqa: E402
 
-CONFIG_SOURCE = REPO / "stvo" / "vo" / "config.py"
-# The dataclass behind each `params` section of the VO, and the attribute of VOConfig that holds it
-# (their fields are described by the comment above each field) ...
-SECTIONS = {"dense": ("VOConfig", None), "sparse": ("SparseConfig", "sparse"), "refine": ("TrackRefineConfig", "refine"),
-            "dis": ("DISConfig", "dis"), "stvo": ("STVOMatcherConfig", "stvo")}
+# The attribute of VOConfig that holds each `params` section of the VO (None: VOConfig's own fields;
+# the fields are described by the comment above each field in the module that defines the class) ...
+SECTIONS = {"dense": None, "sparse": "sparse", "refine": "refine", "dis": "dis", "stvo": "stvo"}
 # ... and the mapping's settings (described by the "Attributes:" section of their docstrings).
 MAP_SECTIONS = {"mvs": ("stvo_map.mvs.config", "MVSConfig"), "fusion": ("stvo_map.fusion.tsdf", "FusionConfig"),
                 "calib": ("stvo_map.calib.self_calib", "SelfCalibConfig")}
@@ -82,12 +81,22 @@ def presets_table() -> str:
     return table(["preset"] + [h for h, _ in PRESET_COLUMNS], rows)
 
 
-def _field_comments(class_name: str) -> dict[str, str]:
-    """The first sentence of the comment block above each field of ``class_name`` in config.py
-    (a field right after another without a comment of its own shares its comment: "as above")."""
-    src = CONFIG_SOURCE.read_text().splitlines()
+def _field_comments(config_class: type) -> dict[str, str]:
+    """The first sentence of the comment block above each field of the dataclass ``config_class``
+    and of its dataclass bases, each in the source file of the module that defines it (a field
+    right after another without a comment of its own shares its comment: "as above")."""
+    out: dict[str, str] = {}
+    for klass in reversed(config_class.__mro__):
+        if dataclasses.is_dataclass(klass):
+            out.update(_class_field_comments(klass))
+    return out
+
+
+def _class_field_comments(klass: type) -> dict[str, str]:
+    """:func:`_field_comments` of the fields ``klass`` itself defines."""
+    src = Path(inspect.getsourcefile(klass)).read_text().splitlines()
     tree = ast.parse("\n".join(src))
-    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == class_name)
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == klass.__name__)
     out: dict[str, str] = {}
     for node in cls.body:
         if not isinstance(node, ast.AnnAssign) or not isinstance(node.target, ast.Name):
@@ -153,9 +162,9 @@ def params_table(section: str) -> str:
         return map_params_table(section)
     if section not in SECTIONS:
         raise InputError(f"unknown section '{section}' (choose from {', '.join(list(SECTIONS) + list(MAP_SECTIONS))})")
-    class_name, attr = SECTIONS[section]
+    attr = SECTIONS[section]
     obj = VOConfig() if attr is None else getattr(VOConfig(), attr)
-    comments = _field_comments(class_name)
+    comments = _field_comments(type(obj))
     rows = []
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
@@ -218,7 +227,7 @@ def synthetic_vo_table() -> str:
         vo = make_odometry(cfg, matcher, "cpu", intrinsics=K)
         for k, (ts, im) in enumerate(zip(seq.timestamps, seq.images)):
             vo.track(Frame(float(ts), im, K, index=k, source_index=k))
-        res = vo.terminate()
+        res = vo.finish()
         r = ate(res.timestamps, res.T_wc, seq.timestamps, seq.T_wc, align="sim3")
         refine = "on" if (cfg.frontend == "dense" and cfg.refine.enabled) else "off"
         rows.append([f"`{name}`", cfg.frontend, refine, f"{r.n_matched}/{len(seq.images)}",

@@ -56,7 +56,7 @@ def profile_one(name: str, data: Path, n: int, overrides: list[str], tmp: Path, 
     prof.enable()
     for fr in frames:
         vo.track(fr)
-    res = vo.terminate()
+    res = vo.finish()
     prof.disable()
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     out = {"sequence": name, "frames": len(frames), "keyframes": len(res.keyframes), "seconds": wall,

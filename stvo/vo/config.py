@@ -1,5 +1,11 @@
 """Configuration of the visual odometry: :class:`VOConfig` and the presets (YAML files).
 
+:class:`VOConfig` composes each frontend's config, kept next to it: it extends the dense
+frontend's :class:`~stvo.vo.dense.config.DenseConfig` (whose fields are the top-level keys of a
+preset) and holds the sparse frontend's :class:`~stvo.vo.sparse.config.SparseConfig` as its
+``sparse`` section; the sections shared or of the matchers (``refine``: :class:`TrackRefineConfig`,
+``dis``: :class:`DISConfig`, ``stvo``: :class:`STVOMatcherConfig`) are defined here.
+
 Every value is a typed dataclass field with a comment saying where it comes from. The frontend
 values are those of DROID-SLAM's 2022 release (``demo.py`` and ``evaluation_scripts/test_*.py``;
 see ``docs/droid_constants.md``); the DIS matcher's values come from the optical-flow literature
@@ -25,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from stvo.errors import InputError
+from stvo.vo.dense.config import DenseConfig
+from stvo.vo.sparse.config import SparseConfig
 
 # Default location of the project's trained STVO checkpoint: checkpoints/stvo.pth in the project
 # root (next to the stvo package), independent of the working directory. The trained checkpoint
@@ -170,153 +178,13 @@ class TrackRefineConfig:
     vce_rounds: int = 5
 
 
-@dataclass
-class SparseConfig:
-    """The ``sparse`` frontend (:mod:`stvo.vo.sparse.odometry`, ``frontend: sparse``): Shi-Tomasi
-    corners tracked by pyramidal Lucas-Kanade at the working resolution, every frame posed by PnP
-    against the triangulated map, a windowed point bundle adjustment per keyframe, a final BA over
-    the recent keyframes (the classical keyframe VO of PTAM / ORB-SLAM's tracking and local
-    mapping, without relocalisation or loop closure). How it works: docs/vo_sparse.md; what it
-    measured: docs/experiments.md.
-    """
-
-    # Corners kept per frame (new ones detected up to this number) and the Shi-Tomasi quality level:
-    # 0.001 of the strongest response (OpenCV's 0.01 leaves ~200 corners on KITTI's 616x184 road
-    # scenes, too few to survive the forward motion; measured in docs/experiments.md).
-    max_corners: int = 1000
-    corner_quality: float = 0.001
-    # Minimum corner spacing as a fraction of max(W, H): 1/80 = 8 px at 640, 4 px at 320.
-    corner_spacing: float = 1.0 / 80.0
-    # Track each frame in a second thread while the frame before it is posed and mapped (the tracker
-    # needs nothing from the poses, so the results are the same either way; the two cores overlap).
-    pipeline: bool = True
-    # Search by projection at each keyframe (stvo.vo.sparse.reobserve): the window's map points its tracks
-    # lost, aligned where its pose projects them, and the new points searched in the window's
-    # earlier keyframes (ORB-SLAM's search by projection, with LK). KITTI 06, five 51-frame clips:
-    # median ATE 0.080 -> 0.046 m (docs/experiments.md).
-    reobserve: bool = True
-    # New keyframe when the median track displacement since the last keyframe exceeds this fraction
-    # of max(W, H) (3 %: 19 px at 640, the parallax ORB-SLAM-style systems wait for), or when
-    # fewer than keyframe_track_ratio of the map points tracked in the last keyframe remain.
-    keyframe_parallax: float = 0.03
-    keyframe_track_ratio: float = 0.5
-    # Initialisation (two-view, essential matrix): wait until the median displacement from the
-    # first frame reaches this fraction of max(W, H) (1.5 %: 10 px at 640), and at least 8 px
-    # (stvo.vo.sparse.odometry.MIN_INIT_PARALLAX_PX).
-    init_parallax: float = 0.015
-    # Triangulate a point only when two of its rays meet at this angle or more (degrees). COLMAP
-    # (Schoenberger & Frahm 2016; pycolmap 4.2 defaults) triangulates at 1.5 (IncrementalTriangulator
-    # min_angle, and filter_min_tri_angle after its BAs; 16 for the initial pair); 1.5 here measured
-    # the same as 1.0 within the KITTI runs' spread (docs/experiments.md, 2026-12-24), so 1.0 stays.
-    min_triangulation_angle: float = 1.0
-    # Windowed BA: this many newest keyframes free, the n_fixed before them held (gauge and scale).
-    window: int = 10
-    n_fixed: int = 2
-    ba_iterations: int = 8
-    # The window BA stops early when an LM step lowers the cost by less than this fraction (the point
-    # BA's own default, 1e-6, is for the final BA): it runs again at the next keyframe, measured in docs/experiments.md.
-    ba_rel_tol: float = 1e-2
-    # Final BA when the stream ends over at most this many newest keyframes (older ones held; it also
-    # bounds the observations kept in memory), and its iterations; 0 keyframes turns it off. 100: the
-    # benchmark clips (<= 80 keyframes) are adjusted whole; on a 2000-frame video a 200-keyframe span
-    # made the final BA 50 s (docs/experiments.md).
-    final_keyframes: int = 100
-    final_iterations: int = 30
-    # PnP RANSAC inlier threshold and the outlier gate of triangulation and BA (pixels): KLT corners
-    # are accurate to a few tenths of a pixel (forward-backward checked at 0.5 px).
-    pnp_px: float = 2.0
-    outlier_px: float = 3.0
-    # Fewest PnP inliers for a trusted pose; below it the frame is posed from the essential matrix
-    # against the last keyframe (rotation, direction; the step length of the last motion).
-    min_pnp_inliers: int = 15
 
 
 @dataclass
-class VOConfig:
-    """All parameters of the visual odometry (DROID-VO frontend + filler + matchers)."""
+class VOConfig(DenseConfig):
+    """All parameters of the visual odometry: the dense frontend's (:class:`DenseConfig`, the
+    top-level keys of a preset, first), then the sections shared or of the other frontend."""
 
-    # --- motion filter (DROID MotionFilter) --------------------------------------------------
-    # A frame becomes a keyframe when its mean flow from the last keyframe exceeds this
-    # (1/8 pixels). DROID demo.py default 2.4.
-    filter_thresh: float = 2.4
-    # The three distances (filter_thresh, keyframe_thresh, frontend_thresh) are DROID's values for
-    # its working size: demo.py resizes every input to about 384x512 = 196,608 pixels. When > 0,
-    # they are scaled by sqrt(H * W / thresh_ref_pixels) for an H x W input, so that they mean the
-    # same image-relative motion at any resolution (at 128x96 DROID's 2.4 would be 15 % of the
-    # image width). 0: used as given, whatever the size (DROID). Project option.
-    thresh_ref_pixels: int = 0
-    # --- initialisation (DROID DroidFrontend.__initialize) -----------------------------------
-    # Number of keyframes collected before the first joint optimisation. DROID demo.py: 8.
-    warmup: int = 8
-    # Neighbourhood edges |i - j| <= warmup_radius during initialisation. DROID: 3.
-    warmup_radius: int = 3
-    # Update iterations before and again after adding proximity edges at init. DROID: 8.
-    warmup_iters: int = 8
-    # Proximity-edge radius / NMS at initialisation. DROID: rad=2, nms=2.
-    warmup_prox_radius: int = 2
-    warmup_prox_nms: int = 2
-    # If the stream ends before `warmup` keyframes, initialise anyway with at least this many
-    # (project decision: short clips still get poses; DROID would output nothing).
-    min_init_keyframes: int = 3
-    # --- keyframe graph (DROID FactorGraph / DroidFrontend.__update) ---------------------------
-    # Remove keyframe t1-2 when its (bidirectional) distance to t1-3 is below this. DROID demo: 4.0.
-    keyframe_thresh: float = 4.0
-    # Proximity edges are added when the frame distance is below this. DROID demo: 16.0.
-    frontend_thresh: float = 16.0
-    # Proximity edges reach back this many keyframes. DROID demo: 25.
-    frontend_window: int = 25
-    # Edges |i - j| <= radius are always added (both directions). DROID demo: 2.
-    frontend_radius: int = 2
-    # Non-maximum suppression radius on proximity edges. DROID demo: 1.
-    frontend_nms: int = 1
-    # Maximum number of active edges; the oldest are dropped (made inactive). DROID frontend: 48.
-    max_factors: int = 48
-    # Edges older than this many updates become inactive (kept as fixed measurements). DROID: 25.
-    max_age: int = 25
-    # Weight of full motion vs translation-only flow in the frame distance. DROID demo: 0.3.
-    beta: float = 0.3
-    # New keyframes only connect to the last `new_edge_span` keyframes as sources. DROID: t1-5.
-    new_edge_span: int = 5
-    # Inactive edges take part in BA when both ends are >= t0 - inactive_margin. DROID: 3.
-    inactive_margin: int = 3
-    # An edge made inactive replaces a stored inactive edge of the same (i, j) instead of being
-    # appended. DROID (False) re-adds the forced radius edges of the last new_edge_span keyframes
-    # after they aged out and stores each copy again, so the BA ends up with many copies of the
-    # same measurement (measured: ~1100 inactive edges in BA at steady state on KITTI, most of them
-    # duplicates), which costs time linearly and over-weights the oldest pairs. Project option
-    # (configs/vo/fast.yaml); off by default (DROID).
-    unique_inactive: bool = False
-    # Edges that exist as inactive edges may be added again as new active edges (DROID: True; its
-    # forced radius edges come back every keyframe). False keeps the stored measurement instead:
-    # for a matcher whose measurement of a pair is fixed (dis) a re-added edge repeats the same
-    # flow computation and the same measurement. Project decision.
-    readd_inactive: bool = True
-    # --- sliding-window optimisation --------------------------------------------------------
-    # Update iterations per new keyframe before / after the keyframe-removal test. DROID: 4 / 2.
-    iters1: int = 4
-    iters2: int = 2
-    # Gauss-Newton iterations of dense BA per update. DROID frontend: 2.
-    ba_iters: int = 2
-    # Frontend damping = damping_scale * eta + damping_eps. DROID: 0.2 * eta + 1e-7.
-    damping_scale: float = 0.2
-    damping_eps: float = 1e-7
-    # Updates of a final joint optimisation of the whole keyframe window (all stored edges,
-    # first pose fixed) when the stream ends; 0 = none (DROID, configs/vo/droid.yaml). Project
-    # decision: as many updates as one stage of DROID's initialisation (warmup_iters = 8), which
-    # also optimises a whole window jointly. On by default: it lowered the ATE on every shared
-    # sequence (KITTI 06 0-50 0.237 -> 0.208 m, KITTI 07 0-159 0.595 -> 0.499 m, stride 2
-    # 0.455 -> 0.380 m, TartanAir P000 0.264 -> 0.258 m) for 3 % more CPU (docs/experiments.md).
-    final_ba_updates: int = 8
-    # --- trajectory filler (DROID PoseTrajectoryFiller) --------------------------------------
-    # Non-keyframes are posed in batches of this size. DROID: 16.
-    filler_batch: int = 16
-    # Motion-only update iterations per batch. DROID: 6.
-    filler_iters: int = 6
-    # --- memory bounds (project decision) -----------------------------------------------------
-    # Pending non-keyframes (waiting for the filler) kept in RAM before spilling to a temporary
-    # folder on disk; bounds memory independently of the sequence length. (Archived keyframes'
-    # images and depths are spilled at once: stvo.vo.dense.odometry.ARCHIVE_KEEP_IN_RAM.)
-    spill_after: int = 32
     # --- track refinement (project stage after the VO) ----------------------------------------
     refine: TrackRefineConfig = field(default_factory=TrackRefineConfig)
     # --- frontend kind ----------------------------------------------------------------------------
@@ -332,31 +200,9 @@ class VOConfig:
     seed: int = 0
 
     # ------------------------------------------------------------------------------------------
-    def for_image_size(self, height: int, width: int) -> "VOConfig":
-        """This config with the flow distances scaled to an ``height x width`` input (a copy when
-        ``thresh_ref_pixels`` > 0, else ``self``)."""
-        if self.thresh_ref_pixels <= 0:
-            return self
-        k = (height * width / self.thresh_ref_pixels) ** 0.5
-        return dataclasses.replace(self, filter_thresh=self.filter_thresh * k, keyframe_thresh=self.keyframe_thresh * k,
-                                   frontend_thresh=self.frontend_thresh * k)
-
     def validate(self) -> "VOConfig":
         """Check value ranges; raises :class:`InputError` naming the bad field."""
-        positive = ["filter_thresh", "keyframe_thresh", "frontend_thresh"]
-        for name in positive:
-            if not getattr(self, name) >= 0:
-                raise InputError(f"config: {name} must be >= 0, got {getattr(self, name)}")
-        ints_min = {
-            "warmup": 2, "warmup_radius": 1, "warmup_iters": 1, "frontend_window": 2, "frontend_radius": 1,
-            "max_factors": 2, "iters1": 1, "iters2": 0, "ba_iters": 1, "filler_batch": 1, "filler_iters": 1,
-            "final_ba_updates": 0, "thresh_ref_pixels": 0,
-            "min_init_keyframes": 2, "spill_after": 1, "new_edge_span": 2, "max_age": 1,
-        }
-        for name, lo in ints_min.items():
-            v = getattr(self, name)
-            if int(v) != v or v < lo:
-                raise InputError(f"config: {name} must be an integer >= {lo}, got {v}")
+        self.validate_dense()
         r = self.refine
         if int(r.max_corners) != r.max_corners or r.max_corners < 8 or r.min_observations < 2 or r.iterations < 1 \
                 or r.window < 4 or not r.anchor_max_shift > 0 or r.anchor_max_age < 1:
@@ -366,22 +212,7 @@ class VOConfig:
             raise InputError(f"config: refine.prior_kind must be pose, scale or split, got {r.prior_kind!r}")
         if self.frontend not in ("dense", "sparse"):
             raise InputError(f"config: frontend must be dense or sparse, got {self.frontend!r}")
-        sp = self.sparse
-        if int(sp.max_corners) != sp.max_corners or sp.max_corners < 32 or sp.window < 2 or sp.n_fixed < 1 \
-                or sp.ba_iterations < 1 or sp.final_keyframes < 0 or sp.final_iterations < 1 \
-                or sp.min_pnp_inliers < 6 or not (sp.pnp_px > 0 and sp.outlier_px > 0 and sp.keyframe_parallax > 0
-                                                    and sp.init_parallax > 0 and sp.corner_spacing > 0
-                                                    and 0 < sp.corner_quality < 1
-                                                    and 0 <= sp.keyframe_track_ratio < 1
-                                                    and 0 <= sp.min_triangulation_angle < 90):
-            raise InputError("config: sparse needs max_corners >= 32, window >= 2, n_fixed >= 1, ba_iterations >= 1, "
-                             "final_keyframes >= 0, final_iterations >= 1, min_pnp_inliers >= 6, positive pixel "
-                             "thresholds and parallaxes, corner_quality in (0, 1), keyframe_track_ratio in [0, 1), "
-                             "min_triangulation_angle in [0, 90)")
-        if self.min_init_keyframes > self.warmup:
-            raise InputError("config: min_init_keyframes must not exceed warmup")
-        if not 0.0 <= self.beta <= 1.0:
-            raise InputError(f"config: beta must be in [0, 1], got {self.beta}")
+        self.sparse.validate()
         if self.dis.preset not in ("ultrafast", "fast", "medium"):
             raise InputError(f"config: dis.preset must be ultrafast|fast|medium, got '{self.dis.preset}'")
         if self.dis.robust not in ("huber", "cauchy", "none"):

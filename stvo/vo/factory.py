@@ -8,13 +8,15 @@ if TYPE_CHECKING:  # only the types
 
     from stvo.vo.config import VOConfig
     from stvo.vo.matchers.base import Matcher
+    from stvo.vo.protocol import Odometry
 
 
-def make_odometry(config: VOConfig, matcher: Matcher | None, device: torch.device | str = "cpu", intrinsics=None):
+def make_odometry(config: VOConfig, matcher: Matcher | None, device: torch.device | str = "cpu",
+                  intrinsics=None) -> Odometry:
     """The odometry of ``config.frontend``: :class:`~stvo.vo.dense.odometry.VisualOdometry`
     (``dense``, with ``matcher``) or :class:`~stvo.vo.sparse.odometry.SparseOdometry` (``sparse``:
-    its own KLT tracks; ``matcher`` is not used). Both have ``track(frame)``, ``terminate(partial)``
-    and ``n_keyframes``."""
+    its own KLT tracks; ``matcher`` is not used). Both are an :class:`~stvo.vo.protocol.Odometry`
+    (``track(frame)``, ``finish(partial)``, ``n_keyframes``)."""
     if config.frontend == "sparse":
         from stvo.vo.sparse.odometry import SparseOdometry
 

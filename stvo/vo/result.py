@@ -11,14 +11,14 @@ from stvo.vo.keyframe_set import KeyframeSet
 
 @dataclass
 class VOResult:
-    """Output of an odometry's ``terminate()`` (either frontend).
+    """Output of an odometry's ``finish()`` (either frontend).
 
     Attributes:
         timestamps: (N,) float64 of every input frame.
         T_wc: (N, 4, 4) float64 camera-to-world poses of every input frame.
         is_keyframe: (N,) bool.
         keyframes: the :class:`KeyframeSet` (final keyframes).
-        partial: True when the stream was stopped early (``terminate(partial=True)``).
+        partial: True when the stream was stopped early (``finish(partial=True)``).
         warnings: messages about rejected frames, fallbacks, ...
         stats: counters and seconds per stage.
     """

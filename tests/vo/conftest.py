@@ -34,7 +34,7 @@ def run_vo(images, timestamps, K, matcher=None, config=None, **overrides):
     vo = VisualOdometry(cfg, matcher or DISMatcher(cfg.dis), "cpu", intrinsics=K)
     for k, (t, im) in enumerate(zip(timestamps, images)):
         vo.track(Frame(float(t), im, np.asarray(K, dtype=np.float64), index=k, source_index=k))
-    return vo.terminate()
+    return vo.finish()
 
 
 def path_length(T_wc: np.ndarray) -> float:

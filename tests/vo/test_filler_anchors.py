@@ -67,7 +67,7 @@ def test_filler_after_a_stop_keeps_the_interpolation(stop_policy):
 
 
 def test_vo_stopped_at_terminate_fills_by_interpolation(stop_policy):
-    """A stop requested before terminate: the keyframes are the same as without it, the frames
+    """A stop requested before finish: the keyframes are the same as without it, the frames
     between them are interpolated (not refined), every pose finite, the result partial."""
     from tests.vo.conftest import run_vo
 
@@ -85,12 +85,12 @@ def test_vo_stopped_at_terminate_fills_by_interpolation(stop_policy):
     for k, (t, im) in enumerate(zip(seq.timestamps, seq.images)):
         vo.track(Frame(float(t), im, np.asarray(seq.intrinsics, dtype=np.float64), index=k, source_index=k))
     stop_policy.request(signal.SIGINT)
-    res = vo.terminate()
+    res = vo.finish()
     n_filled = int((~res.is_keyframe).sum())
     assert res.partial is True and vo.filler.n_interpolated > 0 and np.isfinite(res.T_wc).all()
     assert any("interpolation" in w for w in res.warnings)
     assert np.array_equal(res.is_keyframe, full.is_keyframe)
     np.testing.assert_allclose(res.keyframes.T_wc, full.keyframes.T_wc, atol=1e-9)
-    # the frames filled at terminate differ from their refined poses; those filled while tracking do not
+    # the frames filled at finish differ from their refined poses; those filled while tracking do not
     moved = np.abs(res.T_wc[:, :3, 3] - full.T_wc[:, :3, 3]).max(axis=1) > 1e-9
     assert 0 < moved.sum() <= vo.filler.n_interpolated <= n_filled

@@ -37,5 +37,5 @@ def test_final_ba_lowers_the_cost_of_all_stored_edges():
     vo.frontend.final_ba(8)
     assert torch.equal(vo.window.poses[0], first)  # the gauge: first pose fixed
     assert _cost(vo.window) < before
-    res = vo.terminate()
+    res = vo.finish()
     assert np.isfinite(res.T_wc).all() and len(res.timestamps) == 40

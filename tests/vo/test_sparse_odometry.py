@@ -26,7 +26,7 @@ def _run(seq, n=None, config=None, partial=False):
     vo = SparseOdometry(config or preset("sparse"), intrinsics=seq.intrinsics)
     for k, im in enumerate(seq.images[:n]):
         vo.track(Frame(float(seq.timestamps[k]), im, seq.intrinsics, index=k, source_index=k))
-    return vo.terminate(partial=partial)
+    return vo.finish(partial=partial)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_reruns_are_identical_and_make_odometry_picks_it(forward_run):
     assert isinstance(vo, SparseOdometry)
     for k, im in enumerate(seq.images):
         vo.track(Frame(float(seq.timestamps[k]), im, seq.intrinsics, index=k, source_index=k))
-    again = vo.terminate()
+    again = vo.finish()
     assert np.array_equal(again.T_wc, res.T_wc) and np.array_equal(again.keyframes.disps_up, res.keyframes.disps_up)
     # tracking in a second thread (pipeline, the default) changes nothing but the wall time
     cfg = preset("sparse")
@@ -116,7 +116,7 @@ def test_ctrl_c_while_waiting_for_tracks_loses_no_frame(forward_run):
     with pytest.raises(KeyboardInterrupt):
         vo.track(frames[15])
     ref.track(frames[15])
-    a, b = vo.terminate(partial=True), ref.terminate(partial=True)
+    a, b = vo.finish(partial=True), ref.finish(partial=True)
     assert a.T_wc.shape == (16, 4, 4) and np.array_equal(a.T_wc, b.T_wc)
 
 
@@ -154,4 +154,4 @@ def test_failures_are_clear_errors():
     with pytest.raises(InputError, match="intrinsics must be"):
         SparseOdometry(preset("sparse"), intrinsics=[100.0, -1.0, 50.0, 40.0])
     with pytest.raises(InputError, match="no frames"):
-        SparseOdometry(preset("sparse"), intrinsics=seq.intrinsics).terminate()
+        SparseOdometry(preset("sparse"), intrinsics=seq.intrinsics).finish()

@@ -31,7 +31,7 @@ def _keyframes(cfg, seq, n):
     vo = VisualOdometry(cfg, DISMatcher(cfg.dis), "cpu", intrinsics=seq.intrinsics)
     for k in range(n):
         vo.track(Frame(float(seq.timestamps[k]), seq.images[k], np.asarray(seq.intrinsics, np.float64), index=k, source_index=k))
-    return vo, int(vo.terminate().is_keyframe.sum())
+    return vo, int(vo.finish().is_keyframe.sum())
 
 
 def test_scaled_thresholds_reach_the_motion_filter_and_keep_more_keyframes_at_small_size():

@@ -72,7 +72,7 @@ def test_kitti06_sparse_frontend(shared_data):
     assert preset("kitti").frontend == "sparse"
     for fr in src:
         vo.track(fr)
-    res = vo.terminate()
+    res = vo.finish()
     gt_t, gt_T = src.ground_truth()
     r = ate(res.timestamps, res.T_wc, gt_t, gt_T, align="sim3")
     print(f"KITTI 06 0-50, sparse: ATE {r.rmse:.3f} m, {len(res.keyframes)} keyframes")

@@ -30,7 +30,7 @@ from stvo.geom import ba as geom_ba
 from stvo.geom import lie
 from stvo.geom.projective import coords_grid, reproject
 from stvo.utils.interrupt import stop_requested
-from stvo.vo.config import VOConfig
+from stvo.vo.dense.config import DenseConfig
 from stvo.vo.matchers.base import FrameData, Matcher
 
 # DROID adds 1e-3 to the keyframe time gap before dividing (no division by zero).
@@ -113,7 +113,7 @@ class TrajectoryFiller:
         intrinsics8: (4,) intrinsics at 1/8 resolution.
     """
 
-    def __init__(self, config: VOConfig, matcher: Matcher, intrinsics8: torch.Tensor):
+    def __init__(self, config: DenseConfig, matcher: Matcher, intrinsics8: torch.Tensor):
         self.cfg = config
         self.matcher = matcher
         self.K8 = intrinsics8

@@ -26,7 +26,7 @@ import torch
 from stvo.geom import ba as geom_ba
 from stvo.geom.projective import coords_grid, frame_distance, reproject
 from stvo.vo.dense.buffer import KeyframeWindow
-from stvo.vo.config import VOConfig
+from stvo.vo.dense.config import DenseConfig
 from stvo.vo.dense.graph import neighborhood_edges, proximity_edges
 from stvo.vo.matchers.base import Matcher
 
@@ -49,7 +49,7 @@ class Frontend:
         n_updates: number of :meth:`update` calls.
     """
 
-    def __init__(self, config: VOConfig, matcher: Matcher, window: KeyframeWindow):
+    def __init__(self, config: DenseConfig, matcher: Matcher, window: KeyframeWindow):
         self.cfg = config
         self.matcher = matcher
         self.window = window

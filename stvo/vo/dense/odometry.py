@@ -4,7 +4,7 @@ Example:
     >>> vo = VisualOdometry(preset("default"), DISMatcher(), "cpu", intrinsics=K)
     >>> for frame in open_input("video.mp4"):
     ...     vo.track(frame)
-    >>> res = vo.terminate()          # VOResult: timestamps, T_wc (N, 4, 4), keyframes (KeyframeSet)
+    >>> res = vo.finish()             # VOResult: timestamps, T_wc (N, 4, 4), keyframes (KeyframeSet)
 
 Pipeline per frame (DROID-VO): the matcher prepares the frame; the motion filter decides whether
 it becomes a keyframe; keyframes enter the window, the first ``warmup`` ones initialise the map,
@@ -34,7 +34,6 @@ from stvo.utils.interrupt import stop_requested
 from stvo.geom import lie
 from stvo.geom.projective import FEATURE_DOWNSAMPLE, downsample_intrinsics
 from stvo.vo.checks import check_frame, check_intrinsics
-from stvo.vo.config import VOConfig
 from stvo.vo.dense.buffer import ArchivedKeyframe, KeyframeWindow, PendingFrame, PendingFrames
 from stvo.vo.dense.filler import Anchor, Bracket, TrajectoryFiller
 from stvo.vo.dense.frontend import Frontend
@@ -46,8 +45,9 @@ from stvo.vo.result import VOResult
 from stvo.vo.spill import SpillStore
 from stvo.vo.track_refine import refine_trajectory
 
-if TYPE_CHECKING:  # only the type: any object with these attributes works
+if TYPE_CHECKING:  # only the types (a Frame: any object with these attributes works)
     from stvo.data.frame import Frame
+    from stvo.vo.config import VOConfig
 
 # Extra window slots beyond those the graph can reference (frontend_window + new_edge_span +
 # inactive_margin): room for keyframes whose edges have not aged out yet.
@@ -104,7 +104,7 @@ class VisualOdometry:
         self.pending = PendingFrames(self.cfg.spill_after)  # ordinary frames
         # removed keyframes' last window poses (frame index -> Anchor), a pose each until filled
         self.anchors: dict[int, Anchor] = {}
-        # archived keyframe arrays (image, upsampled depth, confidence): read only by terminate()
+        # archived keyframe arrays (image, upsampled depth, confidence): read only by finish()
         self.kf_store = SpillStore(ARCHIVE_KEEP_IN_RAM, prefix="stvo-keyframes-")
         self.archive: list[ArchivedKeyframe] = []
         self._last_archived: Bracket | None = None
@@ -161,7 +161,7 @@ class VisualOdometry:
             True when the frame became a keyframe.
         """
         if self._result is not None:
-            raise RuntimeError("track() called after terminate()")
+            raise RuntimeError("track() called after finish()")
         timestamp, image, intrinsics = frame.timestamp, frame.image, frame.intrinsics
         if intrinsics is not None and self.K is None:
             self.K = self._check_K(intrinsics)
@@ -349,11 +349,7 @@ class VisualOdometry:
     def n_keyframes(self) -> int:
         return len(self.archive) + (self.window.n if self.window is not None else 0)
 
-    def result(self, partial: bool = False) -> VOResult:
-        """Same as :meth:`terminate` (idempotent)."""
-        return self.terminate(partial=partial)
-
-    def terminate(self, partial: bool = False) -> VOResult:
+    def finish(self, partial: bool = False) -> VOResult:
         """Finish: archive every keyframe, pose every remaining frame, build the outputs.
 
         Args:

@@ -36,7 +36,7 @@ Example:
     >>> vo = SparseOdometry(preset("kitti"), intrinsics=K)
     >>> for frame in open_input("frames/"):
     ...     vo.track(frame)
-    >>> res = vo.terminate()          # VOResult, as VisualOdometry's
+    >>> res = vo.finish()             # VOResult, as VisualOdometry's
 """
 from __future__ import annotations
 
@@ -53,7 +53,6 @@ from stvo.errors import InputError, TrackingError
 from stvo.utils.interrupt import stop_requested
 from stvo.utils.blas import single_blas_thread
 from stvo.vo.checks import check_frame, check_intrinsics
-from stvo.vo.config import VOConfig
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, NoTracks
 from stvo.vo.result import VOResult
@@ -62,8 +61,9 @@ from stvo.vo.sparse.point_map import (PointMap, SparseKeyframe, bundle_adjust, k
 from stvo.vo.sparse.reobserve import extend_backward, reobserve_forward
 from stvo.vo.spill import SpillStore
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # only the types
     from stvo.data.frame import Frame
+    from stvo.vo.config import VOConfig
 
 # Grey normalisation before tracking: every frame is mapped to mean 128 and this standard deviation
 # (grey levels; a typical natural image's contrast), which removes global gain / offset changes
@@ -119,7 +119,7 @@ def _shared(ids_a, xy_a, ids_b, xy_b):
 
 
 class SparseOdometry:
-    """Sparse keyframe VO (module docstring), with :class:`~stvo.vo.dense.odometry.VisualOdometry`'s interface.
+    """Sparse keyframe VO (module docstring), an :class:`~stvo.vo.protocol.Odometry` like the dense frontend.
 
     Args:
         config: :class:`~stvo.vo.config.VOConfig` (its ``sparse`` section; ``frontend`` is not read).
@@ -185,9 +185,9 @@ class SparseOdometry:
         """Take one frame (see :meth:`VisualOdometry.track`). With ``pipeline`` (the default) the
         frame is tracked in the tracker's thread while the frame before it is posed and mapped
         here, so the return value is whether that *previous* frame became a keyframe; without, whether this
-        one did. Every frame is processed by :meth:`terminate` at the latest."""
+        one did. Every frame is processed by :meth:`finish` at the latest."""
         if self._result is not None:
-            raise RuntimeError("track() called after terminate()")
+            raise RuntimeError("track() called after finish()")
         if frame.intrinsics is not None and self.K is None:
             self.K = check_intrinsics(frame.intrinsics)
         if self.K is None:
@@ -221,7 +221,7 @@ class SparseOdometry:
 
     def _process_oldest(self) -> bool:
         """Process the oldest frame of the pipeline once its tracks are there (a Ctrl-C while
-        waiting leaves it queued for :meth:`terminate`)."""
+        waiting leaves it queued for :meth:`finish`)."""
         k, image, future = self._pending[0]
         tracks = future.result()
         self._pending.popleft()
@@ -447,11 +447,7 @@ class SparseOdometry:
         self.kf_store.put(kf.frame_index, self._with_depth(kf))
 
     # -- end of stream -----------------------------------------------------------------------------
-    def result(self, partial: bool = False) -> VOResult:
-        """Same as :meth:`terminate` (idempotent)."""
-        return self.terminate(partial=partial)
-
-    def terminate(self, partial: bool = False) -> VOResult:
+    def finish(self, partial: bool = False) -> VOResult:
         """Finish: final BA (skipped when ``partial``: a Ctrl-C saves at once), every frame's pose,
         the keyframe set. Raises :class:`InputError` (no or too few frames) or
         :class:`TrackingError` (the map never initialised)."""
@@ -463,7 +459,7 @@ class SparseOdometry:
             return self._finish(partial)
 
     def _finish(self, partial: bool) -> VOResult:
-        """:meth:`terminate` (one BLAS thread)."""
+        """:meth:`finish` (one BLAS thread)."""
         self._flush_pending()
         partial = partial or stop_requested()  # a stop while finishing: no final BA, saved at once
         if not self.initialized:
