@@ -413,7 +413,7 @@ def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_s
               "ordinary frames" + (" and track refinement" if cfg.refine.enabled else "") + " ...",
               file=sys.stderr, flush=True)
     try:
-        result = vo.terminate(partial=partial)
+        result = vo.finish(partial=partial)
         partial = partial or bool(result.partial)  # a stop while finishing: the VO left its refinement out
     except (TrackingError, InputError) as e:
         status, error, failure = ("stopped" if stop.requested else "failed"), str(e), e
