@@ -7,20 +7,23 @@ stage of the same input, so Ray starts it only once that one is finished (and it
 that one did not succeed). Stages of different inputs run side by side, as many as the cluster's
 CPUs and memory allow.
 
-A task runs its stage as a subprocess (``command + argv``, the caller's command line, e.g.
-``python -m stvo_map.cli run ...``), not in the Ray worker's own interpreter:
+A task runs its stage as the command line's own code, ``MODULE.main(argv)`` (``stvo_map.cli``),
+in the Ray worker's interpreter (:func:`run_stage_in_worker`): a worker pays the imports (torch,
+OpenCV, Open3D, pycolmap) once, not once per stage, and what a process of its own gave is kept:
 
-* the stage gets the command line's own signal handling (:mod:`stvo.utils.interrupt`): a cancelled
-  task forwards SIGINT to it, and it stops after its current unit of work and writes what is
-  complete (``"partial": true``), exactly as Ctrl-C does on a single ``stvo-map run``;
-* Ray workers are long-lived and reused between tasks: a subprocess returns its memory (torch,
-  Open3D, the VO's buffers) to the system when the stage ends, and its thread count is set by its
-  environment (``OMP_NUM_THREADS`` = the task's CPUs) instead of whatever the worker had;
+* the stage gets the command line's own signal handling (:mod:`stvo.utils.interrupt`): the
+  driver's Ctrl-C reaches it as a simulated SIGINT, and it stops after its current unit of work
+  and writes what is complete (``"partial": true``), exactly as Ctrl-C does on a single ``stvo-map run``;
+* its threads (torch, OpenCV) are set to the task's CPUs for the stage, and its memory is collected
+  and the freed heap given back when it ends;
 * the exit code and the one-line error message are the command's own (2 and
   ``stvo-map run: error: ...`` for bad input), so a batch row says what a single run would.
 
-It costs a Python start-up and the stage's imports per task (seconds: 8-17 s for a run on a 2-core
-machine under load, docs/experiments.md), small beside a stage of a real sequence.
+With :attr:`StageJob.isolated` (``stvo-map batch --isolate``) the stage is a subprocess
+``python -m stvo_map.cli STAGE ...`` instead (:func:`run_stage_subprocess`: ``OMP_NUM_THREADS`` =
+the task's CPUs, every byte of its memory returned when it ends), at the price of a Python start-up
+and the stage's imports per task (seconds: 8-17 s for a run on a 2-core machine under load,
+docs/experiments.md).
 
 Outputs are written by the stage itself into its run folder: a path the driver and every node
 read and write (on a cluster: a shared filesystem mounted at the same path on every node). The
@@ -39,7 +42,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 from stvo.errors import InputError
 from stvo.utils.atomic import write_text_atomic
@@ -54,7 +57,8 @@ CONTINUE_CODES = {"colmap-check": (0, 1)}
 # CPUs declared per stage task: one. The stages are mostly one-threaded at these image sizes (the
 # sparse frontend pins BLAS to one thread; torch's intra-op threads gain little on 1/8-resolution
 # maps), so several inputs side by side use the cores better than threads inside one; the stage's
-# OMP_NUM_THREADS is set to the same number, so the declaration is what it uses.
+# threads are set to the same number (run_stage_in_worker; OMP_NUM_THREADS for a subprocess), so the
+# declaration is what it uses.
 DEFAULT_CPUS = 1
 GIB = 2 ** 30
 # Memory declared per stage task (Ray schedules by it; it is not a hard limit): about 3x the peak
@@ -85,6 +89,8 @@ class StageJob:
         cwd: the driver's folder, where relative paths in ``argv`` (--calib FILE, --gt) start;
             the worker's own when it does not exist there.
         cpus, memory: the task's declared CPUs and bytes of memory.
+        isolated: run the stage as a subprocess of its own (:func:`run_stage_subprocess`) instead
+            of in the Ray worker's interpreter (:func:`run_stage_in_worker`).
     """
 
     input_name: str
@@ -95,6 +101,7 @@ class StageJob:
     cwd: str | None = None
     cpus: float = DEFAULT_CPUS
     memory: int = 2 * GIB
+    isolated: bool = False
 
 
 @dataclass
@@ -149,18 +156,173 @@ def _stage_preexec() -> None:
 
 
 def run_stage(job: StageJob, command: list[str], previous: StageResult | None = None) -> StageResult:
-    """Run one stage as a subprocess (module docstring); the body of the Ray task.
+    """Run one stage (module docstring); the body of the Ray task.
 
-    The driver's Ctrl-C reaches a running stage through ``job.stop_file`` (looked at every
-    :data:`POLL_S`; Ray's ``ray.cancel(force=False)`` of a task blocked in a system call does not
-    interrupt it): the first is passed on to the stage as SIGINT, the second as a second SIGINT
-    (which aborts it), and the stage's exit code is returned as usual.
+    ``command``: the command line's entry, ``[python, "-m", MODULE]`` (:func:`python_command`):
+    with ``job.isolated`` it is started as a subprocess (:func:`run_stage_subprocess`), otherwise
+    ``MODULE.main(argv)`` runs in this worker's interpreter (:func:`run_stage_in_worker`).
     """
     if previous is not None and not previous.lets_next_run():
         return StageResult(job.input_name, job.stage, "skipped", error=f"{previous.stage} {previous.status}")
     if stop_level(job.stop_file):  # Ctrl-C came before this task started: it is cancelled
         return StageResult(job.input_name, job.stage, "cancelled", error="cancelled by Ctrl-C")
-    env = dict(os.environ, OMP_NUM_THREADS=str(max(1, int(job.cpus))))
+    if job.isolated:
+        return run_stage_subprocess(job, command)
+    return run_stage_in_worker(job, command[-1])
+
+
+def _result_of(job: StageJob, rc: int, text: str, sent: int, seconds: float, shown: str) -> StageResult:
+    """The stage's :class:`StageResult` from its exit code and output; its log written."""
+    with contextlib.suppress(OSError):
+        write_text_atomic(job.log, f"$ {shown}\n{text}\n[exit code {rc}]\n")
+    if rc == 0:
+        status, error = "ok", None
+    elif is_stop_code(rc) or sent:
+        status, error = "interrupted", "stopped by Ctrl-C" if rc == EXIT_SIGINT else f"stopped (exit code {rc})"
+    else:
+        status, error = "failed", error_line(text, job.stage, rc)
+    return StageResult(job.input_name, job.stage, status, rc=rc, error=error, seconds=seconds, node=os.uname().nodename)
+
+
+def task_threads(job: StageJob) -> int:
+    """Threads a stage may use: its declared CPUs (at least one)."""
+    return max(1, int(job.cpus))
+
+
+@contextlib.contextmanager
+def _output_to(file) -> Iterator[None]:
+    """File descriptors 1 and 2 (Python's and the libraries' output: tqdm, COLMAP, Open3D) go to
+    ``file`` inside the block."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        os.dup2(file.fileno(), 1)
+        os.dup2(file.fileno(), 2)
+        yield
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved:
+            os.close(fd)
+
+
+def _return_memory() -> None:
+    """After a stage in a long-lived worker: collect its objects and give the freed heap back to
+    the system (glibc ``malloc_trim``; elsewhere only the collection)."""
+    import gc
+
+    gc.collect()
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
+def run_stage_in_worker(job: StageJob, module: str) -> StageResult:
+    """Run one stage as ``MODULE.main(job.argv)`` in this process (a Ray worker), so that the
+    imports (torch, OpenCV, Open3D, pycolmap) and loaded weights stay warm from one task to the next.
+
+    What a subprocess gave, kept here:
+
+    * Ctrl-C: ``main`` installs the command line's interrupt policy (:mod:`stvo.utils.interrupt`)
+      in this, the worker's main thread; a watcher thread reads ``job.stop_file`` every
+      :data:`POLL_S` and passes the driver's first and second Ctrl-C on as simulated SIGINTs
+      (``_thread.interrupt_main``: the policy's own handler runs, as for a real signal; the driver
+      does not ``ray.cancel``, which would arrive the same way and count twice). The stage stops
+      after its current unit and writes what is complete, or aborts at the second.
+    * threads: torch's intra-op threads and OpenCV's are set to the task's declared CPUs
+      (:func:`task_threads`) for the stage, as ``OMP_NUM_THREADS`` does for a subprocess;
+    * output and exit code: file descriptors 1 and 2 go to the stage's log while it runs; the exit
+      code and the one-line error are ``main``'s (an ``argparse`` error: its ``SystemExit`` code);
+    * memory: the stage's objects are collected and the freed heap returned when it ends.
+    """
+    import _thread
+    import importlib
+    import threading
+
+    from stvo.utils import interrupt
+
+    main = importlib.import_module(module).main
+    threads = task_threads(job)
+    restore = _set_threads(threads)
+    stop_watch = threading.Event()
+    sent = {"n": 0}
+
+    def watch() -> None:
+        aborted = False
+        while not stop_watch.wait(POLL_S):
+            level = stop_level(job.stop_file)
+            if level >= 1 and not interrupt.current().requested:  # again until the policy has it
+                sent["n"] = max(sent["n"], 1)  # (interrupts not yet handled coalesce into one)
+                _thread.interrupt_main(signal.SIGINT)
+            elif level >= 2 and not aborted and interrupt.current().requested:
+                aborted = True
+                sent["n"] = 2
+                _thread.interrupt_main(signal.SIGINT)
+
+    cwd = os.getcwd()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+b") as out:
+        watcher = threading.Thread(target=watch, name="stvo-stop-watch", daemon=True)
+        rc = None
+        try:
+            if job.cwd and os.path.isdir(job.cwd):
+                os.chdir(job.cwd)
+            with _output_to(out):
+                watcher.start()
+                try:
+                    rc = int(main(list(job.argv)) or 0)
+                except SystemExit as e:  # argparse: usage errors exit 2 after printing the message
+                    rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+                except KeyboardInterrupt:  # a Ctrl-C outside the command's own policy (before / after it)
+                    rc = EXIT_SIGINT
+                finally:
+                    stop_watch.set()
+                    watcher.join()
+        finally:
+            os.chdir(cwd)
+            restore()
+        seconds = time.perf_counter() - t0
+        out.seek(0)
+        text = out.read().decode("utf-8", errors="replace")
+    _return_memory()
+    shown = " ".join(["python -m", module, *job.argv]) + " (in the Ray worker)"
+    return _result_of(job, rc, text, sent["n"], seconds, shown)
+
+
+def _set_threads(n: int) -> Callable[[], None]:
+    """torch's and OpenCV's thread counts set to ``n``; returns the function that restores them."""
+    restores = []
+    try:
+        import torch
+
+        old = torch.get_num_threads()
+        torch.set_num_threads(n)
+        restores.append(lambda: torch.set_num_threads(old))
+    except ImportError:
+        pass
+    try:
+        import cv2
+
+        old_cv = cv2.getNumThreads()
+        cv2.setNumThreads(n)
+        restores.append(lambda: cv2.setNumThreads(old_cv))
+    except ImportError:
+        pass
+    return lambda: [r() for r in restores]
+
+
+def run_stage_subprocess(job: StageJob, command: list[str]) -> StageResult:
+    """Run one stage as a subprocess ``command + job.argv`` (``job.isolated``).
+
+    The driver's Ctrl-C reaches a running stage through ``job.stop_file`` (looked at every
+    :data:`POLL_S`): the first is passed on to the stage as SIGINT, the second as a second SIGINT
+    (which aborts it), and the stage's exit code is returned as usual.
+    """
+    env = dict(os.environ, OMP_NUM_THREADS=str(task_threads(job)))
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as out:
         proc = subprocess.Popen([*command, *job.argv], stdout=out, stderr=subprocess.STDOUT, env=env,
@@ -181,15 +343,7 @@ def run_stage(job: StageJob, command: list[str], previous: StageResult | None = 
         seconds = time.perf_counter() - t0
         out.seek(0)
         text = out.read()
-    with contextlib.suppress(OSError):
-        write_text_atomic(job.log, f"$ {' '.join([*command, *job.argv])}\n{text}\n[exit code {rc}]\n")
-    if rc == 0:
-        status, error = "ok", None
-    elif is_stop_code(rc) or sent:
-        status, error = "interrupted", "stopped by Ctrl-C" if rc == EXIT_SIGINT else f"stopped (exit code {rc})"
-    else:
-        status, error = "failed", error_line(text, job.stage, rc)
-    return StageResult(job.input_name, job.stage, status, rc=rc, error=error, seconds=seconds, node=os.uname().nodename)
+    return _result_of(job, rc, text, sent, seconds, " ".join([*command, *job.argv]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,8 +395,8 @@ def run_jobs(ray, jobs: Iterable[list[StageJob]], command: list[str], stop_file:
 
     ``jobs``: one list of stages per input, in order (their ``stop_file`` is ``stop_file``). The
     process's interrupt policy (:func:`stvo.utils.interrupt.current`) is looked at every
-    :data:`POLL_S`: at the first Ctrl-C every task not finished is cancelled (``ray.cancel``: a
-    queued one never starts; a running one is told through ``stop_file`` and its stage stops after
+    :data:`POLL_S`: at the first Ctrl-C every task not finished is told through ``stop_file`` (one
+    not started returns "cancelled" without running its stage; a running one's stage stops after
     its current unit, writing what is complete), and the driver waits for the running ones; a
     second Ctrl-C aborts the running stages (a second SIGINT) and waits only for them to exit.
     ``unit`` names a task in the Ctrl-C message ("stopping after the current <unit>").
@@ -268,9 +422,10 @@ def run_jobs(ray, jobs: Iterable[list[StageJob]], command: list[str], stop_file:
         while pending:
             try:
                 if stop.requested and not cancelled:
+                    # the stop file alone: a task not started returns "cancelled" without running its
+                    # stage, a running one passes it on (ray.cancel would interrupt a running stage a
+                    # second time, which aborts it)
                     write_text_atomic(stop_file, "1\n")
-                    for ref in pending:
-                        ray.cancel(ref, force=False)
                     cancelled = True
                 done, pending = ray.wait(pending, num_returns=1, timeout=POLL_S)
                 for ref in done:

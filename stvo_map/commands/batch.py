@@ -6,7 +6,7 @@ in order, each as one Ray task: ``run`` (the VO options below are passed on to i
 ``fuse`` -> ``colmap-check`` -> ``render`` (choose with --stages; default run,fuse). A stage
 starts when the previous stage of the same input has finished; stages of different inputs run side
 by side. Each task declares its CPUs (--cpus-per-task, default 1: the stages are mostly one-threaded
-at these sizes, and the stage's OMP_NUM_THREADS is set to the same number) and its memory
+at these sizes, and the stage's threads are set to the same number) and its memory
 (--memory-per-task, default per stage: about 3x the peak measured, see stvo_map.batch).
 
 Ray: without --ray a local Ray is started on this machine with --jobs CPUs (default all), no
@@ -20,9 +20,10 @@ Every node needs this project installed in the same Python environment, and DIR 
 must be on a filesystem mounted at the same path on every node (NFS, a cluster filesystem): each
 stage writes its outputs there and the next stage, perhaps on another node, reads them.
 
-Each task runs its stage as a subprocess ``python -m stvo_map.cli STAGE ...`` (the same code as the
-single command, with its own signal handling and memory; stvo_map.batch explains the choice); its
-output goes to DIR/logs/<name>.<stage>.log.
+Each task runs its stage with the single command's own code in the Ray worker (its imports stay
+warm from one stage to the next; its Ctrl-C handling, exit code and one-line error are the
+command's), or with --isolate as a subprocess ``python -m stvo_map.cli STAGE ...`` (stvo_map.batch
+explains both); its output goes to DIR/logs/<name>.<stage>.log.
 
 Writes DIR/batch.json (atomically): one row per input (status, frames, keyframes, ATE when the
 input has ground truth, seconds per stage, the error of a failed stage) and prints the same table.
@@ -83,6 +84,10 @@ def add_parser(sub) -> None:
     p.add_argument("--memory-per-task", type=float, default=None, metavar="GIB",
                    help="memory declared by each stage task in GiB (default per stage, stvo_map.batch.DEFAULT_MEMORY)")
     p.add_argument("--mvs-size", default="auto", metavar="auto|WxH|N|native", help="as fuse --mvs-size")
+    p.add_argument("--isolate", action="store_true",
+                   help="run each stage as a subprocess of its own (python -m stvo_map.cli STAGE: a Python start-up "
+                        "and the imports per stage, all its memory returned when it ends) instead of in the Ray "
+                        "worker, whose imports stay warm between stages")
     p.set_defaults(func=run, run_actions=add_vo_args(p))
 
 
@@ -174,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
         absolute = str(Path(inp).resolve())  # the tasks run elsewhere (another folder, another node)
         jobs.append([StageJob(name, s, stage_argv(s, absolute, out / name, args), log_path(out, name, s),
                               stop_file=str(out / LOG_DIR / STOP_FILE), cwd=os.getcwd(), cpus=args.cpus_per_task,
-                              memory=int(args.memory_per_task * GIB) if args.memory_per_task else DEFAULT_MEMORY[s])
+                              memory=int(args.memory_per_task * GIB) if args.memory_per_task else DEFAULT_MEMORY[s],
+                              isolated=args.isolate)
                      for s in stages])
     t0 = time.perf_counter()
     print(f"stvo-map batch: {len(jobs)} inputs x {len(stages)} stages ({','.join(stages)}) on "

@@ -20,7 +20,7 @@ bench_runs.csv (every run), bench_ate.png (bar chart). Ctrl-C stops after the cu
 and still writes the tables of the runs finished so far (exit code 130).
 
 With --ray (or --jobs N) the VO runs go side by side as Ray tasks, each an ``stvo-map run``
-subprocess with one CPU, on a local Ray or the cluster at --ray ADDRESS (see ``stvo-map batch
+with one CPU in a Ray worker (imports warm from one run to the next), on a local Ray or the cluster at --ray ADDRESS (see ``stvo-map batch
 --help`` and docs/batch.md: on a cluster OUT and ROOT must be on a shared filesystem); they are
 scored in the same order, so the tables are those of the sequential benchmark.
 """
