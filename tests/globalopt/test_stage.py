@@ -126,3 +126,23 @@ def test_cut_frames_and_segments():
     assert segment_of(np.array([0, 1, 4, 6, 7]), cuts).tolist() == [0, 0, 1, 1, 2]
     assert cut_frames(None).tolist() == [] and cut_frames({"breaks": []}).tolist() == []
     assert np.allclose(sim3.inverse(sim3.make(np.eye(3), [1, 2, 3], 2.0)) @ sim3.make(np.eye(3), [1, 2, 3], 2.0), np.eye(4))
+
+
+def test_revisit_pairs():
+    """Loop candidates: a straight drive has none; a circle has them only where it closes, within the
+    viewing-angle bound; across a cut every pair is one."""
+    from stvo.globalopt.stage import revisit_pairs
+
+    cfg = GlobalOptConfig()
+    line = np.tile(np.eye(4), (30, 1, 1))
+    line[:, 2, 3] = np.arange(30.0)
+    assert not revisit_pairs(line, np.zeros(30, np.int64), cfg).any()
+    circle = circle_poses(36, 1.0, np.zeros(3))
+    E = revisit_pairs(circle, np.zeros(36, np.int64), cfg)
+    assert E[0, 35] and E[1, 34] and not E[0, 18] and not E[0, 5]  # closure yes; opposite side, neighbours no
+    i, j = np.nonzero(E)
+    d = np.minimum(np.abs(i - j), 36 - np.abs(i - j)) * 10.0  # degrees apart on the circle = view angle
+    assert np.all(d <= cfg.max_view_angle_deg + 1e-6)
+    seg = (np.arange(30) >= 15).astype(np.int64)
+    E2 = revisit_pairs(line, seg, cfg)
+    assert E2[0, 29] and E2[14, 15] and not E2[0, 14]
