@@ -5,7 +5,9 @@ For every capture folder given (default: every folder under ``../shared/data/cap
 ``../shared/data/7scenes/`` next to the project), in one process on this machine:
 
 1. ``stvo-map all INPUT --out OUT/<name>/stvo`` with default settings (``--all-args`` adds options);
-   wall time of each stage (run, fuse, render), frames posed, tracking breaks (run.json);
+   wall time of each stage (run, fuse, render; ``global_opt``: the global optimization's share of
+   run), frames posed, tracking breaks (run.json); when the global optimization ran, a second row
+   scores the VO's own poses (``trajectory_vo_tum.txt``, what ``--no-global-opt`` gives);
 2. COLMAP on the same frames at their native size (pycolmap, CPU, SIFT, sequential matching with
    overlap 10): the incremental mapper and, where this pycolmap has it, the global mapper
    (``pycolmap.global_mapping``, GLOMAP), each from the camera the run started from, refined as
@@ -158,6 +160,8 @@ def run_stvo(inp: Path, gt_file: Path | None, out: Path, max_frames: int | None,
     if rc != 0 or info is None:
         rec["error"] = f"exit code {rc}"
         return rec
+    if info.get("global_opt"):  # the global optimization's share of run (stvo.globalopt)
+        rec["stages_s"]["global_opt"] = info["seconds"]["global_opt"]
     t, T = read_trajectory(RunDir(out).trajectory)
     rec.update(frames=info["inputs"]["frames_selected"], posed=int(np.isfinite(T[:, 0, 3]).sum()),
                keyframes=info["keyframes"], working_size=info["inputs"]["working_size"],
@@ -252,6 +256,15 @@ def main(argv: list[str] | None = None) -> int:
             rec["scores"] = trajectory_scores(*rec.pop("trajectory"), ref_t, ref_T)
             rec["map"] = map_scores(out / name / "stvo", inp)
         records.append(rec)
+        vo_file = RunDir(out / name / "stvo").trajectory_vo
+        if "scores" in rec and vo_file.is_file():  # the VO's poses before the global optimization: what
+            # --no-global-opt writes (the same VO, the stage left out)
+            from stvo.data import read_trajectory
+
+            t_vo, T_vo = read_trajectory(vo_file)
+            records.append({"capture": name, "method": "VO poses before global opt", "frames": rec["frames"],
+                            "posed": rec["posed"], "breaks": rec["breaks"],
+                            "scores": trajectory_scores(t_vo, T_vo, ref_t, ref_T)})
         if a.skip_colmap or "native_intrinsics" not in rec:
             continue
         for mapper in mappers:

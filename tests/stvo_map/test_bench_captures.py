@@ -36,10 +36,14 @@ def test_bench_captures_on_a_tiny_synthetic_capture(tmp_path, monkeypatch):
     assert bench.main([str(cap), "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "bench_captures.json").read_text())
     recs = {r["method"]: r for r in doc["records"]}
-    assert set(recs) == {"stvo-map all", "COLMAP incremental", "COLMAP global"}
+    # the VO's own poses (trajectory_vo_tum.txt) are scored too: the global optimization ran
+    assert set(recs) == {"stvo-map all", "VO poses before global opt", "COLMAP incremental", "COLMAP global"}
     vo = recs["stvo-map all"]
     assert vo["rc"] == 0 and vo["posed"] == vo["frames"] == 12 and vo["breaks"] == 0
-    assert set(vo["stages_s"]) == {"run", "fuse", "render"} and all(v > 0 for v in vo["stages_s"].values())
+    assert set(vo["stages_s"]) == {"run", "fuse", "render", "global_opt"} and all(v > 0 for v in vo["stages_s"].values())
+    run_info = json.loads((out / "synth_room" / "stvo" / "run.json").read_text())
+    if run_info["global_opt"]["loops"] == 0:  # nothing to close in 12 frames: the same poses, the same scores
+        assert recs["VO poses before global opt"]["scores"]["ate_m"] == pytest.approx(vo["scores"]["ate_m"], abs=1e-9)
     assert vo["resize"] == "auto -> native 160x120"
     for r in recs.values():
         s = r["scores"]
@@ -47,7 +51,7 @@ def test_bench_captures_on_a_tiny_synthetic_capture(tmp_path, monkeypatch):
         assert math.isfinite(s["ate_m"]) and s["ate_pct_extent"] < 10.0  # a few % of the room-sized extent
         assert math.isclose(s["ate_pct_extent"], 100 * s["ate_m"] / s["extent_m"])
         assert 0 <= s["rre_median_deg"] < 2.0
-        assert r["wall_s"] > 0
+        assert r.get("wall_s", 1.0) > 0  # (the VO-poses row has no run of its own)
     assert {"features", "matching", "mapping"} <= set(recs["COLMAP incremental"]["stages_s"])
     m = vo["map"]  # the capture has depth ground truth
     assert m is not None and math.isfinite(m["accuracy_m"]) and 0 < m["fscore"] <= 1
