@@ -64,7 +64,7 @@ LIBRARIES = {
     "keyframe_depth": ("stvo_map", "stvo_map.mvs", "views, sweep, planes,\nuncertainty"),
     "fusion": ("stvo_map", "stvo_map.fusion", "tsdf, map_size,\ndepth_prior"),
     "exports": ("stvo_map", "stvo_map.export", "mesh (PLY/GLB/OBJ),\ncolmap, nerfstudio"),
-    "checks": ("stvo_map", "stvo_map.colmap", "sfm (pycolmap),\ncheck; stvo.eval (evo)"),
+    "checks": ("stvo_map", "stvo_map.colmap", "driver (pycolmap), sfm,\ncheck; stvo.eval (evo)"),
     "report": ("viewers", "viewers", "run_render, map_render,\nreport, flythrough"),
 }
 # the files each stage writes into the run folder (right column; names from stvo.io.run_dir)

@@ -1,4 +1,5 @@
-"""COLMAP structure-from-motion through pycolmap.
+"""COLMAP structure-from-motion through pycolmap, one driver (:mod:`.driver`: cameras, pycolmap's
+incremental pipeline options, mapping, the largest model) for:
 
 * :mod:`.sfm`: SIFT, sequential matching and incremental mapping on frames with a known, fixed
   camera (the peer of ``colmap-check``, ``bench_vo --vs-colmap`` and ``bench_captures``);

@@ -14,7 +14,6 @@ Example:
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import sys
@@ -22,31 +21,24 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable
 
 import numpy as np
 
 from stvo.errors import InputError
 from stvo.utils.interrupt import check_stop
-from stvo_map.export.colmap import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
 from stvo.geom.pinhole import invert_poses
+from stvo_map.colmap.driver import (MIN_MODEL_SIZE, MIN_REGISTERED, colmap_log_level, incremental_options,
+                                    largest_first, map_incremental, model_camera, reader_options)
+from stvo_map.export.colmap import IMAGE_NAME_FORMAT
 
 # COLMAP sequential matching: each image is matched with its next OVERLAP images (brief; COLMAP's
 # default is also 10).
 DEFAULT_OVERLAP = 10
 # COLMAP's default SIFT feature budget per image (SiftExtractionOptions.max_num_features).
 DEFAULT_MAX_FEATURES = 8192
-# Fewest registered images that make a trajectory comparable: 3 non-collinear positions fix a Sim(3)
-# (same rule as stvo.eval.ate.MIN_MATCHED).
-MIN_REGISTERED = 3
-# Fewest input frames worth running SfM on (same reason).
-MIN_FRAMES = 3
-# Keep COLMAP models from this size on (COLMAP's default is 10, which would drop every model of a
-# short sequence; the largest model is taken anyway).
-MIN_MODEL_SIZE = MIN_REGISTERED
-# glog level while COLMAP runs: 3 = fatal only (docs/library_notes.md: 2 = errors; 3 also hides COLMAP's
-# "Failed to create any sparse model", which the result reports itself).
-COLMAP_LOG_LEVEL = 3
+# Fewest input frames worth running SfM on (as many as registered images make a trajectory comparable).
+MIN_FRAMES = MIN_REGISTERED
 # Image file names of the frames given to COLMAP: the frame's number in the raw input (the same names
 # as the keyframe COLMAP export, stvo_map.export.colmap.image_names).
 NAME_FORMAT = IMAGE_NAME_FORMAT
@@ -163,18 +155,6 @@ class SfmResult:
         }
 
 
-@contextlib.contextmanager
-def _colmap_log_level(level: int) -> Iterator[None]:
-    import pycolmap
-
-    old = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = level
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = old
-
-
 def _frames_to_folder(frames: Iterable, folder: Path, progress: bool, total: int | None):
     """Write the frames as PNGs; returns names, timestamps, intrinsics (4,), (W, H)."""
     import cv2
@@ -273,19 +253,7 @@ def run_sfm(
         if len(names) < MIN_FRAMES:
             raise InputError(f"colmap-check: {len(names)} frames selected; COLMAP needs at least {MIN_FRAMES}")
 
-        fx, fy, cx, cy = K
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = cfg.camera_model
-        if cfg.camera_model == "PINHOLE":
-            params = (fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET)
-        elif cfg.camera_model == "SIMPLE_PINHOLE":
-            params = (0.5 * (fx + fy), cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET)
-        elif cfg.camera_model == "SIMPLE_RADIAL":
-            params = (0.5 * (fx + fy), cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET, 0.0)
-        else:
-            raise InputError(f"colmap: camera model must be PINHOLE, SIMPLE_PINHOLE or SIMPLE_RADIAL, "
-                             f"got {cfg.camera_model!r}")
-        reader.camera_params = ",".join(repr(float(v)) for v in params)
+        reader = reader_options(cfg.camera_model, K)  # the known camera (the prior when refined)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.use_gpu = False
         extraction.num_threads = cfg.num_threads
@@ -298,21 +266,14 @@ def run_sfm(
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.overlap
         pairing.loop_detection = cfg.loop_detection
-        pipeline = pycolmap.IncrementalPipelineOptions()
-        pipeline.ba_refine_focal_length = cfg.refine_intrinsics
-        pipeline.ba_refine_principal_point = False  # COLMAP's default: ill-conditioned from video
-        pipeline.ba_refine_extra_params = cfg.refine_intrinsics
-        pipeline.mapper.abs_pose_refine_focal_length = cfg.refine_intrinsics
-        pipeline.mapper.abs_pose_refine_extra_params = cfg.refine_intrinsics
+        pipeline = incremental_options(cfg.refine_intrinsics, cfg.refine_intrinsics, cfg.num_threads, cfg.seed,
+                                       min_model_size=cfg.min_model_size)
         pipeline.min_num_matches = cfg.min_num_matches
         if cfg.init_min_tri_angle is not None:
             pipeline.mapper.init_min_tri_angle = cfg.init_min_tri_angle
-        pipeline.min_model_size = cfg.min_model_size
-        pipeline.num_threads = cfg.num_threads
-        pipeline.random_seed = cfg.seed
         pipeline.max_runtime_seconds = int(cfg.max_runtime_seconds)
 
-        with _colmap_log_level(COLMAP_LOG_LEVEL):
+        with colmap_log_level():
             t = time.perf_counter()
             if progress:
                 print(f"colmap: SIFT features of {len(names)} images ...", file=sys.stderr)
@@ -332,12 +293,9 @@ def run_sfm(
                        file=sys.stderr, dynamic_ncols=True)
             try:
                 if cfg.mapper == "global":
-                    recs = pycolmap.global_mapping(db, img_dir, sparse, options=_global_options(cfg))
+                    recs = largest_first(pycolmap.global_mapping(db, img_dir, sparse, options=_global_options(cfg)))
                 else:  # the callback fires once per image registered after the initial pair
-                    recs = pycolmap.incremental_mapping(db, img_dir, sparse, options=pipeline,
-                                                        next_image_callback=lambda: bar.update(1))
-                recs = list(recs.values()) if isinstance(recs, dict) else list(recs)
-                recs.sort(key=lambda r: r.num_reg_images(), reverse=True)
+                    recs = map_incremental(db, img_dir, sparse, pipeline, next_image_callback=lambda: bar.update(1))
                 if recs:
                     bar.n = recs[0].num_reg_images()
                     bar.set_postfix(models=len(recs))
@@ -375,8 +333,7 @@ def run_sfm(
             seconds={k: round(v, 3) for k, v in seconds.items()},
             reconstruction=best,
             camera_model=cfg.camera_model,
-            camera_params=(np.asarray(next(iter(best.cameras.values())).params, np.float64).copy()
-                           if best is not None and len(best.cameras) else None),
+            camera_params=model_camera(best),
         )
     finally:
         if own_tmp:

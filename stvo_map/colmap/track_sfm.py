@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
+from stvo_map.colmap.driver import colmap_log_level, incremental_options, map_incremental, model_camera, reader_options
+from stvo_map.colmap.sfm import DEFAULT_OVERLAP
 from stvo_map.export.colmap import COLMAP_PIXEL_OFFSET, IMAGE_NAME_FORMAT
-from stvo_map.colmap.sfm import COLMAP_LOG_LEVEL, DEFAULT_OVERLAP, MIN_MODEL_SIZE, _colmap_log_level
 from stvo.vo.klt import Tracks
 
 # Fewest shared tracks for a pair of images to be matched (COLMAP's min_num_matches default, 15).
@@ -165,8 +166,7 @@ class TrackSfm:
         if not new:
             return
         frames = sorted({k for p in new for k in p})
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "SIMPLE_PINHOLE"  # no parameters given: no prior focal length, uncalibrated
+        reader = reader_options("SIMPLE_PINHOLE")  # no parameters given: no prior focal length, uncalibrated
         path, ids = self._database(frames, reader)
         db = pycolmap.Database.open(path)
         try:
@@ -198,15 +198,10 @@ class TrackSfm:
         res = TrackSfmResult(n_frames=len(kf), prior_focal=f0)
         t0 = time.perf_counter()
         try:
-            with _colmap_log_level(COLMAP_LOG_LEVEL):
+            with colmap_log_level():
                 pairs = self.pairs(kf)
                 self._verify(pairs)
-                params = [f0, float(prior[2]) + COLMAP_PIXEL_OFFSET, float(prior[3]) + COLMAP_PIXEL_OFFSET]
-                if camera_model == "SIMPLE_RADIAL":
-                    params.append(0.0)
-                reader = pycolmap.ImageReaderOptions()
-                reader.camera_model = camera_model
-                reader.camera_params = ",".join(repr(v) for v in params)
+                reader = reader_options(camera_model, prior)  # f = the mean of fx, fy; k = 0
                 path, ids = self._database(kf, reader)
                 db = pycolmap.Database.open(path)
                 try:
@@ -217,28 +212,17 @@ class TrackSfm:
                             db.write_two_view_geometry(ids[a], ids[b], geometry)
                 finally:
                     db.close()
-                opt = pycolmap.IncrementalPipelineOptions()
-                opt.ba_refine_focal_length = True
-                opt.ba_refine_principal_point = False  # COLMAP's default: ill-conditioned from a video
-                opt.ba_refine_extra_params = camera_model == "SIMPLE_RADIAL"
-                opt.mapper.abs_pose_refine_focal_length = True
-                opt.mapper.abs_pose_refine_extra_params = camera_model == "SIMPLE_RADIAL"
-                opt.min_model_size = MIN_MODEL_SIZE
-                opt.num_threads = self.num_threads
-                opt.random_seed = self.seed
+                opt = incremental_options(True, camera_model == "SIMPLE_RADIAL", self.num_threads, self.seed)
                 opt.extract_colors = False  # the points' colours are not used (COLMAP would read every image)
                 sparse = self._work / f"sparse_{self._n_db}"
                 sparse.mkdir()
-                recs = pycolmap.incremental_mapping(path, self._img_dir, sparse, options=opt)
-            recs = list(recs.values()) if isinstance(recs, dict) else list(recs)
-            recs.sort(key=lambda r: r.num_reg_images(), reverse=True)
+                recs = map_incremental(path, self._img_dir, sparse, opt)
             res.model_sizes = [int(r.num_reg_images()) for r in recs]
             if recs:
                 best = recs[0]
                 res.n_registered = int(best.num_reg_images())
                 res.n_points3D = int(best.num_points3D())
-                if len(best.cameras):
-                    res.camera_params = np.asarray(next(iter(best.cameras.values())).params, np.float64).copy()
+                res.camera_params = model_camera(best)
                 if res.n_points3D:
                     res.mean_reprojection_error = float(best.compute_mean_reprojection_error())
                 res.reconstruction = best
@@ -275,7 +259,7 @@ class TrackSfm:
         for image_id in rec.reg_image_ids():
             config.add_image(image_id)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
-        with _colmap_log_level(COLMAP_LOG_LEVEL):
+        with colmap_log_level():
             pycolmap.create_default_bundle_adjuster(opt, config, rec).solve()
         rec.update_point_3d_errors()  # the points' stored errors are the pinhole's until recomputed
         res.n_registered = int(rec.num_reg_images())
