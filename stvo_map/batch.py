@@ -277,12 +277,13 @@ def run_stage_in_worker(job: StageJob, module: str) -> StageResult:
                     rc = int(main(list(job.argv)) or 0)
                 except SystemExit as e:  # argparse: usage errors exit 2 after printing the message
                     rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
-                except KeyboardInterrupt:  # a Ctrl-C outside the command's own policy (before / after it)
-                    rc = EXIT_SIGINT
                 finally:
                     stop_watch.set()
                     watcher.join()
+        except KeyboardInterrupt:  # a Ctrl-C outside the command's own policy (before / after it)
+            rc = EXIT_SIGINT if rc is None else rc
         finally:
+            stop_watch.set()  # (again: an interrupt may have cut the block above short)
             os.chdir(cwd)
             restore()
         seconds = time.perf_counter() - t0
