@@ -51,9 +51,9 @@ STAGE_TEXT = {
     "global_optimization": ("stvo", "loop closure, relocalization,\nSim(3) pose graph, global BA"),
     "keyframe_depth": ("stvo_map", "multi-view stereo per keyframe\n(plane sweep, consistency, fill)"),
     "fusion": ("stvo_map", "consistency filter, TSDF (Open3D),\nmarching cubes, point cloud"),
-    "exports": ("stvo_map", "COLMAP model, nerfstudio dataset;\nmap.json"),
+    "exports": ("stvo_map", "COLMAP model, nerfstudio dataset;\n" + rd.MAP_JSON),
     "checks": ("stvo_map", "COLMAP SfM on the same frames,\nATE of the VO against it"),
-    "report": ("viewers", "map, trajectory against the ground\ntruth, depths, fly-through, report.html"),
+    "report": ("viewers", "map, trajectory against the ground\ntruth, depths, fly-through, " + rd.REPORT_FILE),
 }
 # the library each stage runs (left column): (package colour, module, detail)
 LIBRARIES = {

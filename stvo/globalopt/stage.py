@@ -221,8 +221,11 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     out_T = np.einsum("nij,njk->nik", new_T[ref], rel)
     out_T[fidx] = new_T
 
-    kf = replace(keyframes, T_wc=new_T, disps=(keyframes.disps / s_kf[:, None, None]).astype(np.float32),
-                 disps_up=(keyframes.disps_up / s_kf[:, None, None]).astype(np.float32))
+    if kept:
+        kf = replace(keyframes, T_wc=new_T, disps=(keyframes.disps / s_kf[:, None, None]).astype(np.float32),
+                     disps_up=(keyframes.disps_up / s_kf[:, None, None]).astype(np.float32))
+    else:  # nothing verified: the VO's poses and depths exactly as they came (no float round trip)
+        kf, out_T, s_kf = keyframes, T_wc.copy(), np.ones(K)
     seconds["total"] = time.perf_counter() - t0
     n_final = int(comp.max()) + 1
     loops = [p for p in kept if seg[p.i] == seg[p.j]]
