@@ -44,9 +44,16 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     Returns:
         (H, W, 3) points ``[(u - cx) z / fx, (v - cy) z / fy, z]``.
     """
-    fx, fy, cx, cy = np.asarray(intrinsics, dtype=np.float64).reshape(4)
     z = np.asarray(depth, dtype=np.float64)
     u, v = pixel_grid(*z.shape)
+    return backproject_pixels(u, v, z, intrinsics)
+
+
+def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Camera-frame points of given pixels: ``u, v, z`` (...) and ``intrinsics`` (4,) fx fy cx cy ->
+    (..., 3) ``[(u - cx) z / fx, (v - cy) z / fy, z]``."""
+    fx, fy, cx, cy = np.asarray(intrinsics, dtype=np.float64).reshape(4)
+    z = np.asarray(z, dtype=np.float64)
     return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1)
 
 

@@ -19,7 +19,8 @@ import numpy as np
 from stvo.geom.point_ba import RelativePosePrior, point_ba_vce
 from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
-from stvo.globalopt.features import Features, backproject
+from stvo.geom.pinhole import backproject_pixels, project
+from stvo.globalopt.features import Features
 from stvo.globalopt.segments import UnionFind
 from stvo.globalopt.verify import PairEstimate, verify_pair
 
@@ -85,19 +86,16 @@ def global_bundle_adjust(keyframes, feats: list[Features], T_wc: np.ndarray, s_k
     P = int(p_obs.max()) + 1
     # each point from its first observation with a depth
     X = np.full((P, 3), np.nan)
-    has = depth > 0
-    order = np.nonzero(has)[0]
-    first = {}
-    for m in order:
-        first.setdefault(int(p_obs[m]), m)
-    for p, m in first.items():
-        xc = backproject(uv[m:m + 1], depth[m:m + 1], intr)[0]
-        X[p] = T_wc[f_obs[m], :3, :3] @ xc + T_wc[f_obs[m], :3, 3]
+    order = np.nonzero(depth > 0)[0]
+    pts, at = np.unique(p_obs[order], return_index=True)
+    m = order[at]  # each point's first observation with a depth
+    xc = backproject_pixels(uv[m, 0], uv[m, 1], depth[m], intr)
+    X[pts] = np.einsum("mij,mj->mi", T_wc[f_obs[m], :3, :3], xc) + T_wc[f_obs[m], :3, 3]
     T_cw = sim3.inverse(T_wc)
     Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], np.nan_to_num(X[p_obs])) + T_cw[f_obs, :3, 3]
-    z = Xc[:, 2]
-    proj = np.stack([intr[0] * Xc[:, 0] / np.where(z > 0, z, 1) + intr[2], intr[1] * Xc[:, 1] / np.where(z > 0, z, 1) + intr[3]], 1)
-    bad_obs = ~np.isfinite(X[p_obs, 0]) | (z <= 0) | (np.linalg.norm(proj - uv, axis=1) > MAX_INITIAL_REPROJECTION_PX)
+    u, v, z = project(Xc, intr)
+    err = np.hypot(u - uv[:, 0], v - uv[:, 1])  # nan behind the camera, caught by z <= 0
+    bad_obs = ~np.isfinite(X[p_obs, 0]) | (z <= 0) | (err > MAX_INITIAL_REPROJECTION_PX)
     bad_pts = np.unique(p_obs[bad_obs])
     keep = ~np.isin(p_obs, bad_pts)
     n_per = np.bincount(p_obs[keep], minlength=P)

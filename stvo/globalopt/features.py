@@ -82,8 +82,3 @@ def match(a: Features, b: Features, ratio: float) -> np.ndarray:
     keep = ok_ba[ib] & (ba[ib] == ia)
     return np.stack([ia[keep], ib[keep]], 1).astype(np.int64)
 
-
-def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
-    """(M, 2) pixels with (M,) depths -> (M, 3) camera-frame points (``intrinsics`` fx fy cx cy)."""
-    fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
-    return np.stack([(uv[:, 0] - cx) / fx * depth, (uv[:, 1] - cy) / fy * depth, depth], 1)

@@ -95,8 +95,7 @@ def revisit_pairs(X: np.ndarray, seg: np.ndarray, cfg: GlobalOptConfig) -> np.nd
     cum_p = np.concatenate([[0.0], np.cumsum(step)])
     path = np.abs(cum_p[:, None] - cum_p[None])
     dist = np.linalg.norm(c[:, None] - c[None], axis=2)
-    tr = R.reshape(K, 9) @ R.reshape(K, 9).T  # trace(R_a^T R_b)
-    direct = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+    direct = sim3.angle_deg(np.einsum("aji,bjk->abik", R, R))  # (K, K) angle of R_a^T R_b
     idx = np.arange(K)
     far = np.abs(idx[:, None] - idx[None]) >= cfg.temporal_exclude
     revisit = path > cfg.revisit_path_ratio * dist

@@ -18,7 +18,8 @@ import numpy as np
 
 from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
-from stvo.globalopt.features import Features, backproject, match
+from stvo.geom.pinhole import backproject_pixels
+from stvo.globalopt.features import Features, match
 
 # poselib RANSAC: iterations at least / at most, and the success probability (poselib's defaults are
 # 1000 / 100000 / 0.9999; PnP's 3-point samples need few iterations at the inlier ratios accepted).
@@ -68,7 +69,8 @@ def _one_way(fa: Features, fb: Features, m: np.ndarray, intr_a, intr_b, size, cf
     if has.sum() < cfg.min_inliers:
         return None
     mm = m[has]
-    X = backproject(fa.uv[mm[:, 0]], fa.depth[mm[:, 0]], intr_a)
+    uv_a = fa.uv[mm[:, 0]]
+    X = backproject_pixels(uv_a[:, 0], uv_a[:, 1], fa.depth[mm[:, 0]], intr_a)
     uv = fb.uv[mm[:, 1]]
     pose, info = poselib.estimate_absolute_pose(
         uv, X, _camera(intr_b, size),
