@@ -171,6 +171,28 @@ class FrameSource(ABC):
     def __len__(self) -> int:
         return len(self._indices)
 
+    # -- another order of the selected frames (image folders: ``run --order retrieval``) ----------
+    _stream_times: np.ndarray | None = None  # (N,) timestamps the frames carry after reorder(), else None
+
+    def reorder(self, order) -> None:
+        """Yield the selected frames in ``order``: ``(N,)`` a permutation of ``0 .. len - 1`` (positions
+        in the current selection). Frame ``i`` is then the frame that was at ``order[i]``; its
+        ``timestamp`` is the ``i``-th smallest of the selection's timestamps (the odometry needs them
+        increasing, and interpolates poses in time), while :attr:`timestamps`, :attr:`source_indices`
+        and the ground truth keep each frame's own time (:attr:`stream_timestamps`: the frames' times)."""
+        order = np.asarray(order, np.int64).reshape(-1)
+        if not np.array_equal(np.sort(order), np.arange(len(self))):
+            raise ValueError(f"reorder: not a permutation of 0..{len(self) - 1}")
+        own = self.raw_timestamps[self._indices]
+        self._indices = self._indices[order]
+        self._stream_times = np.sort(own)
+        self._held = {} if self._holds else None  # held images are keyed by the old positions
+
+    @property
+    def stream_timestamps(self) -> np.ndarray:
+        """``(N,)`` the timestamps the frames carry (:attr:`timestamps` unless :meth:`reorder` ran)."""
+        return self.timestamps if self._stream_times is None else self._stream_times.copy()
+
     def _make_frame(self, i: int, raw: int, raw_image: np.ndarray | None, image: np.ndarray | None = None) -> Frame:
         """The frame of raw image ``raw_image``, or of the already preprocessed ``image``."""
         T = None
@@ -181,7 +203,7 @@ class FrameSource(ABC):
             d = self._load_depth(raw)
             depth = None if d is None else self._pre.depth(d)
         return Frame(
-            timestamp=float(self.raw_timestamps[raw]),
+            timestamp=float(self.raw_timestamps[raw] if self._stream_times is None else self._stream_times[i]),
             image=self._pre.image(raw_image) if image is None else image,
             intrinsics=self.intrinsics,
             T_wc=T,

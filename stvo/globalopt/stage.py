@@ -102,8 +102,25 @@ def revisit_pairs(X: np.ndarray, seg: np.ndarray, cfg: GlobalOptConfig) -> np.nd
     return (seg[:, None] != seg[None]) | (far & revisit & (direct <= cfg.max_view_angle_deg))
 
 
+def extra_keyframe_pairs(frame_index: np.ndarray, pairs: np.ndarray | None, min_apart: int) -> set[tuple[int, int]]:
+    """Keyframe pairs ``(a, b)``, ``a < b``, of given frame pairs ``(P, 2)`` (tracked-stream indices):
+    each frame taken by its nearest keyframe in the stream; pairs fewer than ``min_apart`` keyframes
+    apart are left out (the VO's window measures them already)."""
+    if pairs is None or len(pairs) == 0 or len(frame_index) == 0:
+        return set()
+    f = np.asarray(frame_index, np.int64)
+    p = np.asarray(pairs, np.int64).reshape(-1, 2)
+    k = np.searchsorted(f, p)  # (P, 2) the first keyframe at or after each frame
+    lo, hi = np.clip(k - 1, 0, len(f) - 1), np.clip(k, 0, len(f) - 1)
+    near = np.where(np.abs(f[lo] - p) <= np.abs(f[hi] - p), lo, hi)
+    a, b = near.min(1), near.max(1)
+    keep = b - a >= min_apart
+    return set(zip(a[keep].tolist(), b[keep].tolist()))
+
+
 def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
-                    config: GlobalOptConfig | None = None, progress=None) -> GlobalOptResult:
+                    config: GlobalOptConfig | None = None, progress=None,
+                    extra_pairs: np.ndarray | None = None) -> GlobalOptResult:
     """Loop closure, relocalization and global optimization of one VO run.
 
     Args:
@@ -112,6 +129,10 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
         cuts: tracked-stream indices of the lost frames (:func:`stvo.globalopt.segments.cut_frames`).
         config: :class:`GlobalOptConfig`.
         progress: optional ``progress(step_name, done, total)`` callback.
+        extra_pairs: (P, 2) frame pairs (tracked-stream indices) known to see the same scene (an
+            image folder's verified pairs, :mod:`stvo.globalopt.ordering`): their keyframes are
+            candidates whatever the VO's poses say (:func:`extra_keyframe_pairs`, at least
+            ``temporal_exclude`` keyframes apart).
     Returns:
         :class:`GlobalOptResult` (when there is nothing to do, the inputs unchanged).
     """
@@ -130,7 +151,10 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     X0 = T_wc[fidx].copy()  # (K, 4, 4) camera-to-world, scale 1
     eligible = revisit_pairs(X0, seg, cfg)
     record["eligible_pairs"] = int(np.triu(eligible, 1).sum())
-    if not eligible.any():  # no revisit, no cut: nothing to close
+    extra = extra_keyframe_pairs(fidx, extra_pairs, cfg.temporal_exclude)
+    if extra_pairs is not None:
+        record["extra_pairs"] = len(extra)
+    if not eligible.any() and not extra:  # no revisit, no cut: nothing to close
         record.update({"seconds": {"total": round(time.perf_counter() - t0, 4)}, "candidates": 0, "verified": 0,
                        "loops": 0, "relocalizations": 0, "rejected": 0, "segments": 1, "merged": 0,
                        "segment_spans": [{"keyframes": K, "first_frame": int(fidx.min()), "last_frame": int(fidx.max())}],
@@ -156,6 +180,8 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
             for j in after:
                 if seg[i] != seg[j]:
                     cand.setdefault((int(i), int(j)), float(vec[i] @ vec[j]))
+    for i, j in extra:
+        cand.setdefault((i, j), float(vec[i] @ vec[j]))
     seconds["retrieval"] = time.perf_counter() - t
     record["vocabulary"] = int(len(centres))
     record["candidates"] = len(cand)
