@@ -120,6 +120,23 @@ class STVOMatcherConfig:
     # and fp32 elsewhere. Measured on an AVX512-BF16 CPU, one thread, 24 edges at 15x20: one update
     # 0.36 s fp32, 0.18 s bf16 + channels-last (docs/training.md). Project choice.
     precision: str = "auto"
+    # Where a new edge's first update looks up the correlation: "none" is DROID's (at the flow the
+    # current poses and depths induce; a new keyframe starts at the previous pose, so a large
+    # motion lies outside the lookup's reach); "dis" starts it at the edge's classical DIS flow
+    # (the dis matcher's targets, tracked from the last keyframe), so the network refines that flow
+    # within its correlation radius: RAFT's warm start (Teed & Deng, ECCV 2020, sec. 3.3, the
+    # previous flow as the next one's initialisation). Cells where DIS has no reliable pixel keep
+    # the induced flow.
+    warm_start: str = "none"
+    # How many of a new edge's updates start at its DIS flow (warm_start="dis"); later ones start
+    # at the induced flow (DROID). One: RAFT warm-starts its first iteration only.
+    warm_updates: int = 1
+    # With warm_start="dis", the frontend also takes the dis matcher's schedule (consecutive edges
+    # first at the initialisation, so that the longer edges' DIS search starts at the flow their
+    # first estimate induces; a motion-only pre-alignment of each new keyframe on the edge from the
+    # previous one), which turns the DIS flows into the pose and depth estimate the later updates
+    # start from. False: DROID's schedule (the warm start acts on the lookups only).
+    warm_schedule: bool = True
 
 
 @dataclass
@@ -223,6 +240,10 @@ class VOConfig(DenseConfig):
             raise InputError(f"config: stvo.precision must be auto|bf16|fp32, got '{self.stvo.precision}'")
         if self.stvo.motion_dis_preset not in ("ultrafast", "fast", "medium"):
             raise InputError(f"config: stvo.motion_dis_preset must be ultrafast|fast|medium, got '{self.stvo.motion_dis_preset}'")
+        if self.stvo.warm_start not in ("none", "dis"):
+            raise InputError(f"config: stvo.warm_start must be none|dis, got '{self.stvo.warm_start}'")
+        if int(self.stvo.warm_updates) != self.stvo.warm_updates or self.stvo.warm_updates < 1:
+            raise InputError(f"config: stvo.warm_updates must be an integer >= 1, got {self.stvo.warm_updates}")
         return self
 
     def to_dict(self) -> dict[str, Any]:

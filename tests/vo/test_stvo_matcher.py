@@ -166,3 +166,82 @@ def test_stvo_matcher_initialises_at_termination_with_the_shipped_checkpoint():
     assert any("initialised with them and" in w for w in res.warnings)
     assert len(res.keyframes) > n_kf  # pending frames were promoted
     _check(res, frames)
+
+
+def _warm_matcher(**kw):
+    torch.manual_seed(0)
+    return STVOMatcher(STVOMatcherConfig(allow_random_init=True, weights="", precision="fp32", warm_start="dis", **kw))
+
+
+def test_warm_start_begins_at_the_dis_flow():
+    """``warm_start="dis"``: before any update (the lookup of the first one) a new edge starts at the
+    dis matcher's targets for the same pair, which on a pure shift are the shift; cells without a
+    reliable DIS pixel keep the induced flow; after ``warm_updates`` updates the edge starts at the
+    induced flow again (DROID), and nothing carries gradients."""
+    from stvo.geom.projective import coords_grid
+    from stvo.vo.matchers.dis import DISMatcher
+
+    dx, dy = 12, 4
+    ref, new = _shifted_pair(dx, dy)
+    m = _warm_matcher()
+    data = [m.prepare(ref, 0), m.prepare(new, 1)]
+    ii, jj = torch.tensor([0]), torch.tensor([1])
+    state = m.init_edges(data, ii, jj)
+    coords1 = coords_grid(12, 16)[None].clone()  # identity: the induced flow of a new keyframe at the last pose
+    start, prev = m.start_coords(state, coords1, coords1.clone())
+    dis = DISMatcher(m._warm.cfg)
+    dd = [dis.prepare(ref, 0), dis.prepare(new, 1)]
+    ref_t = dis.init_edges(dd, ii, jj)
+    ok = ref_t["base_weight"].amax(-1) > 0
+    assert ok.float().mean() > 0.5
+    assert torch.equal(start[ok], ref_t["target"][ok]) and torch.equal(start[~ok], coords1[~ok])
+    assert torch.equal(prev, start)  # the motion input's target - coords1 is zero, as on a new DROID edge
+    # the content moves by (-dx, -dy): interior cells start at that flow (1/8 pixels)
+    flow = (start - coords1)[0, 3:-3, 3:-3]
+    assert torch.allclose(flow.mean(dim=(0, 1)), torch.tensor([-dx / 8, -dy / 8]), atol=0.05)
+    out = m.step(state, data, ii, jj, coords1, torch.ones(1, 12, 16), temporal=False)
+    assert int(out.state["warm_left"][0]) == 0
+    again, _ = m.start_coords(out.state, coords1, coords1)
+    assert torch.equal(again, coords1)
+    for t in (out.targets, out.weights, out.state["net"], out.eta):
+        assert not t.requires_grad and t.grad_fn is None
+    assert not any(p.requires_grad for p in m.model.parameters())
+    # without the warm start: the induced flow, and no warm state
+    cold = STVOMatcher(STVOMatcherConfig(allow_random_init=True, weights="", precision="fp32"))
+    cs = cold.init_edges([cold.prepare(ref, 0), cold.prepare(new, 1)], ii, jj)
+    assert "warm_target" not in cs and cold.start_coords(cs, coords1)[0] is coords1
+
+
+def test_warm_start_keeps_the_keyframe_choice_and_takes_the_dis_schedule():
+    """The motion filter measures the same tracked DIS flow with and without the warm start (the
+    same keyframes); the warm start's frontend schedule is the dis matcher's (``warm_schedule``)."""
+    from stvo.vo.matchers.dis import DISMatcher
+
+    ref, new = _shifted_pair(12, 4)
+    _, far = _shifted_pair(20, 6)
+    m, plain = _warm_matcher(), STVOMatcher(STVOMatcherConfig(allow_random_init=True, weights="", motion="dis"))
+    for a in (m, plain):
+        a.kf = a.prepare(ref, 0)
+    got = [m.motion(m.kf, m.prepare(x, k)) for k, x in ((1, new), (2, far))]
+    want = [plain.motion(plain.kf, plain.prepare(x, k)) for k, x in ((1, new), (2, far))]
+    assert got == want
+    assert m.schedule == DISMatcher.schedule and plain.schedule.prealign_iters == 0
+    assert _warm_matcher(warm_schedule=False).schedule == plain.schedule  # the lookups only: DROID's schedule
+    with pytest.raises(InputError, match="warm_start"):
+        preset("default", stvo__warm_start="raft")
+    with pytest.raises(InputError, match="warm_updates"):
+        preset("default", stvo__warm_updates=0)
+
+
+def test_warm_started_stvo_matcher_poses_every_frame():
+    """The warm start end to end (initialisation with consecutive edges first, pre-alignment, the
+    sliding window, the filler's edges from pending frames): every frame posed, all finite."""
+    seq = synthetic("forward", frames=SMOKE_FRAMES, height=96, width=128)
+    m = _warm_matcher()
+    cfg = _untrained_config().override(**SMOKE_ITERS)
+    vo = VisualOdometry(cfg, m, "cpu", intrinsics=seq.intrinsics)
+    for k, (t, im) in enumerate(zip(seq.timestamps, seq.images)):
+        vo.track(Frame(float(t), im, seq.intrinsics, index=k, source_index=k))
+    res = vo.finish()
+    _check(res, SMOKE_FRAMES)
+    assert m._warm.flow_calls > 0

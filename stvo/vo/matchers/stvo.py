@@ -32,8 +32,8 @@ import torch
 from stvo.errors import InputError
 from stvo.geom.projective import coords_grid
 from stvo.net.corr import CorrPyramid
-from stvo.vo.config import STVOMatcherConfig
-from stvo.vo.matchers.base import EdgeState, FrameData, Matcher, MatchStep
+from stvo.vo.config import DISConfig, STVOMatcherConfig
+from stvo.vo.matchers.base import EdgeState, FrameData, FrontendSchedule, Matcher, MatchStep
 from stvo.vo.matchers.dis_motion import TrackedDISMotion
 
 
@@ -41,6 +41,11 @@ from stvo.vo.matchers.dis_motion import TrackedDISMotion
 MAX_CACHED_EDGES = 48
 # Edge-state key of the cached correlation pyramid (its levels side by side, CorrPyramid.volume).
 _CORR_KEY = "corr"
+# Edge-state keys of the warm start (STVOMatcherConfig.warm_start): the DIS targets (E, h, w, 2),
+# the cells where DIS had a reliable pixel (E, h, w) and the warm-started updates left (E,).
+_WARM_TARGET, _WARM_OK, _WARM_LEFT = "warm_target", "warm_ok", "warm_left"
+# Frame-data key of the per-cell texture energy the DIS edge weights need (computed once per frame).
+_DIS_TEX = "dis_tex"
 
 
 def inference_dtype(precision: str, device) -> torch.dtype | None:
@@ -131,6 +136,18 @@ class STVOMatcher(Matcher):
         self._last_frame: tuple[int, np.ndarray] | None = None  # (index, image) for on_keyframe
         # motion filter by tracked DIS flow instead of the network's first update (config.motion)
         self._dis_motion = TrackedDISMotion(self.cfg.motion_dis_preset) if self.cfg.motion == "dis" else None
+        # warm start (config.warm_start): the dis matcher's flows as the first lookups of new edges;
+        # it also tracks the motion filter's flow (the same tracked DIS flow as TrackedDISMotion),
+        # so a keyframe's flow from the previous one is kept for that edge
+        self._warm = None
+        if self.cfg.warm_start == "dis":
+            from stvo.vo.matchers.dis import DISMatcher
+
+            self._warm = DISMatcher(DISConfig(preset=self.cfg.motion_dis_preset), device=self.device)
+            self._dis_motion = None
+            if self.cfg.warm_schedule:
+                self.schedule = FrontendSchedule(init_consecutive_first=DISMatcher.schedule.init_consecutive_first,
+                                                 prealign_iters=DISMatcher.schedule.prealign_iters)
         self.n_prior_keyframes = 0  # keyframes whose SAM depth came from depth_prior
 
     def _autocast(self):
@@ -152,7 +169,7 @@ class STVOMatcher(Matcher):
         if self.depth_prior is not None:
             self._last_frame = (int(frame_index), image)  # the monocular depth is for keyframes only
         data = {"fmap": f.fmaps[0], "net": f.net[0], "inp": f.inp[0], "index": int(frame_index)}
-        if self._dis_motion is not None:
+        if self._dis_motion is not None or self._warm is not None:
             data["gray"] = np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image)
         return data
 
@@ -161,6 +178,8 @@ class STVOMatcher(Matcher):
         """With ``depth_prior``: the keyframe's SAM inverse depth ``sam_disp`` (h, w), once."""
         from stvo.net.depth_anything import sam_disp_from_inverse_depth
 
+        if self._warm is not None:  # keep the keyframe's tracked DIS flow from the previous keyframe
+            self._warm.on_keyframe(data)
         if self.depth_prior is None or "sam_disp" in data:
             return
         if self._last_frame is None or self._last_frame[0] != data["index"]:
@@ -207,6 +226,8 @@ class STVOMatcher(Matcher):
 
         if self._dis_motion is not None:
             return self._dis_motion.measure(ref["gray"], ref["index"], new["gray"], new["index"])
+        if self._warm is not None and self.cfg.motion == "dis":
+            return self._warm.motion(ref, new)
         h, w = ref["fmap"].shape[-2:]
         fmaps = torch.stack([ref["fmap"], new["fmap"]])
         ii, jj = torch.tensor([0], device=self.device), torch.tensor([1], device=self.device)
@@ -232,7 +253,10 @@ class STVOMatcher(Matcher):
         ``net`` (E, 128, h, w): GRU hidden state, the source frame's context. When
         :meth:`caches_volumes`: ``corr`` (E, h*w, S), the edge's all-pairs correlation pyramid
         (``CorrPyramid.volume``: the ``S = sum_l h_l*w_l`` values of its levels side by side),
-        built once here (it depends only on the two frames' features).
+        built once here (it depends only on the two frames' features). With ``warm_start="dis"``:
+        the edges' DIS targets ``warm_target`` (E, h, w, 2) (the dis matcher's, ``init_flow`` and
+        ``fresh`` initialising its search as there), ``warm_ok`` (E, h, w) where DIS had a reliable
+        pixel, ``warm_left`` (E,) the warm-started updates left.
         """
         if ii.numel() == 0:
             return {"net": torch.zeros(0, 1, 1, 1, device=self.device)}
@@ -245,7 +269,35 @@ class STVOMatcher(Matcher):
             pyr = CorrPyramid.from_frames(fmaps, ii.to(self.device), jj.to(self.device),
                                           num_levels=cfg.corr_levels, radius=cfg.corr_radius)
             state[_CORR_KEY] = pyr.volume.view(len(ii), h * w, -1)
+        if self._warm is not None:
+            ds = self._warm.init_edges([self._dis_data(d) for d in data], ii, jj, init_flow=init_flow, fresh=fresh)
+            state[_WARM_TARGET] = ds["target"].to(self.device)
+            state[_WARM_OK] = ds["base_weight"].to(self.device).amax(dim=-1) > 0
+            state[_WARM_LEFT] = torch.full((len(ii),), int(self.cfg.warm_updates), dtype=torch.long, device=self.device)
         return state
+
+    def _dis_data(self, data: FrameData) -> FrameData:
+        """The dis matcher's frame data (grey image, texture energy, index) of a frame's data; the
+        texture is computed once and kept in ``data``."""
+        if _DIS_TEX not in data:
+            data[_DIS_TEX] = self._warm.prepare(data["gray"], data["index"])["tex"]
+        return {"gray": data["gray"], "tex": data[_DIS_TEX], "index": data["index"]}
+
+    @staticmethod
+    def start_coords(state: EdgeState, coords1: torch.Tensor,
+                     target_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Where the next update of each edge starts: ``(coords, target_prev)`` (E, h, w, 2).
+
+        The induced flow ``coords1`` (DROID), except for edges with warm-started updates left
+        (``warm_left`` > 0), whose reliable cells start at their DIS target (with it as the previous
+        target too: the motion input's ``target - coords1`` is zero there, as on a new DROID edge).
+        """
+        if _WARM_LEFT not in state or not bool((state[_WARM_LEFT] > 0).any()):
+            return coords1, target_prev
+        use = (state[_WARM_OK] & (state[_WARM_LEFT] > 0)[:, None, None])[..., None]
+        coords = torch.where(use, state[_WARM_TARGET].to(coords1.dtype), coords1)
+        prev = coords if target_prev is None else torch.where(use, coords, target_prev)
+        return coords, prev
 
     def _lookup(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
                 coords1: torch.Tensor) -> torch.Tensor:
@@ -284,6 +336,7 @@ class STVOMatcher(Matcher):
         N = len(data)
         h, w = coords1.shape[1:3]
         ii_d, jj_d = ii.to(dev), jj.to(dev)
+        coords1, target_prev = self.start_coords(state, coords1, target_prev)
         corr = self._lookup(state, data, ii_d, jj_d, coords1)
         coords0 = coords_grid(h, w, device=dev)
         motion = motion_input(coords0, coords1, coords1 if target_prev is None else target_prev)
@@ -299,6 +352,8 @@ class STVOMatcher(Matcher):
             out = _float_output(out)
         targets = coords1 + out.delta
         new_state = dict(state, net=out.net)
+        if _WARM_LEFT in state:
+            new_state[_WARM_LEFT] = (state[_WARM_LEFT] - 1).clamp(min=0)
         src = out.sources
         return MatchStep(targets=targets, weights=out.weight, state=new_state, eta=out.eta[src], eta_ix=src,
                          upmask=out.upmask[src], slot_states=out.states if temporal else None,
