@@ -120,6 +120,7 @@ class StageResult:
     error: str | None = None
     seconds: float = 0.0
     node: str | None = None
+    started: float | None = None  # when the stage began (seconds since the epoch, the node's clock)
 
     def lets_next_run(self) -> bool:
         return self.rc is not None and self.rc in CONTINUE_CODES.get(self.stage, (0,))
@@ -171,7 +172,8 @@ def run_stage(job: StageJob, command: list[str], previous: StageResult | None = 
     return run_stage_in_worker(job, command[-1])
 
 
-def _result_of(job: StageJob, rc: int, text: str, sent: int, seconds: float, shown: str) -> StageResult:
+def _result_of(job: StageJob, rc: int, text: str, sent: int, seconds: float, shown: str,
+               started: float | None = None) -> StageResult:
     """The stage's :class:`StageResult` from its exit code and output; its log written."""
     with contextlib.suppress(OSError):
         write_text_atomic(job.log, f"$ {shown}\n{text}\n[exit code {rc}]\n")
@@ -181,7 +183,8 @@ def _result_of(job: StageJob, rc: int, text: str, sent: int, seconds: float, sho
         status, error = "interrupted", "stopped by Ctrl-C" if rc == EXIT_SIGINT else f"stopped (exit code {rc})"
     else:
         status, error = "failed", error_line(text, job.stage, rc)
-    return StageResult(job.input_name, job.stage, status, rc=rc, error=error, seconds=seconds, node=os.uname().nodename)
+    return StageResult(job.input_name, job.stage, status, rc=rc, error=error, seconds=seconds, node=os.uname().nodename,
+                       started=started)
 
 
 def task_threads(job: StageJob) -> int:
@@ -264,7 +267,7 @@ def run_stage_in_worker(job: StageJob, module: str) -> StageResult:
                 _thread.interrupt_main(signal.SIGINT)
 
     cwd = os.getcwd()
-    t0 = time.perf_counter()
+    started, t0 = time.time(), time.perf_counter()
     with tempfile.TemporaryFile("w+b") as out:
         watcher = threading.Thread(target=watch, name="stvo-stop-watch", daemon=True)
         rc = None
@@ -291,7 +294,7 @@ def run_stage_in_worker(job: StageJob, module: str) -> StageResult:
         text = out.read().decode("utf-8", errors="replace")
     _return_memory()
     shown = " ".join(["python -m", module, *job.argv]) + " (in the Ray worker)"
-    return _result_of(job, rc, text, sent["n"], seconds, shown)
+    return _result_of(job, rc, text, sent["n"], seconds, shown, started)
 
 
 def _set_threads(n: int) -> Callable[[], None]:
@@ -324,7 +327,7 @@ def run_stage_subprocess(job: StageJob, command: list[str]) -> StageResult:
     (which aborts it), and the stage's exit code is returned as usual.
     """
     env = dict(os.environ, OMP_NUM_THREADS=str(task_threads(job)))
-    t0 = time.perf_counter()
+    started, t0 = time.time(), time.perf_counter()
     with tempfile.TemporaryFile("w+") as out:
         proc = subprocess.Popen([*command, *job.argv], stdout=out, stderr=subprocess.STDOUT, env=env,
                                 cwd=job.cwd if job.cwd and os.path.isdir(job.cwd) else None,
@@ -344,7 +347,7 @@ def run_stage_subprocess(job: StageJob, command: list[str]) -> StageResult:
         seconds = time.perf_counter() - t0
         out.seek(0)
         text = out.read()
-    return _result_of(job, rc, text, sent, seconds, " ".join([*command, *job.argv]))
+    return _result_of(job, rc, text, sent, seconds, " ".join([*command, *job.argv]), started)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,6 +383,70 @@ def start_ray(opt: RayOptions):
     else:
         ray.init(num_cpus=opt.num_cpus or os.cpu_count() or 1, object_store_memory=OBJECT_STORE_BYTES, **kwargs)
     return ray
+
+
+class _DropThreadNote:
+    """Logging filter: Ray's note that it set no SIGTERM handler (ray.init off the main thread, on
+    purpose: the command line's interrupt policy keeps its handlers)."""
+
+    @staticmethod
+    def filter(record) -> bool:
+        return "SIGTERM handler is not set" not in record.getMessage()
+
+
+class RayStart:
+    """:func:`start_ray` in a background thread, begun at once: the driver's own start-up (its
+    imports, reading the inputs, planning the tasks) runs while the local Ray's processes start,
+    instead of after them. ``ray.init`` off the main thread leaves the process's signal handlers
+    alone. :meth:`get` waits for Ray; :meth:`shutdown_soon` stops it in the background (while the
+    driver writes its tables) and :meth:`close` waits for that.
+
+    The same thread starts and stops Ray and lives in between: the local Ray's processes die with
+    the thread that started them (Ray ties them to it with Linux's parent-death signal, which
+    follows the starting thread, not the process)."""
+
+    def __init__(self, opt: RayOptions):
+        import logging
+        import threading
+
+        logging.getLogger("ray._private.worker").addFilter(_DropThreadNote)
+        self._ray = None
+        self._error: BaseException | None = None
+        self._up = threading.Event()
+        self._stop = threading.Event()
+        self.seconds: float | None = None  # how long joining Ray took
+        self._thread = threading.Thread(target=self._life, args=(opt,), name="stvo-ray", daemon=True)
+        self._thread.start()
+
+    def _life(self, opt: RayOptions) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._ray = start_ray(opt)
+        except BaseException as e:  # handed to the main thread by get()
+            self._error = e
+        self.seconds = time.perf_counter() - t0
+        self._up.set()
+        if self._ray is None:
+            return
+        self._stop.wait()
+        self._ray.shutdown()
+
+    def get(self):
+        """The ``ray`` module once Ray is up (or the error that stopped it)."""
+        while not self._up.wait(POLL_S):  # (a wait with a timeout lets the main thread take Ctrl-C)
+            pass
+        if self._error is not None:
+            raise self._error
+        return self._ray
+
+    def shutdown_soon(self) -> None:
+        """Ray stopped in the background."""
+        self._stop.set()
+
+    def close(self) -> None:
+        """Ray shut down (after a start-up still going on); returns when it is."""
+        self._stop.set()
+        self._thread.join()
 
 
 @dataclass

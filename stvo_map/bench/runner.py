@@ -172,14 +172,72 @@ def run_colmap(seq: Sequence, gt, opt: BenchOptions) -> dict:
     return rec
 
 
-def run_benchmark(opt: BenchOptions) -> dict:
-    """Run every method on every sequence; returns the benchmark record (see :mod:`stvo_map.bench.report`).
+# Relative cost of one VO run, used only to hand the longest runs to Ray first (the order in which
+# the runs start, never a result, depends on it): frames x pixels at the working size, times these.
+# The sparse frontend measured 6-9x faster than the dense one on KITTI (configs/vo/kitti.yaml,
+# docs/experiments.md): 1/7.
+SPARSE_FRONTEND_COST = 1 / 7
+# The STVO network's matcher ran at 1.0-1.1 frames/s where dis ran at 12-18 on the real validation
+# frames (docs/training.md, "State of the real fine-tuning run"): 12x.
+STVO_MATCHER_COST = 12.0
 
-    A missing sequence is recorded under ``missing`` and skipped; a failed run is recorded with
-    ``status="failed"``; Ctrl-C stops after the current run (``interrupted: true``).
+
+def run_cost(n_frames: int, size_wh: tuple[int, int], frontend: str, matcher: str) -> float:
+    """Relative CPU cost of a VO run over ``n_frames`` frames of ``size_wh = (W, H)`` pixels with
+    ``frontend`` (``dense`` / ``sparse``) and ``matcher`` (``dis`` / ``stvo``; the constants above)."""
+    cost = float(n_frames) * size_wh[0] * size_wh[1]
+    if frontend == "sparse":
+        return cost * SPARSE_FRONTEND_COST
+    return cost * (STVO_MATCHER_COST if matcher == "stvo" else 1.0)
+
+
+def _frontend_and_matcher(opt: BenchOptions, matcher: str) -> tuple[str, str]:
+    """The frontend and matcher a run with ``--matcher matcher`` uses, for :func:`run_cost`: a sparse
+    preset stays sparse unless a matcher or weights are asked for (as ``stvo-map run`` decides);
+    ``auto`` counts as ``dis`` unless ``--weights`` is given (the run makes the choice)."""
+    from stvo.vo.config import load_preset
+
+    try:
+        frontend = load_preset(opt.protocol().preset, list(opt.overrides)).frontend
+    except InputError:  # the run itself reports a bad --set
+        frontend = "dense"
+    if frontend == "sparse" and matcher == "auto" and not opt.weights:
+        return "sparse", "klt"
+    return "dense", "stvo" if matcher == "stvo" or (matcher == "auto" and opt.weights) else "dis"
+
+
+@dataclass
+class BenchPlan:
+    """One benchmark ready to run (:func:`plan_benchmark`).
+
+    Attributes:
+        opt: its options.
+        record: the benchmark record without results (see :mod:`stvo_map.bench.report`).
+        jobs: ``(method, sequence, run index)`` in the sequential order (sequence-major).
+        gts: sequence label -> its ground truth ``(timestamps, T_wc)``, or None (not readable: no run).
+        costs: ``(matcher, sequence label)`` -> the relative cost of one VO run (:func:`run_cost`).
     """
-    from tqdm import tqdm
 
+    opt: BenchOptions
+    record: dict
+    jobs: list[tuple[str, Sequence, int]] = field(default_factory=list)
+    gts: dict[str, object] = field(default_factory=dict)
+    costs: dict[tuple[str, str], float] = field(default_factory=dict)
+
+    def vo_runs(self) -> list[tuple[tuple[str, str, int], list[str], float]]:
+        """``((method, sequence label, k), run argv, cost)`` of every VO run to execute, in the
+        sequential order (sequences without ground truth are not run: their row shows "-")."""
+        return [((m, s.label, k), _run_args(s, m, _vo_run_dir(s, m, k, self.opt), k, self.opt),
+                 self.costs.get((m, s.label), 0.0))
+                for m, s, k in self.jobs if m != COLMAP_METHOD and self.gts.get(s.label) is not None]
+
+
+def plan_benchmark(opt: BenchOptions) -> BenchPlan:
+    """The sequences found, the runs to do, each sequence's ground truth and each VO run's cost.
+
+    A missing sequence is recorded under ``missing`` (and said on stderr); one whose frames or
+    ground truth cannot be read is recorded there too, and its runs are not done.
+    """
     proto = opt.protocol()
     seqs = find_sequences(opt.dataset, opt.root, opt.sequences)
     present = [s for s in seqs if s.path is not None]
@@ -193,48 +251,60 @@ def run_benchmark(opt: BenchOptions) -> dict:
         "missing": {s.label: s.reason for s in seqs if s.path is None},
         "methods": methods, "results": {m: {} for m in methods}, "interrupted": False,
     }
+    plan = BenchPlan(opt, record)
     if not present:  # nothing to run: the command says so in one line
-        return record
+        return plan
     for label, why in record["missing"].items():
         print(f"stvo-map bench: sequence {label} skipped: {why}", file=sys.stderr)
-    jobs = [(m, s, k) for s in present for m in methods for k in range(1 if m == COLMAP_METHOD else opt.runs)]
-    bar = tqdm(total=len(jobs), desc=f"bench {opt.dataset}", unit="run", disable=opt.quiet, file=sys.stderr,
+    plan.jobs = [(m, s, k) for s in present for m in methods for k in range(1 if m == COLMAP_METHOD else opt.runs)]
+    for s in present:
+        try:
+            src = _open(s, opt)
+            plan.gts[s.label] = src.ground_truth()
+        except STVOError as e:
+            plan.gts[s.label] = None
+            record["missing"][s.label] = str(e)
+            continue
+        for m in opt.matchers:
+            plan.costs[(m, s.label)] = run_cost(len(src), src.image_size, *_frontend_and_matcher(opt, m))
+    return plan
+
+
+def score_plan(plan: BenchPlan, ran: dict[tuple, tuple] | None = None, interrupted: bool = False) -> dict:
+    """Run (``ran`` None: one after another through ``run_command``) and score every run of ``plan``
+    in the sequential order; returns its record. ``ran``: ``(method, label, k) -> (exit code, error,
+    seconds)`` of the VO runs already done (Ray); then only those are scored after a Ctrl-C.
+    ``interrupted``: the runs were stopped before they all ran."""
+    from tqdm import tqdm
+
+    opt, record = plan.opt, plan.record
+    if not record["sequences"]:
+        return record
+    record["interrupted"] = record["interrupted"] or interrupted
+    bar = tqdm(total=len(plan.jobs), desc=f"bench {opt.dataset}", unit="run", disable=opt.quiet, file=sys.stderr,
                dynamic_ncols=True)
-    gts: dict[str, object] = {}
     stop = current_stop()  # the command line's interrupt policy: stop between runs (a run stops itself)
-    ran: dict[tuple, tuple] = {}
     try:
-        if opt.run_many is not None:  # every VO run at once (Ray); scored below in the sequential order
-            vo = [(m, s, k) for m, s, k in jobs if m != COLMAP_METHOD]
-            ran = dict(zip([(m, s.label, k) for m, s, k in vo],
-                           opt.run_many([_run_args(s, m, _vo_run_dir(s, m, k, opt), k, opt) for m, s, k in vo])))
-        for m, s, k in jobs:
-            if stop.requested:
+        for m, s, k in plan.jobs:
+            if stop.requested or interrupted:
                 record["interrupted"] = True
-                if opt.run_many is None:
+                if ran is None:
                     break
                 if m == COLMAP_METHOD or (m, s.label, k) not in ran:
                     continue  # after a stop, only the runs that already ran are scored
             bar.set_postfix_str(f"{METHOD_LABELS.get(m, m)} {s.label} #{k + 1}")
-            if s.label not in gts:
-                try:
-                    src = _open(s, opt)
-                    gts[s.label] = src.ground_truth()
-                except STVOError as e:
-                    gts[s.label] = None
-                    record["missing"][s.label] = str(e)
-            gt = gts[s.label]
+            gt = plan.gts.get(s.label)
             runs = record["results"][m].setdefault(s.label, [])
             if gt is None:
                 runs.append({"status": "failed", "error": record["missing"].get(s.label, "no ground truth")})
             elif m == COLMAP_METHOD:
                 runs.append(run_colmap(s, gt, opt))
             else:
-                rec = run_vo(s, m, k, gt, opt, ran.get((m, s.label, k)))
+                rec = run_vo(s, m, k, gt, opt, None if ran is None else ran.get((m, s.label, k)))
                 runs.append(rec)
                 if rec.get("status") == "interrupted":
                     record["interrupted"] = True
-                    if opt.run_many is None:
+                    if ran is None:
                         break
             bar.update(1)
     except KeyboardInterrupt:
@@ -243,6 +313,56 @@ def run_benchmark(opt: BenchOptions) -> dict:
         bar.close()
     record["partial"] = record["interrupted"]  # the tables hold the finished runs only
     return record
+
+
+def longest_first(costs: list[float]) -> list[int]:
+    """Indices of ``costs`` from the largest to the smallest (ties in the given order): the order in
+    which runs are handed to parallel workers so that no long run starts last (the LPT rule)."""
+    return sorted(range(len(costs)), key=lambda i: -costs[i])
+
+
+def run_suite(opts: list[BenchOptions], run_many=None) -> list[dict]:
+    """Run several benchmarks; returns their records, in order.
+
+    ``run_many`` None: each benchmark after the other, each of its runs through its
+    ``run_command`` (a Ctrl-C stops the suite: the later benchmarks are recorded interrupted,
+    without runs). Otherwise ``run_many`` (:attr:`BenchOptions.run_many`) gets every VO run of every
+    benchmark at once, the costliest first (:func:`longest_first`), so that one pool of workers
+    (one Ray) packs them all; each benchmark is then scored in its sequential order, so its record
+    and tables are the sequential ones.
+    """
+    plans = [plan_benchmark(o) for o in opts]
+    rans: list[dict | None] = [None] * len(plans)
+    stopped = False
+    if run_many is not None:
+        todo = [(i, key, argv, cost) for i, p in enumerate(plans) for key, argv, cost in p.vo_runs()]
+        order = longest_first([t[3] for t in todo])
+        rans = [{} for _ in plans]
+        try:
+            done = run_many([todo[j][2] for j in order]) if todo else []
+        except KeyboardInterrupt:  # stopped before the runs were started (the local Ray's start-up)
+            done, stopped = [], True
+        for j, result in zip(order, done):
+            rans[todo[j][0]][todo[j][1]] = result
+    records = []
+    for plan, ran in zip(plans, rans):
+        if ran is None and (stopped or current_stop().requested) and plan.record["sequences"]:
+            stopped = True  # a sequential suite stopped in an earlier benchmark: this one is not run
+            plan.record["interrupted"] = plan.record["partial"] = True
+            records.append(plan.record)
+            continue
+        records.append(score_plan(plan, ran, interrupted=stopped))
+    return records
+
+
+def run_benchmark(opt: BenchOptions) -> dict:
+    """Run every method on every sequence; returns the benchmark record (see :mod:`stvo_map.bench.report`).
+
+    A missing sequence is recorded under ``missing`` and skipped; a failed run is recorded with
+    ``status="failed"``; Ctrl-C stops after the current run (``interrupted: true``). With
+    ``opt.run_many`` the VO runs go to it at once, longest first (:func:`run_suite`).
+    """
+    return run_suite([opt], opt.run_many)[0]
 
 
 def method_label(record: dict, method: str) -> str:
