@@ -69,8 +69,10 @@ LIBRARIES = {
 }
 # the files each stage writes into the run folder (right column; names from stvo.io.run_dir)
 FILES = {
-    "global_optimization": ("run folder", f"{rd.TRAJECTORY_FILE}, {rd.TRAJECTORY_VO_FILE},\n"
-                                          f"{rd.KEYFRAMES_FILE}, {rd.RUN_JSON}, {rd.ATE_JSON}"),
+    "odometry": ("run folder", f"{rd.TRAJECTORY_VO_FILE}, {rd.KEYFRAMES_VO_FILE},\n"
+                               f"{rd.RUN_JSON}, {rd.ATE_JSON}"),
+    "global_optimization": ("run folder", f"{rd.TRAJECTORY_FILE}, {rd.KEYFRAMES_FILE},\n"
+                                          f"{rd.RUN_JSON} (global_opt), {rd.ATE_JSON}"),
     "keyframe_depth": (f"{rd.MAP_DIR}/", f"{rd.DEPTHS_FILE}"),
     "fusion": (f"{rd.MAP_DIR}/", f"{rd.MESH_STEM}.ply/.glb/.obj, {rd.POINTS_FILE},\n{rd.CAMERAS_FILE}"),
     "exports": (f"{rd.MAP_DIR}/", f"{rd.COLMAP_DIR}/, {rd.NERFSTUDIO_DIR}/, {rd.MAP_JSON}"),

@@ -37,6 +37,7 @@ WRITE_ERRNOS = {errno.ENOSPC: "no space left on the device", errno.EFBIG: "file 
 COMMANDS = [
     "synth",
     "run",
+    "global_opt",
     "fuse",
     "colmap_check",
     "render",

@@ -4,20 +4,19 @@
            -> checks -> report
 
 Each stage takes an options dataclass (built by the commands from their arguments,
-:mod:`stvo_map.commands`) and the previous stage's typed result, and returns its own. The stages
-from the keyframe depth on read what they need from the run folder and write their files there,
-through :mod:`stvo.io.run_dir` (``RunDir``, ``MapDir``, ``RenderDir``); given no previous result
-they read it from the folder, so each reruns alone on an existing run folder. Odometry and the
-global optimization hand the VO's result on in memory; :func:`save_odometry` writes the run's files
-after them (run.json records both).
+:mod:`stvo_map.commands`) and the previous stage's typed result, and returns its own. From the
+odometry on, a stage writes its files into the run folder and the next one reads them from there,
+through :mod:`stvo.io.run_dir` (``RunDir``, ``MapDir``, ``RenderDir``), so each reruns alone on an
+existing run folder (the global optimization reads the VO's result back even in the chain; the map
+stages, given no previous result, read it from the folder).
 
     stage              reads                              writes
     frames             INPUT                              -
     calibration        INPUT                              (calib_estimated.txt, with run.json)
-    odometry           the frames                         -
-    global optim.      the VO's result                    -  (then save_odometry: trajectory_tum.txt,
-                                                             trajectory_vo_tum.txt, keyframes.npz,
-                                                             ate.json, run.json)
+    odometry           the frames                         trajectory_vo_tum.txt, keyframes_vo.npz,
+                                                          ate.json, run.json
+    global optim.      trajectory_vo_tum.txt,             trajectory_tum.txt, keyframes.npz,
+                       keyframes_vo.npz, run.json         ate.json, run.json (global_opt)
     keyframe depth     keyframes.npz, run.json            map/depths.npz (--depth mvs)
     fusion             keyframes.npz, map/depths.npz      map/mesh.*, map/points.ply, map/cameras.glb
     exports            the fusion (alone: fused again     map/colmap/, map/nerfstudio/, map/map.json
@@ -27,9 +26,9 @@ after them (run.json records both).
 
 The checks run before the report so that the report shows them. The commands chain the stages
 (:func:`run_vo` and :func:`fuse_map` at the end of this module; ``stvo_map.commands``): ``run`` =
-frames .. global optimization; ``fuse`` = keyframe depth, fusion, exports; ``colmap-check`` = checks;
-``render`` = report; ``all`` = all of them in order; ``bench`` runs ``run`` per sequence, ``batch``
-each command as a Ray task.
+frames .. global optimization; ``global-opt`` = the global optimization again on a run folder;
+``fuse`` = keyframe depth, fusion, exports; ``colmap-check`` = checks; ``render`` = report; ``all`` =
+all of them in order; ``bench`` runs ``run`` per sequence, ``batch`` each command as a Ray task.
 
 Interrupts (:mod:`stvo.utils.interrupt`): every stage looks at the stop policy once per unit of
 work; a stopped stage writes what is complete with ``"partial": true`` and its chain returns
@@ -49,7 +48,8 @@ import numpy as np
 from stvo.data.preprocess import AUTO_RESIZE
 from stvo.errors import InputError, STVOError, TrackingError
 from stvo.io.run_dir import (ATE_JSON, CALIB_ESTIMATED_FILE, CAMERAS_FILE, COLMAP_DIR, DEPTHS_FILE, KEYFRAMES_FILE,
-                             MAP_JSON, NERFSTUDIO_DIR, POINTS_FILE, RUN_JSON, TRAJECTORY_FILE, TRAJECTORY_VO_FILE,
+                             KEYFRAMES_VO_FILE, MAP_JSON, NERFSTUDIO_DIR, POINTS_FILE, RUN_JSON, TRAJECTORY_FILE,
+                             TRAJECTORY_VO_FILE,
                              MapDir, RunDir, mesh_file)
 from stvo.utils.atomic import write_json_atomic, write_text_atomic
 from stvo.utils.interrupt import StopRequested, current as current_stop, stop_requested
@@ -206,16 +206,29 @@ def intrinsics_source(src, calib, intrinsics, calib_auto: dict | None) -> tuple[
 
 
 # ==============================================================================================
-# 3. odometry: every frame tracked, the VO's final optimisation
+# 3. odometry: every frame tracked, the VO's final optimisation; the VO's result into the run folder
+# ``run.json["command"]`` of the runs of the VO (whose keyframe depth is the VO's own estimate).
+VO_RUN_COMMAND = "stvo-map run"
+
+
 @dataclass
 class DepthPriorOptions:
     """``--depth-prior``, ``--depth-weights``, ``--depth-encoder``, ``--depth-input-size``
-    (:func:`stvo_map.commands.depth_args.load_depth_prior` reads these names)."""
+    (:func:`stvo_map.commands.depth_args.load_depth_prior` reads these names).
+
+    Attributes:
+        only_stvo: the SAM takes the prior only when the matcher is ``stvo``, and the VO runs without
+            it otherwise (``all``, whose prior is the map's too); False (``run``): another matcher
+            with a prior is an :class:`InputError`.
+        model: the model already loaded (``all``: the map's), used instead of loading the weights again.
+    """
 
     depth_prior: str = "none"
     depth_weights: str | None = None
     depth_encoder: str = "vits"
     depth_input_size: int | None = None
+    only_stvo: bool = False
+    model: object = None
 
 
 @dataclass
@@ -276,19 +289,18 @@ def odometry_setup(opts: OdometryOptions) -> VOSetup:
 
 @dataclass
 class Odometry:
-    """The VO's result and the run record, between the stages that make them and
-    :func:`save_odometry`, which writes them.
+    """The VO's result and the run record, as the odometry stage wrote them to the run folder.
 
     Attributes:
         result: the :class:`~stvo.vo.result.VOResult` (None: the VO could not finish).
-        info: run.json so far (inputs, matcher, config); tracking: the tracking quality summary.
+        info: run.json as written (inputs, matcher, config, tracking, seconds, warnings);
+            tracking: the tracking quality summary.
         status / error / failure: ``ok``, ``stopped``, ``failed`` or ``error``, its message and the
-            exception raised after run.json is written (None: none).
+            exception raised after the run's files are written (None: none).
         partial: stopped before the last frame, or the VO left its refinement out.
         frames_done: frames tracked. seconds: open, tracking, quality; total_s: since the command began.
-        vo_T_wc: the VO's own poses when the global optimization changed them (None: it did not run).
-        global_opt: the global optimization's record (run.json ``global_opt``), None when it did not run.
-        exit_code: the command's (0, or the stop's 130 / 143 after a partial run).
+        gt: the ground truth ``(timestamps, T_wc)`` the VO was scored against (None: none).
+        exit_code: the command's (0, or the stop's 130 / 143 after a partial run; set by :func:`run_vo`).
     """
 
     result: object
@@ -302,18 +314,19 @@ class Odometry:
     seconds: dict
     total_s: float
     handles: dict = field(default_factory=dict)
-    vo_T_wc: object = None
-    global_opt: dict | None = None
+    gt: object = None
     exit_code: int = 0
 
 
 def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_start: float,
              open_s: float) -> Odometry:
-    """Track every frame and run the VO's final optimisation (:func:`stvo.vo.factory.make_odometry`).
+    """Track every frame and run the VO's final optimisation (:func:`stvo.vo.factory.make_odometry`),
+    then write the VO's result into the run folder ``opts.out`` (:func:`_save_vo`:
+    ``trajectory_vo_tum.txt``, ``keyframes_vo.npz``, ``ate.json``, ``calib_estimated.txt``, run.json).
 
     A stop (Ctrl-C) ends the tracking after the current frame; the frames tracked are posed,
     ``partial`` says so. A tracking failure or a bug is recorded (``status``, ``failure``): the
-    files are still written (:func:`save_odometry`), then it is raised.
+    files are still written, and :func:`run_vo` raises it after the global optimization stage.
     """
     from tqdm import tqdm
 
@@ -335,10 +348,14 @@ def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_s
                          f"(preset '{opts.preset}' warmup) to initialise")
     rlog, rlog_owned = rerun_for(opts)  # before the long part: a missing rerun-sdk fails at once
     cfg, matcher_name, matcher_why = resolve_frontend(cfg, opts.frontend, opts.matcher, opts.weights)
-    if opts.depth_prior.depth_prior != "none" and matcher_name != "stvo":
-        raise InputError(f"--depth-prior is the SAM's depth of the stvo matcher; the matcher is {matcher_name} "
-                         f"({matcher_why}): pass --frontend dense --matcher stvo --weights PATH")
-    depth_prior = load_depth_prior(opts.depth_prior, device)
+    prior = opts.depth_prior
+    if prior.depth_prior != "none" and matcher_name != "stvo":
+        if not prior.only_stvo:
+            raise InputError(f"--depth-prior is the SAM's depth of the stvo matcher; the matcher is {matcher_name} "
+                             f"({matcher_why}): pass --frontend dense --matcher stvo --weights PATH")
+        prior = DepthPriorOptions()  # `all`: the prior is the map's only
+    depth_prior = prior.model if prior.depth_prior != "none" and prior.model is not None else \
+        load_depth_prior(prior, device)
     matcher = None if cfg.frontend == "sparse" else build_matcher(matcher_name, cfg, device=device,
                                                                   weights=opts.weights, depth_prior=depth_prior)
     vo = make_odometry(cfg, matcher, device, intrinsics=src.intrinsics)
@@ -427,11 +444,12 @@ def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_s
         if n < min_inliers:
             quality.mark(k, "weak", f"{n} PnP inliers (< {min_inliers})")
     tracking = quality.summary(getattr(vo, "source_index", None))
-    return Odometry(result, info, tracking, status, error, failure, partial, n_done,
-                    {"open": open_s, "tracking": track_s, "quality": round(quality_s, 4)}, total_s,
-                    handles={"source": src, "rlog": rlog, "rlog_owned": rlog_owned, "matcher": matcher,
-                             "depth_prior": depth_prior, "device": device, "camera": cam, "size": (W, H),
-                             "t_start": t_start})
+    odo = Odometry(result, info, tracking, status, error, failure, partial, n_done,
+                   {"open": open_s, "tracking": track_s, "quality": round(quality_s, 4)}, total_s,
+                   handles={"source": src, "rlog": rlog, "rlog_owned": rlog_owned, "matcher": matcher,
+                            "depth_prior": depth_prior, "device": device, "camera": cam, "size": (W, H)})
+    _save_vo(RunDir(opts.out), odo, opts)
+    return odo
 
 
 def _abspath(path: str | None) -> str | None:
@@ -476,13 +494,13 @@ def resolve_frontend(cfg, frontend: str, matcher: str, weights: str | None):
     return (cfg, *choose_matcher(matcher, cfg, weights))
 
 
-def write_ate(path: Path | None, result, gt, partial: bool) -> dict | None:
-    """Sim(3) ATE of the estimate against ``gt = (timestamps, T_wc)`` (written to ``path`` unless
-    None); None when it cannot be computed."""
+def write_ate(path: Path | None, timestamps, T_wc, gt, partial: bool) -> dict | None:
+    """Sim(3) ATE of the estimate ``(timestamps (N,), T_wc (N, 4, 4))`` against ``gt = (timestamps,
+    T_wc)`` (written to ``path`` unless None); ``{"error": ...}`` when it cannot be computed."""
     from stvo.eval.ate import ate
 
     try:
-        r = ate(result.timestamps, result.T_wc, gt[0], gt[1], align="sim3")
+        r = ate(timestamps, T_wc, gt[0], gt[1], align="sim3")
     except STVOError as e:
         return {"error": str(e)}
     pos = gt[1][:, :3, 3]
@@ -494,68 +512,26 @@ def write_ate(path: Path | None, result, gt, partial: bool) -> dict | None:
     return d
 
 
-# ==============================================================================================
-# 4. global optimization: loop closure, relocalization across lost frames, Sim(3) pose graph,
-#    global BA (stvo.globalopt), on the VO's result; then the run's files
-def global_optimization(odo: Odometry, opts: OdometryOptions) -> Odometry:
-    """The global optimization on the VO's result (:func:`stvo.globalopt.global_optimize`, cuts at
-    the lost frames of the tracking summary), unless ``opts.global_opt`` is off or the run is
-    partial or failed; a bug in it is recorded (``status`` ``error``) and the VO's result is kept."""
-    if odo.result is None or odo.partial or odo.status == "error" or not opts.global_opt:
-        return odo
-    try:  # loop closure, relocalization across lost frames, pose graph, global BA (stvo.globalopt)
-        odo.global_opt, odo.vo_T_wc, odo.result = _global_opt(odo.result, odo.tracking, opts.quiet)
-    except Exception as e:  # noqa: BLE001 - a bug in the stage: the VO's outputs are still written
-        odo.status, odo.error, odo.failure = "error", f"{type(e).__name__}: {e}", e
-    odo.total_s = time.perf_counter() - odo.handles["t_start"]
-    return odo
-
-
-def _global_opt(result, tracking: dict, quiet: bool):
-    """The global-optimization stage on the VO's result (:func:`stvo.globalopt.global_optimize`, cuts
-    at the lost frames of ``tracking``): ``(run.json record with its warnings, the VO's T_wc, the
-    corrected result)``."""
-    from dataclasses import replace
-
-    from stvo.globalopt import GlobalOptConfig, global_optimize
-    from stvo.globalopt.segments import cut_frames
-
-    if not quiet:
-        print(f"stvo-map run: global optimization of {len(result.keyframes)} keyframes (loop closure, "
-              "relocalization, pose graph, bundle adjustment) ...", file=sys.stderr, flush=True)
-    cfg = GlobalOptConfig()
-    go = global_optimize(result.keyframes, result.T_wc, cut_frames(tracking), cfg)
-    record = {"config": cfg.to_dict(), **go.record, "warnings": go.warnings}
-    if not quiet:
-        print(f"stvo-map run: global optimization: {record['loops']} loops, {record['relocalizations']} "
-              f"relocalizations, {record['segments']} segment(s) ({record['merged']} merged) in "
-              f"{record['seconds']['total']:.1f} s", file=sys.stderr, flush=True)
-    return record, result.T_wc, replace(result, T_wc=go.T_wc, keyframes=go.keyframes)
-
-
-def save_odometry(run: RunDir, odo: Odometry, opts: OdometryOptions) -> Odometry:
-    """Write the run's files, each atomically, run.json last: ``trajectory_tum.txt``,
-    ``trajectory_vo_tum.txt`` (the VO's poses, when the global optimization ran),
-    ``keyframes.npz``, ``ate.json`` (with ground truth), ``calib_estimated.txt`` (self-calibrated),
-    ``run.json``; then raise the recorded failure, or print the summary. Sets ``odo.exit_code``."""
+def _save_vo(run: RunDir, odo: Odometry, opts: OdometryOptions) -> None:
+    """Write the odometry stage's files, each atomically, run.json last: ``trajectory_vo_tum.txt``
+    and ``keyframes_vo.npz`` (the VO's poses and keyframes: the global optimization's input),
+    ``ate.json`` (with ground truth: the VO's), ``calib_estimated.txt`` (self-calibrated),
+    ``run.json`` (the VO's record; the global optimization stage completes it)."""
     import torch
 
     from stvo.data import read_trajectory, write_tum
     from stvo.utils.memory import peak_memory_mb
-    from stvo_map.summary import breaks_text, print_lines, run_end_lines
+    from stvo_map.summary import breaks_text
 
-    h, info, result, tracking, global_opt = odo.handles, odo.info, odo.result, odo.tracking, odo.global_opt
-    src, rlog, device, cam = h["source"], h["rlog"], h["device"], h["camera"]
-    W, H = h["size"]
-    out, partial, stop = run.path, odo.partial, current_stop()
+    h, info, result, tracking = odo.handles, odo.info, odo.result, odo.tracking
+    src, device, cam = h["source"], h["device"], h["camera"]
     info.update({
         "status": odo.status,
         "error": odo.error,
-        "partial": partial,
+        "partial": odo.partial,
         "frames": odo.frames_done,
         "keyframes": 0 if result is None else len(result.keyframes),
         "seconds": {**odo.seconds, "total": odo.total_s,
-                    **({} if global_opt is None else {"global_opt": global_opt["seconds"]["total"]}),
                     **({} if result is None else {k: round(v, 4) for k, v in result.stats["seconds"].items()})},
         "frames_per_second": odo.frames_done / odo.seconds["tracking"] if odo.seconds["tracking"] > 0 else None,
         "peak_memory_mb": peak_memory_mb(),
@@ -563,60 +539,212 @@ def save_odometry(run: RunDir, odo: Odometry, opts: OdometryOptions) -> Odometry
         "sam_depth_keyframes": (getattr(h["matcher"], "n_prior_keyframes", None) if h["depth_prior"] is not None
                                 else None),
         "warnings": cam.warnings + ([] if result is None else result.warnings) + (
-            [] if global_opt is None else global_opt.pop("warnings")) + (
             [f"tracking broke or was weak at {breaks_text(tracking['breaks'])}: poses there (and the scale after a "
              f"lost span) are not to be trusted ({RUN_JSON} tracking_breaks)"] if tracking["breaks"] else []),
         "tracking_quality": tracking,
         "tracking_breaks": tracking["breaks"],
-        "global_opt": global_opt,  # None when it did not run (--no-global-opt, a partial run)
+        "global_opt": None,  # the global optimization stage's record (None: it did not run)
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
         "outputs": [],
     })
+    run.path.mkdir(parents=True, exist_ok=True)
     if result is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        write_tum(run.trajectory, result.timestamps, result.T_wc)
-        if odo.vo_T_wc is not None:  # the VO's own poses, before the global optimization
-            write_tum(run.trajectory_vo, result.timestamps, odo.vo_T_wc)
-            info["outputs"].append(TRAJECTORY_VO_FILE)
-        result.keyframes.save(run.keyframes)
-        info["outputs"] += [TRAJECTORY_FILE, KEYFRAMES_FILE]
-        if rlog is not None:
-            rlog.log_trajectory(result.T_wc, src.intrinsics, (H, W))
-            rlog.log_keyframes(result.keyframes)
-        gt = None
-        if opts.gt is not None:
-            gt = read_trajectory(opts.gt)
-        elif src.has_ground_truth:
-            gt = src.ground_truth()
+        write_tum(run.trajectory_vo, result.timestamps, result.T_wc)
+        result.keyframes.save(run.keyframes_vo)
+        info["outputs"] += [TRAJECTORY_VO_FILE, KEYFRAMES_VO_FILE]
+        gt = read_trajectory(opts.gt) if opts.gt is not None else (src.ground_truth() if src.has_ground_truth else None)
         if gt is not None and gt[0] is not None:
-            info["ate"] = write_ate(run.ate, result, gt, partial)
-            if odo.vo_T_wc is not None and info["ate"] is not None and "rmse" in info["ate"]:
-                from dataclasses import replace
-
-                vo_ate = write_ate(None, replace(result, T_wc=odo.vo_T_wc), gt, partial)
-                info["global_opt"]["ate_rmse_vo"] = vo_ate.get("rmse")
-            if info["ate"] is not None:
-                info["outputs"].append(ATE_JSON)
-    if rlog is not None and h["rlog_owned"]:
-        rlog.close()
-    out.mkdir(parents=True, exist_ok=True)
+            odo.gt = gt
+            info["ate"] = write_ate(run.ate, result.timestamps, result.T_wc, gt, odo.partial)
+            info["outputs"].append(ATE_JSON)
     if cam.calib_auto is not None:
         from stvo.data.calib import write_calib
 
         write_calib(run.calib_estimated, cam.calib_auto["native_intrinsics"], cam.calib_auto["calib"][4:])
         info["outputs"].append(CALIB_ESTIMATED_FILE)
     write_json_atomic(run.info, info)
-    if odo.status == "stopped":  # stopped before the VO could initialise: run.json says so
-        print(f"stvo-map run: stopped after {odo.frames_done} frames, before tracking could start ({odo.error}); "
-              f"nothing but {run.info.name} written", file=sys.stderr)
-        odo.exit_code = stop.exit_code
-        return odo
-    if odo.failure is not None:
-        raise odo.failure  # after run.json recorded it (a bug's traceback: the command line's error.log)
-    if not opts.quiet:
-        print_lines(run_end_lines(info, out))
-    odo.exit_code = stop.exit_code if partial else 0
-    return odo
+
+
+# ==============================================================================================
+# 4. global optimization: loop closure, relocalization across lost frames, Sim(3) pose graph,
+#    global BA (stvo.globalopt), on the VO's result as the odometry stage wrote it
+@dataclass
+class GlobalOptOptions:
+    """``run`` / ``all`` (on unless ``--no-global-opt``) and ``global-opt RUN_DIR``.
+
+    Attributes:
+        enabled: run the global optimization (False: the VO's result is the run's).
+        strict: a run it cannot optimise (partial, failed) is an :class:`InputError` (``global-opt``)
+            instead of the VO's result kept as the run's (``run``).
+        quiet: no progress lines.
+    """
+
+    enabled: bool = True
+    strict: bool = False
+    quiet: bool = False
+
+
+@dataclass
+class GlobalOpt:
+    """What the global optimization stage wrote: the run's trajectory and keyframes.
+
+    Attributes:
+        timestamps: (N,); T_wc: (N, 4, 4) camera-to-world of every frame; keyframes: the
+            :class:`~stvo.vo.keyframe_set.KeyframeSet`.
+        record: run.json ``global_opt`` (None: the optimization did not run); info: run.json as written.
+        failure: a bug in the optimization (raised by the chain after the files are written), or None.
+    """
+
+    timestamps: np.ndarray
+    T_wc: np.ndarray
+    keyframes: object
+    record: dict | None
+    info: dict
+    failure: BaseException | None = None
+
+
+def global_optimization(run: RunDir, opts: GlobalOptOptions, odo: Odometry | None = None) -> GlobalOpt:
+    """The global optimization (:func:`stvo.globalopt.global_optimize`, cut at the lost frames of
+    run.json ``tracking_quality``) on the VO's result as the odometry stage wrote it
+    (``trajectory_vo_tum.txt``, ``keyframes_vo.npz``: read back in the chain too, so that a rerun
+    alone on the run folder writes the same files). Writes ``trajectory_tum.txt``, ``keyframes.npz``
+    (the VO's files copied when the optimization is off, the run partial or failed, or nothing was
+    verified), ``ate.json`` with ground truth, and run.json (``global_opt``, ``seconds``,
+    ``warnings``, ``outputs``, ``ate``; a rerun replaces the earlier optimization's entries).
+
+    ``odo``: the odometry stage's result in this process (its ground truth is taken from it);
+    None: the ground truth is found as the report finds it (``--gt`` file or the dataset's).
+    A bug in the optimization is recorded (run.json ``status`` ``error``, ``GlobalOpt.failure``)
+    and the VO's result kept.
+    """
+    from stvo.data import write_tum
+
+    info = run.read_info()
+    if info is None:
+        raise InputError(f"{run.path}: no {RUN_JSON} (not a run folder of '{VO_RUN_COMMAND}')")
+    before = info.get("global_opt") or {}  # an earlier optimization's record (a rerun replaces it)
+    vo_status = "ok" if before.get("status") == "error" else info.get("status")
+    skip = _skip_reason(info, vo_status, opts)
+    if skip is not None and opts.strict:
+        raise InputError(f"{run.path}: {skip}: no global optimization")
+    t, T_vo = run.read_trajectory(vo=True)
+    kfs = run.load_keyframes(vo=True)
+    record, failure, T_wc, kf_out = None, None, T_vo, kfs
+    if skip is None:
+        try:  # loop closure, relocalization across lost frames, pose graph, global BA (stvo.globalopt)
+            record, T_wc, kf_out = _global_opt(kfs, T_vo, info.get("tracking_quality"), opts.quiet, odo is None)
+        except Exception as e:  # noqa: BLE001 - a bug in the stage: the VO's result is the run's
+            failure, T_wc, kf_out = e, T_vo, kfs
+            record = {"status": "error", "error": f"{type(e).__name__}: {e}", "warnings": []}
+    if np.array_equal(T_wc, T_vo):  # nothing moved: the VO's file as written (no quaternion round trip)
+        _copy_output(run.trajectory_vo, run.trajectory)
+    else:
+        write_tum(run.trajectory, t, T_wc)
+    if kf_out is kfs or _same_keyframes(kf_out, kfs):
+        _copy_output(run.keyframes_vo, run.keyframes, link=True)
+    else:
+        kf_out.save(run.keyframes)
+    _record_global_opt(run, info, before, vo_status, record, failure, t, T_vo, T_wc, odo)
+    return GlobalOpt(t, T_wc, kf_out, record, info, failure)
+
+
+def _skip_reason(info: dict, vo_status: str | None, opts: GlobalOptOptions) -> str | None:
+    """Why the global optimization does not run on this run (None: it runs)."""
+    if not opts.enabled:
+        return "switched off (--no-global-opt)"
+    if vo_status != "ok":
+        return f"the VO's status is {vo_status!r} ({info.get('error')})"
+    if info.get("partial"):
+        return f"the run is partial ({info.get('frames')} frames tracked before a stop)"
+    return None
+
+
+def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool, rerun: bool = False):
+    """The global optimization on the VO's keyframes and poses (:func:`stvo.globalopt.global_optimize`,
+    cuts at the lost frames of ``tracking``): ``(run.json record with its warnings, corrected T_wc,
+    corrected keyframes)``."""
+    from stvo.globalopt import GlobalOptConfig, global_optimize
+    from stvo.globalopt.segments import cut_frames
+
+    prog = "stvo-map global-opt" if rerun else "stvo-map run"
+    if not quiet:
+        print(f"{prog}: global optimization of {len(keyframes)} keyframes (loop closure, "
+              "relocalization, pose graph, bundle adjustment) ...", file=sys.stderr, flush=True)
+    cfg = GlobalOptConfig()
+    go = global_optimize(keyframes, T_wc, cut_frames(tracking), cfg)
+    record = {"config": cfg.to_dict(), **go.record, "warnings": go.warnings}
+    if not quiet:
+        print(f"{prog}: global optimization: {record['loops']} loops, {record['relocalizations']} "
+              f"relocalizations, {record['segments']} segment(s) ({record['merged']} merged) in "
+              f"{record['seconds']['total']:.1f} s", file=sys.stderr, flush=True)
+    return record, go.T_wc, go.keyframes
+
+
+def _same_keyframes(a, b) -> bool:
+    """Every array of two keyframe sets equal (the optimization left the VO's keyframes as they were)."""
+    from dataclasses import fields
+
+    return all(np.array_equal(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))
+
+
+def _copy_output(src: Path, dst: Path, link: bool = False) -> None:
+    """``dst`` atomically replaced by the bytes of ``src``; ``link``: a hard link to it where the file
+    system allows (the VO's keyframes stored once when the optimization kept them)."""
+    import shutil
+
+    from stvo.utils.atomic import atomic_path
+
+    if dst.exists() and os.path.samefile(src, dst):  # a rerun that kept them again: the link is there
+        return
+    with atomic_path(dst) as tmp:
+        if link:
+            tmp.unlink()
+            try:
+                os.link(src, tmp)
+                return
+            except OSError:  # no hard links here (another file system, a FAT volume): a copy
+                pass
+        shutil.copyfile(src, tmp)
+
+
+def _record_global_opt(run: RunDir, info: dict, before: dict, vo_status: str | None, record: dict | None,
+                       failure, t, T_vo, T_wc, odo: Odometry | None) -> None:
+    """Complete run.json after the global optimization (replacing an earlier one's entries) and write
+    ``ate.json`` for the run's trajectory; run.json last."""
+    from stvo.utils.memory import peak_memory_mb
+
+    old_warnings = set(before.get("warnings") or [])
+    info["warnings"] = [w for w in info.get("warnings", []) if w not in old_warnings] + (
+        list(record.get("warnings", [])) if record else [])
+    info["status"] = "error" if failure is not None else vo_status
+    info["error"] = record["error"] if failure is not None else (info.get("error") if vo_status != "ok" else None)
+    seconds = info.setdefault("seconds", {})
+    vo_total = seconds.get("total", 0.0) - seconds.pop("global_opt", 0.0)  # the odometry stage's part
+    if record is not None and "seconds" in record:
+        seconds["global_opt"] = record["seconds"]["total"]
+    seconds["total"] = vo_total + seconds.get("global_opt", 0.0)
+    info["peak_memory_mb"] = max(info.get("peak_memory_mb") or 0.0, peak_memory_mb())
+    gt = odo.gt if odo is not None else _ground_truth(run, info)
+    if gt is not None and gt[0] is not None:
+        info["ate"] = write_ate(run.ate, t, T_wc, gt, bool(info.get("partial")))
+        if record is not None and failure is None and info["ate"] is not None and "rmse" in info["ate"]:
+            record["ate_rmse_vo"] = write_ate(None, t, T_vo, gt, bool(info.get("partial"))).get("rmse")
+    info["global_opt"] = record  # None when it did not run (--no-global-opt, a partial run)
+    info["outputs"] = [TRAJECTORY_FILE, KEYFRAMES_FILE] + [n for n in info.get("outputs", [])
+                                                           if n not in (TRAJECTORY_FILE, KEYFRAMES_FILE)]
+    write_json_atomic(run.info, info)
+
+
+def _ground_truth(run: RunDir, info: dict):
+    """The run's ground truth ``(timestamps, T_wc)`` read again (``--gt`` file, or the dataset's when
+    the odometry stage scored against it: :func:`viewers.run_trajectories.ground_truth_of`), or None."""
+    from viewers.run_trajectories import ground_truth_of
+
+    warnings: list[str] = []
+    gt = ground_truth_of(run.path, info, warnings)
+    for w in warnings:
+        print(f"stvo-map global-opt: warning: {w}", file=sys.stderr)
+    return gt
 
 
 # ==============================================================================================
@@ -624,8 +752,6 @@ def save_odometry(run: RunDir, odo: Odometry, opts: OdometryOptions) -> Odometry
 # ``fuse --depth auto`` (the default): multi-view stereo for the keyframes of ``stvo-map run``,
 # whose depth is the VO's 1/8-resolution BA estimate; the keyframe depth as given otherwise.
 DEPTH_AUTO = "auto"
-# ``run.json["command"]`` of the runs whose keyframe depth is the VO's own estimate.
-VO_RUN_COMMAND = "stvo-map run"
 
 
 @dataclass
@@ -1157,7 +1283,10 @@ def report(run: RunDir, opts: ReportOptions) -> Report:
 # ==============================================================================================
 # The commands: chains of the stages above
 def run_vo(fr_opts: FramesOptions, cam_opts: CameraOptions, vo_opts: OdometryOptions) -> Odometry:
-    """``stvo-map run``: frames -> calibration -> odometry -> global optimization, then the run's files."""
+    """``stvo-map run``: frames -> calibration -> odometry -> global optimization; then the Rerun
+    recording, the recorded failure raised, or the summary printed. Sets ``exit_code``."""
+    from stvo_map.summary import print_lines, run_end_lines
+
     t_start = time.perf_counter()
     fr = frames(fr_opts)
     setup = odometry_setup(vo_opts)  # a bad preset fails before the (slow) self-calibration
@@ -1165,8 +1294,29 @@ def run_vo(fr_opts: FramesOptions, cam_opts: CameraOptions, vo_opts: OdometryOpt
     cam = calibration(fr, cam_opts)
     open_s = time.perf_counter() - t
     odo = odometry(fr, cam, vo_opts, setup, t_start, open_s)
-    odo = global_optimization(odo, vo_opts)
-    return save_odometry(RunDir(vo_opts.out), odo, vo_opts)
+    run, h, stop = RunDir(vo_opts.out), odo.handles, current_stop()
+    go = None
+    if odo.result is not None:
+        go = global_optimization(run, GlobalOptOptions(enabled=vo_opts.global_opt, quiet=vo_opts.quiet), odo)
+        odo.info = go.info
+        if h["rlog"] is not None:
+            W, H = h["size"]
+            h["rlog"].log_trajectory(go.T_wc, h["source"].intrinsics, (H, W))
+            h["rlog"].log_keyframes(go.keyframes)
+    if h["rlog"] is not None and h["rlog_owned"]:
+        h["rlog"].close()
+    if odo.status == "stopped":  # stopped before the VO could initialise: run.json says so
+        print(f"stvo-map run: stopped after {odo.frames_done} frames, before tracking could start ({odo.error}); "
+              f"nothing but {run.info.name} written", file=sys.stderr)
+        odo.exit_code = stop.exit_code
+        return odo
+    failure = odo.failure or (go.failure if go is not None else None)
+    if failure is not None:
+        raise failure  # after run.json recorded it (a bug's traceback: the command line's error.log)
+    if not vo_opts.quiet:
+        print_lines(run_end_lines(odo.info, run.path))
+    odo.exit_code = stop.exit_code if odo.partial else 0
+    return odo
 
 
 def fuse_map(run: RunDir, opts: MapOptions) -> dict:

@@ -5,8 +5,10 @@ One place owns the layout, so that the commands (writers), the viewers and the b
 
     RUN_DIR/
       trajectory_tum.txt         run: a camera-to-world pose of every frame (TUM)
-      trajectory_vo_tum.txt      run, when the global optimization ran: the VO's own poses, before it
       keyframes.npz              run: keyframe poses, depths, images, intrinsics
+      trajectory_vo_tum.txt      run (odometry stage): the VO's own poses, before the global optimization
+      keyframes_vo.npz           run (odometry stage): the VO's own keyframes, before it (the same file as
+                                 keyframes.npz, a hard link, when the global optimization left them as they were)
       run.json                   run: inputs, settings, timings, warnings (written last)
       ate.json                   run, with ground truth: Sim(3) ATE
       calib_estimated.txt        run --calib auto: the self-calibrated camera
@@ -43,6 +45,7 @@ from stvo.errors import InputError
 TRAJECTORY_FILE = "trajectory_tum.txt"
 TRAJECTORY_VO_FILE = "trajectory_vo_tum.txt"  # the VO's poses before the global optimization (stvo.globalopt)
 KEYFRAMES_FILE = "keyframes.npz"
+KEYFRAMES_VO_FILE = "keyframes_vo.npz"  # the VO's keyframes before the global optimization (its input)
 RUN_JSON = "run.json"
 ATE_JSON = "ate.json"
 CALIB_ESTIMATED_FILE = "calib_estimated.txt"
@@ -79,6 +82,7 @@ OUTPUT_DESCRIPTIONS = {
     TRAJECTORY_FILE: "camera-to-world pose of every frame (TUM)",
     TRAJECTORY_VO_FILE: "the VO's poses before the global optimization (TUM)",
     KEYFRAMES_FILE: "keyframe poses, depths, images, intrinsics",
+    KEYFRAMES_VO_FILE: "the VO's keyframes before the global optimization",
     RUN_JSON: "inputs, settings, timings, warnings of the run",
     ATE_JSON: "absolute trajectory error against the ground truth",
     COLMAP_CHECK_JSON: "COLMAP cross-check",
@@ -236,6 +240,7 @@ class RunDir(_Folder):
     trajectory = _child(TRAJECTORY_FILE)
     trajectory_vo = _child(TRAJECTORY_VO_FILE)
     keyframes = _child(KEYFRAMES_FILE)
+    keyframes_vo = _child(KEYFRAMES_VO_FILE)
     info = _child(RUN_JSON, '``run.json``.')
     ate = _child(ATE_JSON)
     calib_estimated = _child(CALIB_ESTIMATED_FILE)
@@ -265,15 +270,17 @@ class RunDir(_Folder):
     def read_colmap_check(self) -> dict | None:
         return read_json(self.colmap_check)
 
-    def read_trajectory(self):
-        """``(timestamps (N,), T_wc (N, 4, 4))`` of ``trajectory_tum.txt`` (InputError when absent)."""
+    def read_trajectory(self, vo: bool = False):
+        """``(timestamps (N,), T_wc (N, 4, 4))`` of ``trajectory_tum.txt`` (``vo``: of
+        ``trajectory_vo_tum.txt``, the VO's own poses); InputError when absent."""
         from stvo.data.trajectory_io import read_tum
 
-        if not self.trajectory.is_file():
-            raise InputError(f"{self.path}: no {TRAJECTORY_FILE} (not a finished 'stvo-map run' folder)")
-        t, T_wc = read_tum(self.trajectory)  # InputError for a damaged / wrong-kind file
+        path = self.trajectory_vo if vo else self.trajectory
+        if not path.is_file():
+            raise InputError(f"{self.path}: no {path.name} (not a finished 'stvo-map run' folder)")
+        t, T_wc = read_tum(path)  # InputError for a damaged / wrong-kind file
         if len(t) == 0:
-            raise InputError(f"{self.trajectory}: empty (no poses); the run that wrote it did not finish")
+            raise InputError(f"{path}: empty (no poses); the run that wrote it did not finish")
         return t, T_wc
 
     def read_colmap_trajectory(self):
@@ -282,17 +289,19 @@ class RunDir(_Folder):
 
         return read_tum(self.colmap_trajectory) if self.colmap_trajectory.is_file() else None
 
-    def load_keyframes(self):
-        """The run's :class:`~stvo.vo.keyframe_set.KeyframeSet` (InputError when absent, damaged
-        (truncated, not an .npz archive) or another kind of file)."""
+    def load_keyframes(self, vo: bool = False):
+        """The run's :class:`~stvo.vo.keyframe_set.KeyframeSet` of ``keyframes.npz`` (``vo``: of
+        ``keyframes_vo.npz``, the VO's own); InputError when absent, damaged (truncated, not an .npz
+        archive) or another kind of file."""
         from stvo.vo.keyframe_set import KeyframeSet
 
-        if self.keyframes.is_file() and not zipfile.is_zipfile(self.keyframes):
-            raise InputError(f"{self.keyframes}: damaged or not a keyframe set (not an .npz archive: "
-                             f"{self.keyframes.stat().st_size} bytes without a zip directory)")
+        path = self.keyframes_vo if vo else self.keyframes
+        if path.is_file() and not zipfile.is_zipfile(path):
+            raise InputError(f"{path}: damaged or not a keyframe set (not an .npz archive: "
+                             f"{path.stat().st_size} bytes without a zip directory)")
         try:
-            return KeyframeSet.load(self.keyframes)
+            return KeyframeSet.load(path)
         except InputError:
             raise
         except _DAMAGED_NPZ as e:
-            raise InputError(f"{self.keyframes}: damaged or not a keyframe set (an .npz archive): {_reason(e)}") from None
+            raise InputError(f"{path}: damaged or not a keyframe set (an .npz archive): {_reason(e)}") from None

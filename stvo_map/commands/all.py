@@ -17,6 +17,8 @@ aspect ratio kept, never upscaled), the map at its own budget (``--mvs-size``, 3
 docs/working_size.md.
 
 With --rerun FILE.rrd, run and fuse log into one Rerun recording (``rerun FILE.rrd`` to look).
+With ``--depth-prior dav2 --depth-weights PATH`` the monocular prior fills the map as in ``fuse``, and
+with ``--matcher stvo`` it is the SAM's depth too, as in ``run`` (one model for both).
 
 Ctrl-C / SIGTERM (stvo.utils.interrupt) stops the stage running at its next unit of work (it writes
 what is complete, "partial": true); the later stages are not started; ``report.html`` shows what
@@ -33,7 +35,8 @@ from stvo.utils.interrupt import current as current_stop
 from stvo.utils.interrupt import is_stop_code
 from stvo.io.run_dir import MAP_DIR, RENDER_DIR, REPORT_FILE, VIDEO_FILE, RunDir
 from stvo_map.commands.args import calib_file_of, add_input_arg, add_rerun_arg, add_vo_args, parse_exports
-from stvo_map.commands.fuse import add_map_args
+from stvo_map.commands.depth_args import add_depth_prior_args
+from stvo_map.commands.fuse import DEPTH_PRIOR_USE, add_map_args
 
 EPILOG = """examples:
   stvo-map all outputs/scene/video.mkv --out outputs/all --calib outputs/scene/calib.txt \
@@ -41,6 +44,7 @@ EPILOG = """examples:
   stvo-map all my_video.mp4 --out runs/v1 --intrinsics 525,525,319.5,239.5
   stvo-map all frames/ --out runs/f --calib calib.txt --colmap --video --rerun runs/f/run.rrd
   stvo-map all ../data/kitti/sequences/07 --out runs/k07 --preset kitti --resize 613x185 --max-frames 200
+  stvo-map all my_video.mp4 --out runs/v2 --depth-prior dav2 --depth-weights depth_anything_v2_vits.pth
 """
 
 
@@ -62,6 +66,8 @@ def add_parser(sub) -> None:
     p.add_argument("--video", action="store_true", help=f"also render the fly-through video DIR/{RENDER_DIR}/{VIDEO_FILE}")
     add_rerun_arg(p, "frames, cameras, depths, trajectory and map")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_depth_prior_args(p, DEPTH_PRIOR_USE, description="the map's monocular prior, as fuse --depth-prior; "
+                         "with --matcher stvo also the SAM's depth, as run --depth-prior (one model for both)")
 
 
 STAGE_SECONDS: dict[str, float] = {}  # wall time of each stage chain of the latest `all`, for its summary
@@ -111,13 +117,20 @@ def run(args: argparse.Namespace) -> int:
     map_opts = fuse.map_options(args, out=None, device=args.device, colmap="colmap" in args.exports,
                                 nerfstudio="nerfstudio" in args.exports, progress=not args.quiet)
     map_opts.check()
+    fr, cam, vo = run_options(args, rerun=None)
+    if args.depth_prior != "none" or args.depth_weights is not None:  # a bad weights file fails now
+        from stvo.utils.device import pick_device
+        from stvo_map.commands.depth_args import load_depth_prior
+
+        map_opts.depth_prior = load_depth_prior(args, pick_device(None if args.device == "auto" else args.device))
+        vo.depth_prior.model, vo.depth_prior.only_stvo = map_opts.depth_prior, True
     STAGE_SECONDS.clear()
     rlog = None
     if args.rerun:
         from viewers.rerun_log import RerunLog
 
         rlog = RerunLog(args.rerun)  # a missing rerun-sdk fails before anything runs
-    fr, cam, vo = run_options(args, rerun=None, rerun_log=rlog)
+    vo.rerun_log = rlog
     try:
         rc = _stage("run", f"{args.input} --out {out}", lambda: run_vo(fr, cam, vo).exit_code)
         if is_stop_code(rc):

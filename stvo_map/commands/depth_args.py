@@ -1,4 +1,4 @@
-"""``--depth-prior dav2 --depth-weights PATH`` options shared by ``run`` and ``fuse``.
+"""``--depth-prior dav2 --depth-weights PATH`` options shared by ``run``, ``fuse`` and ``all``.
 
 Depth Anything V2 needs the user's copy of the official weights file (nothing is downloaded): the
 Small model ``depth_anything_v2_vits.pth`` (Apache-2.0) from the Depth Anything V2 release; Base
@@ -19,21 +19,24 @@ CUDA_INPUT_SIZE = 518
 CPU_INPUT_SIZE = 392
 
 
-def add_depth_prior_args(p: argparse.ArgumentParser, use: str) -> None:
-    """Add the Depth Anything V2 options; ``use`` says what the depth is for (help text)."""
+def add_depth_prior_args(p: argparse.ArgumentParser, use: str, description: str | None = None) -> list[argparse.Action]:
+    """Add the Depth Anything V2 options; ``use`` says what the depth is for (help text), ``description``
+    (the group's) where one command uses it for more. Returns their actions."""
     from stvo.net.depth_anything import ENCODERS, WEIGHTS_FILES, WEIGHTS_SOURCE
 
-    g = p.add_argument_group("monocular depth (Depth Anything V2)")
-    g.add_argument("--depth-prior", choices=DEPTH_PRIORS, default="none",
-                   help=f"monocular depth model: dav2 = Depth Anything V2, {use} (default none)")
-    g.add_argument("--depth-weights", metavar="PATH",
-                   help=f"Depth Anything V2 checkpoint, e.g. {WEIGHTS_FILES['vits']} from {WEIGHTS_SOURCE} "
-                        "(not downloaded: pass your copy)")
-    g.add_argument("--depth-encoder", choices=ENCODERS, default="vits",
-                   help="model size of --depth-weights: vits (Small, default, the paper's), vitb, vitl")
-    g.add_argument("--depth-input-size", type=int, default=None, metavar="N",
-                   help=f"network input's shorter side, rounded to multiples of 14 (default {CUDA_INPUT_SIZE} on "
-                        f"CUDA, {CPU_INPUT_SIZE} on CPU; smaller is faster)")
+    g = p.add_argument_group("monocular depth (Depth Anything V2)", description)
+    return [
+        g.add_argument("--depth-prior", choices=DEPTH_PRIORS, default="none",
+                       help=f"monocular depth model: dav2 = Depth Anything V2, {use} (default none)"),
+        g.add_argument("--depth-weights", metavar="PATH",
+                       help=f"Depth Anything V2 checkpoint, e.g. {WEIGHTS_FILES['vits']} from {WEIGHTS_SOURCE} "
+                            "(not downloaded: pass your copy)"),
+        g.add_argument("--depth-encoder", choices=ENCODERS, default="vits",
+                       help="model size of --depth-weights: vits (Small, default, the paper's), vitb, vitl"),
+        g.add_argument("--depth-input-size", type=int, default=None, metavar="N",
+                       help=f"network input's shorter side, rounded to multiples of 14 (default {CUDA_INPUT_SIZE} on "
+                            f"CUDA, {CPU_INPUT_SIZE} on CPU; smaller is faster)"),
+    ]
 
 
 def load_depth_prior(args: argparse.Namespace, device):

@@ -64,6 +64,9 @@ from stvo_map.quality.map_metrics import DEFAULT_REFERENCE_FRAMES
 # Depth fused by default: auto = mvs for the keyframes of `stvo-map run`, ba (as stored) for
 # keyframes written by other tools (stvo_map.pipeline.resolve_depth says why).
 DEFAULT_DEPTH = DEPTH_AUTO
+# what the map stages use --depth-prior for (its help text in fuse and all)
+DEPTH_PRIOR_USE = ("fitted per keyframe to the multi-view consistent keyframe depth and used where the depth "
+                   "is not (the consistency filter then runs again)")
 
 
 def _positive(text: str) -> float:
@@ -101,8 +104,7 @@ def add_parser(sub) -> None:
     add_export_args(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_rerun_arg(p, "the keyframe cameras and depths, the trajectory, the mesh and the point cloud")
-    add_depth_prior_args(p, "fitted per keyframe to the multi-view consistent keyframe depth and used "
-                         "where the depth is not (the consistency filter then runs again)")
+    add_depth_prior_args(p, DEPTH_PRIOR_USE)
     p.set_defaults(func=run)
 
 

@@ -12,6 +12,11 @@ Writes into ``--out`` (each file atomically, ``run.json`` last):
                        (run.json "calib_auto": its checks and confidence)
   ate.json             only with ground truth (--gt, or a dataset that has it): Sim(3)-aligned
                        absolute trajectory error (evo)
+  trajectory_vo_tum.txt, keyframes_vo.npz
+                       the VO's own poses and keyframes, written before the global optimization
+                       (loop closure, relocalization across lost frames, pose graph, global BA;
+                       --no-global-opt: off), which reads them back and writes the two files above;
+                       'stvo-map global-opt DIR' runs it again alone
 
 Matchers: ``dis`` (classical DIS optical flow, no weights file, runs anywhere) and ``stvo`` (the
 STVO network; --weights PATH, default the project checkpoint). ``auto`` picks ``stvo`` when
@@ -76,7 +81,8 @@ def add_parser(sub) -> None:
 def run_options(args: argparse.Namespace, rerun: str | None = None, rerun_log=None):
     """``(FramesOptions, CameraOptions, OdometryOptions)`` (:mod:`stvo_map.pipeline`) of the values
     :func:`~stvo_map.commands.args.add_vo_args` parsed into ``args`` (``run`` and ``all``); the SAM's
-    depth prior only where the command has its options (``run``)."""
+    depth prior where the command has its options (``run``; ``all`` sets its ``only_stvo`` and ``model``:
+    :class:`~stvo_map.pipeline.DepthPriorOptions`)."""
     from stvo_map.pipeline import CameraOptions, DepthPriorOptions, FramesOptions, OdometryOptions
 
     prior = DepthPriorOptions(args.depth_prior, args.depth_weights, args.depth_encoder, args.depth_input_size) \

@@ -62,12 +62,24 @@ def test_two_rooms_two_segments_and_off_switch(two_rooms, tmp_path):
     t, T = on.read_trajectory()
     assert len(t) == 2 * PER_SCENE and np.isfinite(T).all()
     assert on.trajectory_vo.is_file()
-    # off: no stage, no second trajectory; the VO's poses are the ones the stage started from
+    # off: no stage; the run's files are the VO's, byte for byte, and the VO's poses are the ones
+    # the stage started from
     off = _run(folder, intr, tmp_path / "off", "--no-global-opt")
-    assert off.read_info()["global_opt"] is None and not off.trajectory_vo.is_file()
+    assert off.read_info()["global_opt"] is None
+    assert off.trajectory.read_bytes() == off.trajectory_vo.read_bytes()
+    assert off.keyframes.read_bytes() == off.keyframes_vo.read_bytes()
     _, T_off = off.read_trajectory()
     from stvo.data.trajectory_io import read_tum
 
     _, T_vo = read_tum(on.trajectory_vo)
     assert np.allclose(T_vo, T_off, atol=1e-6)
     assert json.loads((tmp_path / "on" / "run.json").read_text())["global_opt"]["keyframes"] == len(on.load_keyframes())
+    # the stage alone on the run without it: the files of the run with it, byte for byte, and its record
+    res = _cli("global-opt", off.path, "--quiet")
+    assert res.returncode == 0, res.stderr
+    for name in ("trajectory", "keyframes", "trajectory_vo", "keyframes_vo"):
+        assert getattr(off, name).read_bytes() == getattr(on, name).read_bytes(), name
+    a, b = off.read_info(), on.read_info()
+    for key in ("loops", "relocalizations", "segments", "segments_vo", "cuts", "edges"):
+        assert a["global_opt"][key] == b["global_opt"][key], key
+    assert a["warnings"] == b["warnings"] and a["outputs"] == b["outputs"]

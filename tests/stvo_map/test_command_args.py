@@ -23,7 +23,9 @@ def test_all_defines_run_options_as_run_does():
             "--device", "--max-frames", "--gt", "--rerun", "--quiet"} <= set(shared)
     for f in shared:
         a, b = run[f], all_[f]
-        if f in ("--out", "--quiet", "--rerun"):  # same flag, each command says what it does
+        # same flag, each command says what it does (`all`'s monocular prior is fuse's: the map's, and the SAM's
+        # with --matcher stvo)
+        if f in ("--out", "--quiet", "--rerun", "--depth-prior"):
             assert (a.default, type(a)) == (b.default, type(b)), f
             continue
         assert (a.default, a.choices, a.type, a.metavar, a.help, type(a)) == \

@@ -209,3 +209,29 @@ def test_fuse_cli_depth_prior(tmp_path, synth_scene, capsys):
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1 and re.search(pattern, err), (extra, err)
     assert not (tmp_path / "bad").exists()
+
+
+def test_all_depth_prior_is_the_maps(tmp_path, capsys):
+    """`all --depth-prior` (the option group of fuse): the map's prior, and the SAM's only with the
+    stvo matcher: a sparse run keeps the VO without it (run.json) and fuses with it (map.json);
+    `run` alone with the same options refuses a prior its frontend cannot use."""
+    import json
+
+    import torch
+
+    from stvo_map.cli import main
+
+    torch.set_num_threads(1)
+    seq, out = tmp_path / "seq", tmp_path / "all"
+    assert main(["synth", "--out", str(seq), "--frames", "40", "--width", "160", "--height", "120"]) == 0
+    prior = ["--depth-prior", "dav2", "--depth-weights", str(_dav2_file(tmp_path)), "--depth-input-size", "70"]
+    vo = ["--frontend", "sparse", "--device", "cpu", "--quiet"]
+    assert main(["all", str(seq), "--out", str(out), *vo, "--depth", "ba", "--formats", "ply", *prior]) == 0
+    assert json.loads((out / "run.json").read_text())["depth_prior"] is None
+    summary = json.loads((out / "map" / "map.json").read_text())
+    assert summary["depth_prior"] == {"model": "depth_anything_v2", "encoder": "vits", "input_size": 70,
+                                      "device": "cpu"}
+    assert len(summary["stats"]["depth_prior"]["fits"]) == summary["keyframes"]
+    capsys.readouterr()
+    assert main(["run", str(seq), "--out", str(tmp_path / "run"), *vo, *prior]) == 2
+    assert "SAM's depth" in capsys.readouterr().err

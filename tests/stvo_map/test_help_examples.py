@@ -18,8 +18,8 @@ from pathlib import Path, PurePosixPath
 import pytest
 
 from stvo.data.synthetic import SYNTH_OUTPUT_NAMES, VIDEO_CODECS
-from stvo.io.run_dir import (ATE_JSON, KEYFRAMES_FILE, MAP_DIR, MAP_JSON, POINTS_FILE, RUN_JSON, TRAJECTORY_FILE,
-                             mesh_file)
+from stvo.io.run_dir import (ATE_JSON, KEYFRAMES_FILE, KEYFRAMES_VO_FILE, MAP_DIR, MAP_JSON, POINTS_FILE, RUN_JSON,
+                             TRAJECTORY_FILE, TRAJECTORY_VO_FILE, mesh_file)
 from stvo_map.cli import COMMANDS, build_parser
 from stvo_map.commands.args import calib_file_of
 
@@ -30,7 +30,7 @@ PROG = "stvo-map "
 # (command module, example index): the order the examples are pasted in. Index 0 of every command
 # is in it; synth's second example (a TartanAir-layout folder) is the input of bench's first.
 CHAIN = [
-    ("synth", 0), ("run", 0), ("fuse", 0), ("render", 0), ("colmap_check", 0), ("all", 0),
+    ("synth", 0), ("run", 0), ("global_opt", 0), ("fuse", 0), ("render", 0), ("colmap_check", 0), ("all", 0),
     ("batch", 0), ("demo", 0), ("train", 0), ("synth", 1), ("bench", 0),
 ]
 
@@ -38,7 +38,7 @@ CHAIN = [
 SYNTH_VIDEO_FILES = ("calib.txt", "groundtruth.txt", "scene_mesh.ply", "synth_config.json")
 SYNTH_TARTANAIR_FILES = ("image_left", "depth_left", "pose_left.txt", "times.txt", "calib.txt",
                          "scene_mesh.ply", "synth_config.json")
-RUN_FILES = (TRAJECTORY_FILE, KEYFRAMES_FILE, RUN_JSON)  # stvo-map run, every run
+RUN_FILES = (TRAJECTORY_FILE, KEYFRAMES_FILE, RUN_JSON, TRAJECTORY_VO_FILE, KEYFRAMES_VO_FILE)  # stvo-map run, every run
 MAP_FILES = (mesh_file("ply"), POINTS_FILE, MAP_JSON)  # stvo-map fuse, every fuse
 
 
@@ -88,6 +88,8 @@ def reads(module: str, a: argparse.Namespace) -> list[str]:
         paths += a.inputs
     if module == "fuse":
         paths += [str(Path(a.run_dir) / KEYFRAMES_FILE), a.reference]
+    if module == "global_opt":
+        paths += [str(Path(a.run_dir) / n) for n in (RUN_JSON, TRAJECTORY_VO_FILE, KEYFRAMES_VO_FILE)]
     if module == "colmap_check":
         paths.append(a.input)
         if a.run_dir:

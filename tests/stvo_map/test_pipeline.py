@@ -6,6 +6,7 @@ import argparse
 import json
 
 import numpy as np
+import pytest
 
 from stvo.io.run_dir import RunDir
 from stvo_map.cli import build_parser
@@ -55,6 +56,85 @@ def test_map_stages_rerun_alone_write_the_same_files(tmp_path, synth_scene):
         assert np.array_equal(again[key], depths[key]), key
 
 
+LOOP_KEYFRAMES = 36  # keyframes 10 degrees apart on a circle: the last one overlaps the first (tests/globalopt)
+
+
+def _vo_run_folder(tmp_path):
+    """A run folder as the odometry stage leaves it, of a drifted VO around a circle that closes on
+    itself: trajectory_vo_tum.txt, keyframes_vo.npz, run.json (with a --gt file)."""
+    from stvo.data import write_tum
+    from stvo.io.run_dir import KEYFRAMES_VO_FILE, TRAJECTORY_VO_FILE
+    from stvo_map.pipeline import VO_RUN_COMMAND
+    from tests.globalopt.conftest import circle_poses, drifted, keyframe_set, render, room_centre
+
+    T = circle_poses(LOOP_KEYFRAMES, 0.5, room_centre(0))
+    images, depths, K, _ = render(T, seed=0)
+    Td, lam = drifted(T, np.radians(0.5), 0.01)  # 18 degrees and x1.4 around the circle
+    kfs = keyframe_set(images, depths, K, Td, lam)
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    write_tum(run.trajectory_vo, kfs.timestamps, Td)
+    kfs.save(run.keyframes_vo)
+    write_tum(tmp_path / "gt.txt", kfs.timestamps, T)
+    info = {"command": VO_RUN_COMMAND, "status": "ok", "error": None, "partial": False, "frames": LOOP_KEYFRAMES,
+            "inputs": {"gt": str(tmp_path / "gt.txt")}, "tracking_quality": None, "warnings": ["a VO warning"],
+            "seconds": {"total": 10.0}, "global_opt": None, "outputs": [TRAJECTORY_VO_FILE, KEYFRAMES_VO_FILE]}
+    run.info.write_text(json.dumps(info))
+    return run
+
+
+def test_global_optimization_reruns_alone_on_the_run_folder(tmp_path, capsys):
+    """The stage reads the VO's result from the run folder and closes the loop; run again alone it
+    writes the same bytes and replaces its run.json entries; switched off it hands on the VO's files;
+    on again after that, the same bytes as the first time."""
+    import os
+
+    from stvo_map.cli import main
+    from stvo_map.pipeline import GlobalOptOptions, global_optimization
+
+    run = _vo_run_folder(tmp_path)
+    go = global_optimization(run, GlobalOptOptions(quiet=True))
+    info = run.read_info()
+    assert go.record["loops"] >= 1 and info["global_opt"]["loops"] == go.record["loops"]
+    assert info["ate"]["rmse"] < 0.1 * go.record["ate_rmse_vo"]  # the loop closed
+    assert run.trajectory.read_bytes() != run.trajectory_vo.read_bytes()
+    assert not os.path.samefile(run.keyframes, run.keyframes_vo)
+    first = {p: p.read_bytes() for p in (run.trajectory, run.keyframes, run.ate)}
+    assert info["seconds"]["total"] == pytest.approx(10.0 + info["seconds"]["global_opt"])
+    assert info["warnings"][0] == "a VO warning" and info["outputs"][:2] == ["trajectory_tum.txt", "keyframes.npz"]
+
+    # alone again, through the command: the same bytes; run.json's entries replaced, not added to
+    assert main(["global-opt", str(run.path), "--quiet"]) == 0
+    assert {p: p.read_bytes() for p in first} == first
+    again = run.read_info()
+    assert again["warnings"] == info["warnings"] and again["outputs"] == info["outputs"]
+    assert again["seconds"]["total"] == pytest.approx(10.0 + again["seconds"]["global_opt"])
+    for key in ("loops", "relocalizations", "segments", "verified", "edges", "ate_rmse_vo", "scale_range"):
+        assert again["global_opt"][key] == info["global_opt"][key], key
+
+    # off (run --no-global-opt): the VO's files are the run's, the keyframes stored once (a hard link)
+    global_optimization(run, GlobalOptOptions(enabled=False, quiet=True))
+    off = run.read_info()
+    assert off["global_opt"] is None and off["warnings"] == ["a VO warning"] and off["seconds"]["total"] == 10.0
+    assert run.trajectory.read_bytes() == run.trajectory_vo.read_bytes()
+    assert os.path.samefile(run.keyframes, run.keyframes_vo)
+    assert off["ate"]["rmse"] == info["global_opt"]["ate_rmse_vo"]
+    # on again: the files of the first time
+    global_optimization(run, GlobalOptOptions(quiet=True))
+    assert {p: p.read_bytes() for p in first} == first and not os.path.samefile(run.keyframes, run.keyframes_vo)
+
+    # a partial run or a folder without the VO's keyframes: one line, exit 2
+    capsys.readouterr()
+    run.info.write_text(json.dumps({**off, "partial": True}))
+    assert main(["global-opt", str(run.path), "--quiet"]) == 2
+    assert "partial" in capsys.readouterr().err
+    run.info.write_text(json.dumps(off))
+    run.keyframes_vo.unlink()
+    assert main(["global-opt", str(run.path), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "keyframes_vo.npz" in err
+
+
 def _options(sub: str) -> dict[str, argparse.Action]:
     p = build_parser(only=sub.replace("-", "_"))
     sp = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction)).choices[sub]
@@ -63,10 +143,10 @@ def _options(sub: str) -> dict[str, argparse.Action]:
 
 # fuse's own spelling of what `all` names otherwise: its map folder (`all`: DIR/map), the stereo's
 # device (`all`: the VO's --device), the exports (`all`: --exports), progress (`all`: --quiet),
-# Rerun (`all`: one recording for run and fuse); and the map's monocular prior, whose flags `run`
-# uses for the SAM's depth
-FUSE_ONLY = {"--out", "--device", "--colmap", "--nerfstudio", "--no-progress", "--rerun", "--depth-prior",
-             "--depth-weights", "--depth-encoder", "--depth-input-size", "-h", "--help"}
+# Rerun (`all`: one recording for run and fuse)
+FUSE_ONLY = {"--out", "--device", "--colmap", "--nerfstudio", "--no-progress", "--rerun", "-h", "--help"}
+# run's: the monocular prior's flags are `all`'s as fuse defines them (the map's prior, and the SAM's
+# with --matcher stvo), whose help says what the map uses it for
 RUN_ONLY = {"--out", "--quiet", "--rerun", "--depth-prior", "--depth-weights", "--depth-encoder",
             "--depth-input-size", "-h", "--help"}
 
@@ -82,7 +162,7 @@ def test_all_help_lists_the_vo_and_fuse_options():
     maps = set(fuse) - FUSE_ONLY
     assert {"--calib", "--matcher", "--preset", "--set", "--no-global-opt"} <= vo
     assert {"--voxel", "--depth", "--mvs-size", "--mvs-views", "--scale-from", "--formats", "--min-views",
-            "--reference"} <= maps
+            "--reference", "--depth-prior", "--depth-weights", "--depth-encoder", "--depth-input-size"} <= maps
     for flag in vo:
         assert flag in all_ and _same(run[flag], all_[flag]), flag
     for flag in maps:
