@@ -47,8 +47,9 @@ class BenchOptions:
             (given by the command-line layer, ``stvo_map.commands.bench``: the mapping library never
             imports the CLI).
         run_many: instead of ``run_command`` one after another: runs every VO run's argument list
-            at once (``stvo-map bench --ray``: as Ray tasks) and returns ``(exit code or None when
-            cancelled, one-line error or None, seconds)`` for each, in order; scored as sequential.
+            at once (``stvo-map bench --ray``: as Ray tasks; given the costliest first, to be
+            started in that order) and returns ``(exit code or None when cancelled, one-line error
+            or None, seconds)`` for each, in the order given; scored as sequential.
     """
 
     dataset: str
