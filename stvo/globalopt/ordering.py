@@ -58,9 +58,10 @@ class OrderConfig:
     # and confidence (OpenCV's default 0.99, raised: a missed pair breaks the chain).
     epipolar_px: float = 3.0
     ransac_confidence: float = 0.999
-    # A pair holds with this many inliers and this share of its matches (GlobalOptConfig's
-    # min_inliers / min_inlier_ratio: ORB-SLAM's loop acceptance).
-    min_inliers: int = 30
+    # A pair holds with this many inliers (COLMAP's TwoViewGeometryOptions.min_num_inliers, 15: views
+    # of little texture keep only ~100 SIFT keypoints at the working size, and their true neighbours
+    # 15-30 inliers) and this share of its matches (GlobalOptConfig.min_inlier_ratio).
+    min_inliers: int = 15
     min_inlier_ratio: float = 0.25
 
     def to_dict(self) -> dict:

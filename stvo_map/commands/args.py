@@ -115,6 +115,14 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
                             "size; N: a pixel area; native: the input's size (each then cropped to multiples of 8)"),
         p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)"),
         p.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames (after --stride)"),
+        p.add_argument("--order", choices=["name", "retrieval"], default="name",
+                       help="order in which the frames are tracked: name (default: the input's order, image "
+                            "folders by natural order of the file names); retrieval (image folders that are "
+                            "unordered or have gaps: each image matched against its retrieved neighbours "
+                            "(SIFT, VLAD, fundamental-matrix inliers) and the images chained so that each "
+                            "overlaps the next; the verified pairs also join the global optimization; "
+                            "outputs keep the images' own names and times, run.json frame_order the order "
+                            "used; docs/captures.md)"),
         p.add_argument("--gt", metavar="FILE", help=f"ground-truth trajectory (TUM, KITTI or EuRoC csv) for {ATE_JSON}"),
         p.add_argument("--no-global-opt", action="store_true",
                        help="leave out the global optimization after the VO (loop closure, relocalization across "

@@ -87,7 +87,7 @@ def run_options(args: argparse.Namespace, rerun: str | None = None, rerun_log=No
 
     prior = DepthPriorOptions(args.depth_prior, args.depth_weights, args.depth_encoder, args.depth_input_size) \
         if hasattr(args, "depth_prior") else DepthPriorOptions()
-    return (FramesOptions(args.input, args.stride, args.max_frames, args.resize),
+    return (FramesOptions(args.input, args.stride, args.max_frames, args.resize, order=args.order, quiet=args.quiet),
             CameraOptions(args.calib, args.intrinsics, args.calib_model, args.quiet),
             OdometryOptions(args.out, preset=args.preset, overrides=list(args.set), frontend=args.frontend,
                             matcher=args.matcher, weights=args.weights, device=args.device, gt=args.gt,

@@ -7,7 +7,7 @@ from stvo_map.cli import build_parser
 
 VO_ARGV = ["--intrinsics", "500,500,319.5,239.5", "--matcher", "dis", "--preset", "kitti", "--set", "warmup=9",
            "--set", "dis.preset=fast", "--stride", "2", "--resize", "320x240", "--device", "cpu",
-           "--max-frames", "40", "--gt", "gt.txt", "--weights", "w.pth"]
+           "--max-frames", "40", "--gt", "gt.txt", "--weights", "w.pth", "--order", "retrieval"]
 
 
 def _options(sub: str) -> dict[str, argparse.Action]:
