@@ -115,13 +115,28 @@ def test_global_optimization_reruns_alone_on_the_run_folder(tmp_path, capsys):
     # off (run --no-global-opt): the VO's files are the run's, the keyframes stored once (a hard link)
     global_optimization(run, GlobalOptOptions(enabled=False, quiet=True))
     off = run.read_info()
-    assert off["global_opt"] is None and off["warnings"] == ["a VO warning"] and off["seconds"]["total"] == 10.0
+    assert off["global_opt"] is None and off["warnings"] == ["a VO warning"]
+    assert off["seconds"]["total"] == pytest.approx(10.0)
     assert run.trajectory.read_bytes() == run.trajectory_vo.read_bytes()
     assert os.path.samefile(run.keyframes, run.keyframes_vo)
     assert off["ate"]["rmse"] == info["global_opt"]["ate_rmse_vo"]
     # on again: the files of the first time
     global_optimization(run, GlobalOptOptions(quiet=True))
     assert {p: p.read_bytes() for p in first} == first and not os.path.samefile(run.keyframes, run.keyframes_vo)
+
+    # the stage failing (here on a tracking record it cannot read): the VO's files are the run's and run.json
+    # says so; the stage again on the repaired record: the files of the first time, the error gone
+    run.info.write_text(json.dumps({**off, "tracking_quality": {"breaks": [{"state": "lost"}]}}))
+    failed = global_optimization(run, GlobalOptOptions(quiet=True))
+    bad = run.read_info()
+    assert failed.failure is not None and bad["status"] == "error" and bad["global_opt"] is None
+    assert bad["error"] == bad["global_opt_error"] and "KeyError" in bad["error"]
+    assert run.trajectory.read_bytes() == run.trajectory_vo.read_bytes()
+    run.info.write_text(json.dumps({**bad, "tracking_quality": None}))
+    global_optimization(run, GlobalOptOptions(quiet=True))
+    good = run.read_info()
+    assert good["status"] == "ok" and good["error"] is None and "global_opt_error" not in good
+    assert {p: p.read_bytes() for p in first} == first
 
     # a partial run or a folder without the VO's keyframes: one line, exit 2
     capsys.readouterr()
