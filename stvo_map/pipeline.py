@@ -59,26 +59,37 @@ from stvo_map.export.mesh import MESH_FORMATS
 
 # ==============================================================================================
 # 1. frames: which frames of which input
+# ``--order``: the frames in the input's order (file names for image folders), or an image folder
+# ordered by retrieval and verified matches (stvo.globalopt.ordering).
+ORDER_NAME, ORDER_RETRIEVAL = "name", "retrieval"
+ORDERS = (ORDER_NAME, ORDER_RETRIEVAL)
+
+
 @dataclass
 class FramesOptions:
-    """``INPUT``, ``--stride``, ``--max-frames``, ``--resize`` of ``run`` / ``all``."""
+    """``INPUT``, ``--stride``, ``--max-frames``, ``--resize``, ``--order`` of ``run`` / ``all``."""
 
     input: str
     stride: int = 1
     max_frames: int | None = None
     resize: str | None = AUTO_RESIZE
+    order: str = ORDER_NAME
+    quiet: bool = False
 
 
 @dataclass
 class Frames:
     """The frame selection: every ``stride``-th raw frame before ``end``, at the working size ``resize``
-    (parsed: :func:`stvo_map.commands.args.parse_resize`)."""
+    (parsed: :func:`stvo_map.commands.args.parse_resize`); ``order``: with ``--order retrieval``, the
+    :class:`~stvo.globalopt.ordering.FrameOrder` the frames are tracked in (None: the input's order)."""
 
     input: str
     stride: int
     max_frames: int | None
     end: int | None
     resize: object
+    order: object = None
+    order_record: dict | None = None
 
 
 def frames(opts: FramesOptions) -> Frames:
@@ -89,8 +100,49 @@ def frames(opts: FramesOptions) -> Frames:
         raise InputError(f"--stride must be >= 1, got {opts.stride}")
     if opts.max_frames is not None and opts.max_frames < 1:
         raise InputError(f"--max-frames must be >= 1, got {opts.max_frames}")
+    if opts.order not in ORDERS:
+        raise InputError(f"--order must be one of {', '.join(ORDERS)}, got {opts.order}")
     end = None if opts.max_frames is None else opts.max_frames * opts.stride
-    return Frames(opts.input, opts.stride, opts.max_frames, end, opts.resize)
+    fr = Frames(opts.input, opts.stride, opts.max_frames, end, opts.resize)
+    if opts.order == ORDER_RETRIEVAL:
+        fr.order, fr.order_record = _retrieval_order(fr, opts.quiet)
+    return fr
+
+
+def _retrieval_order(fr: Frames, quiet: bool):
+    """The order of an image folder's selected frames by retrieval and verified matches
+    (:func:`stvo.globalopt.ordering.order_frames`, on the frames at the working size): ``(FrameOrder,
+    run.json frame_order)``; InputError for an input that is not an image folder."""
+    from stvo.data import open_input
+    from stvo.globalopt.ordering import OrderConfig, order_frames
+
+    src = open_input(fr.input, intrinsics=[1.0, 1.0, 0.0, 0.0], stride=fr.stride, end=fr.end,
+                     resize=parse_resize(fr.resize))  # any distortion-free camera: the same pixels
+    if src.name != "images":
+        raise InputError(f"--order {ORDER_RETRIEVAL} is for image folders; {fr.input} is a {src.name} input, "
+                         "whose frames come in capture order")
+    if not quiet:
+        print(f"stvo-map run: ordering {len(src)} images by retrieval and verified matches (--order "
+              f"{ORDER_RETRIEVAL}) ...", file=sys.stderr, flush=True)
+    cfg = OrderConfig()
+    fo = order_frames((f.image for f in src), cfg)
+    names = [src.files[int(r)].name for r in src.source_indices]
+    record = {**fo.record(names), "source_index": src.source_indices[fo.order].tolist(), "config": cfg.to_dict()}
+    if not quiet:
+        print(f"stvo-map run: order: {len(fo.components)} component(s) ({', '.join(map(str, record['components']))} "
+              f"images), {len(record['breaks'])} step(s) without a verified match, in "
+              f"{fo.seconds['total']:.1f} s", file=sys.stderr, flush=True)
+    return fo, record
+
+
+def _open(fr: Frames, **kwargs):
+    """The input opened (:func:`stvo.data.open_input`) with the frame selection, in the frames' order."""
+    from stvo.data import open_input
+
+    src = open_input(fr.input, stride=fr.stride, end=fr.end, resize=parse_resize(fr.resize), **kwargs)
+    if fr.order is not None:
+        src.reorder(fr.order.order)
+    return src
 
 
 # ==============================================================================================
@@ -138,8 +190,7 @@ def calibration(fr: Frames, opts: CameraOptions) -> Camera:
     if calib == CALIB_AUTO:
         calib_auto, calib_src = _self_calibrate(fr, opts)
         calib, intrinsics = None, calib_auto["calib"]
-    src = open_input(fr.input, calib=calib, intrinsics=intrinsics, stride=fr.stride, end=fr.end,
-                     resize=parse_resize(fr.resize))
+    src = _open(fr, calib=calib, intrinsics=intrinsics)
     if calib_src is not None:
         src.reuse_images(calib_src)  # the frames self-calibration decoded are not decoded again
     fallback = []
@@ -154,8 +205,7 @@ def calibration(fr: Frames, opts: CameraOptions) -> Camera:
             fallback = [f"self-calibration could not be trusted ({e}); the camera is guessed"]
         else:
             intrinsics = calib_auto["calib"]
-            src = open_input(fr.input, calib=None, intrinsics=intrinsics, stride=fr.stride, end=fr.end,
-                             resize=parse_resize(fr.resize))
+            src = _open(fr, calib=None, intrinsics=intrinsics)
             src.reuse_images(calib_src)  # the frames self-calibration decoded are not decoded again
     name, line, warnings = intrinsics_source(src, calib, intrinsics, calib_auto)
     return Camera(src, calib, intrinsics, calib_auto, name, line, fallback + warnings)
@@ -172,8 +222,7 @@ def _self_calibrate(fr: Frames, opts: CameraOptions, source=None) -> tuple[dict,
     from stvo_map.calib.self_calib import CALIB_MODELS, SelfCalibConfig, calibrate_input
 
     if source is None or source.undistorts:
-        source = open_input(fr.input, intrinsics=[1.0, 1.0, 0.0, 0.0], stride=fr.stride, end=fr.end,
-                            resize=parse_resize(fr.resize))  # any distortion-free camera: the same pixels
+        source = _open(fr, intrinsics=[1.0, 1.0, 0.0, 0.0])  # any distortion-free camera: the same pixels
     source.hold_images()
     try:
         est = calibrate_input(fr.input, stride=fr.stride, end=fr.end, resize=parse_resize(fr.resize),
@@ -444,6 +493,12 @@ def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_s
         if n < min_inliers:
             quality.mark(k, "weak", f"{n} PnP inliers (< {min_inliers})")
     tracking = quality.summary(getattr(vo, "source_index", None))
+    if fr.order is not None:  # tracked in another order (--order retrieval): the files in the frames' own
+        from stvo.globalopt.ordering import in_own_order
+
+        info["frame_order"] = fr.order_record  # the tracked stream's order (tracking_quality indexes it)
+        if result is not None:
+            result, _ = in_own_order(result, src.timestamps)
     odo = Odometry(result, info, tracking, status, error, failure, partial, n_done,
                    {"open": open_s, "tracking": track_s, "quality": round(quality_s, 4)}, total_s,
                    handles={"source": src, "rlog": rlog, "rlog_owned": rlog_owned, "matcher": matcher,
@@ -632,7 +687,8 @@ def global_optimization(run: RunDir, opts: GlobalOptOptions, odo: Odometry | Non
     record, failure, T_wc, kf_out = None, None, T_vo, kfs
     if skip is None:
         try:  # loop closure, relocalization across lost frames, pose graph, global BA (stvo.globalopt)
-            record, T_wc, kf_out = _global_opt(kfs, T_vo, info.get("tracking_quality"), opts.quiet, odo is None)
+            record, T_wc, kf_out = _global_opt(kfs, T_vo, info.get("tracking_quality"), opts.quiet, odo is None,
+                                               frame_order=info.get("frame_order"))
         except Exception as e:  # noqa: BLE001 - a bug in the stage: the VO's result is the run's
             failure, T_wc, kf_out = e, T_vo, kfs
     if np.array_equal(T_wc, T_vo):  # nothing moved: the VO's file as written (no quaternion round trip)
@@ -658,10 +714,13 @@ def _skip_reason(info: dict, vo_status: str | None, opts: GlobalOptOptions) -> s
     return None
 
 
-def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool, rerun: bool = False):
+def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool, rerun: bool = False,
+                frame_order: dict | None = None):
     """The global optimization on the VO's keyframes and poses (:func:`stvo.globalopt.global_optimize`,
     cuts at the lost frames of ``tracking``): ``(run.json record with its warnings, corrected T_wc,
-    corrected keyframes)``."""
+    corrected keyframes)``. ``frame_order``: run.json ``frame_order`` of a folder tracked in another
+    order (``--order retrieval``): the optimization runs in the tracked order, its verified pairs
+    are extra candidates, and the result comes back in the frames' own order."""
     from stvo.globalopt import GlobalOptConfig, global_optimize
     from stvo.globalopt.segments import cut_frames
 
@@ -670,7 +729,21 @@ def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool,
         print(f"{prog}: global optimization of {len(keyframes)} keyframes (loop closure, "
               "relocalization, pose graph, bundle adjustment) ...", file=sys.stderr, flush=True)
     cfg = GlobalOptConfig()
-    go = global_optimize(keyframes, T_wc, cut_frames(tracking), cfg)
+    rows, extra = None, None
+    if frame_order is not None:  # the VO's stream order (stvo.globalopt.ordering)
+        from stvo.globalopt.ordering import stream_pairs, stream_rows, to_stream
+
+        rows = stream_rows(frame_order["order"], len(T_wc))
+        keyframes, T_wc = to_stream(keyframes, T_wc, rows)
+        extra = stream_pairs(frame_order["pairs"], frame_order["order"], len(T_wc))
+    go = global_optimize(keyframes, T_wc, cut_frames(tracking), cfg, extra_pairs=extra)
+    if rows is not None:
+        from dataclasses import replace
+
+        from stvo.globalopt.ordering import to_own
+
+        kf_own, T_own = to_own(go.keyframes, go.T_wc, rows)
+        go = replace(go, keyframes=kf_own, T_wc=T_own)
     record = {"config": cfg.to_dict(), **go.record, "warnings": go.warnings}
     if not quiet:
         print(f"{prog}: global optimization: {record['loops']} loops, {record['relocalizations']} "
