@@ -148,3 +148,24 @@ def test_empty_record_is_consistent():
     fo = FrameOrder(np.arange(3), np.array([[0, 1]]), np.array([40]), np.array([0.01]), [[0, 1], [2]], 3)
     assert fo.breaks() == [2] and fo.record(["a", "b", "c"])["names"] == ["a", "b", "c"]
     assert fo.record()["unmatched"] == [2]
+
+
+def test_shuffled_phone_capture_comes_back_in_order(shared_data):
+    """The iPhone capture (64 frames of a hand-held orbit, some of little texture) at the working size
+    the run uses, given in a random order: one component, and the chain is the capture's (up to a
+    reversal and, the orbit closing on itself, where it is cut)."""
+    from stvo.data import open_input
+    from stvo.data.preprocess import AUTO_RESIZE
+    from stvo_map.commands.args import parse_resize
+
+    src = open_input(shared_data / "captures" / "iphone_box" / "images", intrinsics=[1.0, 1.0, 0.0, 0.0],
+                     resize=parse_resize(AUTO_RESIZE))
+    images = [f.image for f in src]  # capture order (numeric names)
+    n = len(images)
+    perm = np.random.default_rng(7).permutation(n)
+    fo = order_frames([images[i] for i in perm])
+    assert fo.record()["components"] == [n] and fo.breaks() == []
+    capture = perm[fo.order]
+    steps = np.abs(np.diff(capture))
+    assert np.all((steps == 1) | (steps == n - 1)), capture  # neighbours, or across the orbit's closure
+    assert (steps == n - 1).sum() <= 1
