@@ -125,9 +125,9 @@ class STVOMatcherConfig:
     # motion lies outside the lookup's reach); "dis" starts it at the edge's classical DIS flow
     # (the dis matcher's targets, tracked from the last keyframe), so the network refines that flow
     # within its correlation radius: RAFT's warm start (Teed & Deng, ECCV 2020, sec. 3.3, the
-    # previous flow as the next one's initialisation). Cells the dis matcher counts as unreliable
-    # (both weight components below DISConfig.min_confidence, the threshold of its robust scale)
-    # keep the induced flow.
+    # previous flow as the next one's initialisation). Cells where DIS has no reliable pixel (weight
+    # 0) keep the induced flow. Measured on the real validation frames (docs/training.md): better on
+    # the Kinect clip (level with dis), worse on TartanAir P000 and KITTI 06; off by default.
     warm_start: str = "none"
     # How many of a new edge's updates start at its DIS flow (warm_start="dis"); later ones start
     # at the induced flow (DROID). One: RAFT warm-starts its first iteration only.

@@ -175,8 +175,8 @@ def _warm_matcher(**kw):
 
 def test_warm_start_begins_at_the_dis_flow():
     """``warm_start="dis"``: before any update (the lookup of the first one) a new edge starts at the
-    dis matcher's targets for the same pair, which on a pure shift are the shift; cells the dis
-    matcher counts as unreliable keep the induced flow; after ``warm_updates`` updates the edge
+    dis matcher's targets for the same pair, which on a pure shift are the shift; cells without a
+    reliable DIS pixel keep the induced flow; after ``warm_updates`` updates the edge
     starts at the induced flow again (DROID), and nothing carries gradients."""
     from stvo.geom.projective import coords_grid
     from stvo.vo.matchers.dis import DISMatcher
@@ -192,7 +192,7 @@ def test_warm_start_begins_at_the_dis_flow():
     dis = DISMatcher(m._warm.cfg)
     dd = [dis.prepare(ref, 0), dis.prepare(new, 1)]
     ref_t = dis.init_edges(dd, ii, jj)
-    ok = ref_t["base_weight"].amin(-1) > dis.cfg.min_confidence
+    ok = ref_t["base_weight"].amax(-1) > 0
     assert ok.float().mean() > 0.5
     assert torch.equal(start[ok], ref_t["target"][ok]) and torch.equal(start[~ok], coords1[~ok])
     assert torch.equal(prev, start)  # the motion input's target - coords1 is zero, as on a new DROID edge

@@ -255,8 +255,8 @@ class STVOMatcher(Matcher):
         (``CorrPyramid.volume``: the ``S = sum_l h_l*w_l`` values of its levels side by side),
         built once here (it depends only on the two frames' features). With ``warm_start="dis"``:
         the edges' DIS targets ``warm_target`` (E, h, w, 2) (the dis matcher's, ``init_flow`` and
-        ``fresh`` initialising its search as there), ``warm_ok`` (E, h, w) the cells the dis matcher
-        counts as reliable, ``warm_left`` (E,) the warm-started updates left.
+        ``fresh`` initialising its search as there), ``warm_ok`` (E, h, w) the cells where DIS had a
+        reliable pixel (a positive weight), ``warm_left`` (E,) the warm-started updates left.
         """
         if ii.numel() == 0:
             return {"net": torch.zeros(0, 1, 1, 1, device=self.device)}
@@ -272,8 +272,9 @@ class STVOMatcher(Matcher):
         if self._warm is not None:
             ds = self._warm.init_edges([self._dis_data(d) for d in data], ii, jj, init_flow=init_flow, fresh=fresh)
             state[_WARM_TARGET] = ds["target"].to(self.device)
-            # the cells the dis matcher itself counts as reliable (its robust scale's, DISConfig.min_confidence)
-            state[_WARM_OK] = ds["base_weight"].to(self.device).amin(dim=-1) > self._warm.cfg.min_confidence
+            # the cells with any DIS weight (the stricter DISConfig.min_confidence of the dis matcher's
+            # robust scale measured worse on the real validation frames: docs/training.md)
+            state[_WARM_OK] = ds["base_weight"].to(self.device).amax(dim=-1) > 0
             state[_WARM_LEFT] = torch.full((len(ii),), int(self.cfg.warm_updates), dtype=torch.long, device=self.device)
         return state
 
