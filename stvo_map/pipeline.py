@@ -451,10 +451,15 @@ def odometry(fr: Frames, cam: Camera, opts: OdometryOptions, setup: VOSetup, t_s
             for frame in src:
                 if stop.requested:  # also a stop during the start-up: no frame tracked
                     break
-                vo.track(frame)
                 t_q = time.perf_counter()
-                quality.push(frame.image)
+                lost = quality.push(frame.image) == "lost"  # before the VO: a lost frame is relocalized
                 quality_s += time.perf_counter() - t_q
+                if lost:  # the frontend looks it up among its keyframes (stvo.vo.reloc)
+                    vo.track(frame, lost=True)
+                    for rec in getattr(vo, "relocalizations", [])[len(quality.relocalized):]:
+                        quality.relocalized_online(rec)
+                else:
+                    vo.track(frame)
                 n_done += 1
                 bar.update(1)
                 if rlog is not None:
@@ -598,6 +603,9 @@ def _save_vo(run: RunDir, odo: Odometry, opts: OdometryOptions) -> None:
              f"lost span) are not to be trusted ({RUN_JSON} tracking_breaks)"] if tracking["breaks"] else []),
         "tracking_quality": tracking,
         "tracking_breaks": tracking["breaks"],
+        # lost frames the VO posed online against an earlier keyframe (stvo.vo.reloc); the global
+        # optimization's relocalizations across cuts are global_opt.relocalizations
+        "online_relocalizations": tracking.get("online_relocalizations", []),
         "global_opt": None,  # the global optimization stage's record (None: it did not run)
         "stats": None if result is None else {k: v for k, v in result.stats.items() if k != "seconds"},
         "outputs": [],

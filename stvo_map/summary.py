@@ -105,6 +105,11 @@ def run_end_lines(info: dict, out: str | Path, prefix: str = "stvo-map run") -> 
     if ate and "rmse" in ate:
         lines.append(f"{prefix}: ATE      {ate['rmse']:.4f} (Sim3, {ate['n_matched']} poses)")
     lines.append(f"{prefix}: breaks   {breaks_text(info.get('tracking_breaks', []))}")
+    reloc = info.get("online_relocalizations") or []
+    if reloc:  # lost frames the VO posed against an earlier keyframe while tracking
+        lines.append(f"{prefix}: reloc    {len(reloc)} lost frame(s) relocalized online: "
+                     + ", ".join(f"frame {r['frame']} on keyframe {r['keyframe']} ({r['inliers']} inliers)"
+                                 for r in reloc))
     go = info.get("global_opt")
     if go:  # the global optimization after the VO (stvo.globalopt)
         lines.append(f"{prefix}: global   {go['loops']} loops, {go['relocalizations']} relocalizations, "

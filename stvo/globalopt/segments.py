@@ -16,6 +16,8 @@ def cut_frames(tracking: dict | None) -> np.ndarray:
 
     In a ``lost`` span a frame is a cut when its overlap is below the ``lost_overlap`` threshold;
     a span lost for too few corners alone (no frame under the threshold) cuts at its lowest overlap.
+    A frame the VO relocalized online (``online_relocalizations``) is not a cut: it was posed in the
+    same map by a verified match.
     """
     if not tracking:
         return np.zeros(0, np.int64)
@@ -32,7 +34,8 @@ def cut_frames(tracking: dict | None) -> np.ndarray:
         seg = overlap[a:b + 1]
         low = np.nonzero(seg < lost_at)[0]
         cuts.extend((a + low).tolist() if len(low) else [a + int(np.argmin(seg))])
-    return np.array(sorted(set(c for c in cuts if c > 0)), np.int64)
+    placed = {int(r["frame"]) for r in tracking.get("online_relocalizations") or []}
+    return np.array(sorted(set(c for c in cuts if c > 0 and c not in placed)), np.int64)
 
 
 def segment_of(frame_index: np.ndarray, cuts: np.ndarray) -> np.ndarray:

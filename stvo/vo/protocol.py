@@ -25,9 +25,12 @@ class Odometry(Protocol):
     :class:`~stvo.vo.sparse.odometry.SparseOdometry`.
     """
 
-    def track(self, frame: Frame) -> bool:
+    def track(self, frame: Frame, lost: bool = False) -> bool:
         """Process the next frame (a :class:`~stvo.data.frame.Frame`: ``timestamp``, ``image`` (H, W, 3)
         uint8 BGR, ``intrinsics`` (4,) or None, ``source_index``); True when it became a keyframe.
+        ``lost``: the tracking-quality monitor calls it lost (:mod:`stvo.vo.quality`): a frontend that
+        relocalizes online (:mod:`stvo.vo.reloc`) looks it up among its earlier keyframes; the ids it
+        relocalized are its ``relocalizations`` (run.json ``online_relocalizations``).
         Raises :class:`~stvo.errors.InputError` on a bad frame (size, type, timestamp)."""
         ...
 

@@ -14,6 +14,17 @@ survive both checks: near 1 on video (a few corners leave the view or are occlud
 0 across a cut or a gap that the frames do not bridge. It watches only: the VO's poses are the same
 with or without it.
 
+A second, independent measure is asked before a frame is called lost: LK follows a corner by its
+own small window, so a large image motion over little texture (a wall a few decimetres away
+passing the camera: lines whose corners slide along themselves) defeats it although the frames
+overlap. Then the same corners are followed by dense optical flow (OpenCV's DIS, Kroeger et al.,
+ECCV 2016, the ``dis`` matcher's flow: coarse to fine over the whole image, each patch's flow
+propagated to its neighbours), checked forward-backward with the same tolerance and verified by
+one fundamental matrix as before. The frame's overlap is the better of the two measures: a frame
+is lost only when neither the corner tracks nor the dense flow chain it to the previous one (a cut
+into another scene defeats both: nothing there is consistent both ways and with one epipolar
+geometry). The flow is computed only for frames the corner tracks call lost.
+
 States (thresholds: :class:`QualityConfig`): ``lost`` when fewer than ``min_inliers`` corners or
 less than ``lost_overlap`` of them are verified, ``weak`` when less than ``weak_overlap`` are, ``ok``
 otherwise. The first frame is ``ok`` (nothing to chain to).
@@ -31,7 +42,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from stvo.vo.klt import CORNER_QUALITY, CORNER_SPACING, track_forward_backward
+from stvo.vo.klt import CORNER_QUALITY, CORNER_SPACING, MAX_FB_ERROR_PX, track_forward_backward
 
 STATES = ("ok", "weak", "lost")
 _RANK = {s: i for i, s in enumerate(STATES)}
@@ -57,6 +68,9 @@ class QualityConfig:
     # frontend's min_pnp_inliers: below it no pose is trusted).
     lost_overlap: float = 0.15
     min_inliers: int = 15
+    # The dense flow asked before a frame is called lost (module docstring): OpenCV DIS preset, the
+    # dis matcher's (stvo.vo.config.DISConfig.preset: its most accurate); "" never asks it.
+    flow_preset: str = "medium"
 
 
 class TrackingQuality:
@@ -67,6 +81,7 @@ class TrackingQuality:
         overlap: ``(N,)`` verified fraction of the previous frame's corners (1.0 for the first frame).
         inliers: ``(N,)`` verified corners.
         reasons: per frame, why it is not ``ok`` ("" when it is).
+        relocalized: the VO's online relocalizations of lost frames (:meth:`relocalized_online`).
     """
 
     def __init__(self, config: QualityConfig | None = None):
@@ -75,8 +90,10 @@ class TrackingQuality:
         self.overlap: list[float] = []
         self.inliers: list[int] = []
         self.reasons: list[str] = []
+        self.relocalized: list[dict] = []
         self._prev: np.ndarray | None = None
         self._corners: np.ndarray | None = None
+        self._dis = None  # the dense flow, created when first needed
 
     def _grey(self, image: np.ndarray) -> np.ndarray:
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
@@ -91,17 +108,50 @@ class TrackingQuality:
         pts = cv2.goodFeaturesToTrack(grey, self.cfg.max_corners, CORNER_QUALITY, spacing)
         return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 
+    def _epipolar(self, a: np.ndarray, b: np.ndarray) -> int:
+        """Matches ``a -> b`` (each ``(M, 2)``) consistent with one fundamental matrix (RANSAC)."""
+        if len(a) < 8:  # the 8-point minimum of a fundamental matrix
+            return 0
+        _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.cfg.ransac_px, self.cfg.ransac_confidence)
+        return 0 if mask is None else int(mask.sum())
+
     def _verified(self, grey: np.ndarray) -> int:
         """Corners of the previous frame found again in ``grey``, consistent with one fundamental matrix."""
         p0 = self._corners
         if p0 is None or len(p0) == 0:
             return 0
         fwd, ok = track_forward_backward(self._prev, grey, p0)
-        a, b = p0[ok], fwd[ok]
-        if len(a) < 8:  # the 8-point minimum of a fundamental matrix
+        return self._epipolar(p0[ok], fwd[ok])
+
+    def _flow_verified(self, grey: np.ndarray) -> int:
+        """The previous frame's corners followed by dense flow into ``grey`` (module docstring):
+        forward-backward within :data:`~stvo.vo.klt.MAX_FB_ERROR_PX`, inside the frame, then
+        consistent with one fundamental matrix."""
+        from stvo.vo.matchers.dis_motion import DIS_PRESETS
+
+        p0 = self._corners
+        if p0 is None or len(p0) == 0:
             return 0
-        _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.cfg.ransac_px, self.cfg.ransac_confidence)
-        return 0 if mask is None else int(mask.sum())
+        if self._dis is None:
+            if self.cfg.flow_preset not in DIS_PRESETS:
+                raise ValueError(f"unknown DIS preset {self.cfg.flow_preset!r}; one of {sorted(DIS_PRESETS)}")
+            self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.cfg.flow_preset])
+        fwd_flow = self._dis.calc(self._prev, grey, None)  # (H, W, 2)
+        bwd_flow = self._dis.calc(grey, self._prev, None)
+        H, W = grey.shape[:2]
+        xi = np.clip(np.rint(p0[:, 0]).astype(np.int64), 0, W - 1)
+        yi = np.clip(np.rint(p0[:, 1]).astype(np.int64), 0, H - 1)
+        p1 = (p0 + fwd_flow[yi, xi]).astype(np.float32)  # (M, 2)
+        back = cv2.remap(bwd_flow, p1[:, :1], p1[:, 1:], cv2.INTER_LINEAR).reshape(-1, 2)
+        ok = (p1[:, 0] >= 0) & (p1[:, 0] <= W - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= H - 1)
+        ok &= np.linalg.norm(p1 + back - p0, axis=1) < MAX_FB_ERROR_PX
+        return self._epipolar(p0[ok], p1[ok])
+
+    def _state(self, n: int, overlap: float) -> str:
+        cfg = self.cfg
+        if n < cfg.min_inliers or overlap < cfg.lost_overlap:
+            return "lost"
+        return "weak" if overlap < cfg.weak_overlap else "ok"
 
     def push(self, image: np.ndarray) -> str:
         """Measure the next frame ``(H, W, 3)`` uint8 BGR (or ``(H, W)`` grey); returns its state."""
@@ -112,14 +162,16 @@ class TrackingQuality:
             n_prev = len(self._corners)
             n = self._verified(grey)
             overlap = n / n_prev if n_prev else 0.0
-            cfg = self.cfg
-            if n < cfg.min_inliers or overlap < cfg.lost_overlap:
-                state = "lost"
-            elif overlap < cfg.weak_overlap:
-                state = "weak"
-            else:
-                state = "ok"
+            state = self._state(n, overlap)
             why = "" if state == "ok" else f"{n} of {n_prev} corners of the previous frame verified"
+            if state == "lost" and self.cfg.flow_preset:  # the second measure (module docstring)
+                n_flow = self._flow_verified(grey)
+                overlap_flow = n_flow / n_prev if n_prev else 0.0
+                state_flow = self._state(n_flow, overlap_flow)
+                if state_flow != "lost":
+                    state, n, overlap = state_flow, n_flow, overlap_flow
+                    why = "" if state == "ok" else (f"{n_flow} of {n_prev} corners of the previous frame verified by "
+                                                    "dense flow (corner tracks lost)")
         self._prev, self._corners = grey, self._detect(grey)
         self.states.append(state)
         self.overlap.append(float(overlap))
@@ -134,6 +186,16 @@ class TrackingQuality:
         if 0 <= index < len(self.states) and _RANK[state] > _RANK[self.states[index]]:
             self.states[index] = state
             self.reasons[index] = why
+
+    def relocalized_online(self, record: dict) -> None:
+        """The VO relocalized lost frame ``record["frame"]`` online (:mod:`stvo.vo.reloc`; ``record``:
+        :meth:`stvo.vo.reloc.Relocalization.record`): kept, and its reason says so (it stays lost: its
+        step from the previous frame was not measured, its pose is the relocalization's)."""
+        k = int(record["frame"])
+        self.relocalized.append(dict(record))
+        if 0 <= k < len(self.reasons):
+            self.reasons[k] += (f"; relocalized online against keyframe {record['keyframe']} "
+                                f"({record['inliers']} PnP inliers)")
 
     def breaks(self, source_index=None) -> list[dict]:
         """Spans of consecutive frames that are not ``ok``: ``start`` / ``end`` (frame indices in the
@@ -158,12 +220,14 @@ class TrackingQuality:
         return spans
 
     def summary(self, source_index=None) -> dict:
-        """``counts`` per state, ``breaks`` (:meth:`breaks`), ``thresholds`` and the per-frame
-        ``overlap`` (3 decimals): the ``run.json`` record."""
+        """``counts`` per state, ``breaks`` (:meth:`breaks`), ``thresholds``, the per-frame
+        ``overlap`` (3 decimals) and ``online_relocalizations`` (:attr:`relocalized`): the ``run.json``
+        record."""
         return {
             "counts": {s: self.states.count(s) for s in STATES},
             "breaks": self.breaks(source_index),
             "thresholds": asdict(self.cfg),
             "overlap": [round(v, 3) for v in self.overlap],
+            "online_relocalizations": [dict(r) for r in self.relocalized],
         }
 

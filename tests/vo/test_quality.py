@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stvo.data.synthetic import SynthConfig, render_sequence
-from stvo.vo.quality import TrackingQuality
+from stvo.vo.quality import QualityConfig, TrackingQuality
 
 H, W = 120, 160
 
@@ -63,3 +63,22 @@ def test_mark_lowers_a_state_and_joins_spans():
     assert q.states[2:4] == ["weak", "lost"]
     assert q.breaks() == [{"start": 2, "end": 3, "frames": 2, "state": "lost", "why": "only 9 PnP inliers",
                            "min_overlap": 1.0}]
+
+
+def test_large_motion_over_little_texture_is_not_lost(shared_data):
+    """TartanAir P000 frames 9-14: a wall a few decimetres away passes the camera (the ground truth
+    moves 0.1 m and 0.5 degrees per frame, as elsewhere); LK loses every corner at frames 11 and
+    12, the dense flow chains them (the frames overlap), so no frame is lost; the corner tracks'
+    failure stays visible as the flow's lower overlap."""
+    import cv2
+
+    folder = shared_data / "tartanair" / "P000_320x240" / "image_left"
+    images = [cv2.imread(str(folder / f"{k:06d}_left.png")) for k in range(9, 15)]
+    q = _quality(images)
+    assert "lost" not in q.states
+    assert q.inliers[2] >= 15 and 0.15 <= q.overlap[2] < 0.75  # frame 11: by the flow, below the video frames'
+    assert "dense flow" in q.reasons[2] or q.states[2] == "ok"
+    only_klt = TrackingQuality(QualityConfig(flow_preset=""))
+    for im in images:
+        only_klt.push(im)
+    assert only_klt.states[2:4] == ["lost", "lost"]  # the corner tracks alone call them lost

@@ -103,6 +103,12 @@ class DenseConfig:
     # folder on disk; bounds memory independently of the sequence length. (Archived keyframes'
     # images and depths are spilled at once: stvo.vo.dense.odometry.ARCHIVE_KEEP_IN_RAM.)
     spill_after: int = 32
+    # --- tracking loss (project decision) -----------------------------------------------------
+    # A frame the tracking-quality monitor calls lost is looked up among the earlier keyframes
+    # (stvo.vo.reloc: SIFT, VLAD retrieval, PnP RANSAC); on a verified match the keyframe window
+    # restarts at its pose in the same map. Off: the frame is tracked as any other (a cut that the
+    # global optimization after the VO relocalizes, when it can).
+    relocalize: bool = True
 
     # ------------------------------------------------------------------------------------------
     def for_image_size(self: _Config, height: int, width: int) -> _Config:

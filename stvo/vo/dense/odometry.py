@@ -13,6 +13,15 @@ they are archived (images and full-resolution maps spilled to disk) and the ordi
 between two archived keyframes are posed by the trajectory filler. Memory therefore stays bounded
 by the window and the spill store's RAM budget, whatever the sequence length.
 
+Tracking loss (``relocalize``): a frame passed to :meth:`VisualOdometry.track` as ``lost`` (the
+tracking-quality monitor's verdict, :mod:`stvo.vo.quality`) is looked up among the keyframes so far
+(:mod:`stvo.vo.reloc`). On a verified match the window's keyframes are archived as they are (final),
+the frame becomes the first keyframe of a new window, the window initialises as at the start of the
+stream, and then its poses and depths are moved by the one similarity that puts that first keyframe
+at the relocalized pose and its depths in the map's units (the median ratio of the PnP inliers'
+depths to the window's): tracking resumes in the same map. Without a match the frame is tracked
+as any other.
+
 Failure handling: a keyframe update that produces non-finite poses or depths is rolled back and
 the frame is treated as an ordinary frame (a warning is recorded); a stream that ends before the
 map could be initialised raises :class:`~stvo.errors.TrackingError` (static camera, black or
@@ -20,6 +29,7 @@ featureless frames) or :class:`~stvo.errors.InputError` (fewer frames than ``war
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -39,8 +49,9 @@ from stvo.vo.dense.filler import Anchor, Bracket, TrajectoryFiller
 from stvo.vo.dense.frontend import Frontend
 from stvo.vo.dense.motion_filter import MotionFilter
 from stvo.vo.keyframe_set import KeyframeSet
-from stvo.vo.klt import KLTTracker, SpilledTracks
+from stvo.vo.klt import KLTTracker, SpilledTracks, Tracks
 from stvo.vo.matchers.base import Matcher
+from stvo.vo.reloc import KeyframeIndex, KeyframeView, Relocalization
 from stvo.vo.result import VOResult
 from stvo.vo.spill import SpillStore
 from stvo.vo.track_refine import refine_trajectory
@@ -63,6 +74,8 @@ def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
 # so each goes to the spill folder at once; otherwise RAM grows by ~0.8 MB per keyframe (240x320)
 # until spill_after keyframes are archived (measured: +17 MB between frames 500 and 2000).
 ARCHIVE_KEEP_IN_RAM = 0
+# Depth ratios needed for the scale of a restarted window (stvo.globalopt.verify's bound for a scale).
+MIN_SCALE_SAMPLES = 8
 
 
 class VisualOdometry:
@@ -94,7 +107,12 @@ class VisualOdometry:
         self.n_rejected = 0
         self.messages: list[str] = []
         self.seconds = {"prepare": 0.0, "motion_filter": 0.0, "frontend": 0.0, "filler": 0.0, "finalize": 0.0,
-                        "tracks": 0.0, "refine": 0.0}
+                        "tracks": 0.0, "refine": 0.0, "relocalize": 0.0}
+        # online relocalization (module docstring): the archived keyframes' index (built at the first
+        # lost frame), the relocalizations made, and the one whose window has not initialised yet
+        self.reloc_index: KeyframeIndex | None = None
+        self.relocalizations: list[dict] = []
+        self._restart: Relocalization | None = None
         self._result: VOResult | None = None
         # created with the first frame
         self.window: KeyframeWindow | None = None
@@ -148,7 +166,7 @@ class VisualOdometry:
         """The keyframe window's frame graph (None before the first frame)."""
         return None if self.window is None else self.window.graph
 
-    def track(self, frame: Frame) -> bool:
+    def track(self, frame: Frame, lost: bool = False) -> bool:
         """Process one frame.
 
         Args:
@@ -157,6 +175,7 @@ class VisualOdometry:
                 ``intrinsics`` (4,) ``fx fy cx cy`` at this resolution (used when the VO was
                 created without them) and ``source_index`` (the raw input frame number, kept
                 in the keyframe set).
+            lost: the tracking-quality monitor calls this frame lost: relocalize it (module docstring).
         Returns:
             True when the frame became a keyframe.
         """
@@ -188,6 +207,13 @@ class VisualOdometry:
         t = time.perf_counter()
         data = self.matcher.prepare(image, idx)
         self.seconds["prepare"] += time.perf_counter() - t
+
+        if lost and self.cfg.relocalize and self.frontend.initialized:
+            t = time.perf_counter()
+            hit = self._relocalize(image)
+            self.seconds["relocalize"] += time.perf_counter() - t
+            if hit is not None:
+                return self._restart_at(idx, timestamp, data, image, hit)
 
         t = time.perf_counter()
         decision = self.motion_filter.check(data)
@@ -238,6 +264,8 @@ class VisualOdometry:
             self._warn(f"frame {idx}: the update produced NaN/Inf; state rolled back, frame treated as non-keyframe")
             self._add_pending(idx, timestamp, data, image)
             return False
+        if self._restart is not None and fe.initialized:
+            self._align_restart()
         self.motion_filter.reset(w.data[w.n - 1])
         if removed is not None:
             self._add_pending(removed["frame_index"], removed["timestamp"], removed["data"])
@@ -279,6 +307,79 @@ class VisualOdometry:
         for idx, ts, data, img in sorted(entries, key=lambda x: x[0]):
             w.append(ts, idx, data, img)
         return len(chosen)
+
+    # -- online relocalization (module docstring) -------------------------------------------------
+    def _relocalize(self, image: np.ndarray) -> Relocalization | None:
+        """Look ``image`` up among the archived keyframes (indexed once each) and the window's."""
+        if self.reloc_index is None:
+            self.reloc_index = KeyframeIndex()
+        index = self.reloc_index
+        for a in self.archive[len(index):]:
+            arrays = self.kf_store.get(a.frame_index)
+            T_wc = _poses_cw_to_T_wc(torch.from_numpy(a.pose_cw[None]))[0]
+            index.add(KeyframeView(a.frame_index, arrays["image"], arrays["disps_up"], arrays["confidence"], T_wc,
+                                   self.K))
+        w = self.window
+        live = []
+        if w.n:
+            T_wc = _poses_cw_to_T_wc(w.poses[:w.n])
+            for k in range(w.n):
+                upmask = w.upmask[k]
+                up = self.matcher.upsample(w.disps[k][None], None if upmask is None else upmask[None])[0]
+                conf = self.matcher.upsample(w.conf[k][None])[0].clamp(0.0, 1.0)
+                live.append(KeyframeView(w.frame_index[k], w.images[k], up.float().cpu().numpy(),
+                                         conf.float().cpu().numpy(), T_wc[k], self.K))
+        return index.query(image, self.K, live)
+
+    def _restart_at(self, idx: int, timestamp: float, data: dict, image: np.ndarray, hit: Relocalization) -> bool:
+        """Archive the window as it is and start a new one at frame ``idx`` (module docstring)."""
+        self._archive(self.window.n, force=True)
+        self.frontend.initialized = self.frontend.estimate_valid = False
+        self._promotable = set()
+        self._restart = hit
+        self.relocalizations.append(hit.record(idx, self.source_index[idx]))
+        t = time.perf_counter()
+        ok = self._add_keyframe(idx, timestamp, data, image)
+        self.seconds["frontend"] += time.perf_counter() - t
+        return ok
+
+    def _align_restart(self) -> None:
+        """Move the newly initialised window by the similarity that puts its first keyframe at the
+        relocalized pose, its depths in the map's units (module docstring)."""
+        hit, self._restart = self._restart, None
+        w, n = self.window, self.window.n
+        T_wc = _poses_cw_to_T_wc(w.poses[:n])
+        d8 = w.disps[0].double().cpu().numpy()
+        h8, w8 = d8.shape
+        f = FEATURE_DOWNSAMPLE  # the K / 8 convention: working pixel x is grid position x / 8
+        gx = np.clip(np.rint(hit.uv[:, 0] / f).astype(np.int64), 0, w8 - 1)
+        gy = np.clip(np.rint(hit.uv[:, 1] / f).astype(np.int64), 0, h8 - 1)
+        d = d8[gy, gx]
+        ok = d > 0
+        if ok.sum() >= MIN_SCALE_SAMPLES:
+            s = float(np.median(hit.depth[ok] * d[ok]))
+        else:  # too few depths at the inliers: the window's mean depth against theirs
+            s = float(np.median(hit.depth) * d8[d8 > 0].mean()) if (d8 > 0).any() else 1.0
+            self._warn(f"frame {w.frame_index[0]}: relocalized with too few depths for the scale; "
+                       "the window's mean depth used")
+        rel = np.einsum("ij,njk->nik", np.linalg.inv(T_wc[0]), T_wc)  # (n, 4, 4) in the first keyframe's frame
+        rel[:, :3, 3] *= s
+        new = np.einsum("ij,njk->nik", hit.T_wc, rel)
+        poses_cw = lie.from_matrix(torch.from_numpy(np.linalg.inv(new)))
+        w.poses[:n] = poses_cw.to(dtype=w.poses.dtype, device=w.poses.device)
+        w.disps[:n] = w.disps[:n] / s
+
+    def _pose_restart_unmoved(self) -> None:
+        """The stream ended before the restarted window could initialise: its keyframes take the
+        relocalized pose and the PnP inliers' median depth (they are a few frames of little motion)."""
+        hit, self._restart = self._restart, None
+        w, n = self.window, self.window.n
+        pose_cw = lie.from_matrix(torch.from_numpy(np.linalg.inv(hit.T_wc)[None]))[0]
+        w.poses[:n] = pose_cw.to(dtype=w.poses.dtype, device=w.poses.device)
+        w.disps[:n] = float(1.0 / np.median(hit.depth))
+        self.frontend.initialized = True
+        self._warn(f"the stream ended {n} keyframes after the relocalization at frame {w.frame_index[0]}: "
+                   "they are posed at the relocalized pose")
 
     # -- archiving and filling -----------------------------------------------------------------
     def _keep_slots(self) -> int:
@@ -363,6 +464,8 @@ class VisualOdometry:
         cfg = self.cfg
         if self.n_frames == 0:
             raise InputError("no frames were given")
+        if self._restart is not None and not self.frontend.initialized and self.window.n < cfg.min_init_keyframes:
+            self._pose_restart_unmoved()
         if not self.frontend.initialized:
             if self.n_frames < cfg.warmup and not partial:
                 raise InputError(f"only {self.n_frames} frames: the VO needs at least {cfg.warmup} frames "
@@ -381,6 +484,8 @@ class VisualOdometry:
             self.seconds["frontend"] += time.perf_counter() - t
             if not self.window.is_finite():
                 raise TrackingError("tracking could not start: the initial optimisation diverged (NaN/Inf)")
+            if self._restart is not None:
+                self._align_restart()
         t = time.perf_counter()
         self.frontend.final_ba(cfg.final_ba_updates)
         self.seconds["frontend"] += time.perf_counter() - t
@@ -406,7 +511,7 @@ class VisualOdometry:
             t = time.perf_counter()
             tracks = self.tracker.tracks.load()
             self.tracker.tracks.close()
-            T_wc, kf, info = refine_trajectory(result.T_wc, tracks, self.K, result.keyframes, cfg.refine)
+            T_wc, kf, info = self._refine(result.T_wc, tracks, result.keyframes)
             self.seconds["refine"] += time.perf_counter() - t
             result.T_wc, result.keyframes = T_wc, kf
             result.stats["refine"] = info
@@ -419,6 +524,43 @@ class VisualOdometry:
         self.pending.close()
         self.kf_store.close()
         return self._result
+
+    def _refine(self, T_wc: np.ndarray, tracks: Tracks, kf: KeyframeSet) -> tuple[np.ndarray, KeyframeSet, dict]:
+        """The track refinement (:func:`~stvo.vo.track_refine.refine_trajectory`); after online
+        relocalizations, of each piece between them on its own (no corner track crosses a lost frame,
+        and the refinement's windows and motion priors would tie a piece to the frames just before
+        it rather than to the keyframe it was posed against), each later piece then moved rigidly as
+        the refinement moved that keyframe, so that the relocalization's relative pose holds."""
+        rc = self.cfg.refine
+        if not self.relocalizations:
+            return refine_trajectory(T_wc, tracks, self.K, kf, rc)
+        N = len(T_wc)
+        starts = [r["frame"] for r in self.relocalizations]
+        bounds = [0] + starts + [N]
+        T_out, infos = T_wc.copy(), []
+        kf_T, kf_disps, kf_up = kf.T_wc.copy(), kf.disps.copy(), kf.disps_up.copy()
+        fidx = kf.frame_index.astype(np.int64)
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            sel = np.nonzero((fidx >= a) & (fidx < b))[0]
+            sub = kf.select(sel)
+            sub = dataclasses.replace(sub, frame_index=sub.frame_index - a)
+            piece = Tracks(ids=tracks.ids[a:b], xy=tracks.xy[a:b], image_size=tracks.image_size)
+            T_p, kf_p, info_p = refine_trajectory(T_wc[a:b], piece, self.K, sub, rc)
+            T_out[a:b] = T_p
+            kf_T[sel], kf_disps[sel], kf_up[sel] = kf_p.T_wc, kf_p.disps, kf_p.disps_up
+            infos.append(info_p | {"first_frame": a})
+        for r, a, b in zip(self.relocalizations, starts, bounds[2:]):  # in order: the keyframe's piece is final
+            m = int(r["keyframe"])
+            C = T_out[m] @ np.linalg.inv(T_wc[m])
+            T_out[a:b] = np.einsum("ij,njk->nik", C, T_out[a:b])
+            sel = (fidx >= a) & (fidx < b)
+            kf_T[sel] = np.einsum("ij,njk->nik", C, kf_T[sel])
+        info = {"applied": any(i.get("applied") for i in infos), "frames": N, "pieces": infos}
+        warn = [i["warning"] for i in infos if "warning" in i]
+        if warn:
+            info["warning"] = "; ".join(f"frames from {i['first_frame']}: {i['warning']}" for i in infos if "warning" in i)
+        kf_out = dataclasses.replace(kf, T_wc=kf_T, disps=kf_disps, disps_up=kf_up)
+        return T_out, kf_out, info
 
     def _build(self, partial: bool) -> VOResult:
         N = self.n_frames
@@ -446,6 +588,7 @@ class VisualOdometry:
         stats = dict(frames=N, keyframes=len(ak), rejected_frames=self.n_rejected,
                      filler_fallbacks=self.filler.n_fallback, seconds=dict(self.seconds),
                      frontend_updates=self.frontend.n_updates,
-                     mean_ba_edges=self.frontend.n_ba_edges / max(self.frontend.n_updates, 1))
+                     mean_ba_edges=self.frontend.n_ba_edges / max(self.frontend.n_updates, 1),
+                     online_relocalizations=list(self.relocalizations))
         return VOResult(timestamps=np.asarray(self.timestamps, dtype=np.float64), T_wc=T_wc, is_keyframe=is_kf,
                         keyframes=kf, partial=partial, warnings=list(self.messages), stats=stats)

@@ -181,11 +181,12 @@ class SparseOdometry:
         return max(self.sp.init_parallax * self._scale_px(), MIN_INIT_PARALLAX_PX)
 
     # -- streaming API -----------------------------------------------------------------------------
-    def track(self, frame: Frame) -> bool:
+    def track(self, frame: Frame, lost: bool = False) -> bool:
         """Take one frame (see :meth:`VisualOdometry.track`). With ``pipeline`` (the default) the
         frame is tracked in the tracker's thread while the frame before it is posed and mapped
         here, so the return value is whether that *previous* frame became a keyframe; without, whether this
-        one did. Every frame is processed by :meth:`finish` at the latest."""
+        one did. Every frame is processed by :meth:`finish` at the latest. ``lost`` is not used: this
+        frontend does not relocalize online (its lost frames are the global optimization's cuts)."""
         if self._result is not None:
             raise RuntimeError("track() called after finish()")
         if frame.intrinsics is not None and self.K is None:

@@ -1,0 +1,134 @@
+"""Online relocalization (stvo.vo.reloc, the dense frontend's restart): a lost frame is posed
+against the earlier keyframes by SIFT, VLAD retrieval and PnP, tracking resumes in the same map,
+and run.json lists it; a frame of another scene is not relocalized.
+
+The sequence: the synthetic room's ray caster along a circle of radius 0.5 m looking outward, 3
+degrees per frame; 40 frames (0-117 degrees), then a jump back to 9 degrees (no overlap with the
+last frame: the tracking-quality monitor calls it lost) and 16 frames on from there, over the
+place the first frames saw."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from stvo.data.synthetic import SynthConfig, build
+from stvo.globalopt import sim3
+from stvo.vo.reloc import KeyframeIndex, KeyframeView
+from tests.globalopt.conftest import circle_poses
+
+REPO = Path(__file__).resolve().parents[2]
+H, W = 120, 160
+STEP_DEG = 3.0
+N1, BACK, N2 = 40, 3, 16  # frames 0..39 of the circle, then circle frames 3..18
+# DROID's thresholds are flows on the 1/8 grid chosen at 320 px wide; at 160 px the same motion is half
+HALF_RES = {"filter_thresh": 1.2, "keyframe_thresh": 2.0, "frontend_thresh": 8.0}
+
+
+def _render(renderer, T_wc):
+    imgs, deps = [], []
+    for T in T_wc:
+        c, d = renderer.cast(T, 0)
+        imgs.append(np.clip(np.rint(c * 255.0), 0, 255).astype(np.uint8))
+        deps.append(d)
+    return np.stack(imgs), np.stack(deps)
+
+
+@pytest.fixture(scope="module")
+def jump_back():
+    scene, renderer, _, _ = build(SynthConfig(height=H, width=W, seed=0))
+    circle = circle_poses(int(round(360 / STEP_DEG)), 0.5, 0.5 * (scene.free_min + scene.free_max))
+    T_gt = np.concatenate([circle[:N1], circle[BACK:BACK + N2]])
+    images, depths = _render(renderer, T_gt)
+    return images, depths, renderer.K.copy(), T_gt, circle
+
+
+def _relative_error(T_a, T_b, G_a, G_b, scale):
+    """Rotation (degrees) and translation (GT units) error of the estimated relative pose a -> b."""
+    E = np.linalg.inv(T_a) @ T_b
+    G = np.linalg.inv(G_a) @ G_b
+    rot = float(sim3.angle_deg(E[:3, :3].T @ G[:3, :3]))
+    return rot, float(np.linalg.norm(scale * E[:3, 3] - G[:3, 3]))
+
+
+def _scale(T_est, T_gt):
+    """GT units per VO unit: the ratio of the trajectories' spreads (first segment)."""
+    a = T_est[:, :3, 3] - T_est[:, :3, 3].mean(0)
+    b = T_gt[:, :3, 3] - T_gt[:, :3, 3].mean(0)
+    return float(np.sqrt((b ** 2).sum() / (a ** 2).sum()))
+
+
+def test_index_poses_a_view_and_rejects_another_scene(jump_back):
+    """KeyframeIndex with the true depths: a view 3 degrees from a keyframe is posed to within a
+    degree and 3 cm (about a pixel at 160x120 for a wall 2 m away: fx = 96 px); a view of another
+    room is not relocalized."""
+    images, depths, K, T_gt, circle = jump_back
+    index = KeyframeIndex()
+    for k in range(0, 30, 4):
+        index.add(KeyframeView(k, images[k], np.where(depths[k] > 0, 1.0 / np.maximum(depths[k], 1e-6), 0.0),
+                               (depths[k] > 0).astype(np.float32), T_gt[k], K))
+    hit = index.query(images[N1], K)  # circle frame 3, between keyframes 0 and 4
+    assert hit is not None and hit.keyframe in (0, 4) and hit.inliers >= 30
+    rot, trans = _relative_error(T_gt[0], hit.T_wc, T_gt[0], T_gt[N1], 1.0)
+    assert rot < 1.0 and trans < 0.03, (rot, trans)
+    scene1, other, _, _ = build(SynthConfig(height=H, width=W, seed=1))
+    T1 = circle_poses(36, 0.5, 0.5 * (scene1.free_min + scene1.free_max))[:1]
+    im1, _ = _render(other, T1)
+    assert index.query(im1[0], K) is None
+
+
+def _cli(*args) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "stvo_map.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO, env=env, timeout=900)
+
+
+def test_lost_frame_relocalized_online_and_tracking_resumes(jump_back, tmp_path):
+    """``stvo-map run`` (dense frontend, the VO's own poses: no global optimization) on the frames as
+    an image folder: the frame after the jump is lost and relocalized online against a keyframe of
+    the first frames; its pose and the following frames' poses relative to that keyframe match the
+    ground truth (without the relocalization the VO's step across such a jump is 83 degrees wrong,
+    measured); run.json and the terminal list it, and it is no cut for the global optimization."""
+    from stvo.data.trajectory_io import read_tum
+    from stvo.globalopt.segments import cut_frames
+
+    images, _, K, T_gt, _ = jump_back
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, im in enumerate(images):
+        cv2.imwrite(str(folder / f"frame_{k:04d}.png"), im)
+    fx, fy, cx, cy = K
+    sets = [a for k, v in HALF_RES.items() for a in ("--set", f"{k}={v}")]
+    res = _cli("run", folder, "--out", tmp_path / "run", "--intrinsics", f"{fx},{fy},{cx},{cy}", "--matcher", "dis",
+               "--device", "cpu", "--no-global-opt", *sets)
+    assert res.returncode == 0, res.stderr
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    rel = info["online_relocalizations"]
+    assert len(rel) == 1 and rel[0]["frame"] == N1 and rel[0]["inliers"] >= 30
+    m = rel[0]["keyframe"]
+    view_angle = lambda T: np.degrees(np.arctan2(T[0, 2], T[2, 2]))  # noqa: E731 - heading on the circle
+    assert m < N1 // 2 and abs(view_angle(T_gt[m]) - view_angle(T_gt[N1])) < 20  # a keyframe near the place
+    assert info["tracking_quality"]["online_relocalizations"] == rel
+    lost = [b for b in info["tracking_breaks"] if b["state"] == "lost"]
+    assert [b["start"] for b in lost] == [N1]
+    assert "relocalized online" in lost[0]["why"] and "relocalized online" in res.stderr
+    assert cut_frames(info["tracking_quality"]).tolist() == []
+    _, T = read_tum(tmp_path / "run" / "trajectory_tum.txt")
+    assert len(T) == len(T_gt)
+    s = _scale(T[:N1], T_gt[:N1])
+    for b, max_rot, max_trans in ((N1, 1.0, 0.03), (N1 + 1, 1.0, 0.03), (N1 + 8, 2.0, 0.04)):
+        rot, trans = _relative_error(T[m], T[b], T_gt[m], T_gt[b], s)  # the relocalized frame, the next ones
+        assert rot < max_rot and trans < max_trans, (b, rot, trans)
+    # the last frame, N2 - 1 frames on: its rotation within twice the VO's own drift over as many
+    # frames from the same keyframe in the first part (measured 1.3 and 2.8 degrees); its position
+    # within 0.1 m (measured 0.077 m: the restarted window's scale, from the keyframe's depths, is
+    # about 20 % off the first part's, where the VO's depth and pose units differ at a window's end)
+    rot, trans = _relative_error(T[m], T[-1], T_gt[m], T_gt[-1], s)
+    rot1, _ = _relative_error(T[m], T[m + N2 - 1], T_gt[m], T_gt[m + N2 - 1], s)
+    assert rot < 2 * rot1 + 1.0 and trans < 0.1, (rot, trans, rot1)
