@@ -696,7 +696,7 @@ def global_optimization(run: RunDir, opts: GlobalOptOptions, odo: Odometry | Non
     if skip is None:
         try:  # loop closure, relocalization across lost frames, pose graph, global BA (stvo.globalopt)
             record, T_wc, kf_out = _global_opt(kfs, T_vo, info.get("tracking_quality"), opts.quiet, odo is None,
-                                               frame_order=info.get("frame_order"))
+                                               frame_order=info.get("frame_order"), inputs=info.get("inputs"))
         except Exception as e:  # noqa: BLE001 - a bug in the stage: the VO's result is the run's
             failure, T_wc, kf_out = e, T_vo, kfs
     if np.array_equal(T_wc, T_vo):  # nothing moved: the VO's file as written (no quaternion round trip)
@@ -723,7 +723,7 @@ def _skip_reason(info: dict, vo_status: str | None, opts: GlobalOptOptions) -> s
 
 
 def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool, rerun: bool = False,
-                frame_order: dict | None = None):
+                frame_order: dict | None = None, inputs: dict | None = None):
     """The global optimization on the VO's keyframes and poses (:func:`stvo.globalopt.global_optimize`,
     cuts at the lost frames of ``tracking``): ``(run.json record with its warnings, corrected T_wc,
     corrected keyframes)``. ``frame_order``: run.json ``frame_order`` of a folder tracked in another
@@ -744,7 +744,9 @@ def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool,
         rows = stream_rows(frame_order["order"], len(T_wc))
         keyframes, T_wc = to_stream(keyframes, T_wc, rows)
         extra = stream_pairs(frame_order["pairs"], frame_order["order"], len(T_wc))
-    go = global_optimize(keyframes, T_wc, cut_frames(tracking), cfg, extra_pairs=extra)
+    frames, refine_focal = _ba_frames(inputs, cfg.ba_pixels)
+    go = global_optimize(keyframes, T_wc, cut_frames(tracking), cfg, extra_pairs=extra, frames=frames,
+                         refine_focal=refine_focal)
     if rows is not None:
         from dataclasses import replace
 
@@ -758,6 +760,26 @@ def _global_opt(keyframes, T_wc: np.ndarray, tracking: dict | None, quiet: bool,
               f"relocalizations, {record['segments']} segment(s) ({record['merged']} merged) in "
               f"{record['seconds']['total']:.1f} s", file=sys.stderr, flush=True)
     return record, go.T_wc, go.keyframes
+
+
+def _ba_frames(inputs: dict | None, pixels: int):
+    """The global BA's frames from run.json ``inputs`` (:func:`stvo.globalopt.bundle.frames_from_input`:
+    the run's input decoded again at ``pixels``, undistorted as the run's frames were) and whether it
+    refines the focal length (an estimated camera: ``ESTIMATED_CAMERAS``). No frames (None) when the
+    input is not found from here (a run folder moved): the BA measures on the keyframes' images.
+    Returns ``(frames or None, refine_focal)``."""
+    from stvo.globalopt.bundle import ESTIMATED_CAMERAS, frames_from_input
+
+    refine = bool(inputs) and inputs.get("intrinsics_source") in ESTIMATED_CAMERAS
+    if not inputs or not inputs.get("input") or not os.path.exists(inputs["input"]):
+        return None, refine
+    try:
+        working = inputs.get("working_size") or [0, 0]
+        frames = frames_from_input(inputs["input"], calib=inputs.get("calib"), intrinsics=inputs.get("intrinsics_arg"),
+                                   pixels=max(int(pixels), int(working[0]) * int(working[1])))  # never below the VO's
+    except InputError:
+        return None, refine
+    return frames, refine
 
 
 def _same_keyframes(a, b) -> bool:

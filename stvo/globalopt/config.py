@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from stvo.data.preprocess import DROID_PIXEL_BUDGET
+
 
 @dataclass
 class GlobalOptConfig:
@@ -86,15 +88,35 @@ class GlobalOptConfig:
 
     # --- global bundle adjustment (stvo.globalopt.bundle) ---
     bundle_adjust: bool = True
-    # LM iterations (stvo.geom.point_ba) and Huber threshold (px): SIFT keypoints at the working size
-    # are good to about a pixel.
-    ba_iterations: int = 20
-    ba_huber_px: float = 2.0
-    # Rounds of variance component estimation between the feature reprojections and the priors on
-    # the pose graph's relative poses (stvo.geom.point_ba.point_ba_vce).
-    ba_vce_rounds: int = 3
-    # Consecutive keyframes whose features are matched for the tracks (besides the verified loops).
-    ba_neighbours: int = 2
+    # Pixel budget of the frames the BA measures on (the input decoded again and resized to at most
+    # this many pixels, the aspect ratio kept; never upscaled): four times DROID's working budget,
+    # twice the VO's linear resolution, so keypoints localise twice as finely as the VO's pixels.
+    ba_pixels: int = 4 * DROID_PIXEL_BUDGET
+    # SIFT per keyframe at that size: at most COLMAP's max_num_features (8192), with COLMAP's
+    # detection threshold (peak_threshold 0.02 / 3 octave layers; OpenCV's contrastThreshold is
+    # divided by its 3 layers: 0.02 here is COLMAP's, OpenCV's default 0.04 keeps half as many).
+    ba_max_features: int = 8192
+    ba_contrast_threshold: float = 0.02
+    # Keyframe pairs matched besides the kept loops and consecutive keyframes: views that share at
+    # least this share of one keyframe's VO depth points (projected into the other, in front of it),
+    # at most max_view_angle_deg apart (a quarter of the view: COLMAP's vocabulary-tree and spatial
+    # matching likewise match images that see part of the same scene, not only neighbours).
+    ba_min_overlap: float = 0.25
+    # A match is kept where the current poses' epipolar geometry agrees to this Sampson distance
+    # (px at the BA size: COLMAP's two-view geometry max_error, 4 px) and a pair with fewer such
+    # matches than this is left out (COLMAP's min_num_inliers, 15).
+    ba_epipolar_px: float = 4.0
+    ba_min_matches: int = 15
+    # Triangulation and BA filters (COLMAP's IncrementalTriangulator / mapper defaults):
+    # reprojection error at most 4 px (filter_max_reproj_error), rays at least 1.5 degrees apart
+    # (min_tri_angle).
+    ba_max_reprojection_px: float = 4.0
+    ba_min_triangulation_angle_deg: float = 1.5
+    # Robust loss of the BA (COLMAP's local BA: soft-L1 with a 1 px scale) and its Ceres iterations
+    # (COLMAP's global BA: 50).
+    ba_loss: str = "soft_l1"
+    ba_loss_scale_px: float = 1.0
+    ba_iterations: int = 50
 
     def to_dict(self) -> dict:
         return asdict(self)

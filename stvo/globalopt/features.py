@@ -32,17 +32,22 @@ class Features:
 
 
 def extract(image: np.ndarray, disp: np.ndarray, confidence: np.ndarray, max_features: int,
-            min_confidence: float = 0.0) -> Features:
+            min_confidence: float = 0.0, contrast_threshold: float | None = None,
+            disp_scale: tuple[float, float] = (1.0, 1.0)) -> Features:
     """SIFT on one keyframe.
 
     Args:
-        image: (H, W, 3) uint8 BGR.
-        disp: (H, W) inverse depth (VO units; <= 0: none).
-        confidence: (H, W) in [0, 1]; pixels at or below ``min_confidence`` give depth 0.
+        image: (H, W, 3) uint8 BGR or (H, W) grey.
+        disp: (h, w) inverse depth (VO units; <= 0: none), at the image's size or another one.
+        confidence: (h, w) in [0, 1]; pixels at or below ``min_confidence`` give depth 0.
         max_features: keypoints kept (the strongest).
+        contrast_threshold: OpenCV's ``contrastThreshold`` (None: OpenCV's default 0.04).
+        disp_scale: ``(sx, sy)`` from the image's pixels to ``disp``'s (an image at another size than
+            the depth: ``u_disp = sx (u + 0.5) - 0.5``, cv2.resize's mapping).
     """
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-    sift = cv2.SIFT_create(nfeatures=int(max_features))
+    sift = (cv2.SIFT_create(nfeatures=int(max_features)) if contrast_threshold is None else
+            cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=float(contrast_threshold)))
     kps, desc = sift.detectAndCompute(grey, None)
     if desc is None or len(kps) == 0:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0))
@@ -51,34 +56,42 @@ def extract(image: np.ndarray, disp: np.ndarray, confidence: np.ndarray, max_fea
     desc /= np.maximum(desc.sum(1, keepdims=True), 1e-12)  # RootSIFT: L1, sqrt -> unit L2
     desc = np.sqrt(desc)
     H, W = disp.shape
-    xi = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
-    yi = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
+    sx, sy = disp_scale
+    xi = np.clip(np.rint(sx * (uv[:, 0] + 0.5) - 0.5).astype(np.int64), 0, W - 1)
+    yi = np.clip(np.rint(sy * (uv[:, 1] + 0.5) - 0.5).astype(np.int64), 0, H - 1)
     d = disp[yi, xi].astype(np.float64)
     ok = (d > 0) & (confidence[yi, xi] > min_confidence) & np.isfinite(d)
     depth = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0)
     return Features(uv, np.ascontiguousarray(desc), depth)
 
 
+def _best_two(sim: np.ndarray, ratio: float):
+    """Per row of the similarity matrix ``sim`` (Ma, Mb): the most similar column and Lowe's ratio
+    test on the distances (unit descriptors: ``|x - y|^2 = 2 - 2 x.y``). ``sim`` is changed and
+    restored in place (the best entry masked to find the second)."""
+    nn = np.argmax(sim, axis=1)
+    rows = np.arange(sim.shape[0])
+    s1 = sim[rows, nn].copy()
+    sim[rows, nn] = -np.inf
+    s2 = np.max(sim, axis=1)
+    sim[rows, nn] = s1
+    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+    return nn, d1 < ratio * d2
+
+
 def match(a: Features, b: Features, ratio: float) -> np.ndarray:
     """Mutual nearest neighbours passing Lowe's ratio test both ways: ``(P, 2)`` int indices ``(ia, ib)``.
 
-    One distance matrix serves both directions (unit descriptors: ``|x - y|^2 = 2 - 2 x.y``)."""
+    One similarity matrix serves both directions (the columns' pass on its transposed copy, so that
+    both passes run along contiguous rows); the two best of each row are found by two maxima (the
+    first masked), linear passes over the matrix."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), np.int64)
-    d2 = np.maximum(2.0 - 2.0 * (a.desc @ b.desc.T), 0.0)  # (Ma, Mb) squared distances
-
-    def best_two(d):  # per row: nearest index and the ratio test on distances (not squared)
-        two = np.argpartition(d, 1, axis=1)[:, :2]
-        d_two = np.take_along_axis(d, two, 1)
-        first = np.argmin(d_two, 1)
-        nn = np.take_along_axis(two, first[:, None], 1)[:, 0]
-        d1, d2nd = np.sort(d_two, 1).T
-        return nn, np.sqrt(d1) < ratio * np.sqrt(d2nd)
-
-    ab, ok_ab = best_two(d2)
-    ba, ok_ba = best_two(d2.T)
+    sim = a.desc @ b.desc.T  # (Ma, Mb) float32 cosine similarities
+    ab, ok_ab = _best_two(sim, ratio)
+    ba, ok_ba = _best_two(np.ascontiguousarray(sim.T), ratio)
     ia = np.nonzero(ok_ab)[0]
     ib = ab[ia]
     keep = ok_ba[ib] & (ba[ib] == ia)
     return np.stack([ia[keep], ib[keep]], 1).astype(np.int64)
-

@@ -84,6 +84,51 @@ def _reference_keyframes(n_frames: int, frame_index: np.ndarray, frame_seg: np.n
     return ref
 
 
+def carry_frames(T_wc: np.ndarray, fidx: np.ndarray, cuts: np.ndarray, new_T: np.ndarray, s_kf: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) every frame's corrected pose: its VO pose relative to its reference keyframe
+    (:func:`_reference_keyframes`), the translation in that keyframe's corrected units (``s_kf``).
+    A frame between two keyframes ``a < b`` of its segment takes the two keyframes' predictions
+    blended by its place between them (rotations along the geodesic, translations linearly), its
+    relative translations scaled as the step from ``a`` to ``b`` was (corrected over VO length), so
+    the correction changes smoothly from one keyframe to the next instead of jumping at each.
+
+    ``T_wc`` (N, 4, 4) the VO's poses, ``fidx`` (K,) the keyframes' frames, ``new_T`` (K, 4, 4)
+    their corrected poses, ``s_kf`` (K,) their scales."""
+    from scipy.spatial.transform import Rotation
+
+    N, K = len(T_wc), len(fidx)
+    kf_raw = np.searchsorted(cuts, fidx, side="right")
+    f_raw = np.searchsorted(cuts, np.arange(N), side="right")
+    ref = _reference_keyframes(N, fidx, f_raw, kf_raw)
+
+    def predict(k, scale):  # (N, 4, 4) each frame posed from keyframe k[n], translations times scale (N,)
+        rel = np.einsum("nij,njk->nik", sim3.inverse(T_wc[fidx][k]), T_wc)
+        rel[:, :3, 3] *= scale[:, None]
+        return np.einsum("nij,njk->nik", new_T[k], rel)
+
+    out = predict(ref, s_kf[ref])
+    n = np.arange(N)
+    nxt = np.minimum(np.searchsorted(fidx, n, side="right"), K - 1)
+    between = (fidx[ref] < n) & (fidx[nxt] > n) & (kf_raw[nxt] == f_raw) & (kf_raw[ref] == f_raw)
+    if between.any():
+        a_k, b_k = ref[between], nxt[between]
+        vo_step = np.linalg.norm(T_wc[fidx[b_k], :3, 3] - T_wc[fidx[a_k], :3, 3], axis=1)
+        new_step = np.linalg.norm(new_T[b_k, :3, 3] - new_T[a_k, :3, 3], axis=1)
+        scale = np.where(vo_step > 0, new_step / np.where(vo_step > 0, vo_step, 1.0), s_kf[a_k])
+        full = np.ones(N)
+        full[between] = scale
+        a = predict(ref, full)[between]
+        b = predict(nxt, full)[between]
+        w = ((n - fidx[ref]) / np.maximum(fidx[nxt] - fidx[ref], 1))[between]
+        dR = np.einsum("nji,njk->nik", a[:, :3, :3], b[:, :3, :3])  # a's rotation to b's
+        step = Rotation.from_rotvec(Rotation.from_matrix(dR).as_rotvec() * w[:, None]).as_matrix()
+        a[:, :3, :3] = a[:, :3, :3] @ step
+        a[:, :3, 3] = (1.0 - w)[:, None] * a[:, :3, 3] + w[:, None] * b[:, :3, 3]
+        out[between] = a
+    out[fidx] = new_T
+    return out
+
+
 def revisit_pairs(X: np.ndarray, seg: np.ndarray, cfg: GlobalOptConfig) -> np.ndarray:
     """(K, K) bool: the keyframe pairs that may be loops (:class:`GlobalOptConfig` ``temporal_exclude``,
     ``revisit_path_ratio``, ``max_view_angle_deg``; ``X`` (K, 4, 4) camera-to-world) or relocalizations (different
@@ -120,7 +165,7 @@ def extra_keyframe_pairs(frame_index: np.ndarray, pairs: np.ndarray | None, min_
 
 def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
                     config: GlobalOptConfig | None = None, progress=None,
-                    extra_pairs: np.ndarray | None = None) -> GlobalOptResult:
+                    extra_pairs: np.ndarray | None = None, frames=None, refine_focal: bool = False) -> GlobalOptResult:
     """Loop closure, relocalization and global optimization of one VO run.
 
     Args:
@@ -133,6 +178,11 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
             image folder's verified pairs, :mod:`stvo.globalopt.ordering`): their keyframes are
             candidates whatever the VO's poses say (:func:`extra_keyframe_pairs`, at least
             ``temporal_exclude`` keyframes apart).
+        frames: ``frames(source_index (K,)) -> stvo.globalopt.bundle.BAFrames``: the keyframes' frames
+            at the bundle adjustment's size (``GlobalOptConfig.ba_pixels``), asked for only when the
+            BA runs; None: the BA measures on the keyframes' own images.
+        refine_focal: the BA refines the focal length (a calibration that was estimated, not given);
+            the keyframes' intrinsics then take it.
     Returns:
         :class:`GlobalOptResult` (when there is nothing to do, the inputs unchanged).
     """
@@ -229,26 +279,25 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     new_T = X.copy()
     s_kf = sim3.scale(X)
     new_T[:, :3, :3] = sim3.rotation(X)
-    ba_record = None
+    ba_record, focal_ratio = None, 1.0
     if cfg.bundle_adjust and kept:
         from stvo.globalopt.bundle import global_bundle_adjust
 
         t = time.perf_counter()
-        new_T, s_kf, ba_record = global_bundle_adjust(keyframes, feats, new_T, s_kf, seg, kept, cfg)
+        ba_frames = frames(keyframes.source_index) if frames is not None else None
+        new_T, s_kf, focal_ratio, ba_record = global_bundle_adjust(keyframes, new_T, s_kf, comp[seg], kept, cfg,
+                                                                   ba_frames, refine_focal)
         seconds["bundle_adjustment"] = time.perf_counter() - t
 
-    # ordinary frames: their VO pose relative to the reference keyframe, in its corrected units
-    kf_raw = np.searchsorted(cuts, fidx, side="right")
-    f_raw = np.searchsorted(cuts, np.arange(N), side="right")
-    ref = _reference_keyframes(N, fidx, f_raw, kf_raw)
-    rel = np.einsum("nij,njk->nik", sim3.inverse(T_wc[fidx][ref]), T_wc)  # (N, 4, 4) frame in its keyframe
-    rel[:, :3, 3] *= s_kf[ref][:, None]
-    out_T = np.einsum("nij,njk->nik", new_T[ref], rel)
-    out_T[fidx] = new_T
+    out_T = carry_frames(T_wc, fidx, cuts, new_T, s_kf)
 
     if kept:
+        intr = np.asarray(keyframes.intrinsics, np.float64).copy()
+        intr[:, :2] *= focal_ratio  # the BA's refined focal length (1: not refined)
         kf = replace(keyframes, T_wc=new_T, disps=(keyframes.disps / s_kf[:, None, None]).astype(np.float32),
-                     disps_up=(keyframes.disps_up / s_kf[:, None, None]).astype(np.float32))
+                     disps_up=(keyframes.disps_up / s_kf[:, None, None]).astype(np.float32), intrinsics=intr)
+        if focal_ratio != 1.0:
+            record["intrinsics"] = [round(float(v), 4) for v in intr[0]]
     else:  # nothing verified: the VO's poses and depths exactly as they came (no float round trip)
         kf, out_T, s_kf = keyframes, T_wc.copy(), np.ones(K)
     seconds["total"] = time.perf_counter() - t0

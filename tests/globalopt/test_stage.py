@@ -99,20 +99,57 @@ def test_all_frames_identical():
     assert np.allclose(res.keyframes.disps_up, 1.0 / d[0][None].clip(1e-6) * (d[0] > 0), rtol=1e-4)
 
 
-def test_ordinary_frames_follow_their_keyframe(loop):
-    """Frames between keyframes keep their VO pose relative to the keyframe before them (scaled by its
-    correction): a frame at the same place as its keyframe gets the keyframe's new pose."""
+def test_ordinary_frames_follow_their_keyframes(loop):
+    """Frames between keyframes take the two keyframes' corrections blended by their place between
+    them: two frames between each pair of keyframes (true poses a third and two thirds of the way
+    along the circle, the VO's poses drifted as the keyframes' are) end as close to the truth as the
+    keyframes do, and better than one keyframe's correction carried alone; a frame after the last
+    keyframe keeps its VO pose relative to it, scaled by its correction."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation, Slerp
+
     T, images, depths, K = loop
     Td, lam = drifted(T, np.radians(0.5), 0.01)
     kf = keyframe_set(images, depths, K, Td, lam)
-    # every keyframe twice in the stream: frame 2k is keyframe k, frame 2k + 1 a copy of its pose
-    T_all = np.repeat(Td, 2, axis=0)
-    from dataclasses import replace
-
-    kf = replace(kf, frame_index=np.arange(N_LOOP) * 2)
-    res = global_optimize(kf, T_all, config=GlobalOptConfig(bundle_adjust=False))
-    assert np.allclose(res.T_wc[1::2], res.T_wc[0::2], atol=1e-9)
-    assert np.allclose(res.T_wc[0::2], res.keyframes.T_wc)
+    n_sub = 3  # frames per keyframe step: keyframe k is frame 3 k
+    T_true, T_vo = [], []
+    for k in range(N_LOOP):
+        nxt = T[(k + 1) % N_LOOP]
+        for m in range(n_sub):
+            w = m / n_sub
+            P = np.eye(4)
+            P[:3, :3] = Slerp([0, 1], Rotation.from_matrix(np.stack([T[k][:3, :3], nxt[:3, :3]])))([w]).as_matrix()[0]
+            P[:3, 3] = (1 - w) * T[k][:3, 3] + w * nxt[:3, 3]
+            rel = np.linalg.inv(T[k]) @ P
+            rel[:3, 3] *= lam[k]  # the VO's units at keyframe k
+            T_true.append(P)
+            T_vo.append(Td[k] @ rel)
+    T_true, T_vo = np.stack(T_true), np.stack(T_vo)
+    kf = replace(kf, frame_index=np.arange(N_LOOP) * n_sub)
+    res = global_optimize(kf, T_vo, config=GlobalOptConfig(bundle_adjust=False))
+    assert np.allclose(res.T_wc[0::n_sub], res.keyframes.T_wc)
+    inner = np.ones(len(T_vo), bool)
+    inner[0::n_sub] = False
+    inner[(N_LOOP - 1) * n_sub:] = False  # after the last keyframe: one keyframe only
+    assert ate(res.T_wc[inner], T_true[inner]) < 1.5 * ate(res.T_wc[0::n_sub], T[:N_LOOP]) + 1e-4
+    # one keyframe's correction carried alone (the reference keyframe's, its depth scale s_k)
+    valid = depths > 0
+    s_k = np.array([np.median(kf.disps_up[k][valid[k]] / res.keyframes.disps_up[k][valid[k]]) for k in range(N_LOOP)])
+    ref = np.arange(len(T_vo)) // n_sub
+    rel = np.einsum("nij,njk->nik", np.linalg.inv(T_vo[ref * n_sub]), T_vo)
+    rel[:, :3, 3] *= s_k[ref][:, None]
+    alone = np.einsum("nij,njk->nik", res.keyframes.T_wc[ref], rel)
+    assert np.allclose(alone[~inner], res.T_wc[~inner], atol=1e-9)
+    assert ate(res.T_wc[inner], T_true[inner]) < ate(alone[inner], T_true[inner])
+    # after the last keyframe: the VO's relative pose, its translation scaled like the keyframe's depths
+    last = (N_LOOP - 1) * n_sub
+    rel_vo = np.linalg.inv(T_vo[last]) @ T_vo[last + 1]
+    rel_out = np.linalg.inv(res.T_wc[last]) @ res.T_wc[last + 1]
+    assert np.allclose(rel_out[:3, :3], rel_vo[:3, :3], atol=1e-9)
+    z_vo = 1.0 / kf.disps_up[-1][depths[-1] > 0]
+    z_out = 1.0 / res.keyframes.disps_up[-1][depths[-1] > 0]
+    assert np.linalg.norm(rel_out[:3, 3]) == pytest.approx(np.linalg.norm(rel_vo[:3, 3]) * np.median(z_out / z_vo), rel=1e-4)
 
 
 def test_cut_frames_and_segments():
