@@ -82,7 +82,8 @@ def frames_from_input(path, calib=None, intrinsics=None, pixels: int = 0):
     src.has_depth = False  # the images only: a dataset's depth maps are not read
 
     def frames(source_index) -> BAFrames:
-        images = [cv2.cvtColor(src[int(r)].image, cv2.COLOR_BGR2GRAY) for r in np.asarray(source_index).reshape(-1)]
+        images = parallel_map(lambda r: cv2.cvtColor(src[int(r)].image, cv2.COLOR_BGR2GRAY),
+                              np.asarray(source_index).reshape(-1).tolist())
         return BAFrames(np.stack(images), src.intrinsics)
 
     return frames
@@ -93,8 +94,21 @@ def _features(keyframes, frames: BAFrames, cfg: GlobalOptConfig) -> list[Feature
     H, W = frames.images.shape[1:3]
     h, w = keyframes.image_size
     scale = (w / W, h / H)
-    return [extract(frames.images[k], keyframes.disps_up[k], keyframes.confidence[k], cfg.ba_max_features,
-                    cfg.min_depth_confidence, cfg.ba_contrast_threshold, scale) for k in range(len(keyframes))]
+    return parallel_map(lambda k: extract(frames.images[k], keyframes.disps_up[k], keyframes.confidence[k],
+                                          cfg.ba_max_features, cfg.min_depth_confidence, cfg.ba_contrast_threshold,
+                                          scale), list(range(len(keyframes))))
+
+
+def parallel_map(fn, items: list) -> list:
+    """``[fn(x) for x in items]`` on OpenCV's thread count (``cv2.getNumThreads()``, which a batch task
+    sets to its CPUs) of threads: decoding, resizing and SIFT release the GIL."""
+    n = min(max(1, cv2.getNumThreads()), len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(fn, items))
 
 
 def covisible_pairs(keyframes, T_wc: np.ndarray, group: np.ndarray, cfg: GlobalOptConfig) -> set[tuple[int, int]]:
@@ -314,14 +328,16 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
     todo |= {(min(p.i, p.j), max(p.i, p.j)) for p in loops}
     todo |= {(k, k + 1) for k in range(K - 1) if group[k] == group[k + 1]}
     T_cw = sim3.inverse(T_wc)
-    matched = []
-    for i, j in sorted(todo):
+
+    def matches(pair):  # the pair's matches that the current poses' epipolar geometry agrees with
+        i, j = pair
         m = match(feats[i], feats[j], cfg.ratio)
         if len(m) < cfg.ba_min_matches:
-            continue
+            return None
         ok = _epipolar_inliers(feats[i].uv[m[:, 0]], feats[j].uv[m[:, 1]], T_cw[j] @ T_wc[i], intr, cfg.ba_epipolar_px)
-        if ok.sum() >= cfg.ba_min_matches:
-            matched.append((i, j, m[ok]))
+        return (i, j, m[ok]) if ok.sum() >= cfg.ba_min_matches else None
+
+    matched = [r for r in parallel_map(matches, sorted(todo)) if r is not None]
     seconds["matching"] = time.perf_counter() - t
     record = {"size": [int(size[1]), int(size[0])], "features": int(sum(len(f) for f in feats)),
               "pairs_tried": len(todo), "pairs": len(matched), "points": 0, "observations": 0, "kept": False}
