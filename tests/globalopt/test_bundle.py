@@ -176,3 +176,24 @@ def test_match_equals_brute_force():
     got = match(fa, fb, 0.8)
     assert len(ref) >= 20
     assert [tuple(r) for r in got.tolist()] == ref
+
+
+def test_frames_from_input_resized_and_indexed_by_raw_number(tmp_path):
+    """The BA's frames read again from an image folder: at most the pixel budget (the aspect ratio
+    kept, never upscaled), grey, the frame of each raw number, the intrinsics scaled as cv2.resize
+    maps pixels."""
+    from stvo.globalopt.bundle import frames_from_input
+
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 255, (4, 240, 320, 3), dtype=np.uint8)
+    for n, im in enumerate(imgs):
+        cv2.imwrite(str(tmp_path / f"{n:03d}.png"), im)
+    K = [200.0, 200.0, 159.5, 119.5]
+    fr = frames_from_input(tmp_path, intrinsics=K, pixels=120 * 160)([3, 1])
+    assert fr.images.shape == (2, 120, 160)
+    assert np.allclose(fr.intrinsics, scale_intrinsics(np.array(K), 0.5, 0.5))
+    want = cv2.cvtColor(cv2.resize(imgs[3], (160, 120), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
+    assert np.array_equal(fr.images[0], want)
+    native = frames_from_input(tmp_path, intrinsics=K, pixels=10 * 240 * 320)([0])  # within the budget: as it is
+    assert native.images.shape == (1, 240, 320) and np.allclose(native.intrinsics, K)
+    assert np.array_equal(native.images[0], cv2.cvtColor(imgs[0], cv2.COLOR_BGR2GRAY))
