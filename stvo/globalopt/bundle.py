@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stvo.errors import InputError
 from stvo.eval.align import umeyama
 from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
@@ -392,7 +393,10 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
         return T_wc, s_kf, 1.0, record
     # the gauge: the similarity that fits the refined keyframe centres to the input ones
     new_wc = sim3.inverse(T1)
-    s, R, tr = umeyama(new_wc[:, :3, 3], T_wc[:, :3, 3], with_scale=True)
+    try:
+        s, R, tr = umeyama(new_wc[:, :3, 3], T_wc[:, :3, 3], with_scale=True)
+    except InputError:  # the keyframe centres coincide (a camera turning on the spot): no gauge to fit
+        return T_wc, s_kf, 1.0, record
     G = sim3.make(R, tr, s)
     out = G @ new_wc
     out[:, :3, :3] = sim3.rotation(out)
