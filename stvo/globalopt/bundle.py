@@ -42,7 +42,7 @@ from stvo.errors import InputError
 from stvo.eval.align import umeyama
 from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
-from stvo.globalopt.features import Features, extract, match
+from stvo.globalopt.features import Features, extract, match, parallel_map
 from stvo.globalopt.segments import UnionFind
 
 # COLMAP puts the centre of pixel (0, 0) at (0.5, 0.5), OpenCV at (0, 0) (docs/library_notes.md).
@@ -98,18 +98,6 @@ def _features(keyframes, frames: BAFrames, cfg: GlobalOptConfig) -> list[Feature
     return parallel_map(lambda k: extract(frames.images[k], keyframes.disps_up[k], keyframes.confidence[k],
                                           cfg.ba_max_features, cfg.min_depth_confidence, cfg.ba_contrast_threshold,
                                           scale), list(range(len(keyframes))))
-
-
-def parallel_map(fn, items: list) -> list:
-    """``[fn(x) for x in items]`` on OpenCV's thread count (``cv2.getNumThreads()``, which a batch task
-    sets to its CPUs) of threads: decoding, resizing and SIFT release the GIL."""
-    n = min(max(1, cv2.getNumThreads()), len(items))
-    if n <= 1:
-        return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(n) as pool:
-        return list(pool.map(fn, items))
 
 
 def covisible_pairs(keyframes, T_wc: np.ndarray, group: np.ndarray, cfg: GlobalOptConfig) -> set[tuple[int, int]]:

@@ -80,6 +80,18 @@ def _best_two(sim: np.ndarray, ratio: float):
     return nn, d1 < ratio * d2
 
 
+def parallel_map(fn, items: list) -> list:
+    """``[fn(x) for x in items]`` on OpenCV's thread count (``cv2.getNumThreads()``, which a batch task
+    sets to its CPUs) of threads: decoding, resizing and SIFT release the GIL."""
+    n = min(max(1, cv2.getNumThreads()), len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(fn, items))
+
+
 def match(a: Features, b: Features, ratio: float) -> np.ndarray:
     """Mutual nearest neighbours passing Lowe's ratio test both ways: ``(P, 2)`` int indices ``(ia, ib)``.
 

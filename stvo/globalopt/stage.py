@@ -17,7 +17,7 @@ import numpy as np
 
 from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
-from stvo.globalopt.features import extract
+from stvo.globalopt.features import extract, parallel_map
 from stvo.globalopt.pose_graph import Edge, optimize
 from stvo.globalopt.retrieval import candidates, train_vocabulary, vlad
 from stvo.globalopt.segments import UnionFind, segment_of
@@ -212,11 +212,9 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
         return GlobalOptResult(keyframes, T_wc.copy(), record, [])
 
     t = time.perf_counter()
-    feats = []
-    for k in range(K):
-        feats.append(extract(keyframes.images[k], keyframes.disps_up[k], keyframes.confidence[k], cfg.max_features,
-                             cfg.min_depth_confidence))
-        say("features", k + 1, K)
+    feats = parallel_map(lambda k: extract(keyframes.images[k], keyframes.disps_up[k], keyframes.confidence[k],
+                                           cfg.max_features, cfg.min_depth_confidence), list(range(K)))
+    say("features", K, K)
     seconds["features"] = time.perf_counter() - t
 
     t = time.perf_counter()
