@@ -130,7 +130,8 @@ class STVOMatcherConfig:
     # the Kinect clip (level with dis), worse on TartanAir P000 and KITTI 06; off by default.
     warm_start: str = "none"
     # How many of a new edge's updates start at its DIS flow (warm_start="dis"); later ones start
-    # at the induced flow (DROID). One: RAFT warm-starts its first iteration only.
+    # at the induced flow (DROID). One: RAFT warm-starts its first iteration only. Every update (a
+    # value above max_age) measured best on the real validation frames (docs/training.md).
     warm_updates: int = 1
     # With warm_start="dis", the frontend also takes the dis matcher's schedule (consecutive edges
     # first at the initialisation, so that the longer edges' DIS search starts at the flow their
