@@ -14,19 +14,25 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import sys
 
 _CONTROLLER = None
+# len(sys.modules) when _CONTROLLER was made: threadpoolctl sees only the libraries loaded by then,
+# and an import later (faiss, OpenCV) can bring its own OpenBLAS, so a changed count makes it anew.
+_MODULES_SEEN = -1
 
 
 def single_blas_thread() -> contextlib.AbstractContextManager:
     """Context manager limiting every loaded BLAS library to one thread (restored on exit); a no-op
-    context when threadpoolctl cannot inspect the libraries."""
-    global _CONTROLLER
+    context when threadpoolctl cannot inspect the libraries. The libraries are looked up again when
+    modules were imported since the last call (one of them may have loaded another BLAS)."""
+    global _CONTROLLER, _MODULES_SEEN
     try:
-        if _CONTROLLER is None:
+        if _CONTROLLER is None or len(sys.modules) != _MODULES_SEEN:
             from threadpoolctl import ThreadpoolController
 
             _CONTROLLER = ThreadpoolController()
+            _MODULES_SEEN = len(sys.modules)
         return _CONTROLLER.limit(limits=1, user_api="blas")
     except Exception:  # pragma: no cover - an exotic BLAS threadpoolctl does not know
         return contextlib.nullcontext()

@@ -8,7 +8,7 @@ from typing import Callable
 
 from stvo.errors import InputError
 from stvo.data.preprocess import AUTO_RESIZE
-from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR, TRAJECTORY_VO_FILE
+from stvo.io.run_dir import ATE_JSON, CALIB_ESTIMATED_FILE, COLMAP_DIR, NERFSTUDIO_DIR, RUN_JSON, TRAJECTORY_VO_FILE
 
 MIN_RESIZE_PX = 32  # smallest working side: 4 cells of the network's 1/8 feature grid
 
@@ -121,7 +121,7 @@ def add_vo_args(p: argparse.ArgumentParser) -> list[argparse.Action]:
                             "unordered or have gaps: each image matched against its retrieved neighbours "
                             "(SIFT, VLAD, fundamental-matrix inliers) and the images chained so that each "
                             "overlaps the next; the verified pairs also join the global optimization; "
-                            "outputs keep the images' own names and times, run.json frame_order the order "
+                            f"outputs keep the images' own names and times, {RUN_JSON} frame_order the order "
                             "used; docs/captures.md)"),
         p.add_argument("--gt", metavar="FILE", help=f"ground-truth trajectory (TUM, KITTI or EuRoC csv) for {ATE_JSON}"),
         p.add_argument("--no-global-opt", action="store_true",
