@@ -56,15 +56,22 @@ class PairEstimate:
                 "scale_disagreement": round(self.scale_disagreement, 4)}
 
 
-def _camera(intrinsics: np.ndarray, size: tuple[int, int]) -> dict:
+def pnp_ransac(uv: np.ndarray, X: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int], cfg: GlobalOptConfig):
+    """PnP RANSAC (poselib) of pixels ``uv (P, 2)`` seeing points ``X (P, 3)`` through the pinhole
+    ``intrinsics`` (fx fy cx cy) of an image of ``size`` (H, W): ``(R (3, 3), t (3,), inliers (P,) bool)``,
+    the rotation and translation taking X's frame into the camera's."""
+    import poselib
+
     H, W = size
-    return {"model": "PINHOLE", "width": int(W), "height": int(H), "params": [float(v) for v in intrinsics]}
+    camera = {"model": "PINHOLE", "width": int(W), "height": int(H), "params": [float(v) for v in intrinsics]}
+    pose, info = poselib.estimate_absolute_pose(
+        uv, X, camera, {"max_reproj_error": cfg.pnp_px, "min_iterations": RANSAC_MIN_ITERATIONS,
+                        "max_iterations": RANSAC_MAX_ITERATIONS, "success_prob": RANSAC_SUCCESS}, {})
+    return np.asarray(pose.R), np.asarray(pose.t), np.asarray(info["inliers"], bool)
 
 
 def _one_way(fa: Features, fb: Features, m: np.ndarray, intr_a, intr_b, size, cfg: GlobalOptConfig):
     """Pose b against a's 3D points: ``(S_ba, inlier mask over m, n_inliers)`` or None."""
-    import poselib
-
     has = fa.depth[m[:, 0]] > 0
     if has.sum() < cfg.min_inliers:
         return None
@@ -72,15 +79,10 @@ def _one_way(fa: Features, fb: Features, m: np.ndarray, intr_a, intr_b, size, cf
     uv_a = fa.uv[mm[:, 0]]
     X = backproject_pixels(uv_a[:, 0], uv_a[:, 1], fa.depth[mm[:, 0]], intr_a)
     uv = fb.uv[mm[:, 1]]
-    pose, info = poselib.estimate_absolute_pose(
-        uv, X, _camera(intr_b, size),
-        {"max_reproj_error": cfg.pnp_px, "min_iterations": RANSAC_MIN_ITERATIONS,
-         "max_iterations": RANSAC_MAX_ITERATIONS, "success_prob": RANSAC_SUCCESS}, {})
-    inl = np.asarray(info["inliers"], bool)
+    R, t, inl = pnp_ransac(uv, X, intr_b, size, cfg)
     n = int(inl.sum())
     if n < cfg.min_inliers or n < cfg.min_inlier_ratio * len(m):
         return None
-    R, t = np.asarray(pose.R), np.asarray(pose.t)
     Xb = X[inl] @ R.T + t
     db = fb.depth[mm[inl, 1]]
     ok = (db > 0) & (Xb[:, 2] > 0)

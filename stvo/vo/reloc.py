@@ -32,10 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from stvo.geom.pinhole import backproject_pixels, transform_points
+from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
 from stvo.globalopt.features import Features, extract, match
 from stvo.globalopt.retrieval import train_vocabulary, vlad
-from stvo.globalopt.verify import RANSAC_MAX_ITERATIONS, RANSAC_MIN_ITERATIONS, RANSAC_SUCCESS
+from stvo.globalopt.verify import pnp_ransac
 
 
 @dataclass
@@ -102,20 +103,6 @@ def _features(view: KeyframeView, cfg: GlobalOptConfig) -> _Entry:
     return _Entry(view.frame_index, f, X_w)
 
 
-def _pnp(uv: np.ndarray, X_w: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int], cfg: GlobalOptConfig):
-    """PnP RANSAC (poselib): ``(T_cw (4, 4), inlier mask)`` of pixels ``uv (P, 2)`` seeing ``X_w (P, 3)``."""
-    import poselib
-
-    H, W = size
-    camera = {"model": "PINHOLE", "width": int(W), "height": int(H), "params": [float(v) for v in intrinsics]}
-    pose, info = poselib.estimate_absolute_pose(
-        uv, X_w, camera, {"max_reproj_error": cfg.pnp_px, "min_iterations": RANSAC_MIN_ITERATIONS,
-                          "max_iterations": RANSAC_MAX_ITERATIONS, "success_prob": RANSAC_SUCCESS}, {})
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = np.asarray(pose.R), np.asarray(pose.t)
-    return T, np.asarray(info["inliers"], bool)
-
-
 class KeyframeIndex:
     """The keyframes a lost frame is looked up in (module docstring).
 
@@ -155,7 +142,8 @@ class KeyframeIndex:
             m = m[np.isfinite(e.X_w[m[:, 0], 0])] if len(m) else m
             if len(m) < cfg.min_inliers:
                 continue
-            T_cw, inl = _pnp(q.uv[m[:, 1]], e.X_w[m[:, 0]], intrinsics, (H, W), cfg)
+            R, t, inl = pnp_ransac(q.uv[m[:, 1]], e.X_w[m[:, 0]], intrinsics, (H, W), cfg)
+            T_cw = sim3.make(R, t, 1.0)  # rigid: scale 1
             n = int(inl.sum())
             if n < cfg.min_inliers or n < cfg.min_inlier_ratio * len(m) or (best is not None and n <= best.inliers):
                 continue
