@@ -3,12 +3,20 @@ caster along chosen poses (a circle that closes on itself), with the true depths
 drift put on the chain of relative poses."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 
 from stvo.data.synthetic import SynthConfig, build
 from stvo.vo.keyframe_set import KeyframeSet
 
 _CACHE: dict = {}
+REPO = Path(__file__).resolve().parents[2]
+# DROID's thresholds are flows on the 1/8 grid chosen at 320 px wide; at 160 px the same motion is half
+HALF_RES = ["--set", "filter_thresh=1.2", "--set", "keyframe_thresh=2.0", "--set", "frontend_thresh=8"]
 SIZE = (240, 320)  # H, W: the largest of the test sizes; SIFT finds a few hundred keypoints on the generator's textures
 
 
@@ -78,3 +86,10 @@ def ate(T_est: np.ndarray, T_gt: np.ndarray) -> float:
 
     t = np.arange(len(T_est), dtype=np.float64)
     return float(_ate(t, T_est, t, T_gt, align="sim3").rmse)
+
+
+def run_cli(*args) -> subprocess.CompletedProcess:
+    """``python -m stvo_map.cli ARGS`` in the repository, one thread, output captured."""
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "stvo_map.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO, env=env, timeout=900)

@@ -3,10 +3,6 @@ end on an image folder of two unrelated synthetic rooms (subprocesses, real file
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,18 +10,10 @@ import pytest
 
 from stvo.data.synthetic import SynthConfig, render_sequence
 from stvo.io.run_dir import RunDir
+from tests.globalopt.conftest import HALF_RES, run_cli
 
-REPO = Path(__file__).resolve().parents[2]
 SIZE = (120, 160)  # (H, W)
 PER_SCENE = 30
-# DROID's thresholds are flows on the 1/8 grid chosen at 320 px wide; at 160 px the same motion is half
-HALF_RES = ["--set", "filter_thresh=1.2", "--set", "keyframe_thresh=2.0", "--set", "frontend_thresh=8"]
-
-
-def _cli(*args) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "stvo_map.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=REPO, env=env, timeout=900)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +32,7 @@ def two_rooms(tmp_path_factory):
 
 
 def _run(folder, intr, out, *extra):
-    res = _cli("run", folder, "--out", out, "--intrinsics", intr, "--matcher", "dis", "--device", "cpu", "--quiet",
+    res = run_cli("run", folder, "--out", out, "--intrinsics", intr, "--matcher", "dis", "--device", "cpu", "--quiet",
                *HALF_RES, *extra)
     assert res.returncode == 0, res.stderr
     return RunDir(out)
@@ -75,7 +63,7 @@ def test_two_rooms_two_segments_and_off_switch(two_rooms, tmp_path):
     assert np.allclose(T_vo, T_off, atol=1e-6)
     assert json.loads((tmp_path / "on" / "run.json").read_text())["global_opt"]["keyframes"] == len(on.load_keyframes())
     # the stage alone on the run without it: the files of the run with it, byte for byte, and its record
-    res = _cli("global-opt", off.path, "--quiet")
+    res = run_cli("global-opt", off.path, "--quiet")
     assert res.returncode == 0, res.stderr
     for name in ("trajectory", "keyframes", "trajectory_vo", "keyframes_vo"):
         assert getattr(off, name).read_bytes() == getattr(on, name).read_bytes(), name

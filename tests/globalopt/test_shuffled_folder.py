@@ -4,10 +4,6 @@ at its own name and time, as accurate as the same frames in capture order; in na
 breaks."""
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,22 +12,14 @@ import pytest
 from stvo.data import write_tum
 from stvo.data.synthetic import SynthConfig, render_sequence
 from stvo.io.run_dir import RunDir
+from tests.globalopt.conftest import HALF_RES, run_cli
 
-REPO = Path(__file__).resolve().parents[2]
 SIZE = (120, 160)  # (H, W)
 N_FRAMES = 40
 # rendered at 5 frames/s: the generator's speed limits per second make steps of several centimetres
 # and degrees per frame, so that frames far apart in the capture overlap little
 FPS = 5.0
 FOLDER_FPS = 30.0  # an image folder's timestamps: index / 30 (stvo.data.image_folder.DEFAULT_FPS)
-# DROID's thresholds are flows on the 1/8 grid chosen at 320 px wide; at 160 px the same motion is half
-HALF_RES = ["--set", "filter_thresh=1.2", "--set", "keyframe_thresh=2.0", "--set", "frontend_thresh=8"]
-
-
-def _cli(*args) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "stvo_map.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=REPO, env=env, timeout=900)
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +44,7 @@ def folders(tmp_path_factory):
 
 
 def _run(folder, intr, gt, out, *extra) -> RunDir:
-    res = _cli("run", folder, "--out", out, "--intrinsics", intr, "--matcher", "dis", "--device", "cpu", "--quiet",
+    res = run_cli("run", folder, "--out", out, "--intrinsics", intr, "--matcher", "dis", "--device", "cpu", "--quiet",
                "--gt", gt, *HALF_RES, *extra)
     assert res.returncode == 0, res.stderr
     return RunDir(out)
