@@ -326,7 +326,8 @@ class STVONet(nn.Module):
                 ii: torch.Tensor, jj: torch.Tensor, *, num_steps: int = TRAIN_STEPS, fixedp: int = TRAIN_FIXED_POSES,
                 ba_iters: int = TRAIN_BA_ITERS, sam_disps: torch.Tensor | None = None,
                 memory_light: bool = False, ba_config=None, no_grad_steps: int = 0,
-                amp_dtype: torch.dtype | None = None) -> TrainOutput:
+                amp_dtype: torch.dtype | None = None, warm_target: torch.Tensor | None = None,
+                warm_ok: torch.Tensor | None = None) -> TrainOutput:
         """Training-time forward (DROID's ``DroidNet.forward``) on one clip.
 
         Per step: correlation at ``coords1``, update, ``target = coords1 + delta``, ``ba_iters``
@@ -354,6 +355,11 @@ class STVONet(nn.Module):
             amp_dtype: run the encoders and the update operator under ``torch.autocast`` with this
                 dtype (``torch.bfloat16`` / ``torch.float16``); the BA and the geometry always run
                 in float32.
+            warm_target: ``(E, h, w, 2)`` warm start (the VO's ``stvo.warm_start="dis"`` on every
+                update): where ``warm_ok`` holds, every step looks up the correlation at this flow,
+                with it as the previous target too (motion input ``target - coords1`` zero), and
+                revises it (``target = warm_target + delta``); elsewhere DROID's induced flow.
+            warm_ok: ``(E, h, w)`` bool, the cells of ``warm_target`` to use (default: all).
         Returns:
             :class:`TrainOutput` (``num_steps - no_grad_steps`` entries per list).
         """
@@ -379,18 +385,26 @@ class STVONet(nn.Module):
         coords1 = reproject(poses_cw, disps, intrinsics, ii, jj).coords
         target = coords1.clone()
         states = self.empty_states(h, w, device=images.device, dtype=images.dtype)
+        if warm_target is not None:
+            warm_target = warm_target.to(device=images.device, dtype=coords1.dtype)
+            use = (torch.ones(warm_target.shape[:3], dtype=torch.bool, device=images.device) if warm_ok is None
+                   else warm_ok.to(device=images.device, dtype=torch.bool))[..., None]  # (E, h, w, 1)
         out_poses, out_disps, out_res, out_low = [], [], [], []
         for step in range(num_steps):
             poses_cw, disps = poses_cw.detach(), disps.detach()
             coords1, target = coords1.detach(), target.detach()
+            look = coords1
+            if warm_target is not None:  # the VO's start_coords with warm updates left on every edge
+                look = torch.where(use, warm_target, coords1)
+                target = torch.where(use, warm_target, target)
             with torch.set_grad_enabled(torch.is_grad_enabled() and step >= no_grad_steps):
-                corr = corr_fn(coords1, ii, jj)
-                motion = motion_input(coords0, coords1, target)
+                corr = corr_fn(look, ii, jj)
+                motion = motion_input(coords0, look, target)
                 depth = sam_disps if (self.config.sam_depth == "external" and sam_disps is not None) else disps
                 with amp():
                     out = self.update(net, inp, corr, motion, ii, jj, states=states, sam_disps=depth, num_frames=n)
                 net, states = out.net.float(), out.states
-                target = coords1 + out.delta.float()
+                target = look + out.delta.float()
                 poses_cw, disps = dense_ba(poses_cw, disps, intrinsics, target, out.weight.float(), out.eta.float(),
                                            ii, jj, fixedp, n, iters=ba_iters, config=ba_config)
                 rep = reproject(poses_cw, disps, intrinsics, ii, jj)

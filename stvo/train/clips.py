@@ -49,6 +49,9 @@ class Clip:
         intrinsics: ``(N, 4)`` at full resolution.
         ii, jj: ``(E,)`` long edges.
         scene: source scene name; frames: ``(N,)`` frame indices in it.
+        warm_target: ``(E, H/8, W/8, 2)`` the edges' DIS targets in 1/8 grid pixels of frame ``jj``
+            (a warm clip, ``DataConfig.warm_prob``), else None.
+        warm_ok: ``(E, H/8, W/8)`` bool, the cells where DIS had a reliable pixel, else None.
     """
 
     images: torch.Tensor
@@ -61,6 +64,8 @@ class Clip:
     jj: torch.Tensor
     scene: str = ""
     frames: tuple = ()
+    warm_target: torch.Tensor | None = None
+    warm_ok: torch.Tensor | None = None
 
     def to(self, device) -> "Clip":
         kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
@@ -119,6 +124,30 @@ def clip_edges(dist: np.ndarray, rng: np.random.Generator, cfg: DataConfig) -> t
     return ii[order].astype(np.int64), jj[order].astype(np.int64)
 
 
+def warm_targets(images: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
+                 preset: str = "medium") -> tuple[torch.Tensor, torch.Tensor]:
+    """The VO's warm-start measurements of a clip's edges: the dis matcher's targets and reliable cells.
+
+    The same computation as ``stvo.vo.matchers.stvo`` with ``warm_start="dis"`` (DIS flow of each
+    ordered pair, forward-backward and photometric weights, pooled to the 1/8 grid), on the clip's
+    (augmented) frames.
+
+    Args:
+        images: ``(N, 3, H, W)`` BGR 0..255 floats.
+        ii, jj: ``(E,)`` edges.
+    Returns:
+        ``(target (E, H/8, W/8, 2), ok (E, H/8, W/8) bool)``.
+    """
+    from stvo.vo.config import DISConfig
+    from stvo.vo.matchers.dis import DISMatcher
+
+    dis = DISMatcher(DISConfig(preset=preset))
+    bgr = images.detach().cpu().clamp(0, 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    data = [dis.prepare(np.ascontiguousarray(im), k) for k, im in enumerate(bgr)]
+    st = dis.init_edges(data, ii.cpu(), jj.cpu())
+    return st["target"], st["base_weight"].amax(dim=-1) > 0
+
+
 def make_clip(scenes: list[Scene], rng: np.random.Generator, cfg: DataConfig, augment: bool = True) -> Clip:
     """Draw one clip from ``scenes`` (scene chosen in proportion to its length)."""
     lengths = np.array([len(s) for s in scenes], np.float64)
@@ -151,13 +180,20 @@ def make_clip(scenes: list[Scene], rng: np.random.Generator, cfg: DataConfig, au
     poses_init = poses_gt.clone()
     poses_init[FIXED_POSES:] = poses_gt[FIXED_POSES - 1]
     n = len(frames)
+    images_t = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2))).float()
+    ii_t, jj_t = torch.from_numpy(ii), torch.from_numpy(jj)
+    warm_target = warm_ok = None
+    # drawn last, and only when warm clips are asked for: DROID-only configs keep their clip streams
+    if cfg.warm_prob > 0 and rng.random() < cfg.warm_prob:
+        warm_target, warm_ok = warm_targets(images_t, ii_t, jj_t, cfg.warm_dis_preset)
     return Clip(
-        images=torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2))).float(),
+        images=images_t,
         disps_gt=torch.from_numpy(disps),
         poses_gt=poses_gt,
         poses_init=poses_init,
         disps_init=torch.full((n, H // FEATURE_DOWNSAMPLE, W // FEATURE_DOWNSAMPLE), INIT_DISP),
         intrinsics=torch.from_numpy(np.asarray(K, np.float32)).expand(n, 4).clone(),
-        ii=torch.from_numpy(ii), jj=torch.from_numpy(jj),
+        ii=ii_t, jj=jj_t,
         scene=s.name, frames=tuple(int(f) for f in frames),
+        warm_target=warm_target, warm_ok=warm_ok,
     )

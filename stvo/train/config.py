@@ -63,6 +63,13 @@ class DataConfig:
     # Share of training clips drawn from the real sequences (each sequence equally often); 0: every
     # scene, real or synthetic, in proportion to its frame count
     real_share: float = 0.0
+    # Share of training clips whose every update looks up the correlation at the edges' classical
+    # DIS flow (the VO's ``stvo.warm_start=dis`` with ``warm_updates`` above an edge's life: RAFT's
+    # warm start, Teed & Deng 2020, sec. 3.3) instead of at the flow the current poses and depths
+    # induce (DROID). The network then learns to revise and weight a flow that is already near the
+    # truth, which a DROID-initialised clip never shows it. 0: DROID's clips only. Project choice.
+    warm_prob: float = 0.0
+    warm_dis_preset: str = "medium"  # OpenCV DIS preset of the warm flows (the VO's stvo.motion_dis_preset)
 
 
 @dataclass
@@ -139,6 +146,11 @@ class TrainConfig:
             raise InputError(f"data.clip_frames must be >= 3 (2 poses are held fixed), got {d.clip_frames}")
         if not d.roots and d.synthetic_scenes <= 0 and not any((e or {}).get("train") for e in d.real if isinstance(e, dict)):
             raise InputError("no training data: set data.roots (TartanAir-layout folders), data.real and/or data.synthetic_scenes")
+        if not 0.0 <= d.warm_prob <= 1.0:
+            raise InputError(f"data.warm_prob must lie in [0, 1], got {d.warm_prob}")
+        from stvo.vo.matchers.dis_motion import DIS_PRESETS
+        if d.warm_dis_preset not in DIS_PRESETS:
+            raise InputError(f"data.warm_dis_preset must be one of {sorted(DIS_PRESETS)}, got {d.warm_dis_preset!r}")
         if not 0.0 <= d.real_share <= 1.0:
             raise InputError(f"data.real_share must lie in [0, 1], got {d.real_share}")
         from stvo.train.real_scenes import parse_entries

@@ -20,6 +20,8 @@ every clip's seed), gradients are averaged by DDP (gloo on CPU, nccl on CUDA); r
 """
 from __future__ import annotations
 
+import dataclasses
+
 import csv
 import json
 import math
@@ -143,8 +145,12 @@ def load_val_scenes(cfg: TrainConfig) -> tuple[list[Scene], list[Scene]]:
 def validation_clips(cfg: TrainConfig, val_scenes: list[Scene], real_val_scenes: list[Scene],
                      device: torch.device) -> tuple[list[Clip], list[Clip]]:
     """The fixed validation clips of a config: ``data.val_clips`` per synthetic validation scene and
-    ``data.real_val_clips`` per real validation range (their seeds never a training step's)."""
+    ``data.real_val_clips`` per real validation range (their seeds never a training step's).
+    When the recipe trains warm clips (``data.warm_prob`` > 0) every validation clip is a warm one,
+    so the curve follows the warm-started network the VO runs with ``stvo.warm_start=dis``."""
     d = cfg.data
+    if d.warm_prob > 0:
+        d = dataclasses.replace(d, warm_prob=1.0)
     val = [make_clip([s], step_rng(d.seed + VAL_SEED_KEY, 0, v, c), d, augment=False).to(device)
            for v, s in enumerate(val_scenes) for c in range(d.val_clips)]
     real = [make_clip([s], step_rng(d.seed + REAL_VAL_SEED_KEY, 0, v, c), d, augment=False).to(device)
@@ -340,7 +346,8 @@ class Trainer:
             out = model(clip.images, clip.poses_init, clip.disps_init, clip.intrinsics8, clip.ii, clip.jj,
                         num_steps=cfg.model.iters, no_grad_steps=cfg.model.no_grad_iters,
                         sam_disps=self._sam_disps(clip), amp_dtype=self.amp_dtype,
-                        memory_light=cfg.model.corr == "on_demand")
+                        memory_light=cfg.model.corr == "on_demand",
+                        warm_target=clip.warm_target, warm_ok=clip.warm_ok)
             loss, m = sequence_loss(out, clip.poses_gt, clip.disps_gt, clip.intrinsics, self.weights)
             loss = loss / cfg.optim.batch
             (self.scaler.scale(loss) if self.scaler else loss).backward()

@@ -23,7 +23,7 @@ def clip_metrics(model, clip: Clip, iters: int, sam_disps=None) -> dict:
     net = model.module if hasattr(model, "module") else model
     with torch.no_grad():
         out = net(clip.images, clip.poses_init, clip.disps_init, clip.intrinsics8, clip.ii, clip.jj,
-                  num_steps=iters, sam_disps=sam_disps)
+                  num_steps=iters, sam_disps=sam_disps, warm_target=clip.warm_target, warm_ok=clip.warm_ok)
     poses = out.poses_cw[-1]
     fi, fj = neighbour_edges(clip.ii, clip.jj)
     epe = float(flow_epe(poses, out.disps_up[-1], clip.poses_gt, clip.disps_gt, clip.intrinsics, fi, fj))

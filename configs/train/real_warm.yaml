@@ -1,0 +1,56 @@
+# Fine-tuning the shipped STVO checkpoint (TPM + SAM) on real frames with ground truth, synthetic
+# scenes kept in the mix, from warm states: most clips look up the correlation at the edges' DIS
+# flow on every update (the VO's `--set stvo.warm_start=dis --set stvo.warm_updates=100`), so the
+# network learns to revise and weight a flow that starts near the truth (docs/training.md). The
+# split below is the one the checkpoint's record lists: validation
+# frames are never trained on (stvo.train.real_scenes checks the ranges; tests/train/test_real_split.py
+# checks the record). See docs/training.md for the step costs behind the choices.
+data:
+  synthetic_scenes: 48      # the base's synthetic scenes stay in the mix
+  synthetic_frames: 64
+  synthetic_size: [120, 160]
+  val_scenes: 2
+  val_clips: 4
+  cache_dir: /work/train_runs/cache
+  image_size: [120, 160]    # DROID: 384x512; the evaluation's 160x120 working size (1.33x the step cost of 96x128)
+  clip_frames: 5            # DROID: 7
+  max_edges: 14             # DROID: 24
+  edge_radius: 2
+  real_root: ../shared/data # relative to the folder training starts in (the repository root)
+  real_val_clips: 4
+  real_share: 0.5           # one real clip for every synthetic one: the real frames are few (~270), the synthetic half keeps
+                            # the prior of its 10,000 synthetic steps (at 0.75 the synthetic validation EPE rose 0.75 -> 0.78-0.88 px)
+  warm_prob: 0.8            # 4 of 5 clips warm (the VO's warm-started updates); 1 of 5 DROID's start keeps that skill
+  warm_dis_preset: medium   # the VO's stvo.motion_dis_preset
+  real:
+    # TartanAir P000: rendered depth + poses; the last 40 % held out
+    - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}
+    # 7-Scenes: Kinect depth (every 5th frame, re-sampled into the colour camera) + KinectFusion poses; last 40 % held out
+    - {name: 7scenes_seq00, kind: tum, path: 7scenes/seq_0000_0399, train: [0, 240], val: [240, 400]}
+    # KITTI 07: poses only (pose loss); KITTI 06 entirely held out
+    - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160]}
+    - {name: kitti_06, kind: kitti, path: kitti/sequences/06, val: [0, 51]}
+model:
+  tpm: true
+  sam: true
+  iters: 6                  # DROID: 15; all back-propagated (the VO's motion filter uses the first update)
+  no_grad_iters: 0
+  init: checkpoints/stvo.pth
+  freeze: []
+optim:
+  steps: 500                # about 3.5 CPU s a step at 120x160: the schedule (its decay to 0 included) fits a few hours beside other work
+  lr: 5.0e-5                # fine-tuning a trained network to a new start state: 1/5 of the synthetic recipe's peak 2.5e-4
+                            # (the DROID-state fine-tune at 1e-4 had its lowest real validation EPE at step 100, then rose)
+  weight_decay: 1.0e-5
+  pct_start: 0.05           # 30 warm-up steps from lr/25 (DROID: 0.01 of 250k, i.e. 2,500): the fresh AdamW moments
+                            # need a few dozen steps before full-size updates
+  clip: 2.5
+  pixel_loss_ref_width: 512 # flow / residual weights x 512/W: DROID's balance of the loss terms
+  amp_cpu: true             # bfloat16 encoders + update operator
+run:
+  out: /work/train_runs/real_warm
+  threads: 1
+  save_every: 25
+  val_every: 100
+  val_iters: 8
+  progress: true
