@@ -356,9 +356,10 @@ class STVONet(nn.Module):
                 dtype (``torch.bfloat16`` / ``torch.float16``); the BA and the geometry always run
                 in float32.
             warm_target: ``(E, h, w, 2)`` warm start (the VO's ``stvo.warm_start="dis"`` on every
-                update): where ``warm_ok`` holds, every step looks up the correlation at this flow,
-                with it as the previous target too (motion input ``target - coords1`` zero), and
-                revises it (``target = warm_target + delta``); elsewhere DROID's induced flow.
+                update): where ``warm_ok`` holds, every step looks up the correlation at this flow
+                and revises it (``target = warm_target + delta``), with the induced flow in place
+                of the previous target (motion input ``[warm - coords0, coords1 - warm]``: how far
+                the current geometry is from it); elsewhere DROID's induced flow.
             warm_ok: ``(E, h, w)`` bool, the cells of ``warm_target`` to use (default: all).
         Returns:
             :class:`TrainOutput` (``num_steps - no_grad_steps`` entries per list).
@@ -396,7 +397,7 @@ class STVONet(nn.Module):
             look = coords1
             if warm_target is not None:  # the VO's start_coords with warm updates left on every edge
                 look = torch.where(use, warm_target, coords1)
-                target = torch.where(use, warm_target, target)
+                target = torch.where(use, coords1, target)
             with torch.set_grad_enabled(torch.is_grad_enabled() and step >= no_grad_steps):
                 corr = corr_fn(look, ii, jj)
                 motion = motion_input(coords0, look, target)

@@ -195,7 +195,11 @@ def test_warm_start_begins_at_the_dis_flow():
     ok = ref_t["base_weight"].amax(-1) > 0
     assert ok.float().mean() > 0.5
     assert torch.equal(start[ok], ref_t["target"][ok]) and torch.equal(start[~ok], coords1[~ok])
-    assert torch.equal(prev, start)  # the motion input's target - coords1 is zero, as on a new DROID edge
+    # the previous target of a warm cell is the induced flow: the motion input's second half is
+    # coords1 - target_dis (how far the geometry is from DIS), as STVONet.forward trains it
+    prev_in = coords1.clone() + 0.5
+    _, prev = m.start_coords(state, coords1, prev_in)
+    assert torch.equal(prev[ok], coords1[ok]) and torch.equal(prev[~ok], prev_in[~ok])
     # the content moves by (-dx, -dy): interior cells start at that flow (1/8 pixels)
     flow = (start - coords1)[0, 3:-3, 3:-3]
     assert torch.allclose(flow.mean(dim=(0, 1)), torch.tensor([-dx / 8, -dy / 8]), atol=0.05)

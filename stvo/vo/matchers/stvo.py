@@ -291,14 +291,16 @@ class STVOMatcher(Matcher):
         """Where the next update of each edge starts: ``(coords, target_prev)`` (E, h, w, 2).
 
         The induced flow ``coords1`` (DROID), except for edges with warm-started updates left
-        (``warm_left`` > 0), whose reliable cells start at their DIS target (with it as the previous
-        target too: the motion input's ``target - coords1`` is zero there, as on a new DROID edge).
+        (``warm_left`` > 0), whose reliable cells start at their DIS target, with the induced flow
+        in place of the previous target: the motion input's second half is then ``coords1 -
+        target_dis``, how far the current poses and depths are from the classical flow (the
+        network's cue to trust or reject it; ``STVONet.forward`` trains the same convention).
         """
         if _WARM_LEFT not in state or not bool((state[_WARM_LEFT] > 0).any()):
             return coords1, target_prev
         use = (state[_WARM_OK] & (state[_WARM_LEFT] > 0)[:, None, None])[..., None]
         coords = torch.where(use, state[_WARM_TARGET].to(coords1.dtype), coords1)
-        prev = coords if target_prev is None else torch.where(use, coords, target_prev)
+        prev = torch.where(use, coords1, coords if target_prev is None else target_prev)
         return coords, prev
 
     def _lookup(self, state: EdgeState, data: Sequence[FrameData], ii: torch.Tensor, jj: torch.Tensor,
