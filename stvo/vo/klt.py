@@ -250,6 +250,25 @@ class KLTTracker:
         self.tracks.append(ids, xy)
         return ids, xy
 
+    def add_tracks(self, xy: np.ndarray) -> np.ndarray:
+        """Start tracks at the pixels ``xy`` (M, 2) of the last frame pushed (points found by other
+        means, e.g. the features a relocalization matched); they are followed from the next
+        :meth:`push` on like any corner (not added to that frame's stored observations). Returns
+        their ids (M,) int64."""
+        if self._k == 0:
+            raise RuntimeError("add_tracks() before the first push()")
+        xy = np.asarray(xy, np.float32).reshape(-1, 2)
+        n = len(xy)
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._ids = np.concatenate([self._ids, ids])
+        self._pts = np.concatenate([self._pts, xy])
+        self._anchor_frame = np.concatenate([self._anchor_frame, np.full(n, self._k - 1, np.int64)])
+        self._anchor_xy = np.concatenate([self._anchor_xy, xy])
+        if self.anchor_max_shift is not None:  # the last frame is these tracks' template
+            self._templates[self._k - 1] = self._prev
+        self._next_id += n
+        return ids
+
     def _keep(self, ok: np.ndarray) -> None:
         self._ids = self._ids[ok]
         self._anchor_frame = self._anchor_frame[ok]

@@ -1,6 +1,7 @@
-"""Online relocalization (stvo.vo.reloc, the dense frontend's restart): a lost frame is posed
-against the earlier keyframes by SIFT, VLAD retrieval and PnP, tracking resumes in the same map,
-and run.json lists it; a frame of another scene is not relocalized.
+"""Online relocalization (stvo.vo.reloc; the dense frontend's restart, the sparse frontend's new
+piece): a lost frame is posed against the earlier keyframes by SIFT, VLAD retrieval and PnP,
+tracking resumes in the same map, and run.json lists it; a frame of another scene is not
+relocalized.
 
 The sequence: the synthetic room's ray caster along a circle of radius 0.5 m looking outward, 3
 degrees per frame; 40 frames (0-117 degrees), then a jump back to 9 degrees (no overlap with the
@@ -29,6 +30,9 @@ STEP_DEG = 3.0
 N1, BACK, N2 = 40, 3, 16  # frames 0..39 of the circle, then circle frames 3..18
 # DROID's thresholds are flows on the 1/8 grid chosen at 320 px wide; at 160 px the same motion is half
 HALF_RES = {"filter_thresh": 1.2, "keyframe_thresh": 2.0, "frontend_thresh": 8.0}
+# the run's VO options per frontend (the sparse frontend's thresholds are fractions of the image size)
+FRONTEND_ARGS = {"dense": ["--matcher", "dis", *[a for k, v in HALF_RES.items() for a in ("--set", f"{k}={v}")]],
+                 "sparse": ["--preset", "sparse"]}
 
 
 def _render(renderer, T_wc):
@@ -89,25 +93,35 @@ def _cli(*args) -> subprocess.CompletedProcess:
                           cwd=REPO, env=env, timeout=900)
 
 
-def test_lost_frame_relocalized_online_and_tracking_resumes(jump_back, tmp_path):
-    """``stvo-map run`` (dense frontend, the VO's own poses: no global optimization) on the frames as
-    an image folder: the frame after the jump is lost and relocalized online against a keyframe of
-    the first frames; its pose and the following frames' poses relative to that keyframe match the
-    ground truth (without the relocalization the VO's step across such a jump is 83 degrees wrong,
-    measured); run.json and the terminal list it, and it is no cut for the global optimization."""
+def _run(images, K, tmp_path, frontend):
+    """``stvo-map run`` (the VO's own poses: no global optimization) on ``images`` as an image folder:
+    ``(completed process, run.json, (N, 4, 4) trajectory)``."""
     from stvo.data.trajectory_io import read_tum
-    from stvo.globalopt.segments import cut_frames
 
-    images, _, K, T_gt, _ = jump_back
     folder = tmp_path / "frames"
     folder.mkdir()
     for k, im in enumerate(images):
         cv2.imwrite(str(folder / f"frame_{k:04d}.png"), im)
     fx, fy, cx, cy = K
-    sets = [a for k, v in HALF_RES.items() for a in ("--set", f"{k}={v}")]
-    res = _cli("run", folder, "--out", tmp_path / "run", "--intrinsics", f"{fx},{fy},{cx},{cy}", "--matcher", "dis",
-               "--device", "cpu", "--no-global-opt", *sets)
+    res = _cli("run", folder, "--out", tmp_path / "run", "--intrinsics", f"{fx},{fy},{cx},{cy}", "--device", "cpu",
+               "--no-global-opt", *FRONTEND_ARGS[frontend])
     assert res.returncode == 0, res.stderr
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    return res, info, read_tum(tmp_path / "run" / "trajectory_tum.txt")[1]
+
+
+@pytest.mark.parametrize("frontend", ["dense", "sparse"])
+def test_lost_frame_relocalized_online_and_tracking_resumes(jump_back, tmp_path, frontend):
+    """``stvo-map run`` (each frontend, the VO's own poses: no global optimization) on the frames as
+    an image folder: the frame after the jump is lost and relocalized online against a keyframe of
+    the first frames; its pose and the following frames' poses relative to that keyframe match the
+    ground truth (without the relocalization the dense VO's step across such a jump is 83 degrees
+    wrong, measured; the sparse one finds no PnP inliers there); run.json and the terminal list it,
+    and it is no cut for the global optimization."""
+    from stvo.globalopt.segments import cut_frames
+
+    images, _, K, T_gt, _ = jump_back
+    res, info, T = _run(images, K, tmp_path, frontend)
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     rel = info["online_relocalizations"]
     assert len(rel) == 1 and rel[0]["frame"] == N1 and rel[0]["inliers"] >= 30
@@ -119,16 +133,39 @@ def test_lost_frame_relocalized_online_and_tracking_resumes(jump_back, tmp_path)
     assert [b["start"] for b in lost] == [N1]
     assert "relocalized online" in lost[0]["why"] and "relocalized online" in res.stderr
     assert cut_frames(info["tracking_quality"]).tolist() == []
-    _, T = read_tum(tmp_path / "run" / "trajectory_tum.txt")
     assert len(T) == len(T_gt)
     s = _scale(T[:N1], T_gt[:N1])
     for b, max_rot, max_trans in ((N1, 1.0, 0.03), (N1 + 1, 1.0, 0.03), (N1 + 8, 2.0, 0.04)):
         rot, trans = _relative_error(T[m], T[b], T_gt[m], T_gt[b], s)  # the relocalized frame, the next ones
         assert rot < max_rot and trans < max_trans, (b, rot, trans)
     # the last frame, N2 - 1 frames on: its rotation within twice the VO's own drift over as many
-    # frames from the same keyframe in the first part (measured 1.3 and 2.8 degrees); its position
-    # within 0.1 m (measured 0.077 m: the restarted window's scale, from the keyframe's depths, is
-    # about 20 % off the first part's, where the VO's depth and pose units differ at a window's end)
+    # frames from the same keyframe in the first part (measured: dense 1.3 and 2.8 degrees, sparse 0.7
+    # and 1.2); its position within 0.1 m (measured: dense 0.077 m, the restarted window's scale, from
+    # the keyframe's depths, is about 20 % off the first part's, where the VO's depth and pose units
+    # differ at a window's end; sparse 0.02 m)
     rot, trans = _relative_error(T[m], T[-1], T_gt[m], T_gt[-1], s)
     rot1, _ = _relative_error(T[m], T[m + N2 - 1], T_gt[m], T_gt[m + N2 - 1], s)
     assert rot < 2 * rot1 + 1.0 and trans < 0.1, (rot, trans, rot1)
+
+
+def test_second_loss_soon_after_a_relocalization(jump_back, tmp_path):
+    """Sparse frontend: a second jump three frames after the first (circle frames 0-39, 3-5, then
+    20-35): both lost frames are relocalized online, each against a keyframe of the first frames
+    near its place, each posed there to within a degree and 3 cm, and neither is a cut."""
+    from stvo.globalopt.segments import cut_frames
+
+    _, _, K, _, circle = jump_back
+    scene, renderer, _, _ = build(SynthConfig(height=H, width=W, seed=0))
+    T_gt = np.concatenate([circle[:N1], circle[BACK:BACK + 3], circle[20:36]])
+    images, _ = _render(renderer, T_gt)
+    res, info, T = _run(images, K, tmp_path, "sparse")
+    rel = info["online_relocalizations"]
+    assert [r["frame"] for r in rel] == [N1, N1 + 3], rel
+    assert cut_frames(info["tracking_quality"]).tolist() == []
+    s = _scale(T[:N1], T_gt[:N1])
+    view_angle = lambda T: np.degrees(np.arctan2(T[0, 2], T[2, 2]))  # noqa: E731 - heading on the circle
+    for r in rel:
+        m, b = r["keyframe"], r["frame"]
+        assert m < N1 and abs(view_angle(T_gt[m]) - view_angle(T_gt[b])) < 20
+        rot, trans = _relative_error(T[m], T[b], T_gt[m], T_gt[b], s)
+        assert rot < 1.0 and trans < 0.03, (b, rot, trans)

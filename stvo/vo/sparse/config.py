@@ -12,7 +12,7 @@ class SparseConfig:
     corners tracked by pyramidal Lucas-Kanade at the working resolution, every frame posed by PnP
     against the triangulated map, a windowed point bundle adjustment per keyframe, a final BA over
     the recent keyframes (the classical keyframe VO of PTAM / ORB-SLAM's tracking and local
-    mapping, without relocalisation or loop closure). How it works: docs/vo_sparse.md; what it
+    mapping, with online relocalization of lost frames; no loop closure). How it works: docs/vo_sparse.md; what it
     measured: docs/experiments.md.
     """
 
@@ -65,6 +65,12 @@ class SparseConfig:
     # Fewest PnP inliers for a trusted pose; below it the frame is posed from the essential matrix
     # against the last keyframe (rotation, direction; the step length of the last motion).
     min_pnp_inliers: int = 15
+    # Online relocalization (project decision, as the dense frontend's `relocalize`): a frame the
+    # tracking-quality monitor calls lost is looked up among the earlier keyframes (stvo.vo.reloc:
+    # SIFT, VLAD retrieval, PnP RANSAC); on a verified match tracking resumes at its pose in the same
+    # map, the PnP inliers its first map points. Off: such a frame is posed as any other (a cut that
+    # the global optimization after the VO relocalizes, when it can).
+    relocalize: bool = True
 
     def validate(self) -> None:
         """Check value ranges; raises :class:`InputError`."""

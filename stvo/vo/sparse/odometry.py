@@ -27,6 +27,20 @@ Mur-Artal et al. 2015), with KLT tracks instead of descriptors:
    frame keeps its pose relative to the keyframe before it and, where its observations are still
    held (frames within that span), is re-posed by PnP against the final map.
 
+**Relocalization** (``relocalize``): a frame passed to :meth:`SparseOdometry.track` as ``lost`` (the
+tracking-quality monitor's verdict, :mod:`stvo.vo.quality`) is looked up among the keyframes so far
+(:mod:`stvo.vo.reloc`; each keyframe's depth map from the map points it sees). On a verified match
+the current piece of the trajectory ends as the stream would: the final BA over the live keyframes,
+which are then archived; the frame is looked up again in that final map and becomes the first
+keyframe of a new piece at the relocalized pose, and the PnP inliers become its map points (their
+world points, in the map's units) and new tracks (:meth:`~stvo.vo.klt.KLTTracker.add_tracks`), so
+the next frames are posed by PnP against them as against any mapped track. The piece's first
+window BAs hold its first keyframe and the step to the second, as after the initialisation; that
+step was posed against the relocalized points, so the new piece keeps the map's scale. A lost
+frame without a match, or before tracking started, is posed as any other (a cut for the global
+optimization). A second loss soon after is relocalized the same way (the new piece's keyframes
+are in the index).
+
 Memory is bounded: keyframes older than the final-BA span are archived (pose final), images and
 depth maps beyond :data:`KEYFRAME_RAM_BYTES` go to disk, the map keeps only points seen by live
 keyframes, ordinary frames keep their observations only within the span, and the search by
@@ -40,6 +54,7 @@ Example:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import OrderedDict, deque
@@ -52,9 +67,11 @@ import numpy as np
 from stvo.errors import InputError, TrackingError
 from stvo.utils.interrupt import stop_requested
 from stvo.utils.blas import single_blas_thread
+from stvo.geom.pinhole import backproject_pixels, transform_points
 from stvo.vo.checks import check_frame, check_intrinsics
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, NoTracks
+from stvo.vo.reloc import KeyframeIndex, KeyframeView, Relocalization
 from stvo.vo.result import VOResult
 from stvo.vo.sparse.point_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, sorted_observations,
                                       triangulate_newest)
@@ -91,6 +108,9 @@ PNP_RANSAC_ITERATIONS = 100
 # long video fills the budget within its first keyframes, so memory stays flat (with 64 MiB the
 # 2000-frame synthetic run grew 17 % between frames 500 and 2000, measured).
 KEYFRAME_RAM_BYTES = 16 * 2 ** 20
+# Seeded points still mapped that a relocalized piece's scale is read from (module docstring,
+# *Relocalization*; stvo.globalopt.verify's bound for a scale, as the dense frontend's restart).
+MIN_SCALE_SAMPLES = 8
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -137,7 +157,7 @@ class SparseOdometry:
         self.n_frames = 0
         self.messages: list[str] = []
         self.pnp_inliers: dict[int, int] = {}  # frame -> PnP inliers of its pose (stvo.vo.quality's evidence)
-        self.seconds = {"tracks": 0.0, "pose": 0.0, "mapping": 0.0, "finalize": 0.0}
+        self.seconds = {"tracks": 0.0, "pose": 0.0, "mapping": 0.0, "finalize": 0.0, "relocalize": 0.0}
         self.tracker: KLTTracker | None = None
         self.pmap = PointMap()
         self.keyframes: list[SparseKeyframe] = []  # live keyframes (the final BA's span)
@@ -159,6 +179,14 @@ class SparseOdometry:
         self._result: VOResult | None = None
         self._pool: ThreadPoolExecutor | None = None  # the tracker's thread (pipeline)
         self._pending: deque = deque()  # (frame index, image, future of its tracks), oldest first (pipeline)
+        # online relocalization (module docstring): the archived keyframes' index (built at the first
+        # lost frame), the relocalizations made, and the first keyframe of the current piece of the
+        # trajectory (the initialisation's reference, then each relocalized frame)
+        self.reloc_index: KeyframeIndex | None = None
+        self.relocalizations: list[dict] = []
+        self._piece_first: int | None = None
+        # a relocalized piece's seeded points: (ids (S,), depth (S,) in its first keyframe, map units)
+        self._seed: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- bookkeeping -------------------------------------------------------------------------------
     @property
@@ -185,8 +213,11 @@ class SparseOdometry:
         """Take one frame (see :meth:`VisualOdometry.track`). With ``pipeline`` (the default) the
         frame is tracked in the tracker's thread while the frame before it is posed and mapped
         here, so the return value is whether that *previous* frame became a keyframe; without, whether this
-        one did. Every frame is processed by :meth:`finish` at the latest. ``lost`` is not used: this
-        frontend does not relocalize online (its lost frames are the global optimization's cuts)."""
+        one did. Every frame is processed by :meth:`finish` at the latest. ``lost``: the tracking-quality
+        monitor calls the frame lost: once tracking has started it is processed at once (the frames
+        before it first; the return value is then this frame's) and looked up among the keyframes so
+        far (module docstring, *Relocalization*); its record is in :attr:`relocalizations` when
+        this returns."""
         if self._result is not None:
             raise RuntimeError("track() called after finish()")
         if frame.intrinsics is not None and self.K is None:
@@ -207,10 +238,15 @@ class SparseOdometry:
         self.timestamps.append(timestamp)
         self.source_index.append(int(frame.source_index))
         with single_blas_thread():
-            return self._take(k, image)
+            return self._take(k, image, lost)
 
-    def _take(self, k: int, image: np.ndarray) -> bool:
-        """:meth:`track` after the checks: track frame ``k`` and process it (or, with ``pipeline``, the frame before)."""
+    def _take(self, k: int, image: np.ndarray, lost: bool = False) -> bool:
+        """:meth:`track` after the checks: track frame ``k`` and process it (or, with ``pipeline``, the
+        frame before; a ``lost`` frame after the start: the frames before it, then it)."""
+        if lost and self.sp.relocalize and (self.initialized or self._pending):
+            while self._pending:  # the tracker's thread is idle once they are done
+                self._process_oldest()
+            return self._process(k, image, self._track_image(image), lost=True)
         if not self.sp.pipeline:
             return self._process(k, image, self._track_image(image))
         if self._pool is None:
@@ -245,15 +281,24 @@ class SparseOdometry:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def _process(self, k: int, image: np.ndarray, tracks: tuple[np.ndarray, np.ndarray, np.ndarray]) -> bool:
+    def _process(self, k: int, image: np.ndarray, tracks: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 lost: bool = False) -> bool:
         """Pose frame ``k`` from its tracks ``(ids, xy, grey)`` and make it a keyframe when it
-        qualifies; True if it did."""
+        qualifies; True if it did. ``lost``: relocalize it first (:meth:`_relocalize`)."""
         ids, xy, grey = tracks
         if not self.initialized:
             t = time.perf_counter()
             made = self._initialise(k, ids, xy, image, grey)
             self.seconds["mapping"] += time.perf_counter() - t
             return made
+        if lost and self.sp.relocalize:
+            t = time.perf_counter()
+            hit = self._relocalize(image)
+            if hit is not None:
+                self._restart_at(k, ids, xy, image, grey, hit)
+            self.seconds["relocalize"] += time.perf_counter() - t
+            if hit is not None:
+                return True
         t = time.perf_counter()
         T, n_inliers = self._pnp(ids, xy, self._guess())
         self.pnp_inliers[k] = int(n_inliers)
@@ -306,6 +351,7 @@ class SparseOdometry:
         if len(pmap) < MIN_INIT_POINTS:
             return False
         self.pmap, self.keyframes, self.initialized = pmap, kfs, True
+        self._piece_first = k0
         if self.sp.reobserve:
             self._greys = {k0: grey0, k: grey}
         for kf in kfs:  # their images were held under the pending key
@@ -393,6 +439,95 @@ class SparseOdometry:
         self._warn(f"frame {k}: only {n_inliers} PnP inliers (< {self.sp.min_pnp_inliers}); posed from {how}")
         return guess
 
+    # -- online relocalization (module docstring) -------------------------------------------------
+    def _at_piece_start(self) -> bool:
+        """The oldest live keyframe is the first of the current piece (nothing of it archived yet)."""
+        return bool(self.keyframes) and self.keyframes[0].frame_index == self._piece_first
+
+    def _hold_seed_scale(self) -> None:
+        """A relocalized piece's scale (module docstring): after a BA whose window starts at the
+        piece's first keyframe, the window, its points and its ordinary frames are scaled about that
+        keyframe's centre so that the seeded points keep their median depth there (a similarity:
+        the reprojections do not change)."""
+        if self._seed is None or not self._at_piece_start():
+            return
+        ids, depth = self._seed
+        has, idx = self.pmap.find(ids)
+        T0 = self.keyframes[0].T_cw
+        z = self.pmap.X[idx[has]] @ T0[2, :3] + T0[2, 3]
+        d = depth[has]
+        ok = z > 0
+        if ok.sum() < MIN_SCALE_SAMPLES:
+            return
+        s = float(np.median(d[ok] / z[ok]))
+        C0 = _inv(T0)[:3, 3]
+        self.pmap.X = C0 + s * (self.pmap.X - C0)
+
+        def scaled(T: np.ndarray) -> np.ndarray:  # the camera centre moved: C -> C0 + s (C - C0)
+            out = T.copy()
+            out[:3, 3] = -T[:3, :3] @ (C0 + s * (_inv(T)[:3, 3] - C0))
+            return out
+
+        for kf in self.keyframes:
+            kf.T_cw = scaled(kf.T_cw)
+        self._last = [scaled(T) for T in self._last]
+        live = {kf.frame_index for kf in self.keyframes}
+        for j, (ref, rel) in self.anchor.items():
+            if ref in live:
+                rel = rel.copy()
+                rel[:3, 3] *= s
+                self.anchor[j] = (ref, rel)
+
+    def _relocalize(self, image: np.ndarray) -> Relocalization | None:
+        """Look ``image`` up among the archived keyframes (indexed once each, with the depth maps
+        stored when they were archived) and the live ones (depth maps from the current map)."""
+        if self.reloc_index is None:
+            self.reloc_index = KeyframeIndex()
+        index = self.reloc_index
+        for j, T_cw in self.archived[len(index):]:
+            a = self.kf_store.get(j)
+            index.add(KeyframeView(j, a["image"], a["disps_up"], a["confidence"], _inv(T_cw), self.K))
+        live = []
+        for kf in self.keyframes:
+            a = self._with_depth(kf)
+            live.append(KeyframeView(kf.frame_index, a["image"], a["disps_up"], a["confidence"], _inv(kf.T_cw), self.K))
+        return index.query(image, self.K, live)
+
+    def _restart_at(self, k: int, ids: np.ndarray, xy: np.ndarray, image: np.ndarray, grey: np.ndarray,
+                    hit: Relocalization) -> None:
+        """Frame ``k`` relocalized: the live keyframes get the final BA and are archived, ``k``
+        becomes the first keyframe of a new piece at the relocalized pose, and the relocalization's
+        inliers become its map points (their world points, in the map's units) and new tracks from
+        ``k`` on (module docstring)."""
+        before = {kf.frame_index: kf.T_cw for kf in self.keyframes}
+        self._final_ba()
+        if hit.keyframe in before:  # the BA moved the keyframe's pose and points: asked again
+            again = self._relocalize(image)
+            if again is None:  # the first answer, moved with its keyframe
+                after = next(kf.T_cw for kf in self.keyframes if kf.frame_index == hit.keyframe)
+                again = dataclasses.replace(hit, T_wc=_inv(after) @ before[hit.keyframe] @ hit.T_wc)
+            hit = again
+        while self.keyframes:
+            kf = self.keyframes.pop(0)
+            self._store_depth(kf)
+            self.archived.append((kf.frame_index, kf.T_cw))
+        self.recent.clear()  # the observations of frames before k: their keyframes are final
+        X_w = transform_points(hit.T_wc, backproject_pixels(hit.uv[:, 0], hit.uv[:, 1], hit.depth, self.K))
+        new = self.tracker.add_tracks(hit.uv)
+        self.pmap = PointMap()
+        self.pmap.set(new, X_w)
+        kf_ids, kf_xy = sorted_observations(np.concatenate([ids, new]), np.concatenate([xy, hit.uv]))
+        kf = SparseKeyframe(k, _inv(hit.T_wc), kf_ids, kf_xy)
+        self.keyframes = [kf]
+        self.kf_store.put(k, {"image": image})
+        self._greys = {k: grey} if self.sp.reobserve else {}
+        self._last = [kf.T_cw]
+        self._kf_tracked = len(new)
+        self._piece_first = k
+        self._seed = (new, np.asarray(hit.depth, np.float64).copy())
+        self.pnp_inliers[k] = int(hit.inliers)
+        self.relocalizations.append(hit.record(k, self.source_index[k]))
+
     # -- mapping -----------------------------------------------------------------------------------
     def _add_keyframe(self, kf: SparseKeyframe, image: np.ndarray, grey: np.ndarray) -> None:
         sp = self.sp
@@ -412,14 +547,27 @@ class SparseOdometry:
             self.n_extended += extend_backward(win, self.pmap, new, self._greys, self.K, self.size, sp.outlier_px)
             for f in [f for f in self._greys if f < win[0].frame_index]:
                 del self._greys[f]
-        early = not self.archived and len(self.keyframes) == len(win)  # the window still starts at keyframe 0
+        early = self._at_piece_start() and len(self.keyframes) == len(win)  # the window starts at the piece's keyframe 0
         info = bundle_adjust(win, self.pmap, self.K, sp.n_fixed, sp.ba_iterations, sp.outlier_px, sp.ba_rel_tol,
                              hold_scale=early)
         self._count_ba(info, kf.frame_index)
+        if early:
+            self._hold_seed_scale()
         self._last[-1] = kf.T_cw
         self._kf_tracked = int(self.pmap.find(kf.ids)[0].sum())
         if len(self.keyframes) > self._span:
             self._archive_oldest()
+
+    def _final_ba(self) -> None:
+        """The BA over the live keyframes when the stream (or, at a relocalization, the piece) ends."""
+        sp = self.sp
+        if sp.final_keyframes > 0 and len(self.keyframes) > sp.n_fixed:
+            start = self._at_piece_start()
+            info = bundle_adjust(self.keyframes, self.pmap, self.K, sp.n_fixed, sp.final_iterations, sp.outlier_px,
+                                 hold_scale=start)
+            self._count_ba(info, None)
+            if start:
+                self._hold_seed_scale()
 
     def _count_ba(self, info: dict, frame: int | None) -> None:
         self.n_ba += 1
@@ -476,9 +624,7 @@ class SparseOdometry:
         t = time.perf_counter()
         sp = self.sp
         if not partial and sp.final_keyframes > 0 and len(self.keyframes) > sp.n_fixed:
-            info = bundle_adjust(self.keyframes, self.pmap, self.K, sp.n_fixed, sp.final_iterations, sp.outlier_px,
-                                 hold_scale=not self.archived)
-            self._count_ba(info, None)
+            self._final_ba()
         T_cw_kf = dict(self.archived)
         T_cw_kf.update({kf.frame_index: kf.T_cw for kf in self.keyframes})
         first = min(T_cw_kf)
@@ -519,7 +665,7 @@ class SparseOdometry:
         stats = dict(frontend="sparse", frames=self.n_frames, keyframes=len(kf_frames), points=len(self.pmap),
                      pnp_fallbacks=self.n_fallbacks, frontend_updates=self.n_ba,
                      rejected_ba=self.n_rejected_ba, reobserved=self.n_reobserved, extended=self.n_extended,
-                     seconds=dict(self.seconds))
+                     seconds=dict(self.seconds), online_relocalizations=list(self.relocalizations))
         self._result = VOResult(timestamps=np.asarray(self.timestamps, np.float64),
                                 T_wc=np.stack([_inv(T) for T in poses]), is_keyframe=is_kf, keyframes=keyframes,
                                 partial=partial, warnings=list(self.messages), stats=stats)
