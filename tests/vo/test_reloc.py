@@ -148,17 +148,20 @@ def test_lost_frame_relocalized_online_and_tracking_resumes(jump_back, tmp_path,
     assert rot < 2 * rot1 + 1.0 and trans < 0.1, (rot, trans, rot1)
 
 
-def test_second_loss_soon_after_a_relocalization(jump_back, tmp_path):
-    """Sparse frontend: a second jump three frames after the first (circle frames 0-39, 3-5, then
-    20-35): both lost frames are relocalized online, each against a keyframe of the first frames
-    near its place, each posed there to within a degree and 3 cm, and neither is a cut."""
+@pytest.mark.parametrize("frontend", ["dense", "sparse"])
+def test_second_loss_soon_after_a_relocalization(jump_back, tmp_path, frontend):
+    """A second jump three frames after the first (circle frames 0-39, 3-5, then 20-35; the dense
+    frontend's restarted window has not initialised by then): both lost frames are relocalized
+    online, each against a keyframe of the first frames near its place, each posed there to within
+    a degree and 3 cm (measured: dense 0.6 degrees / 1.5 and 0.9 cm, sparse 0.0 / 0.0 cm: the
+    keyframe is the same view), and neither is a cut."""
     from stvo.globalopt.segments import cut_frames
 
     _, _, K, _, circle = jump_back
     scene, renderer, _, _ = build(SynthConfig(height=H, width=W, seed=0))
     T_gt = np.concatenate([circle[:N1], circle[BACK:BACK + 3], circle[20:36]])
     images, _ = _render(renderer, T_gt)
-    res, info, T = _run(images, K, tmp_path, "sparse")
+    res, info, T = _run(images, K, tmp_path, frontend)
     rel = info["online_relocalizations"]
     assert [r["frame"] for r in rel] == [N1, N1 + 3], rel
     assert cut_frames(info["tracking_quality"]).tolist() == []
@@ -169,3 +172,31 @@ def test_second_loss_soon_after_a_relocalization(jump_back, tmp_path):
         assert m < N1 and abs(view_angle(T_gt[m]) - view_angle(T_gt[b])) < 20
         rot, trans = _relative_error(T[m], T[b], T_gt[m], T_gt[b], s)
         assert rot < 1.0 and trans < 0.03, (b, rot, trans)
+
+
+def test_lost_again_unmatched_while_restarting_starts_a_new_segment(jump_back, tmp_path):
+    """Dense frontend: three frames after the relocalized jump the frames come from another room
+    (nothing to match): that frame is a cut, the restarted window's keyframes keep the relocalized
+    pose (they had not initialised), and the other room's frames are tracked as a new segment from
+    there (every frame posed, finite); run.json warns."""
+    from stvo.globalopt.segments import cut_frames
+
+    _, _, K, _, circle = jump_back
+    scene, renderer, _, _ = build(SynthConfig(height=H, width=W, seed=0))
+    scene1, other, _, _ = build(SynthConfig(height=H, width=W, seed=1))
+    first, _ = _render(renderer, np.concatenate([circle[:N1], circle[BACK:BACK + 3]]))
+    T_other = circle_poses(int(round(360 / STEP_DEG)), 0.5, 0.5 * (scene1.free_min + scene1.free_max))[:16]
+    second, _ = _render(other, T_other)
+    T_gt = np.concatenate([circle[:N1], circle[BACK:BACK + 3], T_other])
+    res, info, T = _run(np.concatenate([first, second]), K, tmp_path, "dense")
+    assert [r["frame"] for r in info["online_relocalizations"]] == [N1]
+    assert cut_frames(info["tracking_quality"]).tolist() == [N1 + 3]
+    assert any("a new segment starts here" in w for w in info["warnings"]), info["warnings"]
+    assert len(T) == len(T_gt) and np.isfinite(T).all()
+    m = info["online_relocalizations"][0]["keyframe"]
+    s = _scale(T[:N1], T_gt[:N1])
+    rot, trans = _relative_error(T[m], T[N1], T_gt[m], T_gt[N1], s)
+    assert rot < 1.0 and trans < 0.03, (rot, trans)
+    # the new segment: its relative motion over its 16 frames (45 degrees on the other circle)
+    rot, _ = _relative_error(T[N1 + 3], T[-1], T_gt[N1 + 3], T_gt[-1], 1.0)
+    assert rot < 5.0, rot

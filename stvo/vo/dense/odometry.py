@@ -208,12 +208,15 @@ class VisualOdometry:
         data = self.matcher.prepare(image, idx)
         self.seconds["prepare"] += time.perf_counter() - t
 
-        if lost and self.cfg.relocalize and self.frontend.initialized:
+        restarting = self._restart is not None and not self.frontend.initialized
+        if lost and self.cfg.relocalize and (self.frontend.initialized or restarting):
             t = time.perf_counter()
             hit = self._relocalize(image)
             self.seconds["relocalize"] += time.perf_counter() - t
             if hit is not None:
                 return self._restart_at(idx, timestamp, data, image, hit)
+            if restarting:  # lost again before the restarted window initialised: a new segment
+                return self._restart_at(idx, timestamp, data, image, None)
 
         t = time.perf_counter()
         decision = self.motion_filter.check(data)
@@ -321,7 +324,7 @@ class VisualOdometry:
                                    self.K))
         w = self.window
         live = []
-        if w.n:
+        if w.n and self.frontend.initialized:  # (a restarted window's poses are not the map's before)
             T_wc = _poses_cw_to_T_wc(w.poses[:w.n])
             for k in range(w.n):
                 upmask = w.upmask[k]
@@ -331,13 +334,22 @@ class VisualOdometry:
                                          conf.float().cpu().numpy(), T_wc[k], self.K))
         return index.query(image, self.K, live)
 
-    def _restart_at(self, idx: int, timestamp: float, data: dict, image: np.ndarray, hit: Relocalization) -> bool:
-        """Archive the window as it is and start a new one at frame ``idx`` (module docstring)."""
+    def _restart_at(self, idx: int, timestamp: float, data: dict, image: np.ndarray,
+                    hit: Relocalization | None) -> bool:
+        """Archive the window as it is and start a new one at frame ``idx`` (module docstring); with
+        ``hit`` None (lost again while a restarted window initialised, and not relocalized) the new
+        window is a new segment in its own frame."""
+        if self._restart is not None and not self.frontend.initialized:  # the earlier restart's keyframes
+            self._pose_restart_unmoved(f"frame {idx} was lost again")
         self._archive(self.window.n, force=True)
         self.frontend.initialized = self.frontend.estimate_valid = False
         self._promotable = set()
         self._restart = hit
-        self.relocalizations.append(hit.record(idx, self.source_index[idx]))
+        if hit is None:
+            self._warn(f"frame {idx}: lost again while the window restarted at a relocalized frame initialised, "
+                       "and not relocalized: a new segment starts here")
+        else:
+            self.relocalizations.append(hit.record(idx, self.source_index[idx]))
         t = time.perf_counter()
         ok = self._add_keyframe(idx, timestamp, data, image)
         self.seconds["frontend"] += time.perf_counter() - t
@@ -369,16 +381,16 @@ class VisualOdometry:
         w.poses[:n] = poses_cw.to(dtype=w.poses.dtype, device=w.poses.device)
         w.disps[:n] = w.disps[:n] / s
 
-    def _pose_restart_unmoved(self) -> None:
-        """The stream ended before the restarted window could initialise: its keyframes take the
-        relocalized pose and the PnP inliers' median depth (they are a few frames of little motion)."""
+    def _pose_restart_unmoved(self, why: str = "the stream ended") -> None:
+        """The stream ended (``why``) before the restarted window could initialise: its keyframes take
+        the relocalized pose and the PnP inliers' median depth (they are a few frames of little motion)."""
         hit, self._restart = self._restart, None
         w, n = self.window, self.window.n
         pose_cw = lie.from_matrix(torch.from_numpy(np.linalg.inv(hit.T_wc)[None]))[0]
         w.poses[:n] = pose_cw.to(dtype=w.poses.dtype, device=w.poses.device)
         w.disps[:n] = float(1.0 / np.median(hit.depth))
         self.frontend.initialized = True
-        self._warn(f"the stream ended {n} keyframes after the relocalization at frame {w.frame_index[0]}: "
+        self._warn(f"{why} {n} keyframes after the relocalization at frame {w.frame_index[0]}: "
                    "they are posed at the relocalized pose")
 
     # -- archiving and filling -----------------------------------------------------------------
