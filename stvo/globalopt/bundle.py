@@ -1,4 +1,4 @@
-"""Global bundle adjustment over every keyframe, on SIFT tracks at a higher resolution than the VO's.
+"""Global bundle adjustment over every keyframe and frame, on SIFT tracks at a higher resolution than the VO's.
 
 The VO measures the scene at its working size (DROID's budget, about 0.2 Mpixel) and through
 windows of a few keyframes; a full-resolution SfM (COLMAP) matches every image against many others
@@ -16,19 +16,27 @@ after the pose graph:
    current poses' epipolar geometry agrees (Sampson distance below ``ba_epipolar_px``), the
    guided matching of ORB-SLAM's new-point triangulation; a pair with fewer than
    ``ba_min_matches`` is left out.
-4. **Tracks** (union-find over ``(keyframe, keypoint)``, a track with two keypoints of one
-   keyframe dropped) **triangulated** from the current poses (linear DLT over every observation);
-   a point behind a camera, reprojecting beyond ``ba_max_reprojection_px`` or seen under less
-   than ``ba_min_triangulation_angle_deg`` is dropped (COLMAP's triangulation filters).
-5. **Bundle adjustment** (pycolmap, Ceres): every keyframe pose and point, robust loss, one shared
+4. **Tracks** (the connected components of the matches over ``(keyframe, keypoint)``, a track
+   with two keypoints of one keyframe dropped) **triangulated** from the current poses (linear DLT
+   over every observation); a point behind a camera, reprojecting beyond ``ba_max_reprojection_px``
+   or seen under less than ``ba_min_triangulation_angle_deg`` is dropped (COLMAP's triangulation
+   filters).
+5. **Every frame** (``ba_all_frames``, :mod:`stvo.globalopt.register`; when the input's frames are
+   at hand): the keyframes' keypoints followed by Lucas-Kanade through the ordinary frames to the
+   next keyframe, each frame registered by PnP against the points of step 4, then the tracks built
+   again with the followed places as observations (a keypoint no keyframe matched makes a track
+   too) and triangulated from the keyframes' and the registered frames' poses, as in step 4.
+6. **Bundle adjustment** (pycolmap, Ceres): every keyframe and registered frame pose and every
+   point, robust loss, one shared
    camera (square pixels: the observations mapped to a camera with ``fx = fy``; the focal length
    refined when the calibration was estimated, e.g. self-calibrated, the principal point fixed as
    COLMAP does), two passes with the observations beyond ``ba_max_reprojection_px`` removed
-   between them (COLMAP's global BA and filter). The gauge: a similarity fitted to the input
-   keyframe centres (Umeyama), so the world stays where the pose graph put it.
-6. **Kept** only when the RMS reprojection error of the final observations falls from the
+   between them (COLMAP's global BA and filter; a frame left with fewer than ``ba_min_matches``
+   leaves the second). The gauge: a similarity fitted to the input keyframe centres (Umeyama), so
+   the world stays where the pose graph put it.
+7. **Kept** only when the RMS reprojection error of the final observations falls from the
    triangulated start; each keyframe's depth scale then follows the refined points it sees (the
-   median ratio of refined to VO depth).
+   median ratio of refined to VO depth), and the registered frames take their refined poses.
 """
 from __future__ import annotations
 
@@ -40,10 +48,11 @@ import numpy as np
 
 from stvo.errors import InputError
 from stvo.eval.align import umeyama
+from stvo.geom.pinhole import project
 from stvo.globalopt import sim3
 from stvo.globalopt.config import GlobalOptConfig
 from stvo.globalopt.features import Features, extract, match, parallel_map
-from stvo.globalopt.segments import UnionFind
+from stvo.globalopt.register import OtherFrames, follow, register_frames
 
 # COLMAP puts the centre of pixel (0, 0) at (0.5, 0.5), OpenCV at (0, 0) (docs/library_notes.md).
 COLMAP_PIXEL_OFFSET = 0.5
@@ -158,83 +167,115 @@ def _epipolar_inliers(uv_i: np.ndarray, uv_j: np.ndarray, T_ji: np.ndarray, intr
     return num < px * px * np.maximum(den, 1e-300)
 
 
-def tracks(sizes: list[int], pairs: list[tuple[int, int, np.ndarray]]):
-    """Union-find tracks over ``(keyframe, keypoint)`` from matched pairs ``(i, j, (P, 2) matches)``:
-    ``(f_obs, kp_obs, p_obs)`` of the tracks seen in at least two keyframes, at most once in each."""
+def tracks(sizes: list[int], pairs: list[tuple[int, int, np.ndarray]], chained_img: np.ndarray | None = None,
+           chained_of: np.ndarray | None = None):
+    """Tracks over the keypoints of the keyframes: the connected components (scipy) of the matched
+    pairs ``(i, j, (P, 2) matches)``, and of the chained observations (:func:`stvo.globalopt.register.follow`)
+    linked to their keypoints.
+
+    Nodes: the keypoints (``sizes`` (K,) per keyframe, numbered keyframe after keyframe), then the
+    chained observations, ``chained_img`` (L,) their image (a keyframe's number or ``K + m``) and
+    ``chained_of`` (L,) their keypoint's node. A track with two keypoints of one keyframe is dropped;
+    a chained observation in an image where its track has a keypoint, or another chained one, is
+    left out; a track keeps at least two observations.
+
+    Returns ``(img (M,), node (M,), p_obs (M,))`` of the tracks' observations, ``p_obs`` numbered 0..
+    in the order of the components.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    K = len(sizes)
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    uf = UnionFind(int(offsets[-1]))
-    for i, j, m in pairs:
-        for a, b in zip((offsets[i] + m[:, 0]).tolist(), (offsets[j] + m[:, 1]).tolist()):
-            uf.union(a, b)
-    if not pairs:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    node = np.unique(np.concatenate([np.concatenate([offsets[i] + m[:, 0], offsets[j] + m[:, 1]]) for i, j, m in pairs]))
-    if len(node) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    root = np.array([uf.find(int(n)) for n in node], np.int64)
-    frame = np.searchsorted(offsets, node, side="right") - 1
-    kp = node - offsets[frame]
-    _, p_obs = np.unique(root, return_inverse=True)
-    key = p_obs * (len(sizes) + 1) + frame
-    uk, cnt = np.unique(key, return_counts=True)
-    dup = np.unique(p_obs[np.isin(key, uk[cnt > 1])])
-    keep = ~np.isin(p_obs, dup) & (np.bincount(p_obs)[p_obs] >= 2)
-    frame, kp, p_obs = frame[keep], kp[keep], p_obs[keep]
+    n_kp = int(offsets[-1])
+    L = 0 if chained_img is None else len(chained_img)
+    ea = [offsets[i] + m[:, 0] for i, j, m in pairs] + ([np.asarray(chained_of, np.int64)] if L else [])
+    eb = [offsets[j] + m[:, 1] for i, j, m in pairs] + ([n_kp + np.arange(L)] if L else [])
+    if not ea:
+        return empty
+    ea, eb = np.concatenate(ea).astype(np.int64), np.concatenate(eb).astype(np.int64)
+    if len(ea) == 0:
+        return empty
+    n = n_kp + L
+    graph = coo_matrix((np.ones(len(ea), np.int8), (ea, eb)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    node = np.unique(np.concatenate([ea, eb]))
+    img = np.empty(len(node), np.int64)
+    kp = node < n_kp
+    img[kp] = np.searchsorted(offsets, node[kp], side="right") - 1
+    img[~kp] = np.asarray(chained_img, np.int64)[node[~kp] - n_kp] if L else 0
+    _, p_obs = np.unique(label[node], return_inverse=True)
+    n_img = K + (int(img.max()) + 1 if len(img) else 0)
+    key = p_obs * n_img + img
+    uk, inv = np.unique(key, return_inverse=True)
+    n_key_kp = np.bincount(inv, weights=kp.astype(np.float64)).astype(np.int64)
+    n_key = np.bincount(inv)
+    dup = np.zeros(int(p_obs.max()) + 1, bool)
+    dup[p_obs[n_key_kp[inv] > 1]] = True  # two keypoints of one keyframe
+    keep = ~dup[p_obs] & (kp | ((n_key_kp[inv] == 0) & (n_key[inv] == 1)))
+    keep &= np.bincount(p_obs[keep], minlength=len(dup))[p_obs] >= 2
+    node, img, p_obs = node[keep], img[keep], p_obs[keep]
     _, p_obs = np.unique(p_obs, return_inverse=True)
-    return frame, kp, p_obs.astype(np.int64)
-
-
-def _slots(p_obs: np.ndarray):
-    """Each observation's rank within its point, ``(slot (M,), counts (P,))``."""
-    counts = np.bincount(p_obs)
-    order = np.argsort(p_obs, kind="stable")
-    slot = np.empty(len(p_obs), np.int64)
-    slot[order] = np.arange(len(p_obs)) - np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-    return slot, counts
+    return img, node, p_obs.astype(np.int64)
 
 
 def triangulate(T_cw: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intr) -> np.ndarray:
     """(P, 3) world points by the linear (DLT) triangulation of all their observations (Hartley &
-    Zisserman, section 12.2), in normalised coordinates; nan where degenerate."""
+    Zisserman, section 12.2), in normalised coordinates; nan where degenerate. The homogeneous point
+    is the eigenvector of the smallest eigenvalue of ``A^T A`` (the right singular vector of ``A``'s
+    smallest singular value), ``A^T A`` summed over the observations (4x4 per point)."""
     fx, fy, cx, cy = intr
     x = (uv[:, 0] - cx) / fx
     y = (uv[:, 1] - cy) / fy
     Pm = T_cw[f_obs, :3, :4]  # (M, 3, 4)
-    slot, counts = _slots(p_obs)
-    A = np.zeros((len(counts), 2 * int(counts.max()), 4))
-    A[p_obs, 2 * slot] = x[:, None] * Pm[:, 2] - Pm[:, 0]
-    A[p_obs, 2 * slot + 1] = y[:, None] * Pm[:, 2] - Pm[:, 1]
-    Xh = np.linalg.svd(A)[2][:, -1]  # (P, 4)
+    r1 = x[:, None] * Pm[:, 2] - Pm[:, 0]
+    r2 = y[:, None] * Pm[:, 2] - Pm[:, 1]
+    rows = (np.einsum("mi,mj->mij", r1, r1) + np.einsum("mi,mj->mij", r2, r2)).reshape(-1, 16)
+    order = np.argsort(p_obs, kind="stable")
+    P = int(p_obs.max()) + 1 if len(p_obs) else 0
+    starts = np.searchsorted(p_obs[order], np.arange(P))
+    AtA = np.add.reduceat(rows[order], starts, axis=0).reshape(P, 4, 4) if P else np.zeros((0, 4, 4))
+    Xh = np.linalg.eigh(AtA)[1][:, :, 0]  # (P, 4), eigenvalues ascending
     with np.errstate(divide="ignore", invalid="ignore"):
         return Xh[:, :3] / Xh[:, 3:4]
 
 
 def reprojection_px(T_cw: np.ndarray, X: np.ndarray, f_obs, p_obs, uv, intr):
-    """``(err (M,) pixels, z (M,) depth)`` of each observation (nan / inf where not finite)."""
-    fx, fy, cx, cy = intr
+    """``(err (M,) pixels, z (M,) depth)`` of each observation (nan where not finite). A point behind
+    the camera (``z < 0``) keeps the pinhole formula's pixel (``X / Z`` of both negated, what
+    :func:`stvo.geom.pinhole.project` gives in front), so its error is finite; callers reject it by ``z``."""
     Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], X[p_obs]) + T_cw[f_obs, :3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = fx * Xc[:, 0] / Xc[:, 2] + cx
-        v = fy * Xc[:, 1] / Xc[:, 2] + cy
-    return np.hypot(u - uv[:, 0], v - uv[:, 1]), Xc[:, 2]
+    z = Xc[:, 2]
+    u, v, _ = project(np.where(z[:, None] < 0, -Xc, Xc), intr)
+    return np.hypot(u - uv[:, 0], v - uv[:, 1]), z
 
 
 def _max_angle_deg(T_wc: np.ndarray, X: np.ndarray, f_obs, p_obs) -> np.ndarray:
-    """(P,) the largest angle between two viewing rays of each point (degrees)."""
+    """(P,) the largest angle between two viewing rays of each point (degrees); the points in
+    groups of similar observation counts (each padded to at most twice its own count)."""
     ray = X[p_obs] - T_wc[f_obs, :3, 3]
     ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
-    slot, counts = _slots(p_obs)
-    R = np.zeros((len(counts), int(counts.max()), 3))
-    R[p_obs, slot] = ray
-    cos = np.einsum("pai,pbi->pab", R, R)
-    valid = np.arange(R.shape[1])[None] < counts[:, None]
-    cos = np.where(valid[:, :, None] & valid[:, None, :], cos, 1.0)
-    return np.degrees(np.arccos(np.clip(cos.min(axis=(1, 2)), -1.0, 1.0)))
+    counts = np.bincount(p_obs)
+    order = np.argsort(p_obs, kind="stable")  # observations by point
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.zeros(len(counts))
+    width = np.maximum(1, 2 ** np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64))
+    for c in np.unique(width):
+        pts = np.nonzero(width == c)[0]
+        R = np.zeros((len(pts), int(c), 3))
+        valid = np.arange(c)[None] < counts[pts, None]
+        rows = order[(starts[pts, None] + np.arange(c)[None])[valid]]
+        R[valid] = ray[rows]
+        cos = np.einsum("pai,pbi->pab", R, R)
+        cos = np.where(valid[:, :, None] & valid[:, None, :], cos, 1.0)
+        out[pts] = np.degrees(np.arccos(np.clip(cos.min(axis=(1, 2)), -1.0, 1.0)))
+    return out
 
 
 def pycolmap_ba(T_cw: np.ndarray, X: np.ndarray, f_obs, p_obs, uv, intr, size, refine_focal: bool,
                  cfg: GlobalOptConfig):
-    """pycolmap BA (module docstring, step 5) on square-pixel observations: ``(T_cw, X, focal)``."""
+    """pycolmap BA (module docstring, step 6) on square-pixel observations: ``(T_cw, X, focal)``."""
     import pycolmap
 
     K = len(T_cw)
@@ -270,10 +311,11 @@ def pycolmap_ba(T_cw: np.ndarray, X: np.ndarray, f_obs, p_obs, uv, intr, size, r
     opt.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, cfg.ba_loss.upper())
     opt.ceres.loss_function_scale = float(cfg.ba_loss_scale_px)
     opt.ceres.solver_options.max_num_iterations = int(cfg.ba_iterations)
+    opt.ceres.solver_options.function_tolerance = float(cfg.ba_function_tolerance)
     opt.ceres.solver_options.num_threads = 1
     config = pycolmap.BundleAdjustmentConfig()
-    for k in range(K):
-        config.add_image(k + 1)
+    for k in np.nonzero(counts > 0)[0]:  # an image without observations keeps its pose
+        config.add_image(int(k) + 1)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     old = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # fatal only: the BA reports through its result
@@ -288,8 +330,31 @@ def pycolmap_ba(T_cw: np.ndarray, X: np.ndarray, f_obs, p_obs, uv, intr, size, r
     return T_new, X_new, float(rec.cameras[1].params[0])
 
 
+@dataclass
+class BundleResult:
+    """Output of :func:`global_bundle_adjust`.
+
+    Attributes:
+        T_wc: (K, 4, 4) the keyframes' camera-to-world poses (the input when not kept).
+        s_kf: (K,) their depth scales.
+        focal_ratio: the refined over the given focal length (1 when not refined or not kept).
+        record: ``run.json`` ``global_opt.bundle_adjustment``.
+        other_T_wc: (M, 4, 4) the ordinary frames' refined poses (rows of ``registered``), or None
+            when no ordinary frame was given or the BA was not kept.
+        registered: (M,) bool, the ordinary frames the BA posed.
+    """
+
+    T_wc: np.ndarray
+    s_kf: np.ndarray
+    focal_ratio: float
+    record: dict
+    other_T_wc: np.ndarray | None = None
+    registered: np.ndarray | None = None
+
+
 def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: np.ndarray, loops,
-                         cfg: GlobalOptConfig, frames: BAFrames | None = None, refine_focal: bool = False):
+                         cfg: GlobalOptConfig, frames: BAFrames | None = None, refine_focal: bool = False,
+                         others: OtherFrames | None = None) -> BundleResult:
     """Refine the keyframe poses ``T_wc`` (K, 4, 4) and depth scales ``s_kf`` (K,) (module docstring).
 
     Args:
@@ -298,10 +363,12 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
         loops: the kept verified pairs (``.i``, ``.j``), matched whatever their overlap.
         frames: :class:`BAFrames` at the BA size (None: the keyframes' own images).
         refine_focal: refine the focal length (a calibration that was estimated).
+        others: the ordinary frames at the BA size (:class:`stvo.globalopt.register.OtherFrames`):
+            registered against the keyframes' points and adjusted with them (step 5); None: the
+            keyframes alone.
     Returns:
-        ``(T_wc, s_kf, focal_ratio, record)``: ``focal_ratio`` the refined over the given focal
-        length (1 when not refined); the inputs unchanged (``record["kept"]`` false) when the BA does
-        not lower the reprojection error or there are no tracks.
+        :class:`BundleResult`; the inputs unchanged (``record["kept"]`` false) when the BA does not
+        lower the reprojection error or there are no tracks.
     """
     t0 = time.perf_counter()
     K = len(T_wc)
@@ -330,30 +397,58 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
     seconds["matching"] = time.perf_counter() - t
     record = {"size": [int(size[1]), int(size[0])], "features": int(sum(len(f) for f in feats)),
               "pairs_tried": len(todo), "pairs": len(matched), "points": 0, "observations": 0, "kept": False}
-    f_obs, kp_obs, p_obs = tracks([len(f) for f in feats], matched)
-    if len(f_obs) == 0:
-        record["seconds"] = {k: round(v, 4) for k, v in seconds.items()}
-        return T_wc, s_kf, 1.0, record
-    t = time.perf_counter()
-    uv = np.concatenate([feats[f].uv[k][None] for f, k in zip(f_obs, kp_obs)]) if len(f_obs) else np.zeros((0, 2))
-    depth = np.array([feats[f].depth[k] for f, k in zip(f_obs, kp_obs)]) * s_kf[f_obs]
-    X = triangulate(T_cw, f_obs, p_obs, uv, intr)
-    err, z = reprojection_px(T_cw, X, f_obs, p_obs, uv, intr)
-    bad = np.zeros(len(X), bool)
-    np.logical_or.at(bad, p_obs, ~np.isfinite(err) | (z <= 0) | (err > cfg.ba_max_reprojection_px))
-    bad |= ~np.isfinite(X).all(1)
-    good = ~bad
-    good[good] = _max_angle_deg(T_wc, X[good], *_renumber(f_obs, p_obs, good)) >= cfg.ba_min_triangulation_angle_deg
-    keep = good[p_obs]
-    f_obs, uv, depth = f_obs[keep], uv[keep], depth[keep]
-    used, p_obs = np.unique(p_obs[keep], return_inverse=True)
-    X = X[used]
-    seconds["triangulation"] = time.perf_counter() - t
-    record.update({"points": int(len(X)), "observations": int(len(f_obs))})
-    if len(X) == 0 or np.bincount(f_obs, minlength=K).min() == 0:  # a keyframe no point constrains
-        record["seconds"] = {k: round(v, 4) for k, v in seconds.items()}
-        return T_wc, s_kf, 1.0, record
+    unchanged = BundleResult(T_wc, s_kf, 1.0, record)
 
+    def done(result):
+        record["seconds"] = {k: round(v, 4) for k, v in seconds.items()}
+        return result
+
+    sizes = [len(f) for f in feats]
+    uv_all = np.concatenate([f.uv for f in feats] + [np.zeros((0, 2))])
+    depth_all = np.concatenate([f.depth * s_kf[k] for k, f in enumerate(feats)] + [np.zeros(0)])
+    img, node, p_obs = tracks(sizes, matched)
+    if len(img) == 0:
+        return done(unchanged)
+    t = time.perf_counter()
+    X, keep = _triangulated(T_cw, img, p_obs, uv_all[node], intr, cfg)
+    img, node, p_obs, X = _kept(img, node, p_obs, X, keep)
+    seconds["triangulation"] = time.perf_counter() - t
+    record.update({"points": int(len(X)), "observations": int(len(img))})
+    if len(X) == 0 or np.bincount(img, minlength=K).min() == 0:  # a keyframe no point constrains
+        return done(unchanged)
+
+    reg_idx = np.zeros(0, np.int64)  # the ordinary frames in the BA, images K, K + 1, ...
+    if others is not None and len(others):
+        t = time.perf_counter()
+        c_kf, c_kp, c_img, c_uv = follow(frames.images, others, keyframes.frame_index, [f.uv for f in feats])
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        c_node = offsets[c_kf] + c_kp
+        seconds["chains"] = time.perf_counter() - t
+        t = time.perf_counter()
+        point_of = np.full(int(offsets[-1]), -1, np.int64)
+        point_of[node] = p_obs
+        on = (c_img >= K) & (point_of[c_node] >= 0)  # ordinary frames' observations of the keyframes' points
+        T_o, registered, _ = register_frames(sim3.inverse(np.asarray(others.T_wc, np.float64)), X, c_img[on] - K,
+                                             point_of[c_node[on]], c_uv[on], intr, size, cfg)
+        reg_idx = np.nonzero(registered)[0]
+        rank = np.where(registered, np.cumsum(registered) - 1, -1)
+        use = (c_img < K) | registered[np.maximum(c_img - K, 0)]
+        c_img2 = np.where(c_img < K, c_img, K + rank[np.maximum(c_img - K, 0)])[use]
+        seconds["registration"] = time.perf_counter() - t
+        t = time.perf_counter()
+        T_cw = np.concatenate([T_cw, T_o[reg_idx]])
+        uv_all = np.concatenate([uv_all, c_uv[use]])
+        depth_all = np.concatenate([depth_all, np.zeros(int(use.sum()))])  # no VO depth: not used for the scales
+        img, node, p_obs = tracks(sizes, matched, c_img2, c_node[use])
+        X, keep = _triangulated(T_cw, img, p_obs, uv_all[node], intr, cfg)
+        img, node, p_obs, X = _kept(img, node, p_obs, X, keep)
+        seconds["triangulation"] += time.perf_counter() - t
+        record.update({"frames_other": int(len(others)), "frames_registered": int(len(reg_idx)),
+                       "chained": int(len(c_img)), "points": int(len(X)), "observations": int(len(img))})
+        if len(X) == 0 or np.bincount(img, minlength=K).min() == 0:
+            return done(unchanged)
+    f_obs, uv, depth = img, uv_all[node], depth_all[node]
+    n_img = len(T_cw)
     t = time.perf_counter()
     sq = intr[1] / intr[0]  # observations in a camera with square pixels: u' = cx + (u - cx) fy / fx
     uv_sq = np.column_stack([intr[2] + (uv[:, 0] - intr[2]) * sq, uv[:, 1]])
@@ -364,7 +459,9 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
     inl = np.isfinite(e1) & (z1 > 0) & (e1 <= cfg.ba_max_reprojection_px)
     n_inl = np.bincount(p_obs[inl], minlength=len(X1))
     inl &= n_inl[p_obs] >= 2
-    if inl.sum() < len(inl) and np.bincount(f_obs[inl], minlength=K).min() > 0:  # second pass, outliers out
+    per_img = np.bincount(f_obs[inl], minlength=n_img)
+    inl &= (f_obs < K) | (per_img[f_obs] >= cfg.ba_min_matches)  # an ordinary frame left with few: out
+    if inl.sum() < len(inl) and np.bincount(f_obs[inl], minlength=n_img)[:K].min() > 0:  # second pass
         f_obs, uv_sq, depth = f_obs[inl], uv_sq[inl], depth[inl]
         used, p_obs = np.unique(p_obs[inl], return_inverse=True)
         X0, X1 = X0[used], X1[used]
@@ -378,13 +475,13 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
                    "focal_px": [round(float(intr[1]), 3), round(f1, 3)],
                    "seconds": {k: round(v, 4) for k, v in seconds.items()}})
     if not (np.all(np.isfinite(T1)) and rms[1] < rms[0]):
-        return T_wc, s_kf, 1.0, record
+        return unchanged
     # the gauge: the similarity that fits the refined keyframe centres to the input ones
     new_wc = sim3.inverse(T1)
     try:
-        s, R, tr = umeyama(new_wc[:, :3, 3], T_wc[:, :3, 3], with_scale=True)
+        s, R, tr = umeyama(new_wc[:K, :3, 3], T_wc[:, :3, 3], with_scale=True)
     except InputError:  # the keyframe centres coincide (a camera turning on the spot): no gauge to fit
-        return T_wc, s_kf, 1.0, record
+        return unchanged
     G = sim3.make(R, tr, s)
     out = G @ new_wc
     out[:, :3, :3] = sim3.rotation(out)
@@ -395,7 +492,37 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
         if m.sum() >= MIN_SCALE_POINTS:
             s_new[k] = s_kf[k] * float(np.median(z_new[m] / depth[m]))
     record["kept"] = True
-    return out, s_new, f1 / float(intr[1]), record
+    result = BundleResult(out[:K], s_new, f1 / float(intr[1]), record)
+    if others is not None:
+        in_ba = np.zeros(len(others), bool)
+        img_kept = np.bincount(f_obs, minlength=n_img) > 0  # an ordinary frame whose observations all went out
+        in_ba[reg_idx] = img_kept[K:]
+        other = np.asarray(others.T_wc, np.float64).copy()
+        other[reg_idx[img_kept[K:]]] = out[K:][img_kept[K:]]
+        result.other_T_wc, result.registered = other, in_ba
+        record["frames_registered"] = int(in_ba.sum())
+    return result
+
+
+def _triangulated(T_cw: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intr, cfg: GlobalOptConfig):
+    """``(X (P, 3), keep (P,) bool)``: the tracks triangulated (DLT) from the poses ``T_cw`` and
+    filtered as COLMAP's triangulator does (module docstring, step 4)."""
+    X = triangulate(T_cw, f_obs, p_obs, uv, intr)
+    err, z = reprojection_px(T_cw, X, f_obs, p_obs, uv, intr)
+    bad = np.zeros(len(X), bool)
+    np.logical_or.at(bad, p_obs, ~np.isfinite(err) | (z <= 0) | (err > cfg.ba_max_reprojection_px))
+    bad |= ~np.isfinite(X).all(1)
+    good = ~bad
+    T_wc = sim3.inverse(T_cw)
+    good[good] = _max_angle_deg(T_wc, X[good], *_renumber(f_obs, p_obs, good)) >= cfg.ba_min_triangulation_angle_deg
+    return X, good
+
+
+def _kept(img, node, p_obs, X, good):
+    """The observations of the points ``good`` (P,) bool, the points renumbered 0.. in order."""
+    keep = good[p_obs]
+    used, p_new = np.unique(p_obs[keep], return_inverse=True)
+    return img[keep], node[keep], p_new.astype(np.int64), X[used]
 
 
 def _scaled(T_wc: np.ndarray, s_kf: np.ndarray) -> np.ndarray:

@@ -117,6 +117,13 @@ class GlobalOptConfig:
     ba_loss: str = "soft_l1"
     ba_loss_scale_px: float = 1.0
     ba_iterations: int = 50
+    # ... ended earlier when an iteration lowers the cost by less than this share (Ceres' own
+    # default function_tolerance; COLMAP sets 0 and runs to the iteration bound).
+    ba_function_tolerance: float = 1e-6
+    # Every frame in the BA, not only the keyframes (stvo.globalopt.register): the keyframes' points
+    # followed into the frames between them and each frame registered by PnP, as a full SfM
+    # registers every image; the frames then take their own refined poses.
+    ba_all_frames: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -129,6 +129,50 @@ def carry_frames(T_wc: np.ndarray, fidx: np.ndarray, cuts: np.ndarray, new_T: np
     return out
 
 
+def stream_source_index(frame_index: np.ndarray, source_index: np.ndarray, n_frames: int) -> np.ndarray | None:
+    """(N,) the raw input frame number of every tracked frame, from the keyframes' ``frame_index``
+    (K,) and ``source_index`` (K,) when they lie on one line ``source = a + stride * frame`` (a
+    start and a stride, as ``run --start --stride`` select); None when they do not (a stream in
+    another order than the input's, ``--order retrieval``) or there is a single keyframe."""
+    f = np.asarray(frame_index, np.int64)
+    s = np.asarray(source_index, np.int64)
+    if len(f) < 2 or f[-1] == f[0]:
+        return None
+    stride = (s[-1] - s[0]) // (f[-1] - f[0])
+    a = s[0] - stride * f[0]
+    if stride < 1 or not np.array_equal(a + stride * f, s):
+        return None
+    return a + stride * np.arange(n_frames, dtype=np.int64)
+
+
+def _ba_inputs(keyframes, T_wc: np.ndarray, cuts: np.ndarray, new_T: np.ndarray, s_kf: np.ndarray, frames,
+               cfg: GlobalOptConfig):
+    """The global BA's images: ``(BAFrames of the keyframes or None, OtherFrames or None, (M,) the
+    ordinary frames' stream indices)``. The ordinary frames come when ``cfg.ba_all_frames``, the
+    input's frames can be read (``frames``) and every frame's raw number is known
+    (:func:`stream_source_index`); their poses the pose graph's keyframes carried to them
+    (:func:`carry_frames`)."""
+    from stvo.globalopt.bundle import BAFrames
+    from stvo.globalopt.register import OtherFrames
+
+    none = np.zeros(0, np.int64)
+    if frames is None:
+        return None, None, none
+    fidx = np.asarray(keyframes.frame_index, np.int64)
+    N = len(T_wc)
+    source = stream_source_index(fidx, keyframes.source_index, N) if cfg.ba_all_frames else None
+    if source is None or N == len(fidx):
+        return frames(keyframes.source_index), None, none
+    raw_kf = np.searchsorted(cuts, fidx, side="right")  # the VO's segments: no chain crosses a lost frame
+    idx = np.setdiff1d(np.arange(N), fidx)
+    raw_fr = np.searchsorted(cuts, idx, side="right")
+    allf = frames(np.concatenate([keyframes.source_index, source[idx]]))
+    K = len(fidx)
+    carried = carry_frames(T_wc, fidx, cuts, new_T, s_kf)[idx]
+    others = OtherFrames(allf.images[K:], carried, idx, raw_fr, raw_kf)
+    return BAFrames(allf.images[:K], allf.intrinsics), others, idx
+
+
 def revisit_pairs(X: np.ndarray, seg: np.ndarray, cfg: GlobalOptConfig) -> np.ndarray:
     """(K, K) bool: the keyframe pairs that may be loops (:class:`GlobalOptConfig` ``temporal_exclude``,
     ``revisit_path_ratio``, ``max_view_angle_deg``; ``X`` (K, 4, 4) camera-to-world) or relocalizations (different
@@ -277,17 +321,19 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
     new_T = X.copy()
     s_kf = sim3.scale(X)
     new_T[:, :3, :3] = sim3.rotation(X)
-    ba_record, focal_ratio = None, 1.0
+    ba_record, focal_ratio, ba = None, 1.0, None
     if cfg.bundle_adjust and kept:
         from stvo.globalopt.bundle import global_bundle_adjust
 
         t = time.perf_counter()
-        ba_frames = frames(keyframes.source_index) if frames is not None else None
-        new_T, s_kf, focal_ratio, ba_record = global_bundle_adjust(keyframes, new_T, s_kf, comp[seg], kept, cfg,
-                                                                   ba_frames, refine_focal)
+        ba_frames, others, other_idx = _ba_inputs(keyframes, T_wc, cuts, new_T, s_kf, frames, cfg)
+        ba = global_bundle_adjust(keyframes, new_T, s_kf, comp[seg], kept, cfg, ba_frames, refine_focal, others)
+        new_T, s_kf, focal_ratio, ba_record = ba.T_wc, ba.s_kf, ba.focal_ratio, ba.record
         seconds["bundle_adjustment"] = time.perf_counter() - t
 
     out_T = carry_frames(T_wc, fidx, cuts, new_T, s_kf)
+    if ba is not None and ba.registered is not None and ba.registered.any():  # the BA posed them
+        out_T[other_idx[ba.registered]] = ba.other_T_wc[ba.registered]
 
     if kept:
         intr = np.asarray(keyframes.intrinsics, np.float64).copy()

@@ -53,8 +53,9 @@ def scene():
 
 def _ba(kf, Td, frames, cfg=None, refine_focal=False, s0=None):
     s0 = np.ones(len(Td)) if s0 is None else s0
-    return global_bundle_adjust(kf, Td, s0, np.zeros(len(Td), np.int64), [], cfg or GlobalOptConfig(), frames,
-                                refine_focal)
+    r = global_bundle_adjust(kf, Td, s0, np.zeros(len(Td), np.int64), [], cfg or GlobalOptConfig(), frames,
+                             refine_focal)
+    return r.T_wc, r.s_kf, r.focal_ratio, r.record
 
 
 def test_ba_at_higher_resolution_lowers_the_pose_error(scene):
