@@ -140,12 +140,15 @@ def test_lost_frame_relocalized_online_and_tracking_resumes(jump_back, tmp_path,
         assert rot < max_rot and trans < max_trans, (b, rot, trans)
     # the last frame, N2 - 1 frames on: its rotation within twice the VO's own drift over as many
     # frames from the same keyframe in the first part (measured: dense 1.3 and 2.8 degrees, sparse 0.7
-    # and 1.2); its position within 0.1 m (measured: dense 0.077 m, the restarted window's scale, from
-    # the keyframe's depths, is about 20 % off the first part's, where the VO's depth and pose units
-    # differ at a window's end; sparse 0.02 m)
+    # and 1.2); its position within 5 cm (measured 2.0 cm both; 7.7 cm for the dense frontend when its
+    # restarted window took the scale from the first keyframe's depths alone)
     rot, trans = _relative_error(T[m], T[-1], T_gt[m], T_gt[-1], s)
     rot1, _ = _relative_error(T[m], T[m + N2 - 1], T_gt[m], T_gt[m + N2 - 1], s)
-    assert rot < 2 * rot1 + 1.0 and trans < 0.1, (rot, trans, rot1)
+    assert rot < 2 * rot1 + 1.0 and trans < 0.05, (rot, trans, rot1)
+    # the second pass's scale against the first pass's over the same circle frames: within 10 %
+    # (measured: dense 0.975, 1.233 with the first keyframe's depths alone; sparse 1.07)
+    ratio = _scale(T[N1:], T_gt[N1:]) / _scale(T[BACK:BACK + N2], T_gt[BACK:BACK + N2])
+    assert abs(ratio - 1.0) < 0.1, ratio
 
 
 @pytest.mark.parametrize("frontend", ["dense", "sparse"])

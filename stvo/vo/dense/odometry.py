@@ -18,8 +18,19 @@ tracking-quality monitor's verdict, :mod:`stvo.vo.quality`) is looked up among t
 (:mod:`stvo.vo.reloc`). On a verified match the window's keyframes are archived as they are (final),
 the frame becomes the first keyframe of a new window, the window initialises as at the start of the
 stream, and then its poses and depths are moved by the one similarity that puts that first keyframe
-at the relocalized pose and its depths in the map's units (the median ratio of the PnP inliers'
-depths to the window's): tracking resumes in the same map. Without a match the frame is tracked
+at the relocalized pose, with the scale fitted to the map's poses: each of the window's other
+keyframes is looked up among the archived keyframes too, and the scale is the least-squares one
+of the window's keyframe centres (their offsets from the first, rotated by the relocalized pose)
+onto those PnP centres (with fewer than :data:`MIN_SCALE_KEYFRAMES` posed, the median ratio of the
+first keyframe's PnP inliers' depths to the window's; the VO's depth units differ from its pose
+units, by a third on the synthetic test): tracking resumes in the same map. The track
+refinement, run per piece, then moves each later piece as it moved the keyframe it was posed
+against, scaled by how much it changed the scale over the keyframes of that fit
+(:meth:`VisualOdometry._refine`: it changes a piece's scale unevenly, +18 % over the part of the
+synthetic test's first piece that the second revisits, -2 % over the whole piece). A frame lost again before the restarted window initialised is
+looked up the same way (the window's keyframes, not yet in the map's units, take the earlier
+relocalized pose and are archived); without a match it starts a new window in its own frame: a
+new segment, a cut for the global optimization. Otherwise, without a match the frame is tracked
 as any other.
 
 Failure handling: a keyframe update that produces non-finite poses or depths is rolled back and
@@ -65,6 +76,14 @@ if TYPE_CHECKING:  # only the types (a Frame: any object with these attributes w
 _WINDOW_SLACK = 8
 
 
+def _spread(T_wc: np.ndarray) -> float:
+    """RMS distance of the camera centres of ``T_wc`` (n, 4, 4) from their mean (0 for none)."""
+    if len(T_wc) == 0:
+        return 0.0
+    c = T_wc[:, :3, 3]
+    return float(np.sqrt(((c - c.mean(0)) ** 2).sum(1).mean()))
+
+
 def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
     """(N, 7) world-to-camera storage -> (N, 4, 4) float64 camera-to-world matrices."""
     return lie.to_matrix(lie.inv(poses_cw.double())).cpu().numpy()
@@ -76,6 +95,10 @@ def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
 ARCHIVE_KEEP_IN_RAM = 0
 # Depth ratios needed for the scale of a restarted window (stvo.globalopt.verify's bound for a scale).
 MIN_SCALE_SAMPLES = 8
+# Keyframes of a restarted window (its first included) posed against the map that its scale is
+# fitted to (_restart_scale): three, i.e. two offsets from the first, so that the scale does not
+# hang on one PnP step; with fewer, the first keyframe's depths give the scale.
+MIN_SCALE_KEYFRAMES = 3
 
 
 class VisualOdometry:
@@ -113,6 +136,9 @@ class VisualOdometry:
         self.reloc_index: KeyframeIndex | None = None
         self.relocalizations: list[dict] = []
         self._restart: Relocalization | None = None
+        # relocalized frame -> (first, last) frame of the map's keyframes its window's scale was fitted
+        # to and its own last keyframe in that fit (_restart_scale; read by the track refinement)
+        self._scale_fits: dict[int, tuple[int, int, int]] = {}
         self._result: VOResult | None = None
         # created with the first frame
         self.window: KeyframeWindow | None = None
@@ -312,8 +338,8 @@ class VisualOdometry:
         return len(chosen)
 
     # -- online relocalization (module docstring) -------------------------------------------------
-    def _relocalize(self, image: np.ndarray) -> Relocalization | None:
-        """Look ``image`` up among the archived keyframes (indexed once each) and the window's."""
+    def _archived_index(self) -> KeyframeIndex:
+        """The index of the archived keyframes (built at the first lost frame, each added once)."""
         if self.reloc_index is None:
             self.reloc_index = KeyframeIndex()
         index = self.reloc_index
@@ -322,6 +348,11 @@ class VisualOdometry:
             T_wc = _poses_cw_to_T_wc(torch.from_numpy(a.pose_cw[None]))[0]
             index.add(KeyframeView(a.frame_index, arrays["image"], arrays["disps_up"], arrays["confidence"], T_wc,
                                    self.K))
+        return index
+
+    def _relocalize(self, image: np.ndarray) -> Relocalization | None:
+        """Look ``image`` up among the archived keyframes (indexed once each) and the window's."""
+        index = self._archived_index()
         w = self.window
         live = []
         if w.n and self.frontend.initialized:  # (a restarted window's poses are not the map's before)
@@ -361,6 +392,47 @@ class VisualOdometry:
         hit, self._restart = self._restart, None
         w, n = self.window, self.window.n
         T_wc = _poses_cw_to_T_wc(w.poses[:n])
+        t = time.perf_counter()
+        s = self._restart_scale(hit, T_wc)
+        self.seconds["relocalize"] += time.perf_counter() - t
+        if s is None:  # too few of its keyframes posed against the map: the first keyframe's depths
+            s = self._restart_depth_scale(hit)
+        rel = np.einsum("ij,njk->nik", np.linalg.inv(T_wc[0]), T_wc)  # (n, 4, 4) in the first keyframe's frame
+        rel[:, :3, 3] *= s
+        new = np.einsum("ij,njk->nik", hit.T_wc, rel)
+        poses_cw = lie.from_matrix(torch.from_numpy(np.linalg.inv(new)))
+        w.poses[:n] = poses_cw.to(dtype=w.poses.dtype, device=w.poses.device)
+        w.disps[:n] = w.disps[:n] / s
+
+    def _restart_scale(self, hit: Relocalization, T_wc: np.ndarray) -> float | None:
+        """The scale of a newly initialised restarted window from its keyframes posed against the
+        archived keyframes (module docstring): with the rotation of its first keyframe's relocalized
+        pose, the least-squares scale of the window's keyframe centres (their offsets from the first's,
+        ``T_wc`` (n, 4, 4) in the window's units) onto the PnP centres; None with fewer than
+        :data:`MIN_SCALE_KEYFRAMES` keyframes posed."""
+        index = self._archived_index()
+        R = hit.T_wc[:3, :3] @ T_wc[0][:3, :3].T  # the window's world -> the map's world
+        a, b, used, own = [], [], [hit.keyframe], []
+        for k in range(1, len(T_wc)):
+            h = index.query(self.window.images[k], self.K)
+            if h is not None:
+                a.append(h.T_wc[:3, 3] - hit.T_wc[:3, 3])
+                b.append(R @ (T_wc[k][:3, 3] - T_wc[0][:3, 3]))
+                used.append(h.keyframe)
+                own.append(self.window.frame_index[k])
+        if len(a) + 1 < MIN_SCALE_KEYFRAMES:
+            return None
+        a, b = np.asarray(a), np.asarray(b)
+        s = float((a * b).sum() / max(float((b * b).sum()), 1e-300))
+        if not (math.isfinite(s) and s > 0):
+            return None
+        self._scale_fits[self.window.frame_index[0]] = (min(used), max(used), max(own))
+        return s
+
+    def _restart_depth_scale(self, hit: Relocalization) -> float:
+        """The map's units per restarted-window unit from its first keyframe's depths at the PnP
+        inliers (the median ratio)."""
+        w = self.window
         d8 = w.disps[0].double().cpu().numpy()
         h8, w8 = d8.shape
         f = FEATURE_DOWNSAMPLE  # the K / 8 convention: working pixel x is grid position x / 8
@@ -374,12 +446,7 @@ class VisualOdometry:
             s = float(np.median(hit.depth) * d8[d8 > 0].mean()) if (d8 > 0).any() else 1.0
             self._warn(f"frame {w.frame_index[0]}: relocalized with too few depths for the scale; "
                        "the window's mean depth used")
-        rel = np.einsum("ij,njk->nik", np.linalg.inv(T_wc[0]), T_wc)  # (n, 4, 4) in the first keyframe's frame
-        rel[:, :3, 3] *= s
-        new = np.einsum("ij,njk->nik", hit.T_wc, rel)
-        poses_cw = lie.from_matrix(torch.from_numpy(np.linalg.inv(new)))
-        w.poses[:n] = poses_cw.to(dtype=w.poses.dtype, device=w.poses.device)
-        w.disps[:n] = w.disps[:n] / s
+        return s
 
     def _pose_restart_unmoved(self, why: str = "the stream ended") -> None:
         """The stream ended (``why``) before the restarted window could initialise: its keyframes take
@@ -541,8 +608,10 @@ class VisualOdometry:
         """The track refinement (:func:`~stvo.vo.track_refine.refine_trajectory`); after online
         relocalizations, of each piece between them on its own (no corner track crosses a lost frame,
         and the refinement's windows and motion priors would tie a piece to the frames just before
-        it rather than to the keyframe it was posed against), each later piece then moved rigidly as
-        the refinement moved that keyframe, so that the relocalization's relative pose holds."""
+        it rather than to the keyframe it was posed against), each later piece then moved as the
+        refinement moved that keyframe, so that the relocalization's relative pose holds, and scaled
+        about it as the refinement changed the scale where the piece's scale was fitted
+        (:meth:`_refined_scale`)."""
         rc = self.cfg.refine
         if not self.relocalizations:
             return refine_trajectory(T_wc, tracks, self.K, kf, rc)
@@ -563,9 +632,15 @@ class VisualOdometry:
             infos.append(info_p | {"first_frame": a})
         for r, a, b in zip(self.relocalizations, starts, bounds[2:]):  # in order: the keyframe's piece is final
             m = int(r["keyframe"])
+            c_m = T_wc[m][:3, 3]
+            sel = (fidx >= a) & (fidx < b)
+            p = int(np.searchsorted(bounds, m, side="right")) - 1  # the keyframe's piece: frames bounds[p] ..
+            k = self._refined_scale(T_wc, T_out, a, (bounds[p], bounds[p + 1] - 1))  # the refinement's scale change
+            T_out[a:b, :3, 3] = c_m + k * (T_out[a:b, :3, 3] - c_m)
+            kf_T[sel, :3, 3] = c_m + k * (kf_T[sel, :3, 3] - c_m)
+            kf_disps[sel], kf_up[sel] = kf_disps[sel] / k, kf_up[sel] / k
             C = T_out[m] @ np.linalg.inv(T_wc[m])
             T_out[a:b] = np.einsum("ij,njk->nik", C, T_out[a:b])
-            sel = (fidx >= a) & (fidx < b)
             kf_T[sel] = np.einsum("ij,njk->nik", C, kf_T[sel])
         info = {"applied": any(i.get("applied") for i in infos), "frames": N, "pieces": infos}
         warn = [i["warning"] for i in infos if "warning" in i]
@@ -573,6 +648,25 @@ class VisualOdometry:
             info["warning"] = "; ".join(f"frames from {i['first_frame']}: {i['warning']}" for i in infos if "warning" in i)
         kf_out = dataclasses.replace(kf, T_wc=kf_T, disps=kf_disps, disps_up=kf_up)
         return T_out, kf_out, info
+
+    def _refined_scale(self, T_wc: np.ndarray, T_out: np.ndarray, a: int, piece: tuple[int, int]) -> float:
+        """How to scale the piece relocalized at frame ``a`` after the per-piece track refinement
+        (``T_wc`` before, ``T_out`` after, each (N, 4, 4); the pieces before it final): the restart
+        fitted its scale to the map's keyframes in frames ``lo..hi`` (within ``piece``, the first and
+        last frame of the keyframe's piece) with its own frames ``a..own`` (:meth:`_restart_scale`);
+        the refinement changed the scale there by the ratio of their positions' spreads after /
+        before, so the piece is scaled by the map part's change over its own. 1 when the fit had no
+        span (the depth scale)."""
+        fit = self._scale_fits.get(a)
+        if fit is None:
+            return 1.0
+        lo, hi, own = fit
+        lo, hi = max(lo, piece[0]), min(hi, piece[1])
+        before, after = _spread(T_wc[lo:hi + 1]), _spread(T_out[lo:hi + 1])
+        own_before, own_after = _spread(T_wc[a:own + 1]), _spread(T_out[a:own + 1])
+        if min(before, after, own_before, own_after) <= 0:
+            return 1.0
+        return (after / before) / (own_after / own_before)
 
     def _build(self, partial: bool) -> VOResult:
         N = self.n_frames
