@@ -2,7 +2,8 @@
 # Sets up everything `make demo` and `make test` need on a fresh machine:
 #   1. the Debian packages Open3D needs (libusb-1.0-0 to import, libvulkan1 + mesa-vulkan-drivers
 #      for offscreen rendering on the CPU), and a C compiler and Python's headers when missing (the
-#      point BA's inner loops, stvo/geom/_point_ba_c.c, are built at install), installed with
+#      point BA's inner loops, stvo/geom/_point_ba_c.c, and the stvo matcher's correlation lookup,
+#      stvo/net/_corr_c.c, are built at install), installed with
 #      apt-get when running as root;
 #   2. Debian's chromium for the test that opens report.html in a real headless browser (root only;
 #      otherwise that test is skipped outside CI and the command is printed);
@@ -69,7 +70,8 @@ PIP="$VENV/bin/python -m pip"
 stamp="$VENV/.stvo-setup-stamp"
 # (re)install when the project's metadata or its compiled part changed, or the built extension is gone
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ setup.py -nt "$stamp" ] \
-    || [ stvo/geom/_point_ba_c.c -nt "$stamp" ] || ! ls stvo/geom/_point_ba_c*.so >/dev/null 2>&1; then
+    || [ stvo/geom/_point_ba_c.c -nt "$stamp" ] || ! ls stvo/geom/_point_ba_c*.so >/dev/null 2>&1 \
+    || [ stvo/net/_corr_c.c -nt "$stamp" ] || ! ls stvo/net/_corr_c*.so >/dev/null 2>&1; then
   echo "[setup] installing numpy and $TORCH_SPEC"
   # (the grep drops pip's noise about optional local index folders; pip's own status decides)
   $PIP install -q numpy "$TORCH_SPEC" 2>&1 | { grep -v "is ignored: it is neither" || true; }
@@ -78,7 +80,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ setup.py -nt "$stam
   echo "[setup] installing stvo-map (editable, with the dev, viewer and batch extras)"
   $PIP install -q -e '.[dev,viewer,batch]' 2>&1 | { grep -v "is ignored: it is neither" || true; }
   [ "${PIPESTATUS[0]}" = "0" ] || { echo "[setup] pip install -e .[dev,viewer,batch] failed" >&2; exit 1; }
-  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest, ray, stvo.geom._point_ba_c" \
+  $VENV/bin/python -c "import stvo, stvo_map, viewers, open3d, pycolmap, evo, trimesh, cv2, pytest, ray, stvo.geom._point_ba_c, stvo.net._corr_c" \
     || { echo "[setup] the project's dependencies failed to import" >&2; exit 1; }
   touch "$stamp"
 fi

@@ -5,7 +5,8 @@ Two implementations return the same values (within float rounding):
 * :class:`CorrPyramid` -- DROID's ``CorrBlock``: the all-pairs volume ``(f1/4)^T (f2/4)`` per edge
   at 1/8 resolution, a pyramid of ``num_levels`` levels by 2x2 average pooling over the *target*
   dimensions (the levels of a pixel side by side in one row), and a ``(2r+1)^2`` window lookup of
-  all levels in one gather (:func:`window_lookup`). Memory ``E * (hw)^2 * 4/3``.
+  all levels (:func:`window_lookup`: a compiled loop on CPU without autograd, else one torch
+  gather). Memory ``E * (hw)^2 * 4/3``.
 * :class:`OnDemandCorr` -- memory-light (DROID's ``AltCorrBlock`` idea): keeps only per-frame
   feature pyramids (average pooling commutes with the dot product) and computes the dot products of
   the ``(2r+2)^2`` integer neighbours of each lookup on demand. Memory ``E * hw * (2r+2)^2``.
@@ -86,14 +87,40 @@ def _check_coords(coords: torch.Tensor, num_edges: int, h: int, w: int) -> None:
         raise ValueError(f"coords must have shape (E, h, w, 2) = {(num_edges, h, w, 2)}, got {tuple(coords.shape)}")
 
 
-def window_lookup(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: torch.Tensor, radius: int) -> torch.Tensor:
-    """The ``(2r+1)^2`` bilinear windows of every level in one gather.
+def _compiled_lookup():
+    """The compiled lookup (``stvo.net._corr_c``, built with the package), or None when absent."""
+    try:
+        import stvo.net._corr_c as _corr_c
+    except ImportError:
+        return None
+    return _corr_c
 
-    DROID's lookup semantics (module docstring); the bilinear weights are applied separably (along
-    x, then y: :func:`_separable_window`) and an out-of-volume corner gets weight 0. Indices, bounds
-    and masks are per level and axis (``(P, L, 2r+2)``), only the gather and the two interpolations
-    run over all ``(2r+2)^2`` corners: 24 edges at 15x20, 4 levels, one thread, 20 ms against 28 ms
-    for a gather per level with a mask and four weighted corner sums per window.
+
+_CORR_C = _compiled_lookup()
+# Lookup implementations of window_lookup: "auto" (the compiled loop for float32 CPU tensors when
+# it is built, else torch), "c", "torch".
+LOOKUP_IMPLS = ("auto", "c", "torch")
+
+
+def window_lookup(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: torch.Tensor, radius: int,
+                  impl: str = "auto") -> torch.Tensor:
+    """The ``(2r+1)^2`` bilinear windows of every level.
+
+    DROID's lookup semantics (module docstring). Two implementations with the same float32
+    arithmetic, operation for operation, so the same bits:
+
+    * ``"c"``: one C loop over the pixels (``stvo/net/_corr_c.c``): per pixel and level the
+      ``(2r+2)^2`` corners, then the two interpolations in local arrays; the pixels split over
+      ``torch.get_num_threads()`` threads. 36 edges at 15x20, 4 levels, one thread: 7.3 ms against
+      18-23 ms for the torch path (docs/stvo_design.md), whose broadcast temporaries over all
+      ``(P, L, 2r+2, 2r+2)`` corners cost more than the arithmetic.
+    * ``"torch"``: one gather for all levels with per-level and per-axis indices, bounds and masks
+      (``(P, L, 2r+2)``), the bilinear weights applied separably (along x, then y:
+      :func:`_separable_window`), an out-of-volume corner weighted 0. Any device and dtype.
+
+    ``"auto"`` takes the C loop for float32 CPU tensors when the extension is built and no gradient
+    is needed (the loop has no backward pass: training's lookups with autograd run in torch), else
+    torch.
 
     Args:
         volume: ``(P, S)`` the levels of each lookup pixel side by side (level ``l`` is
@@ -101,10 +128,66 @@ def window_lookup(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: to
         sizes: ``[(h_l, w_l)]`` per level.
         coords: ``(P, 2)`` lookup centres (x, y) at level 0.
         radius: lookup radius ``r``.
+        impl: one of :data:`LOOKUP_IMPLS`.
     Returns:
         ``(P, L, 2r+1, 2r+1)`` windows, indexed ``[level, ix, iy]`` (DROID's channel order
         ``ix * (2r+1) + iy`` after flattening).
     """
+    if impl not in LOOKUP_IMPLS:
+        raise ValueError(f"impl must be one of {LOOKUP_IMPLS}, got '{impl}'")
+    usable = (volume.device.type == "cpu" and coords.device.type == "cpu" and volume.dtype == torch.float32
+              and coords.dtype == torch.float32
+              and not (torch.is_grad_enabled() and (volume.requires_grad or coords.requires_grad)))
+    if impl == "c" and (_CORR_C is None or not usable):
+        raise ValueError("the compiled lookup needs the built extension stvo.net._corr_c and float32 CPU tensors "
+                         "without autograd")
+    if impl == "c" or (impl == "auto" and _CORR_C is not None and usable):
+        return _window_lookup_c(volume, sizes, coords, radius)
+    return _window_lookup_torch(volume, sizes, coords, radius)
+
+
+# Fewest lookup pixels per thread of the compiled lookup (below it one thread: a thread's start-up
+# costs more than the loop saves; one pixel's 4 levels take about 0.2 us).
+C_LOOKUP_MIN_PIXELS_PER_THREAD = 2048
+_C_POOL: list = []  # [ThreadPoolExecutor, its size], made on first use
+
+
+def _c_pool(threads: int):
+    """A thread pool of ``threads`` workers for the compiled lookup (the loop releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not _C_POOL or _C_POOL[1] != threads:
+        if _C_POOL:
+            _C_POOL[0].shutdown(wait=True)
+        _C_POOL[:] = [ThreadPoolExecutor(max_workers=threads, thread_name_prefix="corr-lookup"), threads]
+    return _C_POOL[0]
+
+
+def _window_lookup_c(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: torch.Tensor, radius: int) -> torch.Tensor:
+    """:func:`window_lookup` by the compiled loop (float32 CPU tensors), the pixels split over
+    ``torch.get_num_threads()`` threads (each pixel's windows are independent: the same bits)."""
+    p_n, k, lv = coords.shape[0], 2 * radius + 1, len(sizes)
+    vol = volume.detach().contiguous().numpy()
+    xy = coords.detach().contiguous().numpy()
+    out = torch.empty(p_n, lv, k, k, dtype=torch.float32)
+    out_np = out.numpy().reshape(p_n, lv * k * k)
+    size_arr = torch.tensor([list(s) for s in sizes], dtype=torch.int64).numpy()
+    threads = min(torch.get_num_threads(), p_n // C_LOOKUP_MIN_PIXELS_PER_THREAD)
+
+    def run(a: int, b: int) -> None:
+        _CORR_C.window_lookup(vol[a:b], xy[a:b], size_arr, b - a, vol.shape[1], lv, int(radius), out_np[a:b])
+
+    if threads <= 1:
+        run(0, p_n)
+        return out
+    bounds = [p_n * t // threads for t in range(threads + 1)]
+    for f in [_c_pool(threads).submit(run, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
+        f.result()
+    return out
+
+
+def _window_lookup_torch(volume: torch.Tensor, sizes: list[tuple[int, int]], coords: torch.Tensor, radius: int) -> torch.Tensor:
+    """:func:`window_lookup` in torch (any device and dtype)."""
     p_n, dev, dt = coords.shape[0], coords.device, coords.dtype
     n = 2 * radius + 2
     lv = len(sizes)
