@@ -35,8 +35,10 @@ which are then archived; the frame is looked up again in that final map and beco
 keyframe of a new piece at the relocalized pose, and the PnP inliers become its map points (their
 world points, in the map's units) and new tracks (:meth:`~stvo.vo.klt.KLTTracker.add_tracks`), so
 the next frames are posed by PnP against them as against any mapped track. The piece's first
-window BAs hold its first keyframe and the step to the second, as after the initialisation; that
-step was posed against the relocalized points, so the new piece keeps the map's scale. A lost
+window BAs hold its first keyframe and the step to the second, as after the initialisation, and
+each is followed by the similarity about that keyframe that gives the seeded points their median
+depth in it again: the new piece keeps the map's scale as its depths carry it, not as one PnP
+step does (:meth:`SparseOdometry._hold_seed_scale`). A lost
 frame without a match, or before tracking started, is posed as any other (a cut for the global
 optimization). A second loss soon after is relocalized the same way (the new piece's keyframes
 are in the index).
