@@ -23,12 +23,18 @@ encoders, correlation build, correlation lookup, the update operator's GRU / TPM
 aggregation / rest, dense BA, the rest of the VO. The best of ``--repeats`` runs (lowest CPU time)
 is kept per variant.
 
+``--compare-lookup`` (working tree only) also computes every correlation-window lookup of the run
+by both implementations of ``stvo.net.corr.window_lookup`` (torch and the compiled loop),
+alternating, each on the CPU clock: their CPU seconds on the same inputs within one process, a
+comparison that other jobs' load affects alike (the run's own CPU s then include both).
+
 Prints a table and writes JSON (``--json``, default ``outputs/bench_stvo_speed.json``).
 
 Usage::
 
     .venv/bin/python scripts/bench_stvo_speed.py --baseline-rev c69034f --threads 1,2 --profile
     .venv/bin/python scripts/bench_stvo_speed.py --sequences p000 --threads 2 --repeats 3
+    .venv/bin/python scripts/bench_stvo_speed.py --sequences p000,7scenes --threads 1 --compare-lookup
 """
 from __future__ import annotations
 
@@ -117,6 +123,33 @@ def _is_pyramid_init(file: str, line: int, src: Path) -> bool:
     return False
 
 
+def _compare_lookups() -> dict:
+    """Every correlation-window lookup of the run computed by both implementations of
+    ``stvo.net.corr.window_lookup`` (``"torch"`` and the compiled ``"c"``), in alternating order,
+    each timed with the CPU clock (the run goes on with the C result): the two implementations'
+    CPU seconds on the same inputs, in one process, so other jobs' load affects both alike.
+    Returns the (updated in place) totals ``{"calls", "torch_cpu_s", "c_cpu_s", "equal"}``."""
+    import torch
+
+    from stvo.net import corr as corr_mod
+
+    acc = {"calls": 0, "torch_cpu_s": 0.0, "c_cpu_s": 0.0, "equal": True}
+    lookup = corr_mod.window_lookup
+
+    def both(volume, sizes, coords, radius, impl="auto"):
+        outs = {}
+        for k in (("c", "torch") if acc["calls"] % 2 else ("torch", "c")):
+            t = time.process_time()
+            outs[k] = lookup(volume, sizes, coords, radius, impl=k)
+            acc[f"{k}_cpu_s"] += time.process_time() - t
+        acc["calls"] += 1
+        acc["equal"] = acc["equal"] and torch.equal(outs["c"], outs["torch"])
+        return outs["c"]
+
+    corr_mod.window_lookup = both
+    return acc
+
+
 def child(args) -> int:
     src_root = Path(args.src).resolve()
     sys.path.insert(0, str(src_root))
@@ -148,6 +181,7 @@ def child(args) -> int:
         return step(state, data, ii, *a, **k)
 
     matcher.step = counted_step
+    lookups = _compare_lookups() if args.compare_lookup else None
     vo = make_odometry(cfg, matcher, "cpu", intrinsics=src.intrinsics)
     frames = list(src)
     prof = cProfile.Profile(time.process_time) if args.profile else None
@@ -178,6 +212,8 @@ def child(args) -> int:
            "minor_page_faults": ru1.ru_minflt - ru0.ru_minflt}
     if prof:
         out["profile"] = _categories(prof, src_root)
+    if lookups is not None:
+        out["lookup_compare"] = lookups
     print("RESULT " + json.dumps(out))
     return 0
 
@@ -196,9 +232,10 @@ def extract_revision(rev: str, dest: Path) -> Path:
     return dest
 
 
-def run_child(src: Path, sequence: str, threads: int, profile: bool, overrides: list[str]) -> dict:
+def run_child(src: Path, sequence: str, threads: int, profile: bool, overrides: list[str],
+              compare_lookup: bool = False) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--src", str(src), "--sequence", sequence,
-           "--threads", str(threads)] + (["--profile"] if profile else [])
+           "--threads", str(threads)] + (["--profile"] if profile else []) + (["--compare-lookup"] if compare_lookup else [])
     for kv in overrides:
         cmd += ["--set", kv]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(src))
@@ -250,6 +287,21 @@ def profile_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def lookup_table(rows: list[dict]) -> str:
+    """The ``--compare-lookup`` totals per run: CPU seconds of both lookup implementations."""
+    rows = [r for r in rows if "lookup_compare" in r]
+    if not rows:
+        return ""
+    lines = ["| sequence | code | threads | lookups | torch lookup (CPU s) | compiled lookup (CPU s) | ratio | same bits |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lc = r["lookup_compare"]
+        lines.append(f"| {r['sequence']} | {r['code']} | {r['threads']} | {lc['calls']} | {lc['torch_cpu_s']:.2f} | "
+                     f"{lc['c_cpu_s']:.2f} | {lc['torch_cpu_s'] / max(lc['c_cpu_s'], 1e-9):.1f}x | "
+                     f"{'yes' if lc['equal'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequences", default="p000,7scenes", help=f"comma list of {', '.join(SEQUENCES)}")
@@ -258,6 +310,9 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-rev", help="git revision to compare with (interleaved runs)")
     ap.add_argument("--profile", action="store_true", help="cProfile breakdown (CPU clock; adds ~5%% overhead)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra VO override (both codes)")
+    ap.add_argument("--compare-lookup", action="store_true",
+                    help="also time every correlation lookup by both implementations (torch and compiled), in the run "
+                         "itself (working-tree code only; its CPU s then include the extra lookups)")
     ap.add_argument("--json", default=str(REPO / "outputs" / "bench_stvo_speed.json"))
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--src", default=str(REPO), help=argparse.SUPPRESS)
@@ -280,7 +335,8 @@ def main(argv=None) -> int:
             for seq in seqs:
                 for thr in threads:
                     for label, src in codes:
-                        r = run_child(src, seq, thr, args.profile, args.set)
+                        r = run_child(src, seq, thr, args.profile, args.set,
+                                      compare_lookup=args.compare_lookup and src == REPO)
                         r["code"], r["repeat"], r["load"] = label, rep, _load()
                         rows.append(r)
                         print(f"{seq} {label} {thr} thr: {r['fps']:.2f} frames/s wall, {r['frames_per_cpu_s']:.2f} per CPU s, "
@@ -288,15 +344,19 @@ def main(argv=None) -> int:
     load["after"] = _load()
     text = table(rows, args.baseline_rev)
     ptext = profile_table(rows)
+    ltext = lookup_table(rows)
     print(f"\nload average (1 min) before {load['before']}, after {load['after']}\n")
     print(text)
     if ptext:
         print(ptext)
+    if ltext:
+        print(ltext)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     from stvo.utils.atomic import write_text_atomic
 
     write_text_atomic(Path(args.json), json.dumps({"rows": rows, "load": load, "baseline_rev": args.baseline_rev,
-                                                    "table": text, "profile_table": ptext}, indent=2) + "\n")
+                                                    "table": text, "profile_table": ptext,
+                                                    "lookup_table": ltext}, indent=2) + "\n")
     return 0
 
 
