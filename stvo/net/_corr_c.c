@@ -25,6 +25,10 @@
  * of such a window lies outside any level (masks 0), as with the unclamped value. */
 #define COORD_LIMIT 1.0e9f
 
+/* GCC's -Wmaybe-uninitialized flags the y-pass reading vx: every entry it reads (rows 0..2r+1,
+ * columns 0..2r) the x-pass wrote just before, which the analysis of the unrolled loops misses. */
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+
 static inline int64_t clampi(int64_t v, int64_t lo, int64_t hi) { return v < lo ? lo : (v > hi ? hi : v); }
 
 /* One pixel's windows of all levels: out[l * k * k + ix * k + iy], k = 2r + 1. Written once for a
