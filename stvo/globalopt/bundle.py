@@ -457,10 +457,10 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
     T1, X1, f1 = pycolmap_ba(T0, X0, f_obs, p_obs, uv_sq, intr_sq, size, refine_focal, cfg)
     e1, z1 = reprojection_px(T1, X1, f_obs, p_obs, uv_sq, np.array([f1, f1, intr[2], intr[3]]))
     inl = np.isfinite(e1) & (z1 > 0) & (e1 <= cfg.ba_max_reprojection_px)
-    n_inl = np.bincount(p_obs[inl], minlength=len(X1))
-    inl &= n_inl[p_obs] >= 2
     per_img = np.bincount(f_obs[inl], minlength=n_img)
     inl &= (f_obs < K) | (per_img[f_obs] >= cfg.ba_min_matches)  # an ordinary frame left with few: out
+    n_inl = np.bincount(p_obs[inl], minlength=len(X1))
+    inl &= n_inl[p_obs] >= 2
     if inl.sum() < len(inl) and np.bincount(f_obs[inl], minlength=n_img)[:K].min() > 0:  # second pass
         f_obs, uv_sq, depth = f_obs[inl], uv_sq[inl], depth[inl]
         used, p_obs = np.unique(p_obs[inl], return_inverse=True)
@@ -505,22 +505,39 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
 
 
 def _triangulated(T_cw: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np.ndarray, intr, cfg: GlobalOptConfig):
-    """``(X (P, 3), keep (P,) bool)``: the tracks triangulated (DLT) from the poses ``T_cw`` and
-    filtered as COLMAP's triangulator does (module docstring, step 4)."""
+    """``(X (P, 3), keep (M,) bool)``: the tracks triangulated (DLT) from the poses ``T_cw`` and
+    filtered as COLMAP's triangulator does (module docstring, step 4): the observations behind the
+    camera or beyond ``ba_max_reprojection_px`` out and the point triangulated again from the rest;
+    a point kept with at least two observations, all within the bound, seen under at least
+    ``ba_min_triangulation_angle_deg``."""
     X = triangulate(T_cw, f_obs, p_obs, uv, intr)
-    err, z = reprojection_px(T_cw, X, f_obs, p_obs, uv, intr)
-    bad = np.zeros(len(X), bool)
-    np.logical_or.at(bad, p_obs, ~np.isfinite(err) | (z <= 0) | (err > cfg.ba_max_reprojection_px))
-    bad |= ~np.isfinite(X).all(1)
-    good = ~bad
+    keep = np.ones(len(f_obs), bool)
+    for again in (True, False):
+        err, z = reprojection_px(T_cw, X, f_obs, p_obs, uv, intr)
+        ok = np.isfinite(err) & (z > 0) & (err <= cfg.ba_max_reprojection_px) & np.isfinite(X).all(1)[p_obs]
+        if not again:
+            bad = np.zeros(len(X), bool)
+            np.logical_or.at(bad, p_obs[keep], ~ok[keep])
+            keep &= ~bad[p_obs]
+            break
+        keep &= ok
+        keep &= np.bincount(p_obs[keep], minlength=len(X))[p_obs] >= 2
+        if keep.any():
+            used, p_new = np.unique(p_obs[keep], return_inverse=True)
+            X[used] = triangulate(T_cw, f_obs[keep], p_new, uv[keep], intr)
+    keep &= np.bincount(p_obs[keep], minlength=len(X))[p_obs] >= 2
+    good = np.bincount(p_obs[keep], minlength=len(X)) >= 2
     T_wc = sim3.inverse(T_cw)
-    good[good] = _max_angle_deg(T_wc, X[good], *_renumber(f_obs, p_obs, good)) >= cfg.ba_min_triangulation_angle_deg
-    return X, good
+    sel = good[p_obs] & keep
+    angle_ok = np.zeros(len(X), bool)
+    if sel.any():
+        pts, p_new = np.unique(p_obs[sel], return_inverse=True)
+        angle_ok[pts] = _max_angle_deg(T_wc, X[pts], f_obs[sel], p_new) >= cfg.ba_min_triangulation_angle_deg
+    return X, keep & angle_ok[p_obs]
 
 
-def _kept(img, node, p_obs, X, good):
-    """The observations of the points ``good`` (P,) bool, the points renumbered 0.. in order."""
-    keep = good[p_obs]
+def _kept(img, node, p_obs, X, keep):
+    """The observations ``keep`` (M,) bool, their points renumbered 0.. in order."""
     used, p_new = np.unique(p_obs[keep], return_inverse=True)
     return img[keep], node[keep], p_new.astype(np.int64), X[used]
 
@@ -528,10 +545,3 @@ def _kept(img, node, p_obs, X, good):
 def _scaled(T_wc: np.ndarray, s_kf: np.ndarray) -> np.ndarray:
     """Keyframe poses as similarities that map each keyframe's depth units to the world's."""
     return T_wc @ sim3.make(np.tile(np.eye(3), (len(T_wc), 1, 1)), np.zeros((len(T_wc), 3)), s_kf)
-
-
-def _renumber(f_obs: np.ndarray, p_obs: np.ndarray, good: np.ndarray):
-    """The observations of the points ``good`` (P,) bool, their points renumbered 0.. in order."""
-    keep = good[p_obs]
-    new = np.cumsum(good) - 1
-    return f_obs[keep], new[p_obs[keep]]

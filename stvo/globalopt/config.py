@@ -124,6 +124,11 @@ class GlobalOptConfig:
     # followed into the frames between them and each frame registered by PnP, as a full SfM
     # registers every image; the frames then take their own refined poses.
     ba_all_frames: bool = True
+    # ... at most this many of the frames between two keyframes, evenly spaced (the frames left out
+    # are carried from those in): the stage's cost grows with the BA's images, and a slow hand-held
+    # video has 15 frames per keyframe step whose views nearly repeat; three split each step into
+    # quarters and bound the BA at four images per keyframe, the factor of ba_pixels over the VO's.
+    ba_frames_per_gap: int = 3
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -9,7 +9,8 @@ adjusts them all. Here, at the BA size and without new features or matching:
    the ordinary frames after it and into the next keyframe of its segment (the frames before a
    segment's first keyframe: backwards from it) by pyramidal Lucas-Kanade (OpenCV), a point kept
    while tracking back lands within :data:`MAX_FB_ERROR_PX` of where it came from (Kalal et al.'s
-   forward-backward check), as the VO's corner tracks are (:mod:`stvo.vo.klt`). Each followed place
+   forward-backward check), and each place aligned again against the keyframe's own patch so that
+   the chain does not drift, as the VO's corner tracks are (:mod:`stvo.vo.klt`). Each followed place
    is an observation of the keypoint's track (:func:`stvo.globalopt.bundle.tracks`), so the tracks
    reach every frame, and a keypoint no other keyframe matched still makes a track.
 2. **Registration** (:func:`register_frames`): PnP RANSAC (poselib) of each frame's observations
@@ -37,6 +38,11 @@ LK_EPS = 0.01
 # Forward-backward check (Kalal et al., ICPR 2010): a point tracked into the next frame and back
 # must return within this (px at the BA size; the VO's corner tracks use the same bound).
 MAX_FB_ERROR_PX = 0.5
+# Anchored re-alignment (stvo.vo.klt): each chained place aligned again against the keyframe's own
+# patch, which starts within a pixel or two of the answer: the base level and one more; a place it
+# moves by more than this (px; the VO's anchor_max_shift) has changed appearance, and its chain ends.
+ANCHOR_LK_LEVELS = 1
+MAX_ANCHOR_SHIFT_PX = 1.0
 
 
 @dataclass
@@ -98,6 +104,20 @@ def _lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.n
     return q.astype(np.float64), ok
 
 
+def _anchor(a: np.ndarray, b: np.ndarray, uv_a: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The keyframe's pixels ``uv_a`` (P, 2) aligned again into ``b`` from their chained places
+    ``start`` (P, 2), against the keyframe's own patch (the VO's anchored re-alignment,
+    stvo.vo.klt): ``(uv_b (P, 2), ok (P,) bool)``, kept within :data:`MAX_ANCHOR_SHIFT_PX` of the start."""
+    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=ANCHOR_LK_LEVELS,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, LK_ITERATIONS, LK_EPS),
+              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, np.ascontiguousarray(uv_a, np.float32).reshape(-1, 1, 2),
+                                         np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2), **lk)
+    q = p1.reshape(-1, 2).astype(np.float64)
+    ok = (st.reshape(-1) == 1) & (np.linalg.norm(q - start, axis=1) <= MAX_ANCHOR_SHIFT_PX)
+    return q, ok
+
+
 def follow(kf_images: np.ndarray, others: OtherFrames, kf_index: np.ndarray, keypoints: list[np.ndarray]):
     """Every keyframe's keypoints followed along its chains (module docstring, step 1).
 
@@ -124,6 +144,8 @@ def follow(kf_images: np.ndarray, others: OtherFrames, kf_index: np.ndarray, key
             if len(idx) == 0:
                 break
             pts, ok = _lk(prev, img, pts)
+            idx, pts = idx[ok], pts[ok]
+            pts, ok = _anchor(kf_images[k], img, keypoints[k][idx], pts)  # no drift along the chain
             idx, pts = idx[ok], pts[ok]
             got.append((idx, np.full(len(idx), img_id, np.int64), pts))
             prev = img

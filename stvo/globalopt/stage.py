@@ -145,6 +145,25 @@ def stream_source_index(frame_index: np.ndarray, source_index: np.ndarray, n_fra
     return a + stride * np.arange(n_frames, dtype=np.int64)
 
 
+def ba_frame_selection(fidx: np.ndarray, n_frames: int, cuts: np.ndarray, per_gap: int) -> np.ndarray:
+    """(M,) the ordinary frames the BA takes (stream indices, increasing): in each span of a segment
+    between two keyframes (or before its first / after its last keyframe) at most ``per_gap``
+    frames, evenly spaced (the ones that split the span into ``per_gap + 1`` equal parts)."""
+    fidx = np.asarray(fidx, np.int64)
+    if per_gap <= 0:
+        return np.zeros(0, np.int64)
+    others = np.setdiff1d(np.arange(n_frames), fidx)
+    seg = np.searchsorted(cuts, others, side="right")
+    span = np.searchsorted(fidx, others, side="right")  # the keyframes before each frame
+    key = seg * (len(fidx) + 1) + span
+    out = []
+    for k in np.unique(key):
+        members = others[key == k]
+        n = min(per_gap, len(members))
+        out.append(members[(np.arange(1, n + 1) * len(members)) // (n + 1)])
+    return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
+
+
 def _ba_inputs(keyframes, T_wc: np.ndarray, cuts: np.ndarray, new_T: np.ndarray, s_kf: np.ndarray, frames,
                cfg: GlobalOptConfig):
     """The global BA's images: ``(BAFrames of the keyframes or None, OtherFrames or None, (M,) the
@@ -164,7 +183,9 @@ def _ba_inputs(keyframes, T_wc: np.ndarray, cuts: np.ndarray, new_T: np.ndarray,
     if source is None or N == len(fidx):
         return frames(keyframes.source_index), None, none
     raw_kf = np.searchsorted(cuts, fidx, side="right")  # the VO's segments: no chain crosses a lost frame
-    idx = np.setdiff1d(np.arange(N), fidx)
+    idx = ba_frame_selection(fidx, N, cuts, cfg.ba_frames_per_gap)
+    if len(idx) == 0:
+        return frames(keyframes.source_index), None, none
     raw_fr = np.searchsorted(cuts, idx, side="right")
     allf = frames(np.concatenate([keyframes.source_index, source[idx]]))
     K = len(fidx)
@@ -331,9 +352,16 @@ def global_optimize(keyframes, T_wc: np.ndarray, cuts: np.ndarray | None = None,
         new_T, s_kf, focal_ratio, ba_record = ba.T_wc, ba.s_kf, ba.focal_ratio, ba.record
         seconds["bundle_adjustment"] = time.perf_counter() - t
 
-    out_T = carry_frames(T_wc, fidx, cuts, new_T, s_kf)
-    if ba is not None and ba.registered is not None and ba.registered.any():  # the BA posed them
-        out_T[other_idx[ba.registered]] = ba.other_T_wc[ba.registered]
+    if ba is not None and ba.registered is not None and ba.registered.any():
+        # the frames the BA posed carry the others as the keyframes do (their scale: the keyframe before)
+        reg = other_idx[ba.registered]
+        anchors = np.concatenate([fidx, reg])
+        order = np.argsort(anchors, kind="stable")
+        ref = np.maximum(np.searchsorted(fidx, reg, side="right") - 1, 0)
+        poses = np.concatenate([new_T, ba.other_T_wc[ba.registered]])[order]
+        out_T = carry_frames(T_wc, anchors[order], cuts, poses, np.concatenate([s_kf, s_kf[ref]])[order])
+    else:
+        out_T = carry_frames(T_wc, fidx, cuts, new_T, s_kf)
 
     if kept:
         intr = np.asarray(keyframes.intrinsics, np.float64).copy()

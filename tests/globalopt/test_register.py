@@ -16,7 +16,7 @@ from stvo.globalopt.bundle import BAFrames, global_bundle_adjust, tracks
 from stvo.globalopt.features import extract
 from stvo.globalopt.register import OtherFrames, chains, follow
 from stvo.globalopt.segments import UnionFind
-from stvo.globalopt.stage import carry_frames, stream_source_index
+from stvo.globalopt.stage import ba_frame_selection, carry_frames, stream_source_index
 from stvo.geom.projective import scale_intrinsics
 from tests.globalopt.conftest import ate, drifted, keyframe_set, render
 from tests.globalopt.test_bundle import strafe_poses
@@ -92,6 +92,16 @@ def test_tracks_equal_a_union_find_over_every_node():
     assert set(np.unique(p_obs)) == set(range(p_obs.max() + 1))
     assert len(np.unique(p_obs * 100 + img)) == len(img)
     assert any(n >= offsets[-1] for n in node) and len(got) > 10
+
+
+def test_ba_frame_selection_spaces_frames_evenly_in_each_span():
+    """Keyframes 0, 8, 10 of 16 frames, a lost frame at 12: the span 1-7 gives 2 of its 7 frames
+    at a third and two thirds (3, 5), the span 9 its one frame, the span after keyframe 10 is cut
+    at 12 into 11 and 12-15 (13, 14); none with 0 per span."""
+    got = ba_frame_selection(np.array([0, 8, 10]), 16, np.array([12]), 2)
+    assert got.tolist() == [3, 5, 9, 11, 13, 14]
+    assert len(ba_frame_selection(np.array([0, 8, 10]), 16, np.array([12]), 0)) == 0
+    assert ba_frame_selection(np.array([0, 8]), 9, np.zeros(0, np.int64), 100).tolist() == list(range(1, 8))
 
 
 def test_stream_source_index_from_start_and_stride():
