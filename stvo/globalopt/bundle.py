@@ -436,6 +436,7 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
         c_img2 = np.where(c_img < K, c_img, K + rank[np.maximum(c_img - K, 0)])[use]
         seconds["registration"] = time.perf_counter() - t
         t = time.perf_counter()
+        keyframes_only = (T_cw, uv_all, depth_all, img, node, p_obs, X)
         T_cw = np.concatenate([T_cw, T_o[reg_idx]])
         uv_all = np.concatenate([uv_all, c_uv[use]])
         depth_all = np.concatenate([depth_all, np.zeros(int(use.sum()))])  # no VO depth: not used for the scales
@@ -443,10 +444,10 @@ def global_bundle_adjust(keyframes, T_wc: np.ndarray, s_kf: np.ndarray, group: n
         X, keep = _triangulated(T_cw, img, p_obs, uv_all[node], intr, cfg)
         img, node, p_obs, X = _kept(img, node, p_obs, X, keep)
         seconds["triangulation"] += time.perf_counter() - t
+        if len(X) == 0 or np.bincount(img, minlength=K).min() == 0:  # a keyframe lost its points: without the frames
+            (T_cw, uv_all, depth_all, img, node, p_obs, X), reg_idx = keyframes_only, reg_idx[:0]
         record.update({"frames_other": int(len(others)), "frames_registered": int(len(reg_idx)),
                        "chained": int(len(c_img)), "points": int(len(X)), "observations": int(len(img))})
-        if len(X) == 0 or np.bincount(img, minlength=K).min() == 0:
-            return done(unchanged)
     f_obs, uv, depth = img, uv_all[node], depth_all[node]
     n_img = len(T_cw)
     t = time.perf_counter()
