@@ -153,3 +153,64 @@ class KeyframeIndex:
             best = Relocalization(np.linalg.inv(T_cw), e.frame_index, n, len(m), len(order),
                                   q.uv[m[inl, 1]], X_c[:, 2])
         return best
+
+
+# Keyframes of a relocalized piece (its first included) posed against the map that its scale is
+# fitted to (fit_piece_scale): three, i.e. two offsets from the first, so that the scale does not
+# hang on one PnP step; with fewer, each frontend keeps the scale its first keyframe's depths give.
+MIN_SCALE_KEYFRAMES = 3
+
+
+@dataclass
+class ScaleFit:
+    """The scale of a relocalized piece fitted to the map (:func:`fit_piece_scale`).
+
+    Attributes:
+        scale: map units per piece unit.
+        map_keyframes: frame indices of the map's keyframes the fitted keyframes were posed against
+            (the first keyframe's included).
+        used: positions (into the piece's keyframes) of those fitted, 0 (the first) included.
+    """
+
+    scale: float
+    map_keyframes: list[int]
+    used: list[int]
+
+
+def fit_piece_scale(first: Relocalization, T_wc: np.ndarray, hits) -> ScaleFit | None:
+    """The scale of a piece of trajectory that starts at a relocalized frame, from its later
+    keyframes posed against the map.
+
+    A monocular piece's scale is its own: its first keyframe's depths give it to the map's units
+    only as well as the depths and the steps agree, and under a mostly rotating camera the steps
+    are weakly tied to the depths (the sparse frontend's piece after a jump to circle frame 20 of
+    the relocalization test held its seeded depths to 2 % with steps 1.57 times too long). The
+    piece's keyframes looked up among the map's keyframes (:meth:`KeyframeIndex.query`) give their
+    centres in the map's units. With the rotation that takes the piece's first keyframe to its
+    relocalized pose, the scale is the least-squares one of the piece's keyframe centres, as offsets
+    from the first's, onto those PnP centres' offsets from the first's relocalized centre:
+    ``s = sum(a . b) / sum(b . b)``.
+
+    Args:
+        first: the relocalization of the piece's first keyframe.
+        T_wc: (n, 4, 4) the piece's keyframes' camera-to-world poses in the piece's units and
+            frame, ``T_wc[0]`` the first keyframe's.
+        hits: n - 1 entries, the relocalization of keyframe 1..n-1 against the map (None: not posed).
+
+    Returns:
+        :class:`ScaleFit`, or None with fewer than :data:`MIN_SCALE_KEYFRAMES` keyframes posed or a
+        scale that is not finite and positive.
+    """
+    T_wc = np.asarray(T_wc, np.float64)
+    if len(hits) != len(T_wc) - 1:
+        raise ValueError(f"{len(hits)} relocalizations for {len(T_wc)} keyframes (one per keyframe after the first)")
+    R = first.T_wc[:3, :3] @ T_wc[0, :3, :3].T  # the piece's world -> the map's world
+    pairs = [(k, h) for k, h in enumerate(hits, start=1) if h is not None]
+    if len(pairs) + 1 < MIN_SCALE_KEYFRAMES:
+        return None
+    a = np.stack([h.T_wc[:3, 3] - first.T_wc[:3, 3] for _, h in pairs])  # (m, 3) map offsets
+    b = (T_wc[[k for k, _ in pairs], :3, 3] - T_wc[0, :3, 3]) @ R.T  # (m, 3) the piece's, rotated
+    s = float((a * b).sum() / max(float((b * b).sum()), 1e-300))
+    if not (np.isfinite(s) and s > 0):
+        return None
+    return ScaleFit(s, [int(first.keyframe)] + [int(h.keyframe) for _, h in pairs], [0] + [k for k, _ in pairs])

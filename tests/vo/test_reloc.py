@@ -21,7 +21,7 @@ import pytest
 
 from stvo.data.synthetic import SynthConfig, build
 from stvo.globalopt import sim3
-from stvo.vo.reloc import KeyframeIndex, KeyframeView
+from stvo.vo.reloc import MIN_SCALE_KEYFRAMES, KeyframeIndex, KeyframeView, Relocalization, fit_piece_scale
 from tests.globalopt.conftest import circle_poses
 
 REPO = Path(__file__).resolve().parents[2]
@@ -85,6 +85,32 @@ def test_index_poses_a_view_and_rejects_another_scene(jump_back):
     T1 = circle_poses(36, 0.5, 0.5 * (scene1.free_min + scene1.free_max))[:1]
     im1, _ = _render(other, T1)
     assert index.query(im1[0], K) is None
+
+
+def test_fit_piece_scale_recovers_a_similarity():
+    """fit_piece_scale on a piece that is the map's keyframes seen in another frame (rotated,
+    shifted) at 0.4 times their size: the scale 2.5 exactly, the fitted keyframes and their map
+    keyframes listed; unposed keyframes skipped; with fewer than MIN_SCALE_KEYFRAMES posed, None."""
+    rng = np.random.default_rng(0)
+    R_pw = cv2.Rodrigues(np.array([0.3, -0.2, 0.5]))[0]
+    n = 6
+    T_map = np.repeat(np.eye(4)[None], n, 0)
+    T_map[:, :3, :3] = [cv2.Rodrigues(rng.normal(size=3) * 0.2)[0] for _ in range(n)]
+    T_map[:, :3, 3] = rng.normal(size=(n, 3))
+    G = np.eye(4)  # the map's world -> the piece's world: rotation, shift, scale 0.4
+    G[:3, :3], G[:3, 3] = R_pw, [1.0, -2.0, 0.5]
+    T_piece = np.einsum("ij,njk->nik", G, T_map)
+    T_piece[:, :3, 3] = 0.4 * (T_piece[:, :3, 3] - G[:3, 3]) + G[:3, 3]
+    hit = lambda k: Relocalization(T_map[k], 100 + k, 50, 50, 1, np.zeros((0, 2)), np.zeros(0))  # noqa: E731
+    hits = [hit(k) for k in range(1, n)]
+    hits[2] = None
+    fit = fit_piece_scale(hit(0), T_piece, hits)
+    assert fit is not None and abs(fit.scale - 2.5) < 1e-9, fit
+    assert fit.used == [0, 1, 2, 4, 5] and fit.map_keyframes == [100, 101, 102, 104, 105]
+    few = [hit(1)] + [None] * (n - 2)
+    assert MIN_SCALE_KEYFRAMES == 3 and fit_piece_scale(hit(0), T_piece, few) is None
+    with pytest.raises(ValueError):
+        fit_piece_scale(hit(0), T_piece, hits[:-1])
 
 
 def _cli(*args) -> subprocess.CompletedProcess:
@@ -175,6 +201,11 @@ def test_second_loss_soon_after_a_relocalization(jump_back, tmp_path, frontend):
         assert m < N1 and abs(view_angle(T_gt[m]) - view_angle(T_gt[b])) < 20
         rot, trans = _relative_error(T[m], T[b], T_gt[m], T_gt[b], s)
         assert rot < 1.0 and trans < 0.03, (b, rot, trans)
+    # the third piece's scale against the first pass's over the same circle frames (20-35): within 15 %
+    # (measured: sparse 1.08, 1.57 with the seeded depths alone; stvo.vo.reloc.fit_piece_scale)
+    n3 = N1 + 3
+    ratio = _scale(T[n3:], T_gt[n3:]) / _scale(T[20:36], T_gt[20:36])
+    assert abs(ratio - 1.0) < 0.15, ratio
 
 
 def test_lost_again_unmatched_while_restarting_starts_a_new_segment(jump_back, tmp_path):

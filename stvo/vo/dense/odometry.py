@@ -21,7 +21,8 @@ stream, and then its poses and depths are moved by the one similarity that puts 
 at the relocalized pose, with the scale fitted to the map's poses: each of the window's other
 keyframes is looked up among the archived keyframes too, and the scale is the least-squares one
 of the window's keyframe centres (their offsets from the first, rotated by the relocalized pose)
-onto those PnP centres (with fewer than :data:`MIN_SCALE_KEYFRAMES` posed, the median ratio of the
+onto those PnP centres (:func:`stvo.vo.reloc.fit_piece_scale`, shared with the sparse frontend;
+with fewer than :data:`~stvo.vo.reloc.MIN_SCALE_KEYFRAMES` posed, the median ratio of the
 first keyframe's PnP inliers' depths to the window's; the VO's depth units differ from its pose
 units, by a third on the synthetic test): tracking resumes in the same map. The track
 refinement, run per piece, then moves each later piece as it moved the keyframe it was posed
@@ -62,7 +63,7 @@ from stvo.vo.dense.motion_filter import MotionFilter
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, SpilledTracks, Tracks
 from stvo.vo.matchers.base import Matcher
-from stvo.vo.reloc import KeyframeIndex, KeyframeView, Relocalization
+from stvo.vo.reloc import KeyframeIndex, KeyframeView, Relocalization, fit_piece_scale
 from stvo.vo.result import VOResult
 from stvo.vo.spill import SpillStore
 from stvo.vo.track_refine import refine_trajectory
@@ -95,10 +96,6 @@ def _poses_cw_to_T_wc(poses_cw: torch.Tensor) -> np.ndarray:
 ARCHIVE_KEEP_IN_RAM = 0
 # Depth ratios needed for the scale of a restarted window (stvo.globalopt.verify's bound for a scale).
 MIN_SCALE_SAMPLES = 8
-# Keyframes of a restarted window (its first included) posed against the map that its scale is
-# fitted to (_restart_scale): three, i.e. two offsets from the first, so that the scale does not
-# hang on one PnP step; with fewer, the first keyframe's depths give the scale.
-MIN_SCALE_KEYFRAMES = 3
 
 
 class VisualOdometry:
@@ -409,25 +406,14 @@ class VisualOdometry:
         archived keyframes (module docstring): with the rotation of its first keyframe's relocalized
         pose, the least-squares scale of the window's keyframe centres (their offsets from the first's,
         ``T_wc`` (n, 4, 4) in the window's units) onto the PnP centres; None with fewer than
-        :data:`MIN_SCALE_KEYFRAMES` keyframes posed."""
+        :data:`~stvo.vo.reloc.MIN_SCALE_KEYFRAMES` keyframes posed (:func:`~stvo.vo.reloc.fit_piece_scale`)."""
         index = self._archived_index()
-        R = hit.T_wc[:3, :3] @ T_wc[0][:3, :3].T  # the window's world -> the map's world
-        a, b, used, own = [], [], [hit.keyframe], []
-        for k in range(1, len(T_wc)):
-            h = index.query(self.window.images[k], self.K)
-            if h is not None:
-                a.append(h.T_wc[:3, 3] - hit.T_wc[:3, 3])
-                b.append(R @ (T_wc[k][:3, 3] - T_wc[0][:3, 3]))
-                used.append(h.keyframe)
-                own.append(self.window.frame_index[k])
-        if len(a) + 1 < MIN_SCALE_KEYFRAMES:
+        fit = fit_piece_scale(hit, T_wc, [index.query(self.window.images[k], self.K) for k in range(1, len(T_wc))])
+        if fit is None:
             return None
-        a, b = np.asarray(a), np.asarray(b)
-        s = float((a * b).sum() / max(float((b * b).sum()), 1e-300))
-        if not (math.isfinite(s) and s > 0):
-            return None
-        self._scale_fits[self.window.frame_index[0]] = (min(used), max(used), max(own))
-        return s
+        own = max(self.window.frame_index[k] for k in fit.used)
+        self._scale_fits[self.window.frame_index[0]] = (min(fit.map_keyframes), max(fit.map_keyframes), own)
+        return fit.scale
 
     def _restart_depth_scale(self, hit: Relocalization) -> float:
         """The map's units per restarted-window unit from its first keyframe's depths at the PnP

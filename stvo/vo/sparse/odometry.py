@@ -36,9 +36,12 @@ keyframe of a new piece at the relocalized pose, and the PnP inliers become its 
 world points, in the map's units) and new tracks (:meth:`~stvo.vo.klt.KLTTracker.add_tracks`), so
 the next frames are posed by PnP against them as against any mapped track. The piece's first
 window BAs hold its first keyframe and the step to the second, as after the initialisation, and
-each is followed by the similarity about that keyframe that gives the seeded points their median
-depth in it again: the new piece keeps the map's scale as its depths carry it, not as one PnP
-step does (:meth:`SparseOdometry._hold_seed_scale`). A lost
+each is followed by a similarity about that keyframe: until the piece fills a BA window, the one
+that gives the seeded points their median depth in it again; from then on (and at its final BA)
+the one :func:`~stvo.vo.reloc.fit_piece_scale` fits from its keyframes posed against the map, the
+dense frontend's restart scale: under a mostly rotating camera the steps are weakly tied to the
+depths, so depths held to 2 % still left steps 1.57 times too long
+(:meth:`SparseOdometry._hold_piece_scale`). A lost
 frame without a match, or before tracking started, is posed as any other (a cut for the global
 optimization). A second loss soon after is relocalized the same way (the new piece's keyframes
 are in the index).
@@ -73,7 +76,7 @@ from stvo.geom.pinhole import backproject_pixels, transform_points
 from stvo.vo.checks import check_frame, check_intrinsics
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo.vo.klt import KLTTracker, NoTracks
-from stvo.vo.reloc import KeyframeIndex, KeyframeView, Relocalization
+from stvo.vo.reloc import KeyframeIndex, KeyframeView, Relocalization, fit_piece_scale
 from stvo.vo.result import VOResult
 from stvo.vo.sparse.point_map import (PointMap, SparseKeyframe, bundle_adjust, keyframe_depth, sorted_observations,
                                       triangulate_newest)
@@ -187,8 +190,12 @@ class SparseOdometry:
         self.reloc_index: KeyframeIndex | None = None
         self.relocalizations: list[dict] = []
         self._piece_first: int | None = None
-        # a relocalized piece's seeded points: (ids (S,), depth (S,) in its first keyframe, map units)
+        # a relocalized piece's seeded points: (ids (S,), depth (S,) in its first keyframe, map units),
+        # its first keyframe's relocalization, and its later keyframes' poses against the map
+        # (frame -> Relocalization or None; each looked up once: _hold_piece_scale)
         self._seed: tuple[np.ndarray, np.ndarray] | None = None
+        self._piece_reloc: Relocalization | None = None
+        self._piece_hits: dict[int, Relocalization | None] = {}
 
     # -- bookkeeping -------------------------------------------------------------------------------
     @property
@@ -446,22 +453,26 @@ class SparseOdometry:
         """The oldest live keyframe is the first of the current piece (nothing of it archived yet)."""
         return bool(self.keyframes) and self.keyframes[0].frame_index == self._piece_first
 
-    def _hold_seed_scale(self) -> None:
+    def _hold_piece_scale(self, final: bool = False) -> None:
         """A relocalized piece's scale (module docstring): after a BA whose window starts at the
         piece's first keyframe, the window, its points and its ordinary frames are scaled about that
-        keyframe's centre so that the seeded points keep their median depth there (a similarity:
-        the reprojections do not change)."""
+        keyframe's centre (a similarity: the reprojections do not change). Once the piece fills a
+        BA window (``window + n_fixed`` keyframes) or at the ``final`` BA, by the scale
+        :func:`~stvo.vo.reloc.fit_piece_scale` fits from those keyframes posed against the map (as the
+        dense frontend's over its initialised window; over fewer, the centres' offsets are a few PnP
+        errors long: fitted from the third keyframe on, the jump-to-frame-24 piece of the
+        relocalization test went from 0.95 to 2.2 times its first pass's scale); before, or with
+        fewer than :data:`~stvo.vo.reloc.MIN_SCALE_KEYFRAMES` posed, the one that gives the seeded
+        points their median depth there again."""
         if self._seed is None or not self._at_piece_start():
             return
-        ids, depth = self._seed
-        has, idx = self.pmap.find(ids)
-        T0 = self.keyframes[0].T_cw
-        z = self.pmap.X[idx[has]] @ T0[2, :3] + T0[2, 3]
-        d = depth[has]
-        ok = z > 0
-        if ok.sum() < MIN_SCALE_SAMPLES:
+        full = final or len(self.keyframes) >= self.sp.window + self.sp.n_fixed
+        s = self._fitted_piece_scale() if full else None
+        if s is None:
+            s = self._seed_depth_scale()
+        if s is None:
             return
-        s = float(np.median(d[ok] / z[ok]))
+        T0 = self.keyframes[0].T_cw
         C0 = _inv(T0)[:3, 3]
         self.pmap.X = C0 + s * (self.pmap.X - C0)
 
@@ -480,15 +491,51 @@ class SparseOdometry:
                 rel[:3, 3] *= s
                 self.anchor[j] = (ref, rel)
 
-    def _relocalize(self, image: np.ndarray) -> Relocalization | None:
-        """Look ``image`` up among the archived keyframes (indexed once each, with the depth maps
-        stored when they were archived) and the live ones (depth maps from the current map)."""
+    def _seed_depth_scale(self) -> float | None:
+        """The scale that gives the seeded points their median depth in the piece's first keyframe
+        again; None with fewer than :data:`MIN_SCALE_SAMPLES` of them mapped in front of it."""
+        ids, depth = self._seed
+        has, idx = self.pmap.find(ids)
+        T0 = self.keyframes[0].T_cw
+        z = self.pmap.X[idx[has]] @ T0[2, :3] + T0[2, 3]
+        d = depth[has]
+        ok = z > 0
+        if ok.sum() < MIN_SCALE_SAMPLES:
+            return None
+        return float(np.median(d[ok] / z[ok]))
+
+    def _fitted_piece_scale(self) -> float | None:
+        """:func:`~stvo.vo.reloc.fit_piece_scale` over the piece's first ``window + n_fixed`` live
+        keyframes (each keyframe after the first looked up among the archived keyframes once: all of
+        them are before the piece while its first keyframe is live)."""
+        kfs = self.keyframes[:self.sp.window + self.sp.n_fixed]
+        if self._piece_reloc is None or len(kfs) < 2:
+            return None
+        t = time.perf_counter()
+        index = self._archived_index()
+        for kf in kfs[1:]:
+            if kf.frame_index not in self._piece_hits:
+                self._piece_hits[kf.frame_index] = index.query(self.kf_store.get(kf.frame_index)["image"], self.K)
+        self.seconds["relocalize"] += time.perf_counter() - t
+        fit = fit_piece_scale(self._piece_reloc, np.stack([_inv(kf.T_cw) for kf in kfs]),
+                              [self._piece_hits[kf.frame_index] for kf in kfs[1:]])
+        return None if fit is None else fit.scale
+
+    def _archived_index(self) -> KeyframeIndex:
+        """The index of the archived keyframes (built at the first lost frame; each added once, with
+        the depth map stored when it was archived)."""
         if self.reloc_index is None:
             self.reloc_index = KeyframeIndex()
         index = self.reloc_index
         for j, T_cw in self.archived[len(index):]:
             a = self.kf_store.get(j)
             index.add(KeyframeView(j, a["image"], a["disps_up"], a["confidence"], _inv(T_cw), self.K))
+        return index
+
+    def _relocalize(self, image: np.ndarray) -> Relocalization | None:
+        """Look ``image`` up among the archived keyframes (indexed once each, with the depth maps
+        stored when they were archived) and the live ones (depth maps from the current map)."""
+        index = self._archived_index()
         live = []
         for kf in self.keyframes:
             a = self._with_depth(kf)
@@ -527,6 +574,7 @@ class SparseOdometry:
         self._kf_tracked = len(new)
         self._piece_first = k
         self._seed = (new, np.asarray(hit.depth, np.float64).copy())
+        self._piece_reloc, self._piece_hits = hit, {}
         self.pnp_inliers[k] = int(hit.inliers)
         self.relocalizations.append(hit.record(k, self.source_index[k]))
 
@@ -554,7 +602,7 @@ class SparseOdometry:
                              hold_scale=early)
         self._count_ba(info, kf.frame_index)
         if early:
-            self._hold_seed_scale()
+            self._hold_piece_scale()
         self._last[-1] = kf.T_cw
         self._kf_tracked = int(self.pmap.find(kf.ids)[0].sum())
         if len(self.keyframes) > self._span:
@@ -569,7 +617,7 @@ class SparseOdometry:
                                  hold_scale=start)
             self._count_ba(info, None)
             if start:
-                self._hold_seed_scale()
+                self._hold_piece_scale(final=True)
 
     def _count_ba(self, info: dict, frame: int | None) -> None:
         self.n_ba += 1
