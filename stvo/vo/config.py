@@ -120,19 +120,20 @@ class STVOMatcherConfig:
     # and fp32 elsewhere. Measured on an AVX512-BF16 CPU, one thread, 24 edges at 15x20: one update
     # 0.36 s fp32, 0.18 s bf16 + channels-last (docs/training.md). Project choice.
     precision: str = "auto"
-    # Where a new edge's first update looks up the correlation: "none" is DROID's (at the flow the
-    # current poses and depths induce; a new keyframe starts at the previous pose, so a large
-    # motion lies outside the lookup's reach); "dis" starts it at the edge's classical DIS flow
-    # (the dis matcher's targets, tracked from the last keyframe), so the network refines that flow
-    # within its correlation radius: RAFT's warm start (Teed & Deng, ECCV 2020, sec. 3.3, the
-    # previous flow as the next one's initialisation). Cells where DIS has no reliable pixel (weight
-    # 0) keep the induced flow. Measured on the real validation frames (docs/training.md): better on
-    # the Kinect clip (level with dis), worse on TartanAir P000 and KITTI 06; off by default.
-    warm_start: str = "none"
-    # How many of a new edge's updates start at its DIS flow (warm_start="dis"); later ones start
-    # at the induced flow (DROID). One: RAFT warm-starts its first iteration only. Every update (a
-    # value above max_age) measured best on the real validation frames (docs/training.md).
-    warm_updates: int = 1
+    # Where an edge's updates look up the correlation: "none" is DROID's (at the flow the current
+    # poses and depths induce; a new keyframe starts at the previous pose, so a large motion lies
+    # outside the lookup's reach); "dis" starts them at the edge's classical DIS flow (the dis
+    # matcher's targets, tracked from the last keyframe), so the network revises that flow within
+    # its correlation radius: RAFT's warm start (Teed & Deng, ECCV 2020, sec. 3.3, the previous
+    # flow as the next one's initialisation). Cells where DIS has no reliable pixel (weight 0) keep
+    # the induced flow. "auto": "dis" for weights trained on warm clips (their training config's
+    # data.warm_prob > 0), "none" for the others, so that a network runs from the start state it
+    # was trained from (docs/training.md). Project choice.
+    warm_start: str = "auto"
+    # How many of an edge's updates start at its DIS flow (warm_start="dis"); later ones start at
+    # the induced flow (DROID). 0: every update, as the warm training clips do (measured best on the
+    # real validation frames, docs/training.md); 1: RAFT warm-starts its first iteration only.
+    warm_updates: int = 0
     # With warm_start="dis", the frontend also takes the dis matcher's schedule (consecutive edges
     # first at the initialisation, so that the longer edges' DIS search starts at the flow their
     # first estimate induces; a motion-only pre-alignment of each new keyframe on the edge from the
@@ -242,10 +243,10 @@ class VOConfig(DenseConfig):
             raise InputError(f"config: stvo.precision must be auto|bf16|fp32, got '{self.stvo.precision}'")
         if self.stvo.motion_dis_preset not in ("ultrafast", "fast", "medium"):
             raise InputError(f"config: stvo.motion_dis_preset must be ultrafast|fast|medium, got '{self.stvo.motion_dis_preset}'")
-        if self.stvo.warm_start not in ("none", "dis"):
-            raise InputError(f"config: stvo.warm_start must be none|dis, got '{self.stvo.warm_start}'")
-        if int(self.stvo.warm_updates) != self.stvo.warm_updates or self.stvo.warm_updates < 1:
-            raise InputError(f"config: stvo.warm_updates must be an integer >= 1, got {self.stvo.warm_updates}")
+        if self.stvo.warm_start not in ("none", "dis", "auto"):
+            raise InputError(f"config: stvo.warm_start must be none|dis|auto, got '{self.stvo.warm_start}'")
+        if int(self.stvo.warm_updates) != self.stvo.warm_updates or self.stvo.warm_updates < 0:
+            raise InputError(f"config: stvo.warm_updates must be an integer >= 0 (0: every update), got {self.stvo.warm_updates}")
         return self
 
     def to_dict(self) -> dict[str, Any]:

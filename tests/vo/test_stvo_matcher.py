@@ -183,7 +183,7 @@ def test_warm_start_begins_at_the_dis_flow():
 
     dx, dy = 12, 4
     ref, new = _shifted_pair(dx, dy)
-    m = _warm_matcher()
+    m = _warm_matcher(warm_updates=1)
     data = [m.prepare(ref, 0), m.prepare(new, 1)]
     ii, jj = torch.tensor([0]), torch.tensor([1])
     state = m.init_edges(data, ii, jj)
@@ -234,7 +234,40 @@ def test_warm_start_keeps_the_keyframe_choice_and_takes_the_dis_schedule():
     with pytest.raises(InputError, match="warm_start"):
         preset("default", stvo__warm_start="raft")
     with pytest.raises(InputError, match="warm_updates"):
-        preset("default", stvo__warm_updates=0)
+        preset("default", stvo__warm_updates=-1)
+
+
+def test_warm_start_every_update_and_auto(tmp_path):
+    """``warm_updates=0`` keeps every update of an edge warm; ``warm_start="auto"`` starts weights
+    trained on warm clips (training config ``data.warm_prob`` > 0) at the DIS flow and the others,
+    or a model passed in, at DROID's state."""
+    from stvo.geom.projective import coords_grid
+    from stvo.net.checkpoint import save_checkpoint
+
+    ref, new = _shifted_pair(12, 4)
+    m = _warm_matcher()  # warm_updates default 0: every update
+    data = [m.prepare(ref, 0), m.prepare(new, 1)]
+    ii, jj = torch.tensor([0]), torch.tensor([1])
+    state = m.init_edges(data, ii, jj)
+    coords1 = coords_grid(12, 16)[None].clone()
+    for _ in range(30):  # more than an edge's life (max_age 25)
+        out = m.step(state, data, ii, jj, coords1, torch.ones(1, 12, 16), temporal=False)
+        state = out.state
+    start, _ = m.start_coords(state, coords1, coords1)
+    ok = state["warm_ok"]
+    assert ok.any() and torch.equal(start[ok], state["warm_target"][ok])
+
+    model = m.model
+    paths = {}
+    for name, wp in (("warm", 0.8), ("droid", 0.0)):
+        paths[name] = tmp_path / f"{name}.pth"
+        save_checkpoint(paths[name], model, extra={"train": {"config": {"data": {"warm_prob": wp}}}})
+    auto = lambda **kw: STVOMatcher(STVOMatcherConfig(precision="fp32", **kw))
+    assert auto(weights=str(paths["warm"])).warm_start == "dis"
+    assert auto(weights=str(paths["warm"]))._warm is not None
+    assert auto(weights=str(paths["droid"])).warm_start == "none"
+    assert auto(weights=str(paths["warm"]), warm_start="none")._warm is None
+    assert STVOMatcher(STVOMatcherConfig(precision="fp32"), model=model).warm_start == "none"
 
 
 def test_warm_started_stvo_matcher_poses_every_frame():

@@ -44,6 +44,7 @@ _CORR_KEY = "corr"
 # Edge-state keys of the warm start (STVOMatcherConfig.warm_start): the DIS targets (E, h, w, 2),
 # the cells where DIS had a reliable pixel (E, h, w) and the warm-started updates left (E,).
 _WARM_TARGET, _WARM_OK, _WARM_LEFT = "warm_target", "warm_ok", "warm_left"
+WARM_EVERY_UPDATE = 1 << 40  # warm_updates=0: a count no edge's life (max_age updates) reaches
 # Frame-data key of the per-cell texture energy the DIS edge weights need (computed once per frame).
 _DIS_TEX = "dis_tex"
 
@@ -140,7 +141,8 @@ class STVOMatcher(Matcher):
         # it also tracks the motion filter's flow (the same tracked DIS flow as TrackedDISMotion),
         # so a keyframe's flow from the previous one is kept for that edge
         self._warm = None
-        if self.cfg.warm_start == "dis":
+        self.warm_start = self._resolve_warm_start()
+        if self.warm_start == "dis":
             from stvo.vo.matchers.dis import DISMatcher
 
             self._warm = DISMatcher(DISConfig(preset=self.cfg.motion_dis_preset), device=self.device)
@@ -149,6 +151,20 @@ class STVOMatcher(Matcher):
                 self.schedule = FrontendSchedule(init_consecutive_first=DISMatcher.schedule.init_consecutive_first,
                                                  prealign_iters=DISMatcher.schedule.prealign_iters)
         self.n_prior_keyframes = 0  # keyframes whose SAM depth came from depth_prior
+
+    def _resolve_warm_start(self) -> str:
+        """``"dis"`` or ``"none"``: the configured warm start, or for ``"auto"`` the start state the
+        weights were trained from (``"dis"`` when their training config has ``data.warm_prob`` > 0;
+        weights passed as a model or randomly initialised: ``"none"``)."""
+        if self.cfg.warm_start != "auto":
+            return self.cfg.warm_start
+        if self.weights_path is None:
+            return "none"
+        from stvo.net.checkpoint import read_checkpoint_extra
+
+        train = read_checkpoint_extra(self.weights_path).get("train") or {}
+        data = (train.get("config") or {}).get("data") or {}
+        return "dis" if float(data.get("warm_prob") or 0.0) > 0 else "none"
 
     def _autocast(self):
         """bfloat16 autocast of the network's convolutions (``precision``), else a no-op context."""
@@ -275,7 +291,8 @@ class STVOMatcher(Matcher):
             # the cells with any DIS weight (the stricter DISConfig.min_confidence of the dis matcher's
             # robust scale measured worse on the real validation frames: docs/training.md)
             state[_WARM_OK] = ds["base_weight"].to(self.device).amax(dim=-1) > 0
-            state[_WARM_LEFT] = torch.full((len(ii),), int(self.cfg.warm_updates), dtype=torch.long, device=self.device)
+            left = int(self.cfg.warm_updates) or WARM_EVERY_UPDATE
+            state[_WARM_LEFT] = torch.full((len(ii),), left, dtype=torch.long, device=self.device)
         return state
 
     def _dis_data(self, data: FrameData) -> FrameData:
