@@ -25,6 +25,20 @@ is lost only when neither the corner tracks nor the dense flow chain it to the p
 into another scene defeats both: nothing there is consistent both ways and with one epipolar
 geometry). The flow is computed only for frames the corner tracks call lost.
 
+Neither measure proves that its matches are right: beyond their reach (a gap of tens of pixels
+over a self-similar texture) LK and the flow lock onto wrong places that pass both checks, moving
+coherently (the relocalization test's room, a 21 degree gap: 45 of 283 corners verified, every one
+wrong, 12.6 px median motion against 47 px true; the flow's 95 as wrong), and the sparse
+frontend's tracks, LK too, give its PnP a confident wrong step there (152 inliers, 14.6 degrees
+off). So a frame that comes out ``weak`` is checked by a third measure that has no reach limit:
+SIFT matches between the two frames (:func:`stvo.globalopt.features.extract` /
+:func:`~stvo.globalopt.features.match`, the relocalization's), verified by their own fundamental
+matrix. Each verified corner with verified SIFT matches near it (within ``feature_radius`` of the
+analysis frame's longer side) agrees when its motion is within ``feature_motion_tol`` of theirs
+(the nearest's); when fewer than half of the corners so checked agree, the corners were false
+locks and the frame is ``lost``. With too few SIFT matches or corners near them it stays
+``weak`` (the check cannot tell).
+
 States (thresholds: :class:`QualityConfig`): ``lost`` when fewer than ``min_inliers`` corners or
 less than ``lost_overlap`` of them are verified, ``weak`` when less than ``weak_overlap`` are, ``ok``
 otherwise. The first frame is ``ok`` (nothing to chain to).
@@ -42,6 +56,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from stvo.globalopt.config import GlobalOptConfig
 from stvo.vo.klt import CORNER_QUALITY, CORNER_SPACING, MAX_FB_ERROR_PX, track_forward_backward
 
 STATES = ("ok", "weak", "lost")
@@ -71,6 +86,18 @@ class QualityConfig:
     # The dense flow asked before a frame is called lost (module docstring): OpenCV DIS preset, the
     # dis matcher's (stvo.vo.config.DISConfig.preset: its most accurate); "" never asks it.
     flow_preset: str = "medium"
+    # The SIFT check of a weak frame (module docstring); False never asks it. Its SIFT keypoints and
+    # ratio test are the relocalization's (GlobalOptConfig.max_features, .ratio).
+    feature_check: bool = True
+    # SIFT matches near a corner (fraction of the analysis frame's longer side: 64 px at 320; SIFT
+    # keeps about a hundred keypoints at 160x120, so a tenth of the side left fewer than min_inliers
+    # corners with one near them on the relocalization test) and the motion difference that still
+    # agrees (fraction of the longer side: 9.6 px at 320, three times the 3 % parallax of the sparse
+    # frontend's keyframe rule; a false lock is off by the part of the motion its tracker could not
+    # reach, tens of pixels). Both the SIFT matches verified and the corners checked must number
+    # min_inliers at least, else the check cannot tell.
+    feature_radius: float = 0.2
+    feature_motion_tol: float = 0.03
 
 
 class TrackingQuality:
@@ -108,30 +135,36 @@ class TrackingQuality:
         pts = cv2.goodFeaturesToTrack(grey, self.cfg.max_corners, CORNER_QUALITY, spacing)
         return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 
-    def _epipolar(self, a: np.ndarray, b: np.ndarray) -> int:
-        """Matches ``a -> b`` (each ``(M, 2)``) consistent with one fundamental matrix (RANSAC)."""
+    def _epipolar(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Matches ``a -> b`` (each ``(M, 2)``) consistent with one fundamental matrix (RANSAC): the
+        ``(P, 2)`` pairs kept."""
         if len(a) < 8:  # the 8-point minimum of a fundamental matrix
-            return 0
+            return a[:0], b[:0]
         _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.cfg.ransac_px, self.cfg.ransac_confidence)
-        return 0 if mask is None else int(mask.sum())
+        if mask is None:
+            return a[:0], b[:0]
+        keep = mask.ravel().astype(bool)
+        return a[keep], b[keep]
 
-    def _verified(self, grey: np.ndarray) -> int:
-        """Corners of the previous frame found again in ``grey``, consistent with one fundamental matrix."""
+    def _verified(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Corners of the previous frame found again in ``grey``, consistent with one fundamental
+        matrix: ``(P, 2)`` positions in the previous frame and in ``grey``."""
         p0 = self._corners
         if p0 is None or len(p0) == 0:
-            return 0
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
         fwd, ok = track_forward_backward(self._prev, grey, p0)
         return self._epipolar(p0[ok], fwd[ok])
 
-    def _flow_verified(self, grey: np.ndarray) -> int:
+    def _flow_verified(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The previous frame's corners followed by dense flow into ``grey`` (module docstring):
         forward-backward within :data:`~stvo.vo.klt.MAX_FB_ERROR_PX`, inside the frame, then
-        consistent with one fundamental matrix."""
+        consistent with one fundamental matrix: ``(P, 2)`` positions in the previous frame and in
+        ``grey``."""
         from stvo.vo.matchers.dis_motion import DIS_PRESETS
 
         p0 = self._corners
         if p0 is None or len(p0) == 0:
-            return 0
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
         if self._dis is None:
             if self.cfg.flow_preset not in DIS_PRESETS:
                 raise ValueError(f"unknown DIS preset {self.cfg.flow_preset!r}; one of {sorted(DIS_PRESETS)}")
@@ -147,6 +180,30 @@ class TrackingQuality:
         ok &= np.linalg.norm(p1 + back - p0, axis=1) < MAX_FB_ERROR_PX
         return self._epipolar(p0[ok], p1[ok])
 
+    def _false_locks(self, grey: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[int, int] | None:
+        """The SIFT check of verified corner matches ``a -> b`` (each ``(P, 2)``, previous frame ->
+        ``grey``; module docstring): ``(agreeing, checked)`` corners, or None when it cannot tell."""
+        from stvo.globalopt.features import extract, match
+
+        g = GlobalOptConfig()
+        none = np.zeros(grey.shape, np.float32)
+        fa = extract(self._prev, none, none, g.max_features)
+        fb = extract(grey, none, none, g.max_features)
+        m = match(fa, fb, g.ratio)
+        if len(m) < self.cfg.min_inliers:
+            return None
+        sa, sb = self._epipolar(fa.uv[m[:, 0]].astype(np.float32), fb.uv[m[:, 1]].astype(np.float32))
+        if len(sa) < self.cfg.min_inliers:
+            return None
+        side = float(max(grey.shape))
+        d2 = ((a[:, None, :] - sa[None, :, :]) ** 2).sum(-1)  # (P, S) squared distances in the previous frame
+        near = d2.min(1) <= (self.cfg.feature_radius * side) ** 2
+        if near.sum() < self.cfg.min_inliers:
+            return None
+        j = d2.argmin(1)[near]
+        diff = np.linalg.norm((b[near] - a[near]) - (sb[j] - sa[j]), axis=1)
+        return int((diff <= self.cfg.feature_motion_tol * side).sum()), int(near.sum())
+
     def _state(self, n: int, overlap: float) -> str:
         cfg = self.cfg
         if n < cfg.min_inliers or overlap < cfg.lost_overlap:
@@ -160,18 +217,26 @@ class TrackingQuality:
             state, overlap, n, why = "ok", 1.0, 0, ""
         else:
             n_prev = len(self._corners)
-            n = self._verified(grey)
+            a, b = self._verified(grey)
+            n = len(a)
             overlap = n / n_prev if n_prev else 0.0
             state = self._state(n, overlap)
             why = "" if state == "ok" else f"{n} of {n_prev} corners of the previous frame verified"
             if state == "lost" and self.cfg.flow_preset:  # the second measure (module docstring)
-                n_flow = self._flow_verified(grey)
+                fa, fb = self._flow_verified(grey)
+                n_flow = len(fa)
                 overlap_flow = n_flow / n_prev if n_prev else 0.0
                 state_flow = self._state(n_flow, overlap_flow)
                 if state_flow != "lost":
-                    state, n, overlap = state_flow, n_flow, overlap_flow
+                    state, n, overlap, a, b = state_flow, n_flow, overlap_flow, fa, fb
                     why = "" if state == "ok" else (f"{n_flow} of {n_prev} corners of the previous frame verified by "
                                                     "dense flow (corner tracks lost)")
+            if state == "weak" and self.cfg.feature_check:  # the third measure (module docstring)
+                check = self._false_locks(grey, a, b)
+                if check is not None and 2 * check[0] < check[1]:
+                    state = "lost"
+                    why += (f"; only {check[0]} of {check[1]} of them move as the SIFT matches near them do "
+                            "(false locks)")
         self._prev, self._corners = grey, self._detect(grey)
         self.states.append(state)
         self.overlap.append(float(overlap))

@@ -234,3 +234,58 @@ def test_lost_again_unmatched_while_restarting_starts_a_new_segment(jump_back, t
     # the new segment: its relative motion over its 16 frames (45 degrees on the other circle)
     rot, _ = _relative_error(T[N1 + 3], T[-1], T_gt[N1 + 3], T_gt[-1], 1.0)
     assert rot < 5.0, rot
+
+
+def test_false_corner_locks_across_a_gap_are_lost(jump_back):
+    """TrackingQuality across a 21 degree gap (circle frames 3-5, then 12): LK and the forward-backward
+    and epipolar checks keep about 45 of the previous frame's corners, every one locked onto a wrong
+    place (their median motion under a third of the true one, from the ground-truth depth), so by
+    the corners alone the frame is weak; the SIFT matches move as the true motion does, the corners
+    do not, so the monitor calls it lost; the ordinary 3 degree steps stay ok."""
+    from stvo.vo.quality import QualityConfig, TrackingQuality
+
+    _, _, K, _, circle = jump_back
+    scene, renderer, _, _ = build(SynthConfig(height=H, width=W, seed=0))
+    images, depths = _render(renderer, circle[[3, 4, 5, 12]])
+    q, unchecked = TrackingQuality(), TrackingQuality(QualityConfig(feature_check=False))
+    for im in images:
+        q.push(im)
+        unchecked.push(im)
+    assert q.states == ["ok", "ok", "ok", "lost"], q.reasons
+    assert "false locks" in q.reasons[3]
+    assert unchecked.states == ["ok", "ok", "ok", "weak"] and unchecked.inliers[3] >= 15
+    # the corners LK verified there, against the ground truth's motion
+    probe = TrackingQuality()
+    probe.push(images[2])
+    a, b = probe._verified(probe._grey(images[3]))
+    fx, fy, cx, cy = K
+    z = depths[2][np.rint(a[:, 1]).astype(int), np.rint(a[:, 0]).astype(int)]
+    X = np.stack([(a[:, 0] - cx) / fx * z, (a[:, 1] - cy) / fy * z, z], 1)
+    T = np.linalg.inv(circle[12]) @ circle[5]
+    Y = X @ T[:3, :3].T + T[:3, 3]
+    true = np.stack([fx * Y[:, 0] / Y[:, 2] + cx, fy * Y[:, 1] / Y[:, 2] + cy], 1)
+    assert len(a) >= 15 and np.all(np.linalg.norm(b - true, axis=1) > 3.0)
+    assert np.median(np.linalg.norm(b - a, axis=1)) < np.median(np.linalg.norm(true - a, axis=1)) / 3
+
+
+def test_a_gap_soon_after_a_relocalization_is_relocalized_too(tmp_path, jump_back):
+    """Sparse frontend, circle frames 0-39, 3-5, then 12-27: the 21 degree gap three frames into the
+    relocalized piece, which the corner tracks cross with a confident wrong step (152 PnP inliers,
+    14.6 degrees off, measured without the monitor's SIFT check; 12 degrees off five frames on), is
+    lost and relocalized against the keyframe at its place; the step across it and the frames after
+    it follow the ground truth (measured: 0.4 degrees / 1.8 cm across; from that keyframe 0.2 degrees
+    / 1.1 cm five frames on, 0.5 degrees / 4.5 cm at the last frame)."""
+    _, _, K, _, circle = jump_back
+    scene, renderer, _, _ = build(SynthConfig(height=H, width=W, seed=0))
+    T_gt = np.concatenate([circle[:N1], circle[BACK:BACK + 3], circle[12:28]])
+    images, _ = _render(renderer, T_gt)
+    res, info, T = _run(images, K, tmp_path, "sparse")
+    rel = info["online_relocalizations"]
+    assert [r["frame"] for r in rel] == [N1, N1 + 3], rel
+    s = _scale(T[:N1], T_gt[:N1])
+    rot, trans = _relative_error(T[N1 + 2], T[N1 + 3], T_gt[N1 + 2], T_gt[N1 + 3], s)
+    assert rot < 1.0 and trans < 0.03, (rot, trans)
+    m = rel[1]["keyframe"]
+    for b in (N1 + 8, len(T) - 1):
+        rot, trans = _relative_error(T[m], T[b], T_gt[m], T_gt[b], s)
+        assert rot < 1.5 and trans < 0.08, (b, rot, trans)
