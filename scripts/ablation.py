@@ -127,7 +127,7 @@ def weights_path(row: Row, args) -> Path:
 def derive_weights(row: Row, args) -> dict:
     """Write the ``--from-weights`` checkpoint of a row: the STVO weights loaded into the network
     with the row's modules (a module left out drops its parameters); ``{"what": ...}``."""
-    from stvo.net.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+    from stvo.net.checkpoint import load_checkpoint, read_checkpoint, read_checkpoint_extra, save_checkpoint
     from stvo.net.stvonet import STVOConfig
 
     mods = FROM_WEIGHTS_MODULES[row.key]
@@ -143,8 +143,12 @@ def derive_weights(row: Row, args) -> dict:
     out = weights_path(row, args)
     out.parent.mkdir(parents=True, exist_ok=True)
     left = [m for m, on in (("SAM", mods[1]), ("TPM", mods[0])) if not on]
+    # the source's training record goes along: the VO starts each row from the state the weights
+    # were trained from (stvo.warm_start auto reads it)
+    train = read_checkpoint_extra(args.from_weights).get("train")
     save_checkpoint(out, model, extra={"derived_from": str(args.from_weights), "left_out": left,
-                                       "dropped_parameters": len(report.unexpected)})
+                                       "dropped_parameters": len(report.unexpected),
+                                       **({"train": train} if train is not None else {})})
     return {"what": f"{args.from_weights}" + (f" with the {' and '.join(left)} left out" if left else " as it is"),
             "weights": str(out), "source": str(args.from_weights)}
 

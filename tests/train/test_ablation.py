@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from stvo.net.checkpoint import load_checkpoint, save_checkpoint
+from stvo.net.checkpoint import read_checkpoint_extra, load_checkpoint, save_checkpoint
 from stvo.net.stvonet import STVOConfig, STVONet
 
 REPO = Path(__file__).resolve().parents[2]
@@ -74,7 +74,8 @@ def test_from_weights_rows_switch_modules_off(tiny_scene, tmp_path):
     module left out, evaluated on the trainer's real validation clips."""
     torch.manual_seed(5)
     stvo = STVONet(STVOConfig(tpm=True, sam=True))
-    save_checkpoint(tmp_path / "stvo.pth", stvo)
+    train = {"step": 7, "config": {"data": {"warm_prob": 0.8}}}  # trained from warm states
+    save_checkpoint(tmp_path / "stvo.pth", stvo, extra={"train": train})
     base, _ = load_checkpoint(tmp_path / "stvo.pth", config=STVOConfig.droid_vo())  # the STVO file's DROID part
     save_checkpoint(tmp_path / "base.pth", base)
     real = [{"name": "tiny", "kind": "tartanair", "path": tiny_scene.name, "val": [0, 24]}]
@@ -99,6 +100,8 @@ def test_from_weights_rows_switch_modules_off(tiny_scene, tmp_path):
         own = net.state_dict()
         assert own and all(torch.equal(v, ref[k]) for k, v in own.items())  # every kept parameter the STVO file's
         assert any(k.startswith("sam.") for k in ref) and (sam or not any(k.startswith("sam.") for k in own))
+        # the training record goes along, so the VO starts the row as the weights were trained (warm_start auto)
+        assert read_checkpoint_extra(rows[key]["weights"])["train"] == train
     # a fresh TPM / SAM leaves DROID-VO's update unchanged: every row sees the same real clip alike
     epe = [rows[k]["val"]["real_flow_epe"] for k in rows]
     assert rows["stvo"]["val"]["real_clips"] == 1 and all(e == pytest.approx(epe[0], rel=1e-4) for e in epe)
