@@ -28,20 +28,14 @@ import numpy as np
 from stvo.globalopt.config import GlobalOptConfig
 from stvo.globalopt.features import parallel_map
 from stvo.globalopt.verify import pnp_ransac
+# Pyramidal Lucas-Kanade, its forward-backward check and the anchored re-alignment take the VO's
+# corner-track values (stvo.vo.klt: OpenCV's default 21x21 window, 3 pyramid levels, 30 iterations
+# or 0.01 px; forward-backward within 0.5 px, Kalal et al. ICPR 2010; re-alignment against the
+# keyframe's own patch on the base level and one more), here in px at the BA size.
+from stvo.vo.klt import ANCHOR_LK_LEVELS, LK_EPS, LK_ITERATIONS, LK_LEVELS, LK_WINDOW, MAX_FB_ERROR_PX
 
-# Pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK): OpenCV's default 21x21 window and 3 pyramid
-# levels, 30 iterations or 0.01 px (the values of the VO's corner tracks, stvo.vo.klt).
-LK_WINDOW = 21
-LK_LEVELS = 3
-LK_ITERATIONS = 30
-LK_EPS = 0.01
-# Forward-backward check (Kalal et al., ICPR 2010): a point tracked into the next frame and back
-# must return within this (px at the BA size; the VO's corner tracks use the same bound).
-MAX_FB_ERROR_PX = 0.5
-# Anchored re-alignment (stvo.vo.klt): each chained place aligned again against the keyframe's own
-# patch, which starts within a pixel or two of the answer: the base level and one more; a place it
-# moves by more than this (px; the VO's anchor_max_shift) has changed appearance, and its chain ends.
-ANCHOR_LK_LEVELS = 1
+# A re-aligned place that moves by more than this (px; the VO's anchor_max_shift) has changed
+# appearance, and its chain ends.
 MAX_ANCHOR_SHIFT_PX = 1.0
 
 
