@@ -15,8 +15,8 @@ Per-kind run settings (the same for every matcher):
 Usage::
 
     OMP_NUM_THREADS=1 .venv/bin/python scripts/eval_real_val.py --config configs/train/real.yaml \\
-        --weights old=checkpoints/stvo.pth --weights new=/work/train_runs/real/checkpoints/weights.pth \\
-        --out /work/train_runs/eval
+        --weights old=checkpoints/stvo.pth --weights new=runs/train_real_warm/checkpoints/weights.pth \\
+        --out runs/eval_real_val
 """
 from __future__ import annotations
 

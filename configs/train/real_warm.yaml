@@ -11,7 +11,7 @@ data:
   synthetic_size: [120, 160]
   val_scenes: 2
   val_clips: 4
-  cache_dir: /work/train_runs/cache
+  cache_dir: outputs/train_cache
   image_size: [120, 160]    # DROID: 384x512; the evaluation's 160x120 working size (1.33x the step cost of 96x128)
   clip_frames: 5            # DROID: 7
   max_edges: 14             # DROID: 24
@@ -48,7 +48,7 @@ optim:
   pixel_loss_ref_width: 512 # flow / residual weights x 512/W: DROID's balance of the loss terms
   amp_cpu: true             # bfloat16 encoders + update operator
 run:
-  out: /work/train_runs/real_warm
+  out: runs/train_real_warm
   threads: 1
   save_every: 25
   val_every: 100
