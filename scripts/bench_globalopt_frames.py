@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_captures import GT_FILE, IMAGES_DIR, reference, trajectory_scores  # noqa: E402
 
 from stvo.errors import InputError  # noqa: E402
-from stvo.io.run_dir import RunDir  # noqa: E402
+from stvo.io.run_dir import RUN_JSON, RunDir  # noqa: E402
 
 # (row label, GlobalOptConfig overrides); "every frame": more per step than any run has frames
 EVERY = 10 ** 9
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     run = RunDir(Path(args.run_dir))
     info = run.read_info()
     if info is None:
-        raise SystemExit(f"{args.run_dir}: no run.json")
+        raise SystemExit(f"{args.run_dir}: no {RUN_JSON}")
     from stvo.data import read_trajectory
 
     if args.gt:
