@@ -8,7 +8,7 @@ adjusts them all. Here, at the BA size and without new features or matching:
 1. **Chains** (:func:`chains`): each keyframe's SIFT keypoints are followed frame by frame through
    the ordinary frames after it and into the next keyframe of its segment (the frames before a
    segment's first keyframe: backwards from it) by pyramidal Lucas-Kanade (OpenCV), a point kept
-   while tracking back lands within :data:`MAX_FB_ERROR_PX` of where it came from (Kalal et al.'s
+   while tracking back lands within :data:`stvo.vo.klt.MAX_FB_ERROR_PX` of where it came from (Kalal et al.'s
    forward-backward check), and each place aligned again against the keyframe's own patch so that
    the chain does not drift, as the VO's corner tracks are (:mod:`stvo.vo.klt`). Each followed place
    is an observation of the keypoint's track (:func:`stvo.globalopt.bundle.tracks`), so the tracks
@@ -28,11 +28,11 @@ import numpy as np
 from stvo.globalopt.config import GlobalOptConfig
 from stvo.globalopt.features import parallel_map
 from stvo.globalopt.verify import pnp_ransac
-# Pyramidal Lucas-Kanade, its forward-backward check and the anchored re-alignment take the VO's
-# corner-track values (stvo.vo.klt: OpenCV's default 21x21 window, 3 pyramid levels, 30 iterations
+# Pyramidal Lucas-Kanade with its forward-backward check, and the anchored re-alignment, are the
+# VO's corner tracks' (stvo.vo.klt: OpenCV's default 21x21 window, 3 pyramid levels, 30 iterations
 # or 0.01 px; forward-backward within 0.5 px, Kalal et al. ICPR 2010; re-alignment against the
 # keyframe's own patch on the base level and one more), here in px at the BA size.
-from stvo.vo.klt import ANCHOR_LK_LEVELS, LK_EPS, LK_ITERATIONS, LK_LEVELS, LK_WINDOW, MAX_FB_ERROR_PX
+from stvo.vo.klt import ANCHOR_LK_LEVELS, lk_params, track_forward_backward
 
 # A re-aligned place that moves by more than this (px; the VO's anchor_max_shift) has changed
 # appearance, and its chain ends.
@@ -83,18 +83,9 @@ def chains(kf_index: np.ndarray, others: OtherFrames) -> list[tuple[int, list[in
 
 
 def _lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels ``pts`` (P, 2) of image ``a`` followed into ``b``: ``(uv_b (P, 2), ok (P,) bool)``
-    (tracked both ways, back within :data:`MAX_FB_ERROR_PX`)."""
-    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=LK_LEVELS,
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, LK_ITERATIONS, LK_EPS))
-    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
-    fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
-    H, W = b.shape[:2]
-    q = p1.reshape(-1, 2)
-    inside = (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
-    ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < MAX_FB_ERROR_PX) & inside
+    """Pixels ``pts`` (P, 2) of image ``a`` followed into ``b``: ``(uv_b (P, 2) float64, ok (P,) bool)``
+    (:func:`stvo.vo.klt.track_forward_backward`: tracked both ways, inside ``b``)."""
+    q, ok = track_forward_backward(a, b, np.ascontiguousarray(pts, np.float32))
     return q.astype(np.float64), ok
 
 
@@ -102,11 +93,9 @@ def _anchor(a: np.ndarray, b: np.ndarray, uv_a: np.ndarray, start: np.ndarray) -
     """The keyframe's pixels ``uv_a`` (P, 2) aligned again into ``b`` from their chained places
     ``start`` (P, 2), against the keyframe's own patch (the VO's anchored re-alignment,
     stvo.vo.klt): ``(uv_b (P, 2), ok (P,) bool)``, kept within :data:`MAX_ANCHOR_SHIFT_PX` of the start."""
-    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=ANCHOR_LK_LEVELS,
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, LK_ITERATIONS, LK_EPS),
-              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, np.ascontiguousarray(uv_a, np.float32).reshape(-1, 1, 2),
-                                         np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2), **lk)
+                                         np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2),
+                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk_params(ANCHOR_LK_LEVELS))
     q = p1.reshape(-1, 2).astype(np.float64)
     ok = (st.reshape(-1) == 1) & (np.linalg.norm(q - start, axis=1) <= MAX_ANCHOR_SHIFT_PX)
     return q, ok

@@ -159,7 +159,9 @@ class NoTracks:
         """Drop one frame's observations."""
 
 
-def _lk_params(levels: int = LK_LEVELS) -> dict:
+def lk_params(levels: int = LK_LEVELS) -> dict:
+    """The keyword arguments of ``cv2.calcOpticalFlowPyrLK`` for these tracks (window, pyramid
+    levels above the base, stopping criteria)."""
     import cv2
 
     return dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=levels,
@@ -177,7 +179,7 @@ def track_forward_backward(prev: np.ndarray, grey: np.ndarray, pts: np.ndarray) 
     """
     import cv2
 
-    lk = _lk_params()
+    lk = lk_params()
     fwd, st, _ = cv2.calcOpticalFlowPyrLK(prev, grey, pts.reshape(-1, 1, 2), None, **lk)
     back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, prev, fwd, None, **lk)
     fwd, back = fwd.reshape(-1, 2), back.reshape(-1, 2)
@@ -278,7 +280,7 @@ class KLTTracker:
         """Anchored tracking: re-align each point against its first frame (module docstring)."""
         import cv2
 
-        lk = _lk_params(ANCHOR_LK_LEVELS)
+        lk = lk_params(ANCHOR_LK_LEVELS)
         k = self._k
         refined = self._pts.copy()
         good = np.ones(len(self._pts), bool)
