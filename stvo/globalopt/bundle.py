@@ -511,29 +511,27 @@ def _triangulated(T_cw: np.ndarray, f_obs: np.ndarray, p_obs: np.ndarray, uv: np
     camera or beyond ``ba_max_reprojection_px`` out and the point triangulated again from the rest;
     a point kept with at least two observations, all within the bound, seen under at least
     ``ba_min_triangulation_angle_deg``."""
-    X = triangulate(T_cw, f_obs, p_obs, uv, intr)
-    keep = np.ones(len(f_obs), bool)
-    for again in (True, False):
+    def within(X):  # (M,) the observations in front of the camera and within the bound
         err, z = reprojection_px(T_cw, X, f_obs, p_obs, uv, intr)
-        ok = np.isfinite(err) & (z > 0) & (err <= cfg.ba_max_reprojection_px) & np.isfinite(X).all(1)[p_obs]
-        if not again:
-            bad = np.zeros(len(X), bool)
-            np.logical_or.at(bad, p_obs[keep], ~ok[keep])
-            keep &= ~bad[p_obs]
-            break
-        keep &= ok
-        keep &= np.bincount(p_obs[keep], minlength=len(X))[p_obs] >= 2
-        if keep.any():
-            used, p_new = np.unique(p_obs[keep], return_inverse=True)
-            X[used] = triangulate(T_cw, f_obs[keep], p_new, uv[keep], intr)
-    keep &= np.bincount(p_obs[keep], minlength=len(X))[p_obs] >= 2
-    good = np.bincount(p_obs[keep], minlength=len(X)) >= 2
-    T_wc = sim3.inverse(T_cw)
-    sel = good[p_obs] & keep
+        return np.isfinite(err) & (z > 0) & (err <= cfg.ba_max_reprojection_px) & np.isfinite(X).all(1)[p_obs]
+
+    def two_or_more(keep):  # the kept observations of points that keep at least two
+        return keep & (np.bincount(p_obs[keep], minlength=len(X))[p_obs] >= 2)
+
+    X = triangulate(T_cw, f_obs, p_obs, uv, intr)
+    keep = two_or_more(within(X))  # the bad observations out, the points triangulated again from the rest
+    if keep.any():
+        used, p_new = np.unique(p_obs[keep], return_inverse=True)
+        X[used] = triangulate(T_cw, f_obs[keep], p_new, uv[keep], intr)
+    ok = within(X)
+    bad = np.zeros(len(X), bool)  # a point with a kept observation now out of bounds goes
+    np.logical_or.at(bad, p_obs[keep], ~ok[keep])
+    keep = two_or_more(keep & ~bad[p_obs])
     angle_ok = np.zeros(len(X), bool)
-    if sel.any():
-        pts, p_new = np.unique(p_obs[sel], return_inverse=True)
-        angle_ok[pts] = _max_angle_deg(T_wc, X[pts], f_obs[sel], p_new) >= cfg.ba_min_triangulation_angle_deg
+    if keep.any():
+        pts, p_new = np.unique(p_obs[keep], return_inverse=True)
+        angle_ok[pts] = (_max_angle_deg(sim3.inverse(T_cw), X[pts], f_obs[keep], p_new)
+                         >= cfg.ba_min_triangulation_angle_deg)
     return X, keep & angle_ok[p_obs]
 
 
