@@ -48,6 +48,7 @@ class LoadReport:
     missing: list[str] = field(default_factory=list)  # model parameters not in the file (kept fresh)
     unexpected: list[str] = field(default_factory=list)  # file tensors the model has no use for (ignored)
     sliced: list[str] = field(default_factory=list)  # DROID head tensors sliced to 2 outputs
+    extra: dict = field(default_factory=dict)  # the file's plain-value entries (read_checkpoint_extra)
 
     def summary(self) -> str:
         name = "DROID-SLAM" if self.kind == "droid" else "STVO"
@@ -81,6 +82,12 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict, str, dict | None]:
     Raises:
         InputError: missing file, not a torch file, or no network parameters inside.
     """
+    return _read(path)[:3]
+
+
+def _read(path: str | os.PathLike) -> tuple[dict, str, dict | None, dict]:
+    """:func:`read_checkpoint` and, fourth, the plain-value entries beside the weights (``{}`` for
+    DROID files), from one load of the file."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"network checkpoint not found: {path}")
@@ -91,8 +98,9 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict, str, dict | None]:
         raise _not_a_checkpoint(path, f"torch.load failed ({reason[:200]})") from None
     if not isinstance(obj, Mapping):
         raise _not_a_checkpoint(path, f"it holds a {type(obj).__name__}, not a dictionary of tensors")
-    kind, config = "droid", None
+    kind, config, extra = "droid", None, {}
     if obj.get("format") == CHECKPOINT_FORMAT:
+        extra = {k: v for k, v in obj.items() if k not in ("format", "version", "config", "model")}
         if int(obj.get("version", 0)) > CHECKPOINT_VERSION:
             raise InputError(f"{path}: STVO checkpoint version {obj.get('version')} is newer than this program ({CHECKPOINT_VERSION})")
         kind, config, obj = "stvo", obj.get("config"), obj.get("model")
@@ -113,7 +121,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict, str, dict | None]:
     if not any(k.startswith(BASE_PREFIXES) for k in state):
         sample = ", ".join(list(map(str, obj.keys()))[:5]) or "nothing"
         raise _not_a_checkpoint(path, f"no fnet./cnet./update. parameters (found: {sample})")
-    return state, kind, config
+    return state, kind, config, extra
 
 
 def load_checkpoint(path: str | os.PathLike, model: STVONet | None = None, config: STVOConfig | None = None,
@@ -130,7 +138,7 @@ def load_checkpoint(path: str | os.PathLike, model: STVONet | None = None, confi
     Raises:
         InputError: not a checkpoint, missing base parameters, or shapes that do not fit.
     """
-    state, kind, stored = read_checkpoint(path)
+    state, kind, stored, extra = _read(path)
     if model is None:
         if config is None:
             try:
@@ -138,7 +146,7 @@ def load_checkpoint(path: str | os.PathLike, model: STVONet | None = None, confi
             except (TypeError, ValueError) as exc:
                 raise InputError(f"{path}: the stored network config is not understood by this program ({exc})") from None
         model = STVONet(config)
-    report = LoadReport(kind)
+    report = LoadReport(kind, extra=extra)
     if kind == "droid":
         for k in SLICED_KEYS:
             if k in state and state[k].shape[0] > HEAD_OUTPUTS:
@@ -160,13 +168,9 @@ def load_checkpoint(path: str | os.PathLike, model: STVONet | None = None, confi
 
 
 def read_checkpoint_extra(path: str | os.PathLike) -> dict:
-    """The plain-value entries that :func:`save_checkpoint` stored next to the weights (``{}`` for DROID files)."""
-    path = Path(path)
-    read_checkpoint(path)  # same checks and messages as for loading
-    obj = torch.load(path, map_location="cpu", weights_only=True)
-    if obj.get("format") != CHECKPOINT_FORMAT:
-        return {}
-    return {k: v for k, v in obj.items() if k not in ("format", "version", "config", "model")}
+    """The plain-value entries that :func:`save_checkpoint` stored next to the weights (``{}`` for
+    DROID files; the same checks and messages as for loading)."""
+    return _read(path)[3]
 
 
 def save_checkpoint(path: str | os.PathLike, model: STVONet, extra: dict | None = None) -> None:

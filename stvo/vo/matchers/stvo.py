@@ -158,11 +158,9 @@ class STVOMatcher(Matcher):
         weights passed as a model or randomly initialised: ``"none"``)."""
         if self.cfg.warm_start != "auto":
             return self.cfg.warm_start
-        if self.weights_path is None:
+        if self.load_report is None:  # a model passed in, or random weights
             return "none"
-        from stvo.net.checkpoint import read_checkpoint_extra
-
-        train = read_checkpoint_extra(self.weights_path).get("train") or {}
+        train = self.load_report.extra.get("train") or {}
         data = (train.get("config") or {}).get("data") or {}
         return "dis" if float(data.get("warm_prob") or 0.0) > 0 else "none"
 
