@@ -33,6 +33,7 @@ Example:
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -171,7 +172,7 @@ def _window_lookup_c(volume: torch.Tensor, sizes: list[tuple[int, int]], coords:
     xy = coords.detach().contiguous().numpy()
     out = torch.empty(p_n, lv, k, k, dtype=torch.float32)
     out_np = out.numpy().reshape(p_n, lv * k * k)
-    size_arr = torch.tensor([list(s) for s in sizes], dtype=torch.int64).numpy()
+    size_arr = np.asarray(sizes, np.int64).reshape(lv, 2)
     threads = min(torch.get_num_threads(), p_n // C_LOOKUP_MIN_PIXELS_PER_THREAD)
 
     def run(a: int, b: int) -> None:

@@ -673,7 +673,7 @@ class SparseOdometry:
                 "static, rotates only, or the images are blank/featureless")
         t = time.perf_counter()
         sp = self.sp
-        if not partial and sp.final_keyframes > 0 and len(self.keyframes) > sp.n_fixed:
+        if not partial:
             self._final_ba()
         T_cw_kf = dict(self.archived)
         T_cw_kf.update({kf.frame_index: kf.T_cw for kf in self.keyframes})
