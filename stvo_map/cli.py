@@ -44,6 +44,7 @@ COMMANDS = [
     "all",
     "demo",
     "train",
+    "labels",
     "bench",
     "batch",
 ]

@@ -8,6 +8,8 @@ Each entry of ``data.real`` names one sequence and the frames of it that train a
       - {name: 7scenes, kind: tum, path: 7scenes/seq_0000_0399, train: [0, 240], val: [240, 400]}
       - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160]}
       - {name: kitti_06, kind: kitti, path: kitti/sequences/06, val: [0, 51]}
+      - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160], depth_labels: outputs/labels/kitti_07}
+      - {name: iphone, kind: labels, path: outputs/labels/iphone, train: [0, 64]}
 
 ``train`` / ``val`` are half-open ranges ``[start, end)`` of the sequence's own frame indices; the
 two ranges of an entry must not overlap, and no sequence may be named twice (:func:`parse_entries`
@@ -29,7 +31,18 @@ How each kind is labelled (no person involved):
   loss only (the flow loss has no valid pixel; the residual loss still applies). For the frame
   graph and the scale normalisation a nominal depth is used: the road plane seen from the camera's
   mounting height (:data:`KITTI_CAMERA_HEIGHT`) below the horizon, infinity above it. It never
-  serves as a flow target.
+  serves as a flow target. With ``depth_labels: DIR`` (a label folder of ``stvo-map labels`` made
+  with the ground-truth poses, :mod:`stvo.io.label_dir`) the labels replace it: their depth is the
+  flow target where it is non-zero (the flow loss is masked where it is 0); the frame graph and the
+  scale fallback keep the road plane.
+* ``labels``: a capture read entirely from a label folder (``path``): its source images (cropped
+  and resized to the labels' size as the label generation did), poses, intrinsics and depth (0 = no
+  label, masked). ``train`` / ``val`` index the sequence's frames as the folder's record lists them.
+  The frame graph uses each frame's labels with its median label depth where it has none.
+
+``depth_labels`` and a ``labels`` entry's ``path`` are label folders, outputs rather than data:
+relative paths are relative to the current folder, not to ``real_root``. The label folder's record
+(``labels.json``) enters the cache stamp of the scene's frame graph.
 
 Images are stored at a reduced size (:func:`storage_scale`): the smallest scale at which the
 training crop fits twice in each direction, never upsampled.
@@ -47,12 +60,16 @@ from stvo.errors import InputError
 from stvo.geom.projective import scale_intrinsics
 from stvo.utils.atomic import atomic_path
 
-KINDS = ("tartanair", "tum", "kitti")
+KINDS = ("tartanair", "tum", "kitti", "labels")
 KINECT_DEPTH_FOCAL = 585.0  # 7-Scenes: the dataset's published calibration (the depth camera)
 KINECT_COLOUR_FOCAL = 525.0  # the Kinect v1 colour camera's commonly used focal length (7-Scenes publishes none)
 KITTI_CAMERA_HEIGHT = 1.65  # metres: KITTI's camera mounting height above the road (KITTI setup description)
 STORAGE_CROP_FACTOR = 2.0  # stored scenes are at least this many training crops high and wide (room for scale/crop)
 GRAPH_CACHE_VERSION = 1  # bump when a real scene's frame graph changes definition
+# Ground-truth KITTI poses and the poses a label folder holds must agree to this (metres, per frame):
+# the folder's TUM file keeps 9 significant digits, and a folder made with other poses (COLMAP's
+# scale) would give depth in other units.
+LABEL_POSE_TOLERANCE_M = 1e-4
 
 
 @dataclass
@@ -66,6 +83,7 @@ class RealEntry:
     val: tuple[int, int] | None
     colour_focal: float = KINECT_COLOUR_FOCAL
     depth_focal: float = KINECT_DEPTH_FOCAL
+    depth_labels: Path | None = None
 
     def frames(self, split: str) -> tuple[int, int] | None:
         return self.train if split == "train" else self.val
@@ -94,7 +112,7 @@ def parse_entries(raw: list, real_root: str) -> list[RealEntry]:
         where = f"data.real[{k}]"
         if not isinstance(e, dict):
             raise InputError(f"{where} must be a mapping with name, kind, path, train and/or val")
-        unknown = set(e) - {"name", "kind", "path", "train", "val", "colour_focal", "depth_focal"}
+        unknown = set(e) - {"name", "kind", "path", "train", "val", "colour_focal", "depth_focal", "depth_labels"}
         if unknown:
             raise InputError(f"{where}: unknown keys {sorted(unknown)}")
         for key in ("name", "kind", "path"):
@@ -110,10 +128,17 @@ def parse_entries(raw: list, real_root: str) -> list[RealEntry]:
             raise InputError(f"{where} has neither train nor val frames")
         if tr and va and tr[0] < va[1] and va[0] < tr[1]:
             raise InputError(f"{where}: train frames {list(tr)} overlap validation frames {list(va)}")
-        path = Path(e["path"])
-        out.append(RealEntry(e["name"], e["kind"], path if path.is_absolute() else root / path, tr, va,
+        labels = e.get("depth_labels")
+        if labels is not None and (e["kind"] != "kitti" or not isinstance(labels, str) or not labels):
+            raise InputError(f"{where}.depth_labels: a label folder path, on a 'kitti' entry only "
+                             f"(a capture labelled entirely: kind 'labels'), got {labels!r} on kind {e['kind']!r}")
+        path = Path(e["path"]).expanduser()
+        if e["kind"] != "labels" and not path.is_absolute():  # label folders: relative to the current folder
+            path = root / path
+        out.append(RealEntry(e["name"], e["kind"], path, tr, va,
                              float(e.get("colour_focal", KINECT_COLOUR_FOCAL)),
-                             float(e.get("depth_focal", KINECT_DEPTH_FOCAL))))
+                             float(e.get("depth_focal", KINECT_DEPTH_FOCAL)),
+                             None if labels is None else Path(labels).expanduser()))
     paths = [e.path.resolve() for e in out]
     for a in range(len(out)):
         for b in range(a + 1, len(out)):
@@ -126,9 +151,15 @@ def parse_entries(raw: list, real_root: str) -> list[RealEntry]:
 def check_available(entries: list[RealEntry], real_root: str) -> None:
     """A clear error when a sequence folder is absent."""
     for e in entries:
+        if e.kind == "labels" and not e.path.is_dir():
+            raise InputError(f"label folder of {e.name!r} not found at {e.path} (relative paths: to the current "
+                             "folder; make it with 'stvo-map labels')")
         if not e.path.is_dir():
             raise InputError(f"real training sequence {e.name!r} not found at {e.path} "
                              f"(data.real_root = {real_root!r}; set it to the folder that holds the sequences)")
+        if e.depth_labels is not None and not e.depth_labels.is_dir():
+            raise InputError(f"depth_labels of {e.name!r} not found at {e.depth_labels} (relative paths: to the "
+                             "current folder; make it with 'stvo-map labels')")
 
 
 def storage_scale(size_hw: tuple[int, int], crop_hw: tuple[int, int]) -> float:
@@ -177,9 +208,14 @@ def _resize(images: np.ndarray, depths: np.ndarray, K: np.ndarray, s: float):
 
 
 def _graph_cache(cache_dir, e: RealEntry, ids: np.ndarray, shape) -> Path | None:
+    from stvo.io.label_dir import record_digest
+
     if cache_dir is None:
         return None
     stamp = f"{e.path.resolve()}|{e.kind}|{ids.tolist()}|{shape}|{e.colour_focal}|{e.depth_focal}|v{GRAPH_CACHE_VERSION}"
+    labels = e.depth_labels if e.depth_labels is not None else e.path if e.kind == "labels" else None
+    if labels is not None:  # the label folder's record: another labelling is another scene
+        stamp += f"|labels:{Path(labels).resolve()}|{record_digest(labels)}"
     return Path(cache_dir) / "graphs" / f"real_{hashlib.sha1(stamp.encode()).hexdigest()[:16]}.npy"
 
 
@@ -222,6 +258,8 @@ def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_di
         depths = np.stack([colour_depth_from_depth_camera(f.depth, K0[2], K0[3], e.colour_focal, e.depth_focal)
                            if f.depth is not None else np.zeros(f.image.shape[:2], np.float32)
                            for f in frames]).astype(np.float32)
+    elif e.kind == "labels":
+        return _label_scene(e, split, start, end, cache_dir)
     else:
         src = KittiSource(e.path, start=start, end=end)
         ids = np.asarray(src.source_indices, np.int64)
@@ -240,6 +278,8 @@ def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_di
         plane = ground_plane_depth(K, *images.shape[1:3])
         graph_depths = np.broadcast_to(plane, depths.shape)
         scale_disp = float((1.0 / plane[plane > 0]).mean())
+        if e.depth_labels is not None:
+            depths = _kitti_labels(e, ids, T_wc, K, images.shape[1:3])
     cache = _graph_cache(cache_dir, e, ids, images.shape[1:3])
     graph = np.load(cache) if cache is not None and cache.is_file() else None
     if graph is None or graph.shape != (len(ids), len(ids)):
@@ -249,6 +289,80 @@ def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_di
             with atomic_path(cache, suffix=".npy") as tmp:
                 np.save(tmp, graph)
     return Scene(f"{e.name}:{split}", images, depths, T_wc, K, graph, frame_ids=ids, scale_disp=scale_disp)
+
+
+def _kitti_labels(e: RealEntry, ids: np.ndarray, T_wc: np.ndarray, K: np.ndarray, size_hw) -> np.ndarray:
+    """``(N, H, W)`` label depth of KITTI frames ``ids`` from ``e.depth_labels`` (0 where none),
+    checked: made with these poses, at this storage size and camera."""
+    from stvo.io.label_dir import read_labels
+
+    lab = read_labels(e.depth_labels)
+    where = f"depth_labels of {e.name!r} ({e.depth_labels})"
+    if lab.record.get("pose_source") != "gt":
+        raise InputError(f"{where}: made with {lab.record.get('pose_source')!r} poses; a kitti entry's labels must "
+                         "be made with the ground-truth poses (--poses gt), else their depth is in other units")
+    if lab.size != tuple(size_hw) or not np.allclose(lab.intrinsics, K, rtol=1e-6, atol=1e-6):
+        raise InputError(f"{where}: labels of size {lab.size[1]}x{lab.size[0]} with intrinsics "
+                         f"{[round(float(v), 3) for v in lab.intrinsics]}, but the training stores the sequence at "
+                         f"{size_hw[1]}x{size_hw[0]} with {[round(float(v), 3) for v in K]} (remake them with "
+                         "--crop set to data.image_size)")
+    pos = {int(f): k for k, f in enumerate(lab.frames)}
+    common = [(m, pos[int(f)]) for m, f in enumerate(ids) if int(f) in pos]
+    if common:
+        m, k = (np.asarray(v) for v in zip(*common))
+        gap = np.linalg.norm(lab.T_wc[k, :3, 3] - T_wc[m, :3, 3], axis=1).max()
+        if gap > LABEL_POSE_TOLERANCE_M:
+            raise InputError(f"{where}: its poses differ from the sequence's ground truth by up to {gap:.3g} m "
+                             "(labels of another sequence?)")
+    return lab.depth_of(ids)
+
+
+def _label_scene(e: RealEntry, split: str, start: int, end: int, cache_dir):
+    """The scene of a ``kind: labels`` entry: frames ``[start, end)`` of its label folder."""
+    from stvo.data.image_folder import read_image
+    from stvo.io.label_dir import read_labels
+    from stvo.train.scenes import MIN_SCENE_FRAMES, Scene, frame_graph
+
+    lab = read_labels(e.path)
+    sel = np.flatnonzero((lab.frames >= start) & (lab.frames < end))
+    if len(sel) < MIN_SCENE_FRAMES:
+        raise InputError(f"real sequence {e.name!r}: {len(sel)} {split} frames in its label folder {e.path} "
+                         f"(frames {int(lab.frames.min())}-{int(lab.frames.max())}), need at least {MIN_SCENE_FRAMES}")
+    H, W = lab.size
+    crop = lab.record.get("source_size")
+    images = []
+    for k in sel:
+        path = Path(lab.image_paths[k])
+        if not path.is_file():
+            raise InputError(f"real sequence {e.name!r}: source image {path} of its label folder is missing")
+        im = read_image(path)
+        im = im if im.ndim == 3 else np.repeat(im[..., None], 3, axis=-1)
+        if crop is not None:  # the reader's bottom / right crop the labels were made after
+            im = im[:int(crop[0]), :int(crop[1])]
+        if im.shape[:2] != (H, W):
+            im = cv2.resize(im, (W, H), interpolation=cv2.INTER_AREA)
+        images.append(im)
+    images = np.stack(images)
+    depths = lab.depths[sel]
+    ids = lab.frames[sel]
+    T_wc = lab.T_wc[sel]
+    has = depths > 0
+    if not has.any():
+        raise InputError(f"real sequence {e.name!r}: its label folder {e.path} has no label in frames [{start}, {end})")
+    # the frame graph needs depth everywhere: each frame's median label where it has none
+    med = np.array([np.median(d[d > 0]) if (d > 0).any() else np.median(depths[has]) for d in depths], np.float32)
+    graph_depths = np.where(has, depths, med[:, None, None])
+    cache = _graph_cache(cache_dir, e, ids, images.shape[1:3])
+    graph = np.load(cache) if cache is not None and cache.is_file() else None
+    if graph is None or graph.shape != (len(ids), len(ids)):
+        graph = frame_graph(T_wc, graph_depths, lab.intrinsics, W)
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(cache, suffix=".npy") as tmp:
+                np.save(tmp, graph)
+    scale_disp = float((1.0 / depths[has]).mean())
+    return Scene(f"{e.name}:{split}", images, depths, T_wc, lab.intrinsics.copy(), graph, frame_ids=ids,
+                 scale_disp=scale_disp)
 
 
 def load_real(entries: list[RealEntry], split: str, crop_hw: tuple[int, int], cache_dir=None) -> list:
@@ -294,6 +408,9 @@ def write_view(e: RealEntry, split: str, out_dir) -> Path:
     rng_ = e.frames(split)
     if rng_ is None:
         raise InputError(f"real sequence {e.name!r} has no {split} frames")
+    if e.kind == "labels":
+        raise InputError(f"real sequence {e.name!r} is a label folder, not a sequence 'stvo-map run' reads; "
+                         "evaluate on the capture it was made from")
     a, b = rng_
     out = Path(out_dir)
     if e.kind == "tartanair":

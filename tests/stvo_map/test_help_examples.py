@@ -31,7 +31,7 @@ PROG = "stvo-map "
 # is in it; synth's second example (a TartanAir-layout folder) is the input of bench's first.
 CHAIN = [
     ("synth", 0), ("run", 0), ("global_opt", 0), ("fuse", 0), ("render", 0), ("colmap_check", 0), ("all", 0),
-    ("batch", 0), ("demo", 0), ("train", 0), ("synth", 1), ("bench", 0),
+    ("batch", 0), ("demo", 0), ("train", 0), ("synth", 1), ("labels", 0), ("bench", 0),
 ]
 
 # what stvo-map synth writes (stvo.data.synthetic.write_video / write_tartanair, + synth_config.json)
@@ -103,6 +103,8 @@ def reads(module: str, a: argparse.Namespace) -> list[str]:
         paths.append(a.weights)
     if module == "train":
         paths.append(a.config)
+    if module == "labels":
+        paths.append(a.input)
     if module == "bench":
         paths += [a.root, a.weights]
         if a.dataset == "tartanair":  # a trajectory folder: <root>/image_left, or one below it
