@@ -88,3 +88,18 @@ def test_bad_input_is_an_input_error(synth, tmp_path):
     with pytest.raises(InputError, match="not a label folder"):
         read_labels(tmp_path)
     assert not (tmp_path / "x").exists()
+
+
+def test_cli_writes_a_folder_and_reports_bad_input_in_one_line(synth, tmp_path, capsys):
+    from stvo_map.cli import main
+
+    _, folder = synth
+    assert main(["labels", str(folder), "--out", str(tmp_path / "o"), "--stride", "4", "--end", "16", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "4 frames labelled (gt poses)" in err and "median relative error" in err
+    assert read_labels(tmp_path / "o").frames.tolist() == list(range(16))
+    assert main(["labels", str(folder), "--out", str(tmp_path / "p"), "--crop", "big"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--crop must be HxW" in err[0]
+    assert main(["labels", str(folder), "--out", str(tmp_path / "p"), "--poses", "colmap", "--end", "2"]) == 2
+    assert not (tmp_path / "p").exists()
