@@ -81,9 +81,19 @@ def record_digest(path: str | os.PathLike) -> str:
     return hashlib.sha1(p.read_bytes()).hexdigest()
 
 
+def check_output(out_dir: str | os.PathLike) -> None:
+    """:class:`InputError` unless ``out_dir`` is absent, an empty folder or a label folder (writing
+    replaces it as a whole)."""
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / RECORD).is_file())):
+        raise InputError(f"labels: {out} exists and is not a label folder; the label folder replaces its --out "
+                         "as a whole, so give a new folder or an earlier label folder")
+
+
 def write_labels(out_dir: str | os.PathLike, record: dict, frames: np.ndarray, image_paths: list[str],
                  timestamps: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray, depths: np.ndarray) -> Path:
-    """Write a label folder atomically (replacing ``out_dir`` as a whole).
+    """Write a label folder atomically (replacing ``out_dir`` as a whole: it must be absent, empty or
+    an earlier label folder, else :class:`InputError`).
 
     Args:
         record: the record's fields (``frames``, ``size`` and the file names are added here).
@@ -96,6 +106,7 @@ def write_labels(out_dir: str | os.PathLike, record: dict, frames: np.ndarray, i
     if not (len(image_paths) == len(timestamps) == len(T_wc) == len(depths) == n):
         raise InputError(f"labels: {n} frames but {len(image_paths)} images, {len(timestamps)} timestamps, "
                          f"{len(T_wc)} poses, {len(depths)} depth maps")
+    check_output(out_dir)
     rec = dict(record)
     rec.update(frames=[int(f) for f in frames], size=[int(depths.shape[1]), int(depths.shape[2])],
                files={"images": IMAGES, "poses": POSES, "intrinsics": INTRINSICS,

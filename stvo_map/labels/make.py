@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from stvo.errors import InputError
-from stvo.io.label_dir import write_labels
+from stvo.io.label_dir import check_output, write_labels
 from stvo_map.labels.check import depth_error
 from stvo_map.labels.generate import label_depths, label_mvs_config
 from stvo_map.labels.sequence import load_sequence
@@ -75,6 +75,7 @@ def make_labels(path, out_dir, options: LabelOptions | None = None) -> dict:
         raise InputError(f"labels: --stride must be >= 1, got {opt.stride}")
     if min(opt.crop_hw) < 8:
         raise InputError(f"labels: the training crop must be at least 8x8, got {opt.crop_hw}")
+    check_output(out_dir)
     t0 = time.perf_counter()
     seq = load_sequence(path, opt.pose_source, opt.start, opt.end, opt.crop_hw, opt.intrinsics, opt.calib,
                         opt.progress)

@@ -116,6 +116,5 @@ def load_sequence(path, pose_source: str = "gt", start: int = 0, end: int | None
         T_wc, K, info = _colmap_poses(images, K, ids, stamps, progress)
         reg = np.isfinite(T_wc).all(axis=(1, 2))
         images, T_wc, ids, stamps = images[reg], T_wc[reg], ids[reg], stamps[reg]
-        frames = [f for f, r in zip(frames, reg) if r]
     paths = [str(Path(files[int(i)]).resolve()) for i in ids]
     return LabelSequence(images, T_wc, K, ids, stamps, paths, (h0, w0), pose_source, info)

@@ -87,6 +87,11 @@ def test_bad_input_is_an_input_error(synth, tmp_path):
         label_depths(seq.images[:2], seq.T_wc[:2], seq.intrinsics, mvs=label_mvs_config(False))
     with pytest.raises(InputError, match="not a label folder"):
         read_labels(tmp_path)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(InputError, match="not a label folder"):
+        make_labels(folder, tmp_path / "mine", LabelOptions(end=6, progress=False))
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
     assert not (tmp_path / "x").exists()
 
 
