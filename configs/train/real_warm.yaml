@@ -27,13 +27,9 @@ data:
     - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}
     # 7-Scenes: Kinect depth (every 5th frame, re-sampled into the colour camera) + KinectFusion poses; last 40 % held out
     - {name: 7scenes_seq00, kind: tum, path: 7scenes/seq_0000_0399, train: [0, 240], val: [240, 400]}
-    # KITTI 07: ground-truth poses, depth labels by the project's MVS kept where multi-view consistent
-    # (stvo-map labels, docs/training.md; the folder is relative to the repository root); KITTI 06 entirely held out
-    - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160], depth_labels: outputs/labels/kitti_07}
+    # KITTI 07: poses only (pose loss); KITTI 06 entirely held out
+    - {name: kitti_07, kind: kitti, path: kitti/sequences/07, train: [0, 160]}
     - {name: kitti_06, kind: kitti, path: kitti/sequences/06, val: [0, 51]}
-    # the iPhone capture (no ground truth): COLMAP poses + MVS depth labels kept where multi-view consistent,
-    # read entirely from the label folder (stvo-map labels --poses colmap, docs/training.md); training only
-    - {name: iphone_box, kind: labels, path: outputs/labels/iphone, train: [0, 64]}
 model:
   tpm: true
   sam: true

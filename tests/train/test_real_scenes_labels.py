@@ -16,7 +16,7 @@ from stvo.train.losses import gt_flow
 from stvo.train.real_scenes import _graph_cache, load_real_scene, parse_entries, trained_frames, val_frames
 
 REPO = Path(__file__).resolve().parents[2]
-WARM_CONFIG = REPO / "configs" / "train" / "real_warm.yaml"
+WARM_CONFIG = REPO / "configs" / "train" / "real_labels.yaml"
 FRAMES, H, W = 16, 120, 160
 
 
@@ -28,27 +28,31 @@ def label_folder(tmp_path_factory):
     root = tmp_path_factory.mktemp("labels")
     seq = render_sequence(SynthConfig(frames=FRAMES, height=H, width=W, seed=1))
     scene = write_tartanair(seq, root / "scene")
-    make_labels(scene, root / "lab", LabelOptions(crop_hw=(60, 80), progress=False))
-    return root / "lab", seq
+    make_labels(scene, root / "lab", LabelOptions(crop_hw=(30, 40), progress=False))
+    return root / "lab", seq, scene
 
 
 def test_labels_entry_reads_the_capture_from_its_folder(label_folder, tmp_path):
-    lab_dir, seq = label_folder
+    from stvo_map.labels.sequence import load_sequence
+
+    lab_dir, seq, scene = label_folder
     lab = read_labels(lab_dir)
     (e,) = parse_entries([{"name": "cap", "kind": "labels", "path": str(lab_dir), "train": [0, 10], "val": [10, 16]}],
                          "/nowhere")
     assert e.path == lab_dir  # a label folder is not under real_root
-    tr = load_real_scene(e, "train", (60, 80), tmp_path)
-    va = load_real_scene(e, "val", (60, 80), tmp_path)
+    tr = load_real_scene(e, "train", (30, 40), tmp_path)
+    va = load_real_scene(e, "val", (30, 40), tmp_path)
     assert tr.frame_ids.tolist() == list(range(10)) and va.frame_ids.tolist() == list(range(10, 16))
     np.testing.assert_array_equal(tr.depths, lab.depths[:10])
     np.testing.assert_allclose(tr.T_wc, seq.T_wc[:10], atol=1e-6)
-    # 120x160 frames stored for a 60x80 crop: the source images resized as the labels were made
-    assert tr.images.shape[1:3] == lab.size == (H, W)
+    # 120x160 frames stored at 60x80 for a 30x40 crop: the source images resized as the labels were made
+    assert tr.images.shape[1:3] == lab.size == (H // 2, W // 2)
+    np.testing.assert_array_equal(tr.images, load_sequence(scene, end=10, crop_hw=(30, 40), progress=False).images)
+    np.testing.assert_allclose(tr.intrinsics, lab.intrinsics)
     assert trained_frames([tr]) == {"cap": list(range(10))}
     assert not set(trained_frames([tr])["cap"]) & set(val_frames([e])["cap"])
     # a clip of it has flow targets where it has labels, none elsewhere
-    cfg = DataConfig(image_size=[60, 80], clip_frames=3, flow_min=0.0, flow_max=1.0)
+    cfg = DataConfig(image_size=[30, 40], clip_frames=3, flow_min=0.0, flow_max=1.0)
     clip = make_clip([tr], step_rng(0, 0, 0), cfg, augment=False)
     _, valid = gt_flow(clip.poses_gt, clip.disps_gt, clip.intrinsics, clip.ii, clip.jj)
     assert float(valid.sum()) > 0
@@ -64,13 +68,13 @@ def test_labels_entry_reads_the_capture_from_its_folder(label_folder, tmp_path):
 
 
 def test_label_entries_are_checked(label_folder, tmp_path):
-    lab_dir, _ = label_folder
+    lab_dir, _, _ = label_folder
     with pytest.raises(InputError, match="depth_labels"):
         parse_entries([{"name": "p", "kind": "tartanair", "path": "x", "train": [0, 5], "depth_labels": str(lab_dir)}],
                       "/data")
     (e,) = parse_entries([{"name": "cap", "kind": "labels", "path": str(lab_dir), "train": [20, 30]}], "/nowhere")
     with pytest.raises(InputError, match="0 train frames"):
-        load_real_scene(e, "train", (60, 80), tmp_path)
+        load_real_scene(e, "train", (30, 40), tmp_path)
     (k,) = parse_entries([{"name": "k", "kind": "kitti", "path": "kitti/sequences/07", "train": [0, 10],
                            "depth_labels": "outputs/labels/kitti_07"}], "/data")
     assert k.depth_labels == Path("outputs/labels/kitti_07") and k.path == Path("/data/kitti/sequences/07")
