@@ -12,8 +12,9 @@ its scale: the labels' depth is in COLMAP's units). An image folder without cali
 COLMAP from a guessed focal length (--intrinsics to give one).
 
 Writes DIR atomically (replacing it as a whole): labels.json (pose source, MVS settings, frames
-labelled, the kept fraction of each, against the dataset's depth where it has one registered to the
-images: the median relative error), depth/NNNNNN.npy (float32, 0 = no label), poses_T_wc_tum.txt
+labelled, the kept fraction of each; against the dataset's depth where it has one, TartanAir's
+rendered depth or a TUM-layout depth camera re-sampled into the colour camera of --intrinsics: the
+median relative error), depth/NNNNNN.npy (float32, 0 = no label), poses_T_wc_tum.txt
 (TUM, qx qy qz qw), intrinsics.txt (fx fy cx cy at the label size), images.txt (the source images).
 A training config names DIR in ``data.real``: ``depth_labels: DIR`` on a ``kind: kitti`` entry, or
 an entry ``{kind: labels, path: DIR}`` (docs/training.md).
@@ -29,6 +30,7 @@ EPILOG = """examples:
   stvo-map labels outputs/tartan/P000 --out outputs/labels/p000
   stvo-map labels datasets/kitti/sequences/07 --end 160 --out outputs/labels/kitti_07
   stvo-map labels captures/iphone_box/images --poses colmap --out outputs/labels/iphone
+  stvo-map labels datasets/7scenes/seq_0000_0399 --end 240 --intrinsics 525,525,320,240 --out outputs/labels/7scenes
 """
 
 

@@ -20,10 +20,9 @@ from stvo_map.labels.check import depth_error
 from stvo_map.labels.generate import label_depths, label_mvs_config
 from stvo_map.labels.sequence import load_sequence
 
-# Readers whose depth is registered to their images (pixel for pixel): the labels are checked
-# against it. 7-Scenes / TUM depth comes from a separate depth camera (stvo.train.real_scenes
-# re-samples it), so it is not compared here.
-REGISTERED_DEPTH_FORMATS = ("tartanair",)
+# Readers with a depth the labels are checked against (:func:`_reference_depth`), and what it is.
+REFERENCE_DEPTH_FORMATS = {"tartanair": "rendered depth",
+                           "tum": "depth camera, re-sampled into the colour camera (shared centre and axis)"}
 
 
 @dataclass
@@ -51,21 +50,37 @@ class LabelOptions:
     progress: bool = True
 
 
-def _reference_depth(path, frames: np.ndarray, size_hw: tuple[int, int], source_hw: tuple[int, int]):
-    """The dataset's depth of ``frames`` resized (nearest) to ``size_hw``, or None without one."""
+def _reference_depth(path, fmt: str, frames: np.ndarray, size_hw: tuple[int, int], source_hw: tuple[int, int],
+                     colour_intrinsics):
+    """The dataset's depth of those of ``frames`` that have one, at the labels' pixels: ``(rows (M,)
+    positions in frames, depth (M, H, W))``, or None when no frame has one.
+
+    TartanAir's depth is registered to its images. A TUM-layout depth (7-Scenes) is taken as the
+    depth camera of the reader's calibration sharing the colour camera's centre and principal
+    point, and re-sampled into the colour camera of ``colour_intrinsics`` (``--intrinsics``; the
+    assumption and function of :func:`stvo.train.real_scenes.colour_depth_from_depth_camera`);
+    without them the two are the same camera.
+    """
     import cv2
 
     from stvo.data.detect import open_input
+    from stvo.train.real_scenes import colour_depth_from_depth_camera
 
     src = open_input(path, start=int(frames.min()), end=int(frames.max()) + 1)
     pos = {int(s): k for k, s in enumerate(src.source_indices)}
-    out = []
-    for f in frames:
+    K_depth = np.asarray(src.intrinsics, np.float64)
+    f_colour = float(colour_intrinsics[0]) if colour_intrinsics is not None else float(K_depth[0])
+    rows, out = [], []
+    for m, f in enumerate(frames):
         fr = src[pos[int(f)]]
-        if fr.depth is None or fr.depth.shape != tuple(source_hw):
-            return None
-        out.append(cv2.resize(fr.depth.astype(np.float32), (size_hw[1], size_hw[0]), interpolation=cv2.INTER_NEAREST))
-    return np.stack(out)
+        if fr.depth is None or fr.depth.shape != tuple(source_hw) or not (fr.depth > 0).any():
+            continue  # no depth for this frame (7-Scenes: every 5th frame has one)
+        d = fr.depth.astype(np.float32)
+        if fmt == "tum" and f_colour != K_depth[0]:
+            d = colour_depth_from_depth_camera(d, K_depth[2], K_depth[3], f_colour, float(K_depth[0]))
+        rows.append(m)
+        out.append(cv2.resize(d, (size_hw[1], size_hw[0]), interpolation=cv2.INTER_NEAREST))
+    return (np.asarray(rows, np.int64), np.stack(out)) if rows else None
 
 
 def make_labels(path, out_dir, options: LabelOptions | None = None) -> dict:
@@ -102,9 +117,12 @@ def make_labels(path, out_dir, options: LabelOptions | None = None) -> dict:
     }
     from stvo.data.detect import detect_format
 
-    if opt.check and detect_format(path) in REGISTERED_DEPTH_FORMATS:
-        ref = _reference_depth(path, labelled, depths.shape[1:], seq.source_hw)
+    fmt = detect_format(path)
+    if opt.check and fmt in REFERENCE_DEPTH_FORMATS:
+        ref = _reference_depth(path, fmt, labelled, depths.shape[1:], seq.source_hw, opt.intrinsics)
         if ref is not None:
-            record["check"] = depth_error(res.depth, ref)
+            rows, ref_depth = ref
+            record["check"] = {"reference": REFERENCE_DEPTH_FORMATS[fmt], "frames": len(rows),
+                               **depth_error(res.depth[rows], ref_depth)}
     write_labels(out_dir, record, seq.frames, seq.image_paths, seq.timestamps, seq.T_wc, seq.intrinsics, depths)
     return record
