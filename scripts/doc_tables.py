@@ -282,7 +282,9 @@ def train_modules_table() -> str:
                          f"hue {fmt(round(d.hue * 3.141592653589793, 2))}/pi), grayscale p = {fmt(d.grayscale_prob)}, "
                          f"random scale then crop"],
         ["`losses.py`", f"`{fmt(o.w_pose)} * geodesic + {fmt(o.w_residual)} * residual + {fmt(o.w_flow)} * flow`, "
-                        f"step weights `{fmt(o.gamma)} ** (n - k - 1)`"],
+                        f"step weights `{fmt(o.gamma)} ** (n - k - 1)`; the flow targets masked where depth is missing "
+                        f"and, with `data.occlusion_tol` (default {fmt(d.occlusion_tol)}), where the target frame's "
+                        f"own depth hides the pixel"],
         ["`trainer.py`", f"AdamW + OneCycle (pct_start {fmt(o.pct_start)}, linear) + gradient clip {fmt(o.clip)}; "
                          f"checkpoints; CSV / TensorBoard logs; validation; DDP"],
         ["`validate.py`", "held-out clips: flow EPE and Sim(3) ATE of the unrolled forward"],

@@ -1,6 +1,7 @@
 # The CPU recipe (2 cores, one torch thread for training): DROID's losses, optimiser and
 # augmentation at a scale one core can run (see docs/training.md for what each choice costs).
 data:
+  occlusion_tol: 0.0        # no occlusion test in the flow loss (DROID's): the recipe the shipped weights were trained with
   synthetic_scenes: 48      # rendered once into cache_dir (about 2 s per scene at 120x160)
   synthetic_frames: 64
   synthetic_size: [120, 160]

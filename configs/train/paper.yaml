@@ -2,6 +2,7 @@
 # 7-frame clips, 15 update iterations, 250k steps, batch 1 per GPU on 4 GPUs:
 #   torchrun --nproc_per_node=4 -m stvo_map.cli train --config configs/train/paper.yaml
 data:
+  occlusion_tol: 0.0        # DROID's flow loss has no occlusion test
   roots: [datasets/TartanAir]   # the TartanAir training set (env/Easy|Hard/Pxxx folders)
   synthetic_scenes: 0
   val_scenes: 2

@@ -24,6 +24,7 @@ data:
                             # the prior of its 10,000 synthetic steps (at 0.75 the synthetic validation EPE rose 0.75 -> 0.78-0.88 px)
   warm_prob: 0.8            # 4 of 5 clips warm (the VO's warm-started updates); 1 of 5 DROID's start keeps that skill
   warm_dis_preset: medium   # the VO's stvo.motion_dis_preset
+  occlusion_tol: 0.0        # no occlusion test in the flow loss (DROID's): the recipe the shipped weights were trained with
   real:
     # TartanAir P000: rendered depth + poses; the last 40 % held out
     - {name: tartanair_p000, kind: tartanair, path: tartanair/P000_320x240, train: [0, 60], val: [60, 100]}

@@ -70,6 +70,11 @@ class DataConfig:
     # truth, which a DROID-initialised clip never shows it. 0: DROID's clips only. Project choice.
     warm_prob: float = 0.0
     warm_dis_preset: str = "medium"  # OpenCV DIS preset of the warm flows (the VO's stvo.motion_dis_preset)
+    # Occlusion test of the flow loss's targets (stvo.train.losses.visible_in_target): a pixel whose
+    # reprojection lands behind the target frame's own depth by more than this fraction is left out.
+    # 0: none (DROID's loss). 0.05: project choice, above the few per cent by which nearest-pixel
+    # depth resampling and the depth sensors' noise move a visible surface.
+    occlusion_tol: float = 0.05
 
 
 @dataclass
@@ -149,6 +154,8 @@ class TrainConfig:
         if not 0.0 <= d.warm_prob <= 1.0:
             raise InputError(f"data.warm_prob must lie in [0, 1], got {d.warm_prob}")
         from stvo.vo.matchers.dis_motion import DIS_PRESETS
+        if not d.occlusion_tol >= 0:
+            raise InputError(f"data.occlusion_tol must be >= 0 (0: no occlusion test), got {d.occlusion_tol}")
         if d.warm_dis_preset not in DIS_PRESETS:
             raise InputError(f"data.warm_dis_preset must be one of {sorted(DIS_PRESETS)}, got {d.warm_dis_preset!r}")
         if not 0.0 <= d.real_share <= 1.0:

@@ -9,16 +9,19 @@ over the ``n`` returned update steps (DROID: ``gamma = 0.9``, weights 10 / 0.01 
 * residual: ``mean |valid * (target - coords1)|`` of the BA's flow residuals (1/8 px).
 * flow: end-point error at full resolution between the flow induced by the estimated poses and
   upsampled inverse depths and the flow induced by the ground truth, on edges with ``|i - j| = 1``,
-  averaged over pixels that are valid in the ground truth.
+  averaged over pixels that are valid in the ground truth: with depth in the source frame and,
+  with an occlusion tolerance (``occlusion_tol`` > 0, :func:`visible_in_target`), not hidden
+  behind a nearer surface of the target frame's own depth.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from stvo.geom import lie
-from stvo.geom.projective import reproject
+from stvo.geom.projective import backproject, reproject
 
 
 @dataclass
@@ -49,11 +52,44 @@ def residual_loss(residual: torch.Tensor) -> torch.Tensor:
     return residual.abs().mean()
 
 
+def visible_in_target(poses_cw: torch.Tensor, disps: torch.Tensor, intrinsics: torch.Tensor, ii: torch.Tensor,
+                      jj: torch.Tensor, coords: torch.Tensor, tol: float) -> torch.Tensor:
+    """Depth-buffer occlusion test of the reprojection ``coords`` of frames ``ii`` into ``jj``.
+
+    A pixel of frame ``i`` is hidden in frame ``j`` when frame ``j``'s own inverse depth at the
+    reprojected position (nearest pixel) exceeds the point's inverse depth in ``j`` by more than
+    the relative tolerance ``tol``: a nearer surface is in front of it. Where frame ``j`` has no
+    depth there (0) or the position falls outside the frame, nothing can be said and the pixel
+    counts as visible.
+
+    Args:
+        poses_cw: ``(N, 7)`` world-to-camera poses; disps: ``(N, H, W)`` inverse depths (0 = none);
+        intrinsics: ``(N, 4)``; ii, jj: ``(E,)`` edges; coords: ``(E, H, W, 2)`` their reprojection;
+        tol: relative tolerance (> 0).
+    Returns:
+        ``(E, H, W)`` 1 visible / 0 hidden, in ``disps``' dtype.
+    """
+    G = lie.mul(poses_cw[jj], lie.inv(poses_cw[ii]))  # (E, 7)
+    X1 = lie.act(G[:, None, None], backproject(disps[ii], intrinsics[ii]))  # (E, H, W, 4) [x, y, z, d]
+    inv_in_j = X1[..., 3] / X1[..., 2].clamp(min=1e-6)  # the point's inverse depth seen from j
+    h, w = disps.shape[-2:]
+    grid = torch.stack([(2.0 * coords[..., 0] + 1.0) / w - 1.0, (2.0 * coords[..., 1] + 1.0) / h - 1.0], dim=-1)
+    seen = F.grid_sample(disps[jj][:, None], grid.to(disps.dtype), mode="nearest", padding_mode="zeros",
+                         align_corners=False)[:, 0]  # (E, H, W) target's own inverse depth there (0: none / outside)
+    hidden = (seen > 0) & (seen > inv_in_j * (1.0 + tol))
+    return (~hidden).to(disps.dtype)
+
+
 def gt_flow(poses_gt: torch.Tensor, disps_gt: torch.Tensor, intrinsics: torch.Tensor, ii: torch.Tensor,
-            jj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ground-truth reprojection ``(coords (E, H, W, 2), valid (E, H, W))`` of edges ``ii -> jj``."""
+            jj: torch.Tensor, occlusion_tol: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground-truth reprojection ``(coords (E, H, W, 2), valid (E, H, W))`` of edges ``ii -> jj``:
+    valid where the source pixel has depth and, with ``occlusion_tol`` > 0, where it is not hidden
+    in the target frame (:func:`visible_in_target`)."""
     gt = reproject(poses_gt, disps_gt, intrinsics, ii, jj)
-    return gt.coords, gt.valid * (disps_gt[ii] > 0).to(gt.valid.dtype)
+    valid = gt.valid * (disps_gt[ii] > 0).to(gt.valid.dtype)
+    if occlusion_tol > 0:
+        valid = valid * visible_in_target(poses_gt, disps_gt, intrinsics, ii, jj, gt.coords, occlusion_tol)
+    return gt.coords, valid
 
 
 def flow_epe(poses_est: torch.Tensor, disps_est: torch.Tensor, poses_gt: torch.Tensor, disps_gt: torch.Tensor,
@@ -80,12 +116,13 @@ def neighbour_edges(ii: torch.Tensor, jj: torch.Tensor) -> tuple[torch.Tensor, t
 
 
 def sequence_loss(out, poses_gt: torch.Tensor, disps_gt: torch.Tensor, intrinsics: torch.Tensor,
-                  weights: LossWeights | None = None) -> tuple[torch.Tensor, dict]:
+                  weights: LossWeights | None = None, occlusion_tol: float = 0.0) -> tuple[torch.Tensor, dict]:
     """Total loss over the steps of a :class:`stvo.net.stvonet.TrainOutput`.
 
     Args:
         out: training forward output (lists of poses, upsampled inverse depths, residuals).
         poses_gt: ``(N, 7)``; disps_gt: ``(N, H, W)``; intrinsics: ``(N, 4)`` at full resolution.
+        occlusion_tol: the flow loss's occlusion test (:func:`gt_flow`; 0: none, DROID's).
     Returns:
         ``(total, metrics)``: metrics of the last step (floats): ``geo_t``, ``geo_r``, ``residual``,
         ``flow_epe`` and the weighted parts.
@@ -93,7 +130,7 @@ def sequence_loss(out, poses_gt: torch.Tensor, disps_gt: torch.Tensor, intrinsic
     w = weights or LossWeights()
     n = len(out.poses_cw)
     fi, fj = neighbour_edges(out.ii, out.jj)
-    gt = gt_flow(poses_gt, disps_gt, intrinsics, fi, fj) if len(fi) else None  # the same for every step
+    gt = gt_flow(poses_gt, disps_gt, intrinsics, fi, fj, occlusion_tol) if len(fi) else None  # the same for every step
     total = poses_gt.new_zeros(())
     last = {}
     for k in range(n):

@@ -348,7 +348,8 @@ class Trainer:
                         sam_disps=self._sam_disps(clip), amp_dtype=self.amp_dtype,
                         memory_light=cfg.model.corr == "on_demand",
                         warm_target=clip.warm_target, warm_ok=clip.warm_ok)
-            loss, m = sequence_loss(out, clip.poses_gt, clip.disps_gt, clip.intrinsics, self.weights)
+            loss, m = sequence_loss(out, clip.poses_gt, clip.disps_gt, clip.intrinsics, self.weights,
+                                    occlusion_tol=cfg.data.occlusion_tol)
             loss = loss / cfg.optim.batch
             (self.scaler.scale(loss) if self.scaler else loss).backward()
             metrics.append(m)

@@ -63,3 +63,54 @@ def test_neighbour_edges():
     ii, jj = torch.tensor([0, 1, 0, 2, 3]), torch.tensor([1, 0, 2, 3, 1])
     a, b = neighbour_edges(ii, jj)
     assert a.tolist() == [0, 1, 2] and b.tolist() == [1, 0, 3]
+
+
+def _wall_and_bar(b: float, fx: float = 32.0, w: int = 64, h: int = 4, bar=(-0.3, 0.1)):
+    """Two cameras looking down +z, the second moved by ``b`` along x: a wall at depth 4 and a bar
+    (all rows, world x in ``bar``) at depth 2; inverse depths rendered analytically per camera."""
+    cx = (w - 1) / 2
+    u = torch.arange(w, dtype=torch.float64)
+    disps = []
+    for c in (0.0, b):
+        x_bar = (u - cx) / fx * 2.0 + c  # where the ray meets the bar's plane
+        on_bar = (x_bar >= bar[0]) & (x_bar <= bar[1])
+        disps.append(torch.where(on_bar, 0.5, 0.25).expand(h, w))
+    poses = torch.tensor([[0, 0, 0, 0, 0, 0, 1.0], [-b, 0, 0, 0, 0, 0, 1.0]], dtype=torch.float64)  # T_cw
+    K = torch.tensor([[fx, fx, cx, (h - 1) / 2]] * 2, dtype=torch.float64)
+    return poses, torch.stack(disps), K, u, cx
+
+
+def test_occlusion_test_against_analytic_parallax():
+    """Wall pixels of frame 0 whose ray meets the bar in frame 1 are hidden, nothing else is (one
+    column of slack at each analytic boundary for the nearest-pixel lookup); from the same viewpoint
+    nothing is hidden, and gt_flow's mask is the depth mask times the visibility."""
+    from stvo.train.losses import gt_flow, visible_in_target
+
+    b, fx, bar = 0.8, 32.0, (-0.3, 0.1)
+    poses, disps, K, u, cx = _wall_and_bar(b, fx, bar=bar)
+    ii, jj = torch.tensor([0]), torch.tensor([1])
+    coords, valid = gt_flow(poses, disps, K, ii, jj, occlusion_tol=0.05)
+    vis = visible_in_target(poses, disps, K, ii, jj, coords, 0.05)[0, 0]
+    # analytic: a wall point (depth 4) of frame 0 seen from camera 1 along the ray that meets z=2 at
+    x_wall = (u - cx) / fx * 4.0
+    x_at_bar = b + (x_wall - b) * 0.5
+    on_bar0 = disps[0, 0] == 0.5
+    hidden = (~on_bar0) & (x_at_bar >= bar[0]) & (x_at_bar <= bar[1])
+    u1 = fx * (x_wall - b) / 4.0 + cx
+    inside = (u1 > -0.5) & (u1 < 63.5)
+    expect = (~(hidden & inside)).double()
+    boundary = (expect[1:] != expect[:-1])
+    slack = torch.zeros(64, dtype=torch.bool)
+    slack[1:] |= boundary
+    slack[:-1] |= boundary
+    assert int((1 - expect).sum()) >= 4  # the test scene does occlude
+    assert torch.equal(vis[~slack], expect[~slack])
+    assert bool((vis[on_bar0] == 1).all())  # the bar itself stays visible
+    assert torch.equal(valid[0], vis.expand_as(valid[0]))  # every pixel has depth here
+    # the same viewpoint: nothing hidden
+    p0, d0, K0, _, _ = _wall_and_bar(0.0, fx, bar=bar)
+    c0, _ = gt_flow(p0, d0, K0, ii, jj)
+    assert bool((visible_in_target(p0, d0, K0, ii, jj, c0, 0.05) == 1).all())
+    # no test: DROID's mask (depth only)
+    _, valid0 = gt_flow(poses, disps, K, ii, jj)
+    assert bool((valid0 == 1).all())

@@ -74,7 +74,8 @@ def test_warm_training_step_and_validation(tiny_scene, tmp_path):
 
 
 @pytest.mark.parametrize("over, match", [({"data__warm_prob": 1.5}, "warm_prob"),
-                                         ({"data__warm_dis_preset": "slow"}, "warm_dis_preset")])
+                                         ({"data__warm_dis_preset": "slow"}, "warm_dis_preset"),
+                                         ({"data__occlusion_tol": -0.1}, "occlusion_tol")])
 def test_warm_config_errors(tiny_scene, tmp_path, over, match):
     with pytest.raises(InputError, match=match):
         from_dict(_cfg(tiny_scene, tmp_path, **over)).validate()
