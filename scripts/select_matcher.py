@@ -3,8 +3,10 @@ write the verdict as ``auto_select`` into the checkpoint's record (``checkpoints
 
 Both matchers run through ``stvo-map run`` on the validation frames of every sequence in the
 training config's ``data.real`` (``scripts/eval_real_val.py``: same working size, same VO
-parameters). The network is chosen when it has the lower ATE on a majority of the sequences and
-posed every frame of every sequence (:func:`stvo.net.checkpoint_record.auto_verdict` reads it).
+parameters). The network is chosen when it has the lower ATE on a majority of the sequences,
+posed every frame of every sequence and is on none of them more than
+:data:`stvo.net.checkpoint_record.AUTO_MAX_ATE_RATIO` times dis's ATE
+(:func:`stvo.net.checkpoint_record.auto_verdict` reads it).
 
 Usage::
 
@@ -27,6 +29,8 @@ sys.path.insert(0, str(REPO / "scripts"))
 
 def verdict(res: dict, label: str, size: str, command: str) -> dict:
     """The ``auto_select`` entry from an :func:`eval_real_val.evaluate` result (rows ``dis`` and ``label``)."""
+    from stvo.net.checkpoint_record import AUTO_MAX_ATE_RATIO
+
     per, all_posed, ranges = {}, True, []
     for name, r in res.items():
         a, d = r.get(label, {}), r.get("dis", {})
@@ -39,12 +43,16 @@ def verdict(res: dict, label: str, size: str, command: str) -> dict:
         ranges.append(f"{name} [{r['frames'][0]}, {r['frames'][1]})")
     wins = sum(v["stvo_ate_m"] < v["dis_ate_m"] for v in per.values())
     n = len(per)
+    worst = max(v["stvo_ate_m"] / v["dis_ate_m"] if v["dis_ate_m"] > 0 else float("inf") for v in per.values())
     return {
         "sequence": f"the real validation split ({', '.join(ranges)}) at {size}",
-        "rule": "the network when its ATE is lower on a majority of the sequences and it posed every frame",
-        "use_stvo": bool(wins * 2 > n and all_posed),
+        "rule": (f"the network when its ATE is lower on a majority of the sequences, it posed every frame and its ATE "
+                 f"is nowhere above {AUTO_MAX_ATE_RATIO:g}x dis's"),
+        "use_stvo": bool(wins * 2 > n and all_posed and worst <= AUTO_MAX_ATE_RATIO),
         "stvo_wins": wins,
         "sequences": n,
+        "max_ate_ratio": AUTO_MAX_ATE_RATIO,
+        "worst_ate_ratio": round(worst, 3),
         "per_sequence": per,
         "stvo_ate_m": sum(v["stvo_ate_m"] for v in per.values()) / n,
         "dis_ate_m": sum(v["dis_ate_m"] for v in per.values()) / n,

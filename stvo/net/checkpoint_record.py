@@ -13,7 +13,8 @@ every frame posed); a checkpoint without the entry is used whenever it exists.
 ``scripts/select_matcher.py`` writes the entry from several real validation sequences: then
 ``per_sequence`` holds each sequence's ATE and frames posed for both matchers, and ``use_stvo``
 is its decision (the network on a majority of the sequences more accurate, every frame posed by
-it everywhere); ``stvo_ate_m`` / ``dis_ate_m`` are the mean ATE over the sequences::
+it everywhere, and nowhere more than :data:`AUTO_MAX_ATE_RATIO` times dis's ATE);
+``stvo_ate_m`` / ``dis_ate_m`` are the mean ATE over the sequences::
 
     "auto_select": {"sequence": "real validation split ...", "use_stvo": false, "stvo_wins": 1,
                     "per_sequence": {"kitti_06": {"stvo_ate_m": 0.61, "dis_ate_m": 0.56, "stvo_posed": true}, ...},
@@ -25,6 +26,12 @@ import json
 from pathlib import Path
 
 RECORD_SUFFIX = ".json"
+# ``--matcher auto`` is the default of every run, so the network becomes it only where it is never
+# far worse than the classical matcher: on no validation sequence more than this factor above dis's
+# ATE. A trajectory at several times dis's error on one kind of footage (say, driving video) is
+# lost there, whatever the network gains on the others. Project choice: 2, a margin well above the
+# run-to-run spread of these ATEs (fp32 against bfloat16 inference moves them by ~10 %).
+AUTO_MAX_ATE_RATIO = 2.0
 
 
 def record_path(weights: str | Path) -> Path:
@@ -62,8 +69,11 @@ def auto_verdict(record: dict | None) -> tuple[bool, str] | None:
         if sel["use_stvo"]:
             return True, f"the project checkpoint beat dis on {wins} of {len(per)} real validation sequences ({parts})"
         lost = [k for k, v in per.items() if v.get("stvo_posed") is False]
+        far = [f"{k} ({float(v['stvo_ate_m']) / float(v['dis_ate_m']):.1f}x)" for k, v in per.items()
+               if float(v["dis_ate_m"]) > 0 and float(v["stvo_ate_m"]) > AUTO_MAX_ATE_RATIO * float(v["dis_ate_m"])]
         return False, (f"the project checkpoint beat dis on {wins} of {len(per)} real validation sequences ({parts}"
                        + (f"; it lost frames on {', '.join(lost)}" if lost else "")
+                       + (f"; more than {AUTO_MAX_ATE_RATIO:g}x dis's ATE on {', '.join(far)}" if far else "")
                        + "; recorded next to it): using dis; --matcher stvo uses the network anyway")
     if net < dis:
         return True, f"the project checkpoint beat dis on {where} (ATE {net:.3f} vs {dis:.3f} m)"

@@ -65,8 +65,8 @@ def _select_script():
 
 
 def test_select_matcher_verdict_from_several_real_sequences(tmp_path):
-    """The network is chosen only when it wins on a majority of the sequences with every frame posed;
-    run's reason names each sequence's ATE."""
+    """The network is chosen only when it wins on a majority of the sequences with every frame posed
+    and is nowhere more than AUTO_MAX_ATE_RATIO x dis's ATE; run's reason names each sequence's ATE."""
     mod = _select_script()
     run = lambda ate, posed=40: {"ate": ate, "frames": 40, "posed": posed, "fps": 1.0, "peak_mb": 1.0}
     res = {"p000": {"frames": [60, 100], "new": run(0.03), "dis": run(0.04)},
@@ -85,3 +85,12 @@ def test_select_matcher_verdict_from_several_real_sequences(tmp_path):
     (tmp_path / "stvo.json").write_text(json.dumps({"steps": 1, "auto_select": sel}))
     name, why = _choose_matcher("auto", _cfg(w), None)
     assert name == "dis" and "--matcher stvo" in why and "lost frames on kitti_06" in why
+    res["7scenes"]["new"] = run(0.02)
+    res["kitti_06"]["new"] = run(1.13)  # every frame posed, 2 of 3 won, but 2.02x dis's ATE on one: dis
+    sel = mod.verdict(res, "new", "160x120", "cmd")
+    assert sel["stvo_wins"] == 2 and not sel["use_stvo"] and abs(sel["worst_ate_ratio"] - 1.13 / 0.56) < 1e-3
+    (tmp_path / "stvo.json").write_text(json.dumps({"steps": 1, "auto_select": sel}))
+    name, why = _choose_matcher("auto", _cfg(w), None)
+    assert name == "dis" and "2x dis's ATE on kitti_06 (2.0x)" in why
+    res["kitti_06"]["new"] = run(1.10)  # 1.96x: within the bound
+    assert mod.verdict(res, "new", "160x120", "cmd")["use_stvo"]
