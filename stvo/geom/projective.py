@@ -79,6 +79,24 @@ def coords_grid(h: int, w: int, dtype: torch.dtype = torch.float32, device=None)
     return torch.stack([xs, ys], dim=-1)
 
 
+def sample_at_pixels(x: torch.Tensor, coords: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """``grid_sample`` of maps at pixel coordinates (pixel centres at integers), zero outside.
+
+    Args:
+        x: ``(E, C, h, w)`` maps to sample.
+        coords: ``(E, h', w', 2)`` sampling positions (x, y) in pixels of ``x``.
+        mode: ``grid_sample``'s ``"bilinear"`` or ``"nearest"``.
+    Returns:
+        ``(E, C, h', w')``.
+    """
+    h, w = x.shape[-2:]
+    # align_corners=False normalisation of pixel coordinates: exact for any size, including 1.
+    gx = (2.0 * coords[..., 0] + 1.0) / w - 1.0
+    gy = (2.0 * coords[..., 1] + 1.0) / h - 1.0
+    grid = torch.stack([gx, gy], dim=-1).to(x.dtype)
+    return torch.nn.functional.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
+
+
 def _check_intrinsics(intrinsics: torch.Tensor) -> None:
     if intrinsics.shape[-1] != 4:
         raise ValueError(f"intrinsics must be (..., 4) [fx, fy, cx, cy], got shape {tuple(intrinsics.shape)}")

@@ -33,9 +33,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from stvo.geom.projective import sample_at_pixels
 from stvo.net.update import CORR_FEATURE_DIM, cat_features, scatter_mean
 
 
@@ -48,7 +48,8 @@ class TPMConfig:
 
 
 def warp_bilinear(x: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-    """Bilinear sampling at pixel coordinates (pixel centres at integers), zero outside.
+    """Bilinear sampling at pixel coordinates (pixel centres at integers), zero outside: the
+    paper's ``Warp`` (:func:`stvo.geom.projective.sample_at_pixels`).
 
     Args:
         x: ``(E, C, h, w)`` maps to sample.
@@ -56,12 +57,7 @@ def warp_bilinear(x: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(E, C, h', w')``.
     """
-    h, w = x.shape[-2:]
-    # align_corners=False normalisation of pixel coordinates: exact for any size, including 1.
-    gx = (2.0 * coords[..., 0] + 1.0) / w - 1.0
-    gy = (2.0 * coords[..., 1] + 1.0) / h - 1.0
-    grid = torch.stack([gx, gy], dim=-1).to(x.dtype)
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return sample_at_pixels(x, coords, "bilinear")
 
 
 @dataclass

@@ -18,10 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
 from stvo.geom import lie
-from stvo.geom.projective import backproject, reproject
+from stvo.geom.projective import backproject, reproject, sample_at_pixels
 
 
 @dataclass
@@ -72,10 +71,7 @@ def visible_in_target(poses_cw: torch.Tensor, disps: torch.Tensor, intrinsics: t
     G = lie.mul(poses_cw[jj], lie.inv(poses_cw[ii]))  # (E, 7)
     X1 = lie.act(G[:, None, None], backproject(disps[ii], intrinsics[ii]))  # (E, H, W, 4) [x, y, z, d]
     inv_in_j = X1[..., 3] / X1[..., 2].clamp(min=1e-6)  # the point's inverse depth seen from j
-    h, w = disps.shape[-2:]
-    grid = torch.stack([(2.0 * coords[..., 0] + 1.0) / w - 1.0, (2.0 * coords[..., 1] + 1.0) / h - 1.0], dim=-1)
-    seen = F.grid_sample(disps[jj][:, None], grid.to(disps.dtype), mode="nearest", padding_mode="zeros",
-                         align_corners=False)[:, 0]  # (E, H, W) target's own inverse depth there (0: none / outside)
+    seen = sample_at_pixels(disps[jj][:, None], coords, "nearest")[:, 0]  # (E, H, W) j's own inverse depth there (0: none / outside)
     hidden = (seen > 0) & (seen > inv_in_j * (1.0 + tol))
     return (~hidden).to(disps.dtype)
 
