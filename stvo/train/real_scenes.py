@@ -230,7 +230,7 @@ def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_di
     from stvo.data.kitti import KittiSource
     from stvo.data.tartanair import TartanAirSource
     from stvo.data.tum import TumSource
-    from stvo.train.scenes import MIN_SCENE_FRAMES, Scene, frame_graph
+    from stvo.train.scenes import MIN_SCENE_FRAMES, Scene
 
     rng_ = e.frames(split)
     if rng_ is None:
@@ -280,15 +280,25 @@ def load_real_scene(e: RealEntry, split: str, crop_hw: tuple[int, int], cache_di
         scale_disp = float((1.0 / plane[plane > 0]).mean())
         if e.depth_labels is not None:
             depths = _kitti_labels(e, ids, T_wc, K, images.shape[1:3])
-    cache = _graph_cache(cache_dir, e, ids, images.shape[1:3])
+    graph = _scene_graph(cache_dir, e, ids, images.shape[1:3], T_wc, graph_depths, K)
+    return Scene(f"{e.name}:{split}", images, depths, T_wc, K, graph, frame_ids=ids, scale_disp=scale_disp)
+
+
+def _scene_graph(cache_dir, e: RealEntry, ids: np.ndarray, shape, T_wc: np.ndarray, graph_depths: np.ndarray,
+                 K: np.ndarray) -> np.ndarray:
+    """The scene's frame graph (:func:`stvo.train.scenes.frame_graph` of ``graph_depths`` ``(N, H, W)``),
+    read from the cache (:func:`_graph_cache`) or computed and cached atomically."""
+    from stvo.train.scenes import frame_graph
+
+    cache = _graph_cache(cache_dir, e, ids, shape)
     graph = np.load(cache) if cache is not None and cache.is_file() else None
     if graph is None or graph.shape != (len(ids), len(ids)):
-        graph = frame_graph(T_wc, np.ascontiguousarray(graph_depths), K, images.shape[2])
+        graph = frame_graph(T_wc, np.ascontiguousarray(graph_depths), K, shape[1])
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with atomic_path(cache, suffix=".npy") as tmp:
                 np.save(tmp, graph)
-    return Scene(f"{e.name}:{split}", images, depths, T_wc, K, graph, frame_ids=ids, scale_disp=scale_disp)
+    return graph
 
 
 def _kitti_labels(e: RealEntry, ids: np.ndarray, T_wc: np.ndarray, K: np.ndarray, size_hw) -> np.ndarray:
@@ -321,7 +331,7 @@ def _label_scene(e: RealEntry, split: str, start: int, end: int, cache_dir):
     """The scene of a ``kind: labels`` entry: frames ``[start, end)`` of its label folder."""
     from stvo.data.image_folder import read_image
     from stvo.io.label_dir import read_labels
-    from stvo.train.scenes import MIN_SCENE_FRAMES, Scene, frame_graph
+    from stvo.train.scenes import MIN_SCENE_FRAMES, Scene
 
     lab = read_labels(e.path)
     sel = np.flatnonzero((lab.frames >= start) & (lab.frames < end))
@@ -352,14 +362,7 @@ def _label_scene(e: RealEntry, split: str, start: int, end: int, cache_dir):
     # the frame graph needs depth everywhere: each frame's median label where it has none
     med = np.array([np.median(d[d > 0]) if (d > 0).any() else np.median(depths[has]) for d in depths], np.float32)
     graph_depths = np.where(has, depths, med[:, None, None])
-    cache = _graph_cache(cache_dir, e, ids, images.shape[1:3])
-    graph = np.load(cache) if cache is not None and cache.is_file() else None
-    if graph is None or graph.shape != (len(ids), len(ids)):
-        graph = frame_graph(T_wc, graph_depths, lab.intrinsics, W)
-        if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(cache, suffix=".npy") as tmp:
-                np.save(tmp, graph)
+    graph = _scene_graph(cache_dir, e, ids, images.shape[1:3], T_wc, graph_depths, lab.intrinsics)
     scale_disp = float((1.0 / depths[has]).mean())
     return Scene(f"{e.name}:{split}", images, depths, T_wc, lab.intrinsics.copy(), graph, frame_ids=ids,
                  scale_disp=scale_disp)
