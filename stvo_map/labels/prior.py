@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from stvo.geom.pinhole import invert_poses
+from stvo.geom.pinhole import invert_poses, project
 from stvo.vo.klt import KLTTracker
 from stvo.vo.track_refine import observations, triangulate
 
@@ -64,14 +64,13 @@ def sparse_prior(images: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray) -
     X = triangulate(T_cw, K, f_obs, p_obs, uv)  # (P, 3)
     P = len(X)
     Xc = np.einsum("mij,mj->mi", T_cw[f_obs, :3, :3], X[p_obs]) + T_cw[f_obs, :3, 3]
-    z = Xc[:, 2]
-    zs = np.where(z > 0, z, 1.0)
-    err = np.hypot(K[0] * Xc[:, 0] / zs + K[2] - uv[:, 0], K[1] * Xc[:, 1] / zs + K[3] - uv[:, 1])
+    u_proj, v_proj, z = project(Xc, K)  # NaN behind the camera
+    err = np.hypot(u_proj - uv[:, 0], v_proj - uv[:, 1])
     bad = ~np.isfinite(err) | (z <= 0) | (err > MAX_REPROJ_PX)
     ok_point = np.bincount(p_obs, weights=bad, minlength=P) == 0
     # the widest ray angle of each point, taken against its first observation (the first and last
     # observations of a track are always kept: its baseline)
-    ray = X[p_obs] - _centres(T_cw)[f_obs]
+    ray = X[p_obs] - np.asarray(T_wc, np.float64)[f_obs, :3, 3]  # from the camera centres
     ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
     order = np.argsort(p_obs, kind="stable")
     first = order[np.searchsorted(p_obs[order], np.arange(P))]  # (P,) first observation of each point
@@ -115,7 +114,3 @@ def dense_prior(sparse: np.ndarray) -> np.ndarray:
         out[i] = np.where(inv > 0, 1.0 / np.where(inv > 0, inv, 1.0), 0.0)
     return out
 
-
-def _centres(T_cw: np.ndarray) -> np.ndarray:
-    """``(N, 3)`` camera centres in the world of world-to-camera poses ``(N, 4, 4)``."""
-    return -np.einsum("nji,nj->ni", T_cw[:, :3, :3], T_cw[:, :3, 3])
