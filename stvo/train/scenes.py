@@ -78,6 +78,20 @@ def find_scenes(root: str | os.PathLike) -> list[Path]:
     return found
 
 
+def block_inverse_depth(depths: np.ndarray) -> torch.Tensor:
+    """1/8-resolution inverse depth: the mean of the valid inverse depths of each 8 x 8 block.
+
+    Args:
+        depths: ``(N, H, W)`` depth (0 invalid).
+    Returns:
+        ``(N, H // 8, W // 8)`` float32 (0 where a block has no valid pixel).
+    """
+    d = torch.from_numpy(np.ascontiguousarray(depths)).float()[:, None]
+    inv = torch.where(d > 0, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
+    cnt = torch.nn.functional.avg_pool2d((d > 0).float(), GRAPH_DOWNSAMPLE)
+    return (torch.nn.functional.avg_pool2d(inv, GRAPH_DOWNSAMPLE) / cnt.clamp(min=1e-6))[:, 0]
+
+
 def frame_graph(T_wc: np.ndarray, depths: np.ndarray, intrinsics: np.ndarray, width: int) -> np.ndarray:
     """Mean ground-truth induced flow between all frame pairs, as a fraction of the image width.
 
@@ -90,11 +104,7 @@ def frame_graph(T_wc: np.ndarray, depths: np.ndarray, intrinsics: np.ndarray, wi
         ``(N, N)`` float32; the diagonal is 0.
     """
     n = len(T_wc)
-    d = torch.from_numpy(np.ascontiguousarray(depths)).float()[:, None]
-    # 1/8-resolution inverse depth: mean of valid inverse depths per block
-    inv = torch.where(d > 0, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
-    cnt = torch.nn.functional.avg_pool2d((d > 0).float(), GRAPH_DOWNSAMPLE)
-    disps = (torch.nn.functional.avg_pool2d(inv, GRAPH_DOWNSAMPLE) / cnt.clamp(min=1e-6))[:, 0]
+    disps = block_inverse_depth(depths)
     K = torch.tensor(intrinsics, dtype=torch.float32) / GRAPH_DOWNSAMPLE
     poses_cw = lie.from_matrix(torch.from_numpy(np.linalg.inv(T_wc)).float())
     ii, jj = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")

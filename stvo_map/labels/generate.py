@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from stvo.errors import InputError
-from stvo.train.scenes import GRAPH_DOWNSAMPLE
+from stvo.train.scenes import block_inverse_depth
 from stvo.vo.keyframe_set import KeyframeSet
 from stvo_map.labels.prior import dense_prior, sparse_prior
 from stvo_map.mvs.config import MVSConfig
@@ -61,16 +61,6 @@ class LabelResult:
     mvs: dict = field(default_factory=dict)
 
 
-def _block_disps(depth: np.ndarray) -> np.ndarray:
-    """``(N, H // 8, W // 8)`` mean inverse depth of the valid pixels of each 8 x 8 block (0: none)."""
-    N, H, W = depth.shape
-    h, w = H // GRAPH_DOWNSAMPLE, W // GRAPH_DOWNSAMPLE
-    d = depth[:, :h * GRAPH_DOWNSAMPLE, :w * GRAPH_DOWNSAMPLE].reshape(N, h, GRAPH_DOWNSAMPLE, w, GRAPH_DOWNSAMPLE)
-    inv = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
-    cnt = (d > 0).sum(axis=(2, 4))
-    return (inv.sum(axis=(2, 4)) / np.maximum(cnt, 1)).astype(np.float32)
-
-
 def label_depths(images: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray, stride: int = 1,
                  mvs: MVSConfig | None = None) -> LabelResult:
     """Consistent MVS depth of every ``stride``-th frame (module docstring).
@@ -100,7 +90,7 @@ def label_depths(images: np.ndarray, T_wc: np.ndarray, intrinsics: np.ndarray, s
     ok = p > 0
     kfs = KeyframeSet(timestamps=index.astype(np.float64), frame_index=index, T_wc=T_wc[index],
                       intrinsics=np.repeat(np.asarray(intrinsics, np.float64).reshape(1, 4), len(index), 0),
-                      disps=_block_disps(p), disps_up=np.where(ok, 1.0 / np.where(ok, p, 1.0), 0.0),
+                      disps=block_inverse_depth(p).numpy(), disps_up=np.where(ok, 1.0 / np.where(ok, p, 1.0), 0.0),
                       confidence=ok.astype(np.float32), images=images[index], source_index=index)
     t1 = time.perf_counter()
     kd = refine_keyframe_depths(kfs, cfg)
